@@ -1,0 +1,45 @@
+"""jbeam: differentiable periodic-output-feedback control design for smart beams.
+
+The data flow, one module per stage::
+
+    config -> laminate -> element -> assembly -> modal -> statespace -> discretise
+           -> injection (G) -> pof (K) -> simulate -> objective -> optimise / sweep
+
+jbeam computes in float64 and never changes JAX's global configuration on import:
+call ``jax.config.update("jax_enable_x64", True)`` first (the CLI does).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from jbeam.assembly import Assembly, assemble, patch_coverage
+from jbeam.config import (
+    Beam,
+    Config,
+    Control,
+    Layer,
+    Material,
+    Patches,
+    PiezoMaterial,
+    config_from_dict,
+    load_config,
+    paper_config,
+)
+from jbeam.element import element_matrices, shear_strain_operator
+from jbeam.errors import (
+    ConfigError,
+    DesignInfeasibleError,
+    JBeamError,
+    ModelError,
+    NearDegenerateModesError,
+    NonFiniteError,
+    PoleError,
+    SamplingError,
+)
+from jbeam.laminate import Laminate, laminate_coefficients, sandwich_laminate
+from jbeam.modal import ModalModel, generalised_eigh, modal_model
+from jbeam.statespace import StateSpace, build_model, build_state_space, state_space
+
+try:
+    __version__ = version("jbeam")
+except PackageNotFoundError:  # pragma: no cover - source tree without install
+    __version__ = "0.0.0"

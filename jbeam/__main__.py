@@ -1,0 +1,5 @@
+"""``python -m jbeam``: the jbeam command line."""
+
+from jbeam.cli import main
+
+raise SystemExit(main())

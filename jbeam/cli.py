@@ -1,0 +1,113 @@
+"""The ``jbeam`` command line (SPEC §13).
+
+User mistakes (bad config, bad option values) print one line to stderr and exit with
+status 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _enable_x64():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _load(path):
+    from jbeam.config import load_config, paper_config
+
+    return load_config(path) if path else paper_config()
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+def _cmd_modes(args) -> int:
+    import numpy as np
+
+    from jbeam.assembly import assemble
+    from jbeam.errors import ConfigError
+    from jbeam.modal import modal_model
+
+    config = _load(args.config)
+    k = config.n_modes if args.n_modes is None else args.n_modes
+    n_dof = 3 * config.beam.n_elements
+    if k > n_dof:
+        raise ConfigError(f"--n-modes={k}: must be <= {n_dof} (the model's DOFs)")
+    full = modal_model(assemble(config), None)
+    omega = np.asarray(full.omega[:k])
+    kinds = ["axial" if a else "bending" for a in np.asarray(full.is_axial[:k])]
+    freqs = (omega / (2 * np.pi)).tolist()
+    if args.json:
+        print(json.dumps({"freqs_hz": freqs, "kinds": kinds, "n_dof": n_dof}))
+    else:
+        print(f"{'mode':>4}  {'f [Hz]':>12}  {'omega [rad/s]':>14}  kind")
+        for i, (f, w, kind) in enumerate(zip(freqs, omega, kinds), 1):
+            print(f"{i:>4}  {f:12.4f}  {w:14.4f}  {kind}")
+        print(f"({n_dof} DOFs, {config.beam.n_elements} elements)")
+    return 0
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jbeam", description="Periodic-output-feedback vibration control of smart "
+        "Timoshenko sandwich beams, differentiable in JAX.")
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        ver = version("jbeam")
+    except PackageNotFoundError:  # running from a source tree
+        ver = "unknown"
+    parser.add_argument("--version", action="version", version=f"jbeam {ver}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("modes", help="natural frequencies of the clamped beam")
+    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--n-modes", type=_positive_int, metavar="K",
+                   help="number of modes to list (default: [model].n_modes)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_cmd_modes)
+
+    for register in _EXTRA_COMMANDS:
+        register(sub)
+    return parser
+
+
+_EXTRA_COMMANDS: list = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``jbeam`` console script; returns the exit status."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    _enable_x64()
+    from jbeam.errors import JBeamError
+
+    try:
+        return args.func(args)
+    except JBeamError as exc:
+        print(f"jbeam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"jbeam {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _out_dir(path: str | None, default: str) -> Path:
+    out = Path(path or default)
+    out.mkdir(parents=True, exist_ok=True)
+    return out

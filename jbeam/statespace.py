@@ -1,0 +1,96 @@
+"""Modal state space of the smart beam (SPEC §6).
+
+State ``x = (g, gdot)`` (2r) of mass-normalised modal coordinates g:
+
+    A = [[0, I], [-K*, -C*]],  B = [0; T^T H],  E = [0; T^T f_ext],  C = [0, P^T T],  D = 0
+
+with ``K* = diag(omega^2)`` and Rayleigh damping ``C* = alpha I + beta K*``. Inputs are
+actuator voltages [V], outputs sensor voltages [V], the disturbance a tip force [N].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from jbeam.assembly import Assembly, assemble, tip_dof
+from jbeam.config import Config
+from jbeam.errors import require_x64
+from jbeam.modal import ModalModel, modal_model
+
+__all__ = ["StateSpace", "state_space", "build_state_space", "build_model"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StateSpace:
+    """Continuous-time modal model ``xdot = A x + B u + E r``, ``y = C x + D u``.
+
+    Attributes:
+        A: (2r, 2r) [1/s, 1/s^2].
+        B: (2r, m) input matrix [per V].
+        C: (p, 2r) output matrix [V per state unit].
+        D: (p, m) zero.
+        E: (2r, 1) tip-force disturbance matrix [per N].
+        C_tip: (1, 2r) tip transverse displacement from the state [m].
+        omega: (r,) natural frequencies [rad/s].
+        zeta: (r,) open-loop modal damping ratios ``(alpha + beta omega^2) / (2 omega)``.
+    """
+
+    A: Any
+    B: Any
+    C: Any
+    D: Any
+    E: Any
+    C_tip: Any
+    omega: Any
+    zeta: Any
+
+    @property
+    def n_states(self) -> int:
+        return self.A.shape[-1]
+
+
+def state_space(assembly: Assembly, modal: ModalModel, alpha, beta) -> StateSpace:
+    """State space from the assembled matrices and a modal basis."""
+    T, omega = modal.T, modal.omega
+    r = omega.shape[0]
+    n_el = assembly.K.shape[0] // 3
+    k_star = omega**2
+    c_star = alpha + beta * k_star
+    zeros, eye = jnp.zeros((r, r), T.dtype), jnp.eye(r, dtype=T.dtype)
+    A = jnp.block([[zeros, eye], [-jnp.diag(k_star), -jnp.diag(c_star)]])
+    B = jnp.concatenate([jnp.zeros((r, assembly.H.shape[1]), T.dtype), T.T @ assembly.H])
+    E = jnp.concatenate([jnp.zeros(r, T.dtype), T.T @ assembly.f_ext])[:, None]
+    C = jnp.concatenate([jnp.zeros((assembly.P.shape[1], r), T.dtype), assembly.P.T @ T],
+                        axis=1)
+    D = jnp.zeros((C.shape[0], B.shape[1]), T.dtype)
+    C_tip = jnp.concatenate([T[tip_dof(n_el)], jnp.zeros(r, T.dtype)])[None, :]
+    return StateSpace(A=A, B=B, C=C, D=D, E=E, C_tip=C_tip, omega=omega,
+                      zeta=c_star / (2 * omega))
+
+
+def build_model(config: Config, *, full_order: bool = False):
+    """FE assembly, modal model and state space for ``config`` in one call.
+
+    Args:
+        config: the design.
+        full_order: keep every FE mode (for spillover checks) instead of the r lowest
+            bending modes.
+
+    Returns:
+        (assembly, modal, state_space).
+    """
+    require_x64()
+    assembly = assemble(config)
+    modal = modal_model(assembly, None if full_order else config.n_modes)
+    ss = state_space(assembly, modal, config.rayleigh_alpha, config.rayleigh_beta)
+    return assembly, modal, ss
+
+
+def build_state_space(config: Config, *, full_order: bool = False) -> StateSpace:
+    """The state space of ``config`` (see :func:`build_model`)."""
+    return build_model(config, full_order=full_order)[2]
