@@ -1,0 +1,204 @@
+"""Zero-order-hold sampling, the tau and delta systems, Gamma_N, and sampled-pair checks.
+
+Symbols (SPEC §7): ``tau`` is the output-sampling interval [s]; ``N`` the number of
+sub-intervals; ``Delta = tau / N``. The *tau system* ``(Phi_tau, Gamma_tau)`` samples the
+plant at tau, the *delta system* ``(Phi, Gamma)`` at Delta, and
+``Gamma_N = [Phi^{N-1} Gamma, ..., Phi Gamma, Gamma]`` (n x N m) maps the N held inputs
+of one tau period to the state at its end.
+
+The JAX functions (:func:`zoh`, :func:`sampled_systems`, :func:`lifted_input_matrix`) are
+differentiable; the rank tests (:func:`controllability_index`, :func:`check_observable`)
+are host-side NumPy and work on an equilibrated system, because the raw matrices mix
+magnitudes of 1e-10 and 1e+3.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+import scipy.linalg as sl
+
+from jbeam.errors import SamplingError, check_finite
+
+__all__ = ["SampledSystems", "zoh", "sampled_systems", "lifted_input_matrix",
+           "controllability_index", "check_observable", "unobservable_modes",
+           "equilibrate"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SampledSystems:
+    """The plant sampled at tau and at Delta = tau / N.
+
+    Attributes:
+        Phi_tau: (n, n) state transition over tau.
+        Gamma_tau: (n, m) ZOH input matrix over tau.
+        Phi: (n, n) transition over Delta.
+        Gamma: (n, m) ZOH input matrix over Delta.
+        Gamma_N: (n, N m) lifted input matrix.
+    """
+
+    Phi_tau: Any
+    Gamma_tau: Any
+    Phi: Any
+    Gamma: Any
+    Gamma_N: Any
+
+    @property
+    def N(self) -> int:
+        return self.Gamma_N.shape[-1] // self.Gamma.shape[-1]
+
+
+def _balancing_scale(A, iterations: int = 8):
+    """Diagonal d (powers of 2) with ``diag(d) A diag(d)^-1`` balanced (Osborne's
+    iteration, simultaneous half steps). A stop-gradient: the similarity is exact for any d."""
+    A = jax.lax.stop_gradient(jnp.abs(A))
+    off = A * (1 - jnp.eye(A.shape[0], dtype=A.dtype))
+    d = jnp.ones(A.shape[0], A.dtype)
+    for _ in range(iterations):
+        scaled = d[:, None] * off / d[None, :]
+        rows, cols = scaled.sum(1), scaled.sum(0)
+        ok = (rows > 0) & (cols > 0)
+        # half steps: simultaneous full steps overshoot (row i and column i both move)
+        ratio = jnp.where(ok, (rows / jnp.where(ok, cols, 1.0)) ** 0.25, 1.0)
+        d = d / jnp.exp2(jnp.round(jnp.log2(ratio)))
+    return d
+
+
+def zoh(A, B, h):
+    """Zero-order-hold sampling over ``h`` [s] from one ``expm([[A, B], [0, 0]] h)``.
+
+    The augmented matrix is balanced by a diagonal similarity first (states scaled so
+    that ``A`` is balanced, inputs so that ``B`` matches), because the raw modal ``A``
+    mixes 1 and omega^2 ~ 1e8 and JAX's ``expm`` returns NaN past its squaring limit.
+
+    Args:
+        A: (n, n); B: (n, m); h: interval [s].
+
+    Returns:
+        Phi (n, n) = e^{A h}, Gamma (n, m) = int_0^h e^{A s} ds B.
+    """
+    n, m = A.shape[0], B.shape[1]
+    d = _balancing_scale(A)
+    A_b = d[:, None] * A / d[None, :]
+    B_b = d[:, None] * B
+    b = jax.lax.stop_gradient(jnp.linalg.norm(A_b) / jnp.maximum(jnp.linalg.norm(B_b), 1e-300))
+    aug = jnp.zeros((n + m, n + m), A.dtype).at[:n, :n].set(A_b).at[:n, n:].set(B_b * b)
+    F = jsl.expm(aug * h)
+    Phi = F[:n, :n] / d[:, None] * d[None, :]
+    Gamma = F[:n, n:] / (b * d[:, None])
+    return Phi, Gamma
+
+
+def lifted_input_matrix(Phi, Gamma, N: int):
+    """``Gamma_N = [Phi^{N-1} Gamma, ..., Phi Gamma, Gamma]`` (n, N m)."""
+    blocks = [Gamma]
+    for _ in range(N - 1):
+        blocks.append(Phi @ blocks[-1])
+    return jnp.concatenate(blocks[::-1], axis=1)
+
+
+def sampled_systems(A, B, tau, N: int) -> SampledSystems:
+    """The tau and delta systems and Gamma_N of ``(A, B)`` (differentiable in A, B, tau)."""
+    Phi_tau, Gamma_tau = zoh(A, B, tau)
+    Phi, Gamma = zoh(A, B, tau / N)
+    return SampledSystems(Phi_tau=Phi_tau, Gamma_tau=Gamma_tau, Phi=Phi, Gamma=Gamma,
+                          Gamma_N=lifted_input_matrix(Phi, Gamma, N))
+
+
+def equilibrate(Phi, B=None, C=None):
+    """Diagonal state similarity that balances ``Phi`` (scipy ``matrix_balance``).
+
+    Returns ``(s, Phi_s, B_s, C_s)`` with ``Phi_s = S Phi S^-1``, ``B_s = S B``,
+    ``C_s = C S^-1``, ``S = diag(s)``; ranks and eigenvalues are unchanged.
+    """
+    Phi = np.asarray(Phi, dtype=float)
+    _, (scale, _) = sl.matrix_balance(Phi, permute=False, separate=True)
+    s = 1.0 / scale                      # matrix_balance returns T with T^-1 Phi T
+    Phi_s = (s[:, None] * Phi) / s[None, :]
+    B_s = None if B is None else s[:, None] * np.asarray(B, dtype=float)
+    C_s = None if C is None else np.asarray(C, dtype=float) / s[None, :]
+    return s, Phi_s, B_s, C_s
+
+
+def _rank(M, rtol):
+    sv = np.linalg.svd(M, compute_uv=False)
+    return int(np.sum(sv > rtol * sv[0])) if sv.size and sv[0] > 0 else 0
+
+
+def controllability_index(Phi, Gamma, *, rtol: float = 1e-10) -> int:
+    """Smallest nu with ``rank [Gamma, Phi Gamma, ..., Phi^{nu-1} Gamma] = n``.
+
+    Rank is taken on the equilibrated pair with rows and columns of the Krylov matrix
+    normalised (state and input scalings leave the rank unchanged).
+
+    Raises:
+        SamplingError: if ``(Phi, Gamma)`` is not controllable.
+    """
+    check_finite("Phi", Phi)
+    check_finite("Gamma", Gamma)
+    _, Phi_s, G_s, _ = equilibrate(Phi, B=Gamma)
+    n = Phi_s.shape[0]
+    blocks = [G_s]
+    for nu in range(1, n + 1):
+        W = np.concatenate(blocks, axis=1)
+        W = W / np.maximum(np.linalg.norm(W, axis=1, keepdims=True), 1e-300)
+        W = W / np.maximum(np.linalg.norm(W, axis=0, keepdims=True), 1e-300)
+        if _rank(W, rtol) == n:
+            return nu
+        blocks.append(Phi_s @ blocks[-1])
+    raise SamplingError(
+        f"the delta system (Phi, Gamma) is not controllable (rank < n = {n}): a mode is "
+        "not reached by the actuators, or omega_i * Delta is near a multiple of pi")
+
+
+def unobservable_modes(Phi_tau, C, omega, *, rtol: float = 1e-8) -> list[int]:
+    """0-based modes whose sampled pole fails the PBH observability test.
+
+    For mode i (states i and r+i of the modal state) the eigenvalue z_i of Phi_tau is
+    tested with ``rank [z_i I - Phi_tau; C] < n`` on the equilibrated pair.
+    """
+    _, Phi_s, _, C_s = equilibrate(Phi_tau, C=C)
+    n = Phi_s.shape[0]
+    r = n // 2
+    z_all = np.linalg.eigvals(Phi_s)
+    lost = []
+    for i in range(r):
+        # the eigenvalue of the mode-i block
+        block = Phi_s[np.ix_([i, r + i], [i, r + i])]
+        z_block = np.linalg.eigvals(block)
+        for z in z_block:
+            z = z_all[np.argmin(np.abs(z_all - z))]
+            Cn = C_s / max(np.abs(C_s).max(), 1e-300)
+            M = np.concatenate([z * np.eye(n) - Phi_s, Cn], axis=0)
+            sv = np.linalg.svd(M, compute_uv=False)
+            if sv[-1] <= rtol * max(sv[0], 1.0):
+                lost.append(i)
+                break
+    return lost
+
+
+def check_observable(Phi_tau, C, omega, tau, *, rtol: float = 1e-8) -> None:
+    """Raise :class:`SamplingError` naming the mode if ``(Phi_tau, C)`` is unobservable.
+
+    Args:
+        Phi_tau: (n, n) modal-state transition over tau.
+        C: (p, n) output matrix.
+        omega: (r,) natural frequencies [rad/s] (for the diagnosis).
+        tau: sampling interval [s].
+    """
+    check_finite("Phi_tau", Phi_tau)
+    lost = unobservable_modes(Phi_tau, C, omega, rtol=rtol)
+    if lost:
+        omega = np.asarray(omega)
+        parts = [f"mode {i + 1} ({omega[i] / (2 * np.pi):.4g} Hz, omega*tau/pi = "
+                 f"{omega[i] * tau / np.pi:.4f})" for i in lost]
+        raise SamplingError(
+            f"(Phi_tau, C) is not observable at tau={tau:g} s: lost {', '.join(parts)}. "
+            "A mode whose omega*tau is a multiple of pi is invisible to samples at tau; "
+            "change control.tau or move the sensors.")

@@ -1,0 +1,172 @@
+"""The output-injection gain G: ``eig(Phi_tau + G C)`` at chosen poles (SPEC §7).
+
+Poles: each mode keeps its natural frequency omega_i and gets damping
+``max(zeta_target_i, zeta_open_i)`` - a mode is never made less damped than it is -
+so ``s_i = -zeta_i omega_i +- j omega_i sqrt(1 - zeta_i^2)`` and ``z_i = exp(s_i tau)``.
+
+Two routes to G:
+
+* :func:`robust_injection_gain` - fixed points, host side: robust pole placement on the
+  dual pair ``(Phi_tau^T, C^T)`` with ``scipy.signal.place_poles`` (not differentiable).
+* :func:`parametric_injection_gain` - JAX, differentiable: parametric eigenstructure
+  assignment. For pole z_i and free vector ``f_i in C^p``,
+  ``v_i = (z_i I - Phi_tau^T)^-1 C^T f_i`` and ``G^T = F V^-1`` (conjugate f for
+  conjugate poles, so G is real). A mode that keeps its open-loop pole uses the limit of
+  that formula: its left eigenvector with ``f_i = 0`` (G does not touch it).
+
+States are modal, ``x = (g, gdot)``: mode i owns states i and r + i.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.signal
+
+from jbeam.discretise import equilibrate
+from jbeam.errors import PoleError, check_finite
+
+__all__ = ["pole_damping", "injection_poles", "validate_poles", "robust_injection_gain",
+           "parametric_injection_gain", "default_free_vectors", "free_vectors_from_gain",
+           "full_pole_set",
+           "spectral_radius"]
+
+
+def pole_damping(zeta_open, zeta_target):
+    """Damping ratio of each injection pole: ``max(target, open loop)``."""
+    return jnp.maximum(jnp.asarray(zeta_target), jnp.asarray(zeta_open))
+
+
+def injection_poles(omega, zeta_open, zeta_target, tau):
+    """(r,) upper-half-plane discrete poles ``z_i = exp(s_i tau)`` (complex).
+
+    Args:
+        omega: (r,) natural frequencies [rad/s].
+        zeta_open: (r,) open-loop damping ratios.
+        zeta_target: (r,) target damping ratios in (0, 1).
+        tau: sampling interval [s].
+    """
+    zeta = pole_damping(zeta_open, zeta_target)
+    s = jax.lax.complex(-zeta * omega, omega * jnp.sqrt(1.0 - zeta**2))
+    return jnp.exp(s * tau)
+
+
+def validate_poles(poles, *, name: str = "poles") -> np.ndarray:
+    """Check a full pole set: inside the unit circle, self-conjugate, distinct.
+
+    Raises:
+        PoleError: naming the offending pole.
+    """
+    poles = np.asarray(poles, dtype=complex).ravel()
+    check_finite(name, poles)
+    for z in poles:
+        if abs(z) >= 1:
+            raise PoleError(f"{name}: pole {z:.6g} has |z| = {abs(z):.6g} >= 1; discrete "
+                            "poles must lie strictly inside the unit circle")
+        if abs(z.imag) > 1e-12 * max(1.0, abs(z)):
+            partners = np.abs(poles - np.conj(z)) <= 1e-10 * max(1.0, abs(z))
+            if not np.any(partners):
+                raise PoleError(f"{name}: pole {z:.6g} has no complex-conjugate partner; "
+                                "the set must be self-conjugate for a real gain")
+    d = np.abs(poles[:, None] - poles[None, :]) + np.eye(poles.size)
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    if poles.size > 1 and d[i, j] < 1e-9:
+        raise PoleError(f"{name}: poles {poles[i]:.6g} and {poles[j]:.6g} coincide; keep the "
+                        "targets distinct (two modes aliased to one pole at this tau?)")
+    return poles
+
+
+def full_pole_set(upper) -> np.ndarray:
+    """Upper-half-plane poles plus their conjugates (host side)."""
+    upper = np.asarray(upper, dtype=complex)
+    return np.concatenate([upper, np.conj(upper)])
+
+
+def spectral_radius(M) -> float:
+    """max |eig(M)| (host side)."""
+    return float(np.max(np.abs(np.linalg.eigvals(np.asarray(M)))))
+
+
+def robust_injection_gain(Phi_tau, C, poles) -> np.ndarray:
+    """G (n, p) with ``eig(Phi_tau + G C) = poles`` by robust placement (fixed points).
+
+    Uses ``scipy.signal.place_poles`` (Kautz-Nichols-Van Dooren) on the dual pair of the
+    equilibrated system and maps back, ``G = -F^T``.
+
+    Raises:
+        PoleError: invalid poles; or placement failed to reach them to 1e-6.
+    """
+    poles = validate_poles(poles)
+    s, Phi_s, _, C_s = equilibrate(Phi_tau, C=C)
+    c_scale = np.abs(C_s).max()
+    result = scipy.signal.place_poles(Phi_s.T, (C_s / c_scale).T, poles, maxiter=100,
+                                      rtol=1e-6)
+    G = -(result.gain_matrix.T / c_scale) / s[:, None]
+    achieved = np.linalg.eigvals(np.asarray(Phi_tau) + G @ np.asarray(C))
+    err = max(np.min(np.abs(achieved - z)) for z in poles)
+    if not err < 1e-6:
+        raise PoleError(f"robust placement missed the poles by {err:.3g}; the sampled pair "
+                        "may be nearly unobservable")
+    return G
+
+
+def default_free_vectors(C, r: int):
+    """Free vectors f_i (p, r): mode i's velocity output column ``C[:, r + i]``.
+
+    That is the output direction in which mode i is seen; it keeps V well conditioned
+    for the usual layouts and is real, so conjugate poles share it.
+    """
+    return C[:, r:2 * r]
+
+
+def free_vectors_from_gain(Phi_tau, C, G, poles_upper) -> np.ndarray:
+    """f_i (p, r) complex that reproduce a given G: ``f_i = G^T v_i`` with v_i the
+    eigenvector of ``(Phi_tau + G C)^T`` at each upper pole (host side)."""
+    Acl_T = (np.asarray(Phi_tau) + np.asarray(G) @ np.asarray(C)).T
+    w, V = np.linalg.eig(Acl_T)
+    F = []
+    for z in np.asarray(poles_upper):
+        k = np.argmin(np.abs(w - z))
+        F.append(np.asarray(G).T @ V[:, k])
+    return np.stack(F, axis=1)
+
+
+def parametric_injection_gain(Phi_tau, C, omega, zeta_open, zeta_target, tau, F=None):
+    """Differentiable G (n, p) by parametric eigenstructure assignment (JAX).
+
+    Args:
+        Phi_tau: (n, n) modal-state transition over tau (n = 2r).
+        C: (p, n) output matrix.
+        omega: (r,) natural frequencies [rad/s].
+        zeta_open: (r,) open-loop damping ratios (``(alpha + beta omega^2) / (2 omega)``).
+        zeta_target: (r,) target damping ratios.
+        tau: sampling interval [s].
+        F: (p, r) free vectors (real or complex); default :func:`default_free_vectors`.
+
+    Returns:
+        G (n, p) real, with ``eig(Phi_tau + G C)`` the injection poles.
+    """
+    r = omega.shape[0]
+    n = 2 * r
+    if F is None:
+        F = default_free_vectors(C, r)
+    z = injection_poles(omega, zeta_open, zeta_target, tau)          # (r,)
+    keep = zeta_target <= zeta_open                                   # open-loop pole kept
+    # left eigenvector of Phi_tau for mode i's open-loop pole: (lambda + c) e_i + e_{r+i}
+    # (lambda + c = conj of the other root of lambda^2 + c lambda + omega^2 = 0)
+    lam_plus_c = jax.lax.complex(zeta_open * omega, omega * jnp.sqrt(1.0 - zeta_open**2))
+    eye_r = jnp.eye(r, dtype=omega.dtype)
+    cplx = lambda a: jax.lax.complex(a, jnp.zeros_like(a))
+    v_left = jnp.concatenate([lam_plus_c[None, :] * cplx(eye_r), cplx(eye_r)], axis=0)
+    z_safe = jnp.where(keep, z * (1 - 1e-3) + 1e-3, z)               # never singular
+    Ft = F if jnp.iscomplexobj(F) else cplx(F)
+    rhs = cplx(C.T) @ Ft                                              # (n, r)
+    M = z_safe[:, None, None] * cplx(jnp.eye(n, dtype=omega.dtype)) - cplx(Phi_tau.T)[None]
+    v_res = jnp.linalg.solve(M, rhs.T[:, :, None])[..., 0].T          # (n, r)
+    V_up = jnp.where(keep[None, :], v_left, v_res)
+    F_up = jnp.where(keep[None, :], jnp.zeros_like(Ft), Ft)
+    V = jnp.concatenate([V_up, jnp.conj(V_up)], axis=1)               # (n, n)
+    Fc = jnp.concatenate([F_up, jnp.conj(F_up)], axis=1)              # (p, n)
+    G = jnp.linalg.solve(V.T, Fc.T)                                   # V^T G = F^T
+    return jnp.real(G)

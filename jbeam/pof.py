@@ -1,0 +1,243 @@
+"""The periodic-output-feedback gain K with ``Gamma_N K ~ G`` (SPEC §7, paper eqs 117-119).
+
+Two routes:
+
+* :func:`pof_gain_lmi` - host side, cvxpy, at fixed points. The LMIs
+  ``[[-rho1 I, K], [K^T, -I]] < 0`` (``||K||^2 < rho1``) and
+  ``[[-rho2 I, R], [R^T, -I]] < 0`` (``||R||^2 < rho2``) with R the residual. The raw
+  problem mixes magnitudes of 1e-10 and 1e+3 (PITFALLS 5), so it is solved scaled:
+
+  - states equilibrated by the diagonal ``S`` that balances ``Phi_tau``;
+  - ``G~ = S G / ||S G||``, ``K = kappa K~`` with kappa the norm of the exact least-norm
+    gain ``||pinv(S Gamma_N) S G||`` (so ``||K~|| ~ 1``), ``Gamma~ = S Gamma_N kappa / ||S G||``;
+  - the residual is either the paper's ``R = Gamma~ K~ - G~`` (``residual="paper"``,
+    relative to ``||S G||``) or, by default, the closed-loop perturbation it causes,
+    ``R = S (Gamma_N K - G) C S^-1`` (``residual="closed_loop"``), because C amplifies
+    the residual and a small relative residual has given an unstable loop.
+
+  The solver status is checked (Clarabel first, SCS as fallback), both inequalities are
+  re-verified in NumPy after unscaling, and the realised spectral radius of
+  ``Phi_tau + Gamma_N K C`` is reported (it is a check, not the target).
+
+* :func:`pof_gain_surrogate` - JAX, differentiable: the regularised least-norm
+  ``K_mu = Gamma_N^T (Gamma_N Gamma_N^T + mu I)^-1 G`` computed as a QR least-squares
+  problem on row-equilibrated matrices. Gradients through it treat nothing as fixed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jbeam.discretise import equilibrate
+from jbeam.errors import DesignInfeasibleError, check_finite
+from jbeam.injection import spectral_radius
+
+__all__ = ["LmiResult", "pof_gain_lmi", "pof_gain_surrogate", "default_residual_bound"]
+
+_ACCEPTED = ("optimal",)
+
+
+@dataclasses.dataclass(frozen=True)
+class LmiResult:
+    """Outcome of the POF LMI (host side, NumPy arrays).
+
+    Attributes:
+        K: (N m, p) gain [V/V].
+        status: solver status (``"optimal"``).
+        solver: the solver that produced it.
+        seconds: wall time of the solve [s].
+        norm_K: ||K||_2 [V/V].
+        residual_norm: ||R|| in the chosen residual measure (scaled, dimensionless).
+        residual_bound: sqrt(rho2) used (scaled).
+        rho_K: spectral radius of ``Phi_tau + Gamma_N K C``.
+        mode: ``"min_norm"`` or ``"min_residual"``.
+        residual: ``"closed_loop"`` or ``"paper"``.
+        kappa: the gain scale, ``||pinv(S Gamma_N) S G||`` [V/V].
+    """
+
+    K: np.ndarray
+    status: str
+    solver: str
+    seconds: float
+    norm_K: float
+    residual_norm: float
+    residual_bound: float
+    rho_K: float
+    mode: str
+    residual: str
+    kappa: float
+
+
+def default_residual_bound(rho_G: float) -> float:
+    """sqrt(rho2) for the closed-loop residual: a quarter of G's stability margin."""
+    return 0.25 * max(1.0 - rho_G, 1e-6)
+
+
+def _scaled_problem(Phi_tau, Gamma_N, G, C, residual):
+    s, _, _, _ = equilibrate(Phi_tau)
+    SG_N = s[:, None] * Gamma_N
+    SG = s[:, None] * G
+    g = np.linalg.norm(SG, 2)
+    if g == 0:
+        raise DesignInfeasibleError("G is zero: every mode keeps its open-loop pole, "
+                                    "nothing to realise (raise the damping targets)")
+    # K = kappa K~ with kappa the norm of the exact least-norm gain, so ||K~|| ~ 1
+    kappa = float(np.linalg.norm(np.linalg.pinv(SG_N) @ SG, 2))
+    Gt, Gg = SG_N * (kappa / g), SG / g
+    W = np.eye(G.shape[1]) if residual == "paper" else g * (C / s[None, :])
+    return Gt, Gg, W, kappa
+
+
+def _solve(problem, solver):
+    import cvxpy as cp
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            if solver == "CLARABEL":
+                problem.solve(solver=cp.CLARABEL, max_iter=500, tol_gap_abs=1e-10,
+                              tol_gap_rel=1e-10, tol_feas=1e-10)
+            else:
+                problem.solve(solver=cp.SCS, max_iters=200_000, eps=1e-9)
+        except cp.error.SolverError as exc:
+            return f"solver_error: {exc}"
+    return problem.status
+
+
+def pof_gain_lmi(Phi_tau, Gamma_N, G, C, *, mode: str = "min_norm",
+                 residual: str = "closed_loop", residual_bound: float | None = None,
+                 gain_bound: float | None = None, solvers=("CLARABEL", "SCS"),
+                 require_stable: bool = True) -> LmiResult:
+    """Solve the POF LMIs for K (host side; NumPy in, NumPy out). Eqs (117)-(119).
+
+    Args:
+        Phi_tau: (n, n) tau-system transition.
+        Gamma_N: (n, N m) lifted input matrix.
+        G: (n, p) output-injection gain to realise.
+        C: (p, n) output matrix.
+        mode: ``"min_norm"`` - minimise rho1 = ||K||^2 for ``||R|| <= residual_bound``;
+            ``"min_residual"`` - minimise rho2 = ||R||^2 for ``||K|| <= gain_bound``
+            (a voltage-limited design); with ``residual_bound`` also given it is a hard
+            limit and the problem may be infeasible.
+        residual: ``"closed_loop"`` (default) or ``"paper"``, see the module docstring.
+        residual_bound: sqrt(rho2) in the scaled residual measure. Default for
+            ``min_norm``: :func:`default_residual_bound` of ``rho(Phi_tau + G C)``
+            (closed loop) or 1e-4 (paper).
+        gain_bound: ||K|| limit [V/V] (required for ``min_residual``).
+        solvers: tried in order until one returns ``optimal`` and verifies.
+        require_stable: raise if the realised closed loop is not Schur stable.
+
+    Raises:
+        DesignInfeasibleError: infeasible, inaccurate, failed verification, or unstable;
+            the message says which bound to relax.
+    """
+    import cvxpy as cp
+
+    if mode not in ("min_norm", "min_residual"):
+        raise ValueError(f"mode={mode!r}: must be 'min_norm' or 'min_residual'")
+    if residual not in ("closed_loop", "paper"):
+        raise ValueError(f"residual={residual!r}: must be 'closed_loop' or 'paper'")
+    Phi_tau, Gamma_N, G, C = (np.asarray(a, dtype=float) for a in (Phi_tau, Gamma_N, G, C))
+    for name, a in (("Phi_tau", Phi_tau), ("Gamma_N", Gamma_N), ("G", G), ("C", C)):
+        check_finite(name, a)
+    rho_G = spectral_radius(Phi_tau + G @ C)
+    if residual_bound is None and mode == "min_norm":
+        residual_bound = default_residual_bound(rho_G) if residual == "closed_loop" else 1e-4
+    if mode == "min_residual" and (gain_bound is None or not gain_bound > 0):
+        raise ValueError(f"gain_bound={gain_bound!r}: mode='min_residual' needs a ||K|| "
+                         "limit > 0 [V/V]")
+    if residual_bound is not None and not residual_bound > 0:
+        raise ValueError(f"residual_bound={residual_bound!r}: must be > 0")
+
+    Gt, Gg, W, kappa = _scaled_problem(Phi_tau, Gamma_N, G, C, residual)
+    n, Nm = Gt.shape
+    p = G.shape[1]
+    # centred on the exact least-norm solution K0 (Gamma~ K0 = G~): the residual is then
+    # Gamma~ dK W, free of the cancellation Gamma~ K~ - G~ that defeats the solvers
+    K0 = np.linalg.pinv(Gt) @ Gg
+    dK = cp.Variable((Nm, p))
+    Kt = K0 + dK
+    R = Gt @ dK @ W + (Gt @ K0 - Gg) @ W
+    q = R.shape[1]
+    if mode == "min_norm":       # minimise rho1 for the fixed rho2
+        rho1, rho2 = cp.Variable(nonneg=True), cp.Constant(residual_bound**2)
+        objective = cp.Minimize(rho1)
+    else:                        # minimise rho2 for the fixed rho1 (voltage-limited)
+        rho1, rho2 = cp.Constant((gain_bound / kappa) ** 2), cp.Variable(nonneg=True)
+        objective = cp.Minimize(rho2)
+    lmi1 = cp.bmat([[rho1 * np.eye(p), Kt.T], [Kt, np.eye(Nm)]])
+    if mode == "min_norm":
+        # congruence by diag(I/sqrt(rho2), I): [[I, R/e], [R^T/e, I]] >= 0, e = sqrt(rho2),
+        # keeps a tight residual bound (rho2 ~ 1e-10) from wrecking the conditioning
+        Re = R / residual_bound
+        lmi2 = cp.bmat([[np.eye(n), Re], [Re.T, np.eye(q)]])
+    else:
+        lmi2 = cp.bmat([[rho2 * np.eye(n), R], [R.T, np.eye(q)]])
+    cons = [0.5 * (lmi1 + lmi1.T) >> 0, 0.5 * (lmi2 + lmi2.T) >> 0]
+    if mode == "min_residual" and residual_bound is not None:
+        cons.append(rho2 <= residual_bound**2)
+    problem = cp.Problem(objective, cons)
+
+    failures = []
+    for solver in solvers:
+        t0 = time.perf_counter()
+        status = _solve(problem, solver)
+        seconds = time.perf_counter() - t0
+        if status not in _ACCEPTED or dK.value is None:
+            failures.append(f"{solver}: {status}")
+            if status in ("infeasible", "infeasible_inaccurate"):
+                break
+            continue
+        K = kappa * (K0 + np.asarray(dK.value))
+        # re-verify in NumPy, in the original units
+        norm_K = float(np.linalg.norm(K, 2))
+        Rn = (Gt @ (K / kappa) - Gg) @ W
+        res = float(np.linalg.norm(Rn, 2))
+        bound_K = np.sqrt(max(float(rho1.value), 0.0)) * kappa
+        bound_R = np.sqrt(max(float(rho2.value), 0.0))
+        if norm_K > bound_K * (1 + 1e-5) + 1e-12 or res > bound_R * (1 + 1e-5) + 1e-12:
+            failures.append(f"{solver}: returned optimal but the LMIs fail in NumPy "
+                            f"(||K|| {norm_K:.4g} vs {bound_K:.4g}, residual {res:.3g} vs "
+                            f"{bound_R:.3g})")
+            continue
+        rho_K = spectral_radius(Phi_tau + Gamma_N @ K @ C)
+        if require_stable and not rho_K < 1:
+            failures.append(f"{solver}: closed loop unstable, rho(Phi_tau + Gamma_N K C) = "
+                            f"{rho_K:.6g}")
+            continue
+        return LmiResult(K=K, status=status, solver=solver, seconds=seconds, norm_K=norm_K,
+                         residual_norm=res, residual_bound=bound_R, rho_K=rho_K, mode=mode,
+                         residual=residual, kappa=kappa)
+    hint = ("lower residual_bound (tighter realisation of G)" if any("unstable" in f
+            for f in failures) else
+            "raise gain_bound (the ||K|| limit) or relax residual_bound"
+            if mode == "min_residual" else "relax residual_bound")
+    raise DesignInfeasibleError(f"POF LMI failed ({'; '.join(failures)}); {hint}")
+
+
+def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
+    """Differentiable regularised least-norm K (N m, p) in JAX.
+
+    ``K_mu = argmin ||S (Gamma_N K - G)||^2 + mu ||S Gamma_N||^2 ||K||^2`` with S the
+    row equilibration of Gamma_N; tends to the exact least-norm ``pinv(Gamma_N) G`` as
+    mu -> 0 when Gamma_N has full row rank. Solved by QR of ``[Gamma~; sqrt(mu) I]``.
+    """
+    s = 1.0 / jnp.linalg.norm(Gamma_N, axis=1)
+    s = jax.lax.stop_gradient(s)
+    SG_N, SG = s[:, None] * Gamma_N, s[:, None] * G
+    g_n = jnp.linalg.norm(SG_N)
+    g = jnp.linalg.norm(SG)
+    g = jnp.where(g > 0, g, 1.0)                 # G = 0 gives K = 0
+    Gt, Gg = SG_N / g_n, SG / g
+    Nm = Gt.shape[1]
+    A = jnp.concatenate([Gt, jnp.sqrt(mu) * jnp.eye(Nm, dtype=Gt.dtype)], axis=0)
+    b = jnp.concatenate([Gg, jnp.zeros((Nm, Gg.shape[1]), Gg.dtype)], axis=0)
+    Q, Rq = jnp.linalg.qr(A)
+    Kt = jax.scipy.linalg.solve_triangular(Rq, Q.T @ b, lower=False)
+    return Kt * (g / g_n)
