@@ -62,6 +62,49 @@ def _cmd_modes(args) -> int:
     return 0
 
 
+def _print_design(res: dict) -> None:
+    print(f"modes [Hz]       {', '.join(f'{f:.2f}' for f in res['freqs_hz'])}")
+    print(f"tau, N           {res['tau']:g} s, {res['N']}   (controllability index nu = "
+          f"{res['nu']})")
+    print(f"rho(Phi+GC)      {res['rho_G']:.6f}")
+    print(f"rho(Phi+G_N K C) {res['rho_K']:.6f}   (full-order model: "
+          f"{res['rho_full_order']:.6f})")
+    print(f"||K||            {res['norm_K']:.4g} V/V   LMI {res['lmi_status']} "
+          f"({res['lmi_solver']}, {res['lmi_seconds']:.3f} s)")
+    print(f"{'case':<6}{'settle y [s]':>24}{'peak |y| [V]':>26}")
+    for case in ("open", "G", "K"):
+        st = ", ".join(f"{v:.4g}" for v in res["settle_s"][case])
+        pk = ", ".join(f"{v:.4g}" for v in res["peak_y"][case])
+        print(f"{case:<6}{st:>24}{pk:>26}")
+    print(f"peak |u| with K  {', '.join(f'{v:.4g}' for v in res['peak_u_K'])} V "
+          f"(tip impulse {res['r0']:g} N s)")
+    for note in res["notes"]:
+        print(f"note: {note}")
+
+
+def _cmd_design(args) -> int:
+    from jbeam.evaluate import design_config
+
+    res, _, _ = design_config(_load(args.config))
+    if args.out:
+        out = _out_dir(args.out, "results/design")
+        (out / "design.json").write_text(json.dumps(res, indent=1))
+    if args.json:
+        print(json.dumps(res))
+    else:
+        _print_design(res)
+        if args.out:
+            print(f"wrote {Path(args.out) / 'design.json'}")
+    return 0
+
+
+def _cmd_reproduce(args) -> int:
+    from jbeam.reproduce import reproduce
+
+    reproduce(_out_dir(args.out, "results/paper"), max_periods=args.max_periods)
+    return 0
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jbeam", description="Periodic-output-feedback vibration control of smart "
@@ -82,12 +125,20 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_cmd_modes)
 
-    for register in _EXTRA_COMMANDS:
-        register(sub)
+    p = sub.add_parser("design", help="state space, POF design and closed-loop metrics")
+    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--out", metavar="DIR", help="also write DIR/design.json")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
+    p.set_defaults(func=_cmd_design)
+
+    p = sub.add_parser("reproduce", help="reproduce the paper: report.md, results.json, "
+                       "figures")
+    p.add_argument("--out", metavar="DIR", default="results/paper",
+                   help="output directory (default: results/paper)")
+    p.add_argument("--max-periods", type=_positive_int, metavar="P",
+                   help="cap on the simulated tau periods (quick runs)")
+    p.set_defaults(func=_cmd_reproduce)
     return parser
-
-
-_EXTRA_COMMANDS: list = []
 
 
 def main(argv: list[str] | None = None) -> int:

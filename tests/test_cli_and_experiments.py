@@ -58,3 +58,38 @@ def test_timoshenko_vs_euler_bernoulli_experiment(tmp_path):
     assert np.all(err > 0)
     assert np.all(np.diff(err, axis=0) > 0) and np.all(np.diff(err, axis=1) > 0)
     assert err[0, 0] < 1e-3 and err[-1, 0] > 0.05
+
+
+def test_design_json(capsys):
+    assert main(["design", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K",
+                "lmi_status", "lmi_seconds", "settle_s", "peak_y", "peak_u_K",
+                "rho_full_order"):
+        assert key in res
+    assert res["rho_K"] < 1 and res["lmi_status"] == "optimal"
+
+
+KEYS = ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K", "lmi_status",
+        "settle_s", "peak_y", "peak_u_K", "rho_full_order")
+
+
+def test_reproduce_writes_every_file(tmp_path):
+    """The CLI on a short horizon: report, JSON with every key for both tracks, figures."""
+    out = tmp_path / "paper"
+    proc = subprocess.run([sys.executable, "-m", "jbeam", "reproduce", "--out", str(out),
+                           "--max-periods", "60"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == f"report: {out / 'report.md'}"
+    assert "[1/5]" in proc.stderr
+    res = json.loads((out / "results.json").read_text())
+    for track in ("physical", "printed_plant"):
+        for key in KEYS:
+            assert key in res[track], (track, key)
+        assert set(res[track]["settle_s"]) == {"open", "G", "K"}
+    assert res["printed_plant"]["coupled_modes"] == [1, 3]
+    report = (out / "report.md").read_text()
+    for heading in ("Table 3", "Table 4", "eq 121", "Spillover"):
+        assert heading in report
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert len(pngs) == 6 and all((out / p).stat().st_size > 20_000 for p in pngs)

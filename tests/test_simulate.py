@@ -1,0 +1,121 @@
+"""Multirate simulation against SciPy and the lifted recursion; metrics; gradients; vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.signal
+
+from jbeam.design import design_pof
+from jbeam.discretise import sampled_systems
+from jbeam.injection import parametric_injection_gain
+from jbeam.pof import pof_gain_surrogate
+from jbeam.simulate import response_metrics, settling_time, simulate_injection, simulate_pof
+from jbeam.statespace import build_state_space
+
+TAU, N, S = 0.004, 10, 4
+
+
+@pytest.fixture(scope="module")
+def plant():
+    from jbeam.config import paper_config
+
+    ss = build_state_space(paper_config())
+    return ss, design_pof(ss, TAU, N, [0.05, 0.05, 0.05])
+
+
+def test_open_loop_against_scipy_dlsim(plant):
+    """Reference: scipy.signal.cont2discrete + dlsim of the same plant from x(0+) = E r0."""
+    ss, _ = plant
+    dt = TAU / (N * S)
+    sysd = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.B), np.asarray(ss.C),
+                                       np.asarray(ss.D)), dt, method="zoh")
+    n_periods = 20
+    T = n_periods * N * S
+    _, y_ref, x_ref = scipy.signal.dlsim(sysd, np.zeros((T, 2)), x0=2.0 * np.asarray(ss.E)[:, 0])
+    traj = simulate_pof(ss, jnp.zeros((2 * N, 2)), TAU, N=N, n_periods=n_periods, substeps=S,
+                        r0=2.0)
+    np.testing.assert_allclose(traj.y, y_ref, rtol=0, atol=1e-9 * np.abs(y_ref).max())
+    np.testing.assert_allclose(traj.t, np.arange(T) * dt, rtol=1e-12)
+    assert traj.y.dtype == jnp.float64
+
+
+def test_pof_loop_at_sampling_instants_is_the_lifted_recursion(plant):
+    """Reference: (Phi_tau + Gamma_N K C)^k x0, the closed loop at t = k tau."""
+    ss, d = plant
+    traj = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=30, substeps=S)
+    M = np.asarray(d.systems.Phi_tau) + np.asarray(d.systems.Gamma_N) @ d.K @ np.asarray(ss.C)
+    x = np.asarray(ss.E)[:, 0]
+    xs = traj.x[:: N * S]
+    for k in range(30):
+        np.testing.assert_allclose(xs[k], x, rtol=0, atol=1e-8 * np.abs(x).max() + 1e-14)
+        x = M @ x
+    # the held control is K_l y(k tau)
+    y0 = np.asarray(ss.C) @ np.asarray(ss.E)[:, 0]
+    np.testing.assert_allclose(traj.u[S], d.K[2:4] @ y0, rtol=1e-10)
+
+
+def test_injection_case_is_the_G_recursion(plant):
+    ss, d = plant
+    traj = simulate_injection(ss, jnp.asarray(d.G), TAU, n_periods=5)
+    M = np.asarray(d.systems.Phi_tau) + d.G @ np.asarray(ss.C)
+    np.testing.assert_allclose(traj.x[4], np.linalg.matrix_power(M, 4) @ np.asarray(ss.E)[:, 0],
+                               rtol=1e-10, atol=1e-16)
+
+
+def test_settling_time_known_answers():
+    """Reference: e^{-t} crosses 2 % at ln 50; a step that ends at 3 s settles at 3 s."""
+    t = jnp.linspace(0, 10, 100001)
+    st = settling_time(t, jnp.exp(-t))
+    assert abs(float(st[0]) - np.log(50)) < 2e-4
+    y = jnp.stack([jnp.where(t < 3.0, 1.0, 0.0), -jnp.exp(-2 * t) * jnp.cos(40 * t)], axis=1)
+    st = np.asarray(settling_time(t, y))
+    assert abs(st[0] - 3.0) < 2e-4
+    assert np.log(50) / 2 - np.pi / 40 < st[1] <= np.log(50) / 2 + 1e-3   # within a half-period
+
+
+def _loss(ss, K):
+    traj = simulate_pof(ss, K, TAU, N=N, n_periods=15, substeps=2)
+    return jnp.sum(traj.w_tip**2) * 1e6 + 1e-14 * jnp.sum(traj.u**2)
+
+
+def test_grad_of_simulation_loss_wrt_K(plant):
+    """Reference: central finite differences along random directions in K."""
+    ss, d = plant
+    K0 = jnp.asarray(d.K)
+    g = jax.grad(lambda K: _loss(ss, K))(K0)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        v = rng.normal(size=K0.shape) * np.abs(d.K).max() * 1e-3
+        h = 1e-3
+        fd = (_loss(ss, K0 + h * v) - _loss(ss, K0 - h * v)) / (2 * h)
+        assert abs(float(jnp.sum(g * v)) - float(fd)) < 1e-6 * abs(float(fd)) + 1e-12
+
+
+def test_grad_wrt_damping_target_through_G_and_surrogate(plant):
+    """Reference: central finite difference; the path is zeta -> G -> K_mu -> simulation."""
+    ss, _ = plant
+    sy = sampled_systems(ss.A, ss.B, TAU, N)
+
+    def loss(zeta):
+        G = parametric_injection_gain(sy.Phi_tau, ss.C, ss.omega, ss.zeta, zeta, TAU)
+        return _loss(ss, pof_gain_surrogate(sy.Gamma_N, G))
+
+    z0 = jnp.array([0.1, 0.2, 0.4])
+    g = np.asarray(jax.grad(loss)(z0))
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-5
+        fd = (float(loss(z0 + e)) - float(loss(z0 - e))) / 2e-5
+        assert abs(g[k] - fd) < 1e-4 * abs(fd) + 1e-10, (k, g[k], fd)
+
+
+def test_vmap_equals_loop(plant):
+    ss, d = plant
+    Ks = jnp.stack([jnp.asarray(d.K) * a for a in (0.0, 0.5, 1.0)])
+    f = lambda K: response_metrics(simulate_pof(ss, K, TAU, N=N, n_periods=10, substeps=2))
+    batched = jax.vmap(f)(Ks)
+    for i in range(3):
+        single = f(Ks[i])
+        for key in single:
+            np.testing.assert_allclose(batched[key][i], single[key], rtol=1e-12, atol=0)
