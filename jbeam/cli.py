@@ -105,6 +105,27 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    from jbeam.sweep import run_sweep
+
+    res = run_sweep(_load(args.config), args.n_designs, args.seed)
+    if args.json:
+        print(json.dumps({k: res[k] for k in ("n_designs", "compile_s", "designs_per_s",
+                                              "best")}))
+        return 0
+    print(f"{res['n_designs']} designs on {res['n_devices']} device(s): compile "
+          f"{res['compile_s']:.1f} s, then {res['designs_per_s']:.0f} designs/s")
+    print(f"{'rank':>4} {'loss':>10} {'rho':>8} {'peak u [V]':>11}  actuators [m]"
+          f"        sensors [m]          damping targets")
+    for r in res["top"]:
+        fmt = lambda v: "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
+        print(f"{r['rank']:>4} {r['loss']:10.4g} {r['rho']:8.5f} {r['peak_u_V']:11.4g}  "
+              f"{fmt(r['actuator_centres_m']):<20} {fmt(r['sensor_centres_m']):<20} "
+              f"{fmt(r['target_damping'])}")
+    print(f"(loss terms of jbeam.objective; tip impulse {res['r0']:g} N s)")
+    return 0
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jbeam", description="Periodic-output-feedback vibration control of smart "
@@ -138,6 +159,14 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-periods", type=_positive_int, metavar="P",
                    help="cap on the simulated tau periods (quick runs)")
     p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("sweep", help="random designs through the batched pipeline")
+    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--n-designs", type=_positive_int, default=1024, metavar="K",
+                   help="number of random designs (default 1024)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=_cmd_sweep)
     return parser
 
 

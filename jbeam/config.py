@@ -174,8 +174,8 @@ class Beam:
         _check("beam.width", self.width, positive=True, unit="m")
         _check("piezo.thickness (core)", self.core_thickness, positive=True, unit="m")
         k = _concrete(self.shear_correction)
-        if k is not None and not (0.0 < float(k) <= 1.0):
-            raise ConfigError(f"beam.shear_correction={float(k)}: must lie in (0, 1]")
+        if k is not None and not np.all((k > 0.0) & (k <= 1.0)):
+            raise ConfigError(f"beam.shear_correction={k.tolist()}: must lie in (0, 1]")
         if not isinstance(self.n_elements, int) or isinstance(self.n_elements, bool) \
                 or self.n_elements < 1:
             raise ConfigError(f"beam.n_elements={self.n_elements!r}: must be an integer >= 1")

@@ -41,6 +41,7 @@ class SampledSystems:
         Phi: (n, n) transition over Delta.
         Gamma: (n, m) ZOH input matrix over Delta.
         Gamma_N: (n, N m) lifted input matrix.
+        tau: the sampling interval [s].
     """
 
     Phi_tau: Any
@@ -48,6 +49,7 @@ class SampledSystems:
     Phi: Any
     Gamma: Any
     Gamma_N: Any
+    tau: Any
 
     @property
     def N(self) -> int:
@@ -108,7 +110,7 @@ def sampled_systems(A, B, tau, N: int) -> SampledSystems:
     Phi_tau, Gamma_tau = zoh(A, B, tau)
     Phi, Gamma = zoh(A, B, tau / N)
     return SampledSystems(Phi_tau=Phi_tau, Gamma_tau=Gamma_tau, Phi=Phi, Gamma=Gamma,
-                          Gamma_N=lifted_input_matrix(Phi, Gamma, N))
+                          Gamma_N=lifted_input_matrix(Phi, Gamma, N), tau=tau)
 
 
 def equilibrate(Phi, B=None, C=None):
