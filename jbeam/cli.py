@@ -126,6 +126,31 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _cmd_optimize(args) -> int:
+    from jbeam.optimise import OptimiseSettings, optimise_to_json
+
+    settings = OptimiseSettings(steps=args.steps, n_max=args.n_max)
+    path = optimise_to_json(_load(args.config), _out_dir(args.out, "results/optimize"),
+                            settings=settings, resume=args.resume)
+    res = json.loads(path.read_text())
+    best, ex = res["best"], res["exhaustive"]
+    if res["stopped"]:
+        print(f"stopped early: {res['stopped']}")
+    if best:
+        print(f"best design: actuators {best['actuators']}, sensors {best['sensors']}, "
+              f"N={best['N']}, damping targets "
+              f"{', '.join(f'{z:.3f}' for z in best['target_damping'])}")
+        print(f"  certified loss {best['certified_loss']:.4g} (G: {best['G_route']}), "
+              f"rho_K {best['rho_K']:.5f}, peak u {', '.join(f'{v:.3g}' for v in best['peak_u_V'])}"
+              f" V for a {best['r0']:g} N s tap")
+    eb = ex["best"]
+    print(f"exhaustive ({ex['n_layouts']} layouts, N={ex['N']}): best actuators "
+          f"{eb['actuators']}, sensors {eb['sensors']}, surrogate loss "
+          f"{eb['surrogate_loss']:.4g}; base layout ranks {ex['base_layout']['rank']}")
+    print(f"wrote {path}")
+    return 0
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jbeam", description="Periodic-output-feedback vibration control of smart "
@@ -159,6 +184,17 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-periods", type=_positive_int, metavar="P",
                    help="cap on the simulated tau periods (quick runs)")
     p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("optimize", help="gradient design of placement and poles")
+    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--out", metavar="DIR", default="results/optimize",
+                   help="output directory (default: results/optimize)")
+    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pkl")
+    p.add_argument("--steps", type=_positive_int, default=30, metavar="S",
+                   help="Adam steps per N stage (default 30)")
+    p.add_argument("--n-max", type=_positive_int, default=None, metavar="N",
+                   help="largest N searched, from nu (default: [control].N)")
+    p.set_defaults(func=_cmd_optimize)
 
     p = sub.add_parser("sweep", help="random designs through the batched pipeline")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")

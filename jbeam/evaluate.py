@@ -71,13 +71,15 @@ def closed_loop_results(design: PofDesign, *, n_periods: int | None = None,
         "horizon_s": n_periods * tau, "substeps": substeps, "r0": r0,
         "rho_full_order": (None if full_order is None else
                            full_order_spectral_radius(full_order, design.K, tau, N)),
-        "n_states_full_order": None if full_order is None else int(full_order.A.shape[0]),
+        "n_states_full_order": (None if full_order is None
+                                else int(full_order.A.shape[0])),
     }
     return out, trajs
 
 
 def design_config(config: Config, *, n_periods: int | None = None,
-                  max_periods: int = 20_000, substeps: int = 4, **design_options) -> tuple[dict, PofDesign, dict[str, Trajectory]]:
+                  max_periods: int = 20_000, substeps: int = 4, **design_options
+                  ) -> tuple[dict, PofDesign, dict[str, Trajectory]]:
     """Model, POF design and closed-loop results of one configuration (``jbeam design``)."""
     ss = build_state_space(config)
     full = build_state_space(config, full_order=True)

@@ -18,7 +18,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
-import numpy as np
 
 from jbeam.assembly import Assembly, dof_kinds, tip_dof
 from jbeam.errors import NearDegenerateModesError

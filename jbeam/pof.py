@@ -228,8 +228,7 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
     row equilibration of Gamma_N; tends to the exact least-norm ``pinv(Gamma_N) G`` as
     mu -> 0 when Gamma_N has full row rank. Solved by QR of ``[Gamma~; sqrt(mu) I]``.
     """
-    s = 1.0 / jnp.linalg.norm(Gamma_N, axis=1)
-    s = jax.lax.stop_gradient(s)
+    s = 1.0 / jnp.linalg.norm(Gamma_N, axis=1)   # differentiated too: K_mu depends on S
     SG_N, SG = s[:, None] * Gamma_N, s[:, None] * G
     g_n = jnp.linalg.norm(SG_N)
     g = jnp.linalg.norm(SG)

@@ -142,10 +142,10 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
 
     s.append("## Eqs (121)-(125): the sampled printed plant\n")
     rows = []
-    for name, key, d, attr in (("Phi_tau (eq 121)", "Phi_tau_eq121", None, "Phi_tau"),
-                               ("Gamma_tau (eq 122)", "Gamma_tau_eq122", None, "Gamma_tau"),
-                               ("Phi_Delta (eq 124)", "Phi_delta_eq124", None, "Phi"),
-                               ("Gamma_Delta (eq 125)", "Gamma_delta_eq125", None, "Gamma")):
+    for name, key, attr in (("Phi_tau (eq 121)", "Phi_tau_eq121", "Phi_tau"),
+                            ("Gamma_tau (eq 122)", "Gamma_tau_eq122", "Gamma_tau"),
+                            ("Phi_Delta (eq 124)", "Phi_delta_eq124", "Phi"),
+                            ("Gamma_Delta (eq 125)", "Gamma_delta_eq125", "Gamma")):
         P = np.abs(np.asarray(pr[key]))
         a = np.abs(np.asarray(getattr(d_prn.systems, attr)))
         b = np.abs(np.asarray(getattr(d_prn5.systems, attr)))

@@ -6,16 +6,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg as sl
+from conftest import rel, uniform_beam
 from scipy.optimize import brentq
 
 from jbeam.assembly import assemble, tip_dof
 from jbeam.config import Patches, paper_config
 from jbeam.element import shear_strain_operator
+from jbeam.errors import NearDegenerateModesError
 from jbeam.laminate import sandwich_laminate
 from jbeam.modal import check_mode_separation, generalised_eigh, modal_model
-from jbeam.errors import NearDegenerateModesError
-
-from conftest import rel, uniform_beam
 
 
 def _config(beam, actuators=(), sensors=()):

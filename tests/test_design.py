@@ -103,7 +103,6 @@ def test_lmi_satisfies_both_inequalities_and_stabilises(plant):
     assert res.status == "optimal" and res.rho_K < 1
     K = res.K
     s = equilibrate(np.asarray(sy.Phi_tau))[0]
-    g = np.linalg.norm(s[:, None] * G, 2)
     Kt = K / res.kappa
     rho1 = (res.norm_K / res.kappa) ** 2 * (1 + 1e-6)
     lmi1 = np.block([[-rho1 * np.eye(2), Kt.T], [Kt, -np.eye(20)]])

@@ -3,11 +3,10 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import rel, uniform_beam
 
 from jbeam.element import _strain_operator, element_matrices, shear_strain_operator
 from jbeam.laminate import Laminate, laminate_coefficients, sandwich_laminate
-
-from conftest import rel, uniform_beam
 
 
 def _lam(B11=0.0, A55=2.0e6, I3=1e-6):
