@@ -1,0 +1,67 @@
+"""Where the sweep's time goes: the batched pipeline cut after each stage, timed.
+
+    python benchmarks/stage_profile.py [--batch 256]
+"""
+
+import argparse
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+
+from jbeam.config import paper_config  # noqa: E402
+from jbeam.discretise import sampled_systems  # noqa: E402
+from jbeam.injection import parametric_injection_gain  # noqa: E402
+from jbeam.objective import calibrated_weights, closed_loop_loss, config_from_params  # noqa: E402
+from jbeam.pof import pof_gain_surrogate  # noqa: E402
+from jbeam.statespace import build_state_space  # noqa: E402
+from jbeam.sweep import random_designs  # noqa: E402
+
+STAGES = ["state space (FE + eigh)", "+ tau/delta ZOH, Gamma_N", "+ parametric G",
+          "+ K surrogate", "+ closed-loop loss"]
+
+
+def pipeline(p, base, w, upto):
+    cfg = config_from_params(p, base)
+    ss = build_state_space(cfg)
+    if upto == 0:
+        return jnp.sum(ss.A) + jnp.sum(ss.B)
+    sy = sampled_systems(ss.A, ss.B, cfg.control.tau, cfg.control.N)
+    if upto == 1:
+        return jnp.sum(sy.Gamma_N) + jnp.sum(sy.Phi_tau)
+    G = parametric_injection_gain(sy.Phi_tau, ss.C, ss.omega, ss.zeta,
+                                  cfg.control.target_damping, cfg.control.tau)
+    if upto == 2:
+        return jnp.sum(G)
+    K = pof_gain_surrogate(sy.Gamma_N, G)
+    if upto == 3:
+        return jnp.sum(K)
+    return closed_loop_loss(ss, sy, K, w)[0]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=256)
+    args = ap.parse_args(argv)
+    base = paper_config()
+    w = calibrated_weights(base)
+    P = random_designs(base, args.batch, 0)
+    prev = 0.0
+    print(f"{'stage':<28} {'cumulative [us/design]':>23} {'this stage':>11}")
+    for k, name in enumerate(STAGES):
+        f = jax.jit(lambda b, k=k: jax.lax.map(lambda p: pipeline(p, base, w, k), b,
+                                               batch_size=64))
+        jax.block_until_ready(f(P))
+        t0 = time.perf_counter()
+        for _ in range(5):
+            jax.block_until_ready(f(P))
+        us = (time.perf_counter() - t0) / 5 / args.batch * 1e6
+        print(f"{name:<28} {us:23.1f} {us - prev:11.1f}", flush=True)
+        prev = us
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""Sweep throughput: jbeam (jit + lax.map of vmapped blocks) against a NumPy/SciPy loop.
+
+Same work per design: FE -> modes -> state space -> ZOH -> Gamma_N -> G -> K surrogate ->
+closed-loop loss. Both run in this process; results are cross-checked.
+
+    python benchmarks/sweep_throughput.py [--sizes 1 4 16 64 256 1024 4096]
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from numpy_reference import beam_dict, design_loss, weights_dict  # noqa: E402
+
+from jbeam.config import paper_config  # noqa: E402
+from jbeam.objective import calibrated_weights  # noqa: E402
+from jbeam.sweep import batch_evaluator, centres_of, evaluate_designs, random_designs  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096])
+    ap.add_argument("--numpy-max", type=int, default=4096,
+                    help="largest batch also run through the NumPy loop")
+    args = ap.parse_args(argv)
+    base = paper_config()
+    w = calibrated_weights(base)
+    bd, wd = beam_dict(base), weights_dict(w)
+    tau, N = float(base.control.tau), base.control.N
+    print(f"devices: {jax.devices()}")
+    print(f"{'batch':>6} {'jbeam compile [s]':>18} {'jbeam [designs/s]':>18} "
+          f"{'numpy [designs/s]':>18} {'ratio':>8} {'max rel diff':>13}")
+    for n in args.sizes:
+        P = random_designs(base, n, seed=n)
+        chunk = min(n, 1024)
+        t0 = time.perf_counter()
+        f = batch_evaluator(base, w)
+        first = jax.tree_util.tree_map(lambda a: a[:chunk], P)
+        compiled = f.lower(first).compile()
+        t_compile = time.perf_counter() - t0
+        evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled)   # warm-up
+        reps = max(1, int(2048 // n))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            out = evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled)
+        t_jax = (time.perf_counter() - t0) / reps
+        if n <= args.numpy_max:
+            phys = centres_of(P, base)
+            t0 = time.perf_counter()
+            ref = [design_loss(bd, phys["actuator_centres"][i], phys["sensor_centres"][i],
+                               phys["target_damping"][i], tau, N, wd) for i in range(n)]
+            t_np = time.perf_counter() - t0
+            tip_ref = np.array([r["tip"] for r in ref])
+            diff = float(np.max(np.abs(out["tip"] - tip_ref) / np.abs(tip_ref)))
+            np_rate = f"{n / t_np:18.1f}"
+            ratio = f"{t_np / t_jax:8.1f}"
+        else:
+            np_rate, ratio, diff = f"{'-':>18}", f"{'-':>8}", float("nan")
+        print(f"{n:>6} {t_compile:18.2f} {n / t_jax:18.1f} {np_rate} {ratio} {diff:13.2e}",
+              flush=True)
+
+
+if __name__ == "__main__":
+    main()
