@@ -18,6 +18,16 @@ def _plt():
     return plt
 
 
+def _save(fig, path: Path, title: str | None = None) -> Path:
+    plt = _plt()
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path
+
+
 def plot_open_vs_injection(trajs: dict, title: str, path: Path) -> Path:
     """Sensor outputs y1, y2: open loop against closed loop with G (paper Figs 3-4)."""
     plt = _plt()
@@ -30,11 +40,7 @@ def plot_open_vs_injection(trajs: dict, title: str, path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title)
 
 
 def plot_pof_response(traj, title: str, path: Path) -> Path:
@@ -53,11 +59,7 @@ def plot_pof_response(traj, title: str, path: Path) -> Path:
     for ax in axes[:, 0]:
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("time [s]")
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title)
 
 
 def plot_history(history: dict, path: Path) -> Path:
@@ -70,10 +72,7 @@ def plot_history(history: dict, path: Path) -> Path:
     ax.set_ylabel("design loss [-]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
@@ -98,7 +97,4 @@ def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
     ax.set_yticks([])
     ax.set_xlabel("x from the clamp [m]")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
