@@ -12,20 +12,30 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
+from jbeam.assembly import assemble  # noqa: E402
 from jbeam.config import paper_config  # noqa: E402
 from jbeam.discretise import sampled_systems  # noqa: E402
 from jbeam.injection import parametric_injection_gain  # noqa: E402
+from jbeam.modal import generalised_eigh  # noqa: E402
 from jbeam.objective import calibrated_weights, closed_loop_loss, config_from_params  # noqa: E402
 from jbeam.pof import pof_gain_surrogate  # noqa: E402
 from jbeam.statespace import build_state_space  # noqa: E402
 from jbeam.sweep import random_designs  # noqa: E402
 
-STAGES = ["state space (FE + eigh)", "+ tau/delta ZOH, Gamma_N", "+ parametric G",
+STAGES = ["FE assembly (K, M, H, P)", "+ Cholesky-reduced eigh",
+          "state space (modes, signs, A..E)", "+ tau/delta ZOH, Gamma_N", "+ parametric G",
           "+ K surrogate", "+ closed-loop loss"]
 
 
 def pipeline(p, base, w, upto):
     cfg = config_from_params(p, base)
+    if upto < 2:
+        asm = assemble(cfg)
+        if upto == 0:
+            return jnp.sum(asm.K) + jnp.sum(asm.M) + jnp.sum(asm.H) + jnp.sum(asm.P)
+        lam, Phi = generalised_eigh(asm.K, asm.M)
+        return jnp.sum(lam) + jnp.sum(Phi)
+    upto -= 2
     ss = build_state_space(cfg)
     if upto == 0:
         return jnp.sum(ss.A) + jnp.sum(ss.B)
