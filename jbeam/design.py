@@ -161,7 +161,12 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         raise SamplingError("no mode is both reached by an actuator and seen by a sensor")
     sub = restrict_modes(ss, coupled)
     full_sys = sampled_systems(ss.A, ss.B, tau, int(N))
-    sys_c = sampled_systems(sub.A, sub.B, tau, int(N))
+    # modal A is block diagonal, so the coupled modes' sampled systems are a restriction
+    states = np.concatenate([np.flatnonzero(coupled), r + np.flatnonzero(coupled)])
+    rows = lambda M: jnp.asarray(np.asarray(M)[states])
+    sys_c = SampledSystems(Phi_tau=rows(full_sys.Phi_tau)[:, states],
+                           Gamma_tau=rows(full_sys.Gamma_tau), Phi=rows(full_sys.Phi)[:, states],
+                           Gamma=rows(full_sys.Gamma), Gamma_N=rows(full_sys.Gamma_N), tau=tau)
     nu = controllability_index(np.asarray(sys_c.Phi), np.asarray(sys_c.Gamma))
     if N < nu:
         raise SamplingError(f"N={N} is below the controllability index nu={nu} of the delta "
@@ -176,7 +181,6 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
     else:
         G_c = np.asarray(parametric_injection_gain(
             sys_c.Phi_tau, sub.C, sub.omega, sub.zeta, jnp.asarray(zeta_t[coupled]), tau))
-    states = np.concatenate([np.flatnonzero(coupled), r + np.flatnonzero(coupled)])
     G = np.zeros((2 * r, ss.C.shape[0]))
     G[states] = G_c
     Phi_tau, Gamma_N, C = (np.asarray(a) for a in (full_sys.Phi_tau, full_sys.Gamma_N, ss.C))

@@ -17,9 +17,9 @@ from jbeam.design import PofDesign, design_pof
 from jbeam.discretise import sampled_systems
 from jbeam.errors import check_finite
 from jbeam.injection import spectral_radius
-from jbeam.modal import check_mode_separation
+from jbeam.modal import check_mode_separation, modal_model
 from jbeam.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
-from jbeam.statespace import StateSpace, build_model, build_state_space
+from jbeam.statespace import StateSpace, build_model, state_space
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
            "full_order_spectral_radius"]
@@ -82,9 +82,10 @@ def design_config(config: Config, *, n_periods: int | None = None,
                   max_periods: int = 20_000, substeps: int = 4, **design_options
                   ) -> tuple[dict, PofDesign, dict[str, Trajectory]]:
     """Model, POF design and closed-loop results of one configuration (``jbeam design``)."""
-    _, modal, ss = build_model(config)
+    assembly, modal, ss = build_model(config)
     check_mode_separation(modal)
-    full = build_state_space(config, full_order=True)
+    full = state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
+                       config.rayleigh_beta)
     design = design_pof(ss, float(config.control.tau), config.control.N,
                         np.asarray(config.control.target_damping), **design_options)
     results, trajs = closed_loop_results(design, n_periods=n_periods,
