@@ -24,6 +24,8 @@ from jbeam.config import (
     load_config,
     paper_config,
 )
+from jbeam.design import PofDesign, design_pof
+from jbeam.discretise import SampledSystems, sampled_systems, zoh
 from jbeam.element import element_matrices, shear_strain_operator
 from jbeam.errors import (
     ConfigError,
@@ -37,6 +39,8 @@ from jbeam.errors import (
 )
 from jbeam.laminate import Laminate, laminate_coefficients, sandwich_laminate
 from jbeam.modal import ModalModel, generalised_eigh, modal_model
+from jbeam.objective import DesignParams, LossWeights, design_loss
+from jbeam.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
 from jbeam.statespace import StateSpace, build_model, build_state_space, state_space
 
 try:

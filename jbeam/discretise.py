@@ -159,7 +159,7 @@ def controllability_index(Phi, Gamma, *, rtol: float = 1e-10) -> int:
         "not reached by the actuators, or omega_i * Delta is near a multiple of pi")
 
 
-def unobservable_modes(Phi_tau, C, omega, *, rtol: float = 1e-8) -> list[int]:
+def unobservable_modes(Phi_tau, C, *, rtol: float = 1e-8) -> list[int]:
     """0-based modes whose sampled pole fails the PBH observability test.
 
     For mode i (states i and r+i of the modal state) the eigenvalue z_i of Phi_tau is
@@ -195,7 +195,7 @@ def check_observable(Phi_tau, C, omega, tau, *, rtol: float = 1e-8) -> None:
         tau: sampling interval [s].
     """
     check_finite("Phi_tau", Phi_tau)
-    lost = unobservable_modes(Phi_tau, C, omega, rtol=rtol)
+    lost = unobservable_modes(Phi_tau, C, rtol=rtol)
     if lost:
         omega = np.asarray(omega)
         parts = [f"mode {i + 1} ({omega[i] / (2 * np.pi):.4g} Hz, omega*tau/pi = "
