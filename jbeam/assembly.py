@@ -13,7 +13,6 @@ A sensor reads ``y = Gc dq_s/dt`` with charge ``q_s = e15 c l gamma_xz``, i.e.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
@@ -24,12 +23,12 @@ from jax.scipy.special import erf
 from jbeam.config import Config
 from jbeam.element import element_matrices, shear_strain_operator
 from jbeam.laminate import sandwich_laminate
+from jbeam.pytree import pytree_dataclass
 
 __all__ = ["Assembly", "assemble", "patch_coverage", "tip_dof", "dof_kinds"]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Assembly:
     """Global clamped FE matrices.
 

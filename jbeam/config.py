@@ -10,7 +10,6 @@ Units are SI throughout: m, Pa, kg/m^3, m/V, s.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -21,6 +20,7 @@ import jax
 import numpy as np
 
 from jbeam.errors import ConfigError
+from jbeam.pytree import pytree_dataclass, static_field
 
 __all__ = [
     "Material",
@@ -36,15 +36,6 @@ __all__ = [
     "element_centres",
     "DEFAULTS",
 ]
-
-
-def _static(**kwargs):
-    return dataclasses.field(metadata=dict(static=True), **kwargs)
-
-
-def _pytree(cls):
-    cls = dataclasses.dataclass(frozen=True)(cls)
-    return jax.tree_util.register_dataclass(cls)
 
 
 def _concrete(value) -> np.ndarray | None:
@@ -71,7 +62,7 @@ def _check(name: str, value, *, positive: bool = False, nonnegative: bool = Fals
         raise ConfigError(f"{name}={shown} {unit}: must be >= 0".replace("  ", " "))
 
 
-@_pytree
+@pytree_dataclass
 class Material:
     """An isotropic elastic material.
 
@@ -98,7 +89,7 @@ class Material:
         return cls(youngs_modulus, youngs_modulus / (2.0 * (1.0 + poisson)), density)
 
 
-@_pytree
+@pytree_dataclass
 class PiezoMaterial:
     """The shear-mode piezoceramic core material (poled along x).
 
@@ -130,7 +121,7 @@ class PiezoMaterial:
         return Material(self.youngs_modulus, self.shear_modulus, self.density)
 
 
-@_pytree
+@pytree_dataclass
 class Layer:
     """One layer of the stack: a thickness [m] > 0 and its material."""
 
@@ -141,7 +132,7 @@ class Layer:
         _check("layer thickness", self.thickness, positive=True, unit="m")
 
 
-@_pytree
+@pytree_dataclass
 class Beam:
     """A clamped-free sandwich beam: bottom face / core / top face.
 
@@ -167,7 +158,7 @@ class Beam:
     piezo: PiezoMaterial
     foam: Material
     shear_correction: Any = 5.0 / 6.0
-    n_elements: int = _static(default=8)
+    n_elements: int = static_field(default=8)
 
     def __post_init__(self):
         _check("beam.length", self.length, positive=True, unit="m")
@@ -205,7 +196,7 @@ def element_centres(beam: Beam, elements: Sequence[int]) -> np.ndarray:
     return (np.asarray(elements, dtype=float) - 0.5) * l
 
 
-@_pytree
+@pytree_dataclass
 class Patches:
     """Piezo patches: continuous centres; a discrete element layout is the special case.
 
@@ -221,7 +212,7 @@ class Patches:
     actuator_centres: Any
     sensor_centres: Any
     length: Any
-    smoothing: float = _static(default=0.0)
+    smoothing: float = static_field(default=0.0)
 
     def __post_init__(self):
         _check("patches.length", self.length, positive=True, unit="m")
@@ -260,7 +251,7 @@ class Patches:
         return int(np.shape(self.sensor_centres)[-1]) if np.ndim(self.sensor_centres) else 0
 
 
-@_pytree
+@pytree_dataclass
 class Control:
     """Periodic-output-feedback settings.
 
@@ -272,7 +263,7 @@ class Control:
 
     tau: Any
     target_damping: Any
-    N: int = _static(default=10)
+    N: int = static_field(default=10)
 
     def __post_init__(self):
         _check("control.tau", self.tau, positive=True, unit="s")
@@ -284,7 +275,7 @@ class Control:
             raise ConfigError(f"control.N={self.N!r}: must be an integer >= 1")
 
 
-@_pytree
+@pytree_dataclass
 class Config:
     """Everything that defines one design: beam, patches, electronics, damping, controller.
 
@@ -304,7 +295,7 @@ class Config:
     rayleigh_alpha: Any
     rayleigh_beta: Any
     control: Control
-    n_modes: int = _static(default=3)
+    n_modes: int = static_field(default=3)
 
     def __post_init__(self):
         _check("electronics.signal_gain", self.signal_gain, positive=True)

@@ -14,7 +14,6 @@ magnitudes of 1e-10 and 1e+3.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
@@ -24,14 +23,14 @@ import numpy as np
 import scipy.linalg as sl
 
 from jbeam.errors import SamplingError, check_finite
+from jbeam.pytree import pytree_dataclass
 
 __all__ = ["SampledSystems", "zoh", "sampled_systems", "lifted_input_matrix",
            "controllability_index", "check_observable", "unobservable_modes",
            "equilibrate"]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class SampledSystems:
     """The plant sampled at tau and at Delta = tau / N.
 

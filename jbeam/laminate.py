@@ -12,17 +12,16 @@ Units: A11 [N], B11 [N m], D11 [N m^2], A55 [N]; I1 [kg/m], I2 [kg], I3 [kg m].
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
-import jax
 import jax.numpy as jnp
+
+from jbeam.pytree import pytree_dataclass
 
 __all__ = ["Laminate", "laminate_coefficients", "sandwich_laminate"]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Laminate:
     """Section coefficients; each leaf a scalar or a batch (e.g. one per element)."""
 

@@ -12,7 +12,6 @@ The sign factor is a stop-gradient, so gradients are smooth.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
@@ -21,13 +20,13 @@ import jax.scipy.linalg as jsl
 
 from jbeam.assembly import Assembly, dof_kinds, tip_dof
 from jbeam.errors import NearDegenerateModesError
+from jbeam.pytree import pytree_dataclass
 
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
            "check_mode_separation"]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class ModalModel:
     """A reduced modal model.
 

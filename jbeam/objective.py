@@ -46,6 +46,7 @@ from jbeam.config import Config, Patches
 from jbeam.discretise import SampledSystems, sampled_systems, zoh
 from jbeam.injection import parametric_injection_gain
 from jbeam.pof import pof_gain_surrogate
+from jbeam.pytree import pytree_dataclass, static_field
 from jbeam.statespace import StateSpace, build_state_space
 
 __all__ = ["LossWeights", "DesignParams", "closed_loop_loss", "design_loss",
@@ -53,12 +54,7 @@ __all__ = ["LossWeights", "DesignParams", "closed_loop_loss", "design_loss",
            "lyapunov_sum", "grid_weight", "overlap_penalty", "calibrated_weights"]
 
 
-def _static(**kw):
-    return dataclasses.field(metadata=dict(static=True), **kw)
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class LossWeights:
     """Weights and limits of the design loss (see the module docstring)."""
 
@@ -71,13 +67,12 @@ class LossWeights:
     rho_max: Any = 0.999
     rho_sharpness: Any = 200.0
     tip_reference: Any = 1.0
-    substeps: int = _static(default=2)
-    voltage_periods: int = _static(default=4)
-    mu: float = _static(default=1e-12)
+    substeps: int = static_field(default=2)
+    voltage_periods: int = static_field(default=4)
+    mu: float = static_field(default=1e-12)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class DesignParams:
     """What the optimiser trains, unconstrained (optax keeps params apart from state).
 

@@ -12,7 +12,6 @@ All simulators are pure, jit-compiled (shapes static: ``N``, ``substeps``,
 
 from __future__ import annotations
 
-import dataclasses
 from functools import partial
 from typing import Any
 
@@ -20,14 +19,14 @@ import jax
 import jax.numpy as jnp
 
 from jbeam.discretise import zoh
+from jbeam.pytree import pytree_dataclass
 from jbeam.statespace import StateSpace
 
 __all__ = ["Trajectory", "simulate_pof", "simulate_injection", "settling_time",
            "response_metrics"]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class Trajectory:
     """A simulated response on a uniform grid.
 

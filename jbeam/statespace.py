@@ -10,22 +10,20 @@ actuator voltages [V], outputs sensor voltages [V], the disturbance a tip force 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 
 from jbeam.assembly import Assembly, assemble, tip_dof
 from jbeam.config import Config
 from jbeam.errors import require_x64
 from jbeam.modal import ModalModel, modal_model
+from jbeam.pytree import pytree_dataclass
 
 __all__ = ["StateSpace", "state_space", "build_state_space", "build_model"]
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class StateSpace:
     """Continuous-time modal model ``xdot = A x + B u + E r``, ``y = C x + D u``.
 
