@@ -44,7 +44,7 @@ from jbeam.optimise import (  # noqa: E402
     layout_params,
     lqr_bound,
     optimal_pof_gain,
-    snap_layout,
+    snap_patches,
 )
 from jbeam.statespace import build_state_space  # noqa: E402
 
@@ -121,8 +121,7 @@ def main(argv=None) -> Path:
         cfg = config_from_params(p, smooth)
         c = np.concatenate([np.asarray(cfg.patches.actuator_centres),
                             np.asarray(cfg.patches.sensor_centres)])
-        snapped = snap_layout(c, base.beam.n_elements, float(base.beam.length))
-        act, sen = sorted(snapped[:2]), sorted(snapped[2:])
+        act, sen = (sorted(e) for e in snap_patches(cfg.patches, base.beam))
         snapped_loss = _surrogate(base, weights, act, sen)
         rank = int(np.flatnonzero(order == keys.index((tuple(act), tuple(sen))))[0]) + 1
         runs.append({"start": name, "evaluations": n, "continuous_loss": val,

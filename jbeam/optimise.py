@@ -48,7 +48,7 @@ from jbeam.statespace import StateSpace, build_state_space
 
 __all__ = ["OptimiseSettings", "optimise", "snap_layout", "certify", "lqr_bound",
            "optimal_pof_gain", "discrete_layouts", "layout_params", "exhaustive_search",
-           "optimise_to_json"]
+           "optimise_to_json", "snap_patches"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +115,15 @@ def snap_layout(centres, n_elements: int, length: float) -> list[int]:
         if all(out):
             break
     return out
+
+
+def snap_patches(patches: Patches, beam) -> tuple[list[int], list[int]]:
+    """(actuator elements, sensor elements) of the nearest discrete layout: one joint
+    :func:`snap_layout` of all patches, so no two patches share an element."""
+    act = np.asarray(patches.actuator_centres, dtype=float)
+    both = snap_layout(np.concatenate([act, np.asarray(patches.sensor_centres, dtype=float)]),
+                       beam.n_elements, float(beam.length))
+    return both[:act.size], both[act.size:]
 
 
 def layout_params(base: Config, actuators, sensors, damping=None) -> DesignParams:
@@ -288,15 +297,11 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
 
 def _fixed_point(params, cfg_N, base, N, weights, settings, hist) -> dict:
     phys = config_from_params(jax.tree_util.tree_map(jnp.asarray, params), cfg_N)
-    n_el, L = base.beam.n_elements, float(base.beam.length)
-    act_c = np.asarray(phys.patches.actuator_centres)
-    both = snap_layout(np.concatenate([act_c, np.asarray(phys.patches.sensor_centres)]),
-                       n_el, L)
-    fp = certify(base, both[:act_c.size], both[act_c.size:],
-                 np.asarray(phys.control.target_damping), N, weights,
+    act, sen = snap_patches(phys.patches, base.beam)
+    fp = certify(base, act, sen, np.asarray(phys.control.target_damping), N, weights,
                  periods=settings.certify_periods)
     fp["surrogate_loss"] = hist[-1] if hist else None
-    fp["surrogate_centres_m"] = {"actuators": act_c.tolist(),
+    fp["surrogate_centres_m"] = {"actuators": np.asarray(phys.patches.actuator_centres).tolist(),
                                  "sensors": np.asarray(phys.patches.sensor_centres).tolist()}
     return fp
 
@@ -406,11 +411,7 @@ def optimise_to_json(base: Config, out: Path, *, settings: OptimiseSettings,
     ex = exhaustive_search(base, weights)
     i0 = int(ex["order"][0])
     act, sen = ex["layouts"][i0]
-    n_el, L = base.beam.n_elements, float(base.beam.length)
-    base_act = snap_layout(base.patches.actuator_centres, n_el, L)
-    base_sen = snap_layout(np.concatenate([base.patches.actuator_centres,
-                                           base.patches.sensor_centres]), n_el, L)[
-        len(base_act):]
+    base_act, base_sen = (sorted(e) for e in snap_patches(base.patches, base.beam))
     keys = [(tuple(a), tuple(s)) for a, s in ex["layouts"]]
     rank = {keys[int(j)]: k + 1 for k, j in enumerate(ex["order"])}
     base_key = (tuple(base_act), tuple(base_sen))
