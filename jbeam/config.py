@@ -258,15 +258,33 @@ class Control:
     Attributes:
         tau: output-sampling interval tau [s] > 0.
         target_damping: (r,) damping ratio targets zeta_i in (0, 1) of the injection poles.
+        frequency_ratio: (r,) natural frequency of each injection pole over the mode's
+            open-loop frequency (> 0; 1 keeps it). None = all ones.
         N: number of sub-intervals of tau (static), >= 1; Delta = tau / N.
+        injection: route to G (static): ``"robust"`` (``place_poles``) or
+            ``"parametric"`` (eigenstructure assignment with the default free vectors).
+        refine_steps: gradient steps of LQ-optimal refinement of the LMI gain K on the
+            design loss (static; 0 = the paper's method, K from the LMI alone).
     """
 
     tau: Any
     target_damping: Any
+    frequency_ratio: Any = None
     N: int = static_field(default=10)
+    injection: str = static_field(default="robust")
+    refine_steps: int = static_field(default=0)
 
     def __post_init__(self):
         _check("control.tau", self.tau, positive=True, unit="s")
+        if self.frequency_ratio is not None:
+            _check("control.frequency_ratio", self.frequency_ratio, positive=True)
+        if self.injection not in ("robust", "parametric"):
+            raise ConfigError(f"control.injection={self.injection!r}: must be 'robust' or "
+                              "'parametric'")
+        if isinstance(self.refine_steps, bool) or not isinstance(self.refine_steps, int) \
+                or self.refine_steps < 0:
+            raise ConfigError(f"control.refine_steps={self.refine_steps!r}: must be an "
+                              "integer >= 0")
         z = _concrete(self.target_damping)
         if z is not None and (np.any(z <= 0) or np.any(z >= 1) or not np.all(np.isfinite(z))):
             raise ConfigError(
@@ -286,6 +304,9 @@ class Config:
         rayleigh_alpha: alpha [1/s] of C* = alpha M* + beta K*.
         rayleigh_beta: beta [s].
         control: POF settings.
+        disturbance_impulse: the design disturbance, a transverse tip impulse [N s] > 0
+            (``[disturbance].impulse``), used by every command.
+        voltage_limit: peak actuator drive voltage [V] > 0 (``[actuators].voltage_limit``).
         n_modes: number r of retained *bending* modes (static).
     """
 
@@ -295,9 +316,19 @@ class Config:
     rayleigh_alpha: Any
     rayleigh_beta: Any
     control: Control
+    disturbance_impulse: Any = 1e-4
+    voltage_limit: Any = 200.0
     n_modes: int = static_field(default=3)
 
+    @property
+    def frequency_ratio(self):
+        """(r,) injection-pole frequency ratios (ones when not given)."""
+        fr = self.control.frequency_ratio
+        return np.ones(self.n_modes) if fr is None else fr
+
     def __post_init__(self):
+        _check("disturbance.impulse", self.disturbance_impulse, positive=True, unit="N s")
+        _check("actuators.voltage_limit", self.voltage_limit, positive=True, unit="V")
         _check("electronics.signal_gain", self.signal_gain, positive=True)
         _check("damping.alpha", self.rayleigh_alpha, nonnegative=True, unit="1/s")
         _check("damping.beta", self.rayleigh_beta, nonnegative=True, unit="s")
@@ -311,6 +342,12 @@ class Config:
         if z is not None and z.shape != (self.n_modes,):
             raise ConfigError(
                 f"control.target_damping has {z.size} entries; needs one per retained mode "
+                f"(model.n_modes={self.n_modes})")
+        fr = _concrete(self.control.frequency_ratio) if self.control.frequency_ratio \
+            is not None else None
+        if fr is not None and fr.shape != (self.n_modes,):
+            raise ConfigError(
+                f"control.frequency_ratio has {fr.size} entries; needs one per retained mode "
                 f"(model.n_modes={self.n_modes})")
         L = _concrete(self.beam.length)
         lp = _concrete(self.patches.length)
@@ -346,11 +383,17 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "electronics": {"signal_gain": 100.0},
     "damping": {"alpha": 1.0e-3, "beta": 1.0e-4},
     "model": {"n_modes": 3},
-    "control": {"tau": 0.004, "N": 10, "target_damping": None},
+    "control": {"tau": 0.004, "N": 10, "target_damping": None, "frequency_ratio": None,
+                "injection": "robust", "refine_steps": 0},
+    "disturbance": {"impulse": 1.0e-4},
+    "actuators": {"voltage_limit": 200.0},
 }
 
-_INTEGER_KEYS = {("beam", "n_elements"), ("model", "n_modes"), ("control", "N")}
-_LIST_KEYS = {("patches", "actuators"), ("patches", "sensors"), ("control", "target_damping")}
+_INTEGER_KEYS = {("beam", "n_elements"), ("model", "n_modes"), ("control", "N"),
+                 ("control", "refine_steps")}
+_LIST_KEYS = {("patches", "actuators"), ("patches", "sensors"), ("control", "target_damping"),
+              ("control", "frequency_ratio")}
+_STRING_KEYS = {("control", "injection")}
 
 
 def _number(section: str, key: str, value) -> float:
@@ -385,9 +428,14 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
             if key not in DEFAULTS[section]:
                 raise ConfigError(f"unknown key [{section}].{key}; allowed in [{section}]: "
                                   f"{sorted(DEFAULTS[section])}")
-            if (section, key) in _INTEGER_KEYS:
-                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                    raise ConfigError(f"[{section}].{key}={value!r}: must be an integer >= 1")
+            if (section, key) in _STRING_KEYS:
+                if not isinstance(value, str):
+                    raise ConfigError(f"[{section}].{key}={value!r}: must be a string")
+            elif (section, key) in _INTEGER_KEYS:
+                low = 0 if key == "refine_steps" else 1
+                if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                    raise ConfigError(f"[{section}].{key}={value!r}: must be an integer "
+                                      f">= {low}")
             elif (section, key) in _LIST_KEYS:
                 if not isinstance(value, list):
                     raise ConfigError(f"[{section}].{key}={value!r}: must be a list")
@@ -396,6 +444,10 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
                     if any(not 0 < v < 1 for v in value):
                         raise ConfigError(
                             f"[{section}].{key}={value}: every entry must lie in (0, 1)")
+                elif key == "frequency_ratio":
+                    value = [_number(section, key, v) for v in value]
+                    if any(not v > 0 for v in value):
+                        raise ConfigError(f"[{section}].{key}={value}: every entry must be > 0")
             else:
                 positive = not (section == "foam" or (section, key) in {
                     ("damping", "alpha"), ("damping", "beta"), ("piezo", "d15"),
@@ -438,10 +490,21 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
     if len(zeta) != n_modes:
         raise ConfigError(f"[control].target_damping has {len(zeta)} entries; needs "
                           f"[model].n_modes={n_modes}")
+    fr = c["frequency_ratio"]
+    if fr is not None and len(fr) != n_modes:
+        raise ConfigError(f"[control].frequency_ratio has {len(fr)} entries; needs "
+                          f"[model].n_modes={n_modes}")
+    try:
+        control = Control(c["tau"], np.asarray(zeta, dtype=float),
+                          None if fr is None else np.asarray(fr, dtype=float), c["N"],
+                          injection=c["injection"], refine_steps=c["refine_steps"])
+    except ConfigError as exc:
+        raise ConfigError(f"[control]: {exc}") from None
     return Config(
         beam=beam, patches=patches, signal_gain=merged["electronics"]["signal_gain"],
         rayleigh_alpha=merged["damping"]["alpha"], rayleigh_beta=merged["damping"]["beta"],
-        control=Control(c["tau"], np.asarray(zeta, dtype=float), c["N"]), n_modes=n_modes)
+        control=control, disturbance_impulse=merged["disturbance"]["impulse"],
+        voltage_limit=merged["actuators"]["voltage_limit"], n_modes=n_modes)
 
 
 def load_config(path: str | Path) -> Config:
