@@ -265,6 +265,10 @@ class Control:
             ``"parametric"`` (eigenstructure assignment with the default free vectors).
         refine_steps: gradient steps of LQ-optimal refinement of the LMI gain K on the
             design loss (static; 0 = the paper's method, K from the LMI alone).
+        designed_modes: 1-based retained modes whose poles the controller moves (static
+            tuple); None = every coupled, underdamped mode that does not decay by 1e-3
+            within tau (see :func:`jbeam.design.designed_modes`); the others keep their
+            open-loop poles and the design is done around them.
     """
 
     tau: Any
@@ -273,6 +277,7 @@ class Control:
     N: int = static_field(default=10)
     injection: str = static_field(default="robust")
     refine_steps: int = static_field(default=0)
+    designed_modes: tuple[int, ...] | None = static_field(default=None)
 
     def __post_init__(self):
         _check("control.tau", self.tau, positive=True, unit="s")
@@ -343,6 +348,10 @@ class Config:
             raise ConfigError(
                 f"control.target_damping has {z.size} entries; needs one per retained mode "
                 f"(model.n_modes={self.n_modes})")
+        dm = self.control.designed_modes
+        if dm is not None and any(not 1 <= i <= self.n_modes for i in dm):
+            raise ConfigError(f"control.designed_modes={list(dm)}: mode numbers must lie in "
+                              f"1..{self.n_modes} (model.n_modes)")
         fr = _concrete(self.control.frequency_ratio) if self.control.frequency_ratio \
             is not None else None
         if fr is not None and fr.shape != (self.n_modes,):
@@ -384,7 +393,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "damping": {"alpha": 1.0e-3, "beta": 1.0e-4},
     "model": {"n_modes": 3},
     "control": {"tau": 0.004, "N": 10, "target_damping": None, "frequency_ratio": None,
-                "injection": "robust", "refine_steps": 0},
+                "injection": "robust", "refine_steps": 0, "designed_modes": None},
     "disturbance": {"impulse": 1.0e-4},
     "actuators": {"voltage_limit": 200.0},
 }
@@ -392,7 +401,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 _INTEGER_KEYS = {("beam", "n_elements"), ("model", "n_modes"), ("control", "N"),
                  ("control", "refine_steps")}
 _LIST_KEYS = {("patches", "actuators"), ("patches", "sensors"), ("control", "target_damping"),
-              ("control", "frequency_ratio")}
+              ("control", "frequency_ratio"), ("control", "designed_modes")}
 _STRING_KEYS = {("control", "injection")}
 
 
@@ -444,6 +453,12 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
                     if any(not 0 < v < 1 for v in value):
                         raise ConfigError(
                             f"[{section}].{key}={value}: every entry must lie in (0, 1)")
+                elif key == "designed_modes":
+                    if any(isinstance(v, bool) or not isinstance(v, int) or v < 1
+                           for v in value) or len(set(value)) != len(value) or not value:
+                        raise ConfigError(f"[{section}].{key}={value!r}: must be distinct "
+                                          "1-based mode numbers (at least one)")
+                    value = tuple(sorted(value))
                 elif key == "frequency_ratio":
                     value = [_number(section, key, v) for v in value]
                     if any(not v > 0 for v in value):
@@ -497,7 +512,8 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
     try:
         control = Control(c["tau"], np.asarray(zeta, dtype=float),
                           None if fr is None else np.asarray(fr, dtype=float), c["N"],
-                          injection=c["injection"], refine_steps=c["refine_steps"])
+                          injection=c["injection"], refine_steps=c["refine_steps"],
+                          designed_modes=c["designed_modes"])
     except ConfigError as exc:
         raise ConfigError(f"[control]: {exc}") from None
     return Config(
