@@ -85,7 +85,7 @@ def _print_design(res: dict) -> None:
 def _cmd_design(args) -> int:
     from jbeam.evaluate import design_config
 
-    res, _, _ = design_config(_load(args.config))
+    res, _, _ = design_config(_load(args.config), saturate=getattr(args, "saturate", False))
     if args.out:
         out = _out_dir(args.out, "results/design")
         (out / "design.json").write_text(json.dumps(res, indent=1))
@@ -175,6 +175,8 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--out", metavar="DIR", help="also write DIR/design.json")
     p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
+    p.add_argument("--saturate", action="store_true",
+                   help="also simulate K with the drive clipped at [actuators].voltage_limit")
     p.set_defaults(func=_cmd_design)
 
     p = sub.add_parser("reproduce", help="reproduce the paper: report.md, results.json, "

@@ -18,7 +18,13 @@ from jbeam.discretise import sampled_systems
 from jbeam.errors import check_finite
 from jbeam.injection import spectral_radius
 from jbeam.modal import check_mode_separation, modal_model
-from jbeam.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
+from jbeam.simulate import (
+    Trajectory,
+    response_metrics,
+    saturation_summary,
+    simulate_injection,
+    simulate_pof,
+)
 from jbeam.statespace import StateSpace, build_model, state_space
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
@@ -79,9 +85,16 @@ def closed_loop_results(design: PofDesign, *, n_periods: int | None = None,
 
 
 def design_config(config: Config, *, n_periods: int | None = None,
-                  max_periods: int = 20_000, substeps: int = 4, **design_options
+                  max_periods: int = 20_000, substeps: int = 4,
+                  saturate: bool | float = False, **design_options
                   ) -> tuple[dict, PofDesign, dict[str, Trajectory]]:
-    """Model, POF design and closed-loop results of one configuration (``jbeam design``)."""
+    """Model, POF design and closed-loop results of one configuration (``jbeam design``).
+
+    ``saturate``: False (linear drive only), True (also simulate the K loop with every
+    held voltage clipped at ``config.voltage_limit``) or a limit in V. The saturated run
+    adds ``results["saturation"]`` (:func:`jbeam.simulate.saturation_summary`) and
+    ``trajs["K_saturated"]``.
+    """
     assembly, modal, ss = build_model(config)
     check_mode_separation(modal)
     full = state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
@@ -91,4 +104,12 @@ def design_config(config: Config, *, n_periods: int | None = None,
     results, trajs = closed_loop_results(design, n_periods=n_periods,
                                          max_periods=max_periods, substeps=substeps,
                                          full_order=full)
+    # --- saturated drive (issue 11 item 3; owned by jbeam.simulate) ---------------------
+    if saturate:
+        limit = float(config.voltage_limit) if saturate is True else float(saturate)
+        results["saturation"], trajs["K_saturated"], _ = saturation_summary(
+            design.ss, jnp.asarray(design.K), design.tau, N=design.N,
+            n_periods=round(results["horizon_s"] / design.tau), voltage_limit=limit,
+            substeps=substeps, r0=results["r0"])
+    # --- end saturated drive -----------------------------------------------------------
     return {**design.summary(), **results}, design, trajs

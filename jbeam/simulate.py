@@ -3,8 +3,13 @@
 The plant is stepped exactly with ZOH matrices on a grid of ``delta = Delta / s``
 (``s`` substeps per sub-interval, ``Delta = tau / N``). The output is sampled at
 ``t = k tau``; on ``[k tau + l Delta, k tau + (l + 1) Delta)`` the actuators hold
-``u = K_l y(k tau)``. The disturbance is an impulse ``r0`` [N s] at the tip:
-``x(0+) = E r0``.
+``u = K_l y(k tau)``, optionally clipped to ``+-saturate`` [V] (a saturating amplifier).
+The disturbance is an impulse ``r0`` [N s] at the tip: ``x(0+) = E r0``.
+
+The ideal output injection ``x_{k+1} = (Phi_tau + G C) x_k`` exists only at the tau
+instants; :func:`simulate_injection_held` realises it on the fine grid as a generalised
+force ``v_k = Psi_tau^{-1} G y(k tau)`` held over each tau, with
+``Psi_h = int_0^h e^{A s} ds`` (so the tau instants are exactly the G recursion).
 
 All simulators are pure, jit-compiled (shapes static: ``N``, ``substeps``,
 ``n_periods``), differentiable and vmappable.
@@ -22,8 +27,8 @@ from jbeam.discretise import zoh
 from jbeam.pytree import pytree_dataclass
 from jbeam.statespace import StateSpace
 
-__all__ = ["Trajectory", "simulate_pof", "simulate_injection", "settling_time",
-           "response_metrics"]
+__all__ = ["Trajectory", "simulate_pof", "simulate_injection", "simulate_injection_held",
+           "settling_time", "response_metrics", "saturation_summary"]
 
 
 @pytree_dataclass
@@ -52,7 +57,7 @@ def _trajectory(ss: StateSpace, xs, us, dt):
 
 @partial(jax.jit, static_argnames=("N", "n_periods", "substeps"))
 def simulate_pof(ss: StateSpace, K, tau, *, N: int, n_periods: int, substeps: int = 4,
-                 r0=1.0) -> Trajectory:
+                 r0=1.0, saturate=None) -> Trajectory:
     """Impulse response under periodic output feedback ``u = K_l y(k tau)``.
 
     Args:
@@ -63,9 +68,13 @@ def simulate_pof(ss: StateSpace, K, tau, *, N: int, n_periods: int, substeps: in
         n_periods: number of tau periods simulated (static).
         substeps: grid points per sub-interval (static).
         r0: tip impulse [N s].
+        saturate: None (linear drive) or the amplifier limit [V] > 0: every held voltage
+            is clipped to ``[-saturate, saturate]``, as a saturating amplifier does. The
+            loop is then nonlinear: its response no longer scales with ``r0``.
 
     Returns:
-        :class:`Trajectory` on ``t = j tau / (N substeps)``, ``j = 0 .. n_periods N s - 1``.
+        :class:`Trajectory` on ``t = j tau / (N substeps)``, ``j = 0 .. n_periods N s - 1``;
+        ``u`` holds the voltages actually applied (clipped when ``saturate`` is given).
     """
     m, p = ss.B.shape[1], ss.C.shape[0]
     dt = tau / (N * substeps)
@@ -73,7 +82,10 @@ def simulate_pof(ss: StateSpace, K, tau, *, N: int, n_periods: int, substeps: in
     K_l = K.reshape(N, m, p)
 
     def period(x, _):
-        u = jnp.repeat(K_l @ (ss.C @ x), substeps, axis=0)            # (N s, m)
+        u = K_l @ (ss.C @ x)                                           # (N, m)
+        if saturate is not None:
+            u = jnp.clip(u, -saturate, saturate)
+        u = jnp.repeat(u, substeps, axis=0)                            # (N s, m)
 
         def sub(xc, ui):
             return Phi_d @ xc + Gamma_d @ ui, xc
@@ -101,6 +113,43 @@ def simulate_injection(ss: StateSpace, G, tau, *, n_periods: int, r0=1.0) -> Tra
     return _trajectory(ss, xs, jnp.zeros((n_periods, ss.B.shape[1]), xs.dtype), tau)
 
 
+@partial(jax.jit, static_argnames=("N", "n_periods", "substeps"))
+def simulate_injection_held(ss: StateSpace, G, tau, *, N: int, n_periods: int,
+                            substeps: int = 4, r0=1.0) -> Trajectory:
+    """The G loop on the fine grid of :func:`simulate_pof`, with the injection held.
+
+    Between samples the plant runs free plus the generalised force
+    ``v_k = Psi_tau^{-1} G y(k tau)`` (one entry per state equation), held over
+    ``[k tau, (k + 1) tau)``; ``Psi_h = int_0^h e^{A s} ds``. At ``t = k tau`` this is
+    exactly ``x_{k+1} = (Phi_tau + G C) x_k``; in between it is one continuous
+    realisation of the ideal injection (no actuator voltage exists, so ``u = 0``).
+
+    Args:
+        ss: continuous modal state space; G: (n, p) injection gain; tau: [s].
+        N, substeps: the grid ``dt = tau / (N substeps)`` (static), as in simulate_pof.
+        n_periods: tau periods (static); r0: tip impulse [N s].
+    """
+    n = ss.A.shape[0]
+    steps = N * substeps
+    dt = tau / steps
+    eye = jnp.eye(n, dtype=ss.A.dtype)
+    Phi_d, Psi_d = zoh(ss.A, eye, dt)
+    _, Psi_tau = zoh(ss.A, eye, tau)
+    injection = jnp.linalg.solve(Psi_tau, G)                          # (n, p)
+
+    def period(x, _):
+        v = injection @ (ss.C @ x)
+
+        def sub(xc, _):
+            return Phi_d @ xc + Psi_d @ v, xc
+
+        return jax.lax.scan(sub, x, None, length=steps)
+
+    _, xs = jax.lax.scan(period, ss.E[:, 0] * r0, None, length=n_periods)
+    xs = xs.reshape(-1, n)
+    return _trajectory(ss, xs, jnp.zeros((xs.shape[0], ss.B.shape[1]), xs.dtype), dt)
+
+
 def settling_time(t, y, fraction: float = 0.02):
     """Last time ``|y|`` exceeds ``fraction`` of its peak, per column [s].
 
@@ -113,17 +162,68 @@ def settling_time(t, y, fraction: float = 0.02):
     return t[idx]
 
 
-def response_metrics(traj: Trajectory, fraction: float = 0.02) -> dict:
+def response_metrics(traj: Trajectory, fraction: float = 0.02, *,
+                     voltage_limit=None) -> dict:
     """Settling times, peaks and energies of a trajectory (SPEC §8).
 
-    Returns a dict of arrays: ``settle_s`` (p,), ``peak_y`` (p,), ``peak_u`` (m,),
-    ``control_energy`` [V^2 s] = int u^T u dt, ``tip_energy`` [m^2 s] = int w_tip^2 dt.
+    Returns a dict of arrays: ``settle_s`` (p,), ``settle_tip_s`` (1,) [s], ``peak_y`` (p,)
+    [V], ``peak_u`` (m,) [V], ``peak_tip`` [m], ``control_energy`` [V^2 s] = int u^T u dt,
+    ``tip_energy`` [m^2 s] = int w_tip^2 dt; with ``voltage_limit`` [V] also
+    ``saturated_s`` (m,) [s]: the time each actuator's held voltage is at or beyond the
+    limit (for a clipped run, the time it saturated; for a linear run, the time it would).
     """
     dt = traj.t[1] - traj.t[0]
+    extra = {}
+    if voltage_limit is not None:
+        at_limit = jnp.abs(traj.u) >= voltage_limit * (1 - 1e-12)
+        extra["saturated_s"] = jnp.sum(at_limit, axis=0, dtype=dt.dtype) * dt
     return {
+        **extra,
+        "settle_tip_s": settling_time(traj.t, traj.w_tip, fraction),
+        "peak_tip": jnp.max(jnp.abs(traj.w_tip)),
         "settle_s": settling_time(traj.t, traj.y, fraction),
         "peak_y": jnp.max(jnp.abs(traj.y), axis=0),
         "peak_u": jnp.max(jnp.abs(traj.u), axis=0),
         "control_energy": jnp.sum(traj.u**2) * dt,
         "tip_energy": jnp.sum(traj.w_tip**2) * dt,
     }
+
+
+def saturation_summary(ss: StateSpace, K, tau, *, N: int, n_periods: int, voltage_limit,
+                       substeps: int = 4, r0=1.0) -> tuple[dict, Trajectory, Trajectory]:
+    """The POF loop with and without the drive clipped at ``voltage_limit`` (host side).
+
+    Args:
+        ss, K, tau, N, n_periods, substeps, r0: as :func:`simulate_pof`.
+        voltage_limit: amplifier limit [V].
+
+    Returns:
+        (summary, saturated trajectory, linear trajectory). ``summary`` has plain floats
+        and lists: ``voltage_limit`` [V], ``r0`` [N s], ``saturated_s`` (m,) [s] - time
+        each actuator sat at the limit; ``demand_over_limit_s`` (m,) [s] - time the linear
+        loop's demand exceeds it; ``peak_u_demand`` (m,) [V]; and for ``"saturated"`` and
+        ``"linear"``: ``tip_energy`` [m^2 s], ``peak_tip`` [m], ``settle_s`` (p,),
+        ``settle_tip_s`` [s], ``peak_y`` (p,) [V].
+    """
+    lim = jnp.asarray(voltage_limit, dtype=jnp.result_type(float))
+    sat = simulate_pof(ss, K, tau, N=N, n_periods=n_periods, substeps=substeps, r0=r0,
+                       saturate=lim)
+    lin = simulate_pof(ss, K, tau, N=N, n_periods=n_periods, substeps=substeps, r0=r0)
+    m_sat = response_metrics(sat, voltage_limit=lim)
+    m_lin = response_metrics(lin, voltage_limit=lim)
+
+    def cases(m):
+        return {"tip_energy": float(m["tip_energy"]), "peak_tip": float(m["peak_tip"]),
+                "settle_s": [float(v) for v in m["settle_s"]],
+                "settle_tip_s": float(m["settle_tip_s"][0]),
+                "peak_y": [float(v) for v in m["peak_y"]]}
+
+    summary = {
+        "voltage_limit": float(voltage_limit), "r0": float(r0),
+        "horizon_s": float(n_periods * tau),
+        "saturated_s": [float(v) for v in m_sat["saturated_s"]],
+        "demand_over_limit_s": [float(v) for v in m_lin["saturated_s"]],
+        "peak_u_demand": [float(v) for v in m_lin["peak_u"]],
+        "saturated": cases(m_sat), "linear": cases(m_lin),
+    }
+    return summary, sat, lin

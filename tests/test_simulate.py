@@ -4,13 +4,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.signal
 
 from jbeam.design import design_pof
 from jbeam.discretise import sampled_systems
 from jbeam.injection import parametric_injection_gain
 from jbeam.pof import pof_gain_surrogate
-from jbeam.simulate import response_metrics, settling_time, simulate_injection, simulate_pof
+from jbeam.simulate import (
+    response_metrics,
+    saturation_summary,
+    settling_time,
+    simulate_injection,
+    simulate_injection_held,
+    simulate_pof,
+)
 from jbeam.statespace import build_state_space
 
 TAU, N, S = 0.004, 10, 4
@@ -119,3 +127,73 @@ def test_vmap_equals_loop(plant):
         single = f(Ks[i])
         for key in single:
             np.testing.assert_allclose(batched[key][i], single[key], rtol=1e-12, atol=0)
+
+
+def test_saturation_clips_and_counts(plant):
+    """Reference: an explicit NumPy loop of the clipped law u_l = clip(K_l y(k tau), +-L)
+    stepped with scipy's ZOH of the plant; a limit above the peak demand is the linear loop."""
+    ss, d = plant
+    r0, lim, n_periods, s = 1e-4, 200.0, 12, 2
+    traj = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods, substeps=s,
+                        r0=r0, saturate=lim)
+    dt = TAU / (N * s)
+    Phi, Gam, *_ = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.B),
+                                              np.asarray(ss.C), np.asarray(ss.D)), dt)
+    x, C, K_l = r0 * np.asarray(ss.E)[:, 0], np.asarray(ss.C), d.K.reshape(N, 2, 2)
+    xs, us = [], []
+    for _ in range(n_periods):
+        y = C @ x
+        for l in range(N):
+            u = np.clip(K_l[l] @ y, -lim, lim)
+            for _ in range(s):
+                xs.append(x)
+                us.append(u)
+                x = Phi @ x + Gam @ u
+    xs, us = np.array(xs), np.array(us)
+    np.testing.assert_allclose(traj.u, us, rtol=1e-9, atol=1e-9 * lim)
+    np.testing.assert_allclose(traj.x, xs, rtol=0, atol=1e-8 * np.abs(xs).max())
+    assert np.abs(us).max() == lim                 # this case does saturate
+    m = response_metrics(traj, voltage_limit=lim)
+    np.testing.assert_allclose(m["saturated_s"], (np.abs(us) >= lim).sum(0) * dt, rtol=1e-12)
+    lin = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods, substeps=s, r0=r0)
+    big = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods, substeps=s, r0=r0,
+                       saturate=2 * float(jnp.abs(lin.u).max()))
+    np.testing.assert_allclose(big.x, lin.x, rtol=0, atol=0)
+    assert float(response_metrics(big, voltage_limit=1e30)["saturated_s"].max()) == 0.0
+
+
+def test_saturation_summary_keys_and_consistency(plant):
+    """The summary's linear run equals simulate_pof's metrics; saturated peaks <= limit."""
+    ss, d = plant
+    summ, sat, lin = saturation_summary(ss, jnp.asarray(d.K), TAU, N=N, n_periods=12,
+                                        voltage_limit=200.0, substeps=2, r0=1e-4)
+    assert float(jnp.abs(sat.u).max()) <= 200.0
+    ref = response_metrics(lin)
+    assert summ["linear"]["tip_energy"] == pytest.approx(float(ref["tip_energy"]), rel=1e-12)
+    assert summ["peak_u_demand"] == pytest.approx(np.asarray(ref["peak_u"]).tolist())
+    assert all(0 < v <= summ["horizon_s"] for v in summ["saturated_s"])
+
+
+def test_held_injection_matches_the_G_recursion_at_tau(plant):
+    """Reference: (Phi_tau + G C)^k x0 (simulate_injection) at t = k tau; in between the
+    free plant plus a held generalised force, checked against one scipy expm step."""
+    ss, d = plant
+    n_periods, s = 8, 3
+    held = simulate_injection_held(ss, jnp.asarray(d.G), TAU, N=N, n_periods=n_periods,
+                                   substeps=s)
+    ref = simulate_injection(ss, jnp.asarray(d.G), TAU, n_periods=n_periods)
+    xs = np.asarray(held.x[:: N * s])
+    np.testing.assert_allclose(xs, ref.x, rtol=0, atol=1e-9 * np.abs(ref.x).max())
+    A = np.asarray(ss.A)
+    n = A.shape[0]
+    dt = TAU / (N * s)
+    aug = np.zeros((2 * n, 2 * n))
+    aug[:n, :n], aug[:n, n:] = A * TAU, np.eye(n) * TAU
+    Psi_tau = scipy.linalg.expm(aug)[:n, n:]
+    v = np.linalg.solve(Psi_tau, d.G @ np.asarray(ss.C) @ xs[1])
+    aug[:n, :n], aug[:n, n:] = A * dt, np.eye(n) * dt
+    E = scipy.linalg.expm(aug)
+    x_next = E[:n, :n] @ xs[1] + E[:n, n:] @ v
+    np.testing.assert_allclose(held.x[N * s + 1], x_next, rtol=0,
+                               atol=1e-9 * np.abs(x_next).max())
+    assert float(jnp.abs(held.u).max()) == 0.0
