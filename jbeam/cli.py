@@ -1,7 +1,14 @@
 """The ``jbeam`` command line (SPEC §13).
 
-User mistakes (bad config, bad option values) print one line to stderr and exit with
-status 2; no traceback.
+Every argument is validated before any work starts: the configuration is loaded, output
+directories are created and probed for writing, counts and seeds are range-checked and
+the run's memory and time are estimated (:mod:`jbeam.limits`). Exit statuses:
+
+* 0 - done;
+* 2 - a user mistake or a configuration that cannot be designed: one line on stderr,
+  ``jbeam COMMAND: error: ...``, never a traceback;
+* 70 - an internal error (a bug in jbeam): one line, and ``--debug`` shows the traceback;
+* 130 - interrupted (Ctrl-C).
 """
 
 from __future__ import annotations
@@ -20,34 +27,58 @@ def _enable_x64():
     jax.config.update("jax_enable_x64", True)
 
 
+EXIT_USER = 2
+EXIT_INTERNAL = 70
+EXIT_INTERRUPTED = 130
+
+_LOADED: dict = {}
+
+
 def _load(path):
+    """The configuration of ``--config path`` (the paper's without one), loaded once."""
     from jbeam.config import load_config, paper_config
 
-    return load_config(path) if path else paper_config()
+    if path not in _LOADED:
+        _LOADED[path] = load_config(path) if path else paper_config()
+    return _LOADED[path]
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
-    return value
+def _int_in(low: int, high: int):
+    """An argparse type: an integer in [low, high]."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} must be in {low}..{high}")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+_positive_int = _int_in(1, 10**9)
+_MAX_DESIGNS = 100_000_000  # = jbeam.limits.MAX_DESIGNS (not imported: keeps --help fast)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USER, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 def _cmd_modes(args) -> int:
     import numpy as np
 
     from jbeam.assembly import assemble
-    from jbeam.errors import ConfigError
     from jbeam.modal import modal_model
 
-    config = _load(args.config)
+    config = _load(args.config)   # --n-modes was checked against the DOFs in _validate
     k = config.n_modes if args.n_modes is None else args.n_modes
     n_dof = 3 * config.beam.n_elements
-    if k > n_dof:
-        raise ConfigError(f"--n-modes={k}: must be <= {n_dof} (the model's DOFs)")
     full = modal_model(assemble(config), None)
     omega = np.asarray(full.omega[:k])
     kinds = ["axial" if a else "bending" for a in np.asarray(full.is_axial[:k])]
@@ -152,7 +183,7 @@ def _cmd_optimize(args) -> int:
 
 
 def _build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="jbeam", description="Periodic-output-feedback vibration control of smart "
         "Timoshenko sandwich beams, differentiable in JAX.")
     from importlib.metadata import PackageNotFoundError, version
@@ -162,6 +193,8 @@ def _build_parser() -> argparse.ArgumentParser:
     except PackageNotFoundError:  # running from a source tree
         ver = "unknown"
     parser.add_argument("--version", action="version", version=f"jbeam {ver}")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an internal error")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("modes", help="natural frequencies of the clamped beam")
@@ -183,7 +216,7 @@ def _build_parser() -> argparse.ArgumentParser:
                        "figures")
     p.add_argument("--out", metavar="DIR", default="results/paper",
                    help="output directory (default: results/paper)")
-    p.add_argument("--max-periods", type=_positive_int, metavar="P",
+    p.add_argument("--max-periods", type=_int_in(1, 1_000_000), metavar="P",
                    help="cap on the simulated tau periods (quick runs)")
     p.set_defaults(func=_cmd_reproduce)
 
@@ -192,40 +225,184 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="DIR", default="results/optimize",
                    help="output directory (default: results/optimize)")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pkl")
-    p.add_argument("--steps", type=_positive_int, default=30, metavar="S",
+    p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
                    help="Adam steps per N stage (default 30)")
-    p.add_argument("--n-max", type=_positive_int, default=None, metavar="N",
+    p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",
                    help="largest N searched, from nu (default: [control].N)")
     p.set_defaults(func=_cmd_optimize)
 
     p = sub.add_parser("sweep", help="random designs through the batched pipeline")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
-    p.add_argument("--n-designs", type=_positive_int, default=1024, metavar="K",
+    p.add_argument("--n-designs", type=_int_in(1, _MAX_DESIGNS), default=1024, metavar="K",
                    help="number of random designs (default 1024)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed")
+    p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
+                   help="random seed, 0..2^32-1")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser("config", help="the effective configuration with units, or the keys")
+    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--show", action="store_true",
+                   help="print the effective configuration as TOML with units (default)")
+    p.add_argument("--keys", action="store_true",
+                   help="print every key (type, unit, range, default) as a Markdown table")
+    p.set_defaults(func=_cmd_config)
+    for p in sub.choices.values():
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the traceback of an internal error")
     return parser
 
 
+def _check_out(path: str) -> Path:
+    """Create the output directory ``path`` and prove it writable, before any work.
+
+    Raises:
+        ConfigError: naming the path and the problem.
+    """
+    import tempfile
+
+    from jbeam.errors import ConfigError
+
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {path!r} is a file, not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".jbeam-probe-"):
+            pass
+    except FileExistsError:
+        raise ConfigError(f"--out {path!r}: a parent of it is a file, not a directory") \
+            from None
+    except NotADirectoryError:
+        raise ConfigError(f"--out {path!r}: a parent of it is a file, not a directory") \
+            from None
+    except PermissionError:
+        raise ConfigError(f"--out {path!r} is not writable (permission denied)") from None
+    except OSError as exc:
+        raise ConfigError(f"--out {path!r} cannot be written: {exc.strerror or exc}") \
+            from None
+    return out
+
+
+def _needs_control_layout(config, what: str) -> None:
+    from jbeam.errors import ConfigError
+
+    m, p = config.patches.n_actuators, config.patches.n_sensors
+    if m == 0 or p == 0:
+        raise ConfigError(f"{what} needs at least one actuator and one sensor; the layout "
+                          f"has {m} actuator(s) and {p} sensor(s) ([patches])")
+    # a true lower bound of the controllability index: nu m >= n = 2 r
+    nu_min = -(-2 * config.n_modes // m)
+    return nu_min
+
+
+def _validate(args) -> None:
+    """Every argument of ``args`` checked before any work (SPEC §12, issue 12)."""
+    import sys as _sys
+
+    from jbeam.errors import ConfigError
+    from jbeam.limits import ANNOUNCE_SECONDS, check_estimate, estimate
+
+    command = args.command
+    if command == "config":
+        _load(args.config)
+        return
+    config = _load(getattr(args, "config", None))
+    kw = {}
+    if command == "modes":
+        n_dof = 3 * config.beam.n_elements
+        if args.n_modes is not None and args.n_modes > n_dof:
+            raise ConfigError(f"--n-modes={args.n_modes}: must be <= {n_dof} (the model's "
+                              "DOFs)")
+    elif command in ("design", "sweep", "optimize"):
+        nu_min = _needs_control_layout(config, f"jbeam {command}")
+        N = config.control.N
+        if command == "design" and N < nu_min:
+            raise ConfigError(
+                f"[control].N={N}: below the controllability index nu >= ceil(2 n_modes / "
+                f"actuators) = {nu_min}; N must be >= nu")
+        if command == "optimize":
+            n_max = args.n_max if args.n_max is not None else N
+            if n_max < nu_min:
+                raise ConfigError(
+                    f"--n-max={n_max}: below the controllability index nu >= ceil(2 "
+                    f"n_modes / actuators) = {nu_min}; the search runs N = nu..n_max")
+            kw = {"n_max": n_max, "steps": args.steps}
+        if command == "sweep":
+            kw = {"n_designs": args.n_designs}
+    if getattr(args, "out", None):
+        _check_out(args.out)
+    est = estimate(config, command, **kw)
+    check_estimate(est)
+    if est.seconds > ANNOUNCE_SECONDS:
+        print(f"jbeam {command}: estimated {est.describe()}", file=_sys.stderr, flush=True)
+
+
+def _cmd_config(args) -> int:
+    from jbeam.config import read_config_file, schema_markdown, show_config
+
+    if args.keys:
+        print(schema_markdown(), end="")
+        if not args.show:
+            return 0
+    given = set()
+    if args.config:
+        given = {(s, k) for s, t in read_config_file(args.config).items() for k in t}
+    print(show_config(_load(args.config), given), end="")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``jbeam`` console script; returns the exit status."""
+    """Entry point of the ``jbeam`` console script; returns the exit status.
+
+    Never raises for a user mistake (status 2, one line on stderr); an internal error
+    is one line (status 70), with the traceback under ``--debug``.
+    """
     parser = _build_parser()
     args = parser.parse_args(argv)
+    _LOADED.clear()
     _enable_x64()
     from jbeam.errors import JBeamError
 
+    prog = f"jbeam {args.command}"
     try:
+        _validate(args)
         return args.func(args)
     except JBeamError as exc:
-        print(f"jbeam {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        if args.debug:
+            raise
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_USER
     except KeyboardInterrupt:
-        print(f"jbeam {args.command}: interrupted", file=sys.stderr)
-        return 130
+        if args.debug:
+            raise
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except MemoryError:
+        if args.debug:
+            raise
+        print(f"{prog}: error: out of memory; reduce [beam].n_elements, [control].N or "
+              "--n-designs (limits: README, Configuration)", file=sys.stderr)
+        return EXIT_USER
+    except OSError as exc:
+        if args.debug:
+            raise
+        where = f" {exc.filename!r}" if getattr(exc, "filename", None) else ""
+        print(f"{prog}: error: cannot use{where}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_USER
+    except Exception as exc:  # noqa: BLE001 - a bug: one line, the traceback on --debug
+        if args.debug:
+            raise
+        print(f"{prog}: internal error ({type(exc).__name__}: {_one_line(exc)}); this is a "
+              "bug in jbeam - rerun with --debug for the traceback and report it",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def _out_dir(path: str | None, default: str) -> Path:
-    out = Path(path or default)
-    out.mkdir(parents=True, exist_ok=True)
-    return out
+    """The output directory (validated by :func:`_check_out` before the work)."""
+    return _check_out(path or default)

@@ -1,16 +1,33 @@
-"""Configuration: frozen dataclass pytrees for the beam, its patches and its controller.
+"""Configuration: one schema, and frozen dataclass pytrees for the beam, patches, controller.
+
+:data:`SCHEMA` is the single table of every configuration key - section, key, type,
+unit, range, default, help - and drives TOML parsing, validation (the dataclasses check
+their fields against the same rows), the defaults, ``jbeam config --show`` and the
+README's key list (``jbeam config --keys``). Adding a key is one row; a ``[control]``
+row whose key is a :class:`Control` field needs nothing else.
 
 Physical numbers are array leaves (traceable, differentiable, vmappable); integers that
 set array shapes (``n_elements``, ``n_modes``, ``N``) and model options are static
 fields. Validation runs in ``__post_init__`` on concrete values only, so JAX can rebuild
 these objects with tracers inside ``jit``/``vmap``/``grad``.
 
+Patches are physical: centres in m from the clamp and a length in m
+(``[patches] actuator_centres``, ``sensor_centres``, ``length``). Element numbers
+(``[patches] actuators``, ``sensors``) are the paper's shorthand: they number the cells
+of a *layout grid* of ``[patches] layout_elements`` equal cells (8, the paper's mesh, by
+default), not the FE mesh, and are converted to metres once. ``[beam] n_elements`` is
+a numerical choice only: refining the mesh never moves or shrinks a patch. The
+geometry of a layout (overlaps, overhangs, the clamp) is checked in one place,
+:func:`check_patch_layout`.
+
 Units are SI throughout: m, Pa, kg/m^3, m/V, s.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -30,12 +47,22 @@ __all__ = [
     "Patches",
     "Control",
     "Config",
+    "Key",
+    "SCHEMA",
+    "DEFAULTS",
     "paper_config",
     "config_from_dict",
+    "config_to_dict",
     "load_config",
+    "read_config_file",
     "element_centres",
-    "DEFAULTS",
+    "check_patch_layout",
+    "schema_markdown",
+    "show_config",
 ]
+
+
+# --- the schema --------------------------------------------------------------------
 
 
 def _concrete(value) -> np.ndarray | None:
@@ -48,18 +75,275 @@ def _concrete(value) -> np.ndarray | None:
         return None
 
 
-def _check(name: str, value, *, positive: bool = False, nonnegative: bool = False,
-           unit: str = "") -> None:
-    arr = _concrete(value)
-    if arr is None:
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+
+
+@dataclasses.dataclass(frozen=True)
+class Key:
+    """One configuration key: a row of :data:`SCHEMA`.
+
+    Attributes:
+        section, key: ``[section].key`` in the TOML file.
+        type: ``"float"``, ``"int"``, ``"str"``, ``"floats"`` or ``"ints"`` (lists).
+        unit: SI unit ("" when dimensionless).
+        range: allowed values, for every entry of a list: ``"> 0"``, ``">= 0"``,
+            ``"(0, 1)"``, ``"[1, 4096]"``, ``"any"``, or choices ``"robust | parametric"``.
+        default: the paper's value; ``None`` when derived (``derived`` says how).
+        attr: where the effective value lives on a :class:`Config` (dotted path).
+        help: one line for the README and ``jbeam config --show``.
+        derived: how a ``None`` default is computed.
+    """
+
+    section: str
+    key: str
+    type: str
+    unit: str
+    range: str
+    default: Any
+    attr: str
+    help: str
+    derived: str = ""
+
+    @property
+    def name(self) -> str:
+        return f"[{self.section}].{self.key}"
+
+    @property
+    def choices(self) -> tuple[str, ...] | None:
+        return tuple(c.strip() for c in self.range.split("|")) if "|" in self.range else None
+
+    def _in_range(self, x: float) -> bool:
+        r = self.range.replace(" ", "")
+        if r in ("any", "onthebeam"):
+            return True
+        m = re.fullmatch(rf"(>=|>)({_NUM})", r)
+        if m:
+            lo = float(m.group(2))
+            return x >= lo if m.group(1) == ">=" else x > lo
+        m = re.fullmatch(rf"([\[(])({_NUM}),({_NUM})([\])])", r)
+        if m:
+            lo, hi = float(m.group(2)), float(m.group(3))
+            ok_lo = x >= lo if m.group(1) == "[" else x > lo
+            ok_hi = x <= hi if m.group(4) == "]" else x < hi
+            return ok_lo and ok_hi
+        raise AssertionError(f"SCHEMA range {self.range!r} of {self.name} is not understood")
+
+    def fail(self, value, why: str, name: str | None = None):
+        shown = value.tolist() if isinstance(value, np.ndarray) else value
+        unit = f" {self.unit}" if self.unit and not isinstance(shown, str) else ""
+        raise ConfigError(f"{name or self.name}={shown!r}{unit}: {why}")
+
+    @property
+    def allowed(self) -> str:
+        """The range as words: ``"in [1, 20000]"``, ``"> 0"``."""
+        return f"in {self.range}" if self.range[0] in "[(" else self.range
+
+    def check(self, value, name: str | None = None) -> None:
+        """Raise :class:`ConfigError` unless ``value`` has this key's type and range.
+
+        Tracers pass unchecked (they are validated where they were concrete).
+        """
+        if self.choices is not None:
+            if value not in self.choices:
+                self.fail(value, f"must be one of {' | '.join(map(repr, self.choices))}",
+                          name)
+            return
+        each = "every entry must be" if self.type in ("floats", "ints") else "must be"
+        if self.type in ("int", "ints"):
+            entries = [value] if self.type == "int" else list(np.ravel(value))
+            for e in entries:
+                if isinstance(e, bool) or not isinstance(e, (int, np.integer)) \
+                        or not self._in_range(int(e)):
+                    self.fail(value, f"{each} an integer {self.allowed}", name)
+            return
+        if isinstance(value, str):
+            self.fail(value, f"{each} a number", name)
+        arr = _concrete(value)
+        if arr is None:
+            return
+        if self.type == "float" and arr.ndim != 0:
+            self.fail(arr, "must be a single number", name)
+        if not np.all(np.isfinite(arr)):
+            self.fail(arr if arr.ndim else float(arr), f"{each} finite", name)
+        if any(not self._in_range(float(x)) for x in np.ravel(arr)):
+            self.fail(arr if arr.ndim else float(arr), f"{each} {self.allowed}", name)
+
+    def parse(self, value):
+        """A TOML value checked for type and range, as the Python type of this key."""
+        if self.type == "str":
+            if not isinstance(value, str):
+                self.fail(value, "must be a string")
+        elif self.type == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                self.fail(value, f"must be an integer {self.allowed}")
+        elif self.type == "float":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                self.fail(value, "must be a number")
+            value = float(value)
+        else:
+            if not isinstance(value, list):
+                self.fail(value, "must be a list")
+            if self.type == "floats":
+                for v in value:
+                    if isinstance(v, bool) or not isinstance(v, (int, float)):
+                        self.fail(value, f"must be a list of numbers (entry {v!r} is not)")
+                value = [float(v) for v in value]
+            else:
+                for v in value:
+                    if isinstance(v, bool) or not isinstance(v, int):
+                        self.fail(value, f"must be a list of integers (entry {v!r} is not)")
+        self.check(value)
+        return value
+
+
+_ROWS: list[tuple] = [
+    # section, key, type, unit, range, default, attribute on Config, help[, derived default]
+    ("beam", "length", "float", "m", "> 0", 0.20, "beam.length", "length L, clamp to free tip"),
+    ("beam", "width", "float", "m", "> 0", 0.02, "beam.width", "width c"),
+    ("beam", "n_elements", "int", "", "[1, 20000]", 8, "beam.n_elements",
+     "equal FE elements; numerical only - patches never move with it (size limits: "
+     "README)"),
+    ("beam", "shear_correction", "float", "", "(0, 1]", 5.0 / 6.0, "beam.shear_correction",
+     "shear correction factor kappa"),
+    ("faces", "thickness", "float", "m", "> 0", 1.0e-3, "beam.top_face.thickness",
+     "each face layer (top and bottom identical)"),
+    ("faces", "youngs_modulus", "float", "Pa", "> 0", 193.06e9,
+     "beam.top_face.material.youngs_modulus", "face Young's modulus E"),
+    ("faces", "poisson", "float", "", "(-1, 0.5)", 0.3, None,
+     "face Poisson ratio; gives shear_modulus = E / (2 (1 + poisson)); not with "
+     "shear_modulus"),
+    ("faces", "shear_modulus", "float", "Pa", "> 0", None,
+     "beam.top_face.material.shear_modulus", "face shear modulus G; not with poisson",
+     "E / (2 (1 + poisson))"),
+    ("faces", "density", "float", "kg/m^3", "> 0", 8030.0, "beam.top_face.material.density",
+     "face density"),
+    ("piezo", "thickness", "float", "m", "> 0", 1.0e-3, "beam.core_thickness",
+     "piezo thickness = core thickness"),
+    ("piezo", "youngs_modulus", "float", "Pa", "> 0", 84.1e9, "beam.piezo.youngs_modulus",
+     "piezo Young's modulus E_p"),
+    ("piezo", "shear_modulus", "float", "Pa", "> 0", 23.0e9, "beam.piezo.shear_modulus",
+     "piezo shear modulus G_p = 1/s55"),
+    ("piezo", "density", "float", "kg/m^3", "> 0", 7900.0, "beam.piezo.density",
+     "piezo density"),
+    ("piezo", "d15", "float", "m/V", "any", 741e-12, "beam.piezo.d15",
+     "shear piezoelectric strain constant (e15 = d15 G_p)"),
+    ("foam", "youngs_modulus", "float", "Pa", ">= 0", 0.0, "beam.foam.youngs_modulus",
+     "core material away from the patches"),
+    ("foam", "shear_modulus", "float", "Pa", ">= 0", 0.0, "beam.foam.shear_modulus",
+     "foam shear modulus"),
+    ("foam", "density", "float", "kg/m^3", ">= 0", 0.0, "beam.foam.density", "foam density"),
+    ("patches", "actuator_centres", "floats", "m", "on the beam", None, "patches.actuator_centres",
+     "actuator patch centres from the clamp; not with actuators", "from actuators"),
+    ("patches", "sensor_centres", "floats", "m", "on the beam", None, "patches.sensor_centres",
+     "sensor patch centres from the clamp; not with sensors", "from sensors"),
+    ("patches", "length", "float", "m", "> 0", None, "patches.length",
+     "length of every patch", "[beam].length / [patches].layout_elements"),
+    ("patches", "actuators", "ints", "", ">= 1", [2, 4], None,
+     "shorthand: actuator cells 1..layout_elements of the layout grid, from the clamp"),
+    ("patches", "sensors", "ints", "", ">= 1", [6, 8], None,
+     "shorthand: sensor cells of the layout grid"),
+    ("patches", "layout_elements", "int", "", "[1, 20000]", 8, None,
+     "cells of the layout grid that actuators/sensors number (the paper's mesh); not "
+     "[beam].n_elements"),
+    ("electronics", "signal_gain", "float", "V/A", "> 0", 100.0, "signal_gain",
+     "sensor signal-conditioner gain Gc (y = Gc dq/dt)"),
+    ("damping", "alpha", "float", "1/s", ">= 0", 1.0e-3, "rayleigh_alpha",
+     "Rayleigh alpha of C* = alpha M* + beta K*"),
+    ("damping", "beta", "float", "s", ">= 0", 1.0e-4, "rayleigh_beta", "Rayleigh beta"),
+    ("model", "n_modes", "int", "", "[1, 200]", 3, "n_modes",
+     "retained bending modes (at most 3 [beam].n_elements)"),
+    ("control", "tau", "float", "s", "> 0", 0.004, "control.tau", "output-sampling interval"),
+    ("control", "N", "int", "", "[1, 10000]", 10, "control.N",
+     "sub-intervals of tau (Delta = tau / N); size limits: README"),
+    ("control", "target_damping", "floats", "", "(0, 1)", None, "control.target_damping",
+     "injection-pole damping ratio, one per retained mode", "0.05 per mode"),
+    ("control", "frequency_ratio", "floats", "", "> 0", None, "control.frequency_ratio",
+     "injection-pole frequency / open-loop frequency, one per retained mode",
+     "1 per mode"),
+    ("control", "injection", "str", "", "robust | parametric", "robust", "control.injection",
+     "route to G: place_poles or parametric eigenstructure assignment"),
+    ("control", "refine_steps", "int", "", "[0, 100000]", 0, "control.refine_steps",
+     "gradient steps refining the LMI gain K on the design loss (0 = the paper)"),
+    ("control", "designed_modes", "ints", "", ">= 1", None, "control.designed_modes",
+     "1-based retained modes whose poles K moves; the rest are designed around",
+     "every coupled mode that is not fast-decaying"),
+    ("disturbance", "impulse", "float", "N s", "> 0", 1.0e-4, "disturbance_impulse",
+     "transverse tip impulse of every command (small-deflection range)"),
+    ("actuators", "voltage_limit", "float", "V", "> 0", 200.0, "voltage_limit",
+     "peak actuator drive voltage"),
+]
+
+#: Every configuration key, by ``(section, key)``, in file order.
+SCHEMA: dict[tuple[str, str], Key] = {(r[0], r[1]): Key(*r) for r in _ROWS}
+
+#: Every TOML key with its default (the paper's value, SPEC §13). ``None`` = derived.
+DEFAULTS: dict[str, dict[str, Any]] = {}
+for _k in SCHEMA.values():
+    DEFAULTS.setdefault(_k.section, {})[_k.key] = _k.default
+
+
+def _rule(section: str, key: str) -> Key:
+    return SCHEMA[(section, key)]
+
+
+# --- geometry ----------------------------------------------------------------------
+
+_GEOMETRY_TOL = 1e-9  # m: patches touching edge to edge do not overlap
+
+
+def check_patch_layout(beam_length, actuator_centres, sensor_centres, length, *,
+                       overlap: bool = True) -> None:
+    """The one place patch geometry is checked (SPEC §12, issue 12).
+
+    Every patch ``[x - l_p/2, x + l_p/2]`` must lie on the beam ``[0, L]`` (not past
+    the clamp, not past the free end) and, with ``overlap=True``, no two patches -
+    actuators with sensors too - may overlap (touching edges are allowed). Tracers are
+    not checked. The optimiser's relaxed layouts, which may overlap while it moves
+    them, use ``overlap=False`` and the separate overlap penalty of the loss.
+
+    Args:
+        beam_length: L [m].
+        actuator_centres, sensor_centres: (m,), (p,) centres [m] from the clamp.
+        length: patch length l_p [m].
+        overlap: also refuse overlapping patches.
+
+    Raises:
+        ConfigError: naming the patches, their centres and the overlap or overhang in mm.
+    """
+    L, lp = _concrete(beam_length), _concrete(length)
+    act, sen = _concrete(actuator_centres), _concrete(sensor_centres)
+    if L is None or lp is None or act is None or sen is None:
         return
-    shown = arr.tolist()
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name}={shown} {unit}: must be finite".replace("  ", " "))
-    if positive and np.any(arr <= 0):
-        raise ConfigError(f"{name}={shown} {unit}: must be > 0".replace("  ", " "))
-    if nonnegative and np.any(arr < 0):
-        raise ConfigError(f"{name}={shown} {unit}: must be >= 0".replace("  ", " "))
+    L, lp = float(L), float(lp)
+    patches = [(f"actuator {i + 1}", float(x)) for i, x in enumerate(np.ravel(act))] + \
+              [(f"sensor {i + 1}", float(x)) for i, x in enumerate(np.ravel(sen))]
+    mm = lambda v: f"{v * 1e3:.3g} mm"
+    for name, x in patches:
+        if not math.isfinite(x):
+            raise ConfigError(f"{name} centre x={x} m: must be finite")
+        if x - lp / 2 < -_GEOMETRY_TOL:
+            raise ConfigError(
+                f"{name} at x={x:.6g} m extends {mm(lp / 2 - x)} past the clamp (x < 0; "
+                f"patch length {mm(lp)}): centres must lie in [{lp / 2:.6g}, "
+                f"{L - lp / 2:.6g}] m")
+        if x + lp / 2 > L + _GEOMETRY_TOL:
+            raise ConfigError(
+                f"{name} at x={x:.6g} m overhangs the free end by {mm(x + lp / 2 - L)} "
+                f"(beam length {L:.6g} m, patch length {mm(lp)}): centres must lie in "
+                f"[{lp / 2:.6g}, {L - lp / 2:.6g}] m")
+    if not overlap:
+        return
+    for i, (a, xa) in enumerate(patches):
+        for b, xb in patches[i + 1:]:
+            common = lp - abs(xa - xb)
+            if common > _GEOMETRY_TOL:
+                raise ConfigError(
+                    f"{a} (x={xa:.6g} m) and {b} (x={xb:.6g} m) overlap by {mm(common)} "
+                    f"(patch length {mm(lp)}); a core holds one patch at a place - move "
+                    f"them at least {mm(lp)} apart")
+
+
+# --- the data types ----------------------------------------------------------------
 
 
 @pytree_dataclass
@@ -77,15 +361,13 @@ class Material:
     density: Any
 
     def __post_init__(self):
-        _check("youngs_modulus", self.youngs_modulus, nonnegative=True, unit="Pa")
-        _check("shear_modulus", self.shear_modulus, nonnegative=True, unit="Pa")
-        _check("density", self.density, nonnegative=True, unit="kg/m^3")
+        for key in ("youngs_modulus", "shear_modulus", "density"):
+            _rule("foam", key).check(getattr(self, key), f"Material.{key}")
 
     @classmethod
     def isotropic(cls, youngs_modulus, poisson, density) -> Material:
         """Material with ``G = E / (2 (1 + poisson))``."""
-        if not -1.0 < poisson < 0.5:
-            raise ConfigError(f"poisson={poisson}: must lie in (-1, 0.5)")
+        _rule("faces", "poisson").check(poisson)
         return cls(youngs_modulus, youngs_modulus / (2.0 * (1.0 + poisson)), density)
 
 
@@ -106,10 +388,8 @@ class PiezoMaterial:
     d15: Any
 
     def __post_init__(self):
-        _check("piezo.youngs_modulus", self.youngs_modulus, positive=True, unit="Pa")
-        _check("piezo.shear_modulus", self.shear_modulus, positive=True, unit="Pa")
-        _check("piezo.density", self.density, positive=True, unit="kg/m^3")
-        _check("piezo.d15", self.d15, unit="m/V")
+        for key in ("youngs_modulus", "shear_modulus", "density", "d15"):
+            _rule("piezo", key).check(getattr(self, key))
 
     @property
     def e15(self):
@@ -129,7 +409,7 @@ class Layer:
     material: Material
 
     def __post_init__(self):
-        _check("layer thickness", self.thickness, positive=True, unit="m")
+        _rule("faces", "thickness").check(self.thickness, "layer thickness")
 
 
 @pytree_dataclass
@@ -161,21 +441,13 @@ class Beam:
     n_elements: int = static_field(default=8)
 
     def __post_init__(self):
-        _check("beam.length", self.length, positive=True, unit="m")
-        _check("beam.width", self.width, positive=True, unit="m")
-        _check("piezo.thickness (core)", self.core_thickness, positive=True, unit="m")
-        k = _concrete(self.shear_correction)
-        if k is not None and not np.all((k > 0.0) & (k <= 1.0)):
-            raise ConfigError(f"beam.shear_correction={k.tolist()}: must lie in (0, 1]")
-        if not isinstance(self.n_elements, int) or isinstance(self.n_elements, bool) \
-                or self.n_elements < 1:
-            raise ConfigError(f"beam.n_elements={self.n_elements!r}: must be an integer >= 1")
-        for name, layer in (("faces (bottom)", self.bottom_face), ("faces (top)", self.top_face)):
-            _check(f"{name}.youngs_modulus", layer.material.youngs_modulus, positive=True,
-                   unit="Pa")
-            _check(f"{name}.shear_modulus", layer.material.shear_modulus, positive=True,
-                   unit="Pa")
-            _check(f"{name}.density", layer.material.density, positive=True, unit="kg/m^3")
+        for key in ("length", "width", "shear_correction", "n_elements"):
+            _rule("beam", key).check(getattr(self, key))
+        _rule("piezo", "thickness").check(self.core_thickness)
+        for side, layer in (("bottom", self.bottom_face), ("top", self.top_face)):
+            for key in ("youngs_modulus", "shear_modulus", "density"):
+                _rule("faces", key).check(getattr(layer.material, key),
+                                          f"[faces].{key} ({side} face)")
 
     @property
     def element_length(self):
@@ -183,17 +455,20 @@ class Beam:
         return self.length / self.n_elements
 
 
-def element_centres(beam: Beam, elements: Sequence[int]) -> np.ndarray:
-    """Mid-points [m] of 1-based ``elements``; validates the numbers."""
+def element_centres(beam: Beam, elements: Sequence[int], *,
+                    n_cells: int | None = None) -> np.ndarray:
+    """Mid-points [m] of 1-based cells ``elements`` of ``n_cells`` equal cells of the beam.
+
+    ``n_cells`` defaults to the beam's FE mesh (``beam.n_elements``).
+    """
+    n = beam.n_elements if n_cells is None else n_cells
     elements = list(elements)
     for e in elements:
-        if isinstance(e, bool) or not isinstance(e, (int, np.integer)) \
-                or not 1 <= e <= beam.n_elements:
+        if isinstance(e, bool) or not isinstance(e, (int, np.integer)) or not 1 <= e <= n:
             raise ConfigError(
-                f"patch element {e!r}: must be an integer in 1..{beam.n_elements} "
-                "(elements are numbered from the clamp)")
-    l = float(beam.length) / beam.n_elements
-    return (np.asarray(elements, dtype=float) - 0.5) * l
+                f"patch element {e!r}: must be an integer in 1..{n} (cells of a {n}-cell "
+                "grid, numbered from the clamp)")
+    return (np.asarray(elements, dtype=float) - 0.5) * (float(beam.length) / n)
 
 
 @pytree_dataclass
@@ -215,32 +490,31 @@ class Patches:
     smoothing: float = static_field(default=0.0)
 
     def __post_init__(self):
-        _check("patches.length", self.length, positive=True, unit="m")
-        _check("patches.actuator_centres", self.actuator_centres, unit="m")
-        _check("patches.sensor_centres", self.sensor_centres, unit="m")
+        _rule("patches", "length").check(self.length)
+        _rule("patches", "actuator_centres").check(self.actuator_centres)
+        _rule("patches", "sensor_centres").check(self.sensor_centres)
         if not (isinstance(self.smoothing, (int, float)) and self.smoothing >= 0
                 and math.isfinite(self.smoothing)):
             raise ConfigError(f"patches.smoothing={self.smoothing!r}: must be a float >= 0 m")
 
     @classmethod
     def from_elements(cls, beam: Beam, actuators: Sequence[int], sensors: Sequence[int],
-                      length=None, smoothing: float = 0.0) -> Patches:
-        """Discrete layout: one patch centred on each listed (1-based) element.
+                      length=None, smoothing: float = 0.0, *,
+                      n_cells: int | None = None) -> Patches:
+        """Discrete layout: one patch centred on each listed (1-based) cell.
+
+        The cells are those of a grid of ``n_cells`` equal cells (default: the beam's FE
+        mesh); ``length`` defaults to the cell length.
 
         Raises:
-            ConfigError: an element number out of range, or two patches on one element.
+            ConfigError: a cell number out of range, or patches that overlap.
         """
-        both = list(actuators) + list(sensors)
-        seen = set()
-        for e in both:
-            if e in seen:
-                raise ConfigError(
-                    f"patches: element {e} carries two patches (actuators={list(actuators)}, "
-                    f"sensors={list(sensors)}); each element's core holds at most one")
-            seen.add(e)
-        length = float(beam.length) / beam.n_elements if length is None else length
-        return cls(element_centres(beam, actuators), element_centres(beam, sensors),
-                   length, smoothing)
+        n = beam.n_elements if n_cells is None else n_cells
+        length = float(beam.length) / n if length is None else length
+        act = element_centres(beam, actuators, n_cells=n)
+        sen = element_centres(beam, sensors, n_cells=n)
+        check_patch_layout(beam.length, act, sen, length)
+        return cls(act, sen, length, smoothing)
 
     @property
     def n_actuators(self) -> int:
@@ -253,7 +527,7 @@ class Patches:
 
 @pytree_dataclass
 class Control:
-    """Periodic-output-feedback settings.
+    """Periodic-output-feedback settings (the ``[control]`` section, key = field name).
 
     Attributes:
         tau: output-sampling interval tau [s] > 0.
@@ -280,22 +554,14 @@ class Control:
     designed_modes: tuple[int, ...] | None = static_field(default=None)
 
     def __post_init__(self):
-        _check("control.tau", self.tau, positive=True, unit="s")
-        if self.frequency_ratio is not None:
-            _check("control.frequency_ratio", self.frequency_ratio, positive=True)
-        if self.injection not in ("robust", "parametric"):
-            raise ConfigError(f"control.injection={self.injection!r}: must be 'robust' or "
-                              "'parametric'")
-        if isinstance(self.refine_steps, bool) or not isinstance(self.refine_steps, int) \
-                or self.refine_steps < 0:
-            raise ConfigError(f"control.refine_steps={self.refine_steps!r}: must be an "
-                              "integer >= 0")
-        z = _concrete(self.target_damping)
-        if z is not None and (np.any(z <= 0) or np.any(z >= 1) or not np.all(np.isfinite(z))):
-            raise ConfigError(
-                f"control.target_damping={z.tolist()}: every entry must lie in (0, 1)")
-        if isinstance(self.N, bool) or not isinstance(self.N, int) or self.N < 1:
-            raise ConfigError(f"control.N={self.N!r}: must be an integer >= 1")
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if ("control", f.name) in SCHEMA and value is not None:
+                _rule("control", f.name).check(value)
+        dm = self.designed_modes
+        if dm is not None and (len(set(dm)) != len(dm) or not dm):
+            raise ConfigError(f"[control].designed_modes={list(dm)!r}: must be distinct "
+                              "1-based mode numbers (at least one)")
 
 
 @pytree_dataclass
@@ -332,154 +598,84 @@ class Config:
         return np.ones(self.n_modes) if fr is None else fr
 
     def __post_init__(self):
-        _check("disturbance.impulse", self.disturbance_impulse, positive=True, unit="N s")
-        _check("actuators.voltage_limit", self.voltage_limit, positive=True, unit="V")
-        _check("electronics.signal_gain", self.signal_gain, positive=True)
-        _check("damping.alpha", self.rayleigh_alpha, nonnegative=True, unit="1/s")
-        _check("damping.beta", self.rayleigh_beta, nonnegative=True, unit="s")
+        _rule("disturbance", "impulse").check(self.disturbance_impulse)
+        _rule("actuators", "voltage_limit").check(self.voltage_limit)
+        _rule("electronics", "signal_gain").check(self.signal_gain)
+        _rule("damping", "alpha").check(self.rayleigh_alpha)
+        _rule("damping", "beta").check(self.rayleigh_beta)
+        _rule("model", "n_modes").check(self.n_modes)
         n_dof = 3 * self.beam.n_elements
-        if isinstance(self.n_modes, bool) or not isinstance(self.n_modes, int) \
-                or not 1 <= self.n_modes <= n_dof:
+        if self.n_modes > n_dof:
             raise ConfigError(
-                f"model.n_modes={self.n_modes!r}: must be an integer in 1..{n_dof} "
-                f"(the model has {n_dof} DOFs)")
-        z = _concrete(self.control.target_damping)
-        if z is not None and z.shape != (self.n_modes,):
-            raise ConfigError(
-                f"control.target_damping has {z.size} entries; needs one per retained mode "
-                f"(model.n_modes={self.n_modes})")
+                f"[model].n_modes={self.n_modes}: must be an integer in 1..{n_dof} "
+                f"(the model of [beam].n_elements={self.beam.n_elements} has {n_dof} DOFs)")
+        for key in ("target_damping", "frequency_ratio"):
+            v = _concrete(getattr(self.control, key))
+            if v is not None and getattr(self.control, key) is not None \
+                    and v.shape != (self.n_modes,):
+                raise ConfigError(
+                    f"[control].{key} has {v.size} entries; needs one per retained mode "
+                    f"([model].n_modes={self.n_modes})")
         dm = self.control.designed_modes
         if dm is not None and any(not 1 <= i <= self.n_modes for i in dm):
-            raise ConfigError(f"control.designed_modes={list(dm)}: mode numbers must lie in "
-                              f"1..{self.n_modes} (model.n_modes)")
-        fr = _concrete(self.control.frequency_ratio) if self.control.frequency_ratio \
-            is not None else None
-        if fr is not None and fr.shape != (self.n_modes,):
-            raise ConfigError(
-                f"control.frequency_ratio has {fr.size} entries; needs one per retained mode "
-                f"(model.n_modes={self.n_modes})")
-        L = _concrete(self.beam.length)
-        lp = _concrete(self.patches.length)
-        if L is not None and lp is not None:
-            if lp > L:
-                raise ConfigError(f"patches.length={float(lp)} m: must not exceed the beam "
-                                  f"length {float(L)} m")
-            lo, hi = lp / 2, L - lp / 2
-            for name, centres in (("actuator", self.patches.actuator_centres),
-                                  ("sensor", self.patches.sensor_centres)):
-                c = _concrete(centres)
-                if c is None:
-                    continue
-                for x in np.atleast_1d(c):
-                    if not lo - 1e-12 <= x <= hi + 1e-12:
-                        raise ConfigError(
-                            f"{name} patch centre x={x:.6g} m lies outside the beam "
-                            f"[{lo:.6g}, {hi:.6g}] m (patch length {float(lp):.6g} m)")
+            raise ConfigError(f"[control].designed_modes={list(dm)}: mode numbers must lie "
+                              f"in 1..{self.n_modes} ([model].n_modes)")
+        check_patch_layout(self.beam.length, self.patches.actuator_centres,
+                           self.patches.sensor_centres, self.patches.length, overlap=False)
 
 
 # --- TOML --------------------------------------------------------------------------
 
-#: Every TOML key with its default (the paper's value, SPEC §13). ``None`` = derived.
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "beam": {"length": 0.20, "width": 0.02, "n_elements": 8,
-             "shear_correction": 5.0 / 6.0},
-    "faces": {"thickness": 1.0e-3, "youngs_modulus": 193.06e9, "poisson": 0.3,
-              "shear_modulus": None, "density": 8030.0},
-    "piezo": {"thickness": 1.0e-3, "youngs_modulus": 84.1e9, "shear_modulus": 23.0e9,
-              "density": 7900.0, "d15": 741e-12},
-    "foam": {"youngs_modulus": 0.0, "shear_modulus": 0.0, "density": 0.0},
-    "patches": {"actuators": [2, 4], "sensors": [6, 8], "length": None},
-    "electronics": {"signal_gain": 100.0},
-    "damping": {"alpha": 1.0e-3, "beta": 1.0e-4},
-    "model": {"n_modes": 3},
-    "control": {"tau": 0.004, "N": 10, "target_damping": None, "frequency_ratio": None,
-                "injection": "robust", "refine_steps": 0, "designed_modes": None},
-    "disturbance": {"impulse": 1.0e-4},
-    "actuators": {"voltage_limit": 200.0},
-}
-
-_INTEGER_KEYS = {("beam", "n_elements"), ("model", "n_modes"), ("control", "N"),
-                 ("control", "refine_steps")}
-_LIST_KEYS = {("patches", "actuators"), ("patches", "sensors"), ("control", "target_damping"),
-              ("control", "frequency_ratio"), ("control", "designed_modes")}
-_STRING_KEYS = {("control", "injection")}
+#: Keys that say the same thing; giving both is refused (one would be silently ignored).
+_EXCLUSIVE = [(("faces", "poisson"), ("faces", "shear_modulus")),
+              (("patches", "actuators"), ("patches", "actuator_centres")),
+              (("patches", "sensors"), ("patches", "sensor_centres"))]
 
 
-def _number(section: str, key: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"[{section}].{key}={value!r}: must be a number")
-    if not math.isfinite(value):
-        raise ConfigError(f"[{section}].{key}={value!r}: must be finite")
-    return float(value)
-
-
-def _range(section: str, key: str, value: float, *, positive: bool) -> float:
-    if positive and value <= 0:
-        raise ConfigError(f"[{section}].{key}={value}: must be > 0")
-    if not positive and value < 0:
-        raise ConfigError(f"[{section}].{key}={value}: must be >= 0")
-    return value
+def _parse(data: Mapping[str, Mapping[str, Any]]) -> tuple[dict, set]:
+    """(every key's value, defaults filled in; the keys the file gave)."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"a configuration is a table of sections, got {type(data).__name__}")
+    merged: dict[str, dict[str, Any]] = {s: dict(v) for s, v in DEFAULTS.items()}
+    given: set[tuple[str, str]] = set()
+    for section, table in data.items():
+        if section not in DEFAULTS:
+            raise ConfigError(f"unknown section [{section}]; allowed: "
+                              f"{', '.join(f'[{s}]' for s in DEFAULTS)}")
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"[{section}] must be a table of keys, got {table!r}")
+        for key, value in table.items():
+            if (section, key) not in SCHEMA:
+                raise ConfigError(f"unknown key [{section}].{key}; allowed in [{section}]: "
+                                  f"{', '.join(DEFAULTS[section])}")
+            merged[section][key] = _rule(section, key).parse(value)
+            given.add((section, key))
+    for a, b in _EXCLUSIVE:
+        if a in given and b in given:
+            raise ConfigError(
+                f"[{a[0]}].{a[1]}={merged[a[0]][a[1]]!r} and [{b[0]}].{b[1]}="
+                f"{merged[b[0]][b[1]]!r} both given: they describe the same thing; give one")
+    in_cells = [short for short, long in (("actuators", "actuator_centres"),
+                                          ("sensors", "sensor_centres"))
+                if ("patches", long) not in given]
+    if ("patches", "layout_elements") in given and not in_cells:
+        raise ConfigError(
+            f"[patches].layout_elements={merged['patches']['layout_elements']} has no effect: "
+            "every patch is given in metres (it numbers the cells of actuators/sensors)")
+    return merged, given
 
 
 def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
-    """Build a :class:`Config` from a parsed TOML mapping (SPEC §13).
+    """Build a :class:`Config` from a parsed TOML mapping (SPEC §13, §14).
 
-    Missing keys take the paper's values; unknown sections or keys, wrong types and
-    out-of-range values raise :class:`ConfigError` naming ``[section].key``.
+    Missing keys take the paper's values; unknown sections or keys, wrong types,
+    out-of-range values, keys that contradict each other and patch layouts that overlap,
+    overhang or reach past the clamp raise :class:`ConfigError` naming ``[section].key``.
     """
-    merged: dict[str, dict[str, Any]] = {s: dict(v) for s, v in DEFAULTS.items()}
-    for section, table in data.items():
-        if section not in DEFAULTS:
-            raise ConfigError(f"unknown section [{section}]; allowed: {sorted(DEFAULTS)}")
-        if not isinstance(table, Mapping):
-            raise ConfigError(f"[{section}] must be a table, got {table!r}")
-        for key, value in table.items():
-            if key not in DEFAULTS[section]:
-                raise ConfigError(f"unknown key [{section}].{key}; allowed in [{section}]: "
-                                  f"{sorted(DEFAULTS[section])}")
-            if (section, key) in _STRING_KEYS:
-                if not isinstance(value, str):
-                    raise ConfigError(f"[{section}].{key}={value!r}: must be a string")
-            elif (section, key) in _INTEGER_KEYS:
-                low = 0 if key == "refine_steps" else 1
-                if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                    raise ConfigError(f"[{section}].{key}={value!r}: must be an integer "
-                                      f">= {low}")
-            elif (section, key) in _LIST_KEYS:
-                if not isinstance(value, list):
-                    raise ConfigError(f"[{section}].{key}={value!r}: must be a list")
-                if key == "target_damping":
-                    value = [_number(section, key, v) for v in value]
-                    if any(not 0 < v < 1 for v in value):
-                        raise ConfigError(
-                            f"[{section}].{key}={value}: every entry must lie in (0, 1)")
-                elif key == "designed_modes":
-                    if any(isinstance(v, bool) or not isinstance(v, int) or v < 1
-                           for v in value) or len(set(value)) != len(value) or not value:
-                        raise ConfigError(f"[{section}].{key}={value!r}: must be distinct "
-                                          "1-based mode numbers (at least one)")
-                    value = tuple(sorted(value))
-                elif key == "frequency_ratio":
-                    value = [_number(section, key, v) for v in value]
-                    if any(not v > 0 for v in value):
-                        raise ConfigError(f"[{section}].{key}={value}: every entry must be > 0")
-            else:
-                positive = not (section == "foam" or (section, key) in {
-                    ("damping", "alpha"), ("damping", "beta"), ("piezo", "d15"),
-                    ("faces", "poisson")})
-                value = _number(section, key, value)
-                if (section, key) == ("faces", "poisson"):
-                    if not -1.0 < value < 0.5:
-                        raise ConfigError(f"[faces].poisson={value}: must lie in (-1, 0.5)")
-                elif (section, key) != ("piezo", "d15"):
-                    value = _range(section, key, value, positive=positive)
-                if (section, key) == ("beam", "shear_correction") and value > 1:
-                    raise ConfigError(f"[beam].shear_correction={value}: must lie in (0, 1]")
-            merged[section][key] = value
-
+    merged, given = _parse(data)
     b, f, pz, fo = merged["beam"], merged["faces"], merged["piezo"], merged["foam"]
-    face_g = f["shear_modulus"]
-    face = (Material(f["youngs_modulus"], face_g, f["density"]) if face_g is not None
+    face = (Material(f["youngs_modulus"], f["shear_modulus"], f["density"])
+            if f["shear_modulus"] is not None
             else Material.isotropic(f["youngs_modulus"], f["poisson"], f["density"]))
     beam = Beam(
         length=b["length"], width=b["width"],
@@ -489,33 +685,41 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
                             pz["d15"]),
         foam=Material(fo["youngs_modulus"], fo["shear_modulus"], fo["density"]),
         shear_correction=b["shear_correction"], n_elements=b["n_elements"])
+
     p = merged["patches"]
-    for key in ("actuators", "sensors"):
-        for e in p[key]:
-            if isinstance(e, bool) or not isinstance(e, int) or not 1 <= e <= beam.n_elements:
-                raise ConfigError(f"[patches].{key} entry {e!r}: must be an integer in "
-                                  f"1..{beam.n_elements} (elements numbered from the clamp)")
+    cells = p["layout_elements"]
+    centres = {}
+    for kind, short in (("actuator", "actuators"), ("sensor", "sensors")):
+        if p[f"{kind}_centres"] is not None:
+            centres[kind] = np.asarray(p[f"{kind}_centres"], dtype=float)
+            continue
+        for e in p[short]:
+            if e > cells:
+                raise ConfigError(
+                    f"[patches].{short}={p[short]}: entry {e} must be in 1..{cells} (cells "
+                    f"of the {cells}-cell layout grid [patches].layout_elements, numbered "
+                    "from the clamp)")
+        centres[kind] = element_centres(beam, p[short], n_cells=cells)
+    length = p["length"] if p["length"] is not None else b["length"] / cells
     try:
-        patches = Patches.from_elements(beam, p["actuators"], p["sensors"], p["length"])
+        check_patch_layout(b["length"], centres["actuator"], centres["sensor"], length)
     except ConfigError as exc:
         raise ConfigError(f"[patches]: {exc}") from None
+    patches = Patches(centres["actuator"], centres["sensor"], length)
+
     n_modes = merged["model"]["n_modes"]
-    c = merged["control"]
-    zeta = c["target_damping"] if c["target_damping"] is not None else [0.05] * n_modes
-    if len(zeta) != n_modes:
-        raise ConfigError(f"[control].target_damping has {len(zeta)} entries; needs "
-                          f"[model].n_modes={n_modes}")
-    fr = c["frequency_ratio"]
-    if fr is not None and len(fr) != n_modes:
-        raise ConfigError(f"[control].frequency_ratio has {len(fr)} entries; needs "
-                          f"[model].n_modes={n_modes}")
-    try:
-        control = Control(c["tau"], np.asarray(zeta, dtype=float),
-                          None if fr is None else np.asarray(fr, dtype=float), c["N"],
-                          injection=c["injection"], refine_steps=c["refine_steps"],
-                          designed_modes=c["designed_modes"])
-    except ConfigError as exc:
-        raise ConfigError(f"[control]: {exc}") from None
+    c = dict(merged["control"])
+    if c["target_damping"] is None:
+        c["target_damping"] = [0.05] * n_modes
+    for key in ("target_damping", "frequency_ratio"):
+        if c[key] is not None:
+            if len(c[key]) != n_modes:
+                raise ConfigError(f"[control].{key} has {len(c[key])} entries; needs one per "
+                                  f"retained mode ([model].n_modes={n_modes})")
+            c[key] = np.asarray(c[key], dtype=float)
+    if c["designed_modes"] is not None:
+        c["designed_modes"] = tuple(sorted(c["designed_modes"]))
+    control = Control(**c)
     return Config(
         beam=beam, patches=patches, signal_gain=merged["electronics"]["signal_gain"],
         rayleigh_alpha=merged["damping"]["alpha"], rayleigh_beta=merged["damping"]["beta"],
@@ -523,21 +727,150 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
         voltage_limit=merged["actuators"]["voltage_limit"], n_modes=n_modes)
 
 
+def read_config_file(path: str | Path) -> dict:
+    """The parsed TOML mapping of ``path``; every file-system or decoding problem is a
+    one-line :class:`ConfigError` naming the file."""
+    path = Path(path)
+    name = str(path)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(f"config file {name!r} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {name!r} is a directory, not a TOML file") from None
+    except PermissionError:
+        raise ConfigError(f"config file {name!r} cannot be read (permission denied)") from None
+    except OSError as exc:
+        raise ConfigError(f"config file {name!r} cannot be read: {exc.strerror or exc}") \
+            from None
+    if len(raw) > 1_000_000:
+        raise ConfigError(f"config file {name!r} is {len(raw)} bytes; a configuration is a "
+                          "small TOML text file (< 1 MB)")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config file {name!r} is not UTF-8 text (byte {exc.start}): "
+                          "a configuration is a TOML text file") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {name!r} is not valid TOML: {exc}") from None
+
+
 def load_config(path: str | Path) -> Config:
     """Read a TOML configuration file (SPEC §13); an empty file is the paper's beam.
 
     Raises:
-        ConfigError: missing/unreadable file, TOML syntax error, unknown key, bad value.
+        ConfigError: missing/unreadable/binary file, TOML syntax error, unknown key, bad
+        value, contradicting keys, a bad patch layout.
     """
-    path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
-    return config_from_dict(data)
+    return config_from_dict(read_config_file(path))
+
+
+def _attr(config: Config, path: str):
+    value = config
+    for part in path.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _plain(value):
+    arr = np.asarray(value)
+    if arr.dtype.kind in "iu" or isinstance(value, int):
+        return arr.tolist()
+    if arr.dtype.kind == "f":
+        return arr.astype(float).tolist()
+    return value
+
+
+def _grid_cells(config: Config) -> tuple[int, list[int], list[int]] | None:
+    """(n cells, actuator cells, sensor cells) if every patch is a cell of an equal grid."""
+    L, lp = float(config.beam.length), float(config.patches.length)
+    n = round(L / lp)
+    if n < 1 or abs(n * lp - L) > 1e-9 * L:
+        return None
+    out = []
+    for c in (config.patches.actuator_centres, config.patches.sensor_centres):
+        k = np.ravel(np.asarray(c, dtype=float)) / lp + 0.5
+        if np.any(np.abs(k - np.round(k)) > 1e-6):
+            return None
+        out.append([int(v) for v in np.round(k)])
+    return n, out[0], out[1]
+
+
+def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """The effective value of every key that has one on ``config``, as plain Python.
+
+    Patches are given in metres; ``actuators``/``sensors``/``layout_elements`` appear
+    when every patch is a cell of an equal grid. ``[faces].poisson`` is omitted
+    (``shear_modulus`` carries it).
+    """
+    out: dict[str, dict[str, Any]] = {s: {} for s in DEFAULTS}
+    for (section, key), row in SCHEMA.items():
+        if row.attr is not None:
+            out[section][key] = _plain(_attr(config, row.attr))
+    grid = _grid_cells(config)
+    if grid is not None:
+        out["patches"]["layout_elements"], out["patches"]["actuators"], \
+            out["patches"]["sensors"] = grid
+    return out
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        if value != 0 and not 1e-3 <= abs(value) < 1e6:
+            return np.format_float_scientific(value, unique=True, trim="-").replace("+", "")
+        return repr(value)
+    return str(value)
+
+
+def show_config(config: Config, given: set[tuple[str, str]] = frozenset()) -> str:
+    """The effective configuration as TOML with units, that loads back as the same beam.
+
+    Shorthand and derived keys that would contradict the metres are shown as comments.
+    ``given`` marks the keys the user's file set (the rest are defaults).
+    """
+    eff = config_to_dict(config)
+    lines = ["# the effective jbeam configuration: every key, its unit, and where it came "
+             "from", "# (loads back with --config; commented keys are shown for reference)"]
+    for section in DEFAULTS:
+        lines.append(f"\n[{section}]")
+        for key in DEFAULTS[section]:
+            row = _rule(section, key)
+            comment = key in ("poisson", "actuators", "sensors", "layout_elements")
+            if key == "poisson" and key not in eff[section]:
+                text = f"poisson = {_toml_value(config_poisson(config))}"
+            elif key not in eff[section]:
+                continue
+            elif eff[section][key] is None:
+                comment, text = True, f"{key} = ({row.derived})"
+            else:
+                text = f"{key} = {_toml_value(eff[section][key])}"
+            src = "from file" if (section, key) in given else (
+                "derived" if row.default is None else "default")
+            unit = f"[{row.unit}] " if row.unit else ""
+            lines.append(f"{'# ' if comment else ''}{text:<40} # {unit}{row.help} ({src})")
+    return "\n".join(lines) + "\n"
+
+
+def config_poisson(config: Config) -> float:
+    """The faces' Poisson ratio E / (2 G) - 1 implied by the effective moduli."""
+    m = config.beam.top_face.material
+    return round(float(m.youngs_modulus) / (2.0 * float(m.shear_modulus)) - 1.0, 12)
+
+
+def schema_markdown() -> str:
+    """The README's key list: a Markdown table generated from :data:`SCHEMA`."""
+    rows = ["| key | type | unit | range | default | meaning |", "|---|---|---|---|---|---|"]
+    for row in SCHEMA.values():
+        default = row.derived if row.default is None else _toml_value(row.default)
+        rows.append(f"| `{row.name}` | {row.type} | {row.unit or '-'} | "
+                    f"{row.range.replace('|', 'or')} | {default} | {row.help} |")
+    return "\n".join(rows) + "\n"
 
 
 def paper_config() -> Config:

@@ -54,9 +54,10 @@ def test_config_is_a_pytree_with_static_shapes(paper):
     ({"faces": {"poisson": 0.7}}, r"\[faces\]\.poisson"),
     ({"piezo": {"thickness": 0.0}}, r"\[piezo\]\.thickness"),
     ({"foam": {"density": -1.0}}, r"\[foam\]\.density=-1.0.*>= 0"),
-    ({"patches": {"actuators": [0, 4]}}, r"\[patches\]\.actuators entry 0"),
-    ({"patches": {"sensors": [6, 9]}}, r"\[patches\]\.sensors entry 9.*1\.\.8"),
-    ({"patches": {"actuators": [2, 6]}}, r"element 6 carries two patches"),
+    ({"patches": {"actuators": [0, 4]}}, r"\[patches\]\.actuators=\[0, 4\].*>= 1"),
+    ({"patches": {"sensors": [6, 9]}}, r"\[patches\]\.sensors=\[6, 9\]: entry 9.*1\.\.8"),
+    ({"patches": {"actuators": [2, 6]}}, r"actuator 2 \(x=0.1375 m\) and sensor 1 "
+     r"\(x=0.1375 m\) overlap by 25 mm"),
     ({"model": {"n_modes": 30}}, r"n_modes=30.*1\.\.24"),
     ({"control": {"tau": 0.0}}, r"\[control\]\.tau=0.0"),
     ({"control": {"target_damping": [0.1, 1.2, 0.1]}}, r"target_damping"),
@@ -78,17 +79,17 @@ def test_bad_files(tmp_path):
 
 
 def test_programmatic_validation(paper):
-    with pytest.raises(ConfigError, match=r"actuator patch centre x=0.3 m lies outside"):
+    with pytest.raises(ConfigError, match=r"actuator 1 at x=0.3 m overhangs the free end"):
         dataclasses.replace(paper, patches=Patches(jnp.array([0.3]), jnp.array([]), 0.025))
     with pytest.raises(ConfigError, match="density"):
         Material(1.0, 1.0, -5.0)
     with pytest.raises(ConfigError, match="layer thickness"):
         Layer(-1.0, Material(1.0, 1.0, 1.0))
-    with pytest.raises(ConfigError, match=r"control.N=0"):
-        Control(0.004, np.array([0.05]), 0)
+    with pytest.raises(ConfigError, match=r"control\]\.N=0"):
+        Control(0.004, np.array([0.05]), N=0)
     with pytest.raises(ConfigError, match="smoothing"):
         Patches(jnp.array([0.1]), jnp.array([]), 0.025, smoothing=-1.0)
-    with pytest.raises(ConfigError, match="beam.length"):
+    with pytest.raises(ConfigError, match=r"\[beam\]\.length=-1.0 m: must be > 0"):
         dataclasses.replace(paper.beam, length=-1.0)
     assert issubclass(ConfigError, ValueError) and issubclass(ConfigError, JBeamError)
     assert isinstance(paper.beam, Beam)
@@ -104,3 +105,151 @@ def test_float32_is_refused():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode != 0
     assert "jax_enable_x64" in proc.stderr
+
+
+# --- patches in metres (SPEC §14), geometry, the schema -------------------------------
+
+
+def _bending_hz(cfg):
+    """First three natural frequencies [Hz] by scipy.linalg.eigh on the assembled K, M
+    (the paper's beam: modes 1-3 are bending; the first axial mode is the 7th)."""
+    import scipy.linalg
+
+    from jbeam.assembly import assemble
+
+    asm = assemble(cfg)
+    lam = scipy.linalg.eigh(np.asarray(asm.K), np.asarray(asm.M), eigvals_only=True,
+                            subset_by_index=[0, 2])
+    return np.sqrt(lam) / (2 * np.pi)
+
+
+def test_refining_the_mesh_keeps_the_patches_and_the_frequencies():
+    """Reference: the paper's 8-element model. The shorthand [2, 4] / [6, 8] numbers the
+    8-cell layout grid, not the mesh, so 64 elements keep the patches at the paper's
+    positions and the first three frequencies agree to 0.5 % (SPEC §14, issue 11)."""
+    coarse = config_from_dict({})
+    fine = config_from_dict({"beam": {"n_elements": 64}})
+    for cfg in (coarse, fine):
+        np.testing.assert_allclose(cfg.patches.actuator_centres, [0.0375, 0.0875])
+        np.testing.assert_allclose(cfg.patches.sensor_centres, [0.1375, 0.1875])
+        assert float(cfg.patches.length) == pytest.approx(0.025)
+    f8, f64 = _bending_hz(coarse), _bending_hz(fine)
+    assert np.all(np.abs(f64 / f8 - 1) < 5e-3), (f8, f64)
+    # metres give the same beam as the shorthand
+    metres = config_from_dict({"beam": {"n_elements": 64}, "patches": {
+        "actuator_centres": [0.0375, 0.0875], "sensor_centres": [0.1375, 0.1875],
+        "length": 0.025}})
+    np.testing.assert_allclose(_bending_hz(metres), f64, rtol=1e-7)
+
+
+def test_patch_spanning_several_elements_is_covered_exactly():
+    """Invariant: a 0.025 m patch on a 64-element mesh covers exactly 8 whole elements
+    (coverage 1 each, 0 elsewhere); its actuator vector is the sum of theirs."""
+    from jbeam.assembly import assemble, patch_coverage
+
+    phi = np.asarray(patch_coverage(jnp.array([0.0375, 0.1375]), 0.025, 0.2, 64))
+    e = np.arange(64)
+    np.testing.assert_allclose(phi[0], (e >= 8) & (e < 16), atol=1e-12)
+    np.testing.assert_allclose(phi[1], (e >= 40) & (e < 48), atol=1e-12)
+    asm = assemble(config_from_dict({"beam": {"n_elements": 64}}))
+    covered = np.asarray(asm.core_fraction)
+    np.testing.assert_allclose(covered, (e // 8) % 2 == 1, atol=1e-12)
+
+
+def test_layout_grid_and_patch_length():
+    cfg = config_from_dict({"patches": {"layout_elements": 16, "actuators": [3],
+                                        "sensors": [16]}})
+    np.testing.assert_allclose(cfg.patches.actuator_centres, [0.03125])
+    np.testing.assert_allclose(cfg.patches.sensor_centres, [0.19375])
+    assert float(cfg.patches.length) == pytest.approx(0.0125)
+    cfg = config_from_dict({"patches": {"actuator_centres": [0.05], "length": 0.04,
+                                        "sensors": [7]}})
+    np.testing.assert_allclose(cfg.patches.sensor_centres, [0.1625])
+    assert float(cfg.patches.length) == 0.04
+
+
+@pytest.mark.parametrize("patches, match", [
+    ({"actuators": [2], "actuator_centres": [0.05]},
+     r"\[patches\]\.actuators=\[2\] and \[patches\]\.actuator_centres=\[0.05\] both given"),
+    ({"sensors": [6], "sensor_centres": [0.15]}, r"sensors=\[6\] and .*sensor_centres"),
+    ({"actuator_centres": [0.05], "sensor_centres": [0.15], "layout_elements": 16},
+     r"layout_elements=16 has no effect"),
+    ({"actuator_centres": [0.05, 0.07]}, r"actuator 1 \(x=0.05 m\) and actuator 2 "
+     r"\(x=0.07 m\) overlap by 5 mm"),
+    ({"actuator_centres": [0.13]}, r"actuator 1 \(x=0.13 m\) and sensor 1 \(x=0.1375 m\) "
+     r"overlap by 17.5 mm"),
+    ({"length": 0.1}, r"actuator 1 at x=0.0375 m extends 12.5 mm past the clamp"),
+    ({"length": 0.03, "actuators": [3, 5]}, r"sensor 2 at x=0.1875 m overhangs the free "
+     r"end by 2.5 mm"),
+    ({"actuator_centres": [0.01]}, r"actuator 1 at x=0.01 m extends 2.5 mm past the clamp"),
+    ({"sensor_centres": [0.21]}, r"overhangs the free end by 22.5 mm"),
+    ({"length": 0.3}, r"past the clamp"),
+    ({"actuator_centres": ["a"]}, r"actuator_centres=\['a'\] m: must be a list of numbers"),
+    ({"actuators": 2}, r"\[patches\]\.actuators=2: must be a list"),
+])
+def test_patch_geometry_is_checked_as_geometry(patches, match):
+    with pytest.raises(ConfigError, match=match):
+        config_from_dict({"patches": patches})
+
+
+def test_touching_patches_are_allowed():
+    cfg = config_from_dict({"patches": {"actuator_centres": [0.0125, 0.0375],
+                                        "sensor_centres": [0.0625, 0.1875]}})
+    assert cfg.patches.n_actuators == 2
+
+
+@pytest.mark.parametrize("data, match", [
+    ({"faces": {"poisson": 0.3, "shear_modulus": 7e10}}, r"poisson=0.3 and .*shear_modulus"),
+    ({"control": {"frequency_ratio": [1.0, 1.0]}}, r"frequency_ratio has 2 entries"),
+    ({"control": {"designed_modes": [1, 1]}}, r"designed_modes=\[1, 1\]: must be distinct"),
+    ({"control": {"designed_modes": [4]}}, r"designed_modes=\[4\]: .*1\.\.3"),
+    ({"control": {"injection": "fast"}}, r"injection='fast': must be one of 'robust'"),
+    ({"control": {"refine_steps": -1}}, r"refine_steps=-1: must be an integer in \[0, "),
+    ({"control": {"N": 0}}, r"\[control\]\.N=0: must be an integer in \[1, 10000\]"),
+    ({"disturbance": {"impulse": 0.0}}, r"\[disturbance\]\.impulse=0.0 N s: must be > 0"),
+    ({"actuators": {"voltage_limit": -5}}, r"voltage_limit=-5.0 V: must be > 0"),
+    ({"beam": {"length": float("inf")}}, r"\[beam\]\.length=inf m: must be finite"),
+    ({"beam": {"n_elements": True}}, r"n_elements=True: must be an integer"),
+    ({"beam": {"n_elements": 10**6}}, r"n_elements=1000000: must be an integer in \[1, "),
+    ({"beam": []}, r"\[beam\] must be a table"),
+    ({"control": {"target_damping": ["a", 0.1, 0.1]}}, r"must be a list of numbers"),
+])
+def test_contradicting_and_bad_keys(data, match):
+    with pytest.raises(ConfigError, match=match):
+        config_from_dict(data)
+
+
+def test_designed_modes_are_sorted():
+    assert config_from_dict({"control": {"designed_modes": [3, 1]}}).control \
+        .designed_modes == (1, 3)
+
+
+def test_one_schema_drives_defaults_show_and_readme(tmp_path):
+    """Invariants: every default is a schema row; `show_config` is TOML that loads back
+    as the same beam; the README's key list is the generated table."""
+    from pathlib import Path
+
+    from jbeam.config import DEFAULTS, SCHEMA, schema_markdown, show_config
+
+    assert {(s, k) for s in DEFAULTS for k in DEFAULTS[s]} == set(SCHEMA)
+    for row in SCHEMA.values():
+        if row.default is not None:
+            row.check(row.default)           # every default is inside its own range
+    cfg = config_from_dict({"beam": {"n_elements": 16}, "control": {"N": 12}})
+    f = tmp_path / "shown.toml"
+    f.write_text(show_config(cfg))
+    again = load_config(f)
+    assert again.beam.n_elements == 16 and again.control.N == 12
+    for a, b in zip(jax.tree_util.tree_leaves(cfg), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-15)
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert schema_markdown() in readme, "README key list is stale: jbeam config --keys"
+
+
+def test_undecodable_and_directory_files(tmp_path):
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\x00\xff\xfe\x80")
+    with pytest.raises(ConfigError, match="not UTF-8 text"):
+        load_config(binary)
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_config(tmp_path)
