@@ -22,13 +22,15 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jbeam.discretise import zoh
+from jbeam.discretise import sampled_systems, zoh
 from jbeam.pytree import pytree_dataclass
 from jbeam.statespace import StateSpace
 
 __all__ = ["Trajectory", "simulate_pof", "simulate_injection", "simulate_injection_held",
-           "settling_time", "response_metrics", "saturation_summary"]
+           "settling_time", "response_metrics", "saturation_summary",
+           "tip_frequency_response"]
 
 
 @pytree_dataclass
@@ -227,3 +229,52 @@ def saturation_summary(ss: StateSpace, K, tau, *, N: int, n_periods: int, voltag
         "saturated": cases(m_sat), "linear": cases(m_lin),
     }
     return summary, sat, lin
+
+
+def tip_frequency_response(ss: StateSpace, K, tau: float, N: int, freqs_hz):
+    """Tip displacement per unit tip force [m/N] of the POF loop, from the lifted tau model.
+
+    Host side (NumPy). The force is held over each sub-interval Delta = tau / N (ZOH) and
+    the tip is sampled at the Delta instants, so the loop is an N-periodic Delta-rate system.
+    Lifted over one tau period (N force samples in, N tip samples out) it is time-invariant:
+    ``H_L(z) = C_L (z I - M)^{-1} B_L + D_L`` with ``M = Phi_tau + Gamma_N K C``. A force
+    ``e^{j w t}`` then gives a tip response at ``w`` plus aliases at ``w + 2 pi q / tau``;
+    the returned value is the component at ``w`` (the fundamental harmonic):
+    ``H_0(w) = v^H H_L(e^{j w tau}) v / N``, ``v_i = e^{j w i Delta}``. With ``K = 0`` it is
+    the Delta-sampled plant's transfer function. Valid up to the Delta Nyquist frequency
+    ``1 / (2 Delta)``.
+
+    Args:
+        ss: modal state space; K: (N m, p) POF gain [V/V] (zeros: open loop);
+        tau: [s]; N: sub-intervals; freqs_hz: (F,) frequencies [Hz] below 1 / (2 Delta).
+
+    Returns:
+        (F,) complex tip receptance [m/N].
+    """
+    B = np.asarray(ss.B, float)
+    C, C_tip = np.asarray(ss.C, float), np.asarray(ss.C_tip, float)[0]
+    n, m = B.shape
+    delta = tau / N
+    f = np.asarray(freqs_hz, float)
+    if np.any(f >= 0.5 / delta):
+        raise ValueError(f"freqs_hz up to {f.max():g} Hz: must lie below the Delta Nyquist "
+                         f"frequency 1 / (2 Delta) = {0.5 / delta:g} Hz")
+    sy = sampled_systems(ss.A, jnp.concatenate([ss.B, ss.E], axis=1), tau, N)
+    Phi, Gam = np.asarray(sy.Phi, float), np.asarray(sy.Gamma, float)
+    Gam_u, Gam_f = Gam[:, :m], Gam[:, m]
+    K_l = np.asarray(K, float).reshape(N, m, C.shape[0])
+    X = np.eye(n)                     # x_{k,l} = X_l x_k + sum_i F_{l,i} f_{k,i}
+    F = np.zeros((n, N))
+    C_L, D_L = np.zeros((N, n)), np.zeros((N, N))
+    for l in range(N):
+        C_L[l], D_L[l] = C_tip @ X, C_tip @ F
+        X = Phi @ X + Gam_u @ K_l[l] @ C
+        F = Phi @ F
+        F[:, l] += Gam_f
+    M, B_L = X, F
+    w = 2 * np.pi * f
+    z = np.exp(1j * w * tau)
+    v = np.exp(1j * np.outer(w, np.arange(N) * delta))                    # (F, N)
+    resolvent = np.linalg.solve(z[:, None, None] * np.eye(n) - M, (B_L @ v.T).T[..., None])
+    Hv = np.einsum("ln,fn->fl", C_L, resolvent[..., 0]) + v @ D_L.T        # (F, N)
+    return np.einsum("fl,fl->f", v.conj(), Hv) / N

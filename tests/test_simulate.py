@@ -18,8 +18,9 @@ from jbeam.simulate import (
     simulate_injection,
     simulate_injection_held,
     simulate_pof,
+    tip_frequency_response,
 )
-from jbeam.statespace import build_state_space
+from jbeam.statespace import StateSpace, build_state_space
 
 TAU, N, S = 0.004, 10, 4
 
@@ -197,3 +198,63 @@ def test_held_injection_matches_the_G_recursion_at_tau(plant):
     np.testing.assert_allclose(held.x[N * s + 1], x_next, rtol=0,
                                atol=1e-9 * np.abs(x_next).max())
     assert float(jnp.abs(held.u).max()) == 0.0
+
+
+def _two_mode_plant():
+    rng = np.random.default_rng(3)
+    omega, zeta = np.array([2 * np.pi * 60, 2 * np.pi * 400]), np.array([0.02, 0.05])
+    A = np.block([[np.zeros((2, 2)), np.eye(2)],
+                  [-np.diag(omega**2), -np.diag(2 * zeta * omega)]])
+    ss = StateSpace(A=jnp.asarray(A), B=jnp.asarray(np.vstack([np.zeros((2, 2)),
+                                                               rng.normal(size=(2, 2))])),
+                    C=jnp.asarray(np.hstack([rng.normal(size=(2, 2)), np.zeros((2, 2))])),
+                    D=jnp.zeros((2, 2)), E=jnp.asarray([[0.0], [0.0], [1.0], [-0.5]]),
+                    C_tip=jnp.asarray([[1.0, 0.3, 0.0, 0.0]]), omega=jnp.asarray(omega),
+                    zeta=jnp.asarray(zeta))
+    return ss, rng.normal(size=(2 * N, 2)) * 1e3
+
+
+def test_tip_frequency_response_open_loop_is_the_sampled_plant():
+    """Reference: scipy.signal.dfreqresp of cont2discrete((A, E, C_tip), Delta, 'zoh')."""
+    ss, _ = _two_mode_plant()
+    f = np.array([5.0, 60.0, 133.0, 400.0, 1100.0])
+    H = tip_frequency_response(ss, np.zeros((2 * N, 2)), TAU, N, f)
+    delta = TAU / N
+    sysd = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.E),
+                                       np.asarray(ss.C_tip), np.zeros((1, 1))), delta)
+    _, ref = scipy.signal.dfreqresp(scipy.signal.dlti(*sysd[:4], dt=delta),
+                                    2 * np.pi * f * delta)
+    np.testing.assert_allclose(H, ref, rtol=1e-7)   # z -> 1 at 5 Hz: 1e-8 conditioning
+    with pytest.raises(ValueError, match="Nyquist"):
+        tip_frequency_response(ss, np.zeros((2 * N, 2)), TAU, N, [1300.0])
+
+
+def test_tip_frequency_response_closed_loop_against_time_domain_lock_in():
+    """Reference: the N-periodic Delta-rate loop stepped in NumPy under a held complex
+    force e^{j w t}; in steady state the mean of w_tip e^{-j w t} over one tau period is
+    the fundamental harmonic."""
+    ss, K = _two_mode_plant()
+    delta = TAU / N
+    Ab = np.asarray(ss.A)
+    Bf = np.hstack([np.asarray(ss.B), np.asarray(ss.E)])
+    Phi, Gam, *_ = scipy.signal.cont2discrete((Ab, Bf, np.eye(4), np.zeros((4, 3))), delta)
+    C, c_tip, K_l = np.asarray(ss.C), np.asarray(ss.C_tip)[0], K.reshape(N, 2, 2)
+    sy = sampled_systems(ss.A, ss.B, TAU, N)
+    M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ C
+    rho = max(abs(np.linalg.eigvals(M)))
+    assert 0.5 < rho < 0.99                              # a stable loop
+    for f in (30.0, 75.0, 400.0):
+        w = 2 * np.pi * f
+        x = np.zeros(4, complex)
+        n_per = int(np.ceil(np.log(1e-13) / np.log(rho))) + 1
+        for _ in range(n_per):
+            y = C @ x
+            acc = 0
+            for l in range(N):
+                j = _ * N + l
+                acc += (c_tip @ x) * np.exp(-1j * w * j * delta) / N
+                x = Phi @ x + Gam @ np.concatenate([K_l[l] @ y, [np.exp(1j * w * j * delta)]])
+        H = tip_frequency_response(ss, K, TAU, N, [f])[0]
+        assert abs(H - acc) < 1e-8 * abs(acc), (f, H, acc)
+    H_open, H_K = (tip_frequency_response(ss, k, TAU, N, [60.0])[0] for k in (0 * K, K))
+    assert abs(H_K - H_open) > 0.1 * abs(H_open)        # K changes the response
