@@ -197,9 +197,33 @@ def check_observable(Phi_tau, C, omega, tau, *, rtol: float = 1e-8) -> None:
     lost = unobservable_modes(Phi_tau, C, rtol=rtol)
     if lost:
         omega = np.asarray(omega)
-        parts = [f"mode {i + 1} ({omega[i] / (2 * np.pi):.4g} Hz, omega*tau/pi = "
-                 f"{omega[i] * tau / np.pi:.4f})" for i in lost]
+        Phi = np.asarray(Phi_tau, dtype=float)
+        r = Phi.shape[0] // 2
+        parts, causes = [], []
+        for i in lost:
+            # the mode's sampled poles z = e^{(-sigma +- i omega_d) tau} give its decay
+            z = np.linalg.eigvals(Phi[np.ix_([i, r + i], [i, r + i])])
+            slowest = float(np.max(np.abs(z)))
+            sigma = -float(np.log(max(float(np.sqrt(np.prod(np.abs(z)))), 1e-300))) / tau
+            zeta = sigma / omega[i]
+            wd = omega[i] * float(np.sqrt(max(1.0 - zeta**2, 0.0)))
+            k = wd * tau / np.pi
+            parts.append(f"mode {i + 1} (damped frequency f_d = {wd / (2 * np.pi):.4g} Hz, "
+                         f"zeta = {zeta:.3g}, omega*tau/pi = {k:.4f} at f_d)")
+            if slowest < 1e-3:
+                causes.append(
+                    f"mode {i + 1} decays by a factor {slowest:.2g} within tau (zeta*omega*"
+                    f"tau = {sigma * tau:.3g}): a fast stable mode, not an aliasing "
+                    "problem - leave it out of [control].designed_modes or lower "
+                    "[damping].beta")
+            elif zeta < 1 and round(k) >= 1 and abs(k - round(k)) < 0.02:
+                causes.append(
+                    f"mode {i + 1} has omega_d*tau = {round(k)} pi: its two sampled poles "
+                    "coincide and samples at tau cannot tell its states apart - change "
+                    "[control].tau")
+            else:
+                causes.append(f"the sensors do not see mode {i + 1} - move them "
+                              "([patches].sensor_centres)")
         raise SamplingError(
-            f"(Phi_tau, C) is not observable at tau={tau:g} s: lost {', '.join(parts)}. "
-            "A mode whose omega*tau is a multiple of pi is invisible to samples at tau; "
-            "change control.tau or move the sensors.")
+            f"(Phi_tau, C) is not observable at tau={tau:g} s: lost {', '.join(parts)}; "
+            + "; ".join(causes) + ".")
