@@ -732,8 +732,13 @@ def read_config_file(path: str | Path) -> dict:
     one-line :class:`ConfigError` naming the file."""
     path = Path(path)
     name = str(path)
+    limit = 1_000_000
     try:
-        raw = path.read_bytes()
+        if path.exists() and not path.is_dir() and not path.is_file():
+            raise ConfigError(f"config file {name!r} is not a regular file (a device, pipe "
+                              "or socket)")
+        with path.open("rb") as fh:
+            raw = fh.read(limit + 1)
     except FileNotFoundError:
         raise ConfigError(f"config file {name!r} does not exist") from None
     except IsADirectoryError:
@@ -743,9 +748,9 @@ def read_config_file(path: str | Path) -> dict:
     except OSError as exc:
         raise ConfigError(f"config file {name!r} cannot be read: {exc.strerror or exc}") \
             from None
-    if len(raw) > 1_000_000:
-        raise ConfigError(f"config file {name!r} is {len(raw)} bytes; a configuration is a "
-                          "small TOML text file (< 1 MB)")
+    if len(raw) > limit:
+        raise ConfigError(f"config file {name!r} is larger than 1 MB; a configuration is a "
+                          "small TOML text file")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -822,6 +827,8 @@ def _toml_value(value) -> str:
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, float):
+        short = float(f"{value:.15g}")      # 0.037500000000000006 -> 0.0375 (1 ulp)
+        value = short if abs(short - value) <= 2 * np.spacing(abs(value)) else value
         if value != 0 and not 1e-3 <= abs(value) < 1e6:
             return np.format_float_scientific(value, unique=True, trim="-").replace("+", "")
         return repr(value)
