@@ -35,17 +35,39 @@ def test_modes_table(capsys):
     assert "bending" in out and "f [Hz]" in out
 
 
-def test_user_errors_are_one_line_no_traceback(tmp_path):
+def test_user_error_from_a_fresh_process_is_one_line(tmp_path):
+    """The console entry point itself (``python -m jbeam``): status 2, one line, no
+    traceback. The full table of bad inputs is tests/test_bad_inputs.py."""
     bad = tmp_path / "bad.toml"
     bad.write_text("[beam]\nlength = -1.0\n")
-    for args in (["modes", "--config", str(bad)], ["modes", "--n-modes", "99"],
-                 ["modes", "--config", str(tmp_path / "none.toml")]):
-        proc = subprocess.run([sys.executable, "-m", "jbeam", *args], capture_output=True,
-                              text=True)
-        assert proc.returncode == 2, proc.stderr
-        assert "Traceback" not in proc.stderr
-        assert len(proc.stderr.strip().splitlines()) == 1
-        assert proc.stderr.startswith("jbeam modes: error:")
+    proc = subprocess.run([sys.executable, "-m", "jbeam", "modes", "--config", str(bad)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert proc.stderr.strip() == ("jbeam modes: error: [beam].length=-1.0 m: must be > 0")
+
+
+def test_config_command(capsys):
+    assert main(["config", "--keys"]) == 0
+    keys = capsys.readouterr().out
+    assert "`[patches].actuator_centres`" in keys and "`[control].N`" in keys
+    assert main(["config"]) == 0
+    shown = capsys.readouterr().out
+    assert "tau = 0.004" in shown and "[s]" in shown
+
+
+def test_mesh_convergence_experiment(tmp_path):
+    """Fixed physical patches: refining 8 -> 16 elements changes no patch and moves the
+    first three frequencies by well under 0.5 % (the 8 -> 64 check is in test_config)."""
+    exp = load_experiment("mesh_convergence")
+    path = exp.main(["--out", str(tmp_path), "--elements", "8", "16"])
+    rows = json.loads(path.read_text())["rows"]
+    assert [r["n_elements"] for r in rows] == [8, 16]
+    for r in rows:
+        assert r["actuator_centres_m"] == pytest.approx([0.0375, 0.0875])
+        assert r["sensor_centres_m"] == pytest.approx([0.1375, 0.1875])
+        assert r["patch_length_m"] == pytest.approx(0.025)
+    assert np.max(np.abs(rows[0]["relative_to_finest"])) < 5e-3
 
 
 def test_timoshenko_vs_euler_bernoulli_experiment(tmp_path):
