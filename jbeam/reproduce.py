@@ -15,17 +15,22 @@ import sys
 import time
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config import paper_config
 from jbeam.design import design_pof
 from jbeam.evaluate import closed_loop_results, design_config
 from jbeam.paper import printed_plant, printed_plant_state_space
-from jbeam.plots import plot_open_vs_injection, plot_pof_response
+from jbeam.plots import plot_frequency_response, plot_layout, plot_time_response
+from jbeam.simulate import saturation_summary, simulate_injection_held, tip_frequency_response
 
 __all__ = ["reproduce"]
 
 TARGET_DAMPING = [0.05, 0.05, 0.05]
+#: the tip impulse of the paper's figures and Table 4 [N s] (the configuration's design
+#: impulse, ``[disturbance].impulse``, is used for the saturation study)
+PAPER_IMPULSE = 1.0
 
 
 def _progress(step: int, total: int, text: str, t0: float) -> None:
@@ -49,8 +54,22 @@ def _table(header, rows) -> str:
 
 def _printed_track(tau: float, N: int, max_periods: int):
     design = design_pof(printed_plant_state_space(), tau, N, TARGET_DAMPING)
-    res, trajs = closed_loop_results(design, max_periods=max_periods)
+    res, trajs = closed_loop_results(design, max_periods=max_periods, r0=PAPER_IMPULSE)
     return {**design.summary(), **res}, design, trajs
+
+
+def _held_G(design, res):
+    """The G case on the fine grid with the injection held (for the figures)."""
+    n_periods = round(res["horizon_s"] / design.tau)
+    return simulate_injection_held(design.ss, jnp.asarray(design.G), design.tau, N=design.N,
+                                   n_periods=n_periods, substeps=res["substeps"],
+                                   r0=res["r0"])
+
+
+def _t_split(design, res) -> float:
+    """End of the transient panel: 2.5 periods of mode 1, at least 10 tau."""
+    f1 = float(np.asarray(design.ss.omega)[0]) / (2 * np.pi)
+    return min(res["horizon_s"] / 2, max(10 * design.tau, 2.5 / f1))
 
 
 def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = None) -> Path:
@@ -73,7 +92,29 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
 
     _progress(1, total, "physical track: FE model, POF design, simulations", t0)
     cap = max_periods or 20_000
-    phys, d_phys, tr_phys = design_config(paper_config(), max_periods=cap)
+    config = paper_config()
+    phys, d_phys, tr_phys = design_config(config, max_periods=cap)
+    n_per = round(phys["horizon_s"] / d_phys.tau)
+    if phys["r0"] != PAPER_IMPULSE:            # the paper's figures use its own impulse
+        res_p, tr_phys = closed_loop_results(d_phys, n_periods=n_per, r0=PAPER_IMPULSE)
+        phys = {**phys, **{k: v for k, v in res_p.items() if k != "rho_full_order"}}
+    limit, r0_design = float(config.voltage_limit), float(config.disturbance_impulse)
+    sat = {}
+    for tag, r0 in (("design", r0_design), ("paper", PAPER_IMPULSE)):
+        sat[tag], tr_sat, tr_lin = saturation_summary(
+            d_phys.ss, jnp.asarray(d_phys.K), d_phys.tau, N=d_phys.N, n_periods=n_per,
+            voltage_limit=limit, substeps=phys["substeps"], r0=r0)
+        if tag == "design":
+            sat_trajs = (tr_sat, tr_lin)
+            open_design, tr_design = closed_loop_results(d_phys, n_periods=n_per, r0=r0)
+            sat[tag]["open"] = {"tip_energy": open_design["tip_energy"]["open"],
+                                "settle_s": open_design["settle_s"]["open"]}
+    f_nyq = 0.5 * d_phys.N / d_phys.tau
+    freqs = np.unique(np.concatenate([np.geomspace(5.0, 0.999 * f_nyq, 1500),
+                                      np.asarray(phys["freqs_hz"])]))
+    freqs = freqs[freqs < f_nyq]
+    H = {"open": tip_frequency_response(d_phys.ss, 0 * d_phys.K, d_phys.tau, d_phys.N, freqs),
+         "K": tip_frequency_response(d_phys.ss, d_phys.K, d_phys.tau, d_phys.N, freqs)}
 
     _progress(2, total, "printed-plant track at the printed tau = 0.004 s", t0)
     prn, d_prn, tr_prn = _printed_track(0.004, 10, cap)
@@ -82,27 +123,135 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
 
     _progress(4, total, "figures", t0)
     figs = []
-    for tag, trajs, label in (("physical", tr_phys, "physical track (jbeam FE beam)"),
-                              ("printed_tau0.004", tr_prn, "printed plant, tau = 0.004 s"),
-                              ("printed_tau0.05", tr_prn5, "printed plant, tau = 0.05 s")):
-        figs.append(plot_open_vs_injection(trajs, f"Open loop vs closed loop with G: {label}",
-                                           out / f"fig_open_vs_G_{tag}.png"))
-        figs.append(plot_pof_response(trajs["K"], f"Closed loop with POF gain K: {label}",
-                                      out / f"fig_K_{tag}.png"))
+    pc = config.patches
+    figs.append((plot_layout(float(config.beam.length), config.beam.n_elements,
+                             {"paper": (np.asarray(pc.actuator_centres),
+                                        np.asarray(pc.sensor_centres))},
+                             out / "fig_layout.png", float(pc.length)),
+                 f"Layout of the paper's beam: {config.beam.length:g} m cantilever (clamp at "
+                 f"x = 0, tip at x = {config.beam.length:g} m, grey lines: the "
+                 f"{config.beam.n_elements} elements), shear-mode actuator patches at x = "
+                 f"{_fmt(np.asarray(pc.actuator_centres))} m and sensor patches at x = "
+                 f"{_fmt(np.asarray(pc.sensor_centres))} m, each {pc.length:g} m long."))
+    sig_phys = [("w_tip", None), ("y", 0), ("y", 1), ("u", 0), ("u", 1)]
+    sig_prn = [("y", 0), ("y", 1), ("u", 0), ("u", 1)]
+    for tag, design, res, trajs, sigs, label in (
+            ("physical", d_phys, phys, tr_phys, sig_phys, "physical track (jbeam FE beam)"),
+            ("printed_tau0.004", d_prn, prn, tr_prn, sig_prn, "printed plant, tau = 0.004 s"),
+            ("printed_tau0.05", d_prn5, prn5, tr_prn5, sig_prn, "printed plant, tau = 0.05 s")):
+        ts = _t_split(design, res)
+        cases = {"open loop": ("open", trajs["open"]),
+                 "closed loop with G (injection held over tau)": ("G", _held_G(design, res)),
+                 "closed loop with POF gain K": ("K", trajs["K"])}
+        path = plot_time_response(cases, out / f"fig_response_{tag}.png", signals=sigs,
+                                  t_split=ts, voltage_limit=limit,
+                                  title=f"Tip impulse {res['r0']:g} N s: {label}")
+        figs.append((path, f"{label}: response to a {res['r0']:g} N s tip impulse (the "
+                     "paper's), open loop, closed loop with G and with K on the same axes"
+                     + ("; tip displacement, sensor voltages, actuator voltages" if
+                        tag == "physical" else "; sensor and actuator voltages (the printed "
+                        "plant has no tip output)")
+                     + f". Left: the first {ts * 1e3:.0f} ms; right: the rest of the "
+                     f"{res['horizon_s']:g} s horizon on its own scale. The G case is the "
+                     "ideal output injection realised as a generalised force held over each "
+                     "tau (exact at t = k tau), simulated on the same grid of "
+                     f"Delta / {res['substeps']} as K. Dashed: the drive limit +-{limit:g} V "
+                     f"(peak demand with K: {_fmt(res['peak_u_K'], 3)} V)."))
+    tr_sat, tr_lin = sat_trajs
+    ts = _t_split(d_phys, phys)
+    path = plot_time_response(
+        {"open loop": ("open", tr_design["open"]), "K, linear drive": ("K", tr_lin),
+         f"K, drive saturating at +-{limit:g} V": ("K_saturated", tr_sat)},
+        out / "fig_saturation_physical.png",
+        signals=[("w_tip", None), ("u", 0), ("u", 1)], t_split=ts, voltage_limit=limit,
+        title=f"Saturating drive, design impulse {r0_design:g} N s: physical track")
+    figs.append((path, f"Physical track, design impulse {r0_design:g} N s "
+                 "([disturbance].impulse): the POF loop with a linear drive against the same "
+                 f"loop with every held voltage clipped at +-{limit:g} V "
+                 "([actuators].voltage_limit), and the open loop at the same impulse. "
+                 "Time at the limit: "
+                 f"{_fmt(sat['design']['saturated_s'], 3)} s (u1, u2)."))
+    path = plot_frequency_response(
+        freqs, {"open loop": ("open", H["open"]), "closed loop with POF gain K": ("K", H["K"])},
+        out / "fig_frequency_response_physical.png", mode_freqs_hz=phys["freqs_hz"],
+        tau=d_phys.tau, title="Tip receptance, physical track")
+    figs.append((path, "Tip displacement per unit tip force [m/N], open loop and closed loop "
+                 "with K, from the lifted tau-rate model: the force is held over each "
+                 f"Delta = {d_phys.tau / d_phys.N:g} s and the tip sampled at the Delta "
+                 "instants, so the loop is N-periodic; the curve is the response at the "
+                 "forcing frequency (the fundamental harmonic v^H H_L(e^{j w tau}) v / N of "
+                 "the lifted transfer matrix H_L). Aliases at w + 2 pi q / tau are not drawn. "
+                 f"Up to the Delta Nyquist frequency {f_nyq:g} Hz; dotted: the open-loop "
+                 "natural frequencies; dashed: the tau Nyquist frequency."))
 
     _progress(5, total, "report", t0)
+    H_peak = {k: float(np.abs(v).max()) for k, v in H.items()}
+    held_G = _held_G(d_phys, phys)
+    phys["peak_tip"] = {"open": float(np.abs(tr_phys["open"].w_tip).max()),
+                        "G": float(np.abs(held_G.w_tip).max()),
+                        "K": float(np.abs(tr_phys["K"].w_tip).max())}
+    ratio = np.abs(H["K"]) / np.abs(H["open"])
+    phys["tip_receptance_worst_hz"] = float(freqs[np.argmax(ratio)])
+    phys["tip_receptance_worst_ratio"] = float(ratio.max())
+    phys = {**phys, "saturation": sat, "tip_receptance_peak_m_per_N": H_peak,
+            "voltage_limit": limit, "design_impulse": r0_design}
     results = {"physical": phys, "printed_plant": {**prn, "tau_0.05": prn5},
                "assumptions": paper_config.__doc__.strip().splitlines(),
-               "target_damping": TARGET_DAMPING}
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    report = _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs)
+               "target_damping": TARGET_DAMPING, "paper_impulse": PAPER_IMPULSE,
+               "figures": {Path(f).name: c for f, c in figs}}
+    (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    report = _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config,
+                     d_phys)
     path = out / "report.md"
     path.write_text(report)
     print(f"report: {path}", flush=True)
     return path
 
 
-def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
+#: roots beta_n L of the clamped-free Euler-Bernoulli frequency equation cos cosh = -1
+_EB_ROOTS = (1.8751040687, 4.6940911330, 7.8547574382)
+
+
+def _assumptions(config, d_phys) -> str:
+    b, pc = config.beam, config.patches
+    face, pz = b.bottom_face.material, b.piezo
+    rows = [
+        ["beam length L", f"{b.length:g} m", "paper"],
+        ["width c", f"{b.width:g} m", "paper"],
+        ["elements", f"{b.n_elements}", "paper"],
+        ["face thickness (each)", f"{b.bottom_face.thickness * 1e3:g} mm", "paper"],
+        ["face E, density", f"{face.youngs_modulus / 1e9:.5g} GPa, {face.density:g} kg/m^3",
+         "paper (steel's numbers, though the table says aluminium)"],
+        ["face shear modulus", f"{face.shear_modulus / 1e9:.4g} GPa",
+         f"assumed: Poisson ratio {face.youngs_modulus / (2 * face.shear_modulus) - 1:.2g}"],
+        ["core thickness", f"{b.core_thickness * 1e3:g} mm", "paper"],
+        ["PZT E_p, density", f"{pz.youngs_modulus / 1e9:g} GPa, {pz.density:g} kg/m^3",
+         "paper"],
+        ["PZT shear modulus G_p", f"{pz.shear_modulus / 1e9:g} GPa", "assumed (PZT-5H)"],
+        ["PZT d15", f"{pz.d15:.3g} m/V", "assumed (PZT-5H; the paper prints d31)"],
+        ["foam between patches", f"E = {b.foam.youngs_modulus:g}, density "
+         f"{b.foam.density:g}", "paper's text (zero stiffness and mass)"],
+        ["shear correction kappa", f"{b.shear_correction:.4g}", "assumed"],
+        ["actuator centres", f"{_fmt(np.asarray(pc.actuator_centres))} m", "paper (elements)"],
+        ["sensor centres", f"{_fmt(np.asarray(pc.sensor_centres))} m", "paper (elements)"],
+        ["patch length", f"{pc.length:g} m", "paper (one element)"],
+        ["signal gain Gc", f"{config.signal_gain:g}", "paper"],
+        ["Rayleigh alpha, beta", f"{config.rayleigh_alpha:g} 1/s, {config.rayleigh_beta:g} s",
+         "paper, Table 1"],
+        ["retained bending modes", f"{config.n_modes}", "paper"],
+        ["tau, N", f"{d_phys.tau:g} s, {d_phys.N}", "paper"],
+        ["injection-pole damping targets", _fmt(TARGET_DAMPING), "assumed (the paper "
+         "does not state its poles)"],
+        ["tip impulse of the figures and Table 4", f"{PAPER_IMPULSE:g} N s", "the paper's"],
+        ["design impulse ([disturbance].impulse)", f"{config.disturbance_impulse:g} N s",
+         "jbeam default (small-deflection range)"],
+        ["drive voltage limit", f"{config.voltage_limit:g} V", "jbeam default "
+         "([actuators].voltage_limit)"],
+    ]
+    return _table(["quantity", "value", "source"], rows)
+
+
+def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_phys) -> str:
     f_paper = t3["natural_freq_hz"]
     f_phys = phys["freqs_hz"]
     eig_paper = t3["eigenvalues"]
@@ -110,17 +259,37 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
     eig_phys = [e for e in phys["eig_A"] if e[1] > 0]
     beta_imp = paper["beta_implied"]
     ratios = np.asarray(f_paper) / f_paper[0]
+    eb = (np.asarray(_EB_ROOTS) / _EB_ROOTS[0]) ** 2
+    limit, r0d = phys["voltage_limit"], phys["design_impulse"]
+    L = float(config.beam.length)
+    sat = phys["saturation"]
     s = []
     s.append("# Reproduction of Manjunath & Bandyopadhyay (POF control of a smart "
              "Timoshenko beam)\n")
-    s.append("Two tracks (SPEC §9). **Physical**: the beam of the paper's Tables 1-2 "
+    s.append("Two tracks. **Physical**: the beam of the paper's Tables 1-2 "
              "through jbeam's exact Timoshenko FE model. **Printed plant**: the paper's own "
-             "state space (eq 106, decoded in `jbeam/data/printed_plant.json`) through "
-             "jbeam's discretisation and POF design, at the printed tau = 0.004 s and at "
-             "tau = 0.05 s. Injection-pole damping targets: "
+             "state space (eq 106, decoded and shipped in `jbeam/data/printed_plant.json`) "
+             "through jbeam's discretisation and POF design, at the printed tau = "
+             f"{d_prn.tau:g} s and at tau = {d_prn5.tau:g} s. Injection-pole damping targets: "
              f"{TARGET_DAMPING} (the paper does not state its poles; a mode already more "
-             "damped keeps its open-loop pole). Tip impulse r0 = 1 N s. Simulation grid: "
-             f"{phys['substeps']} substeps per sub-interval.\n")
+             "damped keeps its open-loop pole). Simulation grid: "
+             f"{phys['substeps']} substeps per sub-interval Delta. Every number below is "
+             "computed in this run; the assumptions are tabulated at the end.\n")
+
+    # ---- the disturbance
+    pk = {c: phys["peak_tip"][c] for c in ("open", "G", "K")}
+    s.append("## The disturbance\n")
+    s.append(f"The paper's figures and its Table 4 are reproduced with a tip impulse of "
+             f"**{PAPER_IMPULSE:g} N s**, the paper's; this is *not* the configuration's "
+             f"design impulse `[disturbance].impulse` = {r0d:g} N s, which the saturation "
+             f"study below uses. With {PAPER_IMPULSE:g} N s the peak tip deflection is "
+             f"{pk['open'] * 1e3:.4g} mm open loop, {pk['G'] * 1e3:.4g} mm with G and "
+             f"{pk['K'] * 1e3:.4g} mm with K: {100 * pk['open'] / L:.0f} % to "
+             f"{100 * max(pk.values()) / L:.0f} % of the {L:g} m beam, far outside "
+             "small-deflection theory. The model is linear, so every response scales with "
+             f"the impulse: at {r0d:g} N s the same peaks are {pk['open'] * r0d * 1e6:.3g}, "
+             f"{pk['G'] * r0d * 1e6:.3g} and {pk['K'] * r0d * 1e6:.3g} um. Settling times "
+             "do not depend on the impulse.\n")
     s.append("## Table 3: natural frequencies and eigenvalues\n")
     s.append(_table(["mode", "paper f [Hz]", "physical f [Hz]", "diff", "paper eig",
                      "printed-plant eig (jbeam)", "physical eig (jbeam)"],
@@ -131,8 +300,9 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
                       f"{eig_phys[i][0]:.4g} ± {eig_phys[i][1]:.5g}j"] for i in range(3)]))
     s.append(f"\n*Why they differ.* The paper's frequency ratios are 1 : {ratios[1]:.2f} : "
              f"{ratios[2]:.2f}; bending modes of any cantilever are spaced at least "
-             "1 : 3 : 5 (Euler-Bernoulli 1 : 6.27 : 17.5; shear lowers the higher ones but "
-             "not to 1.9). So Table 3 cannot come from the beam that Tables 1-2 describe; "
+             "1 : 3 : 5 (Euler-Bernoulli 1 : "
+             f"{eb[1]:.2f} : {eb[2]:.1f}; shear lowers the higher ones but not to "
+             f"{ratios[1]:.2f}). So Table 3 cannot come from the beam that Tables 1-2 describe; "
              f"jbeam's physical track gives 1 : {f_phys[1] / f_phys[0]:.2f} : "
              f"{f_phys[2] / f_phys[0]:.2f}. The paper's eigenvalue real parts imply "
              f"Rayleigh beta = {beta_imp:g}, not Table 1's {paper['beta_printed']:g}; with "
@@ -158,8 +328,9 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
              "stated 0.004 s; at 0.05 s every mode aliases (omega tau = "
              f"{_fmt(np.asarray(paper['omega_rad_s']) * 0.05, 3)} rad). The printed "
              "Phi_Delta, Gamma_Delta match neither Delta = 0.0004 s nor Delta = 0.005 s: "
-             "they are the aliased 0.05 s system resampled through a matrix logarithm "
-             "(paper/README item 3).\n")
+             "they are the aliased 0.05 s system resampled through a matrix logarithm: "
+             "|expm(logm(Phi_tau(0.05 s)) / N)| differs from the printed |Phi_Delta| by "
+             f"at most {_logm_resample_gap(d_prn5, pr):.2g}.\n")
 
     Gp = np.abs(np.asarray(pr["G_eq123"]))
     Kp = np.abs(np.asarray(pr["K_abs_eq126"]))
@@ -186,8 +357,10 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
              f"signs) is at most {realised.max():.2g}, while |G| reaches {Gp.max():.4g} - "
              f"{np.log10(Gp.max() / realised.max()):.1f} orders of magnitude apart. With the "
              "printed K the closed loop is the open loop. The gain that does realise G has "
-             "norm ~1e9 (jbeam's numbers above): huge gains are physics here "
-             "(PITFALLS 6). G itself is not unique - it depends on the poles and on the "
+             f"norm {prn5['norm_K']:.2g} V/V at tau = {d_prn5.tau:g} s (above): huge gains "
+             "are physics here, because Gamma_N is tiny (a patch moves the beam little per "
+             "volt) while G asks for state corrections of order one. G itself is not unique "
+             "- it depends on the poles and on the "
              "placement algorithm - so only its scale is compared.\n")
     notes = sorted(set(prn["notes"]) | set(prn5["notes"]))
     s.append("Printed-plant design notes: " + " ".join(f"- {n}." for n in notes) + "\n")
@@ -211,13 +384,16 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
              "simulation grid, and its printed K does not close the loop it claims (above), "
              "so its closed-loop rows cannot be reproduced from its own numbers. jbeam's "
              "closed loops realise G to the LMI's residual bound; the voltages that takes "
-             "for a 1 N s tap on the tip are what they are: the paper's 18 V and 39 V come "
-             "from a K that does nothing. Settling times with G are on the tau grid.\n\n"
+             f"for a {PAPER_IMPULSE:g} N s tap on the tip are what they are: the paper's "
+             f"{pu['u1']:g} V and {pu['u2']:g} V come from a K that does nothing. "
+             "Settling times with G are on the tau grid.\n\n"
              "Settling times do not depend on the impulse size; peaks do. The printed "
              "plant's C (one significant digit, decoded with low confidence) and E give "
-             f"{prn['peak_y']['open'][0]:.2g} V on y1 for a 1 N s impulse, against the "
-             "paper's 3.6 V: the paper's impulse, or its C and E, differ by about "
-             f"{3.6 / prn['peak_y']['open'][0]:.0e} and it does not say which. The "
+             f"{prn['peak_y']['open'][0]:.2g} V on y1 for a {PAPER_IMPULSE:g} N s impulse, "
+             f"against the paper's {t4['open_loop']['y1'][0]:g} V: the paper's impulse, or "
+             f"its C and E, differ by about "
+             f"{t4['open_loop']['y1'][0] / prn['peak_y']['open'][0]:.0e} and it does not "
+             "say which. The "
              "printed-plant spectral radii are set by the uncoupled mode 2, whose pole "
              "no feedback can move.\n")
 
@@ -228,11 +404,97 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs) -> str:
              f"rho = {phys['rho_full_order']:.6f} (reduced model: {phys['rho_K']:.6f}). "
              + ("No spillover instability." if phys["rho_full_order"] < 1 else
                 "**The full-order loop is unstable: spillover.**") + "\n")
+
+    # ---- where K makes things worse
+    s.append("## Where K raises a peak, and the voltages it needs\n")
+    rows = []
+    for i in range(len(phys["peak_y"]["open"])):
+        po, pkk = phys["peak_y"]["open"][i], phys["peak_y"]["K"][i]
+        rows.append([f"sensor y{i + 1} [V]", f"{po:.4g}", f"{pkk:.4g}", f"{pkk / po:.3g}"])
+    rows.append(["tip w [mm]", f"{pk['open'] * 1e3:.4g}", f"{pk['K'] * 1e3:.4g}",
+                 f"{pk['K'] / pk['open']:.3g}"])
+    s.append(_table([f"physical, {PAPER_IMPULSE:g} N s", "open loop", "with K",
+                     "K / open"], rows))
+    raised = [r[0] for r in rows if float(r[3]) > 1.0 + 1e-6]
+    pu_K = np.asarray(phys["peak_u_K"])
+    r0_max = limit / pu_K.max() * PAPER_IMPULSE
+    s.append("")
+    if raised:
+        s.append("**K raises the peak of " + ", ".join(raised) + ".** Why: K realises the "
+                 "injection G only at the sampling instants t = k tau (Gamma_N K = G to the "
+                 f"LMI residual {phys['lmi_residual']:.2g}); in between, the actuators hold "
+                 f"voltages of up to {pu_K.max():.3g} V (||K|| = {phys['norm_K']:.3g} V/V), "
+                 "which drive the beam harder than the impulse did before the next sample "
+                 "corrects it. A peak that no sample sees is free for the LMI.\n")
+    else:
+        s.append("K raises no peak on the physical track.\n")
+    s.append(f"**Voltage.** With K the peak drive is {_fmt(pu_K, 3)} V for "
+             f"{PAPER_IMPULSE:g} N s and {_fmt(pu_K * r0d / PAPER_IMPULSE, 3)} V for the "
+             f"design impulse {r0d:g} N s, against a {limit:g} V drive "
+             f"([actuators].voltage_limit): {pu_K.max() / limit:.2g} and "
+             f"{pu_K.max() * r0d / PAPER_IMPULSE / limit:.2g} times the limit, and beyond "
+             "any piezo drive (patches depole at a few hundred to a few thousand volts). "
+             "The largest tip impulse this K rejects within the limit is "
+             f"**{r0_max:.2g} N s**. Why: the patches' authority is small (Gamma_N, "
+             "the state change per volt, is tiny), and a gain that places the sampled "
+             "poles where G puts them must be large. Printed-plant voltages: "
+             f"{_fmt(prn['peak_u_K'], 3)} V (tau = {d_prn.tau:g} s), "
+             f"{_fmt(prn5['peak_u_K'], 3)} V (tau = {d_prn5.tau:g} s).\n")
+
+    # ---- saturation
+    s.append("## A saturating drive\n")
+    s.append(f"The same K with every held voltage clipped at +-{limit:g} V (a saturating "
+             "amplifier), physical track. The loop is then nonlinear, so the impulse "
+             "matters; both are shown.\n")
+    rows = []
+    for tag, r0 in (("design", r0d), ("paper", PAPER_IMPULSE)):
+        z = sat[tag]
+        rows.append([f"{r0:g} N s", _fmt(z["peak_u_demand"], 3),
+                     _fmt(z["demand_over_limit_s"], 3), _fmt(z["saturated_s"], 3),
+                     f"{z['linear']['tip_energy']:.3g} / {z['saturated']['tip_energy']:.3g}",
+                     f"{z['linear']['peak_tip'] * 1e3:.3g} / "
+                     f"{z['saturated']['peak_tip'] * 1e3:.3g}",
+                     f"{z['linear']['settle_tip_s']:.3g} / {z['saturated']['settle_tip_s']:.3g}",
+                     f"{_fmt(z['linear']['settle_s'], 3)} / {_fmt(z['saturated']['settle_s'], 3)}"])
+    s.append(_table(["impulse", "peak demand [V]", "demand over limit [s]",
+                     "time saturated [s]", "tip energy [m^2 s] linear / saturated",
+                     "peak tip [mm] lin / sat", "tip settling [s] lin / sat",
+                     "sensor settling y1, y2 [s] lin / sat"], rows))
+    zd = sat["design"]
+    s.append(f"\nOpen loop at {r0d:g} N s: tip energy {zd['open']['tip_energy']:.3g} m^2 s, "
+             f"sensor settling {_fmt(zd['open']['settle_s'], 3)} s. Horizon "
+             f"{zd['horizon_s']:g} s; settling = last time above 2 % of the run's own peak.")
+    red_lin = 1 - zd["linear"]["tip_energy"] / zd["open"]["tip_energy"]
+    red_sat = 1 - zd["saturated"]["tip_energy"] / zd["open"]["tip_energy"]
+    s.append(f"At the design impulse K with a linear drive removes {100 * red_lin:.0f} % of "
+             f"the open-loop tip energy; clipped at {limit:g} V it removes "
+             f"{100 * red_sat:.0f} %, and its tip settles in "
+             f"{zd['saturated']['settle_tip_s']:.3g} s instead of "
+             f"{zd['linear']['settle_tip_s']:.3g} s.\n")
+
+    # ---- frequency response
+    Hp = phys["tip_receptance_peak_m_per_N"]
+    s.append("## Frequency response\n")
+    s.append(f"Peak tip receptance up to the Delta Nyquist frequency: {Hp['open']:.3g} m/N "
+             f"open loop, {Hp['K']:.3g} m/N with K ({Hp['K'] / Hp['open']:.2g} x). "
+             "Computed from the lifted tau-rate model (see the figure's caption). "
+             f"K amplifies the tip response most at {phys['tip_receptance_worst_hz']:.4g} Hz, "
+             f"by {phys['tip_receptance_worst_ratio']:.3g} x the open loop: above the tau "
+             f"Nyquist frequency {0.5 / d_phys.tau:g} Hz the sampled loop cannot tell a "
+             "vibration from its aliases.\n")
     s.append("## Figures\n")
-    s += [f"- `{Path(f).name}`" for f in figs]
+    s += [f"- `{Path(f).name}`: {caption}" for f, caption in figs]
     s.append("\n## Assumptions\n")
-    s.append("```\n" + paper_config.__doc__.strip() + "\n```\n")
+    s.append(_assumptions(config, d_phys) + "\n")
     return "\n".join(s) + "\n"
+
+
+def _logm_resample_gap(d5, pr) -> float:
+    import scipy.linalg as sl
+
+    Phi = np.asarray(d5.systems.Phi_tau)
+    res = np.real(sl.expm(sl.logm(Phi) / d5.N))
+    return float(np.max(np.abs(np.abs(res) - np.abs(np.asarray(pr["Phi_delta_eq124"])))))
 
 
 def phys_zeta(phys) -> list[float]:
