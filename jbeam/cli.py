@@ -194,7 +194,7 @@ def _build_parser() -> argparse.ArgumentParser:
         ver = "unknown"
     parser.add_argument("--version", action="version", version=f"jbeam {ver}")
     parser.add_argument("--debug", action="store_true",
-                        help="show the traceback of an internal error")
+                        help="show the traceback of any error (for bug reports)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("modes", help="natural frequencies of the clamped beam")
@@ -249,7 +249,7 @@ def _build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_config)
     for p in sub.choices.values():
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                       help="show the traceback of an internal error")
+                       help="show the traceback of any error (for bug reports)")
     return parser
 
 
