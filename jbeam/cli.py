@@ -114,19 +114,38 @@ def _print_design(res: dict) -> None:
 
 
 def _cmd_design(args) -> int:
+    from jbeam.certify import EXIT_NOT_CERTIFIED
+    from jbeam.controller import write_controller, write_plant
     from jbeam.evaluate import design_config
 
-    res, _, _ = design_config(_load(args.config), saturate=getattr(args, "saturate", False))
+    res, _, trajs, cd = design_config(_load(args.config),
+                                      saturate=getattr(args, "saturate", False),
+                                      with_certificate=True)
     if args.out:
         out = _out_dir(args.out, "results/design")
-        (out / "design.json").write_text(json.dumps(res, indent=1))
+        (out / "design.json").write_text(json.dumps(res, indent=1, default=_json_default))
+        write_controller(cd, out / "controller.json")
+        write_plant(cd, out / "plant.npz")
     if args.json:
-        print(json.dumps(res))
+        print(json.dumps(res, default=_json_default))
     else:
         _print_design(res)
         if args.out:
-            print(f"wrote {Path(args.out) / 'design.json'}")
+            print(f"wrote {Path(args.out) / 'design.json'}, controller.json, plant.npz")
+    if not res["certified"]:
+        print(f"jbeam design: not certified: {'; '.join(res['reasons'])}", file=sys.stderr)
+        return EXIT_NOT_CERTIFIED
     return 0
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _cmd_reproduce(args) -> int:
@@ -158,27 +177,38 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_optimize(args) -> int:
-    from jbeam.optimise import OptimiseSettings, optimise_to_json
+    from jbeam.optimise import OptimiseSettings
+    from jbeam.optimize_report import run_optimize
 
-    settings = OptimiseSettings(steps=args.steps, n_max=args.n_max)
-    path = optimise_to_json(_load(args.config), _out_dir(args.out, "results/optimize"),
-                            settings=settings, resume=args.resume)
-    res = json.loads(path.read_text())
-    best, ex = res["best"], res["exhaustive"]
-    if res["stopped"]:
-        print(f"stopped early: {res['stopped']}")
+    settings = OptimiseSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
+                                seed=args.seed)
+    out = _out_dir(args.out, "results/optimize")
+    summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
+                           exhaustive=not args.no_exhaustive)
+    best = summary["best"]
+    if summary["stopped"]:
+        print(f"stopped early: {summary['stopped']}")
     if best:
-        print(f"best design: actuators {best['actuators']}, sensors {best['sensors']}, "
-              f"N={best['N']}, damping targets "
-              f"{', '.join(f'{z:.3f}' for z in best['target_damping'])}")
-        print(f"  certified loss {best['certified_loss']:.4g} (G: {best['G_route']}), "
-              f"rho_K {best['rho_K']:.5f}, peak u {', '.join(f'{v:.3g}' for v in best['peak_u_V'])}"
-              f" V for a {best['r0']:g} N s tap")
-    eb = ex["best"]
-    print(f"exhaustive ({ex['n_layouts']} layouts, N={ex['N']}): best actuators "
-          f"{eb['actuators']}, sensors {eb['sensors']}, surrogate loss "
-          f"{eb['surrogate_loss']:.4g}; base layout ranks {ex['base_layout']['rank']}")
-    print(f"wrote {path}")
+        lay = best["layout"]
+        where = (f"actuators {lay['actuators']}, sensors {lay['sensors']}" if "actuators" in lay
+                 else f"actuators at {lay['actuator_centres_m']} m, sensors at "
+                      f"{lay['sensor_centres_m']} m")
+        c = best["certificate"]
+        print(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
+              f"N = {best['N']}, K {best['gain']}")
+        print(f"  loss {c['loss']:.4g} (surrogate at the same design {c['surrogate_loss']:.4g}), "
+              f"rho {c['rho_reduced']:.4f} (full order {c['rho_full_order']:.4f}), peak "
+              f"voltage {max(c['peak_voltage_V']):.4g} V <= {c['voltage_limit_V']:g} V for a "
+              f"{c['impulse_Ns']:g} N s tip impulse")
+    else:
+        print("no candidate was certified (see optimize.json)")
+    ex = summary.get("exhaustive")
+    if ex and ex.get("best"):
+        print(f"exhaustive ({ex['n_layouts']} layouts at the base poles, tau and N): best "
+              f"certified loss {ex['best']['loss']:.4g} (actuators {ex['best']['actuators']}, "
+              f"sensors {ex['best']['sensors']})")
+    print(f"wrote {out / 'optimize.json'}, {out / 'best.toml'}, figures "
+          f"({summary['seconds']:.0f} s)")
     return 0
 
 
@@ -224,9 +254,16 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--out", metavar="DIR", default="results/optimize",
                    help="output directory (default: results/optimize)")
-    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pkl")
-    p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
-                   help="Adam steps per N stage (default 30)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from DIR/checkpoint.json + checkpoint.npz")
+    p.add_argument("--steps", type=_int_in(1, 100_000), default=60, metavar="S",
+                   help="Adam steps of the gradient phase (default 60)")
+    p.add_argument("--starts", type=_int_in(1, 4096), default=8, metavar="B",
+                   help="starts optimised in parallel, the base layout first (default 8)")
+    p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
+                   help="seed of the random starts (default 0)")
+    p.add_argument("--no-exhaustive", action="store_true",
+                   help="skip the brute-force comparison on element-sized layouts")
     p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",
                    help="largest N searched, from nu (default: [control].N)")
     p.set_defaults(func=_cmd_optimize)
@@ -315,7 +352,7 @@ def _validate(args) -> None:
             raise ConfigError(f"--n-modes={args.n_modes}: must be <= {n_dof} (the model's "
                               "DOFs)")
     elif command in ("design", "sweep", "optimize"):
-        nu_min = _needs_control_layout(config, f"jbeam {command}")
+        nu_min = _needs_control_layout(config, "this command")
         N = config.control.N
         if command == "design" and N < nu_min:
             raise ConfigError(

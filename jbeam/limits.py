@@ -119,6 +119,13 @@ def available_memory() -> float | None:
         return None
 
 
+def _knob(est: Estimate) -> str:
+    """The setting that drives an estimate, without its value."""
+    first = est.driver.split(",")[0]
+    return first.split("=")[0] if "=" in first else "--n-designs" if "designs" in first \
+        else first
+
+
 def check_estimate(est: Estimate, *, memory: float | None = None) -> None:
     """Refuse an estimate the machine cannot do.
 
@@ -130,8 +137,8 @@ def check_estimate(est: Estimate, *, memory: float | None = None) -> None:
     if memory is not None and est.bytes > 0.8 * memory:
         raise ConfigError(
             f"too large for this machine: {est.describe()} needs more than the "
-            f"{_size(memory)} of memory available; reduce {est.driver.split(',')[0]}")
+            f"{_size(memory)} of memory available; reduce {_knob(est)}")
     if not math.isfinite(est.seconds) or est.seconds > MAX_SECONDS:
         raise ConfigError(
             f"too long: {est.describe()} exceeds the {_duration(MAX_SECONDS)} limit; "
-            f"reduce {est.driver.split(',')[0]}")
+            f"reduce {_knob(est)}")
