@@ -25,7 +25,56 @@ from jbeam.element import element_matrices, shear_strain_operator
 from jbeam.laminate import sandwich_laminate
 from jbeam.pytree import pytree_dataclass
 
-__all__ = ["Assembly", "assemble", "patch_coverage", "tip_dof", "dof_kinds"]
+__all__ = ["Assembly", "BlockTridiagonal", "assemble", "patch_coverage", "tip_dof", "dof_kinds"]
+
+
+@pytree_dataclass
+class BlockTridiagonal:
+    """A symmetric block-tridiagonal matrix of ``b`` blocks of 3 x 3 (one per free node).
+
+    Attributes:
+        diag: (b, 3, 3) diagonal blocks A[j, j].
+        off: (b - 1, 3, 3) super-diagonal blocks A[j, j + 1] (A[j + 1, j] = off[j]^T).
+    """
+
+    diag: Any
+    off: Any
+
+    @property
+    def n_blocks(self) -> int:
+        return self.diag.shape[-3]
+
+    def dense(self):
+        """(3 b, 3 b) dense matrix, by a fixed einsum pattern (no scatter)."""
+        b = self.n_blocks
+        eye = jnp.asarray(np.eye(b), self.diag.dtype)
+        shift = jnp.asarray(np.eye(b, k=1), self.diag.dtype)          # (j, j + 1)
+        off = jnp.concatenate([self.off, jnp.zeros_like(self.diag[:1])])  # row j -> j + 1
+        blocks = (jnp.einsum("ij,iab->iajb", eye, self.diag)
+                  + jnp.einsum("ij,iab->iajb", shift, off)
+                  + jnp.einsum("ji,jba->iajb", shift, off))
+        return blocks.reshape(3 * b, 3 * b)
+
+    def matmul(self, X):
+        """``A @ X`` for X (3 b, k) in O(b k) work."""
+        b = self.n_blocks
+        Xb = X.reshape(b, 3, -1)
+        # broadcast sums rather than tiny batched dots: under vmap they fuse
+        mm = lambda A, B: jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+        tmm = lambda A, B: jnp.sum(A[..., :, :, None] * B[..., :, None, :], axis=-3)
+        Y = mm(self.diag, Xb)
+        if b > 1:
+            up = mm(self.off, Xb[1:])                                    # A[j, j+1] x_{j+1}
+            down = tmm(self.off, Xb[:-1])                                # A[j+1, j] x_j
+            zero = jnp.zeros_like(Y[:1])
+            Y = Y + jnp.concatenate([up, zero]) + jnp.concatenate([zero, down])
+        return Y.reshape(X.shape)
+
+    def masked(self, mask):
+        """The matrix with only the entries whose row and column DOF kinds are in the
+        (3,) bool ``mask`` (e.g. the u-u entries)."""
+        m = jnp.asarray(np.outer(mask, mask), self.diag.dtype)
+        return BlockTridiagonal(diag=self.diag * m, off=self.off * m)
 
 
 @pytree_dataclass
@@ -39,6 +88,7 @@ class Assembly:
         P: (n, p) sensor vectors: y = P^T qdot [V s/m, V s].
         f_ext: (n,) tip-load vector (1 at the tip w DOF) [-].
         core_fraction: (n_el,) piezo fraction of each element's core.
+        K_bands, M_bands: K and M in :class:`BlockTridiagonal` storage.
     """
 
     K: Any
@@ -47,6 +97,8 @@ class Assembly:
     P: Any
     f_ext: Any
     core_fraction: Any
+    K_bands: Any = None
+    M_bands: Any = None
 
 
 def tip_dof(n_elements: int) -> int:
@@ -98,11 +150,35 @@ def patch_coverage(centres, length, beam_length, n_elements: int, smoothing: flo
     return s / (2 * l) * (F(e1, a) - F(e0, a) - F(e1, b) + F(e0, b))
 
 
+def _tridiagonal_blocks(elem):
+    """Block-tridiagonal storage of the clamped global matrix from (n_el, 6, 6) element
+    matrices, by slicing and one shifted add (no scatter).
+
+    Free node i = 1..n_el is block row i - 1. Element e joins nodes e and e + 1, so block
+    row j gets the lower-right block of element j and the upper-left block of element
+    j + 1, and the coupling of rows j and j + 1 is element j + 1's upper-right block.
+    """
+    upper_left, coupling, lower_right = elem[:, :3, :3], elem[:, :3, 3:], elem[:, 3:, 3:]
+    pad = jnp.zeros_like(upper_left[:1])
+    diag = lower_right + jnp.concatenate([upper_left[1:], pad])
+    return BlockTridiagonal(diag=diag, off=coupling[1:])
+
+
+def _node_vectors(per_patch):
+    """(P, n_el, 6) element vectors -> (P, 3 n_el) clamped nodal vectors (no scatter)."""
+    pad = jnp.zeros_like(per_patch[:, :1, :3])
+    nodes = per_patch[:, :, 3:] + jnp.concatenate([per_patch[:, 1:, :3], pad], axis=1)
+    return nodes.reshape(per_patch.shape[0], 3 * per_patch.shape[1])
+
+
 def assemble(config: Config) -> Assembly:
     """Assemble K, M, H, P and f_ext of the clamped beam with relaxed patch coverage.
 
     Each element's core is piezo by ``min(1, sum_j phi_je)`` over all patches (actuators
     and sensors), foam otherwise; patch j's vector is ``sum_e phi_je h_e`` (or ``p_e``).
+    K and M are built in block-tridiagonal storage (:class:`BlockTridiagonal`, which
+    the modal solver uses) and expanded to dense by a fixed pattern; nothing is
+    scattered, and under ``jit`` the dense copies cost nothing unless used.
     """
     beam, patches = config.beam, config.patches
     n_el = beam.n_elements
@@ -116,25 +192,15 @@ def assemble(config: Config) -> Assembly:
     l_vec = jnp.full((n_el,), l, dtype=fraction.dtype)
     K_e, M_e = jax.vmap(element_matrices)(lam, l_vec)          # (n_el, 6, 6)
     s_e = jax.vmap(shear_strain_operator)(lam, l_vec)           # (n_el, 6)
-
-    n_full = 3 * (n_el + 1)
-    dofs = 3 * np.arange(n_el)[:, None] + np.arange(6)[None, :]  # (n_el, 6)
-    rows = np.broadcast_to(dofs[:, :, None], (n_el, 6, 6))
-    cols = np.broadcast_to(dofs[:, None, :], (n_el, 6, 6))
-    K = jnp.zeros((n_full, n_full), K_e.dtype).at[rows, cols].add(K_e)[3:, 3:]
-    M = jnp.zeros((n_full, n_full), M_e.dtype).at[rows, cols].add(M_e)[3:, 3:]
+    K_bands, M_bands = _tridiagonal_blocks(K_e), _tridiagonal_blocks(M_e)
 
     e15 = beam.piezo.e15
     h_e = beam.shear_correction * beam.width * e15 * l * s_e    # (n_el, 6) [N/V]
     p_e = config.signal_gain * e15 * beam.width * l * s_e       # (n_el, 6)
-
-    def patch_vectors(coverage, vec_e):
-        per_patch = coverage[:, :, None] * vec_e[None]           # (P, n_el, 6)
-        full = jnp.zeros((coverage.shape[0], n_full), vec_e.dtype)
-        full = full.at[:, dofs].add(per_patch)
-        return full[:, 3:].T                                      # (n, P)
-
-    H = patch_vectors(act, h_e)
-    P = patch_vectors(sen, p_e)
-    f_ext = jnp.zeros(3 * n_el, K.dtype).at[tip_dof(n_el)].set(1.0)
-    return Assembly(K=K, M=M, H=H, P=P, f_ext=f_ext, core_fraction=fraction)
+    H = _node_vectors(act[:, :, None] * h_e[None]).T            # (n, m)
+    P = _node_vectors(sen[:, :, None] * p_e[None]).T            # (n, p)
+    f_ext = np.zeros(3 * n_el)
+    f_ext[tip_dof(n_el)] = 1.0
+    return Assembly(K=K_bands.dense(), M=M_bands.dense(), H=H, P=P,
+                    f_ext=jnp.asarray(f_ext, K_e.dtype), core_fraction=fraction,
+                    K_bands=K_bands, M_bands=M_bands)

@@ -8,6 +8,21 @@ standard symmetric problem ``(L^-1 K L^-T) v = omega^2 v``, ``phi = L^-T v``, be
 Sign convention: each mode's tip transverse component is positive; where that component
 is negligible (< 1e-8 of the mode's largest |w|), the largest-|w| component is positive.
 The sign factor is a stop-gradient, so gradients are smooth.
+
+Two solvers (``modal_model(..., method=...)``):
+
+* ``"subspace"`` (default for the r lowest modes): K and M are block-tridiagonal (3 x 3
+  blocks, one per free node), so K is factorised once by a block Cholesky in O(n_el)
+  (closed-form 3 x 3 blocks, written elementwise so that a vmapped batch is the vector
+  axis) and a block of ``k`` vectors is iterated ``X <- orth_M(K^-1 M X)`` (inverse
+  subspace iteration; each step O(n_el k)), followed by one Rayleigh-Ritz solve of
+  size k. Mode i converges as ``(lambda_i / lambda_{k+1})^t``; the residual of every
+  kept mode is returned so that callers can check it. Gradients are those of the
+  iteration itself (a fixed number of steps, reverse-differentiable): the Ritz values
+  and the span of the converged subspace are smooth functions of K and M, and their
+  derivatives converge at the same rate as the values.
+* ``"dense"``: the Cholesky-reduced dense ``eigh`` of every mode (O(n^3)); used for the
+  full spectrum (``n_modes=None``, spillover checks) and for tiny models.
 """
 
 from __future__ import annotations
@@ -17,13 +32,15 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import numpy as np
 
-from jbeam.assembly import Assembly, dof_kinds, tip_dof
+from jbeam.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
 from jbeam.errors import NearDegenerateModesError
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
-           "check_mode_separation"]
+           "check_mode_separation", "block_cholesky", "block_cholesky_solve",
+           "subspace_eigh", "SUBSPACE_MIN_DOFS"]
 
 
 @pytree_dataclass
@@ -36,7 +53,10 @@ class ModalModel:
         is_axial: (r,) bool, the kinetic energy of the mode lies mostly in u DOFs.
         indices: (r,) positions of the kept modes in the full ascending spectrum.
         relative_gap: smallest ``(omega_j^2 - omega_i^2) / omega_i^2`` between consecutive
-            eigenvalues up to and including the first one not kept.
+            eigenvalues up to and including the first one not kept; NaN if the subspace
+            solver did not hold enough converged bending modes.
+        residual: largest relative residual ``||K phi - lambda M phi|| / ||lambda M phi||``
+            of the kept modes (0 for the dense solver, which is exact to round-off).
     """
 
     omega: Any
@@ -44,6 +64,7 @@ class ModalModel:
     is_axial: Any
     indices: Any
     relative_gap: Any
+    residual: Any = 0.0
 
 
 def generalised_eigh(K, M):
@@ -62,6 +83,166 @@ def generalised_eigh(K, M):
     lam, V = jnp.linalg.eigh(0.5 * (A + A.T))
     Phi = jsl.solve_triangular(Lc.T, V, lower=False)
     return lam, Phi
+
+
+# ---- block-tridiagonal Cholesky (3 x 3 blocks, written elementwise) -------------------
+
+def _mm(A, B):
+    """A @ B for small trailing matrices, as a broadcast sum (fuses under vmap)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
+def _tmm(A, B):
+    """A^T @ B for small trailing matrices."""
+    return jnp.sum(A[..., :, :, None] * B[..., :, None, :], axis=-3)
+
+
+def _chol3_inverse(S):
+    """L^-1 for the Cholesky factor L of a (3, 3) SPD block (closed form)."""
+    l00 = jnp.sqrt(S[0, 0])
+    l10, l20 = S[1, 0] / l00, S[2, 0] / l00
+    l11 = jnp.sqrt(S[1, 1] - l10**2)
+    l21 = (S[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(S[2, 2] - l20**2 - l21**2)
+    i00, i11, i22 = 1 / l00, 1 / l11, 1 / l22
+    i10 = -l10 * i00 * i11
+    i21 = -l21 * i11 * i22
+    i20 = -(l20 * i00 + l21 * i10) * i22
+    z = jnp.zeros_like(l00)
+    return jnp.stack([jnp.stack([i00, z, z]), jnp.stack([i10, i11, z]),
+                      jnp.stack([i20, i21, i22])])
+
+
+def block_cholesky(A: BlockTridiagonal):
+    """Block Cholesky ``A = L L^T`` of an SPD block-tridiagonal matrix, O(b).
+
+    Returns ``(Linv, W)``: the inverses of the diagonal factor blocks (b, 3, 3), and
+    ``W_j = L_j^-1 A[j, j+1]`` (b - 1, 3, 3), so that ``L[j+1, j] = W_j^T``.
+    """
+    Linv0 = _chol3_inverse(A.diag[0])
+    if A.n_blocks == 1:
+        return Linv0[None], A.off
+
+    def step(Linv_prev, xs):
+        D, U = xs
+        W = _mm(Linv_prev, U)
+        Linv = _chol3_inverse(D - _tmm(W, W))
+        return Linv, (Linv, W)
+
+    _, (Linv, W) = jax.lax.scan(step, Linv0, (A.diag[1:], A.off), unroll=_unroll(A))
+    return jnp.concatenate([Linv0[None], Linv]), W
+
+
+def _unroll(A):
+    return 1
+
+
+def block_cholesky_solve(factor, B, *, unroll=8):
+    """``A^-1 B`` for B (3 b, k) from :func:`block_cholesky`'s factor, O(b k)."""
+    Linv, W = factor
+    b = Linv.shape[0]
+    Bb = B.reshape(b, 3, -1)
+    unroll = 1
+    y0 = _mm(Linv[0], Bb[0])
+    if b == 1:
+        return _tmm(Linv[0], y0).reshape(B.shape)
+
+    def forward(y_prev, xs):                    # y_j = L_j^-1 (b_j - W_{j-1}^T y_{j-1})
+        Li, Wp, bj = xs
+        y = _mm(Li, bj - _tmm(Wp, y_prev))
+        return y, y
+
+    _, y = jax.lax.scan(forward, y0, (Linv[1:], W, Bb[1:]), unroll=unroll)
+    y = jnp.concatenate([y0[None], y])
+    x_last = _tmm(Linv[-1], y[-1])
+
+    def backward(x_next, xs):                   # x_j = L_j^-T (y_j - W_j x_{j+1})
+        Li, Wj, yj = xs
+        x = _tmm(Li, yj - _mm(Wj, x_next))
+        return x, x
+
+    _, x = jax.lax.scan(backward, x_last, (Linv[:-1], W, y[:-1]), reverse=True,
+                        unroll=unroll)
+    return jnp.concatenate([x, x_last[None]]).reshape(B.shape)
+
+
+def _cholesky_small(G):
+    """Lower Cholesky factor of a small (k, k) SPD matrix, column by column in jnp (no
+    LAPACK call: a vmapped batch is the vector axis)."""
+    k = G.shape[-1]
+    cols = []
+    for j in range(k):
+        c = G[:, j]
+        if j:
+            Lp = jnp.stack(cols, axis=1)                       # (k, j)
+            c = c - Lp @ Lp[j]
+        d = jnp.sqrt(c[j])
+        c = jnp.where(jnp.arange(k) >= j, c / d, 0.0)
+        cols.append(c)
+    return jnp.stack(cols, axis=1)
+
+
+def _lower_inverse_small(L):
+    """Inverse of a small lower-triangular matrix by forward substitution in jnp."""
+    k = L.shape[-1]
+    eye = jnp.eye(k, dtype=L.dtype)
+    rows = []
+    for i in range(k):
+        r = eye[i]
+        if i:
+            r = r - L[i, :i] @ jnp.stack(rows)
+        rows.append(r / L[i, i])
+    return jnp.stack(rows)
+
+
+def _m_orthonormalise(X, M: BlockTridiagonal):
+    """An M-orthonormal basis of span(X), in column order (Cholesky QR, twice: the
+    second pass restores orthogonality lost to cond(X)^2 in the first)."""
+    for _ in range(2):
+        G = X.T @ M.matmul(X)
+        X = X @ _lower_inverse_small(_cholesky_small(0.5 * (G + G.T))).T
+    return X
+
+
+def _start_basis(n: int, k: int, dtype):
+    """A fixed, deterministic (n, k) starting block (seeded normal numbers)."""
+    return jnp.asarray(np.random.default_rng(20261213).standard_normal((n, k)), dtype)
+
+
+def subspace_eigh(K: BlockTridiagonal, M: BlockTridiagonal, k: int, *, iterations: int = 6,
+                  start=None):
+    """The k lowest eigenpairs of ``K phi = lambda M phi`` by inverse subspace iteration.
+
+    Args:
+        K, M: SPD block-tridiagonal stiffness and mass (3 b DOFs).
+        k: subspace size (static); the lowest pairs are accurate first.
+        iterations: number of ``K^-1 M`` steps (static, at least 1).
+        start: optional (n, j <= k) starting vectors (e.g. a base design's modes, a warm
+            start); the remaining columns are the fixed deterministic start block.
+
+    Returns:
+        lam (k,) ascending Ritz values [rad^2/s^2], Phi (n, k) with ``Phi^T M Phi = I``,
+        and the relative residuals (k,) ``||K phi - lambda M phi|| / ||lambda M phi||``.
+    """
+    n = 3 * K.n_blocks
+    dtype = K.diag.dtype
+    Q = _start_basis(n, k, dtype)
+    if start is not None:
+        j = start.shape[1]
+        Q = jnp.concatenate([jnp.asarray(start, dtype), Q[:, j:]], axis=1)
+    factor = block_cholesky(K)
+    # the start block need not be M-orthonormal: the first step normalises it
+    Q = jax.lax.fori_loop(
+        0, max(iterations, 1),
+        lambda _, Q: _m_orthonormalise(block_cholesky_solve(factor, M.matmul(Q)), M), Q)
+    KQ = K.matmul(Q)
+    reduced = Q.T @ KQ
+    lam, V = jnp.linalg.eigh(0.5 * (reduced + reduced.T))
+    Phi = Q @ V
+    R = KQ @ V - M.matmul(Phi) * lam[None, :]
+    MPhi = M.matmul(Phi)
+    residual = jnp.linalg.norm(R, axis=0) / (jnp.abs(lam) * jnp.linalg.norm(MPhi, axis=0))
+    return lam, Phi, residual
 
 
 def axial_fraction(Phi, M, n_elements: int):
@@ -85,33 +266,93 @@ def _canonical_signs(Phi, n_elements: int):
     return Phi * jax.lax.stop_gradient(sign)[None, :]
 
 
-def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool = True
-                ) -> ModalModel:
+def _banded_axial_fraction(Phi, M: BlockTridiagonal):
+    is_u = np.array([True, False, False])
+    eu = jnp.sum(Phi * M.masked(is_u).matmul(Phi), axis=0)
+    eb = jnp.sum(Phi * M.masked(~is_u).matmul(Phi), axis=0)
+    return eu / (eu + eb)
+
+
+def _gap_up_to(lam, last, count):
+    """Smallest relative gap between consecutive entries of lam[:count] up to index last."""
+    lam_s = jax.lax.stop_gradient(lam[:count])
+    if count < 2:
+        return jnp.asarray(jnp.inf, lam.dtype)
+    gaps = (lam_s[1:] - lam_s[:-1]) / jnp.abs(lam_s[:-1])
+    gaps = jnp.where(jnp.arange(count - 1) < jnp.minimum(last, count - 1), gaps, jnp.inf)
+    return jnp.min(gaps)
+
+
+def _subspace_size(n_modes: int, n: int) -> int:
+    return min(n, 2 * n_modes + 2)
+
+
+#: ``method="auto"`` uses the subspace solver from this many DOFs up. Measured on the
+#: 2-core CI CPU (FE + modes, one design, r = 3): n_el = 8 dense 0.49 ms / subspace
+#: 1.07 ms, n_el = 32 dense 8.0 ms / subspace 1.4 ms, n_el = 128 258 ms / 4.3 ms. Below
+#: it LAPACK's dense eigh of a few dozen DOFs beats the iteration's many small steps.
+SUBSPACE_MIN_DOFS = 60
+
+
+def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool = True,
+                method: str = "auto", subspace: int | None = None, iterations: int = 6,
+                start=None) -> ModalModel:
     """Keep the ``n_modes`` lowest bending modes (or all modes with ``n_modes=None``).
 
     Args:
         assembly: global matrices.
         n_modes: r (static) or ``None`` for the full-order model (every mode).
         bending_only: count only bending modes (SPEC §6); ignored for the full model.
+        method: ``"subspace"`` (banded inverse subspace iteration, O(n_el)), ``"dense"``
+            (every mode, O(n^3)) or ``"auto"``: subspace from ``SUBSPACE_MIN_DOFS``
+            DOFs up, dense below (and always for ``n_modes=None``).
+        subspace: k, the subspace size of the iterative solver (default ``2 r + 2``);
+            the kept bending modes and the first dropped mode must lie in its lowest
+            ``k - 2`` Ritz pairs, else ``omega`` and ``relative_gap`` are NaN.
+        iterations: inverse-iteration steps of the subspace solver (static).
+        start: optional (n, j) warm-start vectors for the subspace solver.
     """
     n = assembly.K.shape[0]
     n_el = n // 3
-    lam, Phi = generalised_eigh(assembly.K, assembly.M)
-    Phi = _canonical_signs(Phi, n_el)
-    axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
+    if method not in ("auto", "subspace", "dense"):
+        raise ValueError(f"method={method!r}: must be 'auto', 'subspace' or 'dense'")
+    k = None if n_modes is None else (subspace or _subspace_size(n_modes, n))
+    if k is not None and not n_modes <= k <= n:
+        raise ValueError(f"subspace={k}: must lie in [n_modes={n_modes}, n={n}]")
+    use_subspace = (n_modes is not None and assembly.K_bands is not None
+                    and (method == "subspace"
+                         or (method == "auto" and k < n and n >= SUBSPACE_MIN_DOFS)))
+    if method == "subspace" and not use_subspace:
+        raise ValueError("method='subspace' needs n_modes and an assembly with K_bands")
+    if not use_subspace:
+        lam, Phi = generalised_eigh(assembly.K, assembly.M)
+        Phi = _canonical_signs(Phi, n_el)
+        axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
+        residual = jnp.zeros((), lam.dtype)
+        count, valid = n, True
+    else:
+        lam, Phi, res = subspace_eigh(assembly.K_bands, assembly.M_bands, k,
+                                      iterations=iterations, start=start)
+        Phi = _canonical_signs(Phi, n_el)
+        axial = _banded_axial_fraction(Phi, assembly.M_bands) > 0.5
+        count = k
     if n_modes is None:
         idx = jnp.arange(n)
     else:
-        key = jnp.arange(n) + (jnp.where(axial, n, 0) if bending_only else 0)
+        key = jnp.arange(count) + (jnp.where(axial, count, 0) if bending_only else 0)
         idx = jnp.argsort(jax.lax.stop_gradient(key))[:n_modes]
-    lam_k = lam[idx]
-    # gaps between consecutive eigenvalues up to the first not kept
-    last = jnp.max(idx) + 1
-    lam_s = jax.lax.stop_gradient(lam)
-    gaps = (lam_s[1:] - lam_s[:-1]) / jnp.abs(lam_s[:-1])
-    gaps = jnp.where(jnp.arange(n - 1) < jnp.minimum(last, n - 1), gaps, jnp.inf)
-    return ModalModel(omega=jnp.sqrt(lam_k), T=Phi[:, idx], is_axial=axial[idx],
-                      indices=idx, relative_gap=jnp.min(gaps) if n > 1 else jnp.inf)
+    last = jnp.max(idx) + 1                       # the first mode not kept
+    gap = _gap_up_to(lam, last, count)
+    omega = jnp.sqrt(lam[idx])
+    if use_subspace:
+        # the kept modes and the first dropped one must be among the well-converged
+        # Ritz pairs (the top two of the subspace converge slowest)
+        valid = last <= count - 2
+        residual = jnp.max(res[idx])
+        omega = jnp.where(valid, omega, jnp.nan)
+        gap = jnp.where(valid, gap, jnp.nan)
+    return ModalModel(omega=omega, T=Phi[:, idx], is_axial=axial[idx], indices=idx,
+                      relative_gap=gap, residual=residual)
 
 
 def check_mode_separation(modal: ModalModel, tol: float = 1e-6) -> None:

@@ -1,0 +1,167 @@
+"""Banded assembly and the structured (block-tridiagonal) eigensolve.
+
+References: a per-element scatter-add assembly written here in NumPy,
+``numpy.linalg.solve`` for the block Cholesky solve, ``scipy.linalg.eigh(K, M)`` for the
+eigenpairs, and central finite differences for the gradients.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+from conftest import rel, uniform_beam
+
+from jbeam.assembly import assemble as _assemble
+from jbeam.config import Patches, paper_config
+from jbeam.errors import NearDegenerateModesError
+from jbeam.modal import block_cholesky, block_cholesky_solve, check_mode_separation, subspace_eigh
+from jbeam.modal import modal_model as _modal_model
+
+assemble = jax.jit(_assemble)
+# jitted once per static signature: eager dispatch of the many small ops costs more
+modal_model = jax.jit(_modal_model, static_argnums=1,
+                      static_argnames=("method", "subspace", "iterations"))
+
+
+def _relaxed(n_el=8, centres=((0.031, 0.09), (0.12, 0.17)), smoothing=2e-3, beam=None):
+    cfg = paper_config()
+    beam = beam or dataclasses.replace(cfg.beam, n_elements=n_el)
+    return dataclasses.replace(cfg, beam=beam, patches=Patches(
+        jnp.array(centres[0]), jnp.array(centres[1]), 0.025, smoothing))
+
+
+def _aligned(Phi, Phi_ref, M):
+    s = np.sign(np.einsum("ik,ij,jk->k", Phi, M, Phi_ref))
+    return Phi * s
+
+
+@pytest.mark.parametrize("n_el", [1, 5])
+def test_banded_assembly_equals_scatter_reference(n_el):
+    """Reference: per-element scatter-add of the element matrices in NumPy (the textbook
+    assembly), clamped node dropped; and a dense product for BlockTridiagonal.matmul."""
+    from jbeam.element import element_matrices
+    from jbeam.laminate import sandwich_laminate
+
+    cfg = _relaxed(n_el)
+    asm = assemble(cfg)
+    l = float(cfg.beam.length) / n_el
+    f = np.asarray(asm.core_fraction)
+    n_full = 3 * (n_el + 1)
+    K = np.zeros((n_full, n_full))
+    M = np.zeros((n_full, n_full))
+    elem = jax.jit(jax.vmap(lambda f: element_matrices(sandwich_laminate(cfg.beam, f),
+                                                        jnp.asarray(l))))
+    K_e, M_e = (np.asarray(a) for a in elem(jnp.asarray(f)))
+    for e in range(n_el):
+        K[3 * e:3 * e + 6, 3 * e:3 * e + 6] += K_e[e]
+        M[3 * e:3 * e + 6, 3 * e:3 * e + 6] += M_e[e]
+    assert rel(asm.K, K[3:, 3:]) < 1e-14 and rel(asm.M, M[3:, 3:]) < 1e-14
+    assert rel(asm.K_bands.dense(), K[3:, 3:]) < 1e-14
+    X = np.random.default_rng(0).normal(size=(3 * n_el, 4))
+    assert rel(asm.M_bands.matmul(jnp.asarray(X)), M[3:, 3:] @ X) < 1e-13
+
+
+@pytest.mark.parametrize("n_el", [1, 8, 40])
+def test_block_cholesky_solve_against_numpy(n_el):
+    """Reference: numpy.linalg.solve on the dense K."""
+    asm = assemble(_relaxed(n_el))
+    B = np.random.default_rng(1).normal(size=(3 * n_el, 3))
+    x = jax.jit(lambda K, B: block_cholesky_solve(block_cholesky(K), B))(asm.K_bands,
+                                                                      jnp.asarray(B))
+    assert rel(x, np.linalg.solve(np.asarray(asm.K), B)) < 1e-9
+
+
+@pytest.mark.parametrize("case", ["paper", "relaxed", "unsymmetric_fine"])
+def test_subspace_modes_against_scipy_eigh(case):
+    """Reference: scipy.linalg.eigh(K, M) - eigenvalues, shapes (sign-aligned), mass
+    normalisation, mode selection and the gap, for the lowest r bending modes."""
+    if case == "paper":
+        cfg = paper_config()
+    elif case == "relaxed":
+        cfg = _relaxed(8)
+    else:
+        cfg = _relaxed(beam=uniform_beam(n_elements=60, top_thickness=2e-3,
+                                         top_modulus=70e9))
+    asm = assemble(cfg)
+    K, M = np.asarray(asm.K), np.asarray(asm.M)
+    lam_ref, Phi_ref = sl.eigh(K, M)
+    sub = modal_model(asm, 3, method="subspace")
+    dense = modal_model(asm, 3, method="dense")
+    np.testing.assert_array_equal(np.asarray(sub.indices), np.asarray(dense.indices))
+    idx = np.asarray(dense.indices)
+    assert rel(np.asarray(sub.omega) ** 2, lam_ref[idx]) < 1e-10
+    T = np.asarray(sub.T)
+    assert np.allclose(T.T @ M @ T, np.eye(3), atol=1e-10)
+    assert rel(_aligned(T, Phi_ref[:, idx], M), Phi_ref[:, idx]) < 1e-8
+    assert rel(T, np.asarray(dense.T)) < 1e-8              # same sign convention
+    assert abs(float(sub.relative_gap) - float(dense.relative_gap)) < 1e-8
+    assert float(sub.residual) < 1e-9
+
+
+def test_full_spectrum_still_available():
+    """Reference: scipy.linalg.eigh(K, M) over every mode (spillover checks)."""
+    asm = assemble(_relaxed(8))
+    full = modal_model(asm, None)
+    lam_ref = sl.eigh(np.asarray(asm.K), np.asarray(asm.M), eigvals_only=True)
+    assert full.omega.shape == (24,)
+    assert rel(np.asarray(full.omega) ** 2, lam_ref) < 1e-10
+
+
+def test_warm_start_converges_in_fewer_steps():
+    """Reference: scipy.linalg.eigh(K, M); a base design's modes as the starting block
+    reach round-off in 2 steps where the cold start needs more."""
+    base = modal_model(assemble(paper_config()), 6, method="dense")
+    asm = assemble(_relaxed(8))
+    lam_ref = sl.eigh(np.asarray(asm.K), np.asarray(asm.M), eigvals_only=True)
+    solve = jax.jit(subspace_eigh, static_argnums=2, static_argnames="iterations")
+    warm, _, _ = solve(asm.K_bands, asm.M_bands, 10, iterations=2, start=base.T)
+    cold, _, _ = solve(asm.K_bands, asm.M_bands, 10, iterations=2)
+    err = lambda lam: rel(np.asarray(lam)[:4], lam_ref[:4])
+    assert err(warm) < 1e-11 and err(warm) < err(cold)
+
+
+def test_subspace_too_small_is_flagged():
+    """Reference: the invariant that a subspace holding too few converged modes gives
+    NaN (flag) rather than wrong modes, and the separation check refuses it."""
+    asm = assemble(_relaxed(8))
+    bad = modal_model(asm, 3, method="subspace", subspace=4)
+    assert np.isnan(float(bad.relative_gap)) and np.all(np.isnan(np.asarray(bad.omega)))
+    with pytest.raises(NearDegenerateModesError):
+        check_mode_separation(bad)
+
+
+def _modal_scalar(x, method):
+    cfg = _relaxed(8, centres=((x[0], 0.09), (0.12, x[1])), smoothing=4e-3)
+    asm = assemble(cfg)
+    mm = modal_model(asm, 3, method=method)
+    B = mm.T.T @ asm.H                               # modal input, sign-canonical
+    C = asm.P.T @ mm.T
+    return jnp.sum(jnp.log(mm.omega)) + jnp.sum(B * 1e3) + jnp.sum(C ** 2)
+
+
+def test_subspace_gradient_against_finite_differences():
+    """Reference: central finite differences (h = 1e-6 m) of a scalar of omega and of
+    the mode shapes (through B = T^T H, C = P^T T) in two patch centres."""
+    x0 = jnp.array([0.033, 0.168])
+    value = jax.jit(lambda x: _modal_scalar(x, "subspace"))
+    g = np.asarray(jax.jit(jax.grad(lambda x: _modal_scalar(x, "subspace")))(x0))
+    h = 1e-6
+    fd = np.array([(float(value(x0.at[i].add(h))) - float(value(x0.at[i].add(-h))))
+                   / (2 * h) for i in range(2)])
+    assert np.all(np.isfinite(g))
+    assert rel(g, fd) < 1e-5
+
+
+def test_vmapped_subspace_equals_loop():
+    """Reference: the unbatched solver; a vmapped batch (batch as the vector axis) is
+    the same computation."""
+    xs = jnp.array([[0.03, 0.17], [0.05, 0.15], [0.07, 0.13]])
+    one = lambda x: _modal_model(assemble(_relaxed(8, centres=((x[0], 0.09), (0.12, x[1])))),
+                                 3, method="subspace").omega
+    batched = jax.jit(jax.vmap(one))(xs)
+    single = jax.jit(one)
+    for i in range(3):
+        assert rel(batched[i], single(xs[i])) < 1e-13
