@@ -17,20 +17,28 @@ from jbeam.discretise import (
     SampledSystems,
     check_observable,
     controllability_index,
-    sampled_systems,
+    modal_sampled_systems,
 )
 from jbeam.errors import SamplingError, check_finite
 from jbeam.injection import (
+    eigenstructure_gain,
     full_pole_set,
     injection_poles,
-    parametric_injection_gain,
     robust_injection_gain,
     spectral_radius,
 )
 from jbeam.pof import LmiResult, pof_gain_lmi
 from jbeam.statespace import StateSpace
 
-__all__ = ["PofDesign", "coupled_modes", "design_pof", "restrict_modes"]
+__all__ = ["PofDesign", "coupled_modes", "designed_modes", "placeable_modes", "design_pof",
+           "restrict_modes", "FAST_DECAY", "VANISHED_DECAY"]
+
+#: a mode that decays by more than this factor within tau is a *fast stable mode*
+#: (PITFALLS 16): its poles are not moved - it keeps its open-loop pole in the placement
+FAST_DECAY = 1e-3
+#: below this decay within tau the sampled pole pair is numerically 0 (and coincident):
+#: such a mode, like an overdamped one, is left out of the placement (zero rows of G)
+VANISHED_DECAY = 1e-10
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,6 +102,30 @@ def coupled_modes(ss: StateSpace, *, rtol: float = 1e-9):
     return reached, seen
 
 
+def _restrict_systems(sy: SampledSystems, states, tau) -> SampledSystems:
+    rows = lambda M: jnp.asarray(np.asarray(M)[states])
+    return SampledSystems(Phi_tau=rows(sy.Phi_tau)[:, states], Gamma_tau=rows(sy.Gamma_tau),
+                          Phi=rows(sy.Phi)[:, states], Gamma=rows(sy.Gamma),
+                          Gamma_N=rows(sy.Gamma_N), tau=tau)
+
+
+def placeable_modes(ss: StateSpace, tau: float) -> np.ndarray:
+    """(r,) bool: modes that take part in the pole placement - coupled (reached and
+    seen), underdamped and not vanished within tau (``exp(-zeta omega tau) >
+    VANISHED_DECAY``). The others get zero rows of G and keep their open-loop poles."""
+    reached, seen = coupled_modes(ss)
+    zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
+    return reached & seen & (zeta < 1) & (zeta * omega * tau < -np.log(VANISHED_DECAY))
+
+
+def designed_modes(ss: StateSpace, tau: float) -> np.ndarray:
+    """(r,) bool: the modes whose poles a design moves - placeable and slow
+    (``exp(-zeta omega tau) > FAST_DECAY``). Placeable modes that are not designed keep
+    their open-loop poles in the placement (host)."""
+    zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
+    return placeable_modes(ss, tau) & (zeta * omega * tau < -np.log(FAST_DECAY))
+
+
 def restrict_modes(ss: StateSpace, keep) -> StateSpace:
     """The modal state space restricted to the modes ``keep`` (bool (r,) or indices)."""
     r = ss.A.shape[0] // 2
@@ -113,7 +145,8 @@ def restrict_modes(ss: StateSpace, keep) -> StateSpace:
 
 
 def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
-               gain: str = "robust", **lmi_options) -> PofDesign:
+               gain: str = "robust", frequency_ratio=None, designed=None,
+               **lmi_options) -> PofDesign:
     """Design G and K for ``ss`` sampled at ``tau`` with ``N`` sub-intervals.
 
     Args:
@@ -123,6 +156,9 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         target_damping: (r,) damping targets of the injection poles, in (0, 1).
         gain: ``"robust"`` (``place_poles``) or ``"parametric"`` (the JAX route with the
             default free vectors).
+        frequency_ratio: (r,) pole frequency over the open-loop frequency (default 1).
+        designed: (r,) bool or 0-based indices of the modes whose poles are moved
+            (default :func:`designed_modes`); the others keep their open-loop poles.
         **lmi_options: passed to :func:`jbeam.pof.pof_gain_lmi`.
 
     Raises:
@@ -143,53 +179,94 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         raise ValueError(f"target_damping={zeta_t.tolist()}: needs {r} entries in (0, 1)")
 
     notes = []
+    ratio = np.ones(r) if frequency_ratio is None else np.asarray(frequency_ratio, float)
+    if ratio.shape != (r,) or not np.all(ratio > 0):
+        raise ValueError(f"frequency_ratio={ratio.tolist()}: needs {r} entries > 0")
     reached, seen = coupled_modes(ss)
-    coupled = reached & seen
-    zeta_open = np.asarray(ss.zeta)
+    zeta_open, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
+    hz = omega / (2 * np.pi)
+    coupled = placeable_modes(ss, tau)
+    if designed is None:
+        moved = designed_modes(ss, tau)
+    else:
+        designed = np.asarray(designed)
+        moved = designed if designed.dtype == bool else np.isin(np.arange(r), designed)
+        if moved.shape != (r,):
+            raise ValueError(f"designed={designed.tolist()}: needs {r} flags or indices")
+        bad = np.flatnonzero(moved & ~coupled)
+        if bad.size:
+            raise SamplingError(f"designed mode {bad[0] + 1} ({hz[bad[0]]:.4g} Hz) cannot be "
+                                "placed: it must be reached by an actuator, seen by a sensor, "
+                                "underdamped and not vanish within tau")
+    for i in np.flatnonzero(coupled & ~moved):
+        decay = np.exp(-zeta_open[i] * omega[i] * tau)
+        notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz, zeta = {zeta_open[i]:.3g}) keeps its "
+                     f"open-loop pole" + (f": a fast stable mode, it decays by a factor "
+                                          f"{decay:.2g} within tau = {tau:g} s"
+                                          if decay < FAST_DECAY else ""))
+    # a mode that is not moved keeps its open-loop pole: target = open loop, ratio 1
+    zeta_t = np.where(moved, zeta_t, 0.0)
+    ratio = np.where(moved, ratio, 1.0)
     for i in np.flatnonzero(~coupled):
-        why = ("no actuator reaches it" if not reached[i] else "") + \
-              (" and " if not reached[i] and not seen[i] else "") + \
-              ("no sensor sees it" if not seen[i] else "")
-        if not zeta_open[i] > 0:
-            raise SamplingError(f"mode {i + 1} ({float(ss.omega[i]) / (2 * np.pi):.4g} Hz) "
-                                f"is unstable and uncoupled ({why}): no output feedback "
-                                "can stabilise it")
-        notes.append(f"mode {i + 1} ({float(ss.omega[i]) / (2 * np.pi):.4g} Hz) is "
-                     f"uncoupled ({why}); it is stable (zeta = {zeta_open[i]:.3g}), so the "
-                     "design is done on the coupled modes and it stays open loop")
+        if not (reached[i] and seen[i]):
+            why = ("no actuator reaches it" if not reached[i] else "") + \
+                  (" and " if not reached[i] and not seen[i] else "") + \
+                  ("no sensor sees it" if not seen[i] else "")
+            if not zeta_open[i] > 0:
+                raise SamplingError(f"mode {i + 1} ({hz[i]:.4g} Hz) is unstable and "
+                                    f"uncoupled ({why}): no output feedback can stabilise it")
+            notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz) is uncoupled ({why}); it is stable "
+                         f"(zeta = {zeta_open[i]:.3g}), so the design is done on the other "
+                         "modes and it stays open loop")
+        else:
+            decay = np.exp(-zeta_open[i] * omega[i] * tau)
+            kind = "overdamped" if zeta_open[i] >= 1 else f"gone (decays by {decay:.2g})"
+            notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz, zeta = {zeta_open[i]:.3g}) is a fast "
+                         f"stable mode, {kind} within tau = {tau:g} s: it is left out of the "
+                         "placement (zero rows of G) and keeps its open-loop pole")
     if not np.any(coupled):
         raise SamplingError("no mode is both reached by an actuator and seen by a sensor")
     sub = restrict_modes(ss, coupled)
-    full_sys = sampled_systems(ss.A, ss.B, tau, int(N))
-    # modal A is block diagonal, so the coupled modes' sampled systems are a restriction
+    full_sys = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, int(N))
+    # modal A is block diagonal, so a set of modes' sampled systems is a restriction:
+    # "coupled" (placeable) modes get poles; every *reached* mode enters Gamma_N K = G
+    # (an overdamped or vanished mode is reached: K must not drive it, so its zero rows
+    # of G are realised too)
+    restrict = lambda modes: _restrict_systems(full_sys, np.concatenate(
+        [np.flatnonzero(modes), r + np.flatnonzero(modes)]), tau)
     states = np.concatenate([np.flatnonzero(coupled), r + np.flatnonzero(coupled)])
-    rows = lambda M: jnp.asarray(np.asarray(M)[states])
-    sys_c = SampledSystems(Phi_tau=rows(full_sys.Phi_tau)[:, states],
-                           Gamma_tau=rows(full_sys.Gamma_tau), Phi=rows(full_sys.Phi)[:, states],
-                           Gamma=rows(full_sys.Gamma), Gamma_N=rows(full_sys.Gamma_N), tau=tau)
-    nu = controllability_index(np.asarray(sys_c.Phi), np.asarray(sys_c.Gamma))
+    sys_c = restrict(coupled)
+    sys_r = restrict(reached)
+    states_r = np.concatenate([np.flatnonzero(reached), r + np.flatnonzero(reached)])
+    nu = controllability_index(np.asarray(sys_r.Phi), np.asarray(sys_r.Gamma))
     if N < nu:
         raise SamplingError(f"N={N} is below the controllability index nu={nu} of the delta "
                             f"system: Gamma_N K = G is not solvable for every G; use N >= {nu}")
     check_observable(np.asarray(sys_c.Phi_tau), np.asarray(sub.C), np.asarray(sub.omega),
                      tau)
 
-    upper = np.asarray(injection_poles(sub.omega, sub.zeta, zeta_t[coupled], tau))
+    upper = np.asarray(injection_poles(sub.omega, sub.zeta, zeta_t[coupled], tau,
+                                       ratio[coupled]))
     poles = full_pole_set(upper)
     if gain == "robust":
         G_c = robust_injection_gain(np.asarray(sys_c.Phi_tau), np.asarray(sub.C), poles)
     else:
-        G_c = np.asarray(parametric_injection_gain(
-            sys_c.Phi_tau, sub.C, sub.omega, sub.zeta, jnp.asarray(zeta_t[coupled]), tau))
+        r_c = int(coupled.sum())
+        # a kept open-loop pole is the limit of the assignment (G leaves it alone); an
+        # exact one would make the solve singular, so it is approached to 1e-9
+        kept_c = (zeta_t[coupled] <= zeta_open[coupled]) & (ratio[coupled] == 1)
+        G_c = np.asarray(eigenstructure_gain(
+            sys_c.Phi_tau, sub.C, jnp.asarray(np.where(kept_c, upper * (1 - 1e-9), upper)),
+            sub.C[:, r_c:]))
     G = np.zeros((2 * r, ss.C.shape[0]))
     G[states] = G_c
     Phi_tau, Gamma_N, C = (np.asarray(a) for a in (full_sys.Phi_tau, full_sys.Gamma_N, ss.C))
     rho_G = spectral_radius(Phi_tau + G @ C)
-    lmi_c = pof_gain_lmi(np.asarray(sys_c.Phi_tau), np.asarray(sys_c.Gamma_N), G_c,
-                         np.asarray(sub.C), **lmi_options)
-    rho_K = spectral_radius(Phi_tau + Gamma_N @ lmi_c.K @ C)
-    lmi = dataclasses.replace(lmi_c, rho_K=rho_K)
-    kept = np.flatnonzero(coupled)[zeta_t[coupled] <= zeta_open[coupled]]
+    lmi_r = pof_gain_lmi(np.asarray(sys_r.Phi_tau), np.asarray(sys_r.Gamma_N), G[states_r],
+                         np.asarray(ss.C)[:, states_r], **lmi_options)
+    rho_K = spectral_radius(Phi_tau + Gamma_N @ lmi_r.K @ C)
+    lmi = dataclasses.replace(lmi_r, rho_K=rho_K)
+    kept = np.flatnonzero(moved & (zeta_t <= zeta_open) & (ratio == 1))
     if kept.size:
         notes.append("modes " + ", ".join(str(i + 1) for i in kept) + " already have more "
                      "damping than their target: their open-loop poles are kept")

@@ -27,7 +27,7 @@ from jbeam.pytree import pytree_dataclass
 
 __all__ = ["SampledSystems", "zoh", "sampled_systems", "lifted_input_matrix",
            "controllability_index", "check_observable", "unobservable_modes",
-           "equilibrate"]
+           "equilibrate", "oscillator_response", "modal_transition", "modal_sampled_systems"]
 
 
 @pytree_dataclass
@@ -227,3 +227,106 @@ def check_observable(Phi_tau, C, omega, tau, *, rtol: float = 1e-8) -> None:
         raise SamplingError(
             f"(Phi_tau, C) is not observable at tau={tau:g} s: lost {', '.join(parts)}; "
             + "; ".join(causes) + ".")
+
+
+# --- closed-form sampling of the modal model (SPEC §15) ------------------------------
+
+def oscillator_response(omega, zeta, t):
+    """``e^{-sigma t} c(t)`` and ``e^{-sigma t} s(t)`` of ``q'' + 2 zeta omega q' + omega^2 q``.
+
+    With ``sigma = zeta omega`` and ``lambda = omega^2 (1 - zeta^2)`` (either sign),
+    ``c = cos(sqrt(lambda) t)``, ``s = sin(sqrt(lambda) t) / sqrt(lambda)`` (cosh and
+    sinh for lambda < 0, a series near lambda t^2 = 0), so under-, critically and
+    overdamped modes are one smooth formula. Overdamped terms are written as
+    ``(e^{-(sigma - k) t} +- e^{-(sigma + k) t}) / 2`` so nothing overflows.
+
+    Args:
+        omega: natural frequencies [rad/s]; zeta: damping ratios (>= 0); t: times [s]
+            (all broadcast together).
+
+    Returns:
+        (Ec, Es): the two functions, Es in [s].
+    """
+    sigma = zeta * omega
+    lam = omega**2 * (1.0 - zeta**2)
+    x = lam * t**2
+    pos, neg = x > 1e-2, x < -1e-2
+    small = ~(pos | neg)
+    decay = jnp.exp(-sigma * t)
+    k_p = jnp.sqrt(jnp.where(pos, lam, 1.0))
+    k_n = jnp.sqrt(jnp.where(neg, -lam, 1.0))
+    slow = jnp.exp(-jnp.where(neg, sigma - k_n, 0.0) * t)
+    fast = jnp.exp(-jnp.where(neg, sigma + k_n, 0.0) * t)
+    xs = jnp.where(small, x, 0.0)
+    c_series = 1 - xs / 2 + xs**2 / 24 - xs**3 / 720 + xs**4 / 40320
+    s_series = t * (1 - xs / 6 + xs**2 / 120 - xs**3 / 5040 + xs**4 / 362880)
+    Ec = jnp.where(pos, decay * jnp.cos(k_p * t),
+                   jnp.where(neg, 0.5 * (slow + fast), decay * c_series))
+    Es = jnp.where(pos, decay * jnp.sin(k_p * t) / k_p,
+                   jnp.where(neg, 0.5 * (slow - fast) / k_n, decay * s_series))
+    return Ec, Es
+
+
+def modal_transition(omega, zeta, t):
+    """Per-mode ZOH blocks at time(s) t: ``(phi, gam)``.
+
+    ``phi[..., i] = [[qq, qv], [vq, vv]]`` is ``e^{A_i t}`` of mode i's oscillator
+    ``(q, qdot)`` and ``gam[..., i] = [gq, gv] = int_0^t e^{A_i s} ds [0; 1]``.
+    Shapes: t broadcast against (r,); phi (..., r, 2, 2), gam (..., r, 2).
+    """
+    t = jnp.asarray(t)[..., None]
+    Ec, Es = oscillator_response(omega, zeta, t)
+    sigma = zeta * omega
+    qq = Ec + sigma * Es
+    phi = jnp.stack([jnp.stack([qq, Es], -1),
+                     jnp.stack([-omega**2 * Es, Ec - sigma * Es], -1)], -2)
+    gam = jnp.stack([(1.0 - qq) / omega**2, Es], -1)
+    return phi, gam
+
+
+def _modal_blocks_to_state(phi):
+    """(r, 2, 2) per-mode blocks -> (2r, 2r) matrix in jbeam's state order (g, gdot)."""
+    return jnp.block([[jnp.diag(phi[:, 0, 0]), jnp.diag(phi[:, 0, 1])],
+                      [jnp.diag(phi[:, 1, 0]), jnp.diag(phi[:, 1, 1])]])
+
+
+def _modal_input(gam, B_modal):
+    """(r, 2) per-mode input responses and (r, m) modal input rows -> (2r, m)."""
+    return jnp.concatenate([gam[:, 0:1] * B_modal, gam[:, 1:2] * B_modal], axis=0)
+
+
+def modal_sampled_systems(omega, zeta, B_modal, tau, N, *, n_max: int | None = None
+                          ) -> SampledSystems:
+    """The tau and delta systems and Gamma_N of the modal model, in closed form (SPEC §15).
+
+    For ``A = [[0, I], [-diag(omega^2), -diag(2 zeta omega)]]`` and ``B = [0; B_modal]``
+    every matrix is a per-mode closed form (:func:`modal_transition`); it equals
+    :func:`sampled_systems` (balanced ``expm``) to round-off and is smooth in tau, omega
+    and zeta, including critically and overdamped modes.
+
+    Args:
+        omega: (r,) [rad/s]; zeta: (r,) damping ratios; B_modal: (r, m) modal inputs
+            (the lower half of B); tau: [s].
+        N: sub-intervals. A Python int, or - with ``n_max`` - a traced integer
+            ``1 <= N <= n_max``: then ``Gamma_N`` is (2r, n_max m) with the blocks of the
+            sub-intervals ``l >= N`` zero, so one compiled function serves every N.
+
+    Returns:
+        :class:`SampledSystems` (``Gamma_N`` padded when ``n_max`` is given).
+    """
+    width = N if n_max is None else n_max
+    dtype = jnp.result_type(omega)
+    Delta = tau / jnp.asarray(N).astype(dtype)
+    phi_tau, gam_tau = modal_transition(omega, zeta, tau)
+    phi_d, gam_d = modal_transition(omega, zeta, Delta)
+    l = jnp.arange(width)
+    k = jnp.maximum(N - 1 - l, 0).astype(dtype)               # block l = Phi^(N-1-l) Gamma
+    phi_k, _ = modal_transition(omega, zeta, k * Delta)       # (width, r, 2, 2)
+    blocks = jnp.einsum("lrij,rj->lri", phi_k, gam_d)         # (width, r, 2)
+    blocks = jnp.where((l < N)[:, None, None], blocks, 0.0)
+    Gamma_N = jnp.concatenate([_modal_input(blocks[i], B_modal) for i in range(width)],
+                              axis=1)
+    return SampledSystems(Phi_tau=_modal_blocks_to_state(phi_tau),
+                          Gamma_tau=_modal_input(gam_tau, B_modal),
+                          Phi=_modal_blocks_to_state(phi_d),
+                          Gamma=_modal_input(gam_d, B_modal), Gamma_N=Gamma_N, tau=tau)

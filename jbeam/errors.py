@@ -64,3 +64,7 @@ def check_finite(name: str, value) -> None:
     if not np.all(np.isfinite(arr)):
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         raise NonFiniteError(f"{name} has {bad} non-finite entries (NaN or inf)")
+
+
+class DesignFailedError(JBeamError, RuntimeError):
+    """The design step (G or K) failed for a configuration; the message says why."""

@@ -13,9 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config import Config
-from jbeam.design import PofDesign, design_pof
+from jbeam.design import PofDesign
 from jbeam.discretise import sampled_systems
-from jbeam.errors import check_finite
+from jbeam.errors import DesignFailedError, check_finite
 from jbeam.injection import spectral_radius
 from jbeam.modal import check_mode_separation, modal_model
 from jbeam.simulate import (
@@ -86,24 +86,49 @@ def closed_loop_results(design: PofDesign, *, n_periods: int | None = None,
 
 def design_config(config: Config, *, n_periods: int | None = None,
                   max_periods: int = 20_000, substeps: int = 4,
-                  saturate: bool | float = False, **design_options
-                  ) -> tuple[dict, PofDesign, dict[str, Trajectory]]:
-    """Model, POF design and closed-loop results of one configuration (``jbeam design``).
+                  saturate: bool | float = False, weights=None, r0: float | None = None,
+                  with_certificate: bool = False):
+    """Model, certified POF design and closed-loop results of one configuration.
+
+    The design goes through :func:`jbeam.certify.certify` (the one definition of
+    certified); the returned design carries the gain it proposes. ``results`` has the
+    SPEC §9 keys, ``"certified"``, ``"reasons"`` and ``"certification"`` (the
+    certificate's numbers). The simulated impulse is ``r0`` (default
+    ``config.disturbance_impulse``).
 
     ``saturate``: False (linear drive only), True (also simulate the K loop with every
     held voltage clipped at ``config.voltage_limit``) or a limit in V. The saturated run
     adds ``results["saturation"]`` (:func:`jbeam.simulate.saturation_summary`) and
     ``trajs["K_saturated"]``.
+
+    Returns:
+        ``(results, design, trajectories)``, plus the
+        :class:`~jbeam.certify.CertifiedDesign` with ``with_certificate=True``.
+
+    Raises:
+        JBeamError: the design step itself failed (no G or no K).
     """
+    from jbeam.certify import certify
+
     assembly, modal, ss = build_model(config)
     check_mode_separation(modal)
     full = state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
                        config.rayleigh_beta)
-    design = design_pof(ss, float(config.control.tau), config.control.N,
-                        np.asarray(config.control.target_damping), **design_options)
+    cd = certify(config, weights, models=(ss, full))
+    if cd.design is None:
+        raise DesignFailedError(cd.error)
+    design = cd.proposed_design()
+    r0 = float(config.disturbance_impulse) if r0 is None else float(r0)
     results, trajs = closed_loop_results(design, n_periods=n_periods,
                                          max_periods=max_periods, substeps=substeps,
-                                         full_order=full)
+                                         full_order=full, r0=r0)
+    results["peak_tip_m"] = {c: float(np.max(np.abs(np.asarray(t.w_tip))))
+                             for c, t in trajs.items()}
+    results.update({"certified": cd.certified, "reasons": list(cd.reasons),
+                    "certification": cd.summary(), "impulse_Ns": r0,
+                    "voltage_limit_V": float(config.voltage_limit),
+                    "over_voltage_limit": bool(max(results["peak_u_K"])
+                                               > float(config.voltage_limit))})
     # --- saturated drive (issue 11 item 3; owned by jbeam.simulate) ---------------------
     if saturate:
         limit = float(config.voltage_limit) if saturate is True else float(saturate)
@@ -112,4 +137,5 @@ def design_config(config: Config, *, n_periods: int | None = None,
             n_periods=round(results["horizon_s"] / design.tau), voltage_limit=limit,
             substeps=substeps, r0=results["r0"])
     # --- end saturated drive -----------------------------------------------------------
-    return {**design.summary(), **results}, design, trajs
+    res = {**design.summary(), **results}
+    return (res, design, trajs, cd) if with_certificate else (res, design, trajs)

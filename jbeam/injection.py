@@ -29,6 +29,7 @@ from jbeam.errors import PoleError, check_finite
 
 __all__ = ["pole_damping", "injection_poles", "validate_poles", "robust_injection_gain",
            "parametric_injection_gain", "default_free_vectors", "free_vectors_from_gain",
+           "eigenstructure_gain",
            "full_pole_set",
            "spectral_radius"]
 
@@ -38,18 +39,56 @@ def pole_damping(zeta_open, zeta_target):
     return jnp.maximum(jnp.asarray(zeta_target), jnp.asarray(zeta_open))
 
 
-def injection_poles(omega, zeta_open, zeta_target, tau):
+def injection_poles(omega, zeta_open, zeta_target, tau, frequency_ratio=None):
     """(r,) upper-half-plane discrete poles ``z_i = exp(s_i tau)`` (complex).
+
+    ``s_i = a_i omega_i (-zeta_i + j sqrt(1 - zeta_i^2))`` with
+    ``zeta_i = max(target, open)`` and ``a_i`` the frequency ratio (1 by default).
 
     Args:
         omega: (r,) natural frequencies [rad/s].
         zeta_open: (r,) open-loop damping ratios.
         zeta_target: (r,) target damping ratios in (0, 1).
         tau: sampling interval [s].
+        frequency_ratio: (r,) pole frequency over the open-loop frequency (> 0).
     """
     zeta = pole_damping(zeta_open, zeta_target)
-    s = jax.lax.complex(-zeta * omega, omega * jnp.sqrt(1.0 - zeta**2))
+    w = omega if frequency_ratio is None else omega * frequency_ratio
+    s = jax.lax.complex(-zeta * w, w * jnp.sqrt(1.0 - zeta**2))
     return jnp.exp(s * tau)
+
+
+def eigenstructure_gain(Phi_tau, C, poles_upper, F, keep=None, kept_vectors=None):
+    """Differentiable G (n, p) with ``eig(Phi_tau + G C) = {z_i, conj(z_i)}`` (JAX).
+
+    Parametric eigenstructure assignment: ``v_i = (z_i I - Phi_tau^T)^-1 C^T f_i``,
+    ``G^T = F V^-1``. Each pair (v_i, f_i) is normalised by ``||v_i||``, which leaves G
+    unchanged and makes a pole approaching an open-loop pole tend smoothly to "G leaves
+    that pole alone" (``f_i / ||v_i|| -> 0``). Needs ``n = 2 len(poles_upper)``.
+
+    Args:
+        Phi_tau: (n, n); C: (p, n); poles_upper: (n/2,) complex, Im >= 0, distinct;
+        F: (p, n/2) free vectors (real or complex).
+        keep: optional static (n/2,) bool - poles that stay open loop: their v_i is
+            the given left eigenvector of Phi_tau (``kept_vectors[:, i]``) and f_i = 0,
+            the exact limit of the formula (G does not touch that pole).
+    """
+    n = Phi_tau.shape[0]
+    cplx = lambda a: a if jnp.iscomplexobj(a) else jax.lax.complex(a, jnp.zeros_like(a))
+    Ft = cplx(F)
+    rhs = cplx(C.T) @ Ft                                              # (n, r)
+    Mz = poles_upper[:, None, None] * cplx(jnp.eye(n, dtype=Phi_tau.dtype)) \
+        - cplx(Phi_tau.T)[None]
+    v = jnp.linalg.solve(Mz, rhs.T[:, :, None])[..., 0].T             # (n, r)
+    scale = jnp.linalg.norm(v, axis=0)
+    v, Ft = v / scale, Ft / scale
+    if keep is not None:
+        keep = np.asarray(keep)
+        v = jnp.where(keep[None, :], kept_vectors, v)
+        Ft = jnp.where(keep[None, :], 0.0, Ft)
+    V = jnp.concatenate([v, jnp.conj(v)], axis=1)
+    Fc = jnp.concatenate([Ft, jnp.conj(Ft)], axis=1)
+    return jnp.real(jnp.linalg.solve(V.T, Fc.T))
 
 
 def validate_poles(poles, *, name: str = "poles") -> np.ndarray:

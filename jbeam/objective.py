@@ -1,37 +1,46 @@
-"""The differentiable design loss, documented in one place (SPEC §10).
+"""The design loss - the one quantity the optimiser descends and certification bounds.
 
-For a design (patch centres, injection-pole damping targets, optionally log tau) the
-pipeline is FE -> modes -> state space -> tau/delta systems -> parametric G -> surrogate
-K_mu -> closed loop ``M = Phi_tau + Gamma_N K C`` -> loss. The same closed-loop loss is
-evaluated with a certified (LMI) K and a robust G at fixed points.
+Pipeline (all ``jax.numpy``, differentiable): design variables -> FE -> modes -> modal
+state space -> closed-form tau/delta systems (:func:`jbeam.discretise.modal_sampled_systems`)
+-> injection gain G by eigenstructure assignment at the trained poles -> gain K ->
+closed loop ``M = Phi_tau + Gamma_N K C`` -> loss. On the gradient path K is the
+least-norm solution of ``Gamma_N K = G`` (:func:`jbeam.pof.pof_gain_surrogate`); at a
+fixed point :func:`jbeam.certify.certify` evaluates the *same* :func:`closed_loop_loss`
+with the gain it proposes (the LMI's K, or its LQ-optimal refinement). The gain is the
+only difference between the two paths, and it is reported at every fixed point.
 
-Quadratic costs have closed forms, so nothing is time-stepped. With ``x_k = x(k tau)``
-and every grid state of a period linear in ``x_k`` (``x_{k,l,q} = T_{l,q} x_k`` on the
-grid ``delta = Delta / s``), an impulse ``x_0 = E r0`` gives
+The loss. A tip impulse ``r0`` [N s] gives ``x_0 = E r0``; the POF loop holds
+``u(t) = K_l y(k tau)`` on sub-interval l of period k. With ``J_ref`` the open-loop tip
+energy of the *reference* design (exact, from the continuous Lyapunov equation; a fixed
+number per run), ``V_lim`` the drive limit and ``t_ref`` a fixed time::
 
-    J = sum_k x_k^T W x_k = x_0^T P x_0,   P = M^T P M + W   (discrete Lyapunov)
+    loss = int w_tip(t)^2 dt / J_ref                           tip energy      [1]
+         + effort_weight * int u^T u dt / (V_lim^2 t_ref)       control energy  [1]
+         + voltage_weight * sum_{k,l,j} relu(|u_klj| / (margin V_lim) - 1)^2
+         + overlap_weight * sum_{i<j} (overlap_ij / l_p)^2      patch overlap
+         + rho_weight * softplus(s (rho - rho_max)) / s          stability barrier
 
-which is the infinite-horizon limit of the simulated sums of :mod:`jbeam.simulate`
-(same grid). The loss, every term dimensionless::
+Both integrals run over ``[0, inf)`` and are exact up to a Gauss-Legendre rule with
+``quadrature`` nodes on every sub-interval (the state at a node is the closed-form ZOH
+response, so no time step enters): ``int = x_0^T P x_0`` with ``P = M^T P M + W`` (a
+discrete Lyapunov equation) and ``W`` the per-period cost of the state at the sampling
+instant. Nothing is normalised by tau, N or the mesh, so the loss compares designs with
+different tau, N and meshes on one scale. The voltage term is the exact-penalty form of
+the constraint ``|u| <= V_lim`` on the held voltages of the first ``voltage_periods``
+periods (where an impulse response peaks); ``margin < 1`` keeps the certified peak,
+checked over the whole response, inside the limit. ``rho`` is a smooth upper bound of the
+spectral radius (:func:`smooth_spectral_radius`); where ``rho >= 1`` the integrals
+diverge and the loss is ``1e3`` plus the barrier. The quadratic part (tip + effort) is
+what :func:`jbeam.references.lqr_bound` bounds from below.
 
-    loss = J_tip / J_ref                                  tip-displacement energy
-         + effort_weight  * J_u / (V_lim^2 tau)            control energy
-         + voltage_weight * mean(relu(|u| / V_lim - 1)^2)  soft voltage limit
-         + overlap_weight * sum_{i<j} (overlap_ij / l_p)^2 patch overlap
-         + rho_weight * softplus(k (rho - rho_max)) / k    spectral-radius barrier
-
-``J_ref`` is the open-loop tip energy of the reference design (so 1 = no better than
-open loop). ``|u|`` are the held voltages of the first ``voltage_periods`` periods
-(where the impulse response peaks). ``rho`` is estimated smoothly and GPU-friendly as
-``||M^(2^j)||^(1/2^j)`` by repeated normalised squaring (an upper bound that converges
-to the spectral radius). Where ``rho >= 1`` the Lyapunov sum diverges and the loss is
-the barrier plus a constant.
-
-Defaults (:class:`LossWeights`): a light tap ``r0 = 1e-4 N s``; ``V_lim = 200 V`` (a
-common PZT drive limit); ``effort_weight = 1e-2`` and ``voltage_weight = 1`` so that
-effort matters but tip energy leads within the limit; ``overlap_weight = 10`` (two
-fully overlapping patches cost 10, more than any performance gain); barrier at
-``rho_max = 0.999`` with sharpness ``k = 200``.
+Design variables (:class:`DesignParams`, unconstrained; bounds in :class:`DesignSpace`):
+patch centres squashed into the beam; for each *designed* mode (see
+:func:`jbeam.design.designed_modes`; the others keep their open-loop poles) the damping
+``zeta = zeta_open + (1 - zeta_open) sigmoid(raw)`` - never below the open loop - and the
+frequency ratio ``exp(log(ratio_max) tanh(raw))``; ``tau`` log-uniformly squashed into
+``[tau_min, tau_max]``. N is an integer argument (traced, ``<= n_max``), not a parameter.
+The free vectors f_i of the eigenstructure assignment are the default ones (each mode's
+velocity output column) and are not trained.
 """
 
 from __future__ import annotations
@@ -41,33 +50,52 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+import scipy.linalg as sl
 
 from jbeam.config import Config, Patches
-from jbeam.discretise import SampledSystems, sampled_systems, zoh
-from jbeam.injection import parametric_injection_gain
+from jbeam.discretise import SampledSystems, modal_sampled_systems, modal_transition
+from jbeam.injection import eigenstructure_gain, injection_poles
 from jbeam.pof import pof_gain_surrogate
 from jbeam.pytree import pytree_dataclass, static_field
 from jbeam.statespace import StateSpace, build_state_space
 
-__all__ = ["LossWeights", "DesignParams", "closed_loop_loss", "design_loss",
+__all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "design_loss",
            "params_from_config", "config_from_params", "smooth_spectral_radius",
-           "lyapunov_sum", "grid_weight", "overlap_penalty", "calibrated_weights"]
+           "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
+           "calibrated_weights", "open_loop_tip_energy", "default_space", "decode"]
 
 
 @pytree_dataclass
 class LossWeights:
-    """Weights and limits of the design loss (see the module docstring)."""
+    """Weights, limits and references of the design loss (see the module docstring).
+
+    Attributes:
+        r0: tip impulse [N s] (``config.disturbance_impulse``).
+        voltage_limit: V_lim [V] (``config.voltage_limit``).
+        tip_reference: J_ref [m^2 s], open-loop tip energy of the reference design.
+        effort_weight: weight of the control energy.
+        effort_time: t_ref [s] of the control-energy normalisation (fixed).
+        voltage_weight: weight of the voltage-limit penalty.
+        voltage_margin: the penalty acts above ``margin * V_lim``.
+        overlap_weight, rho_weight, rho_max, rho_sharpness: see the module docstring.
+        quadrature: Gauss-Legendre nodes per sub-interval (static).
+        voltage_periods: periods whose held voltages enter the penalty (static).
+        mu: regularisation of the least-norm surrogate K (static).
+    """
 
     r0: Any = 1e-4
     voltage_limit: Any = 200.0
+    tip_reference: Any = 1.0
     effort_weight: Any = 1e-2
-    voltage_weight: Any = 1.0
+    effort_time: Any = 0.01
+    voltage_weight: Any = 100.0
+    voltage_margin: Any = 0.97
     overlap_weight: Any = 10.0
     rho_weight: Any = 1.0
     rho_max: Any = 0.999
     rho_sharpness: Any = 200.0
-    tip_reference: Any = 1.0
-    substeps: int = static_field(default=2)
+    quadrature: int = static_field(default=8)
     voltage_periods: int = static_field(default=4)
     mu: float = static_field(default=1e-12)
 
@@ -79,14 +107,65 @@ class DesignParams:
     Attributes:
         actuator: (m,) raw actuator positions; centre = lo + (hi - lo) sigmoid(raw).
         sensor: (p,) raw sensor positions, same squashing.
-        damping: (r,) raw damping targets; zeta = sigmoid(raw) in (0, 1).
-        log_tau: log of the sampling interval [log s].
+        damping: (r,) raw pole damping; zeta = zeta_open + (1 - zeta_open) sigmoid(raw).
+        log_tau: raw sampling interval; tau log-uniform in [tau_min, tau_max].
+        frequency: (r,) raw pole frequency ratios (None = 1).
     """
 
     actuator: Any
     sensor: Any
     damping: Any
     log_tau: Any
+    frequency: Any = None
+
+
+@pytree_dataclass
+class DesignSpace:
+    """Bounds and static choices of the design variables.
+
+    Attributes:
+        tau_min, tau_max: bounds of tau [s].
+        ratio_max: pole frequency ratios lie in [1/ratio_max, ratio_max].
+        designed: 0-based designed modes (static tuple): their poles are trained.
+        placed: 0-based modes in the pole placement (static, a superset of ``designed``);
+            placed modes that are not designed keep their open-loop poles, the others
+            (overdamped, vanished) get zero rows of G.
+        n_max: width of the padded Gamma_N (static): N may be any integer <= n_max.
+    """
+
+    tau_min: Any
+    tau_max: Any
+    ratio_max: Any = 2.0
+    designed: tuple[int, ...] = static_field(default=(0,))
+    placed: tuple[int, ...] = static_field(default=(0,))
+    n_max: int = static_field(default=10)
+
+
+def default_space(base: Config, *, tau_bounds=None, n_max: int | None = None,
+                  ratio_max: float = 2.0, designed=None) -> DesignSpace:
+    """The design space around ``base`` (host): tau in ``tau_bounds`` (default
+    ``[tau / 4, 2 tau]``), N up to ``n_max`` (default ``base.control.N``), designed modes
+    by :func:`jbeam.design.designed_modes` at ``tau_min`` unless given (0-based)."""
+    from jbeam.design import designed_modes, placeable_modes
+
+    tau = float(base.control.tau)
+    lo, hi = tau_bounds if tau_bounds is not None else (tau / 4, 2 * tau)
+    if not 0 < lo <= tau <= hi:
+        raise ValueError(f"tau_bounds=({lo}, {hi}) s: need 0 < tau_min <= tau={tau} <= "
+                         "tau_max")
+    with jax.ensure_compile_time_eval():              # host work, also when called in jit
+        ss = build_state_space(base)
+        placed = tuple(int(i) for i in np.flatnonzero(placeable_modes(ss, hi)))
+        if designed is None:
+            dm = getattr(base.control, "designed_modes", None)
+            designed = (tuple(i - 1 for i in dm) if dm is not None else
+                        tuple(int(i) for i in np.flatnonzero(designed_modes(ss, lo))))
+    placed = tuple(sorted(set(placed) | set(designed)))
+    if not designed:
+        raise ValueError("no mode can be designed (none is coupled, underdamped and slow)")
+    return DesignSpace(tau_min=lo, tau_max=hi, ratio_max=ratio_max,
+                       designed=tuple(int(i) for i in designed), placed=placed,
+                       n_max=int(n_max if n_max is not None else base.control.N))
 
 
 def _bounds(config: Config):
@@ -94,27 +173,73 @@ def _bounds(config: Config):
     return lp / 2, config.beam.length - lp / 2
 
 
-def params_from_config(config: Config) -> DesignParams:
-    """The unconstrained parameters that reproduce ``config``'s centres, targets and tau."""
+def _logit(p):
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def params_from_config(config: Config, space: DesignSpace | None = None,
+                       zeta_open=None) -> DesignParams:
+    """The unconstrained parameters closest to ``config``'s centres, poles and tau.
+
+    A target at or below a mode's open-loop damping maps to 0.1 % above it (the trained
+    damping never falls below the open loop); ``zeta_open`` defaults to ``config``'s own.
+    """
+    space = space or default_space(config)
     lo, hi = _bounds(config)
-    logit = lambda p: jnp.log(p) - jnp.log1p(-p)
-    frac = lambda x: jnp.clip((jnp.asarray(x, float) - lo) / (hi - lo), 1e-6, 1 - 1e-6)
-    return DesignParams(actuator=logit(frac(config.patches.actuator_centres)),
-                        sensor=logit(frac(config.patches.sensor_centres)),
-                        damping=logit(jnp.asarray(config.control.target_damping, float)),
-                        log_tau=jnp.log(jnp.asarray(config.control.tau, float)))
+    frac = lambda x, a, b: jnp.clip((jnp.asarray(x, float) - a) / (b - a), 1e-6, 1 - 1e-6)
+    if zeta_open is None:
+        zeta_open = build_state_space(config).zeta
+    zeta_open = jnp.asarray(zeta_open)
+    zt = jnp.asarray(config.control.target_damping, float)
+    damping = _logit(frac(zt, zeta_open, 1.0).clip(1e-3, 1 - 1e-6))
+    ratio = jnp.asarray(config.frequency_ratio, float)
+    t = jnp.clip(jnp.log(ratio) / jnp.log(space.ratio_max), -1 + 1e-9, 1 - 1e-9)
+    tau = jnp.asarray(config.control.tau, float)
+    ft = jnp.clip((jnp.log(tau) - jnp.log(space.tau_min))
+                  / (jnp.log(space.tau_max) - jnp.log(space.tau_min)), 1e-6, 1 - 1e-6)
+    return DesignParams(actuator=_logit(frac(config.patches.actuator_centres, lo, hi)),
+                        sensor=_logit(frac(config.patches.sensor_centres, lo, hi)),
+                        damping=damping, log_tau=_logit(ft), frequency=jnp.arctanh(t))
 
 
-def config_from_params(params: DesignParams, base: Config, *, smoothing: float | None = None
-                       ) -> Config:
-    """``base`` with the centres, targets and tau that ``params`` encode (traceable)."""
+def decode(params: DesignParams, base: Config, space: DesignSpace):
+    """Physical variables of ``params``: (patches, tau [s], damping fraction (r,),
+    frequency ratio (r,)). Traceable."""
     lo, hi = _bounds(base)
     sq = lambda raw: lo + (hi - lo) * jax.nn.sigmoid(raw)
     patches = Patches(sq(params.actuator), sq(params.sensor), base.patches.length,
-                      base.patches.smoothing if smoothing is None else smoothing)
-    control = dataclasses.replace(base.control, tau=jnp.exp(params.log_tau),
-                                  target_damping=jax.nn.sigmoid(params.damping))
-    return dataclasses.replace(base, patches=patches, control=control)
+                      base.patches.smoothing)
+    log_lo, log_hi = jnp.log(space.tau_min), jnp.log(space.tau_max)
+    tau = jnp.exp(log_lo + (log_hi - log_lo) * jax.nn.sigmoid(params.log_tau))
+    ratio = (jnp.ones_like(params.damping) if params.frequency is None
+             else jnp.exp(jnp.log(space.ratio_max) * jnp.tanh(params.frequency)))
+    return patches, tau, jax.nn.sigmoid(params.damping), ratio
+
+
+def config_from_params(params: DesignParams, base: Config, space: DesignSpace | None = None,
+                       N: int | None = None) -> Config:
+    """``base`` with the centres, tau, poles (and N) that ``params`` encode (host).
+
+    Modes outside ``space.designed`` keep ``base``'s targets; designed modes get
+    ``zeta = zeta_open + (1 - zeta_open) sigmoid(raw)`` of the decoded design.
+    """
+    space = space or default_space(base)
+    patches, tau, frac, ratio = decode(params, base, space)
+    cfg = dataclasses.replace(base, patches=patches, control=dataclasses.replace(
+        base.control, tau=float(tau)))
+    zeta_open = np.asarray(build_state_space(cfg).zeta)
+    zt = np.asarray(base.control.target_damping, dtype=float).copy()
+    fr = np.asarray(base.frequency_ratio, dtype=float).copy()
+    d = list(space.designed)
+    zt[[i for i in space.placed if i not in d]] = 1e-6    # placed, not moved: open loop
+    zt[d] = zeta_open[d] + (1 - zeta_open[d]) * np.asarray(frac)[d]
+    fr[d] = np.asarray(ratio)[d]
+    extra = ({"designed_modes": tuple(i + 1 for i in d)}
+             if hasattr(cfg.control, "designed_modes") else {})
+    control = dataclasses.replace(
+        cfg.control, target_damping=zt, frequency_ratio=fr,
+        N=int(N if N is not None else base.control.N), **extra)
+    return dataclasses.replace(cfg, control=control)
 
 
 def smooth_spectral_radius(M, squarings: int = 14):
@@ -140,29 +265,49 @@ def lyapunov_sum(M, W):
     return jnp.linalg.solve(lhs, rhs).T.reshape(W.shape)
 
 
-def grid_weight(ss: StateSpace, sy: SampledSystems, K, Q, substeps: int):
-    """W with ``sum_{l,q} delta x_{k,l,q}^T Q x_{k,l,q} = x_k^T W x_k`` over one period.
+def tip_quadrature(ss: StateSpace, Delta, nodes: int):
+    """Tip displacement at Gauss-Legendre nodes of a sub-interval, in closed form.
 
-    ``x_{k,l,q}`` is the state at ``k tau + l Delta + q delta`` under POF gain K;
-    the grid and sums match :func:`jbeam.simulate.simulate_pof` with ``substeps``.
+    Returns ``(a, g, w)``: ``w_tip(t_q) = a_q x + g_q u`` for the state x at the start
+    of a sub-interval and the held input u; a (nodes, n), g (nodes, m), w (nodes,)
+    weights summing to ``Delta`` [s].
     """
-    N = sy.N
+    xi, wq = np.polynomial.legendre.leggauss(nodes)
+    t = Delta * (xi + 1) / 2                                          # (q,)
+    r = ss.omega.shape[0]
+    phi, gam = modal_transition(ss.omega, ss.zeta, t)               # (q, r, 2, 2), (q, r, 2)
+    ct = ss.C_tip[0, :r]
+    a = jnp.concatenate([ct * phi[:, :, 0, 0], ct * phi[:, :, 0, 1]], axis=1)
+    g = (ct * gam[:, :, 0]) @ ss.B[r:]
+    return a, g, Delta * jnp.asarray(wq / 2)
+
+
+def period_cost(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights, N=None):
+    """Per-period cost matrices ``(W_tip [m^2 s], W_u [V^2 s])`` of the state x_k at a
+    sampling instant: ``int_period w_tip^2 dt = x_k^T W_tip x_k`` (Gauss rule on each
+    sub-interval) and ``int_period u^T u dt = x_k^T W_u x_k`` (exact).
+
+    ``K`` is (n_cols m, p); with ``N`` given (traced), sub-intervals ``l >= N`` are padding.
+    """
     m, p = ss.B.shape[1], ss.C.shape[0]
-    K_l = K.reshape(N, m, p)
-    delta = sy.tau / (N * substeps)
-    Phi_d, Gam_d = zoh(ss.A, ss.B, delta)
+    cols = K.shape[0] // m
+    N_act = cols if N is None else jnp.asarray(N).astype(ss.A.dtype)
+    Delta = sy.tau / N_act
+    a, g, wq = tip_quadrature(ss, Delta, weights.quadrature)
     n = ss.A.shape[0]
     T = jnp.eye(n, dtype=ss.A.dtype)
-    W = jnp.zeros((n, n), ss.A.dtype)
-    for l in range(N):
+    W_tip = jnp.zeros((n, n), ss.A.dtype)
+    W_u = jnp.zeros((n, n), ss.A.dtype)
+    K_l = K.reshape(cols, m, p)
+    for l in range(cols):
         KC = K_l[l] @ ss.C
-        Tq, Gq = T, jnp.zeros_like(Gam_d)
-        for _ in range(substeps):
-            X = Tq + Gq @ KC
-            W = W + X.T @ Q @ X
-            Tq, Gq = Phi_d @ Tq, Phi_d @ Gq + Gam_d
-        T = sy.Phi @ T + sy.Gamma @ KC
-    return W * delta
+        on = 1.0 if N is None else (l < N).astype(ss.A.dtype)
+        H = a @ T + g @ KC                                            # (q, n)
+        W_tip = W_tip + on * (H.T * wq) @ H
+        W_u = W_u + on * Delta * KC.T @ KC
+        T_next = sy.Phi @ T + sy.Gamma @ KC
+        T = T_next if N is None else jnp.where(l < N, T_next, T)
+    return W_tip, W_u
 
 
 def overlap_penalty(centres, length):
@@ -175,86 +320,103 @@ def overlap_penalty(centres, length):
 
 
 def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights,
-                     centres=None, patch_length=None):
+                     centres=None, patch_length=None, N=None):
     """The design loss for a given gain K; returns (loss, dict of its terms).
 
     Args:
-        ss: modal state space; sy: its tau/delta systems (with ``tau`` attached).
-        K: (N m, p) POF gain [V/V] (surrogate or certified).
+        ss: modal state space; sy: its tau/delta systems (``Gamma_N`` padded if N given).
+        K: (N m, p) POF gain [V/V] (surrogate, LMI or refined); block l on sub-interval l.
         weights: :class:`LossWeights`.
         centres, patch_length: all patch centres [m] and l_p for the overlap term.
+        N: active sub-intervals when ``K``/``Gamma_N`` are padded (traced int).
     """
     M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
     rho = smooth_spectral_radius(M)
     x0 = ss.E[:, 0] * weights.r0
-    Q_tip = ss.C_tip.T @ ss.C_tip
-    W_tip = grid_weight(ss, sy, K, Q_tip, weights.substeps)
-    Delta = sy.tau / sy.N
-    W_u = Delta * ss.C.T @ K.T @ K @ ss.C
+    W_tip, W_u = period_cost(ss, sy, K, weights, N)
     stable = rho < 1.0
     M_safe = jnp.where(stable, M, 0.5 * M / rho)
-    # one factorisation for both sums (two batched solves in one graph have hung the
-    # XLA CPU runtime at batch >= 160 where one did not)
     P_tip, P_u = lyapunov_sum(M_safe, jnp.stack([W_tip, W_u]))
     J_tip, J_u = x0 @ P_tip @ x0, x0 @ P_u @ x0
-    # held voltages over the first periods
-    N = sy.N
     m, p = ss.B.shape[1], ss.C.shape[0]
     xs = [x0]
     for _ in range(weights.voltage_periods - 1):
         xs.append(M @ xs[-1])
-    u = jnp.stack([(K.reshape(N, m, p) @ (ss.C @ x)) for x in xs])     # (P, N, m)
-    volt = jnp.mean(jax.nn.relu(jnp.abs(u) / weights.voltage_limit - 1.0) ** 2)
-    k = weights.rho_sharpness
-    barrier = jax.nn.softplus(k * (rho - weights.rho_max)) / k
+    K_l = K.reshape(-1, m, p)
+    u = jnp.stack([K_l @ (ss.C @ x) for x in xs])                    # (P, cols, m)
+    V = weights.voltage_limit
+    volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (weights.voltage_margin * V) - 1.0) ** 2)
+    s = weights.rho_sharpness
+    barrier = jax.nn.softplus(s * (rho - weights.rho_max)) / s
     overlap = (jnp.zeros((), M.dtype) if centres is None
                else overlap_penalty(centres, patch_length))
     terms = {
         "tip": J_tip / weights.tip_reference,
-        "effort": weights.effort_weight * J_u / (weights.voltage_limit**2 * sy.tau),
+        "effort": weights.effort_weight * J_u / (V**2 * weights.effort_time),
         "voltage": weights.voltage_weight * volt,
         "overlap": weights.overlap_weight * overlap,
         "barrier": weights.rho_weight * barrier,
     }
-    total = terms["tip"] + terms["effort"] + terms["voltage"] + terms["overlap"] \
-        + terms["barrier"]
+    quadratic = terms["tip"] + terms["effort"]
+    total = quadratic + terms["voltage"] + terms["overlap"] + terms["barrier"]
     total = jnp.where(stable, total, 1e3 + terms["barrier"] + terms["overlap"])
-    aux = {**terms, "rho": rho, "J_tip": J_tip, "J_u": J_u,
+    aux = {**terms, "quadratic": quadratic, "rho": rho, "J_tip": J_tip, "J_u": J_u,
            "peak_u": jnp.max(jnp.abs(u)), "loss": total}
     return total, aux
 
 
 def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
-                free_vectors=None, train_tau: bool = False):
-    """The full differentiable pipeline: params -> loss (and its terms).
+                space: DesignSpace | None = None, N=None):
+    """The whole differentiable pipeline: params (and N) -> (loss, terms).
 
     Args:
         params: :class:`DesignParams`.
-        base: the fixed part of the design (materials, mesh, N, patch length, smoothing).
+        base: the fixed part of the design (materials, mesh, patch length, smoothing).
         weights: :class:`LossWeights`.
-        free_vectors: optional (p, r) f_i of the parametric G (trained or fixed).
-        train_tau: if False, tau is ``base.control.tau`` and ``params.log_tau`` is ignored.
+        space: :class:`DesignSpace` (default :func:`default_space` of ``base``, host).
+        N: sub-intervals, a traced integer ``<= space.n_max`` (default ``base.control.N``).
     """
-    config = config_from_params(params, base)
-    if not train_tau:
-        config = dataclasses.replace(config, control=dataclasses.replace(
-            config.control, tau=base.control.tau))
+    space = space or default_space(base)
+    N = jnp.asarray(base.control.N if N is None else N)
+    patches, tau, frac, ratio = decode(params, base, space)
+    config = dataclasses.replace(base, patches=patches,
+                                 control=dataclasses.replace(base.control, tau=tau))
     ss = build_state_space(config)
-    tau = config.control.tau
-    sy = sampled_systems(ss.A, ss.B, tau, config.control.N)
-    G = parametric_injection_gain(sy.Phi_tau, ss.C, ss.omega, ss.zeta,
-                                  config.control.target_damping, tau, free_vectors)
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=space.n_max)
+    d = np.asarray(space.placed)
+    moved = np.isin(d, space.designed)
+    states = np.concatenate([d, r + d])
+    zo, w = ss.zeta[d], ss.omega[d]
+    zeta = jnp.where(moved, zo + (1.0 - zo) * frac[d], zo)
+    poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
+    # left eigenvector of a kept mode's pole, in the placed modes' (q, qdot) coordinates
+    lam_plus_2sigma = jax.lax.complex(zo * w, w * jnp.sqrt(jnp.where(moved, 0.5, 1 - zo**2)))
+    eye = jnp.eye(d.size, dtype=w.dtype)
+    left = jnp.concatenate([lam_plus_2sigma * eye, eye], axis=0).astype(lam_plus_2sigma.dtype)
+    G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], ss.C[:, states], poles,
+                              ss.C[:, r + d], keep=~moved, kept_vectors=left)
+    G = jnp.zeros((2 * r, ss.C.shape[0]), G_d.dtype).at[states].set(G_d)
     K = pof_gain_surrogate(sy.Gamma_N, G, weights.mu)
-    centres = jnp.concatenate([config.patches.actuator_centres,
-                               config.patches.sensor_centres])
-    return closed_loop_loss(ss, sy, K, weights, centres, config.patches.length)
+    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+    loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patches.length, N)
+    return loss, {**aux, "tau": tau, "N": N}
+
+
+def open_loop_tip_energy(ss: StateSpace, r0: float) -> float:
+    """``int_0^inf w_tip^2 dt`` [m^2 s] of the open-loop impulse response (host, exact:
+    continuous Lyapunov equation ``A^T P + P A + C_tip^T C_tip = 0``)."""
+    A, Ct = np.asarray(ss.A), np.asarray(ss.C_tip)
+    P = sl.solve_continuous_lyapunov(A.T, -Ct.T @ Ct)
+    x0 = np.asarray(ss.E)[:, 0] * r0
+    return float(x0 @ P @ x0)
 
 
 def calibrated_weights(base: Config, weights: LossWeights | None = None) -> LossWeights:
-    """``weights`` with ``tip_reference`` = the open-loop tip energy of ``base`` (host)."""
+    """``weights`` with the disturbance and voltage limit of ``base`` and ``tip_reference``
+    = its open-loop tip energy (host)."""
     weights = weights or LossWeights()
-    ss = build_state_space(base)
-    sy = sampled_systems(ss.A, ss.B, base.control.tau, base.control.N)
-    K0 = jnp.zeros((base.control.N * ss.B.shape[1], ss.C.shape[0]), ss.A.dtype)
-    _, aux = closed_loop_loss(ss, sy, K0, dataclasses.replace(weights, tip_reference=1.0))
-    return dataclasses.replace(weights, tip_reference=float(aux["J_tip"]))
+    r0 = float(base.disturbance_impulse)
+    J = open_loop_tip_energy(build_state_space(base), r0)
+    return dataclasses.replace(weights, r0=r0, voltage_limit=float(base.voltage_limit),
+                               tip_reference=J)

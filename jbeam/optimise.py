@@ -1,452 +1,510 @@
-"""The outer optimiser: gradients on placement and poles, the LMI at fixed points (SPEC §10).
+"""The outer optimiser: many starts at once, every design variable, a certified answer.
 
-Stages run over ``N in {nu, ..., N_max}`` (one compilation of
-``jax.jit(jax.value_and_grad(design_loss))`` per N). Each stage runs optax (Adam by
-default) on :class:`~jbeam.objective.DesignParams` - patch centres squashed into their
-bounds and per-mode damping targets - starting from the best design so far. At the end
-of every stage (a *fixed point*) the patches are snapped to the nearest discrete layout,
-the poles are placed robustly, the LMI is solved in cvxpy, and the design is re-evaluated
-exactly with the certified K; both the surrogate and the certified numbers are recorded.
+One run (:func:`optimise`):
 
-Long runs never lose work: a checkpoint (parameters, optimiser state, history, stage,
-step, fixed points) is written atomically every ``checkpoint_every`` steps and at every
-stage end; ``resume=True`` continues from it to the same result an uninterrupted run
-reaches. A NaN or inf loss or gradient stops the run cleanly with the best design so far.
+1. **Starts.** ``settings.starts`` designs: the base configuration (the paper's layout)
+   and random ones (centres, pole damping and frequency, tau, N; seeded).
+2. **Gradient phase.** Adam on the batch of :class:`~jbeam.objective.DesignParams`
+   with ``jit(vmap(value_and_grad(design_loss)))`` in blocks of ``settings.block``. N is
+   a traced integer (``Gamma_N`` padded to ``n_max``), so *one* compilation serves every
+   N. Every ``settings.n_every`` steps each start tries ``N - 1`` and ``N + 1`` (one
+   batched forward call) and moves where the loss is lower; Adam's state is kept, since
+   the continuous parameters mean the same thing at every N (the continuation the
+   issue asks for). A start whose loss or gradient is not finite is frozen; the run
+   stops cleanly if every start is.
+3. **Discrete answers.** Where patches are element-sized, each start's best design is
+   snapped to elements by an optimal assignment (``linear_sum_assignment``), then a
+   discrete local search (moves of one element, actuator/sensor swaps, N +- 1) runs
+   to a local optimum, each round one batched call.
+4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
+   :func:`jbeam.certify.certify` (LMI, LQ-optimal refinement of K, Lyapunov
+   certificate, full-order stability, voltage limit); the best *certified* one wins.
+
+Long runs are safe: a checkpoint (``checkpoint.json`` + ``checkpoint.npz``: plain data,
+never a pickle) is written atomically every ``settings.checkpoint_every`` steps and on
+SIGINT; ``resume=True`` continues to the result an uninterrupted run reaches, and refuses
+a checkpoint whose hash (configuration, weights, settings) differs.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
+import hashlib
 import json
 import os
-import pickle
 import sys
+import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-import scipy.linalg as sl
+from scipy.optimize import linear_sum_assignment
 
+from jbeam.certify import CertifiedDesign, certify
 from jbeam.config import Config, Patches
 from jbeam.design import design_pof
-from jbeam.discretise import sampled_systems, zoh
 from jbeam.errors import JBeamError
-from jbeam.evaluate import closed_loop_results
 from jbeam.objective import (
     DesignParams,
+    DesignSpace,
     LossWeights,
     calibrated_weights,
-    closed_loop_loss,
     config_from_params,
+    default_space,
     design_loss,
     params_from_config,
 )
-from jbeam.statespace import StateSpace, build_state_space
+from jbeam.references import discrete_layouts, optax_promotion
+from jbeam.statespace import build_state_space
 
-__all__ = ["OptimiseSettings", "optimise", "snap_layout", "certify", "lqr_bound",
-           "optimal_pof_gain", "discrete_layouts", "layout_params", "exhaustive_search",
-           "optimise_to_json", "snap_patches"]
+__all__ = ["OptimiseSettings", "OptimiseResult", "optimise", "snap_layout", "batch_loss",
+           "local_search", "exhaustive_search", "layout_params", "run_hash",
+           "InterruptedRun"]
 
 
 @dataclasses.dataclass(frozen=True)
 class OptimiseSettings:
-    """Settings of :func:`optimise`.
+    """Settings of :func:`optimise` (all part of the checkpoint hash).
 
     Attributes:
-        steps: Adam steps per N stage.
-        learning_rate: Adam step size (on the unconstrained parameters).
-        n_max: largest N searched (N runs over nu..n_max); None = the base design's N.
+        starts: designs optimised in parallel (the base design is the first).
+        steps: Adam steps.
+        learning_rate: Adam step size on the unconstrained parameters.
+        block: designs per vmapped call.
+        n_max: largest N (default the base's N); N runs over nu..n_max.
+        tau_bounds: (tau_min, tau_max) [s] (default (tau/4, 2 tau) of the base).
+        n_every: steps between the N +- 1 moves.
         checkpoint_every: steps between checkpoints.
-        smoothing_fraction: patch-edge smoothing sigma as a fraction of the element
-            length, so gradients do not vanish (0.25 by default).
-        certify_periods: tau periods simulated for the certified metrics.
+        certify_top: distinct candidates certified at the end.
+        refine_steps: LQ-optimal refinement steps of K at certification.
+        local_rounds: rounds of discrete local search (0 = none).
+        seed: seed of the random starts.
     """
 
-    steps: int = 30
+    starts: int = 8
+    steps: int = 120
     learning_rate: float = 0.05
+    block: int = 8
     n_max: int | None = None
+    tau_bounds: tuple[float, float] | None = None
+    n_every: int = 20
     checkpoint_every: int = 10
-    smoothing_fraction: float = 0.25
-    certify_periods: int = 2000
+    certify_top: int = 3
+    refine_steps: int = 150
+    local_rounds: int = 6
+    seed: int = 0
 
     def __post_init__(self):
-        if self.steps < 1:
-            raise ValueError(f"steps={self.steps}: must be >= 1")
-        if not self.learning_rate > 0:
-            raise ValueError(f"learning_rate={self.learning_rate}: must be > 0")
-        if self.checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every={self.checkpoint_every}: must be >= 1")
+        for name in ("starts", "steps", "block", "n_every", "checkpoint_every",
+                     "certify_top"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}={v!r}: must be an integer >= 1")
+        for name in ("refine_steps", "local_rounds", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}={v!r}: must be an integer >= 0")
+        if not (isinstance(self.learning_rate, (int, float)) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
 
 
-def _optax_promotion():
-    """optax mixes its int32 step count with floats; allow that even under strict
-    dtype promotion (which the tests turn on to catch float32 leaks in jbeam itself)."""
-    return jax.numpy_dtype_promotion("standard")
+class InterruptedRun(JBeamError):
+    """SIGINT during :func:`optimise`: the checkpoint is written; resume to continue."""
 
 
-def _to_numpy(tree):
-    return jax.tree_util.tree_map(lambda a: np.asarray(a), tree)
+@dataclasses.dataclass(frozen=True)
+class OptimiseResult:
+    """What :func:`optimise` returns.
+
+    Attributes:
+        best: the best certified design (None if none certified).
+        candidates: every certified candidate, best first.
+        history: (starts, steps) loss of each start at each step.
+        N_history: (starts, steps) N of each start.
+        winner: index of the start the best candidate came from.
+        space, weights, settings: what the run used; nu: controllability index.
+        evaluations: designs evaluated (loss or loss + gradient).
+        stopped: why the gradient phase stopped early (None if it did not).
+        seconds: wall time [s].
+    """
+
+    best: CertifiedDesign | None
+    candidates: list
+    history: np.ndarray
+    N_history: np.ndarray
+    winner: int | None
+    space: DesignSpace
+    weights: LossWeights
+    settings: OptimiseSettings
+    nu: int
+    evaluations: int
+    stopped: str | None
+    seconds: float
+    evaluate: object = dataclasses.field(default=None, repr=False, compare=False)
 
 
-def _save_atomic(path: Path, obj) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("wb") as fh:
-        pickle.dump(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+# --- batched evaluation ------------------------------------------------------------
+
+def _stack(items):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+
+
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: int):
+    """``f(params_batch, N_batch) -> (loss (B,), grad)`` over any batch size, in blocks
+    of ``block`` through one compiled ``jit(vmap(value_and_grad))``."""
+    single = lambda p, N: design_loss(p, base, weights, space=space, N=N)[0]
+    vg = jax.jit(jax.vmap(jax.value_and_grad(single)))
+
+    def run(params, N):
+        n = int(np.shape(N)[0])
+        pad = (-n) % block
+        if pad:
+            params = jax.tree_util.tree_map(
+                lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), params)
+            N = np.concatenate([N, np.repeat(N[-1:], pad)])
+        losses, grads = [], []
+        for i in range(0, n + pad, block):
+            blk = jax.tree_util.tree_map(lambda a: a[i:i + block], params)
+            loss, g = vg(blk, jnp.asarray(N[i:i + block]))
+            losses.append(np.asarray(loss))
+            grads.append(g)
+        grad = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *grads)
+        return np.concatenate(losses)[:n], grad
+
+    return run
+
+
+# --- discrete layouts ----------------------------------------------------------------
+
+def element_sized(config: Config) -> bool:
+    """Patches exactly one element long (a discrete layout is meaningful)."""
+    l = float(config.beam.length) / config.beam.n_elements
+    return abs(float(config.patches.length) - l) <= 1e-9 * l
 
 
 def snap_layout(centres, n_elements: int, length: float) -> list[int]:
-    """Nearest discrete layout: 1-based distinct elements, assigned greedily by distance."""
-    l = length / n_elements
-    mids = (np.arange(n_elements) + 0.5) * l
+    """Nearest discrete layout: distinct 1-based elements by an optimal assignment
+    (minimum total squared distance between centres and element mid-points)."""
     centres = np.asarray(centres, dtype=float)
-    cost = np.abs(centres[:, None] - mids[None, :])
-    taken, out = set(), [0] * len(centres)
-    for flat in np.argsort(cost, axis=None):
-        i, e = divmod(int(flat), n_elements)
-        if out[i] == 0 and e not in taken:
-            out[i] = e + 1
-            taken.add(e)
-        if all(out):
-            break
+    mids = (np.arange(n_elements) + 0.5) * length / n_elements
+    rows, cols = linear_sum_assignment((centres[:, None] - mids[None, :]) ** 2)
+    out = np.empty(centres.size, dtype=int)
+    out[rows] = cols + 1
+    return out.tolist()
+
+
+def layout_params(params: DesignParams, base: Config, actuators, sensors) -> DesignParams:
+    """``params`` with the centres moved to element mid-points (1-based elements)."""
+    l = float(base.beam.length) / base.beam.n_elements
+    lp = float(base.patches.length)
+    lo, hi = lp / 2, float(base.beam.length) - lp / 2
+    raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
+        ((np.asarray(els) - 0.5) * l - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
+    return dataclasses.replace(params, actuator=raw(actuators), sensor=raw(sensors))
+
+
+def _neighbours(act, sen, n_el):
+    """Layouts one move away: a patch to an adjacent free element, or an actuator and
+    a sensor exchanged."""
+    out = []
+    both = act + sen
+    for k in range(len(both)):
+        for step in (-1, 1):
+            e = both[k] + step
+            if 1 <= e <= n_el and e not in both:
+                new = list(both)
+                new[k] = e
+                out.append((sorted(new[:len(act)]), sorted(new[len(act):])))
+    for i in range(len(act)):
+        for j in range(len(sen)):
+            a, s = list(act), list(sen)
+            a[i], s[j] = sen[j], act[i]
+            out.append((sorted(a), sorted(s)))
     return out
 
 
-def snap_patches(patches: Patches, beam) -> tuple[list[int], list[int]]:
-    """(actuator elements, sensor elements) of the nearest discrete layout: one joint
-    :func:`snap_layout` of all patches, so no two patches share an element."""
-    act = np.asarray(patches.actuator_centres, dtype=float)
-    both = snap_layout(np.concatenate([act, np.asarray(patches.sensor_centres, dtype=float)]),
-                       beam.n_elements, float(beam.length))
-    return both[:act.size], both[act.size:]
+def local_search(evaluate, params, base: Config, act, sen, N: int, nu: int, n_max: int,
+                 rounds: int) -> tuple[list, list, int, float, int]:
+    """Discrete hill climbing from ``(act, sen, N)`` with the continuous variables of
+    ``params`` fixed; each round evaluates every neighbour (layout moves x N +- 1) in one
+    batched call. Returns (act, sen, N, loss, evaluations)."""
+    n_el = base.beam.n_elements
+    p0 = layout_params(params, base, act, sen)
+    cur = float(evaluate(_stack([p0]), np.asarray([N]))[0][0])
+    evals = 1
+    for _ in range(rounds):
+        cands = [(a, s, n) for a, s in _neighbours(act, sen, n_el) for n in (N,)]
+        cands += [(act, sen, n) for n in (N - 1, N + 1) if nu <= n <= n_max]
+        cands += [(a, s, n) for a, s in _neighbours(act, sen, n_el) for n in (N - 1, N + 1)
+                  if nu <= n <= n_max]
+        batch = _stack([layout_params(params, base, a, s) for a, s, _ in cands])
+        losses = evaluate(batch, np.asarray([n for _, _, n in cands]))[0]
+        evals += len(cands)
+        losses = np.where(np.isfinite(losses), losses, np.inf)
+        k = int(np.argmin(losses))
+        if not losses[k] < cur * (1 - 1e-12):
+            break
+        act, sen, N, cur = cands[k][0], cands[k][1], cands[k][2], float(losses[k])
+    return act, sen, N, cur, evals
 
 
-def layout_params(base: Config, actuators, sensors, damping=None) -> DesignParams:
-    """DesignParams of a discrete layout (element numbers), targets of ``base``."""
-    p = Patches.from_elements(base.beam, actuators, sensors, base.patches.length)
-    cfg = dataclasses.replace(base, patches=dataclasses.replace(
-        p, smoothing=base.patches.smoothing))
-    params = params_from_config(cfg)
-    return params if damping is None else dataclasses.replace(params, damping=damping)
+def exhaustive_search(evaluate, params, base: Config, N: int):
+    """The surrogate loss of every discrete layout at ``params``' poles and tau and at
+    N (one batched call per block). Returns (layouts, losses) sorted best first."""
+    layouts = list(discrete_layouts(base.beam.n_elements, base.patches.n_actuators,
+                                    base.patches.n_sensors))
+    batch = _stack([layout_params(params, base, a, s) for a, s in layouts])
+    losses = evaluate(batch, np.full(len(layouts), N))[0]
+    losses = np.where(np.isfinite(losses), losses, np.inf)
+    order = np.argsort(losses, kind="stable")
+    return [layouts[i] for i in order], losses[order]
 
 
-def discrete_layouts(n_elements: int, m: int = 2, p: int = 2):
-    """Every placement of m actuators and p sensors on distinct elements (unordered)."""
-    for act in itertools.combinations(range(1, n_elements + 1), m):
-        rest = [e for e in range(1, n_elements + 1) if e not in act]
-        for sen in itertools.combinations(rest, p):
-            yield list(act), list(sen)
+# --- checkpoints -----------------------------------------------------------------------
+
+def _fingerprint(tree) -> str:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return json.dumps([str(treedef)] + [np.asarray(x, dtype=float).round(15).tolist()
+                                        for x in leaves])
 
 
-def certify(base: Config, actuators, sensors, target_damping, N: int,
-            weights: LossWeights, *, periods: int = 2000) -> dict:
-    """Fixed point: the discrete layout, G, the LMI K, exact re-evaluation (host).
+def run_hash(base: Config, weights: LossWeights, space: DesignSpace,
+             settings: OptimiseSettings) -> str:
+    """sha256 of everything that defines a run (a resume must match it)."""
+    text = "|".join([_fingerprint(base), _fingerprint(weights), _fingerprint(space),
+                     json.dumps(dataclasses.asdict(settings), sort_keys=True, default=str)])
+    return hashlib.sha256(text.encode()).hexdigest()
 
-    G is placed both robustly (``place_poles``) and by the parametric route with the
-    gradient path's free vectors; each is certified by the LMI and re-evaluated with the
-    certified K; the better certified design is reported, with both losses.
-    """
-    patches = Patches.from_elements(base.beam, actuators, sensors, base.patches.length)
-    cfg = dataclasses.replace(base, patches=patches,
-                              control=dataclasses.replace(base.control, N=N,
-                                                          target_damping=np.asarray(
-                                                              target_damping)))
-    ss = build_state_space(cfg)
-    tau = float(cfg.control.tau)
-    out = {"actuators": list(map(int, actuators)), "sensors": list(map(int, sensors)),
-           "actuator_centres_m": np.asarray(patches.actuator_centres).tolist(),
-           "sensor_centres_m": np.asarray(patches.sensor_centres).tolist(),
-           "target_damping": np.asarray(target_damping).tolist(), "N": int(N), "tau": tau}
-    sy = sampled_systems(ss.A, ss.B, tau, N)
-    routes = {}
-    for gain in ("robust", "parametric"):
-        try:
-            d = design_pof(ss, tau, N, np.asarray(target_damping), gain=gain)
-        except JBeamError as exc:
-            routes[gain] = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-            continue
-        loss, aux = closed_loop_loss(ss, sy, jnp.asarray(d.K), weights)
-        routes[gain] = {"ok": True, "design": d, "loss": float(loss),
-                        "terms": {k: float(v) for k, v in aux.items()}}
-    ok = {g: r for g, r in routes.items() if r["ok"]}
-    out["certified_loss_by_G"] = {g: r.get("loss") for g, r in routes.items()}
-    if not ok:
-        return {**out, "ok": False, "error": "; ".join(r["error"] for r in routes.values())}
-    gain = min(ok, key=lambda g: ok[g]["loss"])
-    d = ok[gain]["design"]
-    res, _ = closed_loop_results(d, n_periods=periods, r0=float(weights.r0))
-    return {**out, "ok": True, "G_route": gain, "certified_loss": ok[gain]["loss"],
-            "certified_terms": ok[gain]["terms"],
-            "rho_K": d.lmi.rho_K, "norm_K": d.lmi.norm_K, "lmi_status": d.lmi.status,
-            "settle_s": res["settle_s"]["K"], "peak_u_V": res["peak_u_K"],
-            "peak_y_V": res["peak_y"]["K"], "r0": float(weights.r0)}
+
+def _save_checkpoint(out: Path, meta: dict, arrays: dict) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "checkpoint.npz.tmp"
+    with tmp.open("wb") as fh:
+        np.savez(fh, **arrays)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, out / "checkpoint.npz")
+    tmpj = out / "checkpoint.json.tmp"
+    tmpj.write_text(json.dumps(meta))
+    os.replace(tmpj, out / "checkpoint.json")
+
+
+def _load_checkpoint(out: Path, expected_hash: str):
+    jpath, npath = out / "checkpoint.json", out / "checkpoint.npz"
+    if not jpath.exists() or not npath.exists():
+        raise JBeamError(f"--resume: no checkpoint in {out} (expected checkpoint.json and "
+                         "checkpoint.npz)")
+    try:
+        meta = json.loads(jpath.read_text())
+        with np.load(npath, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, json.JSONDecodeError) as exc:
+        raise JBeamError(f"--resume: the checkpoint in {out} is corrupt ({exc}); delete it "
+                         "or start without --resume") from None
+    if meta.get("hash") != expected_hash:
+        raise JBeamError(f"--resume: the checkpoint in {out} was written for a different "
+                         "configuration, weights or settings; start without --resume or "
+                         "use another --out")
+    return meta, arrays
+
+
+# --- the run -----------------------------------------------------------------------------
+
+def _random_starts(base: Config, space: DesignSpace, p0: DesignParams, n: int, nu: int,
+                   seed: int):
+    rng = np.random.default_rng(seed)
+    m, p, r = base.patches.n_actuators, base.patches.n_sensors, base.n_modes
+    starts, Ns = [p0], [int(base.control.N)]
+    for _ in range(n - 1):
+        starts.append(DesignParams(
+            actuator=jnp.asarray(rng.normal(0, 1.5, m)), sensor=jnp.asarray(rng.normal(0, 1.5, p)),
+            damping=jnp.asarray(rng.normal(-3, 1.5, r)), log_tau=jnp.asarray(rng.normal(0, 1)),
+            frequency=jnp.asarray(rng.normal(0, 0.2, r))))
+        Ns.append(int(rng.integers(nu, space.n_max + 1)))
+    return _stack(starts), np.asarray(Ns)
+
+
+def _bar(step, steps, best, t0) -> None:
+    width = 30
+    fill = int(width * step / steps)
+    print(f"\r[{'#' * fill}{'.' * (width - fill)}] step {step}/{steps} best loss {best:.5g} "
+          f"({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr, flush=True)
 
 
 def optimise(base: Config, *, weights: LossWeights | None = None,
              settings: OptimiseSettings = OptimiseSettings(), out: str | Path | None = None,
-             resume: bool = False, progress: bool = True, _stop_after: int | None = None
-             ) -> dict:
-    """Gradient design of placement and damping targets over N stages (see module doc).
+             resume: bool = False, progress: bool = True,
+             _stop_after: int | None = None) -> OptimiseResult:
+    """Optimise placement, poles, tau and N from many starts; certify the best (module doc).
 
     Args:
-        base: the starting design (the paper's by default in the CLI).
-        weights: loss weights; ``tip_reference`` is calibrated on ``base`` if left 1.0.
+        base: the reference design (its layout is the first start; its open-loop tip
+            energy is the loss's reference unless ``weights`` are given).
+        weights: loss weights (default :func:`~jbeam.objective.calibrated_weights`).
         settings: :class:`OptimiseSettings`.
-        out: directory for ``checkpoint.pkl`` (None: no checkpoints).
-        resume: continue from ``out/checkpoint.pkl``.
-        progress: print a progress bar to stderr.
+        out: directory for the checkpoint (None: no checkpoints).
+        resume: continue from ``out``'s checkpoint.
+        progress: a progress bar on stderr.
 
-    Returns:
-        dict with ``best`` (certified), ``fixed_points``, ``history``, ``stopped``.
+    Raises:
+        InterruptedRun: on SIGINT, after writing the checkpoint.
     """
-    l = float(base.beam.length) / base.beam.n_elements
-    base = dataclasses.replace(base, patches=dataclasses.replace(
-        base.patches, smoothing=settings.smoothing_fraction * l))
-    if weights is None or float(weights.tip_reference) == 1.0:
-        weights = calibrated_weights(base, weights)
-    nu = design_pof(build_state_space(base), float(base.control.tau), base.control.N,
+    t0 = time.perf_counter()
+    weights = weights or calibrated_weights(base)
+    n_max = settings.n_max if settings.n_max is not None else int(base.control.N)
+    space = default_space(base, tau_bounds=settings.tau_bounds, n_max=n_max)
+    nu = design_pof(build_state_space(base), float(base.control.tau), int(base.control.N),
                     np.asarray(base.control.target_damping)).nu
-    n_max = settings.n_max if settings.n_max is not None else base.control.N
     if n_max < nu:
         raise ValueError(f"n_max={n_max}: must be >= the controllability index nu={nu}")
-    stages = list(range(nu, n_max + 1))
-    ckpt = Path(out) / "checkpoint.pkl" if out is not None else None
-    if ckpt is not None:
-        ckpt.parent.mkdir(parents=True, exist_ok=True)
-    optimiser = optax.adam(settings.learning_rate)
-
-    state = None
+    h = run_hash(base, weights, space, settings)
+    out = Path(out) if out is not None else None
+    opt = optax.adam(settings.learning_rate)
+    p0 = params_from_config(base, space)
+    params, N = _random_starts(base, space, p0, settings.starts, nu, settings.seed)
+    N = np.clip(N, nu, n_max)
+    with optax_promotion():
+        opt_state = opt.init(params)
+    S = settings.starts
+    history = np.full((S, settings.steps), np.nan)
+    N_hist = np.zeros((S, settings.steps), dtype=int)
+    best_loss = np.full(S, np.inf)
+    best_params, best_N = params, N.copy()
+    frozen = np.zeros(S, dtype=bool)
+    step, evaluations, stopped = 0, 0, None
     if resume:
-        if ckpt is None or not ckpt.exists():
-            raise JBeamError(f"--resume: no checkpoint at {ckpt}")
-        with ckpt.open("rb") as fh:
-            state = pickle.load(fh)
-        if state["stages"] != stages or state["steps"] != settings.steps:
-            raise JBeamError("--resume: the checkpoint was written with other stages/steps "
-                             f"({state['stages']}, {state['steps']} steps)")
-    if state is None:
-        p0 = _to_numpy(params_from_config(base))
-        state = {"stages": stages, "steps": settings.steps, "stage": 0, "step": 0,
-                 "params": p0, "opt_state": None, "history": {}, "fixed_points": [],
-                 "best_params": p0, "best_loss": np.inf, "stopped": None,
-                 "rng": np.random.default_rng(0).bit_generator.state, "evaluations": 0}
+        if out is None:
+            raise JBeamError("--resume needs an output directory with a checkpoint")
+        meta, arrays = _load_checkpoint(out, h)
+        unflat = lambda tree, prefix: jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(tree),
+            [jnp.asarray(arrays[f"{prefix}{i}"])
+             for i in range(len(jax.tree_util.tree_leaves(tree)))])
+        params, best_params = unflat(params, "p"), unflat(params, "bp")
+        opt_state = unflat(opt_state, "o")
+        N, best_N = arrays["N"], arrays["best_N"]
+        history, N_hist, best_loss = arrays["history"], arrays["N_hist"], arrays["best_loss"]
+        frozen = arrays["frozen"]
+        step, evaluations, stopped = meta["step"], meta["evaluations"], meta["stopped"]
 
-    steps_done_total = 0
-    while state["stage"] < len(stages) and state["stopped"] is None:
-        N = stages[state["stage"]]
-        cfg_N = dataclasses.replace(base, control=dataclasses.replace(base.control, N=N))
-        vg = jax.jit(jax.value_and_grad(lambda prm: design_loss(prm, cfg_N, weights)[0]))
-        params = jax.tree_util.tree_map(jnp.asarray, state["params"])
-        with _optax_promotion():
-            opt_state = (optimiser.init(params) if state["opt_state"] is None
-                         else jax.tree_util.tree_map(jnp.asarray, state["opt_state"]))
-        hist = state["history"].setdefault(f"N={N}", [])
-        while state["step"] < settings.steps:
-            loss, grad = vg(params)
-            state["evaluations"] += 1
-            loss = float(loss)
-            finite = np.isfinite(loss) and all(
-                np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grad))
-            if not finite:
-                state["stopped"] = (f"non-finite loss or gradient at N={N}, step "
-                                    f"{state['step']} (loss={loss}); kept the best design")
+    def checkpoint():
+        if out is None:
+            return
+        arrays = {"N": N, "best_N": best_N, "history": history, "N_hist": N_hist,
+                  "best_loss": best_loss, "frozen": frozen}
+        for prefix, tree in (("p", params), ("bp", best_params), ("o", opt_state)):
+            for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
+                arrays[f"{prefix}{i}"] = np.asarray(leaf)
+        _save_checkpoint(out, {"hash": h, "step": step, "evaluations": evaluations,
+                               "stopped": stopped}, arrays)
+
+    evaluate = batch_loss(base, weights, space, settings.block)
+    done_here = 0
+    try:
+        while step < settings.steps and stopped is None:
+            loss, grad = evaluate(params, N)
+            evaluations += S
+            finite = np.isfinite(loss) & np.all(np.stack([
+                np.all(np.isfinite(np.asarray(g).reshape(S, -1)), axis=1)
+                for g in jax.tree_util.tree_leaves(grad)]), axis=0)
+            frozen |= ~finite
+            if frozen.all():
+                stopped = f"every start gave a non-finite loss or gradient by step {step}"
                 break
-            hist.append(loss)
-            if loss < state["best_loss"]:
-                state["best_loss"], state["best_params"] = loss, _to_numpy(params)
-            with _optax_promotion():
-                updates, opt_state = optimiser.update(grad, opt_state, params)
+            history[:, step] = np.where(frozen, np.nan, loss)
+            N_hist[:, step] = N
+            better = ~frozen & (loss < best_loss)
+            best_loss = np.where(better, loss, best_loss)
+            best_N = np.where(better, N, best_N)
+            best_params = jax.tree_util.tree_map(
+                lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
+                best_params, params)
+            grad = jax.tree_util.tree_map(
+                lambda g: jnp.where(frozen.reshape((-1,) + (1,) * (g.ndim - 1)), 0.0, g), grad)
+            with optax_promotion():
+                updates, opt_state = opt.update(grad, opt_state, params)
                 params = optax.apply_updates(params, updates)
-            state["step"] += 1
-            steps_done_total += 1
-            state["params"], state["opt_state"] = _to_numpy(params), _to_numpy(opt_state)
+            step += 1
+            done_here += 1
+            if step % settings.n_every == 0 and step < settings.steps:
+                trial = [np.clip(N + d, nu, n_max) for d in (-1, 1)]
+                tl = [evaluate(params, t)[0] for t in trial]
+                evaluations += 2 * S
+                cur = evaluate(params, N)[0]
+                evaluations += S
+                stack = np.stack([cur] + [np.where(np.isfinite(t), t, np.inf) for t in tl])
+                choice = np.argmin(stack, axis=0)
+                N = np.choose(choice, [N] + trial)
             if progress:
-                _bar(state, stages, settings.steps, loss)
-            if ckpt is not None and state["step"] % settings.checkpoint_every == 0:
-                _save_atomic(ckpt, state)
-            if _stop_after is not None and steps_done_total >= _stop_after:
-                return {"interrupted": True}
-        if state["stopped"] is None or not state["fixed_points"]:
-            # fixed point: the end of the stage, or the best design so far on a stop
-            src = state["params"] if state["stopped"] is None else state["best_params"]
-            state["fixed_points"].append(_fixed_point(src, cfg_N, base, N, weights,
-                                                      settings, hist))
-        if state["stopped"] is None:
-            state["stage"] += 1
-            state["step"] = 0
-            state["opt_state"] = None
-            state["params"] = state["best_params"]
-        if ckpt is not None:
-            _save_atomic(ckpt, state)
+                _bar(step, settings.steps, float(np.nanmin(best_loss)), t0)
+            if step % settings.checkpoint_every == 0:
+                checkpoint()
+            if _stop_after is not None and done_here >= _stop_after:
+                checkpoint()
+                raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        checkpoint()
+        if progress:
+            print(file=sys.stderr)
+        raise InterruptedRun(f"interrupted at step {step}/{settings.steps}; the checkpoint "
+                             f"is in {out}; rerun the same command with --resume to continue"
+                             if out is not None else
+                             f"interrupted at step {step}/{settings.steps} (no --out: "
+                             "nothing saved)") from None
+    checkpoint()
     if progress:
         print(file=sys.stderr)
-    ok = [fp for fp in state["fixed_points"] if fp.get("ok")]
-    best = min(ok, key=lambda fp: fp["certified_loss"]) if ok else None
-    return {"best": best, "fixed_points": state["fixed_points"], "history": state["history"],
-            "stopped": state["stopped"], "stages": stages, "nu": int(nu),
-            "evaluations": int(state["evaluations"]), "best_surrogate_loss":
-            float(state["best_loss"]), "weights": {
-                k: (float(v) if not isinstance(v, int) else v)
-                for k, v in dataclasses.asdict(weights).items()}}
 
-
-def _fixed_point(params, cfg_N, base, N, weights, settings, hist) -> dict:
-    phys = config_from_params(jax.tree_util.tree_map(jnp.asarray, params), cfg_N)
-    act, sen = snap_patches(phys.patches, base.beam)
-    fp = certify(base, act, sen, np.asarray(phys.control.target_damping), N, weights,
-                 periods=settings.certify_periods)
-    fp["surrogate_loss"] = hist[-1] if hist else None
-    fp["surrogate_centres_m"] = {"actuators": np.asarray(phys.patches.actuator_centres).tolist(),
-                                 "sensors": np.asarray(phys.patches.sensor_centres).tolist()}
-    return fp
-
-
-def _bar(state, stages, steps, loss) -> None:
-    done = state["stage"] * steps + state["step"]
-    total = len(stages) * steps
-    width = 30
-    fill = int(width * done / total)
-    print(f"\r[{'#' * fill}{'.' * (width - fill)}] {done}/{total} "
-          f"N={stages[min(state['stage'], len(stages) - 1)]} loss={loss:.5g}", end="",
-          file=sys.stderr, flush=True)
-
-
-# --- reference controllers ---------------------------------------------------------
-
-def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float:
-    """Full-state LQR on the delta system with the loss's quadratic weights (host).
-
-    The cost per Delta step is the loss's tip and effort terms on the same grid
-    (``substeps`` points per Delta, u held), so ``x0^T P x0`` from the discrete Riccati
-    equation bounds the quadratic part (tip + effort) of any POF design from below.
-    """
-    n, m = np.shape(ss.B)
-    s = weights.substeps
-    Delta = tau / N
-    delta = Delta / s
-    Phi_d, Gam_d = (np.asarray(a) for a in zoh(ss.A, ss.B, delta))
-    Phi, Gam = (np.asarray(a) for a in zoh(ss.A, ss.B, Delta))
-    Qt = np.asarray(ss.C_tip).T @ np.asarray(ss.C_tip) / float(weights.tip_reference)
-    Qd, Sd, Rd = np.zeros((n, n)), np.zeros((n, m)), np.zeros((m, m))
-    Tq, Gq = np.eye(n), np.zeros((n, m))
-    for _ in range(s):
-        Qd += delta * Tq.T @ Qt @ Tq
-        Sd += delta * Tq.T @ Qt @ Gq
-        Rd += delta * Gq.T @ Qt @ Gq
-        Tq, Gq = Phi_d @ Tq, Phi_d @ Gq + Gam_d
-    Rd += float(weights.effort_weight) / (float(weights.voltage_limit) ** 2 * tau) \
-        * Delta * np.eye(m)
-    P = sl.solve_discrete_are(Phi, Gam, Qd, Rd, s=Sd)
-    x0 = np.asarray(ss.E)[:, 0] * float(weights.r0)
-    return float(x0 @ P @ x0)
-
-
-def optimal_pof_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0, *,
-                     steps: int = 300, learning_rate: float = 0.02) -> tuple[np.ndarray, list]:
-    """LQ-optimal periodic output feedback by gradient directly on K (Varga & Pieters,
-    Automatica 34 (1998) 477-481; cf. PeriodicSystems.jl ``pdlqofc``), on jbeam's loss.
-
-    K is optimised in units of ``scale = max|K0|`` with Adam, from ``K0``.
-    """
-    sy = sampled_systems(ss.A, ss.B, tau, N)
-    scale = float(np.max(np.abs(K0))) or 1.0
-    f = jax.jit(jax.value_and_grad(
-        lambda Kt: closed_loop_loss(ss, sy, Kt * scale, weights)[0]))
-    opt = optax.adam(learning_rate)
-    Kt = jnp.asarray(K0) / scale
-    with _optax_promotion():
-        st = opt.init(Kt)
-    best, best_K, hist = np.inf, np.asarray(K0), []
-    for _ in range(steps):
-        loss, g = f(Kt)
-        loss = float(loss)
-        if not np.isfinite(loss):
-            break
-        hist.append(loss)
-        if loss < best:
-            best, best_K = loss, np.asarray(Kt) * scale
-        with _optax_promotion():
-            up, st = opt.update(g, st, Kt)
-            Kt = optax.apply_updates(Kt, up)
-    return best_K, hist
-
-
-
-
-def exhaustive_search(base: Config, weights: LossWeights, *, N: int | None = None) -> dict:
-    """The surrogate loss of every discrete placement of the base's actuator and sensor
-    counts on its mesh, at its damping targets (batched through :mod:`jbeam.sweep`).
-
-    Returns ``{"layouts": [(act, sen), ...], "loss": (L,), "order": (L,)}``, sorted
-    ascending by ``order``.
-    """
-    from jbeam.sweep import evaluate_designs
-
-    exact = dataclasses.replace(base, patches=dataclasses.replace(base.patches, smoothing=0.0))
-    if N is not None:
-        exact = dataclasses.replace(exact, control=dataclasses.replace(exact.control, N=N))
-    layouts = list(discrete_layouts(base.beam.n_elements, base.patches.n_actuators,
-                                    base.patches.n_sensors))
-    params = [layout_params(exact, a, s) for a, s in layouts]
-    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params)
-    out = evaluate_designs(batch, exact, weights)
-    loss = np.where(np.isfinite(out["loss"]), out["loss"], np.inf)
-    return {"layouts": layouts, "loss": loss, "order": np.argsort(loss), "terms": out}
-
-
-def optimise_to_json(base: Config, out: Path, *, settings: OptimiseSettings,
-                     resume: bool = False, progress: bool = True) -> Path:
-    """``jbeam optimize``: run :func:`optimise`, the exhaustive check, write JSON + PNGs."""
-    from jbeam.plots import plot_history, plot_layout
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    res = optimise(base, settings=settings, out=out, resume=resume, progress=progress)
-    weights = LossWeights(**{k: v for k, v in res["weights"].items()})
-    ex = exhaustive_search(base, weights)
-    i0 = int(ex["order"][0])
-    act, sen = ex["layouts"][i0]
-    base_act, base_sen = (sorted(e) for e in snap_patches(base.patches, base.beam))
-    keys = [(tuple(a), tuple(s)) for a, s in ex["layouts"]]
-    rank = {keys[int(j)]: k + 1 for k, j in enumerate(ex["order"])}
-    base_key = (tuple(base_act), tuple(base_sen))
-    N0 = base.control.N
-    exhaustive = {
-        "n_layouts": len(ex["layouts"]), "N": int(N0),
-        "best": {"actuators": act, "sensors": sen, "surrogate_loss": float(ex["loss"][i0]),
-                 "certified": certify(base, act, sen, np.asarray(base.control.target_damping),
-                                      N0, weights, periods=settings.certify_periods)},
-        "base_layout": {"actuators": base_act, "sensors": base_sen,
-                        "rank": rank[base_key],
-                        "surrogate_loss": float(ex["loss"][keys.index(base_key)])},
-    }
-    result = {**res, "exhaustive": exhaustive}
-    path = out / "optimize.json"
-    path.write_text(json.dumps(result, indent=1, default=_json_default))
-    plot_history(res["history"], out / "optimize_history.png")
-    lp = float(base.patches.length)
-    layouts = {"base": (np.asarray(base.patches.actuator_centres),
-                        np.asarray(base.patches.sensor_centres)),
-               "exhaustive best": (np.asarray(exhaustive["best"]["certified"]
-                                              ["actuator_centres_m"]),
-                                   np.asarray(exhaustive["best"]["certified"]
-                                              ["sensor_centres_m"]))}
-    if res["best"] is not None:
-        layouts["optimised"] = (np.asarray(res["best"]["actuator_centres_m"]),
-                                np.asarray(res["best"]["sensor_centres_m"]))
-    plot_layout(float(base.beam.length), base.beam.n_elements, layouts,
-                out / "optimize_layout.png", lp)
-    return path
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    # discrete answers and certification
+    cands = []
+    for i in range(S):
+        if not np.isfinite(best_loss[i]):
+            continue
+        pi = _take(best_params, i)
+        Ni = int(best_N[i])
+        cfg = config_from_params(pi, base, space, N=Ni)
+        if element_sized(base):
+            both = snap_layout(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
+                                               np.atleast_1d(cfg.patches.sensor_centres)]),
+                               base.beam.n_elements, float(base.beam.length))
+            m = base.patches.n_actuators
+            act, sen, Ni, sl, ev = local_search(evaluate, pi, base, sorted(both[:m]),
+                                                sorted(both[m:]), Ni, nu, n_max,
+                                                settings.local_rounds)
+            evaluations += ev
+            pi = layout_params(pi, base, act, sen)
+            cfg = config_from_params(pi, base, space, N=Ni)
+            l = float(base.beam.length) / base.beam.n_elements
+            cfg = dataclasses.replace(cfg, patches=Patches(
+                (np.asarray(act) - 0.5) * l, (np.asarray(sen) - 0.5) * l,
+                base.patches.length, base.patches.smoothing))
+            key = (tuple(act), tuple(sen), Ni)
+        else:
+            sl = float(best_loss[i])
+            key = (i,)
+        cands.append((sl, key, i, cfg))
+    cands.sort(key=lambda c: c[0])
+    seen, chosen = set(), []
+    for c in cands:
+        if c[1] not in seen:
+            seen.add(c[1])
+            chosen.append(c)
+    certified = []
+    for sl, _, i, cfg in chosen[:settings.certify_top]:
+        cfg = dataclasses.replace(cfg, control=dataclasses.replace(
+            cfg.control, injection="parametric", refine_steps=settings.refine_steps))
+        cd = certify(cfg, weights, designed=list(space.designed))
+        certified.append((cd, i, sl))
+    ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
+    best = ok[0][0] if ok else None
+    return OptimiseResult(best=best, candidates=[c[0] for c in sorted(
+        certified, key=lambda c: c[0].loss)], history=history, N_history=N_hist,
+        winner=ok[0][1] if ok else None, space=space, weights=weights, settings=settings,
+        nu=int(nu), evaluations=int(evaluations), stopped=stopped,
+        seconds=time.perf_counter() - t0, evaluate=evaluate)

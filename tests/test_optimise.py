@@ -1,32 +1,40 @@
-"""The design loss and the outer optimiser: gradients, resume, NaN stop, overlap penalty."""
+"""The loss, its gradient, certification and the optimiser (issue 9).
+
+References: scipy.linalg.expm (closed-form sampling), a fine-grid simulation
+(jbeam.simulate, itself tested against scipy.signal.dlsim) for the loss integrals,
+central finite differences for every gradient, scipy's discrete Riccati solver for the
+LQR bound, a planted optimum for the local search, and an uninterrupted run for resume.
+"""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg as sl
 
 import jbeam.optimise as opt
+from jbeam.certify import certify, lyapunov_certificate
 from jbeam.config import paper_config
-from jbeam.design import design_pof
+from jbeam.discretise import modal_sampled_systems
+from jbeam.errors import JBeamError
 from jbeam.objective import (
     calibrated_weights,
     closed_loop_loss,
+    default_space,
     design_loss,
-    overlap_penalty,
     params_from_config,
 )
+from jbeam.references import lqr_bound
 from jbeam.simulate import simulate_pof
 from jbeam.statespace import build_state_space
-from jbeam.sweep import random_designs
 
 
 @pytest.fixture(scope="module")
 def base():
-    cfg = paper_config()
-    return dataclasses.replace(cfg, patches=dataclasses.replace(cfg.patches,
-                                                                smoothing=6.25e-3))
+    return paper_config()
 
 
 @pytest.fixture(scope="module")
@@ -34,111 +42,151 @@ def weights(base):
     return calibrated_weights(base)
 
 
-def test_closed_form_loss_equals_long_simulation(base, weights):
-    """Reference: the simulated sums of w_tip^2 dt and u^T u dt on the same grid, over a
-    horizon long enough to settle, equal the Lyapunov closed forms."""
-    ss = build_state_space(paper_config())
-    d = design_pof(ss, 0.004, 10, [0.05, 0.05, 0.05])
-    from jbeam.discretise import sampled_systems
+@pytest.mark.parametrize("zetas", [None, [0.02, 0.999999, 1.0], [0.3, 1.0 + 1e-9, 1.14]])
+def test_closed_form_sampling_matches_expm(base, zetas):
+    """Closed-form modal ZOH (SPEC §15) vs scipy.linalg.expm of the augmented matrix,
+    under-, critically and overdamped, plain and padded Gamma_N."""
+    ss = build_state_space(base)
+    r = ss.omega.shape[0]
+    zeta = ss.zeta if zetas is None else jnp.asarray(zetas)
+    A = np.block([[np.zeros((r, r)), np.eye(r)],
+                  [-np.diag(ss.omega**2), -np.diag(2 * zeta * ss.omega)]])
+    B = np.asarray(ss.B)
+    n, m = B.shape
+    for tau, N in ((0.004, 10), (0.0004, 3)):
+        def ref(h):
+            F = sl.expm(np.block([[A, B], [np.zeros((m, n + m))]]) * h)
+            return F[:n, :n], F[:n, n:]
+        Pt, Gt = ref(tau)
+        P, G = ref(tau / N)
+        GN = np.concatenate([np.linalg.matrix_power(P, N - 1 - l) @ G for l in range(N)], 1)
+        a = modal_sampled_systems(ss.omega, zeta, ss.B[r:], tau, N)
+        b = modal_sampled_systems(ss.omega, zeta, ss.B[r:], tau, jnp.asarray(N), n_max=12)
+        rel = lambda x, y: np.abs(np.asarray(x) - y).max() / np.abs(y).max()
+        for got, want in ((a.Phi_tau, Pt), (a.Gamma_tau, Gt), (a.Phi, P), (a.Gamma, G),
+                          (a.Gamma_N, GN), (b.Gamma_N[:, :N * m], GN)):
+            assert rel(got, want) < 1e-12
+        assert np.all(np.asarray(b.Gamma_N[:, N * m:]) == 0)
 
-    sy = sampled_systems(ss.A, ss.B, 0.004, 10)
-    _, aux = closed_loop_loss(ss, sy, jnp.asarray(d.K), weights)
-    tr = simulate_pof(ss, jnp.asarray(d.K), 0.004, N=10, n_periods=600, substeps=2,
-                      r0=weights.r0)
-    dt = 0.004 / 20
-    assert abs(float(jnp.sum(tr.w_tip**2) * dt) / float(aux["J_tip"]) - 1) < 1e-9
-    assert abs(float(jnp.sum(tr.u**2) * dt) / float(aux["J_u"]) - 1) < 1e-9
-    assert abs(float(jnp.max(jnp.abs(tr.u))) - float(aux["peak_u"])) < 1e-9 * float(
-        aux["peak_u"])
+
+def test_loss_integral_equals_fine_simulation(base, weights):
+    """The quadrature + Lyapunov tip energy equals a long fine-grid simulation's sum."""
+    ss = build_state_space(base)
+    cd = certify(base, weights, full_order=False)
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], 0.004, 10)
+    _, aux = closed_loop_loss(ss, sy, jnp.asarray(cd.K), weights)
+    traj = simulate_pof(ss, jnp.asarray(cd.K), 0.004, N=10, n_periods=1500, substeps=32,
+                        r0=float(weights.r0))
+    dt = 0.004 / (10 * 32)
+    J_sim = float(np.sum(np.asarray(traj.w_tip) ** 2) * dt)
+    assert abs(float(aux["J_tip"]) - J_sim) / J_sim < 2e-2
 
 
 def test_loss_gradient_against_finite_differences(base, weights):
-    """Reference: central finite differences at random designs, every parameter."""
-    P = random_designs(base, 2, seed=11)
-    f = jax.jit(lambda p: design_loss(p, base, weights)[0])
-    g = jax.jit(jax.grad(lambda p: design_loss(p, base, weights)[0]))
-    for i in range(2):
-        p0 = jax.tree_util.tree_map(lambda a: a[i], P)
-        grad = g(p0)
-        for name in ("actuator", "sensor", "damping"):
-            x = np.asarray(getattr(p0, name))
-            for k in range(x.size):
-                def central(h):
-                    e = np.zeros_like(x)
-                    e[k] = h
-                    fp = float(f(dataclasses.replace(p0, **{name: jnp.asarray(x + e)})))
-                    fm = float(f(dataclasses.replace(p0, **{name: jnp.asarray(x - e)})))
-                    return (fp - fm) / (2 * h), fp
-
-                # Richardson: O(h^4); h large enough to beat the ~1e-11 round-off
-                (d1, fp), (d2, _) = central(2e-3), central(1e-3)
-                fd = (4 * d2 - d1) / 3
-                ad = float(np.asarray(getattr(grad, name))[k])
-                # measured agreement ~2e-5 relative: the surrogate's QR solve on Gamma_N
-                # (condition number ~1e6) limits both routes
-                assert abs(ad - fd) <= 1e-4 * abs(fd) + 1e-8 * (1 + abs(fp)), (name, k, ad, fd)
+    """jax.grad of the whole pipeline (centres, poles, frequency, tau) vs central FD,
+    at N = 5 in a Gamma_N padded to 10."""
+    space = default_space(base)
+    p0 = params_from_config(base, space)
+    p0 = dataclasses.replace(p0, damping=p0.damping + 2.0, frequency=p0.frequency + 0.05)
+    f = jax.jit(lambda p: design_loss(p, base, weights, space=space, N=5)[1]["quadratic"])
+    g = jax.jit(jax.grad(lambda p: design_loss(p, base, weights, space=space,
+                                               N=5)[1]["quadratic"]))(p0)
+    for field in ("actuator", "sensor", "damping", "frequency", "log_tau"):
+        x = np.atleast_1d(np.asarray(getattr(p0, field)))
+        gi = np.atleast_1d(np.asarray(getattr(g, field)))
+        for k in range(x.size):
+            h = 1e-5
+            def at(d):
+                y = x.copy()
+                y[k] += d
+                return float(f(dataclasses.replace(p0, **{field: jnp.asarray(
+                    y.reshape(np.shape(getattr(p0, field))))})))
+            fd = (at(h) - at(-h)) / (2 * h)
+            assert abs(gi[k] - fd) <= 1e-4 * max(abs(fd), 1e-3 * abs(float(f(p0)))), \
+                (field, k, gi[k], fd)
 
 
-def test_overlapping_patches_are_penalised(base, weights):
-    assert float(overlap_penalty(jnp.array([0.05, 0.1, 0.15]), 0.025)) == 0.0
-    assert float(overlap_penalty(jnp.array([0.05, 0.06]), 0.025)) == pytest.approx(0.36)
-    p = params_from_config(base)
-    apart = design_loss(p, base, weights)[1]["overlap"]
+def test_overdamped_kept_modes_give_finite_loss_and_gradient():
+    """n_modes = 5 on the paper's beam has an overdamped mode: no NaN anywhere."""
+    base5 = dataclasses.replace(paper_config(), n_modes=5, control=dataclasses.replace(
+        paper_config().control, target_damping=np.full(5, 0.05), frequency_ratio=None))
+    ss = build_state_space(base5)
+    assert np.max(np.asarray(ss.zeta)) >= 1
+    w = calibrated_weights(base5)
+    space = default_space(base5)
+    p0 = params_from_config(base5, space)
+    loss, g = jax.value_and_grad(lambda p: design_loss(p, base5, w, space=space)[0])(p0)
+    assert np.isfinite(float(loss))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
+
+
+def test_certificate_bounds_the_exact_cost_and_lqr_bounds_it(base, weights):
+    """The verified Lyapunov bound is >= the exact Lyapunov value, within tolerance; the
+    Delta-rate LQR (scipy solve_discrete_are) is below the POF design's quadratic part."""
+    cd = certify(base, weights, full_order=False)
+    c = cd.certificate
+    assert c.quadratic_bound is not None
+    assert c.quadratic_exact * (1 - 1e-6) <= c.quadratic_bound <= c.quadratic_exact * (1 + 1e-4)
+    lqr = lqr_bound(cd.design.ss, 0.004, 10, weights)
+    assert 0 < lqr < c.terms["quadratic"]
+    # an unstable loop has no certificate
+    M = np.diag([1.01, 0.5])
+    bound, exact, _ = lyapunov_certificate(M, np.eye(2), np.ones(2))
+    assert bound is None and exact == np.inf
+
+
+def test_voltage_violation_is_never_certified(base, weights):
+    """The paper's LMI design drives ~5 kV for the design tap: not certified, and why."""
+    cd = certify(base, weights, full_order=False)
+    assert max(cd.certificate.peak_voltage) > 200
+    assert not cd.certified
+    assert any("exceeds the limit" in r for r in cd.reasons)
+
+
+def test_snap_is_an_optimal_assignment():
+    """Two centres near one element: greedy gives one the far element; the assignment
+    minimises the total squared distance (here, checked by enumeration)."""
+    centres = [0.030, 0.036]
+    got = opt.snap_layout(centres, 8, 0.2)
+    mids = (np.arange(8) + 0.5) * 0.025
+    best = min(((a, b) for a in range(1, 9) for b in range(1, 9) if a != b),
+               key=lambda e: (centres[0] - mids[e[0] - 1]) ** 2 + (centres[1] - mids[e[1] - 1]) ** 2)
+    assert tuple(got) == best
+
+
+def test_local_search_finds_a_planted_optimum(base):
+    """A separable fake loss with its minimum at actuators 3, 5 / sensors 1, 7, N = 6
+    is reached from the paper's layout."""
+    target = np.asarray([3, 5, 1, 7]) - 0.5
+    l = 0.025
     lo, hi = 0.0125, 0.1875
-    logit = lambda x: np.log((x - lo) / (hi - x))
-    close = dataclasses.replace(p, actuator=jnp.asarray([logit(0.0375), logit(0.045)]))
-    assert float(design_loss(close, base, weights)[1]["overlap"]) > float(apart) + 1.0
+
+    def fake(batch, N):
+        c = np.concatenate([np.asarray(batch.actuator), np.asarray(batch.sensor)], axis=1)
+        x = lo + (hi - lo) / (1 + np.exp(-c))
+        return np.sum((x / l - target) ** 2, axis=1) + (np.asarray(N) - 6) ** 2, None
+
+    p0 = params_from_config(base)
+    act, sen, N, loss, _ = opt.local_search(fake, p0, base, [2, 4], [6, 8], 10, 3, 10, 20)
+    assert (act, sen, N) == ([3, 5], [1, 7], 6)
+    assert loss < 1e-9
 
 
-SETTINGS = opt.OptimiseSettings(steps=6, n_max=3, checkpoint_every=2, certify_periods=200)
-
-
-def test_short_run_improves_and_resume_equals_uninterrupted(tmp_path):
-    whole = opt.optimise(paper_config(), settings=SETTINGS, out=tmp_path / "a",
-                         progress=False)
-    hist = whole["history"]["N=3"]
-    assert len(hist) == 6 and min(hist) < hist[0]          # improves on the paper layout
-    assert whole["best"] is not None and whole["best"]["ok"]
-    assert whole["best_surrogate_loss"] < hist[0]
-    part = opt.optimise(paper_config(), settings=SETTINGS, out=tmp_path / "b",
-                        progress=False, _stop_after=4)
-    assert part == {"interrupted": True}
-    resumed = opt.optimise(paper_config(), settings=SETTINGS, out=tmp_path / "b",
-                           resume=True, progress=False)
-    np.testing.assert_allclose(resumed["history"]["N=3"], hist, rtol=1e-12)
-    assert resumed["best"]["certified_loss"] == pytest.approx(whole["best"]["certified_loss"],
-                                                              rel=1e-9)
-    with pytest.raises(Exception, match="no checkpoint"):
-        opt.optimise(paper_config(), settings=SETTINGS, out=tmp_path / "c", resume=True,
-                     progress=False)
-
-
-def test_nan_stops_cleanly_with_the_best_design(tmp_path, monkeypatch):
-    """A loss that turns NaN once the parameters move stops the run after one step."""
-    real = opt.design_loss
-
-    def poisoned(params, base, weights, **kw):
-        loss, aux = real(params, base, weights, **kw)
-        moved = jnp.abs(params.damping[0] - jnp.log(0.05 / 0.95)) > 1e-9
-        return jnp.where(moved, jnp.nan, loss), aux
-
-    monkeypatch.setattr(opt, "design_loss", poisoned)
-    res = opt.optimise(paper_config(), settings=SETTINGS, out=tmp_path, progress=False)
-    assert res["stopped"] and "non-finite" in res["stopped"]
-    assert len(res["history"]["N=3"]) == 1
-    assert res["best"] is not None and res["best"]["actuators"] == [2, 4]
-
-
-def test_lqr_bounds_the_quadratic_part(weights):
-    """Reference: no output feedback beats full-state LQR on the same quadratic cost."""
-    ss = build_state_space(paper_config())
-    d = design_pof(ss, 0.004, 10, [0.05, 0.05, 0.05])
-    from jbeam.discretise import sampled_systems
-
-    sy = sampled_systems(ss.A, ss.B, 0.004, 10)
-    bound = opt.lqr_bound(ss, 0.004, 10, weights)
-    for K in (jnp.zeros_like(jnp.asarray(d.K)), jnp.asarray(d.K)):
-        _, aux = closed_loop_loss(ss, sy, K, weights)
-        assert float(aux["tip"] + aux["effort"]) > bound > 0
-    K_opt, hist = opt.optimal_pof_gain(ss, 0.004, 10, weights, d.K, steps=30)
-    assert hist[-1] < hist[0]
+def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
+    """Stop after 3 steps, resume: the same history as a straight run; a checkpoint of
+    other settings is refused; a corrupt one is one clear error."""
+    s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=1, refine_steps=5,
+                             local_rounds=1, checkpoint_every=2, n_every=4)
+    straight = opt.optimise(base, settings=s, progress=False)
+    with pytest.raises(opt.InterruptedRun, match="--resume"):
+        opt.optimise(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
+    resumed = opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)
+    np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-10)
+    assert json.loads((tmp_path / "checkpoint.json").read_text())["step"] == 5
+    with pytest.raises(JBeamError, match="different configuration"):
+        opt.optimise(base, settings=dataclasses.replace(s, seed=1), out=tmp_path,
+                     resume=True, progress=False)
+    (tmp_path / "checkpoint.npz").write_bytes(b"not a zip")
+    with pytest.raises(JBeamError, match="corrupt"):
+        opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)

@@ -1,0 +1,152 @@
+"""``jbeam optimize``: the run, the brute-force comparison, and what lands on disk.
+
+Writes ``optimize.json`` (the certified controller in the ``controller.json`` format,
+every certified candidate, the histories, the LQR bound and the exhaustive check),
+``best.toml`` (``jbeam design --config best.toml`` rebuilds the same design) and three
+figures (history, layouts, the final design's response).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jbeam.certify import certify
+from jbeam.config import Config, show_config
+from jbeam.controller import _default, controller_dict
+from jbeam.optimise import (
+    OptimiseSettings,
+    element_sized,
+    exhaustive_search,
+    optimise,
+    params_from_config,
+)
+from jbeam.references import lqr_bound
+
+__all__ = ["run_optimize"]
+
+
+def _best_dict(cd, res) -> dict:
+    d = controller_dict(cd)
+    ss = cd.design.ss
+    tau, N = float(cd.config.control.tau), int(cd.config.control.N)
+    lqr = lqr_bound(ss, tau, N, res.weights)
+    q = cd.certificate.terms["quadratic"]
+    d["lqr_bound"] = lqr
+    d["quadratic_over_lqr"] = q / lqr
+    d["start"] = res.winner
+    return d
+
+
+def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None = None,
+                 resume: bool = False, exhaustive: bool = True, progress: bool = True) -> dict:
+    """Run :func:`jbeam.optimise.optimise` and write its outputs to ``out``; returns the
+    summary written to ``optimize.json``."""
+    settings = settings or OptimiseSettings()
+    from jbeam.evaluate import closed_loop_results
+    from jbeam.plots import plot_layout, plot_time_response
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = optimise(base, settings=settings, out=out, resume=resume, progress=progress)
+    summary = {
+        "best": None if res.best is None else _best_dict(res.best, res),
+        "candidates": [dict(c.summary(), tau_s=float(c.config.control.tau),
+                            N=int(c.config.control.N),
+                            actuator_centres_m=np.atleast_1d(
+                                np.asarray(c.config.patches.actuator_centres)).tolist(),
+                            sensor_centres_m=np.atleast_1d(
+                                np.asarray(c.config.patches.sensor_centres)).tolist())
+                       for c in res.candidates],
+        "history": res.history.tolist(), "N_history": res.N_history.tolist(),
+        "winner": res.winner, "nu": res.nu, "evaluations": res.evaluations,
+        "stopped": res.stopped, "settings": dataclasses.asdict(res.settings),
+        "weights": {k: (v if isinstance(v, int) else float(v))
+                    for k, v in dataclasses.asdict(res.weights).items()},
+        "design_space": {"tau_min_s": float(res.space.tau_min),
+                         "tau_max_s": float(res.space.tau_max),
+                         "ratio_max": float(res.space.ratio_max),
+                         "designed_modes": [i + 1 for i in res.space.designed],
+                         "n_max": res.space.n_max},
+        "optimise_seconds": res.seconds,
+    }
+    if exhaustive and element_sized(base) and base.beam.n_elements <= 12:
+        p0 = params_from_config(base, res.space)
+        layouts, losses = exhaustive_search(res.evaluate, p0, base, int(base.control.N))
+        l = float(base.beam.length) / base.beam.n_elements
+        certified = []
+        for act, sen in layouts[:settings.certify_top]:
+            cfg = dataclasses.replace(
+                base, patches=dataclasses.replace(
+                    base.patches, actuator_centres=(np.asarray(act) - 0.5) * l,
+                    sensor_centres=(np.asarray(sen) - 0.5) * l),
+                control=dataclasses.replace(base.control, injection="parametric",
+                                            refine_steps=settings.refine_steps))
+            cd = certify(cfg, res.weights, designed=list(res.space.designed))
+            certified.append({"actuators": act, "sensors": sen, **cd.summary()})
+        ok = [c for c in certified if c["certified"]]
+        summary["exhaustive"] = {
+            "n_layouts": len(layouts), "N": int(base.control.N),
+            "tau_s": float(base.control.tau),
+            "top_surrogate": [{"actuators": a, "sensors": s, "surrogate_loss": float(v)}
+                              for (a, s), v in zip(layouts[:10], losses[:10])],
+            "certified_top": certified,
+            "best": min(ok, key=lambda c: c["loss"]) if ok else None}
+    summary["seconds"] = time.perf_counter() - t0
+    (out / "optimize.json").write_text(json.dumps(summary, indent=1, default=_default))
+    if res.best is not None:
+        (out / "best.toml").write_text(show_config(res.best.config))
+    _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results)
+    return summary
+
+
+def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
+    from jbeam.plots import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for i, h in enumerate(res.history):
+        ax.semilogy(h, color="C3" if i == res.winner else "0.7",
+                    lw=1.8 if i == res.winner else 0.8,
+                    label="winning start" if i == res.winner else (
+                        "other starts" if i == (1 if res.winner == 0 else 0) else None))
+    if summary["best"] is not None:
+        ax.axhline(summary["best"]["certificate"]["loss"], color="C2", ls="--",
+                   label="certified loss of the answer")
+    ex = summary.get("exhaustive")
+    if ex and ex.get("best"):
+        ax.axhline(ex["best"]["loss"], color="k", ls=":", label="certified exhaustive optimum")
+    ax.set_xlabel("Adam step")
+    ax.set_ylabel("design loss (surrogate gain) [-]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "optimize_history.png", dpi=130)
+    plt.close(fig)
+    lp = float(base.patches.length)
+    layouts = {"base": (np.atleast_1d(np.asarray(base.patches.actuator_centres)),
+                        np.atleast_1d(np.asarray(base.patches.sensor_centres)))}
+    if res.best is not None:
+        layouts["optimised"] = (np.atleast_1d(np.asarray(res.best.config.patches.actuator_centres)),
+                                np.atleast_1d(np.asarray(res.best.config.patches.sensor_centres)))
+    if ex and ex.get("best"):
+        l = float(base.beam.length) / base.beam.n_elements
+        layouts["exhaustive best"] = ((np.asarray(ex["best"]["actuators"]) - 0.5) * l,
+                                      (np.asarray(ex["best"]["sensors"]) - 0.5) * l)
+    plot_layout(float(base.beam.length), base.beam.n_elements, layouts,
+                out / "optimize_layout.png", lp)
+    if res.best is not None:
+        d = res.best.proposed_design()
+        _, trajs = closed_loop_results(d, r0=float(res.weights.r0), n_periods=min(
+            2000, int(0.3 / d.tau)))
+        m = d.ss.B.shape[1]
+        plot_time_response({"open loop": ("open", trajs["open"]), "K (certified)":
+                            ("K", trajs["K"])}, out / "optimize_response.png",
+                           signals=[("w_tip", None)] + [("u", j) for j in range(m)],
+                           t_split=0.03, voltage_limit=float(res.weights.voltage_limit),
+                           title=f"optimised design, {float(res.weights.r0):g} N s tip impulse")

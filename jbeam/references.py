@@ -1,0 +1,102 @@
+"""Reference designs the optimiser is measured against (host side).
+
+* :func:`lqr_bound` - full-state LQR at the Delta rate on the loss's own quadratic
+  weights: a lower bound on the quadratic part of the loss of *any* POF gain with the
+  same layout, tau and N (POF is a restricted Delta-rate controller).
+* :func:`lq_optimal_gain` - LQ-optimal periodic output feedback: gradient descent on K
+  itself (Varga & Pieters, Automatica 34 (1998) 477-481; cf. PeriodicSystems.jl
+  ``pdlqofc``), on jbeam's loss, voltage penalty included.
+* :func:`discrete_layouts`, :func:`random_layout_params` - brute force and random search.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import scipy.linalg as sl
+
+from jbeam.discretise import modal_sampled_systems
+from jbeam.objective import LossWeights, closed_loop_loss, tip_quadrature
+from jbeam.statespace import StateSpace
+
+__all__ = ["lqr_bound", "lq_optimal_gain", "discrete_layouts", "optax_promotion"]
+
+
+def optax_promotion():
+    """optax mixes its int32 step count with floats; allow that even under strict
+    dtype promotion (which the tests turn on to catch float32 leaks in jbeam itself)."""
+    return jax.numpy_dtype_promotion("standard")
+
+
+def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float:
+    """Full-state Delta-rate LQR cost ``x0^T P x0`` with the loss's quadratic weights.
+
+    The stage cost of one held Delta interval is the loss's tip integral on the same
+    Gauss rule plus its effort term, ``[x; u]^T [[Q, S], [S^T, R]] [x; u]``; the discrete
+    Riccati equation gives the optimum over all Delta-held inputs, so it bounds
+    ``terms["quadratic"]`` of every POF design on this layout, tau and N from below.
+    """
+    r = ss.omega.shape[0]
+    Delta = tau / N
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    a, g, wq = (np.asarray(v) for v in tip_quadrature(ss, Delta, weights.quadrature))
+    J = float(weights.tip_reference)
+    Q = (a.T * wq) @ a / J
+    S = (a.T * wq) @ g / J
+    m = g.shape[1]
+    R = (g.T * wq) @ g / J + float(weights.effort_weight) * Delta / (
+        float(weights.voltage_limit) ** 2 * float(weights.effort_time)) * np.eye(m)
+    P = sl.solve_discrete_are(np.asarray(sy.Phi), np.asarray(sy.Gamma), Q, R, s=S)
+    x0 = np.asarray(ss.E)[:, 0] * float(weights.r0)
+    return float(x0 @ P @ x0)
+
+
+@jax.jit
+def _loss_and_grad_K(Kt, scale, ss, sy, weights, centres, patch_length):
+    f = lambda k: closed_loop_loss(ss, sy, k * scale, weights, centres, patch_length)[0]
+    return jax.value_and_grad(f)(Kt)
+
+
+def lq_optimal_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0, *,
+                    steps: int = 200, learning_rate: float = 0.02, centres=None,
+                    patch_length=None) -> tuple[np.ndarray, list]:
+    """LQ-optimal POF gain by Adam on K (in units of ``max|K0|``), from ``K0``.
+
+    Returns the best gain met and the loss history. One compilation per shape.
+    """
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    scale = float(np.max(np.abs(K0))) or 1.0
+    # a single dummy centre has no overlap: the term vanishes without centres
+    c = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres)
+    lp = jnp.asarray(1.0 if patch_length is None else patch_length)
+    opt = optax.adam(learning_rate)
+    Kt = jnp.asarray(K0) / scale
+    with optax_promotion():
+        st = opt.init(Kt)
+    best, best_K, hist = np.inf, np.asarray(K0), []
+    for _ in range(steps):
+        loss, g = _loss_and_grad_K(Kt, scale, ss, sy, weights, c, lp)
+        loss = float(loss)
+        if not np.isfinite(loss):
+            break
+        hist.append(loss)
+        if loss < best:
+            best, best_K = loss, np.asarray(Kt) * scale
+        with optax_promotion():
+            up, st = opt.update(g, st, Kt)
+            Kt = optax.apply_updates(Kt, up)
+    return best_K, hist
+
+
+def discrete_layouts(n_elements: int, m: int = 2, p: int = 2):
+    """Every placement of m actuators and p sensors on distinct elements (unordered
+    within each kind), as ``(actuators, sensors)`` lists of 1-based element numbers."""
+    for act in itertools.combinations(range(1, n_elements + 1), m):
+        rest = [e for e in range(1, n_elements + 1) if e not in act]
+        for sen in itertools.combinations(rest, p):
+            yield list(act), list(sen)
