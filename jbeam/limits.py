@@ -12,8 +12,9 @@ and were fitted on a 2-core CI machine:
   ``N + 20`` times.
 * POF LMI of size ``d = N m + p`` (cvxpy/Clarabel): ``12 s (d / 322)^2.8`` and
   ``0.8 GB (d / 322)^3`` (N = 160 with 2 actuators: 12 s, 1.5 GB).
-* Sweep: ``2.5e-4 s max(1, n_elements / 16)^2.5`` per design after ~10 s of
-  compilation, one batch of ``min(1024, n_designs)`` designs held at a time, ~400 bytes
+* Sweep (banded FE and the O(n_el) subspace eigensolve of the lowest modes):
+  ``2.5e-4 s max(1, n_elements / 16)`` per design after ~10 s of compilation, one batch
+  of ``min(1024, n_designs)`` designs held at a time (~1600 n bytes each), ~400 bytes
   kept per design.
 """
 
@@ -90,8 +91,8 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
     elif command == "sweep":
         k = int(n_designs or 1)
         batch = min(1024, k)
-        per = 2.5e-4 * max(1.0, n_el / 16.0) ** 2.5
-        mem = 0.8 * _GB + batch * 80.0 * n**2 + 400.0 * k
+        per = 2.5e-4 * max(1.0, n_el / 16.0)          # banded FE, subspace eigensolve
+        mem = 0.8 * _GB + batch * 1600.0 * n + 400.0 * k
         sec = 10.0 + per * k
         driver = f"{k} designs, [beam].n_elements={n_el}"
     elif command == "optimize":
