@@ -1,16 +1,19 @@
-"""Where should the patches go? Exhaustive search against gradients (SPEC §10, issue 5).
+"""Does the optimiser beat brute force? (issue 9)
 
-1. The surrogate design loss of every discrete placement of two actuators and two
-   sensors on the paper's 8-element mesh (420 layouts), and the rank of the paper's
-   layout (actuators 2, 4; sensors 6, 8) - as a figure.
-2. Gradient runs on the patch centres (damping targets fixed) from several starts, each
-   snapped to the nearest discrete layout; loss evaluations against exhaustive search.
-3. Continuous positions on a 40-element mesh (same patch length) started from the best
-   8-element layout.
-4. Reference controllers on the same loss: the full-state LQR bound (quadratic part) and
-   an LQ-optimal POF found by gradient directly on K (Varga & Pieters 1998).
+1. **Paper's beam, 8 elements.** The default ``jbeam optimize`` run from the paper's
+   layout and from ``--seeds`` other seeds, against the certified exhaustive optimum
+   (every one of the 420 layouts at the paper's poles, tau and N, ranked by the
+   surrogate loss, the best ``certify_top`` certified with the same certify - LMI,
+   LQ-optimal refinement, Lyapunov certificate, voltage limit). Same loss, same weights.
+2. **References** for each certified answer: its quadratic part against the full-state
+   Delta-rate LQR bound on the same layout, tau and N, and the LMI gain against its
+   LQ-optimal refinement (LQ-optimal POF, Varga & Pieters 1998).
+3. **A problem brute force cannot do**: 40 elements, 4 actuators and 4 sensors
+   (patches one element long). The multi-start gradient optimiser against random
+   search with the same number of loss evaluations; the best of each certified; the
+   best certified loss against evaluations, as a figure.
 
-    python experiments/placement_study.py [--out DIR] [--starts S] [--steps T]
+    python experiments/placement_study.py [--out DIR] [--seeds S] [--steps T] [--quick]
 """
 
 from __future__ import annotations
@@ -18,196 +21,170 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import optax  # noqa: E402
 
+from jbeam.certify import certify  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.design import design_pof  # noqa: E402
-from jbeam.discretise import sampled_systems  # noqa: E402
-from jbeam.objective import (  # noqa: E402
-    calibrated_weights,
-    closed_loop_loss,
-    config_from_params,
-    design_loss,
-    params_from_config,
-)
-from jbeam.optimise import (  # noqa: E402
-    _optax_promotion,
-    exhaustive_search,
-    layout_params,
-    lqr_bound,
-    optimal_pof_gain,
-    snap_patches,
-)
-from jbeam.statespace import build_state_space  # noqa: E402
+from jbeam.controller import _default  # noqa: E402
+from jbeam.objective import DesignParams, calibrated_weights  # noqa: E402
+from jbeam.optimise import OptimiseSettings, _stack, optimise  # noqa: E402
+from jbeam.optimize_report import run_optimize  # noqa: E402
+from jbeam.references import lqr_bound  # noqa: E402
 
 
-def descend(base, weights, p0, steps, lr=0.05):
-    """Adam on the patch centres only; returns (best params, best loss, evaluations)."""
-    def loss(p):
-        p = dataclasses.replace(p, damping=jax.lax.stop_gradient(p.damping))
-        return design_loss(p, base, weights)[0]
-
-    vg = jax.jit(jax.value_and_grad(loss))
-    opt = optax.adam(lr)
-    with _optax_promotion():
-        st = opt.init(p0)
-    p, best, best_p, n = p0, np.inf, p0, 0
-    for _ in range(steps):
-        val, g = vg(p)
-        n += 1
-        if not np.isfinite(float(val)):
-            break
-        if float(val) < best:
-            best, best_p = float(val), p
-        with _optax_promotion():
-            up, st = opt.update(g, st, p)
-            p = optax.apply_updates(p, up)
-    return best_p, best, n
+def _answer(cd, weights) -> dict:
+    if cd is None:
+        return {"certified": False}
+    tau, N = float(cd.config.control.tau), int(cd.config.control.N)
+    lqr = lqr_bound(cd.design.ss, tau, N, weights)
+    return {"certified": cd.certified, "loss": cd.loss, "gain": cd.gain,
+            "lmi_loss": cd.lmi_loss, "quadratic": cd.certificate.terms["quadratic"],
+            "lqr_bound": lqr, "quadratic_over_lqr": cd.certificate.terms["quadratic"] / lqr,
+            "tau_s": tau, "N": N, "peak_voltage_V": max(cd.certificate.peak_voltage),
+            "actuator_centres_m": np.atleast_1d(cd.config.patches.actuator_centres).tolist(),
+            "sensor_centres_m": np.atleast_1d(cd.config.patches.sensor_centres).tolist()}
 
 
-def _surrogate(base, weights, act, sen):
-    exact = dataclasses.replace(base, patches=dataclasses.replace(base.patches, smoothing=0.0))
-    return float(design_loss(layout_params(exact, act, sen), exact, weights)[0])
-
-
-def main(argv=None) -> Path:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="results/placement", help="output directory")
-    ap.add_argument("--starts", type=int, default=4, help="random starts (+ the paper's)")
-    ap.add_argument("--steps", type=int, default=60, help="Adam steps per start")
-    ap.add_argument("--fine-elements", type=int, default=40)
-    ap.add_argument("--kgrad-steps", type=int, default=200)
-    args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-
+def paper_beam(out: Path, seeds: int, settings: OptimiseSettings) -> dict:
+    """Part 1 and 2: default runs from several seeds against the exhaustive optimum."""
     base = paper_config()
-    l = float(base.beam.length) / base.beam.n_elements
-    smooth = dataclasses.replace(base, patches=dataclasses.replace(base.patches,
-                                                                   smoothing=0.25 * l))
-    weights = calibrated_weights(base)
-    print("[1/4] exhaustive search over the 8-element mesh", flush=True)
-    ex = exhaustive_search(base, weights)
-    order = ex["order"]
-    keys = [(tuple(a), tuple(s)) for a, s in ex["layouts"]]
-    paper_key = ((2, 4), (6, 8))
-    paper_rank = int(np.flatnonzero(order == keys.index(paper_key))[0]) + 1
-    best_i = int(order[0])
-    best_layout = ex["layouts"][best_i]
-    best_loss = float(ex["loss"][best_i])
-    paper_loss = float(ex["loss"][keys.index(paper_key)])
-
-    print("[2/4] gradient runs from several starts", flush=True)
-    rng = np.random.default_rng(0)
-    starts = [("paper layout", params_from_config(smooth))]
-    lo, hi = l / 2, float(base.beam.length) - l / 2
-    for k in range(args.starts):
-        x = rng.uniform(lo, hi, 4)
-        raw = np.log((x - lo) / (hi - x))
-        starts.append((f"random {k + 1}", dataclasses.replace(
-            params_from_config(smooth), actuator=jnp.asarray(raw[:2]),
-            sensor=jnp.asarray(raw[2:]))))
     runs = []
-    for name, p0 in starts:
-        p, val, n = descend(smooth, weights, p0, args.steps)
-        cfg = config_from_params(p, smooth)
-        c = np.concatenate([np.asarray(cfg.patches.actuator_centres),
-                            np.asarray(cfg.patches.sensor_centres)])
-        act, sen = (sorted(e) for e in snap_patches(cfg.patches, base.beam))
-        snapped_loss = _surrogate(base, weights, act, sen)
-        rank = int(np.flatnonzero(order == keys.index((tuple(act), tuple(sen))))[0]) + 1
-        runs.append({"start": name, "evaluations": n, "continuous_loss": val,
-                     "centres_m": c.tolist(), "snapped": [act, sen],
-                     "snapped_loss": snapped_loss, "snapped_rank": rank})
-        print(f"  {name}: {n} evaluations, continuous {val:.4g}, snapped {act}/{sen} "
-              f"loss {snapped_loss:.4g} (rank {rank})", flush=True)
+    for seed in range(seeds + 1):
+        t0 = time.perf_counter()
+        s = dataclasses.replace(settings, seed=seed)
+        summary = run_optimize(base, out / f"seed{seed}", settings=s, exhaustive=seed == 0,
+                               progress=False)
+        res_best = summary["best"]
+        runs.append({"seed": seed, "seconds": time.perf_counter() - t0,
+                     "best": None if res_best is None else {
+                         "loss": res_best["certificate"]["loss"],
+                         "gain": res_best["gain"], "layout": res_best["layout"],
+                         "tau_s": res_best["tau_s"], "N": res_best["N"],
+                         "peak_voltage_V": max(res_best["certificate"]["peak_voltage_V"]),
+                         "quadratic_over_lqr": res_best["quadratic_over_lqr"],
+                         "lmi_loss": res_best["certificate"]["lmi_loss"]}})
+        if seed == 0:
+            exhaustive = summary.get("exhaustive")
+    return {"runs": runs, "exhaustive": exhaustive}
 
-    print(f"[3/4] continuous positions on a {args.fine_elements}-element mesh", flush=True)
-    fine_beam = dataclasses.replace(base.beam, n_elements=args.fine_elements)
-    cen = lambda els: (np.asarray(els, float) - 0.5) * l
-    fine = dataclasses.replace(base, beam=fine_beam, patches=Patches(
-        cen(best_layout[0]), cen(best_layout[1]), l, smoothing=0.25 * l))
-    w_fine = weights   # same reference (8-element open loop of the paper's beam)
-    p_f0 = params_from_config(fine)
-    start_fine = float(design_loss(p_f0, fine, w_fine)[0])
-    p_f, val_f, n_f = descend(fine, w_fine, p_f0, args.steps)
-    cfg_f = config_from_params(p_f, fine)
-    fine_res = {"n_elements": args.fine_elements, "start_loss": start_fine,
-                "loss": val_f, "evaluations": n_f,
-                "actuator_centres_m": np.asarray(cfg_f.patches.actuator_centres).tolist(),
-                "sensor_centres_m": np.asarray(cfg_f.patches.sensor_centres).tolist()}
 
-    print("[4/4] reference controllers (LQR bound, gradient-optimal POF)", flush=True)
-    refs = {}
-    for name, (act, sen) in (("paper layout", ([2, 4], [6, 8])), ("exhaustive best",
-                                                                  best_layout)):
-        cfg = dataclasses.replace(base, patches=Patches.from_elements(base.beam, act, sen))
-        ss = build_state_space(cfg)
-        sy = sampled_systems(ss.A, ss.B, 0.004, 10)
-        d = design_pof(ss, 0.004, 10, np.asarray(base.control.target_damping),
-                       gain="parametric")
-        lqr = lqr_bound(ss, 0.004, 10, weights)
-        _, aux = closed_loop_loss(ss, sy, jnp.asarray(d.K), weights)
-        K_opt, hist = optimal_pof_gain(ss, 0.004, 10, weights, d.K, steps=args.kgrad_steps)
-        _, aux_opt = closed_loop_loss(ss, sy, jnp.asarray(K_opt), weights)
-        quad = lambda a: float(a["tip"] + a["effort"])
-        refs[name] = {"lqr_bound": lqr, "pof_lmi_loss": float(aux["loss"]),
-                      "pof_lmi_quadratic": quad(aux), "ratio_lmi_to_lqr": quad(aux) / lqr,
-                      "pof_kgrad_loss": float(aux_opt["loss"]),
-                      "pof_kgrad_quadratic": quad(aux_opt),
-                      "ratio_kgrad_to_lqr": quad(aux_opt) / lqr,
-                      "kgrad_evaluations": len(hist), "peak_u_lmi_V": float(aux["peak_u"]),
-                      "peak_u_kgrad_V": float(aux_opt["peak_u"])}
+def fine_mesh(out: Path, settings: OptimiseSettings, n_el: int = 40) -> dict:
+    """Part 3: 4 + 4 patches on a fine mesh; gradient starts vs random search."""
+    p = paper_config()
+    beam = dataclasses.replace(p.beam, n_elements=n_el)
+    l = float(beam.length) / n_el
+    act = np.asarray([4, 12, 20, 28]) * 1.0
+    sen = np.asarray([8, 16, 24, 36]) * 1.0
+    base = dataclasses.replace(p, beam=beam, patches=Patches(
+        (act - 0.5) * l, (sen - 0.5) * l, l, 0.0))
+    weights = calibrated_weights(base)
+    t0 = time.perf_counter()
+    res = optimise(base, weights=weights, settings=settings, progress=False)
+    grad_seconds = time.perf_counter() - t0
+    evals = res.evaluations
+    # random search: the same number of loss evaluations, in the same batched evaluator
+    rng = np.random.default_rng(12345)
+    evaluate = res.evaluate
+    space = res.space
+    m, pp, r = 4, 4, base.n_modes
+    best_curve, best, best_item = [], np.inf, None
+    done = 0
+    t0 = time.perf_counter()
+    while done < evals:
+        k = min(64, evals - done)
+        items = []
+        for _ in range(k):
+            els = rng.choice(np.arange(1, n_el + 1), size=m + pp, replace=False)
+            lo, hi = l / 2, float(beam.length) - l / 2
+            frac = np.clip(((els - 0.5) * l - lo) / (hi - lo), 1e-12, 1 - 1e-12)
+            raw = np.log(frac) - np.log1p(-frac)
+            items.append((els, DesignParams(
+                actuator=raw[:m], sensor=raw[m:], damping=rng.normal(-3, 1.5, r),
+                log_tau=np.asarray(rng.normal(0, 1)), frequency=rng.normal(0, 0.2, r)),
+                int(rng.integers(res.nu, space.n_max + 1))))
+        losses = evaluate(_stack([it[1] for it in items]), np.asarray([it[2] for it in items]))[0]
+        for it, v in zip(items, losses):
+            done += 1
+            if np.isfinite(v) and v < best:
+                best, best_item = float(v), it
+            best_curve.append(best)
+    random_seconds = time.perf_counter() - t0
+    from jbeam.objective import config_from_params
 
-    results = {"weights": {k: (float(v) if not isinstance(v, int) else v)
-                           for k, v in dataclasses.asdict(weights).items()},
-               "exhaustive": {"n_layouts": len(keys), "evaluations": len(keys),
-                              "best": {"layout": best_layout, "loss": best_loss},
-                              "paper": {"rank": paper_rank, "loss": paper_loss},
-                              "top10": [{"layout": ex["layouts"][int(i)],
-                                         "loss": float(ex["loss"][int(i)])}
-                                        for i in order[:10]]},
-               "gradient_runs": runs, "fine_mesh": fine_res, "reference_controllers": refs}
-    (out / "placement_study.json").write_text(json.dumps(results, indent=1))
+    els, prm, N = best_item
+    cfg = config_from_params(prm, base, space, N=N)
+    cfg = dataclasses.replace(cfg, patches=Patches((np.sort(els[:m]) - 0.5) * l,
+                                                   (np.sort(els[m:]) - 0.5) * l, l, 0.0),
+                              control=dataclasses.replace(cfg.control, injection="parametric",
+                                                          refine_steps=settings.refine_steps))
+    rand_cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
+    grad_curve = np.fmin.accumulate(np.nanmin(res.history, axis=0))
+    return {"n_elements": n_el, "evaluations": evals,
+            "gradient": {**_answer(res.best, weights), "seconds": grad_seconds,
+                         "curve": grad_curve.tolist(),
+                         "evaluations_per_step": settings.starts},
+            "random": {**_answer(rand_cd, weights), "seconds": random_seconds,
+                       "curve_surrogate": best_curve[::max(1, len(best_curve) // 400)],
+                       "surrogate_best": best}}
 
+
+def _figure(res: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    sorted_loss = ex["loss"][order]
-    ax.semilogy(np.arange(1, len(order) + 1), sorted_loss, ".", ms=3, color="0.4",
-                label="every layout (2 actuators, 2 sensors)")
-    ax.semilogy([paper_rank], [paper_loss], "o", color="C3", ms=8,
-                label=f"paper: A 2,4 / S 6,8 (rank {paper_rank})")
-    ax.semilogy([1], [best_loss], "*", color="C2", ms=12,
-                label=f"best: A {best_layout[0]} / S {best_layout[1]}")
-    for r in runs:
-        ax.semilogy([r["snapped_rank"]], [r["snapped_loss"]], "x", color="C0", ms=7)
-    ax.plot([], [], "x", color="C0", label="gradient runs, snapped")
-    ax.axhline(fine_res["loss"], color="C1", lw=1, ls="--",
-               label=f"continuous, {args.fine_elements}-element mesh")
-    ax.set_xlabel("rank among all discrete layouts")
-    ax.set_ylabel("design loss [-] (1 = open-loop tip energy)")
-    ax.set_title("Patch placement on the 8-element mesh: exhaustive vs gradient")
+    fm = res["fine_mesh"]
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    g = np.asarray(fm["gradient"]["curve"])
+    ax.semilogy(np.arange(1, g.size + 1) * fm["gradient"]["evaluations_per_step"], g,
+                color="C3", label="multi-start gradient (surrogate, best so far)")
+    rc = np.asarray(fm["random"]["curve_surrogate"])
+    ax.semilogy(np.linspace(1, fm["evaluations"], rc.size), rc, color="0.4",
+                label="random search (surrogate, best so far)")
+    for key, colour, name in (("gradient", "C3", "gradient"), ("random", "0.4", "random")):
+        if fm[key].get("certified"):
+            ax.axhline(fm[key]["loss"], color=colour, ls="--",
+                       label=f"{name}: certified loss of its best")
+    ax.set_xlabel("loss evaluations")
+    ax.set_ylabel("design loss [-]")
+    ax.set_title(f"{fm['n_elements']} elements, 4 actuators + 4 sensors", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
     fig.tight_layout()
-    png = out / "placement_study.png"
-    fig.savefig(png, dpi=140)
+    fig.savefig(path, dpi=130)
     plt.close(fig)
-    print(f"wrote {out / 'placement_study.json'} and {png}")
+
+
+def main(argv=None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/placement_study")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help="tiny budgets (tests)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    s = OptimiseSettings()
+    if args.quick:
+        s = dataclasses.replace(s, starts=2, steps=3, block=2, certify_top=1, refine_steps=5,
+                                local_rounds=1, n_max=4)
+    if args.steps is not None:
+        s = dataclasses.replace(s, steps=args.steps)
+    result = {"paper_beam": paper_beam(out, args.seeds, s),
+              "fine_mesh": fine_mesh(out, s, n_el=12 if args.quick else 40),
+              "settings": dataclasses.asdict(s)}
+    (out / "placement_study.json").write_text(json.dumps(result, indent=1, default=_default))
+    _figure(result, out / "placement_study.png")
     return out / "placement_study.json"
 
 
 if __name__ == "__main__":
-    main()
+    print(main())

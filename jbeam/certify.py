@@ -36,11 +36,11 @@ import numpy as np
 
 from jbeam.config import Config
 from jbeam.design import PofDesign, design_pof
-from jbeam.discretise import modal_sampled_systems, sampled_systems
+from jbeam.discretise import modal_sampled_systems
 from jbeam.errors import JBeamError
 from jbeam.injection import spectral_radius
 from jbeam.modal import check_mode_separation, modal_model
-from jbeam.objective import LossWeights, calibrated_weights, closed_loop_loss, period_cost
+from jbeam.objective import LossWeights, calibrated_weights, gain_loss, period_cost
 from jbeam.pof import pof_gain_surrogate
 from jbeam.statespace import StateSpace, build_model, state_space
 
@@ -230,13 +230,13 @@ def peak_voltages(M, KC_blocks, x0, *, max_periods: int = 200_000, tol: float = 
 
 def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
                  weights: LossWeights, *, centres=None, patch_length=None,
-                 design: PofDesign | None = None) -> Certificate:
+                 design: PofDesign | None = None, n_max: int | None = None) -> Certificate:
     """The :class:`Certificate` of gain ``K`` on ``ss`` (and on the full-order ``full``)."""
     K = np.asarray(K, dtype=float)
     r = ss.omega.shape[0]
     m, p = ss.B.shape[1], ss.C.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
-    loss, aux = closed_loop_loss(ss, sy, jnp.asarray(K), weights, centres, patch_length)
+    loss, aux = gain_loss(ss, K, tau, N, weights, centres, patch_length, n_max=n_max)
     terms = {k: float(v) for k, v in aux.items()}
     reasons = []
     if design is None:
@@ -250,7 +250,8 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
     peak_r = peak_voltages(M, KC, x0_r) if rho < 1 else np.full(m, np.inf)
     rho_full, peak = None, peak_r
     if full is not None:
-        syf = sampled_systems(full.A, full.B, tau, N)
+        rf = full.omega.shape[0]     # modal too: the closed form (expm can NaN at 48 states)
+        syf = modal_sampled_systems(full.omega, full.zeta, full.B[rf:], tau, N)
         Mf = np.asarray(syf.Phi_tau) + np.asarray(syf.Gamma_N) @ K @ np.asarray(full.C)
         rho_full = spectral_radius(Mf)
         if not rho_full < 1:
@@ -282,7 +283,7 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
 
 def certify(config: Config, weights: LossWeights | None = None, *, designed=None,
             refine_steps: int | None = None, full_order: bool = True,
-            models=None) -> CertifiedDesign:
+            models=None, n_max: int | None = None) -> CertifiedDesign:
     """Design and certify one configuration (see the module docstring).
 
     Args:
@@ -296,6 +297,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             the refined gain is proposed only where it lowers the loss.
         full_order: also close the loop around the full-order model.
         models: optional precomputed ``(ss, full)``.
+        n_max: pad gains to this many blocks so one compilation serves every N <= n_max.
     """
     t0 = time.perf_counter()
     weights = weights or calibrated_weights(config)
@@ -326,21 +328,21 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
     K_mu = pof_gain_surrogate(sy.Gamma_N, jnp.asarray(design.G), weights.mu)
-    surrogate = float(closed_loop_loss(ss, sy, K_mu, weights, centres, lp)[0])
-    lmi_loss = float(closed_loop_loss(ss, sy, jnp.asarray(design.K), weights, centres, lp)[0])
+    surrogate = float(gain_loss(ss, K_mu, tau, N, weights, centres, lp, n_max=n_max)[0])
+    lmi_loss = float(gain_loss(ss, design.K, tau, N, weights, centres, lp, n_max=n_max)[0])
     K, gain = design.K, "lmi"
     if refine_steps > 0:
         from jbeam.references import lq_optimal_gain
 
         K_ref, hist = lq_optimal_gain(ss, tau, N, weights, design.K, steps=refine_steps,
-                                      centres=centres, patch_length=lp)
+                                      centres=centres, patch_length=lp, n_max=n_max)
         if hist and min(hist) < lmi_loss:
             K, gain = K_ref, "refined"
     cert = certify_gain(ss, full, tau, N, K, weights, centres=centres, patch_length=lp,
-                        design=design)
+                        design=design, n_max=n_max)
     if gain == "refined" and not cert.certified:
         lmi_cert = certify_gain(ss, full, tau, N, design.K, weights, centres=centres,
-                                patch_length=lp, design=design)
+                                patch_length=lp, design=design, n_max=n_max)
         if lmi_cert.certified:
             K, gain, cert = design.K, "lmi", lmi_cert
     return CertifiedDesign(config=config, design=design, K=np.asarray(K), gain=gain,

@@ -155,10 +155,21 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+def _start_distributed(spec: str) -> str:
+    from jbeam.sweep import initialize_distributed
+
+    return initialize_distributed(spec)
+
+
 def _cmd_sweep(args) -> int:
     from jbeam.sweep import run_sweep
 
     res = run_sweep(_load(args.config), args.n_designs, args.seed)
+    if res["n_processes"] > 1:
+        import jax
+
+        if jax.process_index() != 0:      # every process holds the gathered result
+            return 0
     if args.json:
         print(json.dumps({k: res[k] for k in ("n_designs", "compile_s", "designs_per_s",
                                               "best")}))
@@ -256,8 +267,8 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="output directory (default: results/optimize)")
     p.add_argument("--resume", action="store_true",
                    help="continue from DIR/checkpoint.json + checkpoint.npz")
-    p.add_argument("--steps", type=_int_in(1, 100_000), default=60, metavar="S",
-                   help="Adam steps of the gradient phase (default 60)")
+    p.add_argument("--steps", type=_int_in(1, 100_000), default=100, metavar="S",
+                   help="Adam steps of the gradient phase (default 100)")
     p.add_argument("--starts", type=_int_in(1, 4096), default=8, metavar="B",
                    help="starts optimised in parallel, the base layout first (default 8)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
@@ -275,6 +286,12 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="random seed, 0..2^32-1")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--distributed", metavar="SPEC", type=_start_distributed,
+                   help="run under jax.distributed, one process per host: 'env' (from "
+                        "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or a "
+                        "detected cluster) or 'HOST:PORT,NUM_PROCESSES,PROCESS_ID'; it "
+                        "starts while the arguments are parsed, before any JAX work; "
+                        "process 0 prints")
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("config", help="the effective configuration with units, or the keys")

@@ -14,7 +14,7 @@ import numpy as np
 
 from jbeam.config import Config
 from jbeam.design import PofDesign
-from jbeam.discretise import sampled_systems
+from jbeam.discretise import modal_sampled_systems
 from jbeam.errors import DesignFailedError, check_finite
 from jbeam.injection import spectral_radius
 from jbeam.modal import check_mode_separation, modal_model
@@ -40,7 +40,8 @@ def default_periods(ss: StateSpace, tau: float, *, max_periods: int = 20_000) ->
 
 def full_order_spectral_radius(full: StateSpace, K, tau: float, N: int) -> float:
     """rho(Phi_tau + Gamma_N K C) of the POF loop closed around the full-order model."""
-    sy = sampled_systems(full.A, full.B, tau, N)
+    r = full.omega.shape[0]          # modal: the closed form (expm can NaN at 48 states)
+    sy = modal_sampled_systems(full.omega, full.zeta, full.B[r:], tau, N)
     M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ np.asarray(K) @ np.asarray(full.C)
     check_finite("full-order closed loop", M)
     return spectral_radius(M)

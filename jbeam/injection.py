@@ -54,8 +54,8 @@ def injection_poles(omega, zeta_open, zeta_target, tau, frequency_ratio=None):
     """
     zeta = pole_damping(zeta_open, zeta_target)
     w = omega if frequency_ratio is None else omega * frequency_ratio
-    s = jax.lax.complex(-zeta * w, w * jnp.sqrt(1.0 - zeta**2))
-    return jnp.exp(s * tau)
+    wt = w * tau
+    return jnp.exp(jax.lax.complex(-zeta * wt, wt * jnp.sqrt(1.0 - zeta**2)))
 
 
 def eigenstructure_gain(Phi_tau, C, poles_upper, F, keep=None, kept_vectors=None):
@@ -80,12 +80,12 @@ def eigenstructure_gain(Phi_tau, C, poles_upper, F, keep=None, kept_vectors=None
     Mz = poles_upper[:, None, None] * cplx(jnp.eye(n, dtype=Phi_tau.dtype)) \
         - cplx(Phi_tau.T)[None]
     v = jnp.linalg.solve(Mz, rhs.T[:, :, None])[..., 0].T             # (n, r)
-    scale = jnp.linalg.norm(v, axis=0)
+    scale = cplx(jnp.linalg.norm(v, axis=0))
     v, Ft = v / scale, Ft / scale
     if keep is not None:
         keep = np.asarray(keep)
         v = jnp.where(keep[None, :], kept_vectors, v)
-        Ft = jnp.where(keep[None, :], 0.0, Ft)
+        Ft = jnp.where(keep[None, :], jnp.zeros_like(Ft), Ft)
     V = jnp.concatenate([v, jnp.conj(v)], axis=1)
     Fc = jnp.concatenate([Ft, jnp.conj(Ft)], axis=1)
     return jnp.real(jnp.linalg.solve(V.T, Fc.T))

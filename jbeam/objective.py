@@ -27,7 +27,8 @@ discrete Lyapunov equation) and ``W`` the per-period cost of the state at the sa
 instant. Nothing is normalised by tau, N or the mesh, so the loss compares designs with
 different tau, N and meshes on one scale. The voltage term is the exact-penalty form of
 the constraint ``|u| <= V_lim`` on the held voltages of the first ``voltage_periods``
-periods (where an impulse response peaks); ``margin < 1`` keeps the certified peak,
+periods (24 by default: with velocity sensors the voltage can peak several periods
+after the impulse); ``margin < 1`` keeps the certified peak,
 checked over the whole response, inside the limit. ``rho`` is a smooth upper bound of the
 spectral radius (:func:`smooth_spectral_radius`); where ``rho >= 1`` the integrals
 diverge and the loss is ``1e3`` plus the barrier. The quadratic part (tip + effort) is
@@ -61,6 +62,7 @@ from jbeam.pytree import pytree_dataclass, static_field
 from jbeam.statespace import StateSpace, build_state_space
 
 __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "design_loss",
+           "gain_loss", "pad_gain",
            "params_from_config", "config_from_params", "smooth_spectral_radius",
            "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "default_space", "decode"]
@@ -96,7 +98,7 @@ class LossWeights:
     rho_max: Any = 0.999
     rho_sharpness: Any = 200.0
     quadrature: int = static_field(default=8)
-    voltage_periods: int = static_field(default=4)
+    voltage_periods: int = static_field(default=24)
     mu: float = static_field(default=1e-12)
 
 
@@ -365,6 +367,32 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     return total, aux
 
 
+def pad_gain(K, N: int, n_max: int, m: int):
+    """(N m, p) gain -> (n_max m, p) with zero blocks for the sub-intervals >= N."""
+    K = jnp.asarray(K)
+    return jnp.concatenate([K, jnp.zeros(((n_max - N) * m, K.shape[1]), K.dtype)])
+
+
+@jax.jit
+def _gain_loss(ss, K_padded, tau, N, weights, centres, patch_length):
+    r = ss.omega.shape[0]
+    n_max = K_padded.shape[0] // ss.B.shape[1]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=n_max)
+    return closed_loop_loss(ss, sy, K_padded, weights, centres, patch_length, N)
+
+
+def gain_loss(ss: StateSpace, K, tau, N: int, weights: LossWeights, centres=None,
+              patch_length=None, *, n_max: int | None = None):
+    """:func:`closed_loop_loss` of gain K on ``ss`` at (tau, N), jitted once per
+    ``n_max`` (K padded): the evaluation every fixed point uses. Returns (loss, terms)."""
+    m = ss.B.shape[1]
+    n_max = N if n_max is None else max(n_max, N)
+    c = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres)
+    lp = jnp.asarray(1.0 if patch_length is None else patch_length, dtype=jnp.float64)
+    return _gain_loss(ss, pad_gain(K, N, n_max, m), jnp.asarray(tau, dtype=jnp.float64),
+                      jnp.asarray(N), weights, c, lp)
+
+
 def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
                 space: DesignSpace | None = None, N=None):
     """The whole differentiable pipeline: params (and N) -> (loss, terms).
@@ -392,8 +420,8 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
     poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
     # left eigenvector of a kept mode's pole, in the placed modes' (q, qdot) coordinates
     lam_plus_2sigma = jax.lax.complex(zo * w, w * jnp.sqrt(jnp.where(moved, 0.5, 1 - zo**2)))
-    eye = jnp.eye(d.size, dtype=w.dtype)
-    left = jnp.concatenate([lam_plus_2sigma * eye, eye], axis=0).astype(lam_plus_2sigma.dtype)
+    eye = jnp.eye(d.size, dtype=lam_plus_2sigma.dtype)
+    left = jnp.concatenate([lam_plus_2sigma * eye, eye], axis=0)
     G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], ss.C[:, states], poles,
                               ss.C[:, r + d], keep=~moved, kept_vectors=left)
     G = jnp.zeros((2 * r, ss.C.shape[0]), G_d.dtype).at[states].set(G_d)

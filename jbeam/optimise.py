@@ -81,20 +81,25 @@ class OptimiseSettings:
         refine_steps: LQ-optimal refinement steps of K at certification.
         local_rounds: rounds of discrete local search (0 = none).
         seed: seed of the random starts.
+        voltage_continuation: the voltage-penalty weight starts at this fraction of its
+            final value and grows geometrically to it over the steps (exact-penalty
+            continuation: performance first, then the limit; the certified loss and
+            every candidate ranking use the final weight).
     """
 
     starts: int = 8
-    steps: int = 120
-    learning_rate: float = 0.05
+    steps: int = 100
+    learning_rate: float = 0.1
     block: int = 8
     n_max: int | None = None
     tau_bounds: tuple[float, float] | None = None
     n_every: int = 20
     checkpoint_every: int = 10
-    certify_top: int = 3
-    refine_steps: int = 150
+    certify_top: int = 5
+    refine_steps: int = 300
     local_rounds: int = 6
     seed: int = 0
+    voltage_continuation: float = 1e-3
 
     def __post_init__(self):
         for name in ("starts", "steps", "block", "n_every", "checkpoint_every",
@@ -106,6 +111,10 @@ class OptimiseSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 0")
+        if not (isinstance(self.voltage_continuation, (int, float))
+                and 0 < self.voltage_continuation <= 1):
+            raise ValueError(f"voltage_continuation={self.voltage_continuation!r}: must lie "
+                             "in (0, 1]")
         if not (isinstance(self.learning_rate, (int, float)) and self.learning_rate > 0):
             raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
 
@@ -158,10 +167,10 @@ def _take(tree, i):
 def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: int):
     """``f(params_batch, N_batch) -> (loss (B,), grad)`` over any batch size, in blocks
     of ``block`` through one compiled ``jit(vmap(value_and_grad))``."""
-    single = lambda p, N: design_loss(p, base, weights, space=space, N=N)[0]
-    vg = jax.jit(jax.vmap(jax.value_and_grad(single)))
+    single = lambda p, N, w: design_loss(p, base, w, space=space, N=N)[0]
+    vg = jax.jit(jax.vmap(jax.value_and_grad(single), in_axes=(0, 0, None)))
 
-    def run(params, N):
+    def run(params, N, w=weights):
         n = int(np.shape(N)[0])
         pad = (-n) % block
         if pad:
@@ -171,7 +180,7 @@ def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: in
         losses, grads = [], []
         for i in range(0, n + pad, block):
             blk = jax.tree_util.tree_map(lambda a: a[i:i + block], params)
-            loss, g = vg(blk, jnp.asarray(N[i:i + block]))
+            loss, g = vg(blk, jnp.asarray(N[i:i + block]), w)
             losses.append(np.asarray(loss))
             grads.append(g)
         grad = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *grads)
@@ -408,7 +417,10 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     done_here = 0
     try:
         while step < settings.steps and stopped is None:
-            loss, grad = evaluate(params, N)
+            frac = step / max(settings.steps - 1, 1)
+            w_step = dataclasses.replace(weights, voltage_weight=float(weights.voltage_weight)
+                                         * settings.voltage_continuation ** (1 - frac))
+            loss, grad = evaluate(params, N, w_step)
             evaluations += S
             finite = np.isfinite(loss) & np.all(np.stack([
                 np.all(np.isfinite(np.asarray(g).reshape(S, -1)), axis=1)
@@ -434,9 +446,9 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
             done_here += 1
             if step % settings.n_every == 0 and step < settings.steps:
                 trial = [np.clip(N + d, nu, n_max) for d in (-1, 1)]
-                tl = [evaluate(params, t)[0] for t in trial]
+                tl = [evaluate(params, t, w_step)[0] for t in trial]
                 evaluations += 2 * S
-                cur = evaluate(params, N)[0]
+                cur = evaluate(params, N, w_step)[0]
                 evaluations += S
                 stack = np.stack([cur] + [np.where(np.isfinite(t), t, np.inf) for t in tl])
                 choice = np.argmin(stack, axis=0)
@@ -460,6 +472,13 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     checkpoint()
     if progress:
         print(file=sys.stderr)
+    # the losses of a continuation are not comparable across steps: a live start's answer
+    # is where it ended; a frozen one keeps its last finite design
+    live = ~frozen
+    best_params = jax.tree_util.tree_map(
+        lambda b, p: jnp.where(live.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
+        best_params, params)
+    best_N = np.where(live, N, best_N)
 
     # discrete answers and certification
     cands = []
@@ -499,7 +518,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     for sl, _, i, cfg in chosen[:settings.certify_top]:
         cfg = dataclasses.replace(cfg, control=dataclasses.replace(
             cfg.control, injection="parametric", refine_steps=settings.refine_steps))
-        cd = certify(cfg, weights, designed=list(space.designed))
+        cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
         certified.append((cd, i, sl))
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
     best = ok[0][0] if ok else None

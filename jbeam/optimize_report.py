@@ -87,7 +87,8 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
                     sensor_centres=(np.asarray(sen) - 0.5) * l),
                 control=dataclasses.replace(base.control, injection="parametric",
                                             refine_steps=settings.refine_steps))
-            cd = certify(cfg, res.weights, designed=list(res.space.designed))
+            cd = certify(cfg, res.weights, designed=list(res.space.designed),
+                         n_max=res.space.n_max)
             certified.append({"actuators": act, "sensors": sen, **cd.summary()})
         ok = [c for c in certified if c["certified"]]
         summary["exhaustive"] = {

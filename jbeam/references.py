@@ -20,7 +20,7 @@ import optax
 import scipy.linalg as sl
 
 from jbeam.discretise import modal_sampled_systems
-from jbeam.objective import LossWeights, closed_loop_loss, tip_quadrature
+from jbeam.objective import LossWeights, closed_loop_loss, pad_gain, tip_quadrature
 from jbeam.statespace import StateSpace
 
 __all__ = ["lqr_bound", "lq_optimal_gain", "discrete_layouts", "optax_promotion"]
@@ -56,37 +56,41 @@ def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float
 
 
 @jax.jit
-def _loss_and_grad_K(Kt, scale, ss, sy, weights, centres, patch_length):
-    f = lambda k: closed_loop_loss(ss, sy, k * scale, weights, centres, patch_length)[0]
+def _loss_and_grad_K(Kt, scale, ss, sy, N, weights, centres, patch_length):
+    f = lambda k: closed_loop_loss(ss, sy, k * scale, weights, centres, patch_length, N)[0]
     return jax.value_and_grad(f)(Kt)
 
 
 def lq_optimal_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0, *,
-                    steps: int = 200, learning_rate: float = 0.02, centres=None,
-                    patch_length=None) -> tuple[np.ndarray, list]:
+                    steps: int = 300, learning_rate: float = 0.03, centres=None,
+                    patch_length=None, n_max: int | None = None) -> tuple[np.ndarray, list]:
     """LQ-optimal POF gain by Adam on K (in units of ``max|K0|``), from ``K0``.
 
-    Returns the best gain met and the loss history. One compilation per shape.
+    The gain is padded to ``n_max`` blocks (default N) so one compilation serves every
+    N <= n_max (padded blocks have zero gradient and stay zero). Returns the best gain
+    met, (N m, p), and the loss history.
     """
-    r = ss.omega.shape[0]
-    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    r, m = ss.omega.shape[0], ss.B.shape[1]
+    n_max = N if n_max is None else max(n_max, N)
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], jnp.asarray(tau, jnp.float64),
+                               jnp.asarray(N), n_max=n_max)
     scale = float(np.max(np.abs(K0))) or 1.0
     # a single dummy centre has no overlap: the term vanishes without centres
     c = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres)
-    lp = jnp.asarray(1.0 if patch_length is None else patch_length)
+    lp = jnp.asarray(1.0 if patch_length is None else patch_length, dtype=jnp.float64)
     opt = optax.adam(learning_rate)
-    Kt = jnp.asarray(K0) / scale
+    Kt = pad_gain(np.asarray(K0) / scale, N, n_max, m)
     with optax_promotion():
         st = opt.init(Kt)
     best, best_K, hist = np.inf, np.asarray(K0), []
     for _ in range(steps):
-        loss, g = _loss_and_grad_K(Kt, scale, ss, sy, weights, c, lp)
+        loss, g = _loss_and_grad_K(Kt, scale, ss, sy, jnp.asarray(N), weights, c, lp)
         loss = float(loss)
         if not np.isfinite(loss):
             break
         hist.append(loss)
         if loss < best:
-            best, best_K = loss, np.asarray(Kt) * scale
+            best, best_K = loss, np.asarray(Kt)[:N * m] * scale
         with optax_promotion():
             up, st = opt.update(g, st, Kt)
             Kt = optax.apply_updates(Kt, up)

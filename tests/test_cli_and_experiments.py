@@ -117,30 +117,15 @@ def test_reproduce_writes_every_file(tmp_path):
     assert len(pngs) == 6 and all((out / p).stat().st_size > 20_000 for p in pngs)
 
 
-@pytest.mark.timeout(600)
-def test_placement_study_tiny(tmp_path):
+@pytest.mark.slow
+@pytest.mark.timeout(3000)
+def test_placement_study_quick(tmp_path):
+    """The study's main() on tiny budgets: every part present and consistent."""
     exp = load_experiment("placement_study")
-    path = exp.main(["--out", str(tmp_path), "--starts", "1", "--steps", "2",
-                     "--fine-elements", "16", "--kgrad-steps", "3"])
+    path = exp.main(["--out", str(tmp_path), "--seeds", "1", "--quick"])
     res = json.loads(path.read_text())
-    ex = res["exhaustive"]
-    assert ex["n_layouts"] == 420
-    assert 1 <= ex["paper"]["rank"] <= 420 and ex["best"]["loss"] <= ex["paper"]["loss"]
-    assert len(res["gradient_runs"]) == 2
-    for ref in res["reference_controllers"].values():
-        assert ref["ratio_lmi_to_lqr"] > 1 and ref["ratio_kgrad_to_lqr"] > 1
+    assert len(res["paper_beam"]["runs"]) == 2
+    assert res["paper_beam"]["exhaustive"]["n_layouts"] == 420
+    fm = res["fine_mesh"]
+    assert fm["evaluations"] > 0 and len(fm["gradient"]["curve"]) == 3
     assert (tmp_path / "placement_study.png").stat().st_size > 20_000
-
-
-@pytest.mark.timeout(600)
-def test_optimize_cli_writes_json_and_figures(tmp_path):
-    out = tmp_path / "opt"
-    assert main(["optimize", "--out", str(out), "--steps", "3", "--n-max", "3"]) == 0
-    res = json.loads((out / "optimize.json").read_text())
-    assert res["best"]["ok"] and res["best"]["N"] == 3
-    for key in ("certified_loss", "rho_K", "settle_s", "peak_u_V", "actuators", "sensors",
-                "actuator_centres_m", "target_damping", "tau"):
-        assert key in res["best"]
-    assert res["exhaustive"]["n_layouts"] == 420 and res["exhaustive"]["base_layout"]["rank"]
-    assert (out / "optimize_history.png").exists() and (out / "optimize_layout.png").exists()
-    assert (out / "checkpoint.pkl").exists()

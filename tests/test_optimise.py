@@ -150,8 +150,8 @@ def test_snap_is_an_optimal_assignment():
     centres = [0.030, 0.036]
     got = opt.snap_layout(centres, 8, 0.2)
     mids = (np.arange(8) + 0.5) * 0.025
-    best = min(((a, b) for a in range(1, 9) for b in range(1, 9) if a != b),
-               key=lambda e: (centres[0] - mids[e[0] - 1]) ** 2 + (centres[1] - mids[e[1] - 1]) ** 2)
+    cost = lambda e: sum((c - mids[k - 1]) ** 2 for c, k in zip(centres, e))
+    best = min(((a, b) for a in range(1, 9) for b in range(1, 9) if a != b), key=cost)
     assert tuple(got) == best
 
 
@@ -190,3 +190,35 @@ def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     (tmp_path / "checkpoint.npz").write_bytes(b"not a zip")
     with pytest.raises(JBeamError, match="corrupt"):
         opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)
+
+
+@pytest.mark.timeout(900)
+def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
+    """jbeam optimize (tiny budget) writes optimize.json with the certified controller
+    and best.toml; jbeam design --config best.toml rebuilds the same K (the other tool's
+    view: K loaded from controller.json gives the spectral radius jbeam reports)."""
+    from jbeam.cli import main
+    from jbeam.controller import load_controller
+
+    out = tmp_path / "opt"
+    assert main(["optimize", "--out", str(out), "--steps", "4", "--starts", "2",
+                 "--n-max", "4", "--no-exhaustive"]) == 0
+    res = json.loads((out / "optimize.json").read_text())
+    best = res["best"]
+    for key in ("layout", "tau_s", "Delta_s", "N", "K_blocks_V_per_V", "G", "poles",
+                "units", "conventions", "certificate"):
+        assert key in best
+    assert best["certificate"]["certified"]
+    assert max(best["certificate"]["peak_voltage_V"]) <= best["certificate"]["voltage_limit_V"]
+    for png in ("optimize_history.png", "optimize_layout.png", "optimize_response.png"):
+        assert (out / png).stat().st_size > 10_000
+    status = main(["design", "--config", str(out / "best.toml"), "--out", str(tmp_path / "d")])
+    assert status == 0
+    ctl = load_controller(tmp_path / "d" / "controller.json")
+    np.testing.assert_allclose(ctl["K_blocks_V_per_V"], np.asarray(best["K_blocks_V_per_V"]),
+                               rtol=1e-6, atol=1e-9 * np.abs(ctl["K_blocks_V_per_V"]).max())
+    plant = np.load(tmp_path / "d" / "plant.npz")
+    K = ctl["K_blocks_V_per_V"].reshape(-1, ctl["p_sensors"])
+    M = plant["Phi_tau"] + plant["Gamma_N"] @ K @ plant["C"]
+    rho = np.max(np.abs(np.linalg.eigvals(M)))
+    assert abs(rho - ctl["certificate"]["rho_reduced"]) < 1e-9
