@@ -44,7 +44,8 @@ def design_numbers(config) -> dict:
         return {"error": f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"}
     tip = res.get("tip_energy", {})
     return {"rho_K": res.get("rho_K"), "rho_full_order": res.get("rho_full_order"),
-            "tip_energy_open": tip.get("open"), "tip_energy_K": tip.get("K")}
+            "tip_energy_open": tip.get("open"), "tip_energy_K": tip.get("K"),
+            "certified": res.get("certified"), "reasons": res.get("reasons")}
 
 
 def main(argv: list[str] | None = None) -> Path:
