@@ -52,14 +52,48 @@ def _answer(cd, weights) -> dict:
             "sensor_centres_m": np.atleast_1d(cd.config.patches.sensor_centres).tolist()}
 
 
-def paper_beam(out: Path, seeds: int, settings: OptimiseSettings) -> dict:
+def certified_exhaustive(settings: OptimiseSettings, top: int) -> dict:
+    """Brute force with the same certify: the ``top`` best layouts by surrogate loss (all
+    420 by default) at the paper's poles, tau and N, each certified (LMI, LQ-optimal
+    refinement, Lyapunov certificate, voltage limit)."""
+    from jbeam.objective import default_space, params_from_config
+    from jbeam.optimise import batch_loss, exhaustive_search
+
+    base = paper_config()
+    weights = calibrated_weights(base)
+    space = default_space(base, n_max=settings.n_max)
+    evaluate = batch_loss(base, weights, space, settings.block)
+    layouts, losses = exhaustive_search(evaluate, params_from_config(base, space), base,
+                                        int(base.control.N))
+    l = float(base.beam.length) / base.beam.n_elements
+    t0 = time.perf_counter()
+    rows = []
+    for (act, sen), sl in zip(layouts[:top], losses[:top]):
+        cfg = dataclasses.replace(
+            base, patches=Patches((np.asarray(act) - 0.5) * l, (np.asarray(sen) - 0.5) * l,
+                                  l, 0.0),
+            control=dataclasses.replace(base.control, injection="parametric",
+                                        refine_steps=settings.refine_steps))
+        cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
+        rows.append({"actuators": act, "sensors": sen, "surrogate_loss": float(sl),
+                     "certified": cd.certified, "loss": cd.loss if cd.certified else None,
+                     "reasons": list(cd.reasons)})
+    ok = [r for r in rows if r["certified"]]
+    return {"n_layouts": len(layouts), "n_certified_tried": len(rows),
+            "n_certified": len(ok), "seconds": time.perf_counter() - t0,
+            "best": min(ok, key=lambda r: r["loss"]) if ok else None,
+            "paper_layout": next((r for r in rows if r["actuators"] == [2, 4]
+                                  and r["sensors"] == [6, 8]), None)}
+
+
+def paper_beam(out: Path, seeds: int, settings: OptimiseSettings, top: int) -> dict:
     """Part 1 and 2: default runs from several seeds against the exhaustive optimum."""
     base = paper_config()
     runs = []
     for seed in range(seeds + 1):
         t0 = time.perf_counter()
         s = dataclasses.replace(settings, seed=seed)
-        summary = run_optimize(base, out / f"seed{seed}", settings=s, exhaustive=seed == 0,
+        summary = run_optimize(base, out / f"seed{seed}", settings=s, exhaustive=False,
                                progress=False)
         res_best = summary["best"]
         runs.append({"seed": seed, "seconds": time.perf_counter() - t0,
@@ -70,9 +104,7 @@ def paper_beam(out: Path, seeds: int, settings: OptimiseSettings) -> dict:
                          "peak_voltage_V": max(res_best["certificate"]["peak_voltage_V"]),
                          "quadratic_over_lqr": res_best["quadratic_over_lqr"],
                          "lmi_loss": res_best["certificate"]["lmi_loss"]}})
-        if seed == 0:
-            exhaustive = summary.get("exhaustive")
-    return {"runs": runs, "exhaustive": exhaustive}
+    return {"runs": runs, "exhaustive": certified_exhaustive(settings, top)}
 
 
 def fine_mesh(out: Path, settings: OptimiseSettings, n_el: int = 40) -> dict:
@@ -80,8 +112,8 @@ def fine_mesh(out: Path, settings: OptimiseSettings, n_el: int = 40) -> dict:
     p = paper_config()
     beam = dataclasses.replace(p.beam, n_elements=n_el)
     l = float(beam.length) / n_el
-    act = np.asarray([4, 12, 20, 28]) * 1.0
-    sen = np.asarray([8, 16, 24, 36]) * 1.0
+    act = np.ceil(np.asarray([4, 12, 20, 28]) / 40 * n_el)
+    sen = np.ceil(np.asarray([8, 16, 24, 36]) / 40 * n_el)
     base = dataclasses.replace(p, beam=beam, patches=Patches(
         (act - 0.5) * l, (sen - 0.5) * l, l, 0.0))
     weights = calibrated_weights(base)
@@ -169,6 +201,8 @@ def main(argv=None) -> Path:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--steps", type=int, default=None)
     parser.add_argument("--quick", action="store_true", help="tiny budgets (tests)")
+    parser.add_argument("--exhaustive-top", type=int, default=420,
+                        help="layouts certified in the brute force (best surrogate first)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -178,7 +212,8 @@ def main(argv=None) -> Path:
                                 local_rounds=1, n_max=4)
     if args.steps is not None:
         s = dataclasses.replace(s, steps=args.steps)
-    result = {"paper_beam": paper_beam(out, args.seeds, s),
+    result = {"paper_beam": paper_beam(out, args.seeds, s,
+                                       2 if args.quick else args.exhaustive_top),
               "fine_mesh": fine_mesh(out, s, n_el=12 if args.quick else 40),
               "settings": dataclasses.asdict(s)}
     (out / "placement_study.json").write_text(json.dumps(result, indent=1, default=_default))

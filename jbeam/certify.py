@@ -334,10 +334,29 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     if refine_steps > 0:
         from jbeam.references import lq_optimal_gain
 
-        K_ref, hist = lq_optimal_gain(ss, tau, N, weights, design.K, steps=refine_steps,
-                                      centres=centres, patch_length=lp, n_max=n_max)
-        if hist and min(hist) < lmi_loss:
+        # exact-penalty continuation: while the refined gain's peak voltage (whole
+        # response) is over the limit, refine again from it with a 10x voltage weight
+        w_ref, K_start = weights, design.K
+        m, p = ss.B.shape[1], ss.C.shape[0]
+        for _ in range(3):
+            K_ref, hist = lq_optimal_gain(ss, tau, N, w_ref, K_start, steps=refine_steps,
+                                          centres=centres, patch_length=lp, n_max=n_max)
+            if not hist:
+                break
+            M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K_ref @ np.asarray(ss.C)
+            if spectral_radius(M) >= 1:
+                break
+            peak = peak_voltages(M, K_ref.reshape(N, m, p) @ np.asarray(ss.C),
+                                 np.asarray(ss.E)[:, 0] * float(weights.r0))
             K, gain = K_ref, "refined"
+            if np.max(peak) <= float(weights.voltage_limit):
+                break
+            w_ref = dataclasses.replace(w_ref, voltage_weight=10 * float(w_ref.voltage_weight))
+            K_start = K_ref
+        if gain == "refined":
+            ref_loss = float(gain_loss(ss, K, tau, N, weights, centres, lp, n_max=n_max)[0])
+            if not ref_loss < lmi_loss:
+                K, gain = design.K, "lmi"
     cert = certify_gain(ss, full, tau, N, K, weights, centres=centres, patch_length=lp,
                         design=design, n_max=n_max)
     if gain == "refined" and not cert.certified:

@@ -30,8 +30,8 @@ from jbeam.injection import (
 from jbeam.pof import LmiResult, pof_gain_lmi
 from jbeam.statespace import StateSpace
 
-__all__ = ["PofDesign", "coupled_modes", "designed_modes", "placeable_modes", "design_pof",
-           "restrict_modes", "FAST_DECAY", "VANISHED_DECAY"]
+__all__ = ["PofDesign", "coupled_modes", "designed_modes", "delta_controllability_index",
+           "placeable_modes", "design_pof", "restrict_modes", "FAST_DECAY", "VANISHED_DECAY"]
 
 #: a mode that decays by more than this factor within tau is a *fast stable mode*
 #: (PITFALLS 16): its poles are not moved - it keeps its open-loop pole in the placement
@@ -116,6 +116,17 @@ def placeable_modes(ss: StateSpace, tau: float) -> np.ndarray:
     reached, seen = coupled_modes(ss)
     zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
     return reached & seen & (zeta < 1) & (zeta * omega * tau < -np.log(VANISHED_DECAY))
+
+
+def delta_controllability_index(ss: StateSpace, tau: float, N: int) -> int:
+    """Controllability index nu of the delta system (Delta = tau / N) restricted to the
+    modes an actuator reaches (host); ``N >= nu`` is needed for ``Gamma_N K = G``."""
+    reached, _ = coupled_modes(ss)
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, int(N))
+    states = np.concatenate([np.flatnonzero(reached), r + np.flatnonzero(reached)])
+    sub = _restrict_systems(sy, states, tau)
+    return controllability_index(np.asarray(sub.Phi), np.asarray(sub.Gamma))
 
 
 def designed_modes(ss: StateSpace, tau: float) -> np.ndarray:

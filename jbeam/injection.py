@@ -139,8 +139,11 @@ def robust_injection_gain(Phi_tau, C, poles) -> np.ndarray:
     poles = validate_poles(poles)
     s, Phi_s, _, C_s = equilibrate(Phi_tau, C=C)
     c_scale = np.abs(C_s).max()
-    result = scipy.signal.place_poles(Phi_s.T, (C_s / c_scale).T, poles, maxiter=100,
-                                      rtol=1e-6)
+    try:
+        result = scipy.signal.place_poles(Phi_s.T, (C_s / c_scale).T, poles, maxiter=100,
+                                          rtol=1e-6)
+    except ValueError as exc:
+        raise PoleError(f"robust placement failed: {exc}") from None
     G = -(result.gain_matrix.T / c_scale) / s[:, None]
     achieved = np.linalg.eigvals(np.asarray(Phi_tau) + G @ np.asarray(C))
     err = max(np.min(np.abs(achieved - z)) for z in poles)

@@ -44,7 +44,7 @@ from scipy.optimize import linear_sum_assignment
 
 from jbeam.certify import CertifiedDesign, certify
 from jbeam.config import Config, Patches
-from jbeam.design import design_pof
+from jbeam.design import delta_controllability_index
 from jbeam.errors import JBeamError
 from jbeam.objective import (
     DesignParams,
@@ -164,12 +164,19 @@ def _take(tree, i):
     return jax.tree_util.tree_map(lambda a: a[i], tree)
 
 
+def _single_loss(params, N, weights, base, space):
+    return design_loss(params, base, weights, space=space, N=N)[0]
+
+
+#: one compilation per (block, base's static structure, space): the configuration,
+#: weights and space are arguments, so repeated runs reuse it
+_batched_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_single_loss),
+                                           in_axes=(0, 0, None, None, None)))
+
+
 def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: int):
     """``f(params_batch, N_batch) -> (loss (B,), grad)`` over any batch size, in blocks
     of ``block`` through one compiled ``jit(vmap(value_and_grad))``."""
-    single = lambda p, N, w: design_loss(p, base, w, space=space, N=N)[0]
-    vg = jax.jit(jax.vmap(jax.value_and_grad(single), in_axes=(0, 0, None)))
-
     def run(params, N, w=weights):
         n = int(np.shape(N)[0])
         pad = (-n) % block
@@ -180,7 +187,8 @@ def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: in
         losses, grads = [], []
         for i in range(0, n + pad, block):
             blk = jax.tree_util.tree_map(lambda a: a[i:i + block], params)
-            loss, g = vg(blk, jnp.asarray(N[i:i + block]), w)
+            loss, g = _batched_value_and_grad(blk, jnp.asarray(N[i:i + block]), w, base,
+                                              space)
             losses.append(np.asarray(loss))
             grads.append(g)
         grad = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *grads)
@@ -342,8 +350,9 @@ def _random_starts(base: Config, space: DesignSpace, p0: DesignParams, n: int, n
 def _bar(step, steps, best, t0) -> None:
     width = 30
     fill = int(width * step / steps)
-    print(f"\r[{'#' * fill}{'.' * (width - fill)}] step {step}/{steps} best loss {best:.5g} "
-          f"({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr, flush=True)
+    print(f"\r[{'#' * fill}{'.' * (width - fill)}] step {step}/{steps} loss of the best "
+          f"start {best:.5g} ({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr,
+          flush=True)
 
 
 def optimise(base: Config, *, weights: LossWeights | None = None,
@@ -368,8 +377,8 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     weights = weights or calibrated_weights(base)
     n_max = settings.n_max if settings.n_max is not None else int(base.control.N)
     space = default_space(base, tau_bounds=settings.tau_bounds, n_max=n_max)
-    nu = design_pof(build_state_space(base), float(base.control.tau), int(base.control.N),
-                    np.asarray(base.control.target_damping)).nu
+    nu = delta_controllability_index(build_state_space(base), float(base.control.tau),
+                                     int(base.control.N))
     if n_max < nu:
         raise ValueError(f"n_max={n_max}: must be >= the controllability index nu={nu}")
     h = run_hash(base, weights, space, settings)
@@ -454,7 +463,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
                 choice = np.argmin(stack, axis=0)
                 N = np.choose(choice, [N] + trial)
             if progress:
-                _bar(step, settings.steps, float(np.nanmin(best_loss)), t0)
+                _bar(step, settings.steps, float(np.nanmin(np.where(frozen, np.nan, loss))), t0)
             if step % settings.checkpoint_every == 0:
                 checkpoint()
             if _stop_after is not None and done_here >= _stop_after:

@@ -82,14 +82,25 @@ def test_timoshenko_vs_euler_bernoulli_experiment(tmp_path):
     assert err[0, 0] < 1e-3 and err[-1, 0] > 0.05
 
 
-def test_design_json(capsys):
-    assert main(["design", "--json"]) == 0
+def test_design_json_and_the_certification_gate(capsys, tmp_path):
+    """jbeam design --json: the SPEC §9 keys always; exit 3 (not 2) with "certified":
+    false and the reason when the design is not certified - the paper's K drives kV for
+    the design tap, and a 0.2 target on mode 1 destabilises the full-order beam
+    (PITFALLS 17: rho 1.49 there, stable on the 3-mode model)."""
+    assert main(["design", "--json"]) == 3
     res = json.loads(capsys.readouterr().out)
     for key in ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K",
                 "lmi_status", "lmi_seconds", "settle_s", "peak_y", "peak_u_K",
-                "rho_full_order"):
+                "rho_full_order", "certified", "reasons", "impulse_Ns", "peak_tip_m"):
         assert key in res
     assert res["rho_K"] < 1 and res["lmi_status"] == "optimal"
+    assert res["certified"] is False and any("exceeds the limit" in r for r in res["reasons"])
+    cfg = tmp_path / "spill.toml"
+    cfg.write_text("[control]\ntarget_damping = [0.2, 0.05, 0.05]\n")
+    assert main(["design", "--json", "--config", str(cfg)]) == 3
+    res = json.loads(capsys.readouterr().out)
+    assert res["rho_full_order"] > 1
+    assert any("full-order" in r for r in res["reasons"])
 
 
 KEYS = ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K", "lmi_status",
@@ -125,7 +136,8 @@ def test_placement_study_quick(tmp_path):
     path = exp.main(["--out", str(tmp_path), "--seeds", "1", "--quick"])
     res = json.loads(path.read_text())
     assert len(res["paper_beam"]["runs"]) == 2
-    assert res["paper_beam"]["exhaustive"]["n_layouts"] == 420
+    ex = res["paper_beam"]["exhaustive"]
+    assert ex["n_layouts"] == 420 and ex["n_certified_tried"] == 2
     fm = res["fine_mesh"]
     assert fm["evaluations"] > 0 and len(fm["gradient"]["curve"]) == 3
     assert (tmp_path / "placement_study.png").stat().st_size > 20_000

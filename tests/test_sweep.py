@@ -91,6 +91,35 @@ def test_executor_equals_serial(setup):
             assert abs(parallel[i]["rho_K"] - serial["rho_K"]) < 1e-9
 
 
+NO_HANG = r"""
+import jax, json, time
+jax.config.update("jax_enable_x64", True)
+import numpy as np
+from jbeam.config import paper_config
+from jbeam.objective import LossWeights
+from jbeam.sweep import batch_evaluator, evaluate_designs, needs_blocks, random_designs
+base = paper_config()
+w = LossWeights()
+P = random_designs(base, 1024, seed=7)
+f = batch_evaluator(base, w)
+t0 = time.perf_counter()
+out = evaluate_designs(P, base, w, chunk_size=1024, evaluator=f)
+print(json.dumps({"n": int(out["loss"].shape[0]), "finite": int(np.isfinite(out["loss"]).sum()),
+                  "blocks": needs_blocks(), "s": time.perf_counter() - t0}))
+"""
+
+
+@pytest.mark.timeout(150)
+def test_whole_batch_of_1024_does_not_hang():
+    """Regression (PITFALLS 10, 14): one compiled call over 1024 designs completes; in a
+    subprocess with a timeout, because a deadlocked XLA runtime cannot be interrupted."""
+    proc = subprocess.run([sys.executable, "-c", NO_HANG], capture_output=True, text=True,
+                          timeout=140)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res["n"] == 1024 and res["finite"] > 512
+
+
 def test_sweep_cli_json(capsys):
     from jbeam.cli import main
 
