@@ -1,0 +1,170 @@
+"""Sweeps across processes and executors.
+
+References: the single-process run of the same sweep (two CPU processes under
+``jax.distributed`` with a local coordinator must reproduce it), and the serial
+``_certify_one`` (a dask.distributed LocalCluster executor must reproduce it).
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+WORKER = r"""
+import json, sys
+from jbeam.sweep import initialize_distributed
+initialize_distributed(sys.argv[1])
+import jax
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, sys.argv[2])
+from test_distributed import fe_evaluator, fe_designs
+from jbeam.config import paper_config
+from jbeam.sweep import evaluate_designs, run_sweep
+if sys.argv[3] == "fe":
+    base = paper_config()
+    out = evaluate_designs(fe_designs(base), base, None, chunk_size=4,
+                           evaluator=fe_evaluator(base))
+    res = {k: v.tolist() for k, v in out.items()}
+else:
+    res = run_sweep(paper_config(), 10, 3, chunk_size=4, top=10)["top"]
+print("RESULT " + json.dumps({"process": jax.process_index(), "devices": jax.device_count(),
+                             "res": res}))
+"""
+
+
+def fe_designs(base):
+    from jbeam.sweep import random_designs
+
+    return random_designs(base, 10, seed=3)
+
+
+def fe_evaluator(base):
+    """A light batch function (FE + modes per design) for the distribution machinery."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from jbeam.assembly import assemble
+    from jbeam.config import Patches
+    from jbeam.modal import modal_model
+
+    lo, hi = base.patches.length / 2, base.beam.length - base.patches.length / 2
+    sq = lambda raw: lo + (hi - lo) * jax.nn.sigmoid(raw)
+
+    def one(p):
+        cfg = dataclasses.replace(base, patches=Patches(
+            sq(p.actuator), sq(p.sensor), base.patches.length, base.patches.smoothing))
+        omega = modal_model(assemble(cfg), 3).omega
+        return {"loss": jnp.sum(omega), "omega1": omega[0]}
+
+    return jax.jit(jax.vmap(one))
+
+
+def _run_two(mode):
+    here = os.path.dirname(os.path.abspath(__file__))
+    spec = f"127.0.0.1:{_free_port()},2"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+    procs = [subprocess.Popen([sys.executable, "-c", WORKER, f"{spec},{i}", here, mode],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True) for i in range(2)]
+    results = []
+    for p in procs:
+        out, err = p.communicate(timeout=280)
+        assert p.returncode == 0, err[-3000:]
+        line = [ln for ln in out.splitlines() if ln.startswith("RESULT ")][-1]
+        results.append(json.loads(line[len("RESULT "):]))
+    assert sorted(r["process"] for r in results) == [0, 1]
+    assert all(r["devices"] == 2 for r in results)
+    return [r["res"] for r in results]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.timeout(60)
+def test_two_process_evaluation_equals_single_process():
+    """Two CPU processes, one device each, a local coordinator: each contributes its own
+    rows (make_array_from_process_local_data), both get every design's result
+    (process_allgather), equal to the single-process evaluation; 10 designs in chunks
+    of 4 (padding included)."""
+    from jbeam.config import paper_config
+    from jbeam.sweep import evaluate_designs
+
+    results = _run_two("fe")
+    base = paper_config()
+    single = evaluate_designs(fe_designs(base), base, None, chunk_size=4,
+                              evaluator=fe_evaluator(base))
+    for res in results:
+        for key, ref in single.items():
+            np.testing.assert_allclose(res[key], ref, rtol=1e-13, atol=0)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_two_process_sweep_equals_single_process():
+    """The whole-pipeline run_sweep (what ``jbeam sweep --distributed`` runs) on two
+    processes: every design's loss, rho and ranking equal the single-process sweep."""
+    import jax
+
+    from jbeam.config import paper_config
+    from jbeam.sweep import run_sweep
+
+    results = _run_two("sweep")
+    with jax.numpy_dtype_promotion("standard"):       # as in the worker processes
+        single = run_sweep(paper_config(), 10, 3, chunk_size=4, top=10)["top"]
+    for res in results:
+        assert [row["index"] for row in res] == [row["index"] for row in single]
+        for row, ref in zip(res, single):
+            for key in ("loss", "rho", "tip", "peak_u_V"):
+                assert row[key] == pytest.approx(ref[key], rel=1e-12, abs=0), key
+
+
+def test_distributed_flag_rejects_a_malformed_spec(capsys):
+    """Reference: the documented spec format; a bad one is a usage error (status 2)."""
+    from jbeam.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", "--distributed", "nohost", "--n-designs", "2"])
+    assert exc.value.code == 2
+    assert "--distributed" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(90)
+def test_certify_through_dask_local_cluster():
+    """A dask.distributed LocalCluster (scheduler + one worker with two threads, in this
+    process so that the test stays short) as the executor gives the serial
+    certification's results."""
+    distributed = pytest.importorskip("distributed")
+    import dataclasses
+
+    import jax
+
+    from jbeam.config import paper_config
+    from jbeam.objective import config_from_params
+    from jbeam.sweep import _certify_one, certify_designs, random_designs
+
+    base = paper_config()
+    P = random_designs(base, 1, seed=6)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        results = certify_designs(P, base, executor=client.get_executor())
+    assert len(results) == 1
+    for i, res in enumerate(results):
+        cfg = config_from_params(jax.tree_util.tree_map(lambda a: np.asarray(a[i]), P), base)
+        cfg = dataclasses.replace(cfg, control=dataclasses.replace(
+            cfg.control, tau=float(cfg.control.tau)))
+        with jax.numpy_dtype_promotion("standard"):   # as in the workers
+            serial = _certify_one(cfg, np.asarray(cfg.control.target_damping))
+        assert res["ok"] == serial["ok"]
+        if serial["ok"]:
+            assert res["norm_K"] == pytest.approx(serial["norm_K"], rel=1e-6)
+            assert res["rho_K"] == pytest.approx(serial["rho_K"], abs=1e-9)
