@@ -1,9 +1,11 @@
-"""Sweep throughput: jbeam (jit + lax.map of vmapped blocks) against a NumPy/SciPy loop.
+"""Sweep throughput: jbeam (jit, vmapped blocks) against a NumPy/SciPy loop.
 
 Same work per design: FE -> modes -> state space -> ZOH -> Gamma_N -> G -> K surrogate ->
-closed-loop loss. Both run in this process; results are cross-checked.
+closed-loop loss. Both run in this process; results are cross-checked. Also: compile
+time, XLA's compiled memory per design, and value_and_grad of the summed loss against
+the forward pass at one batch size.
 
-    python benchmarks/sweep_throughput.py [--sizes 1 4 16 64 256 1024 4096]
+    python benchmarks/sweep_throughput.py [--sizes 1 64 1024 16384] [--grad-batch 1024]
 """
 
 import argparse
@@ -15,6 +17,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -27,8 +30,9 @@ from jbeam.sweep import batch_evaluator, centres_of, evaluate_designs, random_de
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256, 1024, 4096])
-    ap.add_argument("--numpy-max", type=int, default=4096,
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384])
+    ap.add_argument("--grad-batch", type=int, default=1024)
+    ap.add_argument("--numpy-max", type=int, default=1024,
                     help="largest batch also run through the NumPy loop")
     args = ap.parse_args(argv)
     base = paper_config()
@@ -37,7 +41,8 @@ def main(argv=None):
     tau, N = float(base.control.tau), base.control.N
     print(f"devices: {jax.devices()}")
     print(f"{'batch':>6} {'jbeam compile [s]':>18} {'jbeam [designs/s]':>18} "
-          f"{'numpy [designs/s]':>18} {'ratio':>8} {'max rel diff':>13}")
+          f"{'numpy [designs/s]':>18} {'ratio':>8} {'max rel diff':>13} "
+          f"{'mem [KiB/design]':>17}")
     for n in args.sizes:
         P = random_designs(base, n, seed=n)
         chunk = min(n, 1024)
@@ -46,6 +51,12 @@ def main(argv=None):
         first = jax.tree_util.tree_map(lambda a: a[:chunk], P)
         compiled = f.lower(first).compile()
         t_compile = time.perf_counter() - t0
+        try:
+            m = compiled.memory_analysis()
+            mem = (m.temp_size_in_bytes + m.argument_size_in_bytes
+                   + m.output_size_in_bytes) / chunk / 1024
+        except Exception:  # not every backend reports it
+            mem = float("nan")
         evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled)   # warm-up
         reps = max(1, int(2048 // n))
         t0 = time.perf_counter()
@@ -64,8 +75,37 @@ def main(argv=None):
             ratio = f"{t_np / t_jax:8.1f}"
         else:
             np_rate, ratio, diff = f"{'-':>18}", f"{'-':>8}", float("nan")
-        print(f"{n:>6} {t_compile:18.2f} {n / t_jax:18.1f} {np_rate} {ratio} {diff:13.2e}",
-              flush=True)
+        print(f"{n:>6} {t_compile:18.2f} {n / t_jax:18.1f} {np_rate} {ratio} {diff:13.2e} "
+              f"{mem:17.1f}", flush=True)
+    _grad_vs_forward(base, w, args.grad_batch)
+
+
+def _grad_vs_forward(base, w, n):
+    """value_and_grad of the summed loss over a batch against the forward pass."""
+    from jbeam.objective import design_loss
+    from jbeam.sweep import VMAP_BLOCK, needs_blocks
+
+    P = random_designs(base, n, seed=1)
+    block = VMAP_BLOCK if needs_blocks() else None
+    total = lambda b: jnp.sum(jax.lax.map(lambda p: design_loss(p, base, w)[0], b,
+                                          batch_size=block))
+    times = {}
+    for name, g in (("forward", jax.jit(total)),
+                    ("value_and_grad", jax.jit(jax.value_and_grad(total)))):
+        t0 = time.perf_counter()
+        c = g.lower(P).compile()
+        t_c = time.perf_counter() - t0
+        jax.block_until_ready(c(P))
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(P))
+            ts.append(time.perf_counter() - t0)
+        times[name] = (t_c, sorted(ts)[1])
+    (cf, tf), (cg, tg) = times["forward"], times["value_and_grad"]
+    print(f"\nbatch {n}: forward {n / tf:.0f} designs/s (compile {cf:.1f} s), "
+          f"value_and_grad {n / tg:.0f} designs/s (compile {cg:.1f} s): "
+          f"ratio {tg / tf:.2f}", flush=True)
 
 
 if __name__ == "__main__":
