@@ -203,5 +203,8 @@ def weights_dict(w):
     f = float
     return {"r0": f(w.r0), "V": f(w.voltage_limit), "effort": f(w.effort_weight),
             "voltage": f(w.voltage_weight), "overlap": f(w.overlap_weight),
-            "tip_ref": f(w.tip_reference), "substeps": w.substeps,
+            "tip_ref": f(w.tip_reference),
+            # jbeam.objective has dropped the time grid for closed forms; the reference
+            # keeps its 2-substep grid where the weights no longer name one
+            "substeps": getattr(w, "substeps", 2),
             "voltage_periods": w.voltage_periods, "mu": w.mu}
