@@ -40,8 +40,8 @@ from jbeam.references import lqr_bound  # noqa: E402
 
 
 def _answer(cd, weights) -> dict:
-    if cd is None:
-        return {"certified": False}
+    if cd is None or cd.design is None:
+        return {"certified": False, "reasons": [] if cd is None else list(cd.reasons)}
     tau, N = float(cd.config.control.tau), int(cd.config.control.N)
     lqr = lqr_bound(cd.design.ss, tau, N, weights)
     return {"certified": cd.certified, "loss": cd.loss, "gain": cd.gain,
@@ -212,11 +212,14 @@ def main(argv=None) -> Path:
                                 local_rounds=1, n_max=4)
     if args.steps is not None:
         s = dataclasses.replace(s, steps=args.steps)
-    result = {"paper_beam": paper_beam(out, args.seeds, s,
-                                       2 if args.quick else args.exhaustive_top),
-              "fine_mesh": fine_mesh(out, s, n_el=12 if args.quick else 40),
-              "settings": dataclasses.asdict(s)}
-    (out / "placement_study.json").write_text(json.dumps(result, indent=1, default=_default))
+    path = out / "placement_study.json"
+    result = {"settings": dataclasses.asdict(s)}
+    # finished parts land on disk as they finish (a long run never loses them)
+    result["paper_beam"] = paper_beam(out, args.seeds, s,
+                                      2 if args.quick else args.exhaustive_top)
+    path.write_text(json.dumps(result, indent=1, default=_default))
+    result["fine_mesh"] = fine_mesh(out, s, n_el=12 if args.quick else 40)
+    path.write_text(json.dumps(result, indent=1, default=_default))
     _figure(result, out / "placement_study.png")
     return out / "placement_study.json"
 

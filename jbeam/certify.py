@@ -49,6 +49,8 @@ __all__ = ["Certificate", "CertifiedDesign", "certify", "certify_gain", "lyapuno
 
 #: exit status of ``jbeam design`` when its design is not certified (2 = user mistake)
 EXIT_NOT_CERTIFIED = 3
+#: gains are padded to at least this many blocks at certification
+CANONICAL_WIDTH = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -302,6 +304,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     t0 = time.perf_counter()
     weights = weights or calibrated_weights(config)
     tau, N = float(config.control.tau), int(config.control.N)
+    # one canonical padded width: the same arithmetic (and one compilation) wherever the
+    # same configuration is certified - jbeam optimize and jbeam design --config best.toml
+    n_max = max(N, n_max or 0, CANONICAL_WIDTH)
     if models is None:
         assembly, modal, ss = build_model(config)
         check_mode_separation(modal)

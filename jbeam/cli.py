@@ -192,7 +192,7 @@ def _cmd_optimize(args) -> int:
     from jbeam.optimize_report import run_optimize
 
     settings = OptimiseSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
-                                seed=args.seed)
+                                seed=args.seed, refine_steps=args.refine_steps)
     out = _out_dir(args.out, "results/optimize")
     summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
                            exhaustive=not args.no_exhaustive)
@@ -273,6 +273,8 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="starts optimised in parallel, the base layout first (default 8)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="seed of the random starts (default 0)")
+    p.add_argument("--refine-steps", type=_int_in(0, 100_000), default=300, metavar="R",
+                   help="LQ-optimal refinement steps of K at certification (default 300)")
     p.add_argument("--no-exhaustive", action="store_true",
                    help="skip the brute-force comparison on element-sized layouts")
     p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",

@@ -264,6 +264,9 @@ _ROWS: list[tuple] = [
      "route to G: place_poles or parametric eigenstructure assignment"),
     ("control", "refine_steps", "int", "", "[0, 100000]", 0, "control.refine_steps",
      "gradient steps refining the LMI gain K on the design loss (0 = the paper)"),
+    ("control", "tip_reference", "float", "m^2 s", "> 0", None, "control.tip_reference",
+     "tip-energy reference J_ref of the design loss (jbeam optimize writes its own)",
+     "the open-loop tip energy of this configuration"),
     ("control", "designed_modes", "ints", "", ">= 1", None, "control.designed_modes",
      "1-based retained modes whose poles K moves; the rest are designed around",
      "every coupled mode that is not fast-decaying"),
@@ -552,6 +555,7 @@ class Control:
     injection: str = static_field(default="robust")
     refine_steps: int = static_field(default=0)
     designed_modes: tuple[int, ...] | None = static_field(default=None)
+    tip_reference: Any = None
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -821,25 +825,28 @@ def config_to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _toml_value(value) -> str:
+def _toml_value(value, exact: bool = False) -> str:
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+        return "[" + ", ".join(_toml_value(v, exact) for v in value) + "]"
     if isinstance(value, float):
         short = float(f"{value:.15g}")      # 0.037500000000000006 -> 0.0375 (1 ulp)
-        value = short if abs(short - value) <= 2 * np.spacing(abs(value)) else value
+        if not exact:
+            value = short if abs(short - value) <= 2 * np.spacing(abs(value)) else value
         if value != 0 and not 1e-3 <= abs(value) < 1e6:
             return np.format_float_scientific(value, unique=True, trim="-").replace("+", "")
         return repr(value)
     return str(value)
 
 
-def show_config(config: Config, given: set[tuple[str, str]] = frozenset()) -> str:
+def show_config(config: Config, given: set[tuple[str, str]] = frozenset(), *,
+                exact: bool = False) -> str:
     """The effective configuration as TOML with units, that loads back as the same beam.
 
     Shorthand and derived keys that would contradict the metres are shown as comments.
-    ``given`` marks the keys the user's file set (the rest are defaults).
+    ``given`` marks the keys the user's file set (the rest are defaults). ``exact``
+    writes every float to the last bit (a file that rebuilds a design bit for bit).
     """
     eff = config_to_dict(config)
     lines = ["# the effective jbeam configuration: every key, its unit, and where it came "
@@ -856,7 +863,7 @@ def show_config(config: Config, given: set[tuple[str, str]] = frozenset()) -> st
             elif eff[section][key] is None:
                 comment, text = True, f"{key} = ({row.derived})"
             else:
-                text = f"{key} = {_toml_value(eff[section][key])}"
+                text = f"{key} = {_toml_value(eff[section][key], exact)}"
             src = "from file" if (section, key) in given else (
                 "derived" if row.default is None else "default")
             unit = f"[{row.unit}] " if row.unit else ""

@@ -220,23 +220,24 @@ def decode(params: DesignParams, base: Config, space: DesignSpace):
 
 def config_from_params(params: DesignParams, base: Config, space: DesignSpace | None = None,
                        N: int | None = None) -> Config:
-    """``base`` with the centres, tau, poles (and N) that ``params`` encode (host).
+    """``base`` with the centres, tau, poles (and N) that ``params`` encode (traceable).
 
-    Modes outside ``space.designed`` keep ``base``'s targets; designed modes get
-    ``zeta = zeta_open + (1 - zeta_open) sigmoid(raw)`` of the decoded design.
+    Modes outside ``space.designed`` keep ``base``'s targets (placed but not designed
+    ones a target below their open-loop damping, so they keep their poles); designed
+    modes get ``zeta = zeta_open + (1 - zeta_open) sigmoid(raw)`` of the decoded design.
     """
     space = space or default_space(base)
     patches, tau, frac, ratio = decode(params, base, space)
     cfg = dataclasses.replace(base, patches=patches, control=dataclasses.replace(
-        base.control, tau=float(tau)))
-    zeta_open = np.asarray(build_state_space(cfg).zeta)
-    zt = np.asarray(base.control.target_damping, dtype=float).copy()
-    fr = np.asarray(base.frequency_ratio, dtype=float).copy()
-    d = list(space.designed)
-    zt[[i for i in space.placed if i not in d]] = 1e-6    # placed, not moved: open loop
-    zt[d] = zeta_open[d] + (1 - zeta_open[d]) * np.asarray(frac)[d]
-    fr[d] = np.asarray(ratio)[d]
-    extra = ({"designed_modes": tuple(i + 1 for i in d)}
+        base.control, tau=tau))
+    zeta_open = build_state_space(cfg).zeta
+    d = np.asarray(space.designed, dtype=int)
+    kept = np.asarray([i for i in space.placed if i not in space.designed], dtype=int)
+    zt = jnp.asarray(base.control.target_damping, dtype=zeta_open.dtype)
+    zt = zt.at[kept].set(1e-6)
+    zt = zt.at[d].set(zeta_open[d] + (1 - zeta_open[d]) * frac[d])
+    fr = jnp.asarray(base.frequency_ratio, dtype=zeta_open.dtype).at[d].set(ratio[d])
+    extra = ({"designed_modes": tuple(int(i) + 1 for i in d)}
              if hasattr(cfg.control, "designed_modes") else {})
     control = dataclasses.replace(
         cfg.control, target_damping=zt, frequency_ratio=fr,
@@ -442,9 +443,11 @@ def open_loop_tip_energy(ss: StateSpace, r0: float) -> float:
 
 def calibrated_weights(base: Config, weights: LossWeights | None = None) -> LossWeights:
     """``weights`` with the disturbance and voltage limit of ``base`` and ``tip_reference``
-    = its open-loop tip energy (host)."""
+    = ``[control].tip_reference`` if set, else its open-loop tip energy (host)."""
     weights = weights or LossWeights()
     r0 = float(base.disturbance_impulse)
-    J = open_loop_tip_energy(build_state_space(base), r0)
+    given = getattr(base.control, "tip_reference", None)
+    J = (float(given) if given is not None
+         else open_loop_tip_energy(build_state_space(base), r0))
     return dataclasses.replace(weights, r0=r0, voltage_limit=float(base.voltage_limit),
                                tip_reference=J)

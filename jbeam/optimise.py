@@ -77,7 +77,8 @@ class OptimiseSettings:
         tau_bounds: (tau_min, tau_max) [s] (default (tau/4, 2 tau) of the base).
         n_every: steps between the N +- 1 moves.
         checkpoint_every: steps between checkpoints.
-        certify_top: distinct candidates certified at the end.
+        certify_top: distinct candidates certified at the end (0: none, the gradient
+            phase only).
         refine_steps: LQ-optimal refinement steps of K at certification.
         local_rounds: rounds of discrete local search (0 = none).
         seed: seed of the random starts.
@@ -102,12 +103,11 @@ class OptimiseSettings:
     voltage_continuation: float = 1e-3
 
     def __post_init__(self):
-        for name in ("starts", "steps", "block", "n_every", "checkpoint_every",
-                     "certify_top"):
+        for name in ("starts", "steps", "block", "n_every", "checkpoint_every"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
-        for name in ("refine_steps", "local_rounds", "seed"):
+        for name in ("refine_steps", "local_rounds", "seed", "certify_top"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 0")

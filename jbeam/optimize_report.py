@@ -101,7 +101,9 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
     summary["seconds"] = time.perf_counter() - t0
     (out / "optimize.json").write_text(json.dumps(summary, indent=1, default=_default))
     if res.best is not None:
-        (out / "best.toml").write_text(show_config(res.best.config))
+        best_cfg = dataclasses.replace(res.best.config, control=dataclasses.replace(
+            res.best.config.control, tip_reference=float(res.weights.tip_reference)))
+        (out / "best.toml").write_text(show_config(best_cfg, exact=True))
     _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results)
     return summary
 

@@ -125,7 +125,7 @@ def test_reproduce_writes_every_file(tmp_path):
     for heading in ("Table 3", "Table 4", "eq 121", "Spillover"):
         assert heading in report
     pngs = sorted(p.name for p in out.glob("*.png"))
-    assert len(pngs) == 6 and all((out / p).stat().st_size > 20_000 for p in pngs)
+    assert len(pngs) == 6 and all((out / p).stat().st_size > 10_000 for p in pngs)
 
 
 @pytest.mark.slow

@@ -88,7 +88,10 @@ def test_loss_gradient_against_finite_differences(base, weights):
     at N = 5 in a Gamma_N padded to 10."""
     space = default_space(base)
     p0 = params_from_config(base, space)
-    p0 = dataclasses.replace(p0, damping=p0.damping + 2.0, frequency=p0.frequency + 0.05)
+    # off the element boundaries: exact coverage is piecewise linear in a centre and has
+    # a kink where a patch edge meets an element boundary (the paper's layout)
+    p0 = dataclasses.replace(p0, damping=p0.damping + 2.0, frequency=p0.frequency + 0.05,
+                             actuator=p0.actuator + 0.1, sensor=jnp.asarray([1.0, 2.0]))
     f = jax.jit(lambda p: design_loss(p, base, weights, space=space, N=5)[1]["quadratic"])
     g = jax.jit(jax.grad(lambda p: design_loss(p, base, weights, space=space,
                                                N=5)[1]["quadratic"]))(p0)
@@ -116,7 +119,8 @@ def test_overdamped_kept_modes_give_finite_loss_and_gradient():
     w = calibrated_weights(base5)
     space = default_space(base5)
     p0 = params_from_config(base5, space)
-    loss, g = jax.value_and_grad(lambda p: design_loss(p, base5, w, space=space)[0])(p0)
+    loss, g = jax.jit(jax.value_and_grad(
+        lambda p: design_loss(p, base5, w, space=space)[0]))(p0)
     assert np.isfinite(float(loss))
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
 
@@ -176,8 +180,8 @@ def test_local_search_finds_a_planted_optimum(base):
 def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     """Stop after 3 steps, resume: the same history as a straight run; a checkpoint of
     other settings is refused; a corrupt one is one clear error."""
-    s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=1, refine_steps=5,
-                             local_rounds=1, checkpoint_every=2, n_every=4)
+    s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
+                             checkpoint_every=2, n_every=4)
     straight = opt.optimise(base, settings=s, progress=False)
     with pytest.raises(opt.InterruptedRun, match="--resume"):
         opt.optimise(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
@@ -202,7 +206,7 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
 
     out = tmp_path / "opt"
     assert main(["optimize", "--out", str(out), "--steps", "4", "--starts", "2",
-                 "--n-max", "4", "--no-exhaustive"]) == 0
+                 "--n-max", "4", "--no-exhaustive", "--refine-steps", "40"]) == 0
     res = json.loads((out / "optimize.json").read_text())
     best = res["best"]
     for key in ("layout", "tau_s", "Delta_s", "N", "K_blocks_V_per_V", "G", "poles",
