@@ -94,7 +94,7 @@ def test_frequencies_against_exact_timoshenko(slenderness):
     errors = []
     for n_el in (4, 8, 16, 32):
         cfg = _config(uniform_beam(length=L, n_elements=n_el))
-        modal = modal_model(assemble(cfg), 3)
+        modal = modal_model(assemble(cfg), 3, method="dense")   # the element, not the solver
         w = np.asarray(modal.omega)
         if n_el == 4:
             exact = _timoshenko_cantilever_frequencies(D, A55, rhoA, rhoI, L, 3, 1.3 * w[2])

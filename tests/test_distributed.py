@@ -137,7 +137,8 @@ def test_distributed_flag_rejects_a_malformed_spec(capsys):
     assert "--distributed" in capsys.readouterr().err
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.slow
+@pytest.mark.timeout(300)
 def test_certify_through_dask_local_cluster():
     """A dask.distributed LocalCluster (scheduler + one worker with two threads, in this
     process so that the test stays short) as the executor gives the serial

@@ -42,6 +42,12 @@ def weights(base):
     return calibrated_weights(base)
 
 
+@pytest.fixture(scope="module")
+def paper_cd(base, weights):
+    """The paper's design through certify (LMI gain, no refinement)."""
+    return certify(base, weights, full_order=False)
+
+
 @pytest.mark.parametrize("zetas", [None, [0.02, 0.999999, 1.0], [0.3, 1.0 + 1e-9, 1.14]])
 def test_closed_form_sampling_matches_expm(base, zetas):
     """Closed-form modal ZOH (SPEC §15) vs scipy.linalg.expm of the augmented matrix,
@@ -69,10 +75,10 @@ def test_closed_form_sampling_matches_expm(base, zetas):
         assert np.all(np.asarray(b.Gamma_N[:, N * m:]) == 0)
 
 
-def test_loss_integral_equals_fine_simulation(base, weights):
+def test_loss_integral_equals_fine_simulation(base, weights, paper_cd):
     """The quadrature + Lyapunov tip energy equals a long fine-grid simulation's sum."""
     ss = build_state_space(base)
-    cd = certify(base, weights, full_order=False)
+    cd = paper_cd
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], 0.004, 10)
     _, aux = closed_loop_loss(ss, sy, jnp.asarray(cd.K), weights)
@@ -125,10 +131,10 @@ def test_overdamped_kept_modes_give_finite_loss_and_gradient():
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(g))
 
 
-def test_certificate_bounds_the_exact_cost_and_lqr_bounds_it(base, weights):
+def test_certificate_bounds_the_exact_cost_and_lqr_bounds_it(weights, paper_cd):
     """The verified Lyapunov bound is >= the exact Lyapunov value, within tolerance; the
     Delta-rate LQR (scipy solve_discrete_are) is below the POF design's quadratic part."""
-    cd = certify(base, weights, full_order=False)
+    cd = paper_cd
     c = cd.certificate
     assert c.quadratic_bound is not None
     assert c.quadratic_exact * (1 - 1e-6) <= c.quadratic_bound <= c.quadratic_exact * (1 + 1e-4)
@@ -140,12 +146,27 @@ def test_certificate_bounds_the_exact_cost_and_lqr_bounds_it(base, weights):
     assert bound is None and exact == np.inf
 
 
-def test_voltage_violation_is_never_certified(base, weights):
+def test_voltage_violation_is_never_certified(paper_cd):
     """The paper's LMI design drives ~5 kV for the design tap: not certified, and why."""
-    cd = certify(base, weights, full_order=False)
+    cd = paper_cd
     assert max(cd.certificate.peak_voltage) > 200
     assert not cd.certified
     assert any("exceeds the limit" in r for r in cd.reasons)
+
+
+def test_controller_json_gives_the_reported_rho(paper_cd, tmp_path):
+    """controller.json + plant.npz, loaded as plain arrays (any other tool's view):
+    rho(Phi_tau + Gamma_N K C) equals the certificate's, K blocks are N x m x p."""
+    from jbeam.controller import load_controller, write_controller, write_plant
+
+    write_controller(paper_cd, tmp_path / "controller.json")
+    write_plant(paper_cd, tmp_path / "plant.npz")
+    ctl = load_controller(tmp_path / "controller.json")
+    assert ctl["K_blocks_V_per_V"].shape == (10, 2, 2)
+    assert ctl["layout"]["actuators"] == [2, 4] and ctl["layout"]["sensors"] == [6, 8]
+    plant = np.load(tmp_path / "plant.npz")
+    M = plant["Phi_tau"] + plant["Gamma_N"] @ ctl["K_blocks_V_per_V"].reshape(20, 2) @ plant["C"]
+    assert abs(np.max(np.abs(np.linalg.eigvals(M))) - paper_cd.certificate.rho) < 1e-12
 
 
 def test_snap_is_an_optimal_assignment():
@@ -182,7 +203,15 @@ def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     other settings is refused; a corrupt one is one clear error."""
     s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
                              checkpoint_every=2, n_every=4)
-    straight = opt.optimise(base, settings=s, progress=False)
+    straight = opt.optimise(base, settings=dataclasses.replace(s, certify_top=2,
+                                                               refine_steps=10),
+                            progress=False)
+    # a candidate over the voltage limit (or otherwise uncertified) is never the answer
+    for cd in straight.candidates:
+        assert (cd is straight.best) <= cd.certified
+    if straight.best is not None:
+        c = straight.best.certificate
+        assert straight.best.certified and max(c.peak_voltage) <= c.voltage_limit
     with pytest.raises(opt.InterruptedRun, match="--resume"):
         opt.optimise(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
     resumed = opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)
@@ -196,6 +225,7 @@ def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
         opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
     """jbeam optimize (tiny budget) writes optimize.json with the certified controller

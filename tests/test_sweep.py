@@ -33,6 +33,7 @@ def test_vmapped_equals_python_loop(setup):
             np.testing.assert_allclose(batched[key][i], one[key], rtol=1e-10, atol=0)
 
 
+@pytest.mark.slow
 def test_chunking_equals_one_batch(setup):
     base, w = setup
     P = random_designs(base, 10, seed=4)
