@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 
 from jbeam.certify import certify  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.controller import _default  # noqa: E402
+from jbeam.controller import json_default  # noqa: E402
 from jbeam.objective import DesignParams, calibrated_weights  # noqa: E402
 from jbeam.optimise import OptimiseSettings, _stack, optimise  # noqa: E402
 from jbeam.optimize_report import run_optimize  # noqa: E402
@@ -217,9 +217,9 @@ def main(argv=None) -> Path:
     # finished parts land on disk as they finish (a long run never loses them)
     result["paper_beam"] = paper_beam(out, args.seeds, s,
                                       2 if args.quick else args.exhaustive_top)
-    path.write_text(json.dumps(result, indent=1, default=_default))
+    path.write_text(json.dumps(result, indent=1, default=json_default))
     result["fine_mesh"] = fine_mesh(out, s, n_el=12 if args.quick else 40)
-    path.write_text(json.dumps(result, indent=1, default=_default))
+    path.write_text(json.dumps(result, indent=1, default=json_default))
     _figure(result, out / "placement_study.png")
     return out / "placement_study.json"
 

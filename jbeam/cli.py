@@ -139,13 +139,9 @@ def _cmd_design(args) -> int:
 
 
 def _json_default(o):
-    import numpy as np
+    from jbeam.controller import json_default
 
-    if isinstance(o, (np.floating, np.integer, np.bool_)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    return json_default(o)
 
 
 def _cmd_reproduce(args) -> int:

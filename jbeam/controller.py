@@ -23,7 +23,7 @@ import numpy as np
 
 from jbeam.certify import CertifiedDesign
 
-__all__ = ["controller_dict", "write_controller", "write_plant", "load_controller"]
+__all__ = ["controller_dict", "write_controller", "write_plant", "load_controller", "json_default"]
 
 CONVENTIONS = {
     "law": "y sampled at t = k tau; u(t) = K_blocks[l] @ y(k tau) for t in "
@@ -73,7 +73,7 @@ def controller_dict(cd: CertifiedDesign) -> dict:
 def write_controller(cd: CertifiedDesign, path: str | Path) -> Path:
     """Write ``controller.json``."""
     path = Path(path)
-    path.write_text(json.dumps(controller_dict(cd), indent=1, default=_default))
+    path.write_text(json.dumps(controller_dict(cd), indent=1, default=json_default))
     return path
 
 
@@ -101,7 +101,7 @@ def load_controller(path: str | Path) -> dict:
     return data
 
 
-def _default(o):
+def json_default(o):
     if isinstance(o, (np.floating, np.integer, np.bool_)):
         return o.item()
     if isinstance(o, np.ndarray):

@@ -18,7 +18,9 @@ One run (:func:`optimise`):
    to a local optimum, each round one batched call.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
    :func:`jbeam.certify.certify` (LMI, LQ-optimal refinement of K, Lyapunov
-   certificate, full-order stability, voltage limit); the best *certified* one wins.
+   certificate, full-order stability, voltage limit); then ``settings.certified_rounds``
+   rounds of local search on the *certified* loss (one-element moves and swaps around
+   the best certified layout, each neighbour certified); the best certified one wins.
 
 Long runs are safe: a checkpoint (``checkpoint.json`` + ``checkpoint.npz``: plain data,
 never a pickle) is written atomically every ``settings.checkpoint_every`` steps and on
@@ -80,7 +82,9 @@ class OptimiseSettings:
         certify_top: distinct candidates certified at the end (0: none, the gradient
             phase only).
         refine_steps: LQ-optimal refinement steps of K at certification.
-        local_rounds: rounds of discrete local search (0 = none).
+        local_rounds: rounds of discrete local search on the loss (0 = none).
+        certified_rounds: rounds of discrete local search on the *certified* loss around
+            the best certified design (every neighbour certified; 0 = none).
         seed: seed of the random starts.
         voltage_continuation: the voltage-penalty weight starts at this fraction of its
             final value and grows geometrically to it over the steps (exact-penalty
@@ -99,6 +103,7 @@ class OptimiseSettings:
     certify_top: int = 5
     refine_steps: int = 300
     local_rounds: int = 6
+    certified_rounds: int = 2
     seed: int = 0
     voltage_continuation: float = 1e-3
 
@@ -107,7 +112,8 @@ class OptimiseSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
-        for name in ("refine_steps", "local_rounds", "seed", "certify_top"):
+        for name in ("refine_steps", "local_rounds", "seed", "certify_top",
+                     "certified_rounds"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 0")
@@ -224,6 +230,12 @@ def layout_params(params: DesignParams, base: Config, actuators, sensors) -> Des
     raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
         ((np.asarray(els) - 0.5) * l - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
     return dataclasses.replace(params, actuator=raw(actuators), sensor=raw(sensors))
+
+
+def _elements(config: Config, l: float):
+    """(actuator elements, sensor elements) of a layout of element-sized patches."""
+    el = lambda c: tuple(int(v) for v in np.round(np.atleast_1d(np.asarray(c)) / l + 0.5))
+    return el(config.patches.actuator_centres), el(config.patches.sensor_centres)
 
 
 def _neighbours(act, sen, n_el):
@@ -530,6 +542,32 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
         cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
         certified.append((cd, i, sl))
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
+    # the surrogate ranks designs by their least-norm gain; the certified loss is that of
+    # the refined gain, so the last word goes to a local search on the certified loss
+    if ok and element_sized(base) and settings.certified_rounds:
+        cur, i0, sl0 = ok[0]
+        l = float(base.beam.length) / base.beam.n_elements
+        tried = {_elements(cur.config, l)}
+        for _ in range(settings.certified_rounds):
+            act, sen = (list(e) for e in _elements(cur.config, l))
+            round_best = cur
+            for a, s_ in _neighbours(act, sen, base.beam.n_elements):
+                key = (tuple(a), tuple(s_))
+                if key in tried:
+                    continue
+                tried.add(key)
+                cfg = dataclasses.replace(cur.config, patches=Patches(
+                    (np.asarray(a) - 0.5) * l, (np.asarray(s_) - 0.5) * l,
+                    base.patches.length, base.patches.smoothing))
+                cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
+                evaluations += 1
+                certified.append((cd, i0, sl0))
+                if cd.certified and cd.loss < round_best.loss:
+                    round_best = cd
+            if round_best is cur:
+                break
+            cur = round_best
+        ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
     best = ok[0][0] if ok else None
     return OptimiseResult(best=best, candidates=[c[0] for c in sorted(
         certified, key=lambda c: c[0].loss)], history=history, N_history=N_hist,

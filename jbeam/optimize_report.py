@@ -17,7 +17,7 @@ import numpy as np
 
 from jbeam.certify import certify
 from jbeam.config import Config, show_config
-from jbeam.controller import _default, controller_dict
+from jbeam.controller import controller_dict, json_default
 from jbeam.optimise import (
     OptimiseSettings,
     element_sized,
@@ -99,7 +99,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
             "certified_top": certified,
             "best": min(ok, key=lambda c: c["loss"]) if ok else None}
     summary["seconds"] = time.perf_counter() - t0
-    (out / "optimize.json").write_text(json.dumps(summary, indent=1, default=_default))
+    (out / "optimize.json").write_text(json.dumps(summary, indent=1, default=json_default))
     if res.best is not None:
         best_cfg = dataclasses.replace(res.best.config, control=dataclasses.replace(
             res.best.config.control, tip_reference=float(res.weights.tip_reference)))
