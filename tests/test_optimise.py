@@ -204,7 +204,8 @@ def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
                              checkpoint_every=2, n_every=4)
     straight = opt.optimise(base, settings=dataclasses.replace(s, certify_top=2,
-                                                               refine_steps=10),
+                                                               refine_steps=10,
+                                                               certified_rounds=0),
                             progress=False)
     # a candidate over the voltage limit (or otherwise uncertified) is never the answer
     for cd in straight.candidates:
