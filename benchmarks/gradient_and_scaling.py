@@ -25,7 +25,13 @@ from numpy_reference import beam_dict, weights_dict  # noqa: E402
 from numpy_reference import design_loss as np_loss  # noqa: E402
 
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.objective import calibrated_weights, design_loss, params_from_config  # noqa: E402
+from jbeam.objective import (  # noqa: E402
+    calibrated_weights,
+    decode,
+    default_space,
+    design_loss,
+    params_from_config,
+)
 
 
 def _time(f, *a, reps=20):
@@ -76,10 +82,12 @@ def main(argv=None):
         t_fd = 2 * n_params * t_f
         bd, wd = beam_dict(base), weights_dict(w)
         t0 = time.perf_counter()
+        space = default_space(base)
+        pt, tau, frac, ratio = decode(p0, base, space)
         for _ in range(max(1, reps // 4)):
-            np_loss(bd, np.asarray(patches.actuator_centres), np.asarray(patches.sensor_centres),
-                    np.asarray(base.control.target_damping), float(base.control.tau),
-                    base.control.N, wd)
+            np_loss(bd, np.asarray(pt.actuator_centres), np.asarray(pt.sensor_centres),
+                    np.asarray(frac), np.asarray(ratio), float(tau), int(base.control.N), wd,
+                    space.designed, space.placed)
         t_np = (time.perf_counter() - t0) / max(1, reps // 4)
         print(f"{n_el:>5} {c_fwd:15.2f} {c_grad:16.2f} {1e3 * t_f:9.3f} {1e3 * t_g:10.3f} "
               f"{t_g / t_f:9.2f} {1e3 * t_fd:9.3f} {t_fd / t_g:8.1f} {_mem(fwd, p0):13.2f} "

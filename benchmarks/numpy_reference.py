@@ -1,16 +1,21 @@
 """A plain NumPy/SciPy implementation of jbeam's per-design pipeline, for benchmarking.
 
 Written for the benchmark, straightforward and vectorised where NumPy makes that natural
-(not a strawman): FE assembly -> scipy.linalg.eigh(K, M) -> modal state space -> ZOH with
-scipy.linalg.expm -> Gamma_N -> parametric G -> regularised least-norm K -> the design
-loss through scipy.linalg.solve_discrete_lyapunov. It follows jbeam.objective term by
-term, except that the spectral radius is the exact max |eig| (jbeam uses a smooth bound).
+(not a strawman): FE assembly -> scipy.linalg.eigh(K, M) -> modal state space -> ZOH in
+closed form per mode (tau, Delta and the Gauss nodes of a sub-interval) -> Gamma_N -> G by
+eigenstructure assignment on the placed modes -> regularised least-norm K (QR) -> the
+design loss (tip and control energy through scipy.linalg.solve_discrete_lyapunov,
+voltage penalty, overlap, stability barrier). It follows jbeam.objective.design_loss
+(the loss rewritten with Gauss-Legendre tip quadrature, J_ref / t_ref normalisation and
+designed / placed mode sets) term by term, including its smooth spectral-radius bound;
+the exact max |eig| is reported as ``rho_exact``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.linalg as sl
+from scipy.special import erf
 
 GAUSS_X, GAUSS_W = np.polynomial.legendre.leggauss(5)
 
@@ -51,34 +56,94 @@ def _element(lam, l):
     return K, M, s
 
 
-def _coverage(centres, lp, L, n_el):
+def _coverage(centres, lp, L, n_el, smoothing=0.0):
+    """Patch coverage of each element (jbeam.assembly.patch_coverage, Gaussian-smoothed
+    edges when ``smoothing`` > 0)."""
     l = L / n_el
     e0 = np.arange(n_el) * l
     a, b = (centres - lp / 2)[:, None], (centres + lp / 2)[:, None]
-    return np.clip(np.minimum(b, e0 + l) - np.maximum(a, e0), 0, None) / l
+    if smoothing == 0.0:
+        return np.clip(np.minimum(b, e0 + l) - np.maximum(a, e0), 0, None) / l
+    s = np.sqrt(2.0) * smoothing
+
+    def F(t, edge):                              # antiderivative of erf, at (t - edge) / s
+        u = (t - edge) / s
+        return u * erf(u) + np.exp(-(u**2)) / np.sqrt(np.pi)
+
+    return s / (2 * l) * (F(e0 + l, a) - F(e0, a) - F(e0 + l, b) + F(e0, b))
 
 
-def _zoh(A, B, h):
-    n, m = B.shape
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n], aug[:n, n:] = A, B
-    F = sl.expm(aug * h)
-    return F[:n, :n], F[:n, n:]
+def _modal_zoh(om, zeta, Bm, t):
+    """ZOH of the modal model at times t (q,), in closed form per mode (as
+    jbeam.discretise.modal_transition: cos/sin, cosh/sinh or a series near critical
+    damping). Returns Phi (q, 2r, 2r) and Gamma (q, 2r, m), states (g, gdot)."""
+    t = np.asarray(t, float)[:, None]
+    sigma = zeta * om
+    lam = om**2 * (1.0 - zeta**2)
+    x = lam * t**2
+    pos, neg = x > 1e-2, x < -1e-2
+    small = ~(pos | neg)
+    decay = np.exp(-sigma * t)
+    kp, kn = np.sqrt(np.where(pos, lam, 1.0)), np.sqrt(np.where(neg, -lam, 1.0))
+    slow = np.exp(-np.where(neg, sigma - kn, 0.0) * t)
+    fast = np.exp(-np.where(neg, sigma + kn, 0.0) * t)
+    xs = np.where(small, x, 0.0)
+    c_ser = 1 - xs / 2 + xs**2 / 24 - xs**3 / 720 + xs**4 / 40320
+    s_ser = t * (1 - xs / 6 + xs**2 / 120 - xs**3 / 5040 + xs**4 / 362880)
+    Ec = np.where(pos, decay * np.cos(kp * t), np.where(neg, 0.5 * (slow + fast), decay * c_ser))
+    Es = np.where(pos, decay * np.sin(kp * t) / kp,
+                  np.where(neg, 0.5 * (slow - fast) / kn, decay * s_ser))
+    qq = Ec + sigma * Es
+    r = om.size
+    Phi = np.zeros((t.shape[0], 2 * r, 2 * r))
+    i = np.arange(r)
+    Phi[:, i, i], Phi[:, i, r + i] = qq, Es
+    Phi[:, r + i, i], Phi[:, r + i, r + i] = -om**2 * Es, Ec - sigma * Es
+    Gam = np.concatenate([((1.0 - qq) / om**2)[:, :, None] * Bm, Es[:, :, None] * Bm], axis=1)
+    return Phi, Gam
 
 
-def design_loss(beam, act, sen, zeta_t, tau, N, w):
-    """The loss terms of one design (dict), as jbeam.objective.design_loss."""
+def _smooth_spectral_radius(M, squarings=14):
+    """``||M^(2^j)||_F^(1/2^j)``, j = ``squarings`` (jbeam.objective.smooth_spectral_radius)."""
+    A, log_scale = M, 0.0
+    for _ in range(squarings):
+        nrm = np.linalg.norm(A)
+        A = A / nrm
+        log_scale = 2.0 * (log_scale + np.log(nrm))
+        A = A @ A
+    return float(np.exp((log_scale + np.log(np.linalg.norm(A))) / 2.0**squarings))
+
+
+def _softplus(x):
+    return np.logaddexp(0.0, x)
+
+
+def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
+    """The loss terms of one design (dict), as jbeam.objective.design_loss.
+
+    Args:
+        beam: :func:`beam_dict`; act, sen: patch centres [m].
+        frac: (r,) damping fractions: a designed mode's pole damping is
+            ``zeta_open + (1 - zeta_open) frac``.
+        ratio: (r,) pole frequency ratios of the designed modes.
+        tau: [s]; N: sub-intervals (unpadded); w: :func:`weights_dict`.
+        designed, placed: 0-based mode indices (``jbeam.objective.default_space``);
+            placed modes that are not designed keep their open-loop pole, modes that are
+            not placed get zero rows of G.
+    """
+    frac, ratio = np.asarray(frac, float), np.asarray(ratio, float)
     n_el, L = beam["n_el"], beam["L"]
     l = L / n_el
     lp = beam["lp"]
-    ca, cs = _coverage(act, lp, L, n_el), _coverage(sen, lp, L, n_el)
-    frac = np.minimum(1.0, ca.sum(0) + cs.sum(0))
+    sm = beam.get("smoothing", 0.0)
+    ca, cs = _coverage(act, lp, L, n_el, sm), _coverage(sen, lp, L, n_el, sm)
+    cover = np.minimum(1.0, ca.sum(0) + cs.sum(0))
     n = 3 * (n_el + 1)
     K = np.zeros((n, n))
     M = np.zeros((n, n))
     S = np.zeros((n_el, 6))
     for e in range(n_el):
-        Ke, Me, S[e] = _element(_laminate(beam, frac[e]), l)
+        Ke, Me, S[e] = _element(_laminate(beam, cover[e]), l)
         K[3 * e:3 * e + 6, 3 * e:3 * e + 6] += Ke
         M[3 * e:3 * e + 6, 3 * e:3 * e + 6] += Me
     K, M = K[3:, 3:], M[3:, 3:]
@@ -98,41 +163,54 @@ def design_loss(beam, act, sen, zeta_t, tau, N, w):
     Mb = np.where(~u_dofs[:, None] & ~u_dofs[None, :], M, 0)
     eu = np.einsum("ik,ij,jk->k", Phi, Mu, Phi)
     eb = np.einsum("ik,ij,jk->k", Phi, Mb, Phi)
-    r = len(zeta_t)
+    r = len(frac)
     idx = np.argsort(np.arange(3 * n_el) + 3 * n_el * (eu / (eu + eb) > 0.5))[:r]
     tip = 3 * (n_el - 1) + 1
     T = Phi[:, idx] * np.sign(Phi[tip, idx])
     om = np.sqrt(lam[idx])
     c = beam["alpha"] + beam["beta"] * om**2
-    A = np.block([[np.zeros((r, r)), np.eye(r)], [-np.diag(om**2), -np.diag(c)]])
     B = np.vstack([np.zeros((r, H.shape[1])), T.T @ H])
     C = np.hstack([np.zeros((P.shape[1], r)), P.T @ T])
     E = np.concatenate([np.zeros(r), T[tip]])
     Ctip = np.concatenate([T[tip], np.zeros(r)])
     zeta_o = c / (2 * om)
-    Phi_tau, _ = _zoh(A, B, tau)
-    Ph, Gm = _zoh(A, B, tau / N)
+    Delta = tau / N
+    xi, wq = np.polynomial.legendre.leggauss(w["quadrature"])
+    tq, wq = Delta * (xi + 1) / 2, Delta * wq / 2
+    Pz, Gz = _modal_zoh(om, zeta_o, B[r:], np.concatenate([[tau, Delta], tq]))
+    Phi_tau, Ph, Gm = Pz[0], Pz[1], Gz[1]
     blocks = [Gm]
     for _ in range(N - 1):
         blocks.append(Ph @ blocks[-1])
     GN = np.hstack(blocks[::-1])
-    # parametric G (default free vectors; modes already damped keep their pole)
-    zeta = np.maximum(zeta_t, zeta_o)
-    z = np.exp((-zeta * om + 1j * om * np.sqrt(1 - zeta**2)) * tau)
-    keep = zeta_t <= zeta_o
-    Fv = C[:, r:2 * r].astype(complex)
-    V = np.zeros((2 * r, r), complex)
-    for i in range(r):
-        if keep[i]:
-            V[i, i] = zeta_o[i] * om[i] + 1j * om[i] * np.sqrt(1 - zeta_o[i] ** 2)
-            V[r + i, i] = 1.0
-            Fv[:, i] = 0
+    # G by eigenstructure assignment on the placed modes' states (default free vectors:
+    # each mode's velocity output column); placed-but-not-designed modes keep their
+    # open-loop pole (left eigenvector, f = 0); the other modes get zero rows of G
+    d = np.asarray(placed, dtype=int)
+    moved = np.isin(d, np.asarray(designed, dtype=int))
+    states = np.concatenate([d, r + d])
+    zo, wd = zeta_o[d], om[d]
+    zeta = np.where(moved, zo + (1.0 - zo) * frac[d], zo)
+    wz = wd * np.where(moved, ratio[d], 1.0) * tau
+    z = np.exp(-zeta * wz + 1j * wz * np.sqrt(1.0 - zeta**2))
+    Phi_s, C_s = Phi_tau[np.ix_(states, states)], C[:, states]
+    ns = states.size
+    Fv = C[:, r + d].astype(complex)
+    V = np.zeros((ns, d.size), complex)
+    for i in range(d.size):
+        if moved[i]:
+            v = np.linalg.solve(z[i] * np.eye(ns) - Phi_s.T, C_s.T @ Fv[:, i])
+            nv = np.linalg.norm(v)
+            V[:, i], Fv[:, i] = v / nv, Fv[:, i] / nv
         else:
-            V[:, i] = np.linalg.solve(z[i] * np.eye(2 * r) - Phi_tau.T, C.T @ Fv[:, i])
+            V[i, i] = zo[i] * wd[i] + 1j * wd[i] * np.sqrt(1 - zo[i] ** 2)
+            V[d.size + i, i] = 1.0
+            Fv[:, i] = 0
     Vf = np.hstack([V, V.conj()])
     Ff = np.hstack([Fv, Fv.conj()])
-    G = np.linalg.solve(Vf.T, Ff.T).real
-    # regularised least-norm K on row-equilibrated matrices
+    G = np.zeros((2 * r, C.shape[0]))
+    G[states] = np.linalg.solve(Vf.T, Ff.T).real
+    # regularised least-norm K: QR of [Gt; sqrt(mu) I] on row-equilibrated matrices
     s = 1 / np.linalg.norm(GN, axis=1)
     Gt, Gg = s[:, None] * GN, s[:, None] * G
     gn, g = np.linalg.norm(Gt), np.linalg.norm(Gg)
@@ -140,44 +218,50 @@ def design_loss(beam, act, sen, zeta_t, tau, N, w):
     Gt, Gg = Gt / gn, Gg / g
     Aaug = np.vstack([Gt, np.sqrt(w["mu"]) * np.eye(Gt.shape[1])])
     baug = np.vstack([Gg, np.zeros((Gt.shape[1], Gg.shape[1]))])
-    Kg = np.linalg.lstsq(Aaug, baug, rcond=None)[0] * (g / gn)
-    # closed loop and loss
+    Qa, Ra = np.linalg.qr(Aaug)
+    Kg = sl.solve_triangular(Ra, Qa.T @ baug, lower=False) * (g / gn)
+    # closed loop; per-period costs with a Gauss-Legendre rule on every sub-interval
     Mcl = Phi_tau + GN @ Kg @ C
-    rho = np.max(np.abs(np.linalg.eigvals(Mcl)))
+    rho = _smooth_spectral_radius(Mcl)
     m_, p_ = B.shape[1], C.shape[0]
     Kl = Kg.reshape(N, m_, p_)
-    sub = w["substeps"]
-    delta = tau / (N * sub)
-    Pd, Gd = _zoh(A, B, delta)
-    Q = np.outer(Ctip, Ctip)
+    a_q, g_q = Ctip @ Pz[2:], Ctip @ Gz[2:]                          # (q, n), (q, m)
     W = np.zeros((2 * r, 2 * r))
+    Wu = np.zeros((2 * r, 2 * r))
     Tm = np.eye(2 * r)
     for li in range(N):
         KC = Kl[li] @ C
-        Tq, Gq = Tm, np.zeros_like(Gd)
-        for _ in range(sub):
-            X = Tq + Gq @ KC
-            W += X.T @ Q @ X
-            Tq, Gq = Pd @ Tq, Pd @ Gq + Gd
+        Hq = a_q @ Tm + g_q @ KC
+        W += (Hq.T * wq) @ Hq
+        Wu += Delta * KC.T @ KC
         Tm = Ph @ Tm + Gm @ KC
-    W *= delta
-    Wu = tau / N * C.T @ Kg.T @ Kg @ C
     x0 = E * w["r0"]
-    Ptip = sl.solve_discrete_lyapunov(Mcl.T, W)
-    Pu = sl.solve_discrete_lyapunov(Mcl.T, Wu)
+    stable = rho < 1.0
+    M_safe = Mcl if stable else 0.5 * Mcl / rho
+    Ptip = sl.solve_discrete_lyapunov(M_safe.T, W)
+    Pu = sl.solve_discrete_lyapunov(M_safe.T, Wu)
     J_tip, J_u = x0 @ Ptip @ x0, x0 @ Pu @ x0
     xs = [x0]
     for _ in range(w["voltage_periods"] - 1):
         xs.append(Mcl @ xs[-1])
     u = np.stack([Kl @ (C @ x) for x in xs])
-    volt = np.mean(np.maximum(np.abs(u) / w["V"] - 1, 0) ** 2)
+    V_lim = w["V"]
+    volt = np.sum(np.maximum(np.abs(u) / (w["margin"] * V_lim) - 1, 0) ** 2)
     allc = np.concatenate([act, sen])
-    d = np.abs(allc[:, None] - allc[None, :])
-    o = np.maximum(lp - d, 0) / lp
+    dist = np.abs(allc[:, None] - allc[None, :])
+    o = np.maximum(lp - dist, 0) / lp
     overlap = np.sum(np.triu(o, 1) ** 2)
-    terms = {"tip": J_tip / w["tip_ref"], "effort": w["effort"] * J_u / (w["V"] ** 2 * tau),
-             "voltage": w["voltage"] * volt, "overlap": w["overlap"] * overlap, "rho": rho}
-    terms["loss"] = terms["tip"] + terms["effort"] + terms["voltage"] + terms["overlap"]
+    sh = w["rho_sharpness"]
+    barrier = _softplus(sh * (rho - w["rho_max"])) / sh
+    terms = {"tip": J_tip / w["tip_ref"],
+             "effort": w["effort"] * J_u / (V_lim**2 * w["effort_time"]),
+             "voltage": w["voltage"] * volt, "overlap": w["overlap"] * overlap,
+             "barrier": w["rho_weight"] * barrier, "rho": rho,
+             "rho_exact": float(np.max(np.abs(np.linalg.eigvals(Mcl))))}
+    terms["quadratic"] = terms["tip"] + terms["effort"]
+    terms["loss"] = (terms["quadratic"] + terms["voltage"] + terms["overlap"]
+                     + terms["barrier"] if stable
+                     else 1e3 + terms["barrier"] + terms["overlap"])
     return terms
 
 
@@ -195,16 +279,18 @@ def beam_dict(config):
                       "rho": f(b.piezo.density), "d15": f(b.piezo.d15)},
             "foam": {"E": f(b.foam.youngs_modulus), "G": f(b.foam.shear_modulus),
                      "rho": f(b.foam.density)},
-            "lp": f(config.patches.length), "Gc": f(config.signal_gain),
+            "lp": f(config.patches.length), "smoothing": f(config.patches.smoothing),
+            "Gc": f(config.signal_gain),
             "alpha": f(config.rayleigh_alpha), "beta": f(config.rayleigh_beta)}
 
 
 def weights_dict(w):
+    """The plain-dict loss weights used above, from a jbeam LossWeights."""
     f = float
     return {"r0": f(w.r0), "V": f(w.voltage_limit), "effort": f(w.effort_weight),
-            "voltage": f(w.voltage_weight), "overlap": f(w.overlap_weight),
-            "tip_ref": f(w.tip_reference),
-            # jbeam.objective has dropped the time grid for closed forms; the reference
-            # keeps its 2-substep grid where the weights no longer name one
-            "substeps": getattr(w, "substeps", 2),
-            "voltage_periods": w.voltage_periods, "mu": w.mu}
+            "effort_time": f(w.effort_time), "voltage": f(w.voltage_weight),
+            "margin": f(w.voltage_margin), "overlap": f(w.overlap_weight),
+            "rho_weight": f(w.rho_weight), "rho_max": f(w.rho_max),
+            "rho_sharpness": f(w.rho_sharpness), "tip_ref": f(w.tip_reference),
+            "quadrature": int(w.quadrature), "voltage_periods": int(w.voltage_periods),
+            "mu": f(w.mu)}

@@ -1,9 +1,10 @@
 """Sweep throughput: jbeam (jit, vmapped blocks) against a NumPy/SciPy loop.
 
 Same work per design: FE -> modes -> state space -> ZOH -> Gamma_N -> G -> K surrogate ->
-closed-loop loss. Both run in this process; results are cross-checked. Also: compile
-time, XLA's compiled memory per design, and value_and_grad of the summed loss against
-the forward pass at one batch size.
+closed-loop loss. Both run in this process; results are cross-checked (column *max rel
+diff*: the largest relative difference of the loss). Also: compile time, XLA's compiled
+memory per design, and value_and_grad of the summed loss against the forward pass at one
+batch size.
 
     python benchmarks/sweep_throughput.py [--sizes 1 64 1024 16384] [--grad-batch 1024]
 """
@@ -24,8 +25,18 @@ sys.path.insert(0, str(Path(__file__).parent))
 from numpy_reference import beam_dict, design_loss, weights_dict  # noqa: E402
 
 from jbeam.config import paper_config  # noqa: E402
-from jbeam.objective import calibrated_weights  # noqa: E402
-from jbeam.sweep import batch_evaluator, centres_of, evaluate_designs, random_designs  # noqa: E402
+from jbeam.objective import calibrated_weights, decode, default_space  # noqa: E402
+from jbeam.sweep import batch_evaluator, evaluate_designs, random_designs  # noqa: E402
+
+
+def physical_designs(P, base, space):
+    """Decoded physical inputs of the NumPy reference, per design (host arrays)."""
+    def one(p):
+        patches, tau, frac, ratio = decode(p, base, space)
+        return {"act": patches.actuator_centres, "sen": patches.sensor_centres,
+                "tau": tau, "frac": frac, "ratio": ratio}
+
+    return {k: np.asarray(v) for k, v in jax.vmap(one)(P).items()}
 
 
 def main(argv=None):
@@ -38,7 +49,9 @@ def main(argv=None):
     base = paper_config()
     w = calibrated_weights(base)
     bd, wd = beam_dict(base), weights_dict(w)
-    tau, N = float(base.control.tau), base.control.N
+    N = int(base.control.N)
+    space = default_space(base)
+    print(f"designed modes {space.designed}, placed modes {space.placed} (0-based)")
     print(f"devices: {jax.devices()}")
     print(f"{'batch':>6} {'jbeam compile [s]':>18} {'jbeam [designs/s]':>18} "
           f"{'numpy [designs/s]':>18} {'ratio':>8} {'max rel diff':>13} "
@@ -64,13 +77,14 @@ def main(argv=None):
             out = evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled)
         t_jax = (time.perf_counter() - t0) / reps
         if n <= args.numpy_max:
-            phys = centres_of(P, base)
+            ph = physical_designs(P, base, space)
             t0 = time.perf_counter()
-            ref = [design_loss(bd, phys["actuator_centres"][i], phys["sensor_centres"][i],
-                               phys["target_damping"][i], tau, N, wd) for i in range(n)]
+            ref = [design_loss(bd, ph["act"][i], ph["sen"][i], ph["frac"][i],
+                               ph["ratio"][i], float(ph["tau"][i]), N, wd,
+                               space.designed, space.placed) for i in range(n)]
             t_np = time.perf_counter() - t0
-            tip_ref = np.array([r["tip"] for r in ref])
-            diff = float(np.max(np.abs(out["tip"] - tip_ref) / np.abs(tip_ref)))
+            loss_ref = np.array([r["loss"] for r in ref])
+            diff = float(np.max(np.abs(out["loss"] - loss_ref) / np.abs(loss_ref)))
             np_rate = f"{n / t_np:18.1f}"
             ratio = f"{t_np / t_jax:8.1f}"
         else:
