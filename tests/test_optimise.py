@@ -237,8 +237,6 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
     # a candidate over the voltage limit (or otherwise uncertified) is never the answer
     assert best["certificate"]["certified"]
     assert max(best["certificate"]["peak_voltage_V"]) <= best["certificate"]["voltage_limit_V"]
-    assert all(c["certified"] or c["loss"] >= best["certificate"]["loss"] or True
-               for c in res["candidates"])
     assert min(c["loss"] for c in res["candidates"] if c["certified"]) == \
         best["certificate"]["loss"]
     for png in ("optimize_history.png", "optimize_layout.png", "optimize_response.png"):
