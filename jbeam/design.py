@@ -24,6 +24,7 @@ from jbeam.injection import (
     eigenstructure_gain,
     full_pole_set,
     injection_poles,
+    open_loop_left_vectors,
     robust_injection_gain,
     spectral_radius,
 )
@@ -263,12 +264,11 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         G_c = robust_injection_gain(np.asarray(sys_c.Phi_tau), np.asarray(sub.C), poles)
     else:
         r_c = int(coupled.sum())
-        # a kept open-loop pole is the limit of the assignment (G leaves it alone); an
-        # exact one would make the solve singular, so it is approached to 1e-9
+        # a kept open-loop pole: its left eigenvector, f_i = 0 (G leaves it alone)
         kept_c = (zeta_t[coupled] <= zeta_open[coupled]) & (ratio[coupled] == 1)
         G_c = np.asarray(eigenstructure_gain(
-            sys_c.Phi_tau, sub.C, jnp.asarray(np.where(kept_c, upper * (1 - 1e-9), upper)),
-            sub.C[:, r_c:]))
+            sys_c.Phi_tau, sub.C, jnp.asarray(upper), sub.C[:, r_c:], keep=kept_c,
+            kept_vectors=open_loop_left_vectors(sub.omega, sub.zeta)))
     G = np.zeros((2 * r, ss.C.shape[0]))
     G[states] = G_c
     Phi_tau, Gamma_N, C = (np.asarray(a) for a in (full_sys.Phi_tau, full_sys.Gamma_N, ss.C))

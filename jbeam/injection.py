@@ -29,7 +29,7 @@ from jbeam.errors import PoleError, check_finite
 
 __all__ = ["pole_damping", "injection_poles", "validate_poles", "robust_injection_gain",
            "parametric_injection_gain", "default_free_vectors", "free_vectors_from_gain",
-           "eigenstructure_gain",
+           "eigenstructure_gain", "open_loop_left_vectors",
            "full_pole_set",
            "spectral_radius"]
 
@@ -69,21 +69,24 @@ def eigenstructure_gain(Phi_tau, C, poles_upper, F, keep=None, kept_vectors=None
     Args:
         Phi_tau: (n, n); C: (p, n); poles_upper: (n/2,) complex, Im >= 0, distinct;
         F: (p, n/2) free vectors (real or complex).
-        keep: optional static (n/2,) bool - poles that stay open loop: their v_i is
-            the given left eigenvector of Phi_tau (``kept_vectors[:, i]``) and f_i = 0,
-            the exact limit of the formula (G does not touch that pole).
+        keep: optional (n/2,) bool (may be traced) - poles that stay open loop: their
+            v_i is the given left eigenvector of Phi_tau (``kept_vectors[:, i]``) and
+            f_i = 0, the exact limit of the formula (G does not touch that pole); their
+            solve is shifted off the pole so no NaN enters values or gradients.
     """
     n = Phi_tau.shape[0]
     cplx = lambda a: a if jnp.iscomplexobj(a) else jax.lax.complex(a, jnp.zeros_like(a))
     Ft = cplx(F)
     rhs = cplx(C.T) @ Ft                                              # (n, r)
+    if keep is not None:                  # never singular; those columns are replaced
+        keep = jnp.asarray(keep)
+        poles_upper = jnp.where(keep, poles_upper * (1 - 1e-3) + 1e-3, poles_upper)
     Mz = poles_upper[:, None, None] * cplx(jnp.eye(n, dtype=Phi_tau.dtype)) \
         - cplx(Phi_tau.T)[None]
     v = jnp.linalg.solve(Mz, rhs.T[:, :, None])[..., 0].T             # (n, r)
     scale = cplx(jnp.linalg.norm(v, axis=0))
     v, Ft = v / scale, Ft / scale
     if keep is not None:
-        keep = np.asarray(keep)
         v = jnp.where(keep[None, :], kept_vectors, v)
         Ft = jnp.where(keep[None, :], jnp.zeros_like(Ft), Ft)
     V = jnp.concatenate([v, jnp.conj(v)], axis=1)
@@ -174,8 +177,21 @@ def free_vectors_from_gain(Phi_tau, C, G, poles_upper) -> np.ndarray:
     return np.stack(F, axis=1)
 
 
+def open_loop_left_vectors(omega, zeta_open):
+    """(2r, r) complex: column i is the left eigenvector of a modal ``Phi_tau`` for mode
+    i's upper open-loop pole, ``(lambda_i + 2 zeta_i omega_i) e_i + e_{r+i}`` (underdamped
+    modes; the eigenvectors of ``e^{A tau}`` are those of A)."""
+    lam_plus_2sigma = jax.lax.complex(zeta_open * omega,
+                                      omega * jnp.sqrt(1.0 - zeta_open**2))
+    eye = jnp.eye(omega.shape[0], dtype=lam_plus_2sigma.dtype)
+    return jnp.concatenate([lam_plus_2sigma * eye, eye], axis=0)
+
+
 def parametric_injection_gain(Phi_tau, C, omega, zeta_open, zeta_target, tau, F=None):
     """Differentiable G (n, p) by parametric eigenstructure assignment (JAX).
+
+    :func:`eigenstructure_gain` at :func:`injection_poles`; a mode whose target is at or
+    below its open-loop damping keeps its pole (its left eigenvector, f_i = 0).
 
     Args:
         Phi_tau: (n, n) modal-state transition over tau (n = 2r).
@@ -190,25 +206,7 @@ def parametric_injection_gain(Phi_tau, C, omega, zeta_open, zeta_target, tau, F=
         G (n, p) real, with ``eig(Phi_tau + G C)`` the injection poles.
     """
     r = omega.shape[0]
-    n = 2 * r
-    if F is None:
-        F = default_free_vectors(C, r)
-    z = injection_poles(omega, zeta_open, zeta_target, tau)          # (r,)
-    keep = zeta_target <= zeta_open                                   # open-loop pole kept
-    # left eigenvector of Phi_tau for mode i's open-loop pole: (lambda + c) e_i + e_{r+i}
-    # (lambda + c = conj of the other root of lambda^2 + c lambda + omega^2 = 0)
-    lam_plus_c = jax.lax.complex(zeta_open * omega, omega * jnp.sqrt(1.0 - zeta_open**2))
-    eye_r = jnp.eye(r, dtype=omega.dtype)
-    cplx = lambda a: jax.lax.complex(a, jnp.zeros_like(a))
-    v_left = jnp.concatenate([lam_plus_c[None, :] * cplx(eye_r), cplx(eye_r)], axis=0)
-    z_safe = jnp.where(keep, z * (1 - 1e-3) + 1e-3, z)               # never singular
-    Ft = F if jnp.iscomplexobj(F) else cplx(F)
-    rhs = cplx(C.T) @ Ft                                              # (n, r)
-    M = z_safe[:, None, None] * cplx(jnp.eye(n, dtype=omega.dtype)) - cplx(Phi_tau.T)[None]
-    v_res = jnp.linalg.solve(M, rhs.T[:, :, None])[..., 0].T          # (n, r)
-    V_up = jnp.where(keep[None, :], v_left, v_res)
-    F_up = jnp.where(keep[None, :], jnp.zeros_like(Ft), Ft)
-    V = jnp.concatenate([V_up, jnp.conj(V_up)], axis=1)               # (n, n)
-    Fc = jnp.concatenate([F_up, jnp.conj(F_up)], axis=1)              # (p, n)
-    G = jnp.linalg.solve(V.T, Fc.T)                                   # V^T G = F^T
-    return jnp.real(G)
+    F = default_free_vectors(C, r) if F is None else F
+    return eigenstructure_gain(Phi_tau, C, injection_poles(omega, zeta_open, zeta_target, tau),
+                               F, keep=zeta_target <= zeta_open,
+                               kept_vectors=open_loop_left_vectors(omega, zeta_open))

@@ -56,7 +56,7 @@ import scipy.linalg as sl
 
 from jbeam.config import Config, Patches
 from jbeam.discretise import SampledSystems, modal_sampled_systems, modal_transition
-from jbeam.injection import eigenstructure_gain, injection_poles
+from jbeam.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
 from jbeam.pof import pof_gain_surrogate
 from jbeam.pytree import pytree_dataclass, static_field
 from jbeam.statespace import StateSpace, build_state_space
@@ -419,12 +419,9 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
     zo, w = ss.zeta[d], ss.omega[d]
     zeta = jnp.where(moved, zo + (1.0 - zo) * frac[d], zo)
     poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
-    # left eigenvector of a kept mode's pole, in the placed modes' (q, qdot) coordinates
-    lam_plus_2sigma = jax.lax.complex(zo * w, w * jnp.sqrt(jnp.where(moved, 0.5, 1 - zo**2)))
-    eye = jnp.eye(d.size, dtype=lam_plus_2sigma.dtype)
-    left = jnp.concatenate([lam_plus_2sigma * eye, eye], axis=0)
     G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], ss.C[:, states], poles,
-                              ss.C[:, r + d], keep=~moved, kept_vectors=left)
+                              ss.C[:, r + d], keep=~moved,
+                              kept_vectors=open_loop_left_vectors(w, zo))
     G = jnp.zeros((2 * r, ss.C.shape[0]), G_d.dtype).at[states].set(G_d)
     K = pof_gain_surrogate(sy.Gamma_N, G, weights.mu)
     centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
