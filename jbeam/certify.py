@@ -1,51 +1,60 @@
-"""Certification: the one definition of a *certified* design (SPEC §14-15).
+"""Certification: the one definition of a *certified* design (SPEC §14-16).
 
 :func:`certify` takes one configuration (layout, tau, N, poles) and returns a
 :class:`CertifiedDesign`: the LMI design of :func:`jbeam.design.design_pof` (G, then K
-from ``Gamma_N K ~ G`` in cvxpy, re-verified), optionally refined by LQ-optimal POF
-(gradient on K itself, :func:`jbeam.references.lq_optimal_gain`), and a
-:class:`Certificate` for the gain actually proposed. Certified means all of:
+from ``Gamma_N K ~ G`` in cvxpy, re-verified), optionally refined on the design cost,
+and a :class:`Certificate` for the gain actually proposed. Every number is for the tap
+of the configuration (``[disturbance]``: impulse, duration, ``timing``); with
+``timing = "any"`` (the default) the cost is the expectation over the tap's arrival
+time and the voltage is the worst over ``PHASES_CERTIFY`` arrival phases (``theta = 0``,
+the tap just before a sample, included). Certified means all of, on the reduced
+(design) model *and* on the full-order FE model (every mode; the loop as built, with
+the configured sensor amplifier):
 
 1. the design succeeded - G placed, the POF LMI solved and re-verified in NumPy;
-2. the loop ``M = Phi_tau + Gamma_N K C`` is Schur stable on the reduced model *and*
-   on the full-order FE model (every mode; spillover);
-3. the peak actuator voltage of the loop's response to the design disturbance
-   (``config.disturbance_impulse``) on the design (reduced) model, over the whole
-   response, is within ``config.voltage_limit``. The full-order peak is reported too
-   but not gated: an ideal impulse excites every FE mode, and the strain-rate sensors'
-   sample at ``t = 0+`` is dominated by the fast modes (on the paper's beam it is ~3000x
-   the reduced model's); a real loop has an anti-aliasing filter there, which jbeam
-   does not model yet;
-4. a Lyapunov certificate of the quadratic cost: ``P > 0`` with
-   ``[[P - W, M^T P], [P M, P]] >= 0`` (``W`` the loss's per-period cost plus
-   ``eps I``), found in cvxpy on a scaled problem and verified in NumPy, so that
-   ``J = sum_k x_k^T W x_k <= x_0^T P x_0`` and ``rho(M) < 1``; the bound and the exact
-   Lyapunov value are both reported.
+2. the loop ``M = Phi_tau + Gamma_N K C`` is Schur stable;
+3. the worst-phase peak actuator voltage over the whole response is within
+   ``config.voltage_limit`` (the reason names the model, the phase and the voltage);
+4. a Lyapunov certificate of the quadratic cost (:func:`lyapunov_certificate`: built
+   from the exact Lyapunov matrix with a margin and verified in NumPy, so that the
+   cost is at most the bound and ``rho(M) < 1``); the bound and the exact value are
+   both reported;
+5. on the full-order model, the cost is below the open loop's (the controller helps
+   the beam as built, not only its model).
 
-``jbeam design``, ``jbeam optimize``, sweeps and the reproduction all call this function.
+``jbeam design``, ``jbeam optimize`` and the reproduction call this function.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-import warnings
 
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg as sl
 
+from jbeam.arrival import (
+    PHASES_CERTIFY,
+    arrival_covariance,
+    arrival_states,
+    open_loop_gramian,
+    phase_grid,
+    tap_state,
+)
 from jbeam.config import Config
 from jbeam.design import PofDesign, design_pof
 from jbeam.discretise import modal_sampled_systems
 from jbeam.errors import JBeamError
 from jbeam.injection import spectral_radius
-from jbeam.modal import check_mode_separation, modal_model
+from jbeam.modal import check_mode_separation
 from jbeam.objective import LossWeights, calibrated_weights, gain_loss, period_cost
 from jbeam.pof import pof_gain_surrogate
-from jbeam.statespace import StateSpace, build_model, state_space
+from jbeam.statespace import StateSpace, build_model, full_order_state_space
 
-__all__ = ["Certificate", "CertifiedDesign", "certify", "certify_gain", "lyapunov_certificate",
-           "peak_voltages", "EXIT_NOT_CERTIFIED"]
+__all__ = ["Certificate", "CertifiedDesign", "LoopCheck", "certify", "certify_gain",
+           "check_loop", "covariance_sum", "lyapunov_certificate", "phase_peaks", "peak_voltages",
+           "EXIT_NOT_CERTIFIED"]
 
 #: exit status of ``jbeam design`` when its design is not certified (2 = user mistake)
 EXIT_NOT_CERTIFIED = 3
@@ -65,9 +74,13 @@ class Certificate:
             (None if none was found).
         quadratic_exact: the exact quadratic cost (discrete Lyapunov equation).
         rho: spectral radius of the reduced loop; rho_full: of the full-order loop.
-        peak_voltage: (m,) peak |u| [V] of the reduced (design) loop's impulse response.
-        peak_voltage_full: (m,) the same on the full-order loop (not gated, see above).
+        peak_voltage: (m,) worst-phase peak |u| [V] of the reduced (design) loop.
+        peak_voltage_full: (m,) the same on the full-order loop (gated).
         voltage_limit: [V]; impulse: the disturbance [N s].
+        timing, tap_duration: the tap (``"any"`` or ``"sample"``; half-sine duration [s]).
+        phases: arrival phases checked.
+        reduced, full_order: :class:`LoopCheck` of each model as a dict (rho, quadratic
+            cost and its bound, the open loop's cost, worst-phase peak and its phase).
     """
 
     certified: bool
@@ -82,6 +95,11 @@ class Certificate:
     peak_voltage_full: list
     voltage_limit: float
     impulse: float
+    timing: str = "any"
+    tap_duration: float = 0.0
+    phases: int = 1
+    reduced: dict | None = None
+    full_order: dict | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -148,139 +166,242 @@ class CertifiedDesign:
                         "quadratic_exact": c.quadratic_exact, "rho_reduced": c.rho,
                         "rho_full_order": c.rho_full, "peak_voltage_V": c.peak_voltage,
                         "peak_voltage_full_order_V": c.peak_voltage_full,
-                        "voltage_limit_V": c.voltage_limit, "impulse_Ns": c.impulse})
+                        "voltage_limit_V": c.voltage_limit, "impulse_Ns": c.impulse,
+                        "timing": c.timing, "tap_duration_s": c.tap_duration,
+                        "phases": c.phases, "reduced": c.reduced,
+                        "full_order": c.full_order})
         return out
 
 
 def _dlyap(M, W):
+    """P with ``P = M^T P M + W`` (host; Kronecker for small n, else Bartels-Stewart)."""
     n = M.shape[0]
-    X = np.linalg.solve(np.eye(n * n) - np.kron(M.T, M.T), W.reshape(-1))
-    X = X.reshape(n, n)
+    if n <= 12:
+        X = np.linalg.solve(np.eye(n * n) - np.kron(M.T, M.T), W.reshape(-1)).reshape(n, n)
+    else:
+        X = sl.solve_discrete_lyapunov(M.T, W)
     return 0.5 * (X + X.T)
 
 
-def lyapunov_certificate(M, W, x0, *, eps: float = 1e-9) -> tuple[float | None, float, str]:
-    """A verified upper bound on ``sum_k x_k^T W x_k`` for ``x_{k+1} = M x_k`` (host).
+def _psd_trace(P, X):
+    """``tr(P X)`` for symmetric P and PSD X as a sum of nonnegative terms where P is
+    PSD (eigenvalues of P times ``||X^(1/2) v_i||^2``): no cancellation when P spans
+    many orders of magnitude. X's round-off negative eigenvalues are clipped to zero,
+    which can only raise the value (an upper bound stays one)."""
+    lx, vx = np.linalg.eigh(0.5 * (X + X.T))
+    L = vx * np.sqrt(np.clip(lx, 0.0, None))
+    lp, vp = np.linalg.eigh(0.5 * (P + P.T))
+    return float(np.sum(lp * np.sum((L.T @ vp) ** 2, axis=0)))
 
-    Solves ``min x0^T P x0`` s.t. ``[[P - W_e, M^T P], [P M, P]] >= 0`` in cvxpy
-    (``W_e = W + eps ||W|| I``; states scaled by the balancing of M, cost by ``||W_e||``),
-    then verifies ``P > 0`` and ``P - W_e - M^T P M >= 0`` in NumPy, inflating P by
-    at most 1e-6 relative if the solver's answer misses by round-off.
+
+def covariance_sum(M, X, *, max_doublings: int = 64, rtol: float = 1e-15):
+    """``Y = sum_k M^k X M^kT`` (``Y = M Y M^T + X``) by doubling (Smith's iteration):
+    every step adds a PSD term, so it is accurate where a Lyapunov solve of a loop
+    with a huge gain loses everything to cancellation (host; needs rho(M) < 1)."""
+    Y, A = np.array(X, dtype=float), np.array(M, dtype=float)
+    for _ in range(max_doublings):
+        step = A @ Y @ A.T
+        Y = Y + step
+        A = A @ A
+        if np.abs(step).max() <= rtol * np.abs(Y).max():
+            break
+    return 0.5 * (Y + Y.T)
+
+
+def lyapunov_certificate(M, W, X, *, pre: float = 0.0, eps: float = 1e-9,
+                         margin: float = 1e-6) -> tuple[float | None, float, str]:
+    """A verified upper bound on ``pre + E[sum_k x_k^T W x_k]``, ``x_{k+1} = M x_k``, for
+    initial states of second moment ``X`` (a vector ``x0`` means ``x0 x0^T``) (host).
+
+    The certificate is built from the exact Lyapunov matrix rather than searched for by a
+    conic solver (whose answers failed the NumPy check on badly scaled loops): in the
+    coordinates that balance M, ``P_c = (1 + margin) dlyap(M, W + eps ||W|| I)`` satisfies
+    ``P_c - W - M^T P_c M = margin W + (1 + margin) eps ||W|| I > 0`` by construction,
+    and it is accepted only if NumPy's eigenvalues confirm ``P_c > 0`` and that
+    inequality (then ``sum_k x_k^T W x_k <= x_0^T P_c x_0`` for every x_0, and
+    ``rho(M) < 1``); the margin is raised (up to 1e-3) until the check passes. The
+    exact value is ``pre + tr(W Y)`` with ``Y`` the state covariance summed by
+    :func:`covariance_sum`, an independent computation the bound must not fall below.
 
     Returns:
-        (bound or None, exact value ``x0^T dlyap(M, W) x0``, status text).
+        (bound or None, exact value, status text).
     """
-    import cvxpy as cp
-
     from jbeam.discretise import equilibrate
 
-    M, W, x0 = (np.asarray(a, dtype=float) for a in (M, W, x0))
+    M, W = np.asarray(M, dtype=float), np.asarray(W, dtype=float)
+    X = np.asarray(X, dtype=float)
+    X = np.outer(X, X) if X.ndim == 1 else X
     n = M.shape[0]
-    exact = float(x0 @ _dlyap(M, W) @ x0) if spectral_radius(M) < 1 else float("inf")
+    if not spectral_radius(M) < 1:
+        return None, float("inf"), "unstable"
     s, Ms, _, _ = equilibrate(M)
-    Si = 1.0 / s
-    Ws = Si[:, None] * W * Si[None, :]                 # x = S^-1 xs: W_s = S^-1 W S^-1
+    Ws = W / s[:, None] / s[None, :]                   # x = S^-1 xs
+    Xs = s[:, None] * X * s[None, :]
     w = np.linalg.norm(Ws, 2)
+    exact = float(pre + w * _psd_trace(Ws / w, covariance_sum(Ms, Xs)))
     if not w > 0:
-        return 0.0, exact, "zero cost"
-    We = Ws / w + eps * np.eye(n)
-    xs = s * x0
-    xs_n = xs / np.linalg.norm(xs)
-    P = cp.Variable((n, n), symmetric=True)
-    lmi = cp.bmat([[P - We, Ms.T @ P], [P @ Ms, P]])
-    prob = cp.Problem(cp.Minimize(xs_n @ P @ xs_n), [0.5 * (lmi + lmi.T) >> 0])
-    status = "not solved"
-    for solver in ("CLARABEL", "SCS"):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            try:
-                prob.solve(solver=solver)
-                status = f"{solver}: {prob.status}"
-            except cp.error.SolverError as exc:
-                status = f"{solver}: solver error {exc}"
-                continue
-        if prob.status in ("optimal", "optimal_inaccurate") and P.value is not None:
-            break
-    if P.value is None:
-        return None, exact, status
-    Pv = 0.5 * (P.value + P.value.T)
-    for inflate in (0.0, 1e-12, 1e-10, 1e-8, 1e-6):
-        Pt = Pv + inflate * np.linalg.norm(Pv, 2) * np.eye(n)
-        ok = (np.linalg.eigvalsh(Pt).min() > 0
-              and np.linalg.eigvalsh(Pt - We - Ms.T @ Pt @ Ms).min() >= 0)
+        return float(pre), exact, "zero cost"
+    We = Ws / w
+    P_eps = _dlyap(Ms, We + eps * np.eye(n))
+    for mg in (margin, 1e-5, 1e-4, 1e-3):
+        Pc = (1.0 + mg) * P_eps
+        ok = (np.linalg.eigvalsh(Pc).min() > 0
+              and np.linalg.eigvalsh(Pc - We - Ms.T @ Pc @ Ms).min() > 0)
         if ok:
-            bound = float(xs @ Pt @ xs) * w
-            return bound, exact, status + (f" (P inflated {inflate:g})" if inflate else "")
-    return None, exact, status + "; P fails the NumPy check"
+            bound = float(pre + w * _psd_trace(Pc, Xs))
+            return bound, exact, f"verified (margin {mg:g}, eps {eps:g})"
+    return None, exact, "the Lyapunov inequality fails the NumPy check at margin 1e-3"
 
 
-def peak_voltages(M, KC_blocks, x0, *, max_periods: int = 200_000, tol: float = 1e-9):
-    """(m,) peak |u| [V] of ``u_{k,l} = K_l C x_k``, ``x_{k+1} = M x_k``, over the whole
-    response (iterated until ||x|| < tol ||x0|| or ``max_periods``; host, exact for
-    held voltages). ``KC_blocks``: (N, m, n)."""
-    x = np.asarray(x0, dtype=float)
-    peak = np.zeros(KC_blocks.shape[1])
-    n0 = np.linalg.norm(x)
+def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float = 1e-9):
+    """(phases, m) peak |u| [V] of ``u_{k,l} = K_l C x_k``, ``x_{k+1} = M x_k``, from
+    each start state (rows of ``starts``, (phases, n)), over the whole response (iterated
+    until every ||x|| < tol ||x_start|| or ``max_periods``; host, exact for held
+    voltages). ``KC_blocks``: (N, m, n)."""
+    X = np.atleast_2d(np.asarray(starts, dtype=float))
+    peak = np.zeros((X.shape[0], KC_blocks.shape[1]))
+    n0 = np.linalg.norm(X, axis=1)
+    KC = np.asarray(KC_blocks).reshape(-1, X.shape[1])           # (N m, n)
+    m = KC_blocks.shape[1]
     for _ in range(max_periods):
-        peak = np.maximum(peak, np.abs(KC_blocks @ x).max(axis=0))
-        x = M @ x
-        nx = np.linalg.norm(x)
-        if not np.isfinite(nx) or nx < tol * n0 or nx > 1e12 * n0:
+        u = np.abs(X @ KC.T).reshape(X.shape[0], -1, m).max(axis=1)
+        peak = np.maximum(peak, u)
+        X = X @ M.T
+        nx = np.linalg.norm(X, axis=1)
+        if not np.all(np.isfinite(nx)) or np.all(nx < tol * n0) or np.any(nx > 1e12 * n0):
             break
     return peak
 
 
-def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
-                 weights: LossWeights, *, centres=None, patch_length=None,
-                 design: PofDesign | None = None, n_max: int | None = None) -> Certificate:
-    """The :class:`Certificate` of gain ``K`` on ``ss`` (and on the full-order ``full``)."""
+def peak_voltages(M, KC_blocks, x0, **kw):
+    """(m,) peak |u| [V] of the response from one state ``x0`` (:func:`phase_peaks`)."""
+    return phase_peaks(M, KC_blocks, np.asarray(x0)[None, :], **kw)[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopCheck:
+    """The checks of one gain on one model (host side, floats).
+
+    Attributes:
+        states: model order 2r.
+        rho: spectral radius of ``Phi_tau + Gamma_N K C``.
+        quadratic: the cost's quadratic part (tip / J_ref + effort), phase-averaged for
+            ``timing = "any"`` (inf when unstable).
+        quadratic_bound: its verified Lyapunov bound (None if none).
+        open_loop: the same cost of K = 0 on this model.
+        peak_voltage: (m,) worst peak |u| [V] over the arrival phases.
+        worst_phase: the arrival phase theta [s] (time from the tap to the next sample)
+            of that peak.
+        status: the certificate's status text.
+    """
+
+    states: int
+    rho: float
+    quadratic: float
+    quadratic_bound: float | None
+    open_loop: float
+    peak_voltage: list
+    worst_phase: float
+    status: str
+
+
+def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
+               phases: int = PHASES_CERTIFY) -> LoopCheck:
+    """Stability, cost (with its certificate) and worst-phase peak voltage of gain K on
+    the model ``ss`` (reduced or full order), for the tap and timing of ``weights``.
+
+    The arrival phases are ``theta_j = j tau / phases`` (``theta = 0``, the tap just
+    before a sample, included) for ``timing = "any"``; ``theta = 0`` alone for
+    ``"sample"``. Host side; NumPy/SciPy except the closed-form sampling and Gramians.
+    """
     K = np.asarray(K, dtype=float)
     r = ss.omega.shape[0]
     m, p = ss.B.shape[1], ss.C.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ np.asarray(ss.C)
+    rho = spectral_radius(M)
+    J = float(weights.tip_reference)
+    V = float(weights.voltage_limit)
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
+    q = np.asarray(ss.C_tip)[0] / np.sqrt(J)
+    W_o = np.asarray(open_loop_gramian(ss.omega, ss.zeta, jnp.asarray(q)))
+    x_np = np.asarray(x_d)
+    open_loop = float(x_np @ W_o @ x_np)
+    if weights.timing == "sample":
+        X, pre, starts, thetas = np.outer(x_np, x_np), 0.0, x_np[None, :], np.zeros(1)
+    else:
+        X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, tau))
+        pre = open_loop - float(np.sum(W_o * X))
+        starts = np.asarray(arrival_states(ss.omega, ss.zeta, x_d, tau, phases))
+        thetas = np.asarray(phase_grid(phases, tau))
+    if not rho < 1:
+        return LoopCheck(states=2 * r, rho=rho, quadratic=float("inf"), quadratic_bound=None,
+                         open_loop=open_loop, peak_voltage=[float("inf")] * m,
+                         worst_phase=0.0, status="unstable")
+    W_tip, W_u = (np.asarray(a) for a in period_cost(ss, sy, jnp.asarray(K), weights))
+    W = W_tip / J + float(weights.effort_weight) * W_u / (V**2 * float(weights.effort_time))
+    bound, exact, status = lyapunov_certificate(M, W, X, pre=pre)
+    peaks = phase_peaks(M, K.reshape(N, m, p) @ np.asarray(ss.C), starts)
+    j = int(np.argmax(peaks.max(axis=1)))
+    return LoopCheck(states=2 * r, rho=rho, quadratic=exact, quadratic_bound=bound,
+                     open_loop=open_loop, peak_voltage=peaks[j].tolist(),
+                     worst_phase=float(thetas[j]), status=status)
+
+
+def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
+                 weights: LossWeights, *, centres=None, patch_length=None,
+                 design: PofDesign | None = None, n_max: int | None = None,
+                 phases: int = PHASES_CERTIFY) -> Certificate:
+    """The :class:`Certificate` of gain ``K`` on ``ss`` and on the full-order ``full``."""
+    K = np.asarray(K, dtype=float)
     loss, aux = gain_loss(ss, K, tau, N, weights, centres, patch_length, n_max=n_max)
     terms = {k: float(v) for k, v in aux.items()}
     reasons = []
     if design is None:
         reasons.append("no LMI design")
-    M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ np.asarray(ss.C)
-    rho = spectral_radius(M)
-    if not rho < 1:
-        reasons.append(f"unstable on the {r}-mode model: rho = {rho:.6g}")
-    x0_r = np.asarray(ss.E)[:, 0] * float(weights.r0)
-    KC = K.reshape(N, m, p) @ np.asarray(ss.C)
-    peak_r = peak_voltages(M, KC, x0_r) if rho < 1 else np.full(m, np.inf)
-    rho_full, peak = None, peak_r
+    V, r0 = float(weights.voltage_limit), float(weights.r0)
+    tap = (f"a {r0:g} N s tip tap" + (f" of {1e3 * float(weights.tap_duration):g} ms"
+                                        if weights.tap_duration else ""))
+    when = ("landing at any instant" if weights.timing == "any"
+            else "landing on a sampling instant")
+
+    def gate(c: LoopCheck, model: str):
+        if not c.rho < 1:
+            reasons.append(f"unstable on the {model}: rho = {c.rho:.6g}")
+            return
+        peak = max(c.peak_voltage)
+        if not peak <= V:
+            at = (f" when the tap lands {1e3 * c.worst_phase:.4g} ms before a sample"
+                  if weights.timing == "any" else "")
+            reasons.append(f"peak actuator voltage {peak:.4g} V on the {model} exceeds the "
+                           f"limit {V:g} V for {tap}{at}")
+        if c.quadratic_bound is None:
+            reasons.append(f"no Lyapunov certificate of the cost on the {model} "
+                           f"({c.status})")
+        elif c.quadratic_bound < c.quadratic * (1 - 1e-9):
+            reasons.append(f"Lyapunov bound {c.quadratic_bound:.6g} below the exact cost "
+                           f"{c.quadratic:.6g} on the {model}")
+
+    red = check_loop(ss, tau, N, K, weights, phases=phases)
+    gate(red, f"{red.states // 2}-mode model")
+    fo = None
     if full is not None:
-        rf = full.omega.shape[0]     # modal too: the closed form (expm can NaN at 48 states)
-        syf = modal_sampled_systems(full.omega, full.zeta, full.B[rf:], tau, N)
-        Mf = np.asarray(syf.Phi_tau) + np.asarray(syf.Gamma_N) @ K @ np.asarray(full.C)
-        rho_full = spectral_radius(Mf)
-        if not rho_full < 1:
-            reasons.append(f"unstable on the full-order model ({full.A.shape[0]} states, "
-                           f"spillover): rho = {rho_full:.6g}")
-            peak = np.full(m, np.inf)
-        else:
-            peak = peak_voltages(Mf, K.reshape(N, m, p) @ np.asarray(full.C),
-                                 np.asarray(full.E)[:, 0] * float(weights.r0))
-    V = float(weights.voltage_limit)
-    if np.max(peak_r) > V:
-        reasons.append(f"peak actuator voltage {np.max(peak_r):.4g} V exceeds the limit "
-                       f"{V:g} V for a {float(weights.r0):g} N s tip impulse")
-    W_tip, W_u = (np.asarray(a) for a in period_cost(ss, sy, jnp.asarray(K), weights))
-    W = W_tip / float(weights.tip_reference) + float(weights.effort_weight) * W_u / (
-        V**2 * float(weights.effort_time))
-    bound, exact, status = (lyapunov_certificate(M, W, x0_r) if rho < 1
-                            else (None, float("inf"), "unstable"))
-    if bound is None:
-        reasons.append(f"no Lyapunov certificate of the cost ({status})")
-    elif bound < exact * (1 - 1e-6):
-        reasons.append(f"Lyapunov bound {bound:.6g} below the exact cost {exact:.6g}")
+        fo = check_loop(full, tau, N, K, weights, phases=phases)
+        gate(fo, f"full-order model ({fo.states} states)")
+        if fo.rho < 1 and not fo.quadratic < fo.open_loop:
+            reasons.append(f"on the full-order model the cost {fo.quadratic:.4g} is not "
+                           f"below the open loop's {fo.open_loop:.4g} ({when})")
     return Certificate(certified=not reasons, reasons=tuple(reasons), loss=float(loss),
-                       terms=terms, quadratic_bound=bound, quadratic_exact=exact, rho=rho,
-                       rho_full=rho_full, peak_voltage=peak_r.tolist(),
-                       peak_voltage_full=peak.tolist(), voltage_limit=V,
-                       impulse=float(weights.r0))
+                       terms=terms, quadratic_bound=red.quadratic_bound,
+                       quadratic_exact=red.quadratic, rho=red.rho,
+                       rho_full=None if fo is None else fo.rho,
+                       peak_voltage=red.peak_voltage,
+                       peak_voltage_full=(red.peak_voltage if fo is None
+                                          else fo.peak_voltage),
+                       voltage_limit=V, impulse=r0, timing=weights.timing,
+                       tap_duration=float(weights.tap_duration), phases=phases,
+                       reduced=dataclasses.asdict(red),
+                       full_order=None if fo is None else dataclasses.asdict(fo))
 
 
 def certify(config: Config, weights: LossWeights | None = None, *, designed=None,
@@ -310,8 +431,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     if models is None:
         assembly, modal, ss = build_model(config)
         check_mode_separation(modal)
-        full = (state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
-                            config.rayleigh_beta) if full_order else None)
+        full = (full_order_state_space(config, assembly) if full_order else None)
     else:
         ss, full = models
     if designed is None and getattr(config.control, "designed_modes", None) is not None:
@@ -342,7 +462,6 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
         # exact-penalty continuation: while the refined gain's peak voltage (whole
         # response) is over the limit, refine again from it with a 10x voltage weight
         w_ref, K_start = weights, design.K
-        m, p = ss.B.shape[1], ss.C.shape[0]
         for _ in range(3):
             K_ref, hist = lq_optimal_gain(ss, tau, N, w_ref, K_start, steps=refine_steps,
                                           centres=centres, patch_length=lp, n_max=n_max)
@@ -351,8 +470,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K_ref @ np.asarray(ss.C)
             if spectral_radius(M) >= 1:
                 break
-            peak = peak_voltages(M, K_ref.reshape(N, m, p) @ np.asarray(ss.C),
-                                 np.asarray(ss.E)[:, 0] * float(weights.r0))
+            peak = check_loop(ss, tau, N, K_ref, weights, phases=weights.phases).peak_voltage
             K, gain = K_ref, "refined"
             if np.max(peak) <= float(weights.voltage_limit):
                 break

@@ -37,6 +37,7 @@ import jax
 import numpy as np
 
 from jbeam.errors import ConfigError
+from jbeam.plausibility import check_plausible
 from jbeam.pytree import pytree_dataclass, static_field
 
 __all__ = [
@@ -51,6 +52,7 @@ __all__ = [
     "SCHEMA",
     "DEFAULTS",
     "paper_config",
+    "default_config",
     "config_from_dict",
     "config_to_dict",
     "load_config",
@@ -247,6 +249,11 @@ _ROWS: list[tuple] = [
      "[beam].n_elements"),
     ("electronics", "signal_gain", "float", "V/A", "> 0", 100.0, "signal_gain",
      "sensor signal-conditioner gain Gc (y = Gc dq/dt)"),
+    ("electronics", "amplifier", "str", "", "current | charge", "charge", "sensor_amplifier",
+     "sensor amplifier: current (the paper's: y = Gc dq/dt, strain rate) or charge "
+     "(y = Gq q, strain)"),
+    ("electronics", "charge_gain", "float", "V/C", "> 0", 1.0e9, "charge_gain",
+     "charge-amplifier gain Gq (used with amplifier = \"charge\"; 1e9 V/C = 1 mV/pC)"),
     ("damping", "alpha", "float", "1/s", ">= 0", 1.0e-3, "rayleigh_alpha",
      "Rayleigh alpha of C* = alpha M* + beta K*"),
     ("damping", "beta", "float", "s", ">= 0", 1.0e-4, "rayleigh_beta", "Rayleigh beta"),
@@ -272,6 +279,11 @@ _ROWS: list[tuple] = [
      "every coupled mode that is not fast-decaying"),
     ("disturbance", "impulse", "float", "N s", "> 0", 1.0e-4, "disturbance_impulse",
      "transverse tip impulse of every command (small-deflection range)"),
+    ("disturbance", "timing", "str", "", "any | sample", "any", "disturbance_timing",
+     "when the tap lands: any instant of the output period (the phase-averaged cost, "
+     "voltage for the worst arrival time) or exactly on a sample (the paper's)"),
+    ("disturbance", "duration", "float", "s", ">= 0", 0.0, "disturbance_duration",
+     "duration of the tap, a half sine of the same impulse (0 = an ideal impulse)"),
     ("actuators", "voltage_limit", "float", "V", "> 0", 200.0, "voltage_limit",
      "peak actuator drive voltage"),
 ]
@@ -583,6 +595,13 @@ class Config:
             (``[disturbance].impulse``), used by every command.
         voltage_limit: peak actuator drive voltage [V] > 0 (``[actuators].voltage_limit``).
         n_modes: number r of retained *bending* modes (static).
+        disturbance_timing: ``"any"`` - the tap lands at a uniformly distributed instant of
+            the output period (SPEC §16: the phase-averaged cost, the voltage limit for the
+            worst arrival phase) - or ``"sample"``, exactly on a sampling instant (static).
+        disturbance_duration: half-sine tap duration [s] >= 0; 0 = ideal impulse (static).
+        sensor_amplifier: ``"current"`` (y = Gc dq/dt, the paper's) or ``"charge"``
+            (y = Gq q) (static).
+        charge_gain: Gq [V/C] of the charge amplifier (static).
     """
 
     beam: Beam
@@ -594,6 +613,10 @@ class Config:
     disturbance_impulse: Any = 1e-4
     voltage_limit: Any = 200.0
     n_modes: int = static_field(default=3)
+    disturbance_timing: str = static_field(default="any")
+    disturbance_duration: float = static_field(default=0.0)
+    sensor_amplifier: str = static_field(default="current")
+    charge_gain: float = static_field(default=1.0e9)
 
     @property
     def frequency_ratio(self):
@@ -608,6 +631,10 @@ class Config:
         _rule("damping", "alpha").check(self.rayleigh_alpha)
         _rule("damping", "beta").check(self.rayleigh_beta)
         _rule("model", "n_modes").check(self.n_modes)
+        _rule("disturbance", "timing").check(self.disturbance_timing)
+        _rule("disturbance", "duration").check(self.disturbance_duration)
+        _rule("electronics", "amplifier").check(self.sensor_amplifier)
+        _rule("electronics", "charge_gain").check(self.charge_gain)
         n_dof = 3 * self.beam.n_elements
         if self.n_modes > n_dof:
             raise ConfigError(
@@ -677,6 +704,7 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
     overhang or reach past the clamp raise :class:`ConfigError` naming ``[section].key``.
     """
     merged, given = _parse(data)
+    check_plausible(merged)                # unit slips (jbeam.plausibility)
     b, f, pz, fo = merged["beam"], merged["faces"], merged["piezo"], merged["foam"]
     face = (Material(f["youngs_modulus"], f["shear_modulus"], f["density"])
             if f["shear_modulus"] is not None
@@ -728,7 +756,11 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
         beam=beam, patches=patches, signal_gain=merged["electronics"]["signal_gain"],
         rayleigh_alpha=merged["damping"]["alpha"], rayleigh_beta=merged["damping"]["beta"],
         control=control, disturbance_impulse=merged["disturbance"]["impulse"],
-        voltage_limit=merged["actuators"]["voltage_limit"], n_modes=n_modes)
+        voltage_limit=merged["actuators"]["voltage_limit"], n_modes=n_modes,
+        disturbance_timing=merged["disturbance"]["timing"],
+        disturbance_duration=float(merged["disturbance"]["duration"]),
+        sensor_amplifier=merged["electronics"]["amplifier"],
+        charge_gain=float(merged["electronics"]["charge_gain"]))
 
 
 def read_config_file(path: str | Path) -> dict:
@@ -756,7 +788,7 @@ def read_config_file(path: str | Path) -> dict:
         raise ConfigError(f"config file {name!r} is larger than 1 MB; a configuration is a "
                           "small TOML text file")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")     # a UTF-8 byte-order mark is dropped
     except UnicodeDecodeError as exc:
         raise ConfigError(f"config file {name!r} is not UTF-8 text (byte {exc.start}): "
                           "a configuration is a TOML text file") from None
@@ -841,12 +873,15 @@ def _toml_value(value, exact: bool = False) -> str:
 
 
 def show_config(config: Config, given: set[tuple[str, str]] = frozenset(), *,
-                exact: bool = False) -> str:
+                exact: bool = False,
+                sources: Mapping[tuple[str, str], str] | None = None) -> str:
     """The effective configuration as TOML with units, that loads back as the same beam.
 
     Shorthand and derived keys that would contradict the metres are shown as comments.
     ``given`` marks the keys the user's file set (the rest are defaults). ``exact``
     writes every float to the last bit (a file that rebuilds a design bit for bit).
+    ``sources`` (when given) is the provenance label of each ``(section, key)`` instead,
+    ``"default"`` for a key it does not list.
     """
     eff = config_to_dict(config)
     lines = ["# the effective jbeam configuration: every key, its unit, and where it came "
@@ -866,6 +901,8 @@ def show_config(config: Config, given: set[tuple[str, str]] = frozenset(), *,
                 text = f"{key} = {_toml_value(eff[section][key], exact)}"
             src = "from file" if (section, key) in given else (
                 "derived" if row.default is None else "default")
+            if sources is not None:
+                src = sources.get((section, key), "default")
             unit = f"[{row.unit}] " if row.unit else ""
             lines.append(f"{'# ' if comment else ''}{text:<40} # {unit}{row.help} ({src})")
     return "\n".join(lines) + "\n"
@@ -906,6 +943,26 @@ def paper_config() -> Config:
       * shear correction kappa = 5/6;
       * injection-pole damping targets zeta = 0.05 for every mode (the paper does not
         say how it chose its poles);
-      * patch edges not smoothed (smoothing = 0): the discrete layout exactly.
+      * patch edges not smoothed (smoothing = 0): the discrete layout exactly;
+      * the tap is an ideal impulse landing exactly on a sampling instant
+        (``[disturbance] timing = "sample"``), read by the current amplifier
+        (``[electronics] amplifier = "current"``, y = Gc dq/dt): the paper's setting,
+        kept for the reproduction; jbeam's defaults (:func:`default_config`) differ.
+    """
+    return config_from_dict({"disturbance": {"timing": "sample"},
+                             "electronics": {"amplifier": "current"}})
+
+
+def default_config() -> Config:
+    """jbeam's default design problem: the paper's beam and layout (:func:`paper_config`)
+    with the tap landing at any instant (``[disturbance] timing = "any"``, SPEC §16) and
+    a charge amplifier on the sensors (``[electronics] amplifier = "charge"``) - what an
+    empty configuration file gives and what every command uses without ``--config``.
+
+    Why not the paper's current amplifier: it reads strain *rate*, so an ideal tap read
+    just before a sample is dominated by the fast FE modes' velocities; on the 48-state
+    model the paper's own LMI design then drives 1.6e7 V (5.2e3 V on its 3-mode model),
+    and no gain can pass the full-order voltage gate. Read as strain (charge), the same
+    layout's LMI design peaks at 585 V on the full model against 584 V on the 3-mode one.
     """
     return config_from_dict({})

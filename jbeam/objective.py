@@ -54,6 +54,13 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
+from jbeam.arrival import (
+    PHASES_GRADIENT,
+    arrival_covariance,
+    arrival_states,
+    open_loop_gramian,
+    tap_state,
+)
 from jbeam.config import Config, Patches
 from jbeam.discretise import SampledSystems, modal_sampled_systems, modal_transition
 from jbeam.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
@@ -65,7 +72,8 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "gain_loss", "pad_gain",
            "params_from_config", "config_from_params", "smooth_spectral_radius",
            "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
-           "calibrated_weights", "open_loop_tip_energy", "default_space", "decode"]
+           "calibrated_weights", "open_loop_tip_energy", "arrival_cost", "default_space",
+           "decode"]
 
 
 @pytree_dataclass
@@ -84,6 +92,11 @@ class LossWeights:
         quadrature: Gauss-Legendre nodes per sub-interval (static).
         voltage_periods: periods whose held voltages enter the penalty (static).
         mu: regularisation of the least-norm surrogate K (static).
+        timing: ``"any"`` (the tap lands at a uniformly distributed instant of the output
+            period: phase-averaged cost, voltage over ``phases`` arrival phases) or
+            ``"sample"`` (exactly on a sampling instant, the paper's) (static).
+        tap_duration: half-sine tap duration [s], 0 = ideal impulse (static).
+        phases: arrival phases ``j tau / phases`` of the voltage term (static).
     """
 
     r0: Any = 1e-4
@@ -100,6 +113,9 @@ class LossWeights:
     quadrature: int = static_field(default=8)
     voltage_periods: int = static_field(default=24)
     mu: float = static_field(default=1e-12)
+    timing: str = static_field(default="any")
+    tap_duration: float = static_field(default=0.0)
+    phases: int = static_field(default=PHASES_GRADIENT)
 
 
 @pytree_dataclass
@@ -216,6 +232,37 @@ def decode(params: DesignParams, base: Config, space: DesignSpace):
     ratio = (jnp.ones_like(params.damping) if params.frequency is None
              else jnp.exp(jnp.log(space.ratio_max) * jnp.tanh(params.frequency)))
     return patches, tau, jax.nn.sigmoid(params.damping), ratio
+
+
+def encode(actuator_centres, sensor_centres, tau, damping, base: Config, space: DesignSpace,
+           frequency_ratio=None) -> DesignParams:
+    """The inverse of :func:`decode`: unconstrained params of physical variables (traceable).
+
+    Args:
+        actuator_centres: (..., m) actuator centres [m]; sensor_centres: (..., p) [m].
+        tau: (...) sampling interval [s], in ``[space.tau_min, space.tau_max]``.
+        damping: (..., r) damping *fraction* ``(zeta - zeta_open) / (1 - zeta_open)`` in
+            (0, 1), the quantity :func:`decode` returns.
+        base, space: as in :func:`decode` (the centre bounds and the tau bounds).
+        frequency_ratio: (..., r) pole frequency ratios in ``(1/ratio_max, ratio_max)``;
+            None keeps ``frequency=None`` (ratio 1).
+
+    Values on or outside a bound are clipped to 1e-6 inside it (relative to the range),
+    so that the raw values stay finite; ``decode(encode(...))`` returns the inputs
+    otherwise. Leading batch axes are allowed.
+    """
+    lo, hi = _bounds(base)
+    unit = lambda x, a, b: jnp.clip((jnp.asarray(x, float) - a) / (b - a), 1e-6, 1 - 1e-6)
+    log_lo, log_hi = jnp.log(space.tau_min), jnp.log(space.tau_max)
+    ft = unit(jnp.log(jnp.asarray(tau, float)), log_lo, log_hi)
+    frequency = None
+    if frequency_ratio is not None:
+        t = jnp.log(jnp.asarray(frequency_ratio, float)) / jnp.log(space.ratio_max)
+        frequency = jnp.arctanh(jnp.clip(t, -1 + 1e-9, 1 - 1e-9))
+    return DesignParams(actuator=_logit(unit(actuator_centres, lo, hi)),
+                        sensor=_logit(unit(sensor_centres, lo, hi)),
+                        damping=_logit(unit(damping, 0.0, 1.0)), log_tau=_logit(ft),
+                        frequency=frequency)
 
 
 def config_from_params(params: DesignParams, base: Config, space: DesignSpace | None = None,
@@ -335,18 +382,18 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     """
     M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
     rho = smooth_spectral_radius(M)
-    x0 = ss.E[:, 0] * weights.r0
     W_tip, W_u = period_cost(ss, sy, K, weights, N)
     stable = rho < 1.0
     M_safe = jnp.where(stable, M, 0.5 * M / rho)
     P_tip, P_u = lyapunov_sum(M_safe, jnp.stack([W_tip, W_u]))
-    J_tip, J_u = x0 @ P_tip @ x0, x0 @ P_u @ x0
+    J_tip, J_u, starts = arrival_cost(ss, sy.tau, P_tip, P_u, weights)
     m, p = ss.B.shape[1], ss.C.shape[0]
-    xs = [x0]
+    xs = [starts]                                                     # (phases, n)
     for _ in range(weights.voltage_periods - 1):
-        xs.append(M @ xs[-1])
+        xs.append(xs[-1] @ M.T)
     K_l = K.reshape(-1, m, p)
-    u = jnp.stack([K_l @ (ss.C @ x) for x in xs])                    # (P, cols, m)
+    KC = jnp.einsum("lmp,pn->lmn", K_l, ss.C)
+    u = jnp.einsum("lmn,ksn->kslm", KC, jnp.stack(xs))               # (P, ph, cols, m)
     V = weights.voltage_limit
     volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (weights.voltage_margin * V) - 1.0) ** 2)
     s = weights.rho_sharpness
@@ -366,6 +413,26 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     aux = {**terms, "quadratic": quadratic, "rho": rho, "J_tip": J_tip, "J_u": J_u,
            "peak_u": jnp.max(jnp.abs(u)), "loss": total}
     return total, aux
+
+
+def arrival_cost(ss: StateSpace, tau, P_tip, P_u, weights: LossWeights):
+    """Tip and effort energies ``(J_tip [m^2 s], J_u [V^2 s])`` of the loop with
+    Lyapunov matrices ``P_tip``, ``P_u`` (of the state at a sampling instant) for the tap
+    of ``weights``, and the states at the first sample the voltage term starts from.
+
+    ``timing = "sample"``: ``x_d^T P x_d`` from the state ``x_d`` the tap leaves.
+    ``timing = "any"``: the expectation over the arrival phase (SPEC §16,
+    :mod:`jbeam.arrival`), ``J_tip = x_d^T W_o x_d + tr((P_tip - W_o) Xbar)``,
+    ``J_u = tr(P_u Xbar)``; the starts are the ``weights.phases`` arrival phases.
+    """
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, weights.r0, weights.tap_duration)
+    if weights.timing == "sample":
+        return x_d @ P_tip @ x_d, x_d @ P_u @ x_d, x_d[None, :]
+    Xbar = arrival_covariance(ss.omega, ss.zeta, x_d, tau)
+    W_o = open_loop_gramian(ss.omega, ss.zeta, ss.C_tip[0])
+    J_tip = x_d @ W_o @ x_d + jnp.sum((P_tip - W_o) * Xbar)
+    J_u = jnp.sum(P_u * Xbar)
+    return J_tip, J_u, arrival_states(ss.omega, ss.zeta, x_d, tau, weights.phases)
 
 
 def pad_gain(K, N: int, n_max: int, m: int):
@@ -429,12 +496,14 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
     return loss, {**aux, "tau": tau, "N": N}
 
 
-def open_loop_tip_energy(ss: StateSpace, r0: float) -> float:
-    """``int_0^inf w_tip^2 dt`` [m^2 s] of the open-loop impulse response (host, exact:
-    continuous Lyapunov equation ``A^T P + P A + C_tip^T C_tip = 0``)."""
+def open_loop_tip_energy(ss: StateSpace, r0: float, duration: float = 0.0) -> float:
+    """``int w_tip^2 dt`` [m^2 s] of the open-loop response after the tap (impulse
+    ``r0`` [N s], half sine of ``duration`` [s]) (host, exact: continuous Lyapunov
+    equation ``A^T P + P A + C_tip^T C_tip = 0``, checked against SciPy's in the tests).
+    With any arrival timing this is also the phase-averaged cost of K = 0."""
     A, Ct = np.asarray(ss.A), np.asarray(ss.C_tip)
     P = sl.solve_continuous_lyapunov(A.T, -Ct.T @ Ct)
-    x0 = np.asarray(ss.E)[:, 0] * r0
+    x0 = np.asarray(tap_state(ss.omega, ss.zeta, ss.E, r0, duration))
     return float(x0 @ P @ x0)
 
 
@@ -444,7 +513,9 @@ def calibrated_weights(base: Config, weights: LossWeights | None = None) -> Loss
     weights = weights or LossWeights()
     r0 = float(base.disturbance_impulse)
     given = getattr(base.control, "tip_reference", None)
+    duration = float(base.disturbance_duration)
     J = (float(given) if given is not None
-         else open_loop_tip_energy(build_state_space(base), r0))
+         else open_loop_tip_energy(build_state_space(base), r0, duration))
     return dataclasses.replace(weights, r0=r0, voltage_limit=float(base.voltage_limit),
-                               tip_reference=J)
+                               tip_reference=J, timing=base.disturbance_timing,
+                               tap_duration=duration)

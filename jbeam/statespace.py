@@ -20,7 +20,8 @@ from jbeam.errors import require_x64
 from jbeam.modal import ModalModel, modal_model
 from jbeam.pytree import pytree_dataclass
 
-__all__ = ["StateSpace", "state_space", "build_state_space", "build_model"]
+__all__ = ["StateSpace", "state_space", "sensor_chain", "full_order_state_space",
+           "build_state_space", "build_model"]
 
 
 @pytree_dataclass
@@ -52,8 +53,20 @@ class StateSpace:
         return self.A.shape[-1]
 
 
-def state_space(assembly: Assembly, modal: ModalModel, alpha, beta) -> StateSpace:
-    """State space from the assembled matrices and a modal basis."""
+def sensor_chain(config: Config) -> dict:
+    """The measurement-chain keywords of :func:`state_space` for ``config``."""
+    return {"amplifier": config.sensor_amplifier,
+            "charge_per_current": config.charge_gain / config.signal_gain}
+
+
+def state_space(assembly: Assembly, modal: ModalModel, alpha, beta, *,
+                amplifier: str = "current", charge_per_current=1.0) -> StateSpace:
+    """State space from the assembled matrices and a modal basis.
+
+    ``amplifier = "current"`` reads ``y = Gc dq/dt`` (strain rate, the velocity half of
+    the state; the paper's); ``"charge"`` reads ``y = Gq q`` (strain, the displacement
+    half), ``charge_per_current = Gq / Gc`` [1/s] (``assembly.P`` carries Gc).
+    """
     T, omega = modal.T, modal.omega
     r = omega.shape[0]
     n_el = assembly.K.shape[0] // 3
@@ -63,8 +76,14 @@ def state_space(assembly: Assembly, modal: ModalModel, alpha, beta) -> StateSpac
     A = jnp.block([[zeros, eye], [-jnp.diag(k_star), -jnp.diag(c_star)]])
     B = jnp.concatenate([jnp.zeros((r, assembly.H.shape[1]), T.dtype), T.T @ assembly.H])
     E = jnp.concatenate([jnp.zeros(r, T.dtype), T.T @ assembly.f_ext])[:, None]
-    C = jnp.concatenate([jnp.zeros((assembly.P.shape[1], r), T.dtype), assembly.P.T @ T],
-                        axis=1)
+    sensed = assembly.P.T @ T
+    zero = jnp.zeros((assembly.P.shape[1], r), T.dtype)
+    if amplifier == "current":
+        C = jnp.concatenate([zero, sensed], axis=1)
+    elif amplifier == "charge":
+        C = jnp.concatenate([charge_per_current * sensed, zero], axis=1)
+    else:
+        raise ValueError(f"amplifier={amplifier!r}: must be 'current' or 'charge'")
     D = jnp.zeros((C.shape[0], B.shape[1]), T.dtype)
     C_tip = jnp.concatenate([T[tip_dof(n_el)], jnp.zeros(r, T.dtype)])[None, :]
     return StateSpace(A=A, B=B, C=C, D=D, E=E, C_tip=C_tip, omega=omega,
@@ -85,8 +104,17 @@ def build_model(config: Config, *, full_order: bool = False):
     require_x64()
     assembly = assemble(config)
     modal = modal_model(assembly, None if full_order else config.n_modes)
-    ss = state_space(assembly, modal, config.rayleigh_alpha, config.rayleigh_beta)
+    ss = state_space(assembly, modal, config.rayleigh_alpha, config.rayleigh_beta,
+                     **sensor_chain(config))
     return assembly, modal, ss
+
+
+def full_order_state_space(config: Config, assembly: Assembly | None = None) -> StateSpace:
+    """The state space of every FE mode of ``config`` (spillover checks), from
+    ``assembly`` if given."""
+    assembly = assemble(config) if assembly is None else assembly
+    return state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
+                       config.rayleigh_beta, **sensor_chain(config))
 
 
 def build_state_space(config: Config, *, full_order: bool = False) -> StateSpace:
