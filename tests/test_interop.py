@@ -1,9 +1,18 @@
-"""python-control interop: its discrete simulation against jbeam's (SPEC §8).
+"""python-control interop: the files loaded into python-control, simulated by it (SPEC §8, §14).
 
-References: python-control's own ``initial_response`` / ``forced_response`` and ``c2d``
-(an independent implementation of discrete simulation and ZOH sampling), against
-jbeam.simulate.simulate_pof at the sampling instants and on the fine grid.
+References: python-control's own simulation (``initial_response`` / ``forced_response``),
+sampling (``c2d``) and interconnection (``interconnect``, ``feedback``) - independent
+implementations of discrete simulation, ZOH sampling and loop algebra - against
+jbeam.simulate.simulate_pof (the JAX multirate simulator) for the same gain, at the
+sampling instants and on the fine grid between them.
+
+One design for the module: the paper's configuration through ``certify`` with a short
+LQ refinement (60 steps, reduced model only), so the proposed gain differs from the LMI
+gain and the tests can tell which one a model uses.
 """
+
+import dataclasses
+import json
 
 import jax.numpy as jnp
 import numpy as np
@@ -11,98 +20,255 @@ import pytest
 
 control = pytest.importorskip("control")
 
-from jbeam.interop import closed_loop_statespace, design_closed_loop, plant_statespace  # noqa: E402
-from jbeam.simulate import simulate_pof  # noqa: E402
-from jbeam.statespace import StateSpace  # noqa: E402
+from jbeam.certify import certify  # noqa: E402
+from jbeam.config import paper_config  # noqa: E402
+from jbeam.controller import write_controller, write_plant  # noqa: E402
+from jbeam.interop import (  # noqa: E402
+    PofPlant,
+    closed_loop_statespace,
+    design_closed_loop,
+    intersample_response,
+    lifted_closed_loop,
+    lifted_plant,
+    load_controller,
+    load_plant,
+)
+from jbeam.simulate import response_metrics, simulate_pof  # noqa: E402
 
-TAU, N, S, R0 = 0.004, 10, 2, 1e-4
-
-
-class _Design:
-    """A stand-in for PofDesign: the attributes design_closed_loop reads."""
-
-    def __init__(self, ss, K):
-        self.ss, self.K, self.tau, self.N = ss, K, TAU, N
+S = 4            # substeps per sub-interval, as the reports use
+N_PERIODS = 60   # 0.24 s at tau = 4 ms
 
 
 @pytest.fixture(scope="module")
-def design():
-    """A two-mode modal plant (50 Hz, 300 Hz, zeta 2 %) with two inputs and outputs and a
-    fixed random POF gain: interop is about agreement, so no FE build and no LMI."""
-    rng = np.random.default_rng(7)
-    omega, zeta = np.array([2 * np.pi * 50, 2 * np.pi * 300]), np.array([0.02, 0.02])
-    r = 2
-    A = np.block([[np.zeros((r, r)), np.eye(r)],
-                  [-np.diag(omega**2), -np.diag(2 * zeta * omega)]])
-    B = np.vstack([np.zeros((r, 2)), rng.normal(size=(r, 2))])
-    C = np.hstack([rng.normal(size=(2, r)) * 1e2, np.zeros((2, r))])
-    E = np.vstack([np.zeros((r, 1)), rng.normal(size=(r, 1))])
-    C_tip = np.hstack([rng.normal(size=(1, r)), np.zeros((1, r))])
-    ss = StateSpace(A=jnp.asarray(A), B=jnp.asarray(B), C=jnp.asarray(C),
-                    D=jnp.zeros((2, 2)), E=jnp.asarray(E), C_tip=jnp.asarray(C_tip),
-                    omega=jnp.asarray(omega), zeta=jnp.asarray(zeta))
-    K = rng.normal(size=(N * 2, 2)) * 1e4     # ||Gamma_N K C|| ~ 0.3 ||Phi_tau||, rho 0.97
-    return _Design(ss, K)
+def cd():
+    cfg = paper_config()
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, refine_steps=60))
+    return certify(cfg, full_order=False)
 
 
-def test_tau_rate_closed_loop_matches_jbeam_simulation(design):
-    """control.initial_response of (Phi_tau + Gamma_N K C, E r0) equals simulate_pof's
-    y and w_tip at t = k tau to round-off."""
-    ss = design.ss
-    n_periods = 15
-    sys = design_closed_loop(design)
-    assert control.isdtime(sys, strict=True) and sys.dt == TAU
-    x0 = R0 * np.asarray(ss.E)[:, 0]
-    resp = control.initial_response(sys, T=np.arange(n_periods) * TAU, X0=x0)
-    traj = simulate_pof(ss, jnp.asarray(design.K), TAU, N=N, n_periods=n_periods,
-                        substeps=S, r0=R0)
-    y_jb = np.column_stack([traj.y, traj.w_tip])[:: N * S]
-    scale = np.abs(y_jb).max(axis=0)
-    np.testing.assert_allclose(resp.outputs.T / scale, y_jb / scale, rtol=0, atol=1e-9)
-    open_loop = control.initial_response(closed_loop_statespace(ss, 0 * design.K, TAU, N),
-                                         T=np.arange(n_periods) * TAU, X0=x0)
-    assert np.abs(open_loop.outputs - resp.outputs).max() > 1e-3 * scale.max()  # K acts
-    assert np.abs(resp.outputs[-1]).max() > 0                      # w_tip is not zero
+@pytest.fixture(scope="module")
+def files(cd, tmp_path_factory):
+    out = tmp_path_factory.mktemp("interop")
+    return write_controller(cd, out / "controller.json"), write_plant(cd, out / "plant.npz")
 
 
-def test_lifted_input_is_the_held_voltage(design):
-    """control.forced_response with the lifted input v = K y(0) on period 0 only (zero
-    state) equals the designed loop started from the state that input produces."""
-    ss = design.ss
-    sys = closed_loop_statespace(ss, design.K, TAU, N)
-    x0 = R0 * np.asarray(ss.E)[:, 0]
-    v0 = design.K @ (np.asarray(ss.C) @ x0)                 # the held voltages of period 0
-    U = np.zeros((sys.ninputs, 6))
-    U[:, 0] = v0
-    forced = control.forced_response(sys, T=np.arange(6) * TAU, U=U)
-    # from x0 the free loop gives x1 = Phi_tau x0 + Gamma_N K C x0; forced from 0 gives
-    # Gamma_N v0 at k = 1, so (forced + open-loop-propagated x0) = free loop from x0
-    free = control.initial_response(sys, T=np.arange(6) * TAU, X0=x0)
-    Phi_tau = sys.A - sys.B @ design.K @ np.asarray(ss.C)
-    x1_free = Phi_tau @ x0
-    rest = control.initial_response(sys, T=np.arange(5) * TAU, X0=x1_free)
-    combined = forced.outputs[:, 1:] + rest.outputs
-    np.testing.assert_allclose(combined, free.outputs[:, 1:], rtol=0,
-                               atol=1e-9 * np.abs(free.outputs).max())
+@pytest.fixture(scope="module")
+def ctrl(files):
+    return load_controller(files[0])
 
 
-def test_plant_sampled_by_control_matches_open_loop_simulation(design):
-    """control.c2d(plant, dt, 'zoh') + initial_response equals simulate_pof with K = 0."""
-    ss = design.ss
-    plant = plant_statespace(ss)
-    assert plant.ninputs == 3 and plant.noutputs == 3 and control.isctime(plant, strict=True)
-    dt = TAU / (N * S)
-    n_periods = 3
-    resp = control.initial_response(control.c2d(plant, dt, "zoh"),
-                                    T=np.arange(n_periods * N * S) * dt,
-                                    X0=R0 * np.asarray(ss.E)[:, 0])
-    traj = simulate_pof(ss, jnp.zeros_like(jnp.asarray(design.K)), TAU, N=N,
-                        n_periods=n_periods, substeps=S, r0=R0)
-    y_jb = np.column_stack([traj.y, traj.w_tip])
-    scale = np.abs(y_jb).max(axis=0)
-    np.testing.assert_allclose(resp.outputs.T / scale, y_jb / scale, rtol=0, atol=1e-9)
+@pytest.fixture(scope="module")
+def plant(files):
+    return load_plant(files[1])
 
 
-def test_wrong_K_shape_is_a_clear_error(design):
-    with pytest.raises(ValueError, match="expected"):
-        closed_loop_statespace(design.ss, design.K[:4], TAU, N)
+@pytest.fixture(scope="module")
+def r0(cd):
+    return float(cd.config.disturbance_impulse)
+
+
+@pytest.fixture(scope="module")
+def jbeam_fine(plant, ctrl, r0):
+    """simulate_pof of the loaded plant and gain on the fine grid."""
+    return simulate_pof(plant.ss, jnp.asarray(ctrl.K), plant.tau, N=plant.N,
+                        n_periods=N_PERIODS, substeps=S, r0=r0)
+
+
+def rel_err(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return np.max(np.abs(a - b)) / np.max(np.abs(b))
+
+
+def test_controller_round_trip_is_bit_for_bit(cd, ctrl):
+    """write_controller -> load_controller gives cd.K bit for bit, as N blocks of m x p."""
+    N, m, p = cd.design.N, cd.design.ss.B.shape[1], cd.design.ss.C.shape[0]
+    assert ctrl.K.dtype == np.float64 and ctrl.K_blocks.shape == (N, m, p)
+    assert ctrl.K.tobytes() == np.ascontiguousarray(cd.K, dtype=np.float64).tobytes()
+    for l in range(N):
+        assert np.array_equal(ctrl.K_blocks[l], cd.K[l * m:(l + 1) * m])
+    assert ctrl.tau == cd.design.tau and ctrl.N == N and ctrl.gain_kind == cd.gain
+    assert ctrl.Delta == pytest.approx(cd.design.tau / N, rel=1e-15)
+    gain = ctrl.gain
+    assert control.isdtime(gain, strict=True) and gain.dt == ctrl.tau and gain.nstates == 0
+    assert gain.D.tobytes() == ctrl.K.tobytes()
+
+
+def test_plant_round_trip_and_certified_poles(cd, ctrl, plant):
+    """plant.npz holds the design model; the lifted loop's poles are the certified loop's
+    (spectral radius equals the certificate's rho to round-off)."""
+    for name in ("A", "B", "C", "E", "C_tip", "omega", "zeta"):
+        assert np.array_equal(getattr(plant.ss, name), np.asarray(getattr(cd.design.ss, name)))
+    assert np.array_equal(plant.Phi_tau, np.asarray(cd.design.systems.Phi_tau))
+    assert control.isctime(plant.continuous, strict=True)
+    assert plant.continuous.ninputs == 3 and plant.continuous.noutputs == 3
+    again = PofPlant.from_statespace(plant.ss, plant.tau, plant.N)   # sampled as designed
+    assert rel_err(again.Phi_tau, plant.Phi_tau) < 1e-12
+    assert rel_err(again.Gamma_N, plant.Gamma_N) < 1e-12
+    loop = lifted_closed_loop(plant, ctrl)
+    assert control.isdtime(loop, strict=True) and loop.dt == plant.tau
+    rho = np.abs(loop.poles()).max()
+    assert rho == pytest.approx(ctrl.certificate["rho_reduced"], rel=1e-10)
+    assert rho == pytest.approx(cd.certificate.rho, rel=1e-10)
+
+
+def test_design_closed_loop_uses_the_proposed_gain(cd):
+    """design_closed_loop(cd) is the loop of cd.K (the certified / refined gain), never
+    silently the LMI gain; a bare PofDesign needs the gain spelled out."""
+    assert cd.gain == "refined" and not np.array_equal(cd.K, cd.design.K)
+    d = cd.design
+    M = (np.asarray(d.systems.Phi_tau)
+         + np.asarray(d.systems.Gamma_N) @ cd.K @ np.asarray(d.ss.C))
+    loop = design_closed_loop(cd)
+    assert rel_err(loop.A, M) < 1e-10
+    assert np.abs(loop.poles()).max() == pytest.approx(cd.certificate.rho, rel=1e-10)
+    with pytest.raises(TypeError, match="only the LMI gain"):
+        design_closed_loop(cd.design)
+    lmi = design_closed_loop(cd.design, gain=cd.design.K)
+    assert np.abs(lmi.poles()).max() == pytest.approx(d.lmi.rho_K, rel=1e-10)
+    assert abs(np.abs(lmi.poles()).max() - np.abs(loop.poles()).max()) > 1e-4
+    half = dataclasses.replace(cd, K=0.5 * cd.K)         # any proposed gain is followed
+    assert rel_err(design_closed_loop(half).A, closed_loop_statespace(
+        d.ss, 0.5 * cd.K, d.tau, d.N).A) < 1e-14
+
+
+def test_tau_rate_loop_matches_jbeam_simulation(plant, ctrl, r0, jbeam_fine):
+    """control.initial_response of the tau-rate loop equals simulate_pof's y, held u and
+    w_tip at t = k tau."""
+    loop = lifted_closed_loop(plant, ctrl)
+    N, m, p = plant.N, ctrl.m, ctrl.p
+    assert loop.output_labels == ([f"y[{j}]" for j in range(p)]
+                                  + [f"u[{i}]" for i in range(N * m)] + ["w_tip"])
+    resp = control.initial_response(loop, T=np.arange(N_PERIODS) * plant.tau,
+                                    X0=plant.E[:, 0] * r0)
+    samples = slice(None, None, N * S)
+    y, u, w = resp.outputs[:p], resp.outputs[p:p + N * m], resp.outputs[-1]
+    assert rel_err(y.T, jbeam_fine.y[samples]) < 1e-9
+    assert rel_err(w, jbeam_fine.w_tip[samples]) < 1e-9
+    u_jb = np.asarray(jbeam_fine.u).reshape(N_PERIODS, N, S, m)[:, :, 0]    # (k, l, j)
+    assert rel_err(u.T.reshape(N_PERIODS, N, m), u_jb) < 1e-9
+
+
+def test_intersample_response_matches_jbeam_simulation(plant, ctrl, r0, jbeam_fine):
+    """intersample_response (python-control's forced_response of the fine-grid lifted
+    model, unlifted) equals simulate_pof on its whole grid, including the tip peak
+    between samples, which the tau-rate model misses."""
+    resp = intersample_response(plant, ctrl, n_periods=N_PERIODS, r0=r0, substeps=S)
+    p, m = ctrl.p, ctrl.m
+    assert resp.time.shape == jbeam_fine.t.shape
+    np.testing.assert_allclose(resp.time, jbeam_fine.t, rtol=1e-13, atol=1e-16)
+    assert rel_err(resp.outputs[-1], jbeam_fine.w_tip) < 1e-9
+    assert rel_err(resp.outputs[:p].T, jbeam_fine.y) < 1e-9
+    assert rel_err(resp.outputs[p:p + m].T, jbeam_fine.u) < 1e-9
+    assert rel_err(resp.states.T, jbeam_fine.x) < 1e-9
+    peak = np.abs(resp.outputs[-1]).max()
+    peak_jb = float(response_metrics(jbeam_fine)["peak_tip"])
+    assert peak == pytest.approx(peak_jb, rel=1e-9)
+    at_samples = np.abs(resp.outputs[-1][::plant.N * S]).max()
+    assert peak > at_samples
+
+
+def test_intersample_peak_of_the_lmi_gain(plant, cd, r0):
+    """The LMI gain on the paper's beam: the tau-rate closed loop sees the tip only at
+    the samples (peak 4.1 um for the 1e-4 N s tap, measured), the fine-grid model the
+    swing between them (20.8 um); both agree with simulate_pof."""
+    K = cd.design.K
+    resp = intersample_response(plant, K, n_periods=N_PERIODS, r0=r0, substeps=S)
+    tau_rate = control.initial_response(lifted_closed_loop(plant, K),
+                                        T=np.arange(N_PERIODS) * plant.tau,
+                                        X0=plant.E[:, 0] * r0)
+    traj = simulate_pof(plant.ss, jnp.asarray(K), plant.tau, N=plant.N,
+                        n_periods=N_PERIODS, substeps=S, r0=r0)
+    at_samples = np.abs(tau_rate.outputs[-1]).max()
+    between = np.abs(resp.outputs[-1]).max()
+    assert at_samples == pytest.approx(np.abs(traj.w_tip[::plant.N * S]).max(), rel=1e-9)
+    assert between == pytest.approx(float(jnp.max(jnp.abs(traj.w_tip))), rel=1e-9)
+    assert between > 3 * at_samples
+
+
+def test_open_loop_lifted_plant_matches_c2d(plant, r0):
+    """lifted_plant's fine-grid tip outputs equal python-control's c2d(plant, h, 'zoh')
+    simulated at h = Delta / s (K = 0: the open loop)."""
+    s, n_periods = 2, 10
+    h = plant.tau / (plant.N * s)
+    P = lifted_plant(plant, substeps=s)
+    assert P.ninputs == plant.N * plant.ss.B.shape[1] and P.input_labels[0] == "u[0]"
+    X0 = plant.E[:, 0] * r0
+    lifted = control.initial_response(P, T=np.arange(n_periods) * plant.tau, X0=X0)
+    fine = control.initial_response(control.c2d(plant.continuous, h, "zoh"),
+                                    T=np.arange(n_periods * plant.N * s) * h, X0=X0)
+    p = plant.ss.C.shape[0]
+    w_lifted = lifted.outputs[p:].T.reshape(-1)
+    assert rel_err(w_lifted, fine.outputs[-1]) < 1e-9
+    assert rel_err(lifted.outputs[:p], fine.outputs[:p, ::plant.N * s]) < 1e-9
+
+
+def test_interconnect_with_the_gain_is_the_closed_loop(plant, ctrl, r0):
+    """control.interconnect of lifted_plant and PofController.gain (connected by signal
+    name: y[j] -> gain -> u[i]) and control.feedback both give lifted_closed_loop."""
+    s, n_periods = 2, 20
+    P = lifted_plant(plant, substeps=s)
+    loop = lifted_closed_loop(plant, ctrl, substeps=s)
+    p, Nm = ctrl.p, ctrl.N * ctrl.m
+    wires = control.interconnect([P, ctrl.gain], inplist=[],
+                                 outlist=[f"y[{j}]" for j in range(p)]
+                                 + [f"w_tip[{i}]" for i in range(plant.N * s)])
+    T, X0 = np.arange(n_periods) * plant.tau, plant.E[:, 0] * r0
+    ref = control.initial_response(wires, T=T, X0=X0).outputs
+    ours = control.initial_response(loop, T=T, X0=X0).outputs
+    keep = np.r_[0:p, p + Nm:ours.shape[0]]                     # y and w_tip rows
+    assert rel_err(ours[keep], ref) < 1e-9
+    K_ext = np.hstack([ctrl.K, np.zeros((Nm, P.noutputs - p))])   # u = K y, tip not fed back
+    fb = control.feedback(P, control.ss([], [], [], K_ext, plant.tau), sign=1)
+    assert rel_err(loop.A, fb.A) < 1e-12
+    assert rel_err(loop.C[keep], fb.C) < 1e-12 and rel_err(loop.D[keep], fb.D) < 1e-12
+
+
+def test_extra_voltage_against_a_python_control_loop(plant, ctrl):
+    """intersample_response with a lifted extra voltage V (zero state) equals the loop
+    closed by hand around c2d(plant, h): each period, u_l = K_l y(k tau) + v_l held, the
+    plant stepped by control.forced_response on the fine grid."""
+    s, n_periods = 2, 6
+    N, m = plant.N, ctrl.m
+    h = plant.tau / (N * s)
+    rng = np.random.default_rng(3)
+    V = np.zeros((N * m, n_periods))
+    V[:, 0] = rng.normal(size=N * m) * 50.0                     # a 50 V burst in period 0
+    resp = intersample_response(plant, ctrl, n_periods=n_periods, V=V, substeps=s)
+    Pd = control.c2d(plant.continuous, h, "zoh")
+    x, tips = np.zeros(plant.ss.A.shape[0]), []
+    for k in range(n_periods):
+        y_k = plant.ss.C @ x
+        u = (ctrl.K @ y_k + V[:, k]).reshape(N, m)
+        U = np.vstack([np.repeat(u, s, axis=0).T, np.zeros((1, N * s))])   # f_tip = 0
+        r = control.forced_response(Pd, T=np.arange(N * s + 1) * h,
+                                    U=np.hstack([U, U[:, -1:]]), X0=x, return_x=True)
+        tips.append(r.outputs[-1, :-1])
+        x = r.states[:, -1]
+    assert rel_err(resp.outputs[-1], np.concatenate(tips)) < 1e-9
+    assert np.array_equal(resp.inputs[:, :N * s].T.reshape(N, s, m)[:, 0],
+                          V[:, 0].reshape(N, m))
+
+
+def test_substeps_one_is_the_delta_grid(plant, ctrl, r0):
+    coarse = intersample_response(plant, ctrl, n_periods=8, r0=r0, substeps=1)
+    fine = intersample_response(plant, ctrl, n_periods=8, r0=r0, substeps=S)
+    assert coarse.time[1] == pytest.approx(ctrl.Delta, rel=1e-14)
+    assert rel_err(coarse.outputs, fine.outputs[:, ::S]) < 1e-10
+
+
+def test_bad_files_and_mismatches_are_clear_errors(plant, ctrl, files, tmp_path):
+    other = dataclasses.replace(ctrl, N=ctrl.N // 2,
+                                K_blocks=ctrl.K_blocks[: ctrl.N // 2].copy())
+    with pytest.raises(ValueError, match="plant is sampled at"):
+        lifted_closed_loop(plant, other)
+    with pytest.raises(ValueError, match=r"expected \(N m, p\)"):
+        lifted_closed_loop(plant, ctrl.K[:4])
+    with pytest.raises(ValueError, match="substeps"):
+        lifted_closed_loop(plant, ctrl, substeps=0)
+    bad = tmp_path / "c.json"
+    bad.write_text(json.dumps({"format": "something else"}))
+    with pytest.raises(ValueError, match="not a jbeam controller file"):
+        load_controller(bad)
+    np.savez(tmp_path / "p.npz", A=plant.ss.A)
+    with pytest.raises(ValueError, match="missing"):
+        load_plant(tmp_path / "p.npz")
