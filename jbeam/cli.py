@@ -43,6 +43,31 @@ def _load(path):
     return _LOADED[path]
 
 
+_CACHE: dict = {}
+
+
+def _enable_cache(args) -> None:
+    """The persistent compilation cache, unless ``--no-cache`` / ``JBEAM_NO_CACHE=1``."""
+    from jbeam.compilation_cache import cache_is_warm, enable_compilation_cache
+
+    path = enable_compilation_cache(disabled=getattr(args, "no_cache", False))
+    _CACHE.update(dir=path, warm=cache_is_warm(path))
+
+
+def _announce_compilation(command: str) -> None:
+    """Say on stderr that the first run compiles (and where it is cached), so a long
+    first call is not a silent one."""
+    path = _CACHE.get("dir")
+    if path is None:
+        print(f"jbeam {command}: compiling the model, design and simulations as they are "
+              "first used (about a minute on a laptop; the compilation cache is off)",
+              file=sys.stderr, flush=True)
+    elif not _CACHE.get("warm"):
+        print(f"jbeam {command}: first run - compiling the model, design and simulations "
+              f"(about a minute on a laptop); compiled code is cached in {path}, so later "
+              "runs start faster (--no-cache to turn it off)", file=sys.stderr, flush=True)
+
+
 def _int_in(low: int, high: int):
     """An argparse type: an integer in [low, high]."""
 
@@ -94,23 +119,23 @@ def _cmd_modes(args) -> int:
 
 
 def _print_design(res: dict) -> None:
-    print(f"modes [Hz]       {', '.join(f'{f:.2f}' for f in res['freqs_hz'])}")
-    print(f"tau, N           {res['tau']:g} s, {res['N']}   (controllability index nu = "
-          f"{res['nu']})")
-    print(f"rho(Phi+GC)      {res['rho_G']:.6f}")
-    print(f"rho(Phi+G_N K C) {res['rho_K']:.6f}   (full-order model: "
-          f"{res['rho_full_order']:.6f})")
-    print(f"||K||            {res['norm_K']:.4g} V/V   LMI {res['lmi_status']} "
-          f"({res['lmi_solver']}, {res['lmi_seconds']:.3f} s)")
-    print(f"{'case':<6}{'settle y [s]':>24}{'peak |y| [V]':>26}")
-    for case in ("open", "G", "K"):
-        st = ", ".join(f"{v:.4g}" for v in res["settle_s"][case])
-        pk = ", ".join(f"{v:.4g}" for v in res["peak_y"][case])
-        print(f"{case:<6}{st:>24}{pk:>26}")
-    print(f"peak |u| with K  {', '.join(f'{v:.4g}' for v in res['peak_u_K'])} V "
-          f"(tip impulse {res['r0']:g} N s)")
-    for note in res["notes"]:
-        print(f"note: {note}")
+    from jbeam.summary import design_summary
+
+    print("\n".join(design_summary(res)))
+
+
+def _stage_printer(command: str):
+    """A progress callback: ``jbeam COMMAND: [i] text (elapsed)`` on stderr."""
+    import time
+
+    t0, count = time.perf_counter(), [0]
+
+    def say(text: str) -> None:
+        count[0] += 1
+        print(f"jbeam {command}: [{count[0]}] {text} ({time.perf_counter() - t0:.1f} s)",
+              file=sys.stderr, flush=True)
+
+    return say
 
 
 def _cmd_design(args) -> int:
@@ -118,20 +143,27 @@ def _cmd_design(args) -> int:
     from jbeam.controller import write_controller, write_plant
     from jbeam.evaluate import design_config
 
+    _announce_compilation("design")
     res, _, trajs, cd = design_config(_load(args.config),
                                       saturate=getattr(args, "saturate", False),
-                                      with_certificate=True)
+                                      with_certificate=True,
+                                      progress=_stage_printer("design"))
+    figures = []
     if args.out:
         out = _out_dir(args.out, "results/design")
         (out / "design.json").write_text(json.dumps(res, indent=1, default=_json_default))
         write_controller(cd, out / "controller.json")
         write_plant(cd, out / "plant.npz")
+        from jbeam.plots import design_figures
+
+        figures = design_figures(res, trajs, out)
     if args.json:
         print(json.dumps(res, default=_json_default))
     else:
         _print_design(res)
         if args.out:
-            print(f"wrote {Path(args.out) / 'design.json'}, controller.json, plant.npz")
+            print(f"wrote {Path(args.out) / 'design.json'}, controller.json, plant.npz, "
+                  + ", ".join(p.name for p in figures))
     if not res["certified"]:
         print(f"jbeam design: not certified: {'; '.join(res['reasons'])}", file=sys.stderr)
         return EXIT_NOT_CERTIFIED
@@ -232,6 +264,9 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"jbeam {ver}")
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of any error (for bug reports)")
+    parser.add_argument("--no-cache", action="store_true",
+                        help="do not use the persistent JAX compilation cache "
+                             "(~/.cache/jbeam/jax; also JBEAM_NO_CACHE=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("modes", help="natural frequencies of the clamped beam")
@@ -302,6 +337,8 @@ def _build_parser() -> argparse.ArgumentParser:
     for p in sub.choices.values():
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show the traceback of any error (for bug reports)")
+        p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
+                       help="do not use the persistent JAX compilation cache")
     return parser
 
 
@@ -414,6 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _LOADED.clear()
     _enable_x64()
+    _enable_cache(args)
     from jbeam.errors import JBeamError
 
     prog = f"jbeam {args.command}"

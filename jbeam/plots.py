@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["plot_open_vs_injection", "plot_pof_response", "plot_history", "plot_layout",
-           "plot_time_response", "plot_frequency_response"]
+           "plot_time_response", "plot_frequency_response", "plot_pole_map",
+           "design_figures", "length_scale", "voltage_scale"]
 
 #: one colour and line style per case, the same in every figure
 CASE_STYLE = {
@@ -16,6 +17,22 @@ CASE_STYLE = {
     "K": dict(color="C3", lw=1.1, ls="-"),
     "K_saturated": dict(color="C2", lw=1.1, ls="-"),
 }
+
+
+def length_scale(peak: float) -> tuple[float, str]:
+    """(factor, unit) that shows a deflection of size ``peak`` [m] as m, mm, um or nm."""
+    for f, unit in ((1.0, "m"), (1e3, "mm"), (1e6, "um")):
+        if peak * f >= 1.0:
+            return f, unit
+    return 1e9, "nm"
+
+
+def voltage_scale(peak: float) -> tuple[float, str]:
+    """(factor, unit) that shows a voltage of size ``peak`` [V] in mV, V, kV or MV."""
+    for f, unit in ((1e-6, "MV"), (1e-3, "kV"), (1.0, "V")):
+        if peak * f >= 1.0:
+            return f, unit
+    return 1e3, "mV"
 
 
 def _plt():
@@ -86,7 +103,10 @@ def plot_history(history: dict, path: Path) -> Path:
 
 def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
                 patch_length: float) -> Path:
-    """Patch layouts drawn on the beam: one row per named layout."""
+    """Patch layouts drawn on the beam: one row per named layout, one box per patch.
+
+    Each box is outlined and inset by 4 % of the patch length at either end, so two
+    patches in adjacent cells read as two boxes."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 0.8 + 0.6 * len(layouts)))
     for row, (name, (act, sen)) in enumerate(layouts.items()):
@@ -95,8 +115,10 @@ def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
         for kind, xs, colour in (("actuator", act, "C3"), ("sensor", sen, "C0")):
             for i, x in enumerate(xs):
                 label = f"{kind} patch" if row == 0 and i == 0 else None  # one entry per kind
-                ax.add_patch(plt.Rectangle((x - patch_length / 2, yb - 0.2), patch_length,
-                                           0.4, color=colour, label=label))
+                # one box each, outlined and inset, so adjacent patches stay two boxes
+                ax.add_patch(plt.Rectangle((x - 0.46 * patch_length, yb - 0.2),
+                                           0.92 * patch_length, 0.4, facecolor=colour,
+                                           edgecolor="k", lw=0.7, label=label))
         ax.text(-0.01 * beam_length, yb, name, ha="right", va="center", fontsize=8)
     for e in range(n_elements + 1):
         ax.axvline(e * beam_length / n_elements, color="0.85", lw=0.5, zorder=0)
@@ -109,13 +131,13 @@ def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
     return _save(fig, path)
 
 
-def _signal(traj, signal, tip_scale=(1e3, "mm")):
+def _signal(traj, signal, tip_scale=(1e3, "mm"), volt_scale=(1.0, "V")):
     kind, i = signal
     if kind == "w_tip":
         return np.asarray(traj.w_tip) * tip_scale[0], f"tip w [{tip_scale[1]}]"
     if kind == "y":
         return np.asarray(traj.y)[:, i], f"sensor y{i + 1} [V]"
-    return np.asarray(traj.u)[:, i], f"actuator u{i + 1} [V]"
+    return np.asarray(traj.u)[:, i] * volt_scale[0], f"actuator u{i + 1} [{volt_scale[1]}]"
 
 
 def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
@@ -128,7 +150,12 @@ def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
         signals: rows, each ``("w_tip", None)``, ``("y", i)`` or ``("u", j)``.
         t_split: end of the transient panel [s]; the right panel shows the rest of the
             horizon on its own vertical scale.
-        voltage_limit: drive limit [V], drawn as dashed lines on every ``u`` row.
+        voltage_limit: drive limit [V], drawn as dashed lines on every ``u`` row; where
+            the drive is far above it (the lines would sit on zero) the row also says
+            how many times the limit the peak is.
+
+    Tip deflection is drawn in m, mm, um or nm and voltages in mV, V, kV or MV, chosen
+    from the largest value drawn.
     """
     plt = _plt()
     styles = {**CASE_STYLE, **(styles or {})}
@@ -136,13 +163,15 @@ def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
     fig, axes = plt.subplots(rows, 2, figsize=(9, 1.9 * rows + 0.8), squeeze=False,
                              gridspec_kw={"width_ratios": [2.2, 1]})
     w_max = max(float(np.abs(np.asarray(tr.w_tip)).max()) for _, tr in cases.values())
-    tip_scale = (1e3, "mm") if w_max >= 1e-3 else (1e6, "um")
+    tip_scale = length_scale(w_max)
+    u_max = max(float(np.abs(np.asarray(tr.u)).max()) for _, tr in cases.values())
+    volt_scale = voltage_scale(max(u_max, voltage_limit or 0.0))
     for r, sig in enumerate(signals):
         for c, (lo, hi) in enumerate(((0.0, t_split), (t_split, np.inf))):
             ax = axes[r, c]
             for label, (key, traj) in cases.items():
                 t = np.asarray(traj.t)
-                v, ylabel = _signal(traj, sig, tip_scale)
+                v, ylabel = _signal(traj, sig, tip_scale, volt_scale)
                 if sig[0] == "u" and not np.any(v):
                     continue
                 sel = (t >= lo) & (t <= hi)
@@ -150,9 +179,17 @@ def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
                         drawstyle="steps-post" if sig[0] == "u" else "default",
                         **styles[key])
             if sig[0] == "u" and voltage_limit is not None:
+                lim = voltage_limit * volt_scale[0]
                 for sgn in (1, -1):
-                    ax.axhline(sgn * voltage_limit, color="k", ls="--", lw=0.8,
+                    ax.axhline(sgn * lim, color="k", ls="--", lw=0.8,
                                label=f"drive limit +-{voltage_limit:g} V" if sgn > 0 else None)
+                peak_u = max(float(np.abs(np.asarray(tr.u)[:, sig[1]]).max())
+                             for _, tr in cases.values())
+                if c == 0 and peak_u > 5 * voltage_limit:
+                    ax.text(0.99, 0.95, f"peak {peak_u / voltage_limit:.3g} x the "
+                            f"+-{voltage_limit:g} V limit (dashed)", transform=ax.transAxes,
+                            ha="right", va="top", fontsize=7,
+                            bbox=dict(facecolor="w", edgecolor="0.6", lw=0.5))
             ax.grid(alpha=0.3)
             if c == 0:
                 ax.set_ylabel(ylabel)
@@ -210,3 +247,101 @@ def plot_frequency_response(freqs_hz, curves: dict, path: Path, *, mode_freqs_hz
         a.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="lower left")
     return _save(fig, path, title)
+
+
+#: marker per case of the pole map
+POLE_STYLE = {
+    "open": dict(marker="x", color="0.35", s=36, lw=1.2),
+    "G": dict(marker="o", facecolors="none", edgecolors="C0", s=46, lw=1.2),
+    "K": dict(marker="+", color="C3", s=70, lw=1.4),
+    "K_full": dict(marker=".", color="C1", s=18, lw=0.8),
+}
+
+
+def plot_pole_map(poles: dict, path: Path, *, tau: float, title: str | None = None,
+                  zoom: bool = True) -> Path:
+    """Closed-loop poles in the z-plane of the tau-rate loop, with the unit circle.
+
+    Args:
+        poles: ``{label: (style key, (n,) complex eigenvalues)}``; style keys ``"open"``
+            (``Phi_tau``), ``"G"`` (``Phi_tau + G C``), ``"K"`` (``Phi_tau + Gamma_N K C``)
+            and ``"K_full"`` (the K loop on the full-order model).
+        tau: output-sampling interval [s] (the map's sampling period).
+        zoom: add a panel zoomed on the slowest (largest |z|) poles.
+
+    A pole ``z`` stands for ``s = ln(z) / tau``: its radius ``|z| = e^{-zeta omega tau}``
+    is the decay per period (stable inside the circle), its angle ``omega_d tau``.
+    """
+    plt = _plt()
+    ncol = 2 if zoom else 1
+    fig, axes = plt.subplots(1, ncol, figsize=(5.2 * ncol, 5.6), squeeze=False)
+    th = np.linspace(0, 2 * np.pi, 721)
+    all_z = np.concatenate([np.atleast_1d(np.asarray(z, complex)) for _, z in poles.values()])
+    rho = float(np.max(np.abs(all_z))) if all_z.size else 1.0
+    for k, ax in enumerate(axes[0]):
+        ax.plot(np.cos(th), np.sin(th), color="k", lw=0.8, label="unit circle |z| = 1")
+        for label, (key, z) in poles.items():
+            z = np.atleast_1d(np.asarray(z, complex))
+            r = float(np.max(np.abs(z))) if z.size else float("nan")
+            ax.scatter(z.real, z.imag, label=f"{label} (rho = {r:.4f})" if k == 0 else None,
+                       zorder=3, **POLE_STYLE[key])
+        ax.axhline(0, color="0.8", lw=0.5, zorder=0)
+        ax.axvline(0, color="0.8", lw=0.5, zorder=0)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("Re z")
+        ax.set_ylabel("Im z")
+    lim = max(1.05, 1.05 * rho)
+    axes[0, 0].set_xlim(-lim, lim)
+    axes[0, 0].set_ylim(-lim, lim)
+    axes[0, 0].set_title(f"z-plane of the tau-rate loop (tau = {tau * 1e3:g} ms)",
+                         fontsize=9)
+    if zoom and all_z.size:
+        upper = all_z[all_z.imag >= 0]
+        c = upper[np.argmax(np.abs(upper))]                  # the slowest pole
+        cluster = all_z[np.abs(all_z - c) < 0.25]
+        half = max(0.03, 1.4 * float(np.max(np.abs(cluster - c))))
+        axes[0, 1].set_xlim(c.real - half, c.real + half)
+        axes[0, 1].set_ylim(c.imag - half, c.imag + half)
+        axes[0, 1].set_title(f"zoom on the slowest poles (near z = {c.real:.3f} + "
+                             f"{c.imag:.3f}j)", fontsize=9)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3 if ncol == 2 else 1, fontsize=8,
+               frameon=False)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.1 if ncol == 2 else 0.2, 1, 1))
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def design_figures(res: dict, trajs: dict, out: Path) -> list[Path]:
+    """The figures of ``jbeam design --out``: the pole map and the response, both at the
+    design disturbance ``[disturbance].impulse``; returns the paths written.
+
+    Args:
+        res: results of :func:`jbeam.evaluate.design_config` (``poles_z``, ``tau``,
+            ``impulse_Ns``, ``voltage_limit_V``, ``horizon_s``).
+        trajs: its trajectories (``"open"``, ``"G_held"``, ``"K"``).
+        out: directory.
+    """
+    out = Path(out)
+    labels = {"open": "open loop, Phi_tau", "G": "ideal injection, Phi_tau + G C",
+              "K": "POF, Phi_tau + Gamma_N K C", "K_full": "POF on the full-order model"}
+    drawn = {labels[k]: (k, np.asarray([complex(a, b) for a, b in v]))
+             for k, v in res["poles_z"].items() if k in labels}
+    r0, limit = float(res["impulse_Ns"]), float(res["voltage_limit_V"])
+    paths = [plot_pole_map(drawn, out / "design_poles.png", tau=float(res["tau"]),
+                           title="Poles of the sampled loops (inside the circle: stable)")]
+    m = np.asarray(trajs["K"].u).shape[1]
+    f1 = float(res["freqs_hz"][0])
+    t_split = min(float(res["horizon_s"]) / 2, max(10 * float(res["tau"]), 2.5 / f1))
+    paths.append(plot_time_response(
+        {"open loop": ("open", trajs["open"]),
+         "ideal injection G (held over tau)": ("G", trajs["G_held"]),
+         "POF gain K": ("K", trajs["K"])}, out / "design_response.png",
+        signals=[("w_tip", None)] + [("u", j) for j in range(m)], t_split=t_split,
+        voltage_limit=limit,
+        title=f"Response to the design tip impulse {r0:g} N s ([disturbance].impulse)"))
+    return paths

@@ -29,7 +29,7 @@ from jbeam.pytree import pytree_dataclass
 from jbeam.statespace import StateSpace
 
 __all__ = ["Trajectory", "simulate_pof", "simulate_injection", "simulate_injection_held",
-           "settling_time", "response_metrics", "saturation_summary",
+           "settling_time", "finite_or_none", "response_metrics", "saturation_summary",
            "tip_frequency_response"]
 
 
@@ -152,21 +152,48 @@ def simulate_injection_held(ss: StateSpace, G, tau, *, N: int, n_periods: int,
     return _trajectory(ss, xs, jnp.zeros((xs.shape[0], ss.B.shape[1]), xs.dtype), dt)
 
 
-def settling_time(t, y, fraction: float = 0.02):
-    """Last time ``|y|`` exceeds ``fraction`` of its peak, per column [s].
+def settling_time(t, y, fraction: float = 0.02, *, hold_fraction: float = 0.05):
+    """When ``|y|`` enters and stays in a band of ``fraction`` of its own peak, per column [s].
+
+    The band is ``fraction * max |y|`` (2 % of the signal's own peak); the settling time is
+    the first time the peak envelope ``e(t) = max_{s >= t} |y(s)|`` is inside it (the last
+    time ``|y|`` is outside it). A signal counts as settled only if it then stays inside
+    the band for at least the last ``hold_fraction`` of the record: a signal still outside
+    within that final stretch is *not settled within T* and gives ``inf`` (never the end
+    of the record, never 0). A signal that is zero throughout has nothing to settle:
+    ``nan``.
 
     Args:
-        t: (T,) times; y: (T,) or (T, q) signal.
+        t: (T,) times [s], uniform; y: (T,) or (T, q) signal.
+        fraction: the band, relative to the peak (default 2 %).
+        hold_fraction: the final share of the record that must lie inside the band.
+
+    Returns:
+        (q,) settling times [s]; ``inf`` = not settled within ``t[-1]``; ``nan`` = zero
+        signal.
     """
     y = jnp.abs(y if y.ndim > 1 else y[:, None])
-    above = y > fraction * jnp.max(y, axis=0)
-    idx = jnp.max(jnp.where(above, jnp.arange(y.shape[0])[:, None], 0), axis=0)
-    return t[idx]
+    n = y.shape[0]
+    peak = jnp.max(y, axis=0)
+    above = y > fraction * peak
+    idx = jnp.max(jnp.where(above, jnp.arange(n)[:, None], 0), axis=0)
+    hold = max(1, int(round(hold_fraction * n)))
+    settle = jnp.where(idx >= n - hold, jnp.inf, t[idx])
+    return jnp.where(peak > 0, settle, jnp.nan)
+
+
+def finite_or_none(v) -> float | None:
+    """``float(v)``, or None where it is not finite (a settling time that is not one)."""
+    v = float(v)
+    return v if np.isfinite(v) else None
 
 
 def response_metrics(traj: Trajectory, fraction: float = 0.02, *,
                      voltage_limit=None) -> dict:
     """Settling times, peaks and energies of a trajectory (SPEC §8).
+
+    Settling times are those of :func:`settling_time` (2 % of each signal's own peak;
+    ``inf`` = not settled within the record, ``nan`` = zero signal).
 
     Returns a dict of arrays: ``settle_s`` (p,), ``settle_tip_s`` (1,) [s], ``peak_y`` (p,)
     [V], ``peak_u`` (m,) [V], ``peak_tip`` [m], ``control_energy`` [V^2 s] = int u^T u dt,
@@ -205,7 +232,7 @@ def saturation_summary(ss: StateSpace, K, tau, *, N: int, n_periods: int, voltag
         each actuator sat at the limit; ``demand_over_limit_s`` (m,) [s] - time the linear
         loop's demand exceeds it; ``peak_u_demand`` (m,) [V]; and for ``"saturated"`` and
         ``"linear"``: ``tip_energy`` [m^2 s], ``peak_tip`` [m], ``settle_s`` (p,),
-        ``settle_tip_s`` [s], ``peak_y`` (p,) [V].
+        ``settle_tip_s`` [s] (None: not settled within the horizon), ``peak_y`` (p,) [V].
     """
     lim = jnp.asarray(voltage_limit, dtype=jnp.result_type(float))
     sat = simulate_pof(ss, K, tau, N=N, n_periods=n_periods, substeps=substeps, r0=r0,
@@ -216,8 +243,8 @@ def saturation_summary(ss: StateSpace, K, tau, *, N: int, n_periods: int, voltag
 
     def cases(m):
         return {"tip_energy": float(m["tip_energy"]), "peak_tip": float(m["peak_tip"]),
-                "settle_s": [float(v) for v in m["settle_s"]],
-                "settle_tip_s": float(m["settle_tip_s"][0]),
+                "settle_s": [finite_or_none(v) for v in m["settle_s"]],
+                "settle_tip_s": finite_or_none(m["settle_tip_s"][0]),
                 "peak_y": [float(v) for v in m["peak_y"]]}
 
     summary = {

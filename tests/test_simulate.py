@@ -83,6 +83,73 @@ def test_settling_time_known_answers():
     assert np.log(50) / 2 - np.pi / 40 < st[1] <= np.log(50) / 2 + 1e-3   # within a half-period
 
 
+def test_settling_time_of_a_damped_sinusoid_against_the_analytic_crossing():
+    """Reference: y = e^{-s t} sin(w t) peaks at t* = atan(w / s) / w (value
+    e^{-s t*} sin(w t*)); it leaves the 2 % band for the last time on the half period
+    before its envelope e^{-s t} meets the band, at the root of |y| = 0.02 peak there
+    (scipy.optimize.brentq on the analytic signal)."""
+    import scipy.optimize
+
+    s_, w = 3.0, 2 * np.pi * 7.0
+    t_star = np.arctan(w / s_) / w
+    peak = np.exp(-s_ * t_star) * np.sin(w * t_star)
+    band = 0.02 * peak
+    t_env = np.log(1 / band) / s_                       # envelope = band
+    k = np.floor(t_env * w / np.pi)                     # the half period holding it
+    f = lambda t: np.exp(-s_ * t) * abs(np.sin(w * t)) - band
+    lo = k * np.pi / w + 0.5 * np.pi / w                # |sin| = 1 there: above the band
+    lo = lo if f(lo) > 0 else lo - np.pi / w
+    exact = scipy.optimize.brentq(f, lo, lo + 0.5 * np.pi / w, xtol=1e-12)
+    t = jnp.linspace(0.0, 3.0, 300_001)
+    st = float(settling_time(t, jnp.exp(-s_ * t) * jnp.sin(w * t))[0])
+    assert abs(st - exact) < 2e-5
+    assert t_env - np.pi / w < st <= t_env
+
+
+def test_settling_time_says_not_settled_and_never_zero():
+    """A sustained sine, a growing one and a decay that reaches the band only in the last
+    5 % of the record are not settled (inf); a zero signal has none (nan); a signal that
+    settles is reported at its crossing, not 0."""
+    t = jnp.linspace(0.0, 1.0, 10_001)
+    y = jnp.stack([jnp.sin(40 * t), jnp.exp(2 * t) * jnp.sin(40 * t),
+                   jnp.exp(-np.log(50) / 0.98 * t), jnp.zeros_like(t),
+                   jnp.exp(-10 * t)], axis=1)
+    st = np.asarray(settling_time(t, y))
+    assert np.isinf(st[0]) and np.isinf(st[1]) and np.isinf(st[2])
+    assert np.isnan(st[3])
+    assert abs(st[4] - np.log(50) / 10) < 2e-4
+
+
+def test_design_summary_rows_differ_per_case(plant):
+    """The summary's open-loop, G and K rows print different tip numbers (the sensor
+    peak at t = 0+, C E r0, is the same in every case and is not what is ranked);
+    not-settled reads as such, never 0."""
+    from jbeam.evaluate import closed_loop_results
+    from jbeam.summary import design_summary
+
+    _, d = plant
+    res, _ = closed_loop_results(d, n_periods=120, r0=1e-4)
+    assert res["peak_y"]["open"][1] == res["peak_y"]["K"][1]    # why peaks printed alike
+    res = {**d.summary(), **res, "certified": False, "impulse_Ns": 1e-4,
+           "voltage_limit_V": 200.0, "reasons": ["peak actuator voltage 5159 V on the "
+                                                 "3-mode model exceeds the limit 200 V"]}
+    lines = design_summary(res)
+    rows = {ln.split("  ")[0]: ln for ln in lines
+            if ln.startswith(("open loop ", "G (ideal", "K (POF)"))}
+    assert len(rows) == 3
+    cells = [r.split()[2:] for r in rows.values()]               # numbers after the label
+    assert len({tuple(c[:2]) for c in cells}) == 3               # peak tip differs
+    peaks = {c: res["tip"][c]["peak_m"] for c in ("open", "G", "K")}
+    assert len(set(peaks.values())) == 3
+    assert not any(" 0 s" in r for r in rows.values())
+    text = " ".join(" ".join(lines).split())
+    assert "tip-energy cut" in text and "try:" in text and "2 % band" in text
+    short, _ = closed_loop_results(d, n_periods=10, r0=1e-4)     # 40 ms: nothing settles
+    assert short["tip"]["open"]["settle_s"] is None
+    res["tip"], res["horizon_s"] = short["tip"], short["horizon_s"]
+    assert "not settled within 0.04 s" in " ".join(design_summary(res))
+
+
 def _loss(ss, K):
     traj = simulate_pof(ss, K, TAU, N=N, n_periods=15, substeps=2)
     return jnp.sum(traj.w_tip**2) * 1e6 + 1e-14 * jnp.sum(traj.u**2)

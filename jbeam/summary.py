@@ -1,0 +1,270 @@
+"""The screen summary of one design (``jbeam design``): the numbers a design is ranked by.
+
+Host-side text formatting of the results dict of :func:`jbeam.evaluate.design_config`:
+the design loss and the certificate's numbers, the tip-energy cut, the peak tip
+deflection and the peak voltage against the limit, rho of the reduced and the full-order
+loop, one row per case (open loop, G, K) of tip numbers, and the verdict - certified, or
+each reason with what to try next.
+
+Settling time here is that of the tip deflection (:func:`jbeam.simulate.settling_time`):
+when ``|w_tip|`` enters a band of 2 % of its own peak and stays in it; a tip still outside
+the band in the last 5 % of the simulated horizon ``T`` reads "not settled within T".
+Sensor peaks are not ranked: a strain-rate sensor peaks at ``t = 0+``, where it reads the
+impulse itself (``C E r0``, the same with or without control).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import textwrap
+
+__all__ = ["design_summary", "next_steps", "format_length", "format_voltage"]
+
+#: certificate keys printed in their own lines (the others are listed generically)
+_KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate_loss",
+          "lmi_loss", "surrogate_gap", "quadratic_bound", "quadratic_exact", "rho_reduced",
+          "rho_full_order", "peak_voltage_V", "peak_voltage_full_order_V", "voltage_limit_V",
+          "impulse_Ns", "timing", "tap_duration_s", "phases", "reduced", "full_order"}
+
+
+#: the design loss's terms shown (jbeam.objective.gain_loss)
+_TERMS = ("tip", "effort", "voltage", "overlap", "barrier")
+
+
+def format_length(v: float | None) -> str:
+    """A deflection [m] in m, mm, um or nm, three significant digits."""
+    if v is None or not math.isfinite(v):
+        return "n/a"
+    a = abs(v)
+    for scale, unit in ((1.0, "m"), (1e-3, "mm"), (1e-6, "um"), (1e-9, "nm")):
+        if a >= scale or unit == "nm":
+            return f"{v / scale:.3g} {unit}"
+    return f"{v:.3g} m"
+
+
+def format_voltage(v: float | None) -> str:
+    """A voltage [V] in V, kV or MV (uV, mV below 1 V), three significant digits."""
+    if v is None or not math.isfinite(v):
+        return "n/a"
+    a = abs(v)
+    for scale, unit in ((1e6, "MV"), (1e3, "kV"), (1.0, "V"), (1e-3, "mV")):
+        if a >= scale:
+            return f"{v / scale:.3g} {unit}"
+    return f"{v * 1e6:.3g} uV"
+
+
+def _seconds(v: float | None, horizon: float) -> str:
+    if v is None or not math.isfinite(v):
+        return f"not settled within {horizon:.3g} s"
+    return f"{v:.3g} s"
+
+
+def _value(v) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, float)):
+        return f"{v:.4g}"
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_value(x) for x in v)
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_value(x)}" for k, x in v.items())
+    return str(v)
+
+
+def next_steps(reason: str, res: dict) -> list[str]:
+    """What to try next for one failed check ``reason`` of a design with results ``res``."""
+    cert = res.get("certification", {})
+    limit = cert.get("voltage_limit_V", res.get("voltage_limit_V"))
+    r0 = cert.get("impulse_Ns", res.get("impulse_Ns", res.get("r0")))
+    if "exceeds the limit" in reason or "voltage" in reason:
+        tips = ["`jbeam optimize --config F` searches the layout, the poles, tau and N with "
+                "the limit in the loss",
+                "lower [control].target_damping: less added damping asks less voltage"]
+        found = re.search(r"voltage ([0-9.eE+-]+) V", reason)
+        peak = float(found.group(1)) if found else max(cert.get("peak_voltage_V") or [0.0])
+        if limit and r0 and peak > 0 and math.isfinite(peak):
+            tips.append(f"this gain stays within {limit:g} V up to a "
+                        f"{limit / peak * r0:.2g} N s tip impulse (the loop is linear)")
+        if "full-order" in reason:
+            tips.append("on the full-order model the unfiltered strain-rate sensors read "
+                        "every FE mode: model the tap's duration ([disturbance].duration) "
+                        "or a charge amplifier ([electronics].amplifier = \"charge\")")
+        tips.append("raise [actuators].voltage_limit only if the amplifier and the patches "
+                    "take it")
+        return tips
+    if "full-order" in reason or "spillover" in reason:
+        return ["lower [control].target_damping of the designed modes",
+                "retain more modes ([model].n_modes) so the design sees the mode that "
+                "goes unstable", "or try another [control].tau"]
+    if "unstable" in reason:
+        return ["change [control].tau or [control].N (N >= nu)",
+                "lower [control].target_damping"]
+    if "Lyapunov" in reason or "certificate" in reason:
+        return ["[control].refine_steps = 0 certifies the LMI gain itself",
+                "or try another [control].tau"]
+    if "open loop" in reason or "open-loop" in reason:
+        return ["the controller does not help the beam as built: `jbeam optimize`, or "
+                "retain more modes ([model].n_modes)"]
+    if "design failed" in reason or "no LMI" in reason:
+        return ["check [control].tau against the modes (omega tau near k pi cannot be "
+                "placed) and the patch layout (each designed mode must be controllable "
+                "and observable)"]
+    return ["see README, Certification"]
+
+
+def _loops(cert: dict, limit: float) -> list[str]:
+    """The certificate's per-model table: rho, the (phase-averaged) cost with its
+    verified bound, the worst-phase peak voltage and the phase it occurs at."""
+    models = [(name, cert.get(key)) for name, key in (("reduced", "reduced"),
+                                                      ("full order", "full_order"))]
+    models = [(n, d) for n, d in models if isinstance(d, dict)]
+    if not models:
+        return []
+    timing = cert.get("timing", "sample")
+    dur = cert.get("tap_duration_s") or 0.0
+    lines = ["tap              " + (
+        f"lands at any instant of the output period ({cert.get('phases', 1)} arrival "
+        "phases checked)" if timing == "any" else "lands on a sampling instant")
+        + (f"; a {dur * 1e3:g} ms half sine" if dur else "; an ideal impulse")]
+    w = 26
+
+    def row(label, cells):
+        return (f"  {label:<21}" + "".join(f"{c:<{w}}" for c in cells)).rstrip()
+
+    lines.append(row("certificate", [f"{n} ({d.get('states', '?')} states)"
+                                     for n, d in models]))
+
+    def cost(d):
+        b = d.get("quadratic_bound")
+        return _value(d.get("quadratic")) + (f" (bound {b:.4g})" if b is not None else
+                                             " (no certificate)")
+
+    lines.append(row("cost" + (", phase-avg" if timing == "any" else ""),
+                     [cost(d) for _, d in models]))
+    lines.append(row("  open loop", [_value(d.get("open_loop")) for _, d in models]))
+
+    def volts(d):
+        pv = d.get("peak_voltage") or []
+        return ", ".join(format_voltage(v) for v in pv) + (
+            " OVER" if pv and max(pv) > limit else "")
+
+    lines.append(row("worst-phase |u|" if timing == "any" else "peak |u|",
+                     [f"{volts(d):<{w}}" for _, d in models]) + f"  limit {limit:g} V")
+    if timing == "any":
+        lines.append(row("  tap before sample",
+                         [("n/a" if d.get("worst_phase") is None else
+                           f"{d['worst_phase'] * 1e3:.3g} ms") for _, d in models]))
+    return lines
+
+
+def design_summary(res: dict) -> list[str]:
+    """The screen lines of ``jbeam design`` for the results dict ``res`` of
+    :func:`jbeam.evaluate.design_config` (see the module docstring)."""
+    cert = res.get("certification", {})
+    r0 = res.get("impulse_Ns", res["r0"])
+    limit = res.get("voltage_limit_V", cert.get("voltage_limit_V"))
+    horizon = float(res["horizon_s"])
+    tip = res["tip"]
+    lines = []
+    add = lines.append
+    add(f"disturbance      {r0:g} N s tip impulse ([disturbance].impulse); drive limit "
+        f"+-{limit:g} V")
+    n_full = res.get("n_states_full_order")
+    add(f"modes [Hz]       {', '.join(f'{f:.2f}' for f in res['freqs_hz'])}   "
+        f"({len(res['freqs_hz'])}-mode design model"
+        + (f"; full order {n_full} states)" if n_full else ")"))
+    add(f"tau, N           {res['tau'] * 1e3:.4g} ms, {res['N']}   (controllability index "
+        f"nu = {res['nu']}; Delta = {res['tau'] / res['N'] * 1e3:.4g} ms)")
+    gain = cert.get("gain", "lmi")
+    add(f"gain K           {'LQ-refined' if gain == 'refined' else 'LMI'}, ||K|| = "
+        f"{res['norm_K']:.4g} V/V   (LMI {res['lmi_status']}, {res['lmi_solver']}, "
+        f"{res['lmi_seconds']:.3f} s)")
+    if cert.get("loss") is not None:
+        extra = []
+        if cert.get("surrogate_loss") is not None:
+            extra.append(f"surrogate gain at this design {cert['surrogate_loss']:.4g}")
+        given = cert.get("terms") or {}
+        terms = {k: given[k] for k in _TERMS if k in given}
+        if terms:
+            extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
+        add(f"loss             {cert['loss']:.4g}   (open loop = 1"
+            + ("; " + "; ".join(extra) if extra else "") + ")")
+    cut = res.get("tip_energy_cut")
+    add("tip-energy cut   " + ("n/a (no tip output)" if cut is None else
+                               f"{100 * cut:.1f} % (K against the open loop)"))
+    pk = tip["K"]["peak_m"]
+    add(f"peak tip         {format_length(pk)} with K, {format_length(tip['open']['peak_m'])} "
+        "open loop")
+    rho_full = cert.get("rho_full_order", res.get("rho_full_order"))
+    add(f"rho              K {res['rho_K']:.6f} reduced, "
+        + (f"{rho_full:.6f} full order" if rho_full is not None else "full order n/a")
+        + f";  G {res['rho_G']:.6f} (ideal injection)")
+    loops = _loops(cert, limit)
+    if loops:
+        lines += loops
+    else:
+        peak_v = cert.get("peak_voltage_V") or res["peak_u_K"]
+        worst = max(peak_v)
+        verdict = (f"> limit {limit:g} V ({worst / limit:.3g} x)" if worst > limit
+                   else f"<= limit {limit:g} V")
+        full_v = cert.get("peak_voltage_full_order_V")
+        add(f"peak voltage     {', '.join(format_voltage(v) for v in peak_v)}  {verdict}"
+            + (f"   (full order: {', '.join(format_voltage(v) for v in full_v)})"
+               if full_v else ""))
+    other = {k: v for k, v in cert.items() if k not in _KNOWN}
+    for k, v in other.items():                  # numbers the certificate gains later
+        add(f"{k:<16} {_value(v)}")
+    add("")
+    add(f"{'case':<22}{'peak tip':>12}{'tip settling':>26}{'tip energy [m^2 s]':>20}"
+        f"{'peak |u|':>12}")
+    rows = (("open loop", "open", None),
+            ("G (ideal injection)", "G", None),
+            ("K (POF)", "K", max(res["peak_u_K"])))
+    for label, case, pu in rows:
+        t = tip[case]
+        energy = "n/a" if t["energy_m2s"] is None else f"{t['energy_m2s']:.4g}"
+        add(f"{label:<22}{format_length(t['peak_m']):>12}"
+            f"{_seconds(t['settle_s'], horizon):>26}{energy:>20}"
+            f"{(format_voltage(pu) if pu is not None else '-'):>12}")
+    add(f"rows: the tap on a sampling instant, simulated for {horizon:.3g} s; tip settling = "
+        "when |w_tip| enters a 2 % band of its own peak and stays in it (through the last "
+        "5 % of the horizon); G = the ideal injection held over each tau (exact at k tau)")
+    add("")
+    if res["certified"]:
+        add("certified        yes: stable on the reduced and the full-order model, peak "
+            "voltage within the limit, Lyapunov certificate of the cost")
+    else:
+        add("certified        no:")
+        said = set()
+        for reason in res["reasons"]:
+            add(f"  - {reason}")
+            for tip_ in next_steps(reason, res):
+                if tip_ not in said:
+                    said.add(tip_)
+                    add(f"      try: {tip_}")
+    for note in res.get("notes", []):
+        add(f"note: {note}")
+    return _wrap(lines)
+
+
+def _wrap(lines: list[str], width: int = 100) -> list[str]:
+    """Lines longer than ``width`` wrapped, continuation lines indented under the text."""
+    out = []
+    for line in lines:
+        if len(line) <= width:
+            out.append(line)
+            continue
+        body = line.lstrip()
+        lead = line[:len(line) - len(body)]
+        if body.startswith(("- ", "try: ", "note: ")):
+            more = lead + " " * (body.index(" ") + 1)
+        elif body[15:17] == "  ":                        # a padded label
+            more = lead + " " * 17                      # under the value column
+        else:
+            more = lead + "  "
+        out += textwrap.wrap(line, width, initial_indent="", subsequent_indent=more,
+                             break_on_hyphens=False, break_long_words=False)
+    return out
