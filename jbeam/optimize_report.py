@@ -112,12 +112,14 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     from jbeam.plots import _plt
 
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    fig, ax = plt.subplots(figsize=(7.0, 4.6))
     for i, h in enumerate(res.history):
         ax.semilogy(h, color="C3" if i == res.winner else "0.7",
                     lw=1.8 if i == res.winner else 0.8,
-                    label="winning start" if i == res.winner else (
-                        "other starts" if i == (1 if res.winner == 0 else 0) else None))
+                    label="winning start (surrogate loss; won on certified loss, see below)"
+                    if i == res.winner else (
+                        "other starts (surrogate loss)" if i == (1 if res.winner == 0 else 0)
+                        else None))
     if summary["best"] is not None:
         ax.axhline(summary["best"]["certificate"]["loss"], color="C2", ls="--",
                    label="certified loss of the answer")
@@ -125,10 +127,15 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     if ex and ex.get("best"):
         ax.axhline(ex["best"]["loss"], color="k", ls=":", label="certified exhaustive optimum")
     ax.set_xlabel("Adam step")
-    ax.set_ylabel("design loss (surrogate gain) [-]")
+    ax.set_ylabel("design loss, surrogate gain [-]")
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
+    ax.legend(fontsize=7)
+    fig.text(0.01, 0.01, "Curves: each start's loss with the surrogate (least-norm) gain, "
+             "at its continuous layout. The winner is chosen by the certified loss of its "
+             "answer\n(layout snapped to cells and searched, K refined and certified), not "
+             "by the surrogate, so its curve need not end lowest.", fontsize=6.5,
+             va="bottom")
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(out / "optimize_history.png", dpi=130)
     plt.close(fig)
     lp = float(base.patches.length)
@@ -152,4 +159,5 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                             ("K", trajs["K"])}, out / "optimize_response.png",
                            signals=[("w_tip", None)] + [("u", j) for j in range(m)],
                            t_split=0.03, voltage_limit=float(res.weights.voltage_limit),
-                           title=f"optimised design, {float(res.weights.r0):g} N s tip impulse")
+                           title=f"optimised design, {float(res.weights.r0):g} N s tip "
+                           "impulse ([disturbance].impulse)")
