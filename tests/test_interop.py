@@ -6,9 +6,9 @@ implementations of discrete simulation, ZOH sampling and loop algebra - against
 jbeam.simulate.simulate_pof (the JAX multirate simulator) for the same gain, at the
 sampling instants and on the fine grid between them.
 
-One design for the module: the paper's configuration through ``certify`` with a short
-LQ refinement (60 steps, reduced model only), so the proposed gain differs from the LMI
-gain and the tests can tell which one a model uses.
+One design for the module: the paper's configuration through ``certify`` (reduced model
+only). Where a test must tell the proposed gain from the LMI gain it gives the design a
+proposed gain that differs (as a refinement does).
 """
 
 import dataclasses
@@ -41,9 +41,7 @@ N_PERIODS = 60   # 0.24 s at tau = 4 ms
 
 @pytest.fixture(scope="module")
 def cd():
-    cfg = paper_config()
-    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, refine_steps=60))
-    return certify(cfg, full_order=False)
+    return certify(paper_config(), full_order=False)
 
 
 @pytest.fixture(scope="module")
@@ -111,24 +109,30 @@ def test_plant_round_trip_and_certified_poles(cd, ctrl, plant):
     assert rho == pytest.approx(cd.certificate.rho, rel=1e-10)
 
 
-def test_design_closed_loop_uses_the_proposed_gain(cd):
-    """design_closed_loop(cd) is the loop of cd.K (the certified / refined gain), never
-    silently the LMI gain; a bare PofDesign needs the gain spelled out."""
-    assert cd.gain == "refined" and not np.array_equal(cd.K, cd.design.K)
+def test_design_closed_loop_uses_the_proposed_gain(cd, tmp_path):
+    """design_closed_loop(cd) is the loop of cd.K (the proposed gain, the one
+    controller.json holds), never silently the LMI gain; a bare PofDesign needs the gain
+    spelled out."""
     d = cd.design
-    M = (np.asarray(d.systems.Phi_tau)
-         + np.asarray(d.systems.Gamma_N) @ cd.K @ np.asarray(d.ss.C))
+    Phi_tau, Gamma_N, C = (np.asarray(a) for a in (d.systems.Phi_tau, d.systems.Gamma_N,
+                                                   d.ss.C))
     loop = design_closed_loop(cd)
-    assert rel_err(loop.A, M) < 1e-10
+    assert rel_err(loop.A, Phi_tau + Gamma_N @ cd.K @ C) < 1e-10
     assert np.abs(loop.poles()).max() == pytest.approx(cd.certificate.rho, rel=1e-10)
+    # a proposed gain that is not the LMI one (as after refinement) is the one followed
+    proposed = dataclasses.replace(cd, K=0.8 * np.asarray(d.K), gain="refined")
+    refined = design_closed_loop(proposed)
+    assert rel_err(refined.A, Phi_tau + Gamma_N @ proposed.K @ C) < 1e-10
+    feedback_lmi = Gamma_N @ np.asarray(d.K) @ C
+    assert np.abs(refined.A - Phi_tau - feedback_lmi).max() > 0.1 * np.abs(feedback_lmi).max()
+    written = load_controller(write_controller(proposed, tmp_path / "controller.json"))
+    assert written.K.tobytes() == proposed.K.tobytes() and written.gain_kind == "refined"
     with pytest.raises(TypeError, match="only the LMI gain"):
-        design_closed_loop(cd.design)
-    lmi = design_closed_loop(cd.design, gain=cd.design.K)
+        design_closed_loop(d)
+    lmi = design_closed_loop(d, gain=d.K)                 # the LMI gain, on purpose
     assert np.abs(lmi.poles()).max() == pytest.approx(d.lmi.rho_K, rel=1e-10)
-    assert abs(np.abs(lmi.poles()).max() - np.abs(loop.poles()).max()) > 1e-4
-    half = dataclasses.replace(cd, K=0.5 * cd.K)         # any proposed gain is followed
-    assert rel_err(design_closed_loop(half).A, closed_loop_statespace(
-        d.ss, 0.5 * cd.K, d.tau, d.N).A) < 1e-14
+    assert rel_err(design_closed_loop(d, gain=written).A, refined.A) < 1e-14
+    assert rel_err(closed_loop_statespace(d.ss, proposed, d.tau, d.N).A, refined.A) < 1e-14
 
 
 def test_tau_rate_loop_matches_jbeam_simulation(plant, ctrl, r0, jbeam_fine):
