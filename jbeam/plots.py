@@ -28,11 +28,11 @@ def length_scale(peak: float) -> tuple[float, str]:
 
 
 def voltage_scale(peak: float) -> tuple[float, str]:
-    """(factor, unit) that shows a voltage of size ``peak`` [V] in mV, V, kV or MV."""
-    for f, unit in ((1e-6, "MV"), (1e-3, "kV"), (1.0, "V")):
+    """(factor, unit) that shows a voltage of size ``peak`` [V] in uV, mV, V, kV or MV."""
+    for f, unit in ((1e-6, "MV"), (1e-3, "kV"), (1.0, "V"), (1e3, "mV")):
         if peak * f >= 1.0:
             return f, unit
-    return 1e3, "mV"
+    return 1e6, "uV"
 
 
 def _plt():
@@ -131,13 +131,28 @@ def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
     return _save(fig, path)
 
 
-def _signal(traj, signal, tip_scale=(1e3, "mm"), volt_scale=(1.0, "V")):
+def _raw(traj, signal):
     kind, i = signal
     if kind == "w_tip":
-        return np.asarray(traj.w_tip) * tip_scale[0], f"tip w [{tip_scale[1]}]"
-    if kind == "y":
-        return np.asarray(traj.y)[:, i], f"sensor y{i + 1} [V]"
-    return np.asarray(traj.u)[:, i] * volt_scale[0], f"actuator u{i + 1} [{volt_scale[1]}]"
+        return np.asarray(traj.w_tip)
+    return np.asarray(traj.y if kind == "y" else traj.u)[:, i]
+
+
+def _row_scale(cases: dict, signal, voltage_limit=None) -> tuple[float, str]:
+    """(factor, unit) of one row: the largest value any case draws there (for drives, at
+    least the limit, so the limit lines stay on the axes' scale)."""
+    peak = max(float(np.abs(_raw(tr, signal)).max()) for _, tr in cases.values())
+    if signal[0] == "w_tip":
+        return length_scale(peak)
+    if signal[0] == "u" and voltage_limit:
+        peak = max(peak, voltage_limit)
+    return voltage_scale(peak)
+
+
+def _label(signal, unit: str) -> str:
+    kind, i = signal
+    return {"w_tip": f"tip w [{unit}]", "y": f"sensor y{(i or 0) + 1} [{unit}]",
+            "u": f"actuator u{(i or 0) + 1} [{unit}]"}[kind]
 
 
 def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
@@ -154,24 +169,21 @@ def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
             the drive is far above it (the lines would sit on zero) the row also says
             how many times the limit the peak is.
 
-    Tip deflection is drawn in m, mm, um or nm and voltages in mV, V, kV or MV, chosen
-    from the largest value drawn.
+    Each row has its own unit, chosen from the largest value drawn in it: tip deflection
+    in m, mm, um or nm, voltages in uV, mV, V, kV or MV.
     """
     plt = _plt()
     styles = {**CASE_STYLE, **(styles or {})}
     rows = len(signals)
     fig, axes = plt.subplots(rows, 2, figsize=(9, 1.9 * rows + 0.8), squeeze=False,
                              gridspec_kw={"width_ratios": [2.2, 1]})
-    w_max = max(float(np.abs(np.asarray(tr.w_tip)).max()) for _, tr in cases.values())
-    tip_scale = length_scale(w_max)
-    u_max = max(float(np.abs(np.asarray(tr.u)).max()) for _, tr in cases.values())
-    volt_scale = voltage_scale(max(u_max, voltage_limit or 0.0))
     for r, sig in enumerate(signals):
+        factor, unit = _row_scale(cases, sig, voltage_limit)
         for c, (lo, hi) in enumerate(((0.0, t_split), (t_split, np.inf))):
             ax = axes[r, c]
             for label, (key, traj) in cases.items():
                 t = np.asarray(traj.t)
-                v, ylabel = _signal(traj, sig, tip_scale, volt_scale)
+                v = _raw(traj, sig) * factor
                 if sig[0] == "u" and not np.any(v):
                     continue
                 sel = (t >= lo) & (t <= hi)
@@ -179,7 +191,7 @@ def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
                         drawstyle="steps-post" if sig[0] == "u" else "default",
                         **styles[key])
             if sig[0] == "u" and voltage_limit is not None:
-                lim = voltage_limit * volt_scale[0]
+                lim = voltage_limit * factor
                 for sgn in (1, -1):
                     ax.axhline(sgn * lim, color="k", ls="--", lw=0.8,
                                label=f"drive limit +-{voltage_limit:g} V" if sgn > 0 else None)
@@ -192,7 +204,7 @@ def plot_time_response(cases: dict, path: Path, *, signals, t_split: float,
                             bbox=dict(facecolor="w", edgecolor="0.6", lw=0.5))
             ax.grid(alpha=0.3)
             if c == 0:
-                ax.set_ylabel(ylabel)
+                ax.set_ylabel(_label(sig, unit))
         axes[r, 1].tick_params(labelsize=7)
     axes[0, 0].set_title("transient", fontsize=9)
     axes[0, 1].set_title("tail (own vertical scale)", fontsize=9)

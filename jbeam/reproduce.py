@@ -23,19 +23,26 @@ from jbeam.design import design_pof
 from jbeam.evaluate import closed_loop_results, design_config
 from jbeam.paper import printed_plant, printed_plant_state_space
 from jbeam.plots import plot_frequency_response, plot_layout, plot_time_response
-from jbeam.simulate import saturation_summary, simulate_injection_held, tip_frequency_response
+from jbeam.simulate import saturation_summary, tip_frequency_response
 
 __all__ = ["reproduce"]
 
 TARGET_DAMPING = [0.05, 0.05, 0.05]
-#: the tip impulse of the paper's figures and Table 4 [N s] (the configuration's design
-#: impulse, ``[disturbance].impulse``, is used for the saturation study)
+#: the tip impulse [N s] of Table 4 and of the printed-plant figures, which reproduce the
+#: paper's Figs 3-6 and Table 4. The paper does not state its impulse size; 1 N s is
+#: SPEC §8's default ``r0``. The physical-track figures and the saturation study use the
+#: configuration's design impulse ``[disturbance].impulse``.
 PAPER_IMPULSE = 1.0
 
 
 def _progress(step: int, total: int, text: str, t0: float) -> None:
     print(f"[{step}/{total}] {text} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr,
           flush=True)
+
+
+def _settle(v) -> str:
+    """A settling time [s], or "not settled" (None: still outside the band at the end)."""
+    return "not settled" if v is None else f"{v:.3g} s"
 
 
 def _fmt(v, digits=4):
@@ -56,14 +63,6 @@ def _printed_track(tau: float, N: int, max_periods: int):
     design = design_pof(printed_plant_state_space(), tau, N, TARGET_DAMPING)
     res, trajs = closed_loop_results(design, max_periods=max_periods, r0=PAPER_IMPULSE)
     return {**design.summary(), **res}, design, trajs
-
-
-def _held_G(design, res):
-    """The G case on the fine grid with the injection held (for the figures)."""
-    n_periods = round(res["horizon_s"] / design.tau)
-    return simulate_injection_held(design.ss, jnp.asarray(design.G), design.tau, N=design.N,
-                                   n_periods=n_periods, substeps=res["substeps"],
-                                   r0=res["r0"])
 
 
 def _t_split(design, res) -> float:
@@ -95,9 +94,10 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
     config = paper_config()
     phys, d_phys, tr_phys = design_config(config, max_periods=cap)
     n_per = round(phys["horizon_s"] / d_phys.tau)
-    if phys["r0"] != PAPER_IMPULSE:            # the paper's figures use its own impulse
-        res_p, tr_phys = closed_loop_results(d_phys, n_periods=n_per, r0=PAPER_IMPULSE)
-        phys = {**phys, **{k: v for k, v in res_p.items() if k != "rho_full_order"}}
+    if phys["r0"] != PAPER_IMPULSE:            # Table 4 is compared at PAPER_IMPULSE
+        res_p, _ = closed_loop_results(d_phys, n_periods=n_per, r0=PAPER_IMPULSE)
+        phys = {**phys, **{k: v for k, v in res_p.items()
+                           if k not in ("rho_full_order", "n_states_full_order")}}
     limit, r0_design = float(config.voltage_limit), float(config.disturbance_impulse)
     sat = {}
     for tag, r0 in (("design", r0_design), ("paper", PAPER_IMPULSE)):
@@ -136,18 +136,26 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
     sig_phys = [("w_tip", None), ("y", 0), ("y", 1), ("u", 0), ("u", 1)]
     sig_prn = [("y", 0), ("y", 1), ("u", 0), ("u", 1)]
     for tag, design, res, trajs, sigs, label in (
-            ("physical", d_phys, phys, tr_phys, sig_phys, "physical track (jbeam FE beam)"),
+            ("physical", d_phys, {**phys, "r0": r0_design,
+                                  "peak_u_K": open_design["peak_u_K"]}, tr_design, sig_phys,
+             "physical track (jbeam FE beam)"),
             ("printed_tau0.004", d_prn, prn, tr_prn, sig_prn, "printed plant, tau = 0.004 s"),
             ("printed_tau0.05", d_prn5, prn5, tr_prn5, sig_prn, "printed plant, tau = 0.05 s")):
         ts = _t_split(design, res)
         cases = {"open loop": ("open", trajs["open"]),
-                 "closed loop with G (injection held over tau)": ("G", _held_G(design, res)),
+                 "closed loop with G (injection held over tau)": ("G", trajs["G_held"]),
                  "closed loop with POF gain K": ("K", trajs["K"])}
+        which = ("the design impulse, [disturbance].impulse" if tag == "physical" else
+                 "as the paper's Figs 3-6; the paper does not state its impulse size")
         path = plot_time_response(cases, out / f"fig_response_{tag}.png", signals=sigs,
                                   t_split=ts, voltage_limit=limit,
-                                  title=f"Tip impulse {res['r0']:g} N s: {label}")
-        figs.append((path, f"{label}: response to a {res['r0']:g} N s tip impulse (the "
-                     "paper's), open loop, closed loop with G and with K on the same axes"
+                                  title=f"Tip impulse {res['r0']:g} N s ({which}): {label}")
+        figs.append((path, f"{label}: response to a {res['r0']:g} N s tip impulse ("
+                     + ("the configuration's design impulse `[disturbance].impulse`"
+                        if tag == "physical" else
+                        f"reproducing the paper's Figs 3-6 at {PAPER_IMPULSE:g} N s, SPEC's "
+                        "default: the paper does not state its impulse size")
+                     + "), open loop, closed loop with G and with K on the same axes"
                      + ("; tip displacement, sensor voltages, actuator voltages" if
                         tag == "physical" else "; sensor and actuator voltages (the printed "
                         "plant has no tip output)")
@@ -186,10 +194,7 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
 
     _progress(5, total, "report", t0)
     H_peak = {k: float(np.abs(v).max()) for k, v in H.items()}
-    held_G = _held_G(d_phys, phys)
-    phys["peak_tip"] = {"open": float(np.abs(tr_phys["open"].w_tip).max()),
-                        "G": float(np.abs(held_G.w_tip).max()),
-                        "K": float(np.abs(tr_phys["K"].w_tip).max())}
+    phys["peak_tip"] = {c: phys["tip"][c]["peak_m"] for c in ("open", "G", "K")}
     ratio = np.abs(H["K"]) / np.abs(H["open"])
     phys["tip_receptance_worst_hz"] = float(freqs[np.argmax(ratio)])
     phys["tip_receptance_worst_ratio"] = float(ratio.max())
@@ -242,7 +247,8 @@ def _assumptions(config, d_phys) -> str:
         ["tau, N", f"{d_phys.tau:g} s, {d_phys.N}", "paper"],
         ["injection-pole damping targets", _fmt(TARGET_DAMPING), "assumed (the paper "
          "does not state its poles)"],
-        ["tip impulse of the figures and Table 4", f"{PAPER_IMPULSE:g} N s", "the paper's"],
+        ["tip impulse of Table 4 and the printed-plant figures", f"{PAPER_IMPULSE:g} N s",
+         "assumed (SPEC's default; the paper does not state its impulse size)"],
         ["design impulse ([disturbance].impulse)", f"{config.disturbance_impulse:g} N s",
          "jbeam default (small-deflection range)"],
         ["drive voltage limit", f"{config.voltage_limit:g} V", "jbeam default "
@@ -279,10 +285,12 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_p
     # ---- the disturbance
     pk = {c: phys["peak_tip"][c] for c in ("open", "G", "K")}
     s.append("## The disturbance\n")
-    s.append(f"The paper's figures and its Table 4 are reproduced with a tip impulse of "
-             f"**{PAPER_IMPULSE:g} N s**, the paper's; this is *not* the configuration's "
-             f"design impulse `[disturbance].impulse` = {r0d:g} N s, which the saturation "
-             f"study below uses. With {PAPER_IMPULSE:g} N s the peak tip deflection is "
+    s.append(f"Table 4 and the printed-plant figures (the paper's Figs 3-6) are computed "
+             f"for a tip impulse of **{PAPER_IMPULSE:g} N s**: the paper does not state its "
+             "impulse size, and 1 N s is SPEC's default. This is *not* the configuration's "
+             f"design impulse `[disturbance].impulse` = {r0d:g} N s, which the physical-track "
+             f"figures and the saturation study use. With {PAPER_IMPULSE:g} N s the peak tip "
+             "deflection is "
              f"{pk['open'] * 1e3:.4g} mm open loop, {pk['G'] * 1e3:.4g} mm with G and "
              f"{pk['K'] * 1e3:.4g} mm with K: {100 * pk['open'] / L:.0f} % to "
              f"{100 * max(pk.values()) / L:.0f} % of the {L:g} m beam, far outside "
@@ -371,9 +379,11 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_p
         for i in range(2):
             pv, ps = t4[pkey][f"y{i + 1}"]
             rows.append([f"{case}: y{i + 1}", f"{pv:g} V / {ps:g} s",
-                         f"{prn['peak_y'][case][i]:.3g} V / {prn['settle_s'][case][i]:.3g} s",
-                         f"{prn5['peak_y'][case][i]:.3g} V / {prn5['settle_s'][case][i]:.3g} s",
-                         f"{phys['peak_y'][case][i]:.3g} V / {phys['settle_s'][case][i]:.3g} s"])
+                         f"{prn['peak_y'][case][i]:.3g} V / {_settle(prn['settle_s'][case][i])}",
+                         f"{prn5['peak_y'][case][i]:.3g} V / "
+                         f"{_settle(prn5['settle_s'][case][i])}",
+                         f"{phys['peak_y'][case][i]:.3g} V / "
+                         f"{_settle(phys['settle_s'][case][i])}"])
     pu = paper["table4"]["peak_u_V"]
     rows.append(["K: peak u1, u2", f"{pu['u1']:g}, {pu['u2']:g} V",
                  _fmt(prn["peak_u_K"], 3) + " V", _fmt(prn5["peak_u_K"], 3) + " V",
@@ -454,7 +464,8 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_p
                      f"{z['linear']['tip_energy']:.3g} / {z['saturated']['tip_energy']:.3g}",
                      f"{z['linear']['peak_tip'] * 1e3:.3g} / "
                      f"{z['saturated']['peak_tip'] * 1e3:.3g}",
-                     f"{z['linear']['settle_tip_s']:.3g} / {z['saturated']['settle_tip_s']:.3g}",
+                     f"{_settle(z['linear']['settle_tip_s'])} / "
+                     f"{_settle(z['saturated']['settle_tip_s'])}",
                      f"{_fmt(z['linear']['settle_s'], 3)} / {_fmt(z['saturated']['settle_s'], 3)}"])
     s.append(_table(["impulse", "peak demand [V]", "demand over limit [s]",
                      "time saturated [s]", "tip energy [m^2 s] linear / saturated",
@@ -463,14 +474,16 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_p
     zd = sat["design"]
     s.append(f"\nOpen loop at {r0d:g} N s: tip energy {zd['open']['tip_energy']:.3g} m^2 s, "
              f"sensor settling {_fmt(zd['open']['settle_s'], 3)} s. Horizon "
-             f"{zd['horizon_s']:g} s; settling = last time above 2 % of the run's own peak.")
+             f"{zd['horizon_s']:g} s; settling = when the signal enters a band of 2 % of "
+             "the run's own peak and stays in it through the last 5 % of the horizon "
+             "(else \"not settled\").")
     red_lin = 1 - zd["linear"]["tip_energy"] / zd["open"]["tip_energy"]
     red_sat = 1 - zd["saturated"]["tip_energy"] / zd["open"]["tip_energy"]
     s.append(f"At the design impulse K with a linear drive removes {100 * red_lin:.0f} % of "
              f"the open-loop tip energy; clipped at {limit:g} V it removes "
-             f"{100 * red_sat:.0f} %, and its tip settles in "
-             f"{zd['saturated']['settle_tip_s']:.3g} s instead of "
-             f"{zd['linear']['settle_tip_s']:.3g} s.\n")
+             f"{100 * red_sat:.0f} %; its tip settling time (2 % of its own peak) is "
+             f"{_settle(zd['saturated']['settle_tip_s'])}, against "
+             f"{_settle(zd['linear']['settle_tip_s'])} with the linear drive.\n")
 
     # ---- frequency response
     Hp = phys["tip_receptance_peak_m_per_N"]
