@@ -253,3 +253,99 @@ def test_undecodable_and_directory_files(tmp_path):
         load_config(binary)
     with pytest.raises(ConfigError, match="is a directory"):
         load_config(tmp_path)
+
+
+# --- plausibility, the byte-order mark, best.toml provenance (issue 19) ---------------
+
+
+@pytest.mark.parametrize("data, match", [
+    ({"piezo": {"d15": 741}}, r"\[piezo\]\.d15=741 m/V is implausible: the plausible range "
+     r"is 1e-13\.\.1e-07 m/V .*did you mean 7\.41e-10 m/V \(741 x 1e-12"),
+    ({"beam": {"width": 20}}, r"\[beam\]\.width=20 m is implausible.*did you mean 0\.02 m"),
+    ({"beam": {"length": 200.0}}, r"\[beam\]\.length=200 m .*did you mean 0\.2 m"),
+    ({"faces": {"youngs_modulus": 193.06}}, r"youngs_modulus=193\.06 Pa .*did you mean "
+     r"1\.9306e\+11 Pa"),
+    ({"faces": {"density": 8.03}}, r"\[faces\]\.density=8\.03 kg/m\^3 .*did you mean 8030"),
+    ({"piezo": {"thickness": 1.0e3}}, r"\[piezo\]\.thickness=1000 m .*did you mean 0\.001 m"),
+    ({"beam": {"shear_correction": 1e-300}}, r"shear_correction=1e-300 is implausible: the "
+     r"plausible range is 0\.01\.\.1 \([^)]*\)$"),
+    ({"beam": {"width": 1e300}}, r"\[beam\]\.width=1e\+300 m is implausible"),
+    ({"actuators": {"voltage_limit": 1e300}}, r"voltage_limit=1e\+300 V is implausible"),
+    ({"disturbance": {"impulse": 1e-300}}, r"\[disturbance\]\.impulse=1e-300 N s is "
+     r"implausible"),
+])
+def test_unit_slips_are_refused_with_the_likely_value(data, match):
+    """Reference: the plausibility table of jbeam.plausibility (every real material);
+    the suggested value is the given one times a power of 1000."""
+    with pytest.raises(ConfigError, match=match):
+        config_from_dict(data)
+
+
+def test_plausible_values_pass():
+    """The paper's values, zero foam and a non-piezoelectric core (d15 = 0) are
+    plausible: the table never refuses a deliberate choice."""
+    from jbeam.config import DEFAULTS
+    from jbeam.plausibility import PLAUSIBLE, check_plausible
+
+    check_plausible(DEFAULTS)
+    for (section, key), (lo, hi, _, _) in PLAUSIBLE.items():
+        d = DEFAULTS[section][key]
+        assert d is None or d == 0 or lo <= abs(d) <= hi, (section, key)
+    config_from_dict({"piezo": {"d15": 0.0}, "foam": {"density": 0.0}})
+    config_from_dict({"foam": {"youngs_modulus": 5e6, "shear_modulus": 2e6,
+                               "density": 40.0}, "piezo": {"d15": -3.9e-12}})
+
+
+def test_a_utf8_byte_order_mark_is_accepted(tmp_path):
+    f = tmp_path / "bom.toml"
+    f.write_bytes(b"\xef\xbb\xbf[beam]\nn_elements = 16\n")
+    assert load_config(f).beam.n_elements == 16
+
+
+def _labels(text):
+    """{(section, key): label} of every key line of a show_config text."""
+    import re
+
+    out, section = {}, None
+    for line in text.splitlines():
+        m = re.match(r"^\[(\w+)\]$", line)
+        if m:
+            section = m.group(1)
+            continue
+        m = re.match(r"^(?:# )?(\w+) = .*\(([^()]*)\)$", line)
+        if m and section:
+            out[(section, m.group(1))] = m.group(2)
+    return out
+
+
+def test_best_toml_says_where_each_key_came_from(tmp_path):
+    """best.toml written by jbeam optimize's writer and read back: optimised keys say
+    "(optimised)" (even one the input also gave), the input's keys "(from the input
+    config)", the rest "(default)"; it loads back as the same design."""
+    from jbeam.optimize_report import best_toml
+
+    given = {("beam", "width"), ("control", "tau"), ("faces", "poisson")}
+    base = config_from_dict({"beam": {"width": 0.03}, "control": {"tau": 0.005},
+                             "faces": {"poisson": 0.31}})
+    best = dataclasses.replace(
+        base, patches=Patches(np.array([0.0125, 0.0625]), np.array([0.1375, 0.1875]),
+                              0.025),
+        control=dataclasses.replace(base.control, tau=0.00548, injection="parametric",
+                                    refine_steps=300, N=9, tip_reference=1.5e-9))
+    f = tmp_path / "best.toml"
+    f.write_text(best_toml(best, given))
+    labels = _labels(f.read_text())
+    assert set(labels.values()) <= {"optimised", "from the input config", "default"}
+    for key in ("tau", "N", "injection", "refine_steps", "tip_reference", "target_damping"):
+        assert labels[("control", key)] == "optimised", key
+    for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
+        assert labels[("patches", key)] == "optimised", key
+    assert labels[("beam", "width")] == "from the input config"
+    assert labels[("faces", "poisson")] == "from the input config"
+    assert labels[("faces", "shear_modulus")] == "from the input config"
+    assert labels[("beam", "length")] == "default"
+    assert labels[("piezo", "d15")] == "default"
+    again = load_config(f)
+    assert again.control.injection == "parametric" and again.control.refine_steps == 300
+    for a, b in zip(jax.tree_util.tree_leaves(best), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
