@@ -7,14 +7,20 @@ the run's memory and time are estimated (:mod:`jbeam.limits`). Exit statuses:
 * 0 - done;
 * 2 - a user mistake or a configuration that cannot be designed: one line on stderr,
   ``jbeam COMMAND: error: ...``, never a traceback;
+* 3 - ``jbeam design`` / ``jbeam optimize`` ran but certified nothing
+  (:data:`jbeam.certify.EXIT_NOT_CERTIFIED`); the reasons are on stderr;
 * 70 - an internal error (a bug in jbeam): one line, and ``--debug`` shows the traceback;
-* 130 - interrupted (Ctrl-C).
+* 130 - interrupted (Ctrl-C, SIGINT), 143 - terminated (SIGTERM); ``jbeam optimize``
+  first finishes its current step and writes a consistent checkpoint.
+
+Every number a command prints or writes is finite, or the command fails with one line
+(status 2); JSON output is strict (:func:`jbeam.controller.dumps`: ``null`` for a
+non-finite value). A ``wrote ...`` line lists exactly the files written.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -30,6 +36,7 @@ def _enable_x64():
 EXIT_USER = 2
 EXIT_INTERNAL = 70
 EXIT_INTERRUPTED = 130
+EXIT_TERMINATED = 143
 
 _LOADED: dict = {}
 
@@ -37,10 +44,64 @@ _LOADED: dict = {}
 def _load(path):
     """The configuration of ``--config path`` (the paper's without one), loaded once."""
     from jbeam.config import load_config, paper_config
+    from jbeam.errors import ConfigError
 
+    if path is not None and not str(path).strip():
+        raise ConfigError(f"--config {path!r}: an empty file name; give a TOML file, or omit "
+                          "--config for the paper's beam")
     if path not in _LOADED:
-        _LOADED[path] = load_config(path) if path else paper_config()
+        _LOADED[path] = load_config(path) if path is not None else paper_config()
     return _LOADED[path]
+
+
+def _given(path) -> set:
+    """The ``(section, key)`` pairs the ``--config`` file sets (empty without one)."""
+    from jbeam.config import read_config_file
+
+    if path is None:
+        return set()
+    return {(s, k) for s, t in read_config_file(path).items() for k in t}
+
+
+def _dumps(obj, **kwargs) -> str:
+    from jbeam.controller import dumps
+
+    return dumps(obj, **kwargs)
+
+
+def _require_finite(values: dict, keys, what: str, hint: str) -> None:
+    """Refuse to print a non-finite number: one line naming the first one.
+
+    Raises:
+        NonFiniteError: naming ``what``, the key and the ``hint``.
+    """
+    import math
+
+    import numpy as np
+
+    from jbeam.errors import NonFiniteError
+
+    def numbers(v):
+        if isinstance(v, dict):
+            for x in v.values():
+                yield from numbers(x)
+        elif isinstance(v, (list, tuple, np.ndarray)):
+            for x in (v.tolist() if isinstance(v, np.ndarray) else v):
+                yield from numbers(x)
+        elif isinstance(v, (int, float, np.number)) and not isinstance(v, bool):
+            yield float(v)
+
+    for key in keys:
+        for x in numbers(values.get(key)):
+            if not math.isfinite(x):
+                raise NonFiniteError(f"{what}: {key} is not finite ({x}); {hint}")
+
+
+def _wrote(paths) -> None:
+    """The ``wrote ...`` line: every path listed exists."""
+    paths = [Path(p) for p in paths if Path(p).is_file()]
+    if paths:
+        print("wrote " + ", ".join(str(p) for p in paths))
 
 
 _CACHE: dict = {}
@@ -108,14 +169,24 @@ def _cmd_modes(args) -> int:
     omega = np.asarray(full.omega[:k])
     kinds = ["axial" if a else "bending" for a in np.asarray(full.is_axial[:k])]
     freqs = (omega / (2 * np.pi)).tolist()
+    _require_finite({"freqs_hz": freqs}, ["freqs_hz"], "the natural frequencies",
+                    _ILL_POSED)
     if args.json:
-        print(json.dumps({"freqs_hz": freqs, "kinds": kinds, "n_dof": n_dof}))
+        print(_dumps({"freqs_hz": freqs, "kinds": kinds, "n_dof": n_dof}))
     else:
         print(f"{'mode':>4}  {'f [Hz]':>12}  {'omega [rad/s]':>14}  kind")
         for i, (f, w, kind) in enumerate(zip(freqs, omega, kinds), 1):
             print(f"{i:>4}  {f:12.4f}  {w:14.4f}  {kind}")
         print(f"({n_dof} DOFs, {config.beam.n_elements} elements)")
     return 0
+
+
+_ILL_POSED = ("the model is numerically ill-posed for these values - check the [beam], "
+              "[faces], [piezo] and [foam] numbers and their units")
+
+#: numbers ``jbeam design`` prints; each must be finite
+_DESIGN_NUMBERS = ("freqs_hz", "tau", "rho_G", "rho_K", "rho_full_order", "norm_K",
+                   "peak_y", "peak_u_K", "peak_tip_m", "tip_energy", "r0")
 
 
 def _print_design(res: dict) -> None:
@@ -148,32 +219,27 @@ def _cmd_design(args) -> int:
                                       saturate=getattr(args, "saturate", False),
                                       with_certificate=True,
                                       progress=_stage_printer("design"))
-    figures = []
+    _require_finite(res, _DESIGN_NUMBERS, "the design", _ILL_POSED)
+    written = []
     if args.out:
         out = _out_dir(args.out, "results/design")
-        (out / "design.json").write_text(json.dumps(res, indent=1, default=_json_default))
-        write_controller(cd, out / "controller.json")
-        write_plant(cd, out / "plant.npz")
+        (out / "design.json").write_text(_dumps(res, indent=1))
+        written.append(out / "design.json")
+        if cd is not None and cd.K is not None:
+            written += [write_controller(cd, out / "controller.json"),
+                        write_plant(cd, out / "plant.npz")]
         from jbeam.plots import design_figures
 
-        figures = design_figures(res, trajs, out)
+        written += design_figures(res, trajs, out)
     if args.json:
-        print(json.dumps(res, default=_json_default))
+        print(_dumps(res))
     else:
         _print_design(res)
-        if args.out:
-            print(f"wrote {Path(args.out) / 'design.json'}, controller.json, plant.npz, "
-                  + ", ".join(p.name for p in figures))
+        _wrote(written)
     if not res["certified"]:
         print(f"jbeam design: not certified: {'; '.join(res['reasons'])}", file=sys.stderr)
         return EXIT_NOT_CERTIFIED
     return 0
-
-
-def _json_default(o):
-    from jbeam.controller import json_default
-
-    return json_default(o)
 
 
 def _cmd_reproduce(args) -> int:
@@ -199,8 +265,8 @@ def _cmd_sweep(args) -> int:
         if jax.process_index() != 0:      # every process holds the gathered result
             return 0
     if args.json:
-        print(json.dumps({k: res[k] for k in ("n_designs", "compile_s", "designs_per_s",
-                                              "best")}))
+        print(_dumps({k: res[k] for k in ("n_designs", "compile_s", "designs_per_s",
+                                          "best")}))
         return 0
     print(f"{res['n_designs']} designs on {res['n_devices']} device(s): compile "
           f"{res['compile_s']:.1f} s, then {res['designs_per_s']:.0f} designs/s")
@@ -216,6 +282,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_optimize(args) -> int:
+    from jbeam.certify import EXIT_NOT_CERTIFIED
     from jbeam.optimise import OptimiseSettings
     from jbeam.optimize_report import run_optimize
 
@@ -223,7 +290,7 @@ def _cmd_optimize(args) -> int:
                                 seed=args.seed, refine_steps=args.refine_steps)
     out = _out_dir(args.out, "results/optimize")
     summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
-                           exhaustive=not args.no_exhaustive)
+                           exhaustive=not args.no_exhaustive, given=_given(args.config))
     best = summary["best"]
     if summary["stopped"]:
         print(f"stopped early: {summary['stopped']}")
@@ -246,8 +313,14 @@ def _cmd_optimize(args) -> int:
         print(f"exhaustive ({ex['n_layouts']} layouts at the base poles, tau and N): best "
               f"certified loss {ex['best']['loss']:.4g} (actuators {ex['best']['actuators']}, "
               f"sensors {ex['best']['sensors']})")
-    print(f"wrote {out / 'optimize.json'}, {out / 'best.toml'}, figures "
-          f"({summary['seconds']:.0f} s)")
+    print(f"done in {summary['seconds']:.0f} s")
+    _wrote(summary.get("files", []))
+    if not best:
+        reasons = sorted({r for c in summary["candidates"] for r in c.get("reasons", [])})
+        why = "; ".join(reasons) if reasons else (summary["stopped"] or "no candidate reached "
+                                                  "certification")
+        print(f"jbeam optimize: not certified: {why}", file=sys.stderr)
+        return EXIT_NOT_CERTIFIED
     return 0
 
 
@@ -298,6 +371,8 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="output directory (default: results/optimize)")
     p.add_argument("--resume", action="store_true",
                    help="continue from DIR/checkpoint.json + checkpoint.npz")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh, replacing a checkpoint already in DIR")
     p.add_argument("--steps", type=_int_in(1, 100_000), default=100, metavar="S",
                    help="Adam steps of the gradient phase (default 100)")
     p.add_argument("--starts", type=_int_in(1, 4096), default=8, metavar="B",
@@ -385,6 +460,71 @@ def _needs_control_layout(config, what: str) -> None:
     return nu_min
 
 
+def _check_checkpoint_use(args) -> None:
+    """``optimize``: ``--resume`` needs a sound checkpoint in ``--out``; without it (or
+    ``--overwrite``) an existing checkpoint is never replaced.
+
+    Raises:
+        ConfigError: one line naming the file and what to do.
+    """
+    from jbeam.errors import ConfigError
+
+    out = Path(args.out or "results/optimize")
+    if args.resume and args.overwrite:
+        raise ConfigError("--resume and --overwrite: give one (continue the checkpoint, or "
+                          "replace it)")
+    present = [out / n for n in ("checkpoint.json", "checkpoint.npz") if (out / n).exists()]
+    if args.resume:
+        from jbeam.optimise import check_checkpoint_files
+
+        check_checkpoint_files(out)
+    elif present and not args.overwrite:
+        raise ConfigError(f"{present[0]} exists (an earlier run's checkpoint): pass --resume "
+                          "to continue it, --overwrite to replace it, or another --out")
+
+
+def _check_designable(config) -> None:
+    """Refuse a beam on which no retained mode can be designed (before any work), with
+    the reason: none reached by an actuator, none seen by a sensor, all overdamped, or
+    all decaying within tau.
+
+    Raises:
+        ConfigError: one line with the reason and the keys to change.
+    """
+    import numpy as np
+
+    from jbeam.design import FAST_DECAY, coupled_modes
+    from jbeam.errors import ConfigError
+    from jbeam.statespace import build_state_space
+
+    if config.control.designed_modes is not None:
+        return
+    ss = build_state_space(config)
+    reached, seen = coupled_modes(ss)
+    zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
+    tau_min = float(config.control.tau) / 4          # jbeam.objective.default_space
+    slow = zeta * omega * tau_min < -np.log(FAST_DECAY)
+    under = zeta < 1
+    if (reached & seen & under & slow).any():
+        return
+    zs = ", ".join(f"{z:.3g}" for z in zeta)
+    if not reached.any():
+        why = ("no retained mode is reached by an actuator (is [piezo].d15 = "
+               f"{float(config.beam.piezo.d15):g} m/V zero, or the actuators at nodes?)")
+    elif not seen.any():
+        why = "no retained mode is seen by a sensor (check [patches] and [piezo].d15)"
+    elif not (reached & seen).any():
+        why = "no retained mode is both reached by an actuator and seen by a sensor"
+    elif not (reached & seen & under).any():
+        why = (f"every coupled mode is overdamped (damping ratios {zs}); reduce "
+               "[damping].alpha / [damping].beta")
+    else:
+        why = (f"every coupled, underdamped mode decays by {1 / FAST_DECAY:g}x within "
+               f"tau/4 = {tau_min:g} s (damping ratios {zs}): nothing is left to control; "
+               "reduce [damping] or [control].tau")
+    raise ConfigError(f"no mode can be designed: {why}")
+
+
 def _validate(args) -> None:
     """Every argument of ``args`` checked before any work (SPEC §12, issue 12)."""
     import sys as _sys
@@ -417,8 +557,11 @@ def _validate(args) -> None:
                     f"--n-max={n_max}: below the controllability index nu >= ceil(2 "
                     f"n_modes / actuators) = {nu_min}; the search runs N = nu..n_max")
             kw = {"n_max": n_max, "steps": args.steps}
+            _check_checkpoint_use(args)
         if command == "sweep":
             kw = {"n_designs": args.n_designs}
+        if command in ("sweep", "optimize"):
+            _check_designable(config)
     if getattr(args, "out", None):
         _check_out(args.out)
     est = estimate(config, command, **kw)
@@ -455,19 +598,24 @@ def main(argv: list[str] | None = None) -> int:
     from jbeam.errors import JBeamError
 
     prog = f"jbeam {args.command}"
+    restore = _terminate_as_interrupt()
     try:
         _validate(args)
         return args.func(args)
     except JBeamError as exc:
         if args.debug:
             raise
+        if hasattr(exc, "signum"):        # jbeam.optimise.InterruptedRun: checkpoint saved
+            print(f"{prog}: {_one_line(exc)}", file=sys.stderr)
+            return 128 + exc.signum
         print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_USER
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        print(f"{prog}: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
+        signum = getattr(exc, "signum", 2)
+        print(f"{prog}: {'terminated' if signum == 15 else 'interrupted'}", file=sys.stderr)
+        return 128 + signum
     except MemoryError:
         if args.debug:
             raise
@@ -487,6 +635,34 @@ def main(argv: list[str] | None = None) -> int:
               "bug in jbeam - rerun with --debug for the traceback and report it",
               file=sys.stderr)
         return EXIT_INTERNAL
+    finally:
+        restore()
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C's KeyboardInterrupt (so ``jbeam optimize`` saves its
+    checkpoint the same way); ``signum`` gives the exit status 128 + signum."""
+
+    def __init__(self, signum: int = 15):
+        super().__init__(f"signal {signum}")
+        self.signum = signum
+
+
+def _terminate_as_interrupt():
+    """Make SIGTERM behave as Ctrl-C (a :class:`Terminated`, exit 143) while ``main``
+    runs, in the main thread only; returns the function that restores the previous
+    handler."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise Terminated(signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _one_line(exc: BaseException) -> str:

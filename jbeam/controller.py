@@ -23,7 +23,8 @@ import numpy as np
 
 from jbeam.certify import CertifiedDesign
 
-__all__ = ["controller_dict", "write_controller", "write_plant", "load_controller", "json_default"]
+__all__ = ["controller_dict", "write_controller", "write_plant", "load_controller", "json_default",
+           "strict_json", "dumps"]
 
 CONVENTIONS = {
     "law": "y sampled at t = k tau; u(t) = K_blocks[l] @ y(k tau) for t in "
@@ -73,7 +74,7 @@ def controller_dict(cd: CertifiedDesign) -> dict:
 def write_controller(cd: CertifiedDesign, path: str | Path) -> Path:
     """Write ``controller.json``."""
     path = Path(path)
-    path.write_text(json.dumps(controller_dict(cd), indent=1, default=json_default))
+    path.write_text(dumps(controller_dict(cd), indent=1))
     return path
 
 
@@ -106,4 +107,29 @@ def json_default(o):
         return o.item()
     if isinstance(o, np.ndarray):
         return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def strict_json(o):
+    """``o`` as plain JSON data: NumPy scalars and arrays as Python numbers and lists,
+    and every non-finite float (NaN, +-inf) as ``None`` (JSON ``null``)."""
+    if isinstance(o, dict):
+        return {str(k) if not isinstance(k, str) else k: strict_json(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [strict_json(v) for v in o]
+    if isinstance(o, (np.ndarray, np.generic)):
+        return strict_json(o.tolist())
+    if isinstance(o, float):
+        return o if np.isfinite(o) else None
+    if isinstance(o, (str, int, bool)) or o is None:
+        return o
+    return strict_json(json_default(o))
+
+
+def dumps(o, **kwargs) -> str:
+    """The one JSON writer of jbeam's outputs: strict JSON (RFC 8259), so any parser
+    reads it - a non-finite number is written as ``null`` (``allow_nan=False`` proves
+    none is left)."""
+    return json.dumps(strict_json(o), allow_nan=False, **kwargs)

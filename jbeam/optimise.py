@@ -34,6 +34,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -47,7 +48,7 @@ from scipy.optimize import linear_sum_assignment
 from jbeam.certify import CertifiedDesign, certify
 from jbeam.config import Config, Patches
 from jbeam.design import delta_controllability_index
-from jbeam.errors import JBeamError
+from jbeam.errors import ConfigError, JBeamError
 from jbeam.objective import (
     DesignParams,
     DesignSpace,
@@ -126,7 +127,66 @@ class OptimiseSettings:
 
 
 class InterruptedRun(JBeamError):
-    """SIGINT during :func:`optimise`: the checkpoint is written; resume to continue."""
+    """SIGINT or SIGTERM during :func:`optimise`: the checkpoint of the last finished
+    step is written; resume to continue.
+
+    Attributes:
+        signum: the signal (2 = SIGINT, 15 = SIGTERM); the CLI exits with 128 + signum.
+    """
+
+    def __init__(self, message: str, signum: int | None = None):
+        super().__init__(message)
+        if signum is None:          # raised while handling the KeyboardInterrupt
+            signum = getattr(sys.exc_info()[1], "signum", None) or _SIGNALS["signum"]
+        self.signum = int(signum or signal.SIGINT)
+
+
+#: the signal state of the gradient loop (see :class:`_DeferredSignals`)
+_SIGNALS: dict = {"signum": None, "forced": False}
+
+
+class _DeferredSignals:
+    """SIGINT and SIGTERM wait for the end of the gradient step under way.
+
+    While one is alive (the gradient loop of :func:`optimise`, main thread only), the
+    first signal only sets :attr:`pending` (the loop checks it at the step boundary,
+    writes the checkpoint and stops: never a half-updated state); a second one stops
+    at once, and then :func:`_save_checkpoint` keeps the last consistent checkpoint
+    rather than write a half-finished step. :meth:`restore` puts the previous handlers
+    back.
+    """
+
+    def __init__(self, progress: bool = True):
+        import threading
+
+        _SIGNALS.update(signum=None, forced=False)
+        self.progress = progress
+        self.previous = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._handle)
+
+    @property
+    def pending(self) -> bool:
+        return _SIGNALS["signum"] is not None
+
+    def _handle(self, signum, frame):
+        if _SIGNALS["signum"] is None:
+            _SIGNALS["signum"] = signum
+            if self.progress:
+                print("\nstopping after this step to write a consistent checkpoint (again "
+                      "to stop now, keeping the previous checkpoint)", file=sys.stderr,
+                      flush=True)
+            return
+        _SIGNALS["forced"] = True
+        exc = KeyboardInterrupt(f"signal {signum}")
+        exc.signum = _SIGNALS["signum"]
+        raise exc
+
+    def restore(self) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        self.previous = {}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,34 +372,173 @@ def run_hash(base: Config, weights: LossWeights, space: DesignSpace,
 
 
 def _save_checkpoint(out: Path, meta: dict, arrays: dict) -> None:
+    """Write ``checkpoint.npz`` (the arrays, and ``meta`` as ``_meta``) and
+    ``checkpoint.json`` (``meta``), each atomically (a temporary file, fsync, rename).
+
+    Skipped after a forced stop (a second Ctrl-C in mid-step, :class:`_DeferredSignals`):
+    the previous checkpoint, of a finished step, stays."""
+    if _SIGNALS["forced"]:
+        return
     out.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(meta, allow_nan=False)
+    tmpj = out / "checkpoint.json.tmp"
+    with tmpj.open("w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
     tmp = out / "checkpoint.npz.tmp"
     with tmp.open("wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, _meta=np.asarray(text), **arrays)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, out / "checkpoint.npz")
-    tmpj = out / "checkpoint.json.tmp"
-    tmpj.write_text(json.dumps(meta))
     os.replace(tmpj, out / "checkpoint.json")
 
 
-def _load_checkpoint(out: Path, expected_hash: str):
+#: the arrays of a checkpoint besides the parameter leaves p0.., bp0.. and Adam's o0..
+_CHECKPOINT_ARRAYS = {"N": "i", "best_N": "i", "history": "f", "N_hist": "i",
+                      "best_loss": "f", "frozen": "b"}
+
+
+class _Bad(Exception):
+    """What is wrong with a checkpoint (turned into one ConfigError line)."""
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _read_checkpoint(out: Path) -> tuple[dict, dict]:
+    """(meta, arrays) of the checkpoint in ``out``, checked for everything that does not
+    need the run: both files, their formats, the keys, types, shapes, finiteness and
+    the step. Raises :class:`_Bad` naming the file."""
     jpath, npath = out / "checkpoint.json", out / "checkpoint.npz"
-    if not jpath.exists() or not npath.exists():
-        raise JBeamError(f"--resume: no checkpoint in {out} (expected checkpoint.json and "
-                         "checkpoint.npz)")
+    missing = [p.name for p in (jpath, npath) if not p.is_file()]
+    if len(missing) == 2:
+        raise _Bad(f"no checkpoint in {out} (expected checkpoint.json and checkpoint.npz)")
+    if missing:
+        raise _Bad(f"{out / missing[0]} is missing: the checkpoint in {out} is incomplete")
     try:
-        meta = json.loads(jpath.read_text())
+        return _read_checkpoint_files(jpath, npath)
+    except _Bad as exc:
+        raise _Bad(f"corrupt checkpoint: {exc}") from None
+
+
+def _read_checkpoint_files(jpath: Path, npath: Path) -> tuple[dict, dict]:
+    try:
+        meta = json.loads(jpath.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise _Bad(f"{jpath} is not readable JSON ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict):
+        raise _Bad(f"{jpath} must hold a JSON object, not {type(meta).__name__}")
+    for key, ok, what in (("hash", lambda v: isinstance(v, str), "a string"),
+                          ("step", lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+                          ("evaluations", lambda v: _is_int(v) and v >= 0,
+                           "an integer >= 0"),
+                          ("stopped", lambda v: v is None or isinstance(v, str),
+                           "null or a string")):
+        if key not in meta:
+            raise _Bad(f"{jpath} has no key {key!r}")
+        if not ok(meta[key]):
+            raise _Bad(f"{jpath}: {key!r} = {meta[key]!r} must be {what}")
+    try:
         with np.load(npath, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, json.JSONDecodeError) as exc:
-        raise JBeamError(f"--resume: the checkpoint in {out} is corrupt ({exc}); delete it "
-                         "or start without --resume") from None
-    if meta.get("hash") != expected_hash:
-        raise JBeamError(f"--resume: the checkpoint in {out} was written for a different "
-                         "configuration, weights or settings; start without --resume or "
-                         "use another --out")
+    except Exception as exc:  # noqa: BLE001 - zipfile, zlib, numpy: all "unreadable"
+        raise _Bad(f"{npath} is not a readable .npz archive ({type(exc).__name__}: "
+                   f"{' '.join(str(exc).split())})") from None
+    embedded = arrays.pop("_meta", None)
+    if embedded is not None and str(embedded) != json.dumps(meta, allow_nan=False):
+        raise _Bad(f"{jpath} does not match {npath.name} (edited by hand, or the two were "
+                   "written by different steps)")
+    for name, kind in _CHECKPOINT_ARRAYS.items():
+        if name not in arrays:
+            raise _Bad(f"{npath} has no array {name!r}")
+        if arrays[name].dtype.kind != kind and not (kind == "i" and
+                                                    arrays[name].dtype.kind == "u"):
+            raise _Bad(f"{npath}: array {name!r} has dtype {arrays[name].dtype}, expected "
+                       f"{ {'i': 'integers', 'f': 'floats', 'b': 'booleans'}[kind] }")
+    hist = arrays["history"]
+    if hist.ndim != 2:
+        raise _Bad(f"{npath}: 'history' has shape {hist.shape}, expected (starts, steps)")
+    S, T = hist.shape
+    for name in ("N", "best_N", "best_loss", "frozen"):
+        if arrays[name].shape != (S,):
+            raise _Bad(f"{npath}: {name!r} has shape {arrays[name].shape}, expected ({S},) "
+                       "(one per start)")
+    if arrays["N_hist"].shape != (S, T):
+        raise _Bad(f"{npath}: 'N_hist' has shape {arrays['N_hist'].shape}, expected "
+                   f"({S}, {T})")
+    if meta["step"] > T:
+        raise _Bad(f"{jpath}: 'step' = {meta['step']} exceeds the {T} steps of the run")
+    for prefix in ("p", "bp", "o"):
+        names = sorted((k for k in arrays if k.startswith(prefix) and k[len(prefix):]
+                        .isdigit()), key=lambda k: int(k[len(prefix):]))
+        if [int(k[len(prefix):]) for k in names] != list(range(len(names))) or not names:
+            raise _Bad(f"{npath}: the arrays {prefix}0, {prefix}1, ... are missing or not "
+                       "numbered in sequence")
+        for k in names:
+            a = arrays[k]
+            if a.dtype.kind not in "fiub":
+                raise _Bad(f"{npath}: array {k!r} has dtype {a.dtype}, expected numbers")
+            if not np.all(np.isfinite(a)):
+                raise _Bad(f"{npath}: array {k!r} has non-finite entries (NaN or inf)")
+            if prefix != "o" and (a.ndim < 1 or a.shape[0] != S):
+                raise _Bad(f"{npath}: array {k!r} has shape {a.shape}, expected {S} starts "
+                           "first")
+    return meta, arrays
+
+
+def check_checkpoint_files(out: str | Path) -> None:
+    """Check the checkpoint in ``out`` as far as that is possible without the run (CLI
+    ``--resume``, before any work).
+
+    Raises:
+        ConfigError: one line naming the file and what is wrong with it.
+    """
+    try:
+        _read_checkpoint(Path(out))
+    except _Bad as exc:
+        raise ConfigError(f"--resume: {exc}; delete it (or pass --overwrite) to start "
+                          "afresh") from None
+
+
+def _load_checkpoint(out: Path, expected_hash: str, *, like: dict | None = None,
+                     starts: int | None = None, steps: int | None = None):
+    """(meta, arrays) of the checkpoint in ``out``, checked (:func:`_read_checkpoint`),
+    of this run (``expected_hash``) and, when given, of its shapes: ``like`` maps the
+    prefixes "p", "bp", "o" to the pytrees whose leaves the arrays restore, ``starts``
+    and ``steps`` are the run's.
+
+    Raises:
+        ConfigError: one line naming the file and what is wrong.
+    """
+    out = Path(out)
+    try:
+        meta, arrays = _read_checkpoint(out)
+        npath = out / "checkpoint.npz"
+        if meta["hash"] != expected_hash:
+            raise _Bad(f"the checkpoint in {out} was written for a different "
+                       "configuration, weights or settings; start without --resume or use "
+                       "another --out")
+        S, T = arrays["history"].shape
+        if starts is not None and S != starts:
+            raise _Bad(f"{npath} holds {S} starts; this run has {starts}")
+        if steps is not None and T != steps:
+            raise _Bad(f"{npath} holds {T} steps; this run has {steps}")
+        for prefix, tree in (like or {}).items():
+            leaves = jax.tree_util.tree_leaves(tree)
+            names = [k for k in arrays if k.startswith(prefix) and k[len(prefix):].isdigit()]
+            if len(names) != len(leaves):
+                raise _Bad(f"{npath} has {len(names)} arrays {prefix}0.., expected "
+                           f"{len(leaves)}")
+            for i, leaf in enumerate(leaves):
+                a = arrays[f"{prefix}{i}"]
+                if a.shape != np.shape(leaf):
+                    raise _Bad(f"{npath}: array '{prefix}{i}' has shape {a.shape}, "
+                               f"expected {np.shape(leaf)}")
+    except _Bad as exc:
+        raise ConfigError(f"--resume: {exc}") from None
     return meta, arrays
 
 
@@ -411,7 +610,9 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     if resume:
         if out is None:
             raise JBeamError("--resume needs an output directory with a checkpoint")
-        meta, arrays = _load_checkpoint(out, h)
+        meta, arrays = _load_checkpoint(out, h, like={"p": params, "bp": params,
+                                                      "o": opt_state}, starts=S,
+                                        steps=settings.steps)
         unflat = lambda tree, prefix: jax.tree_util.tree_unflatten(
             jax.tree_util.tree_structure(tree),
             [jnp.asarray(arrays[f"{prefix}{i}"])
@@ -436,6 +637,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
 
     evaluate = batch_loss(base, weights, space, settings.block)
     done_here = 0
+    signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
     try:
         while step < settings.steps and stopped is None:
             frac = step / max(settings.steps - 1, 1)
@@ -478,7 +680,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
                 _bar(step, settings.steps, float(np.nanmin(np.where(frozen, np.nan, loss))), t0)
             if step % settings.checkpoint_every == 0:
                 checkpoint()
-            if _stop_after is not None and done_here >= _stop_after:
+            if (_stop_after is not None and done_here >= _stop_after) or signals.pending:
                 checkpoint()
                 raise KeyboardInterrupt
     except KeyboardInterrupt:
@@ -490,6 +692,8 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
                              if out is not None else
                              f"interrupted at step {step}/{settings.steps} (no --out: "
                              "nothing saved)") from None
+    finally:
+        signals.restore()
     checkpoint()
     if progress:
         print(file=sys.stderr)

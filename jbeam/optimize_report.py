@@ -9,7 +9,6 @@ figures (history, layouts, the final design's response).
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from jbeam.certify import certify
 from jbeam.config import Config, show_config
-from jbeam.controller import controller_dict, json_default
+from jbeam.controller import controller_dict, dumps
 from jbeam.optimise import (
     OptimiseSettings,
     element_sized,
@@ -27,7 +26,7 @@ from jbeam.optimise import (
 )
 from jbeam.references import lqr_bound
 
-__all__ = ["run_optimize"]
+__all__ = ["run_optimize", "best_toml", "OPTIMISED_KEYS"]
 
 
 def _best_dict(cd, res) -> dict:
@@ -43,9 +42,12 @@ def _best_dict(cd, res) -> dict:
 
 
 def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None = None,
-                 resume: bool = False, exhaustive: bool = True, progress: bool = True) -> dict:
+                 resume: bool = False, exhaustive: bool = True, progress: bool = True,
+                 given=frozenset()) -> dict:
     """Run :func:`jbeam.optimise.optimise` and write its outputs to ``out``; returns the
-    summary written to ``optimize.json``."""
+    summary written to ``optimize.json``, plus ``"files"``: the paths written (each
+    exists). ``given``: the ``(section, key)`` pairs the input file set (the provenance
+    labels of ``best.toml``)."""
     settings = settings or OptimiseSettings()
     from jbeam.evaluate import closed_loop_results
     from jbeam.plots import plot_layout, plot_time_response
@@ -99,13 +101,53 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
             "certified_top": certified,
             "best": min(ok, key=lambda c: c["loss"]) if ok else None}
     summary["seconds"] = time.perf_counter() - t0
-    (out / "optimize.json").write_text(json.dumps(summary, indent=1, default=json_default))
+    (out / "optimize.json").write_text(dumps(summary, indent=1))
+    files = [out / "optimize.json"]
+    if res.best is None:          # an earlier run's, which this one would seem to have written
+        for stale in ("best.toml", "optimize_response.png"):
+            (out / stale).unlink(missing_ok=True)
     if res.best is not None:
         best_cfg = dataclasses.replace(res.best.config, control=dataclasses.replace(
             res.best.config.control, tip_reference=float(res.weights.tip_reference)))
-        (out / "best.toml").write_text(show_config(best_cfg, exact=True))
-    _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results)
+        (out / "best.toml").write_text(best_toml(best_cfg, given))
+        files.append(out / "best.toml")
+    files += _figures(base, res, summary, out, plot_layout, plot_time_response,
+                      closed_loop_results)
+    summary["files"] = [f for f in files if f.is_file()]     # not in optimize.json
     return summary
+
+
+#: keys ``jbeam optimize`` chooses: its design variables (patch centres and the cells
+#: they are, tau, N, the injection poles) and the route and reference of the design it
+#: certified (parametric injection, the LQ refinement, the tip-energy reference, the
+#: designed modes of its design space)
+OPTIMISED_KEYS = frozenset({
+    ("patches", "actuator_centres"), ("patches", "sensor_centres"),
+    ("patches", "actuators"), ("patches", "sensors"), ("patches", "layout_elements"),
+    ("control", "tau"), ("control", "N"), ("control", "target_damping"),
+    ("control", "frequency_ratio"), ("control", "injection"), ("control", "refine_steps"),
+    ("control", "tip_reference"), ("control", "designed_modes")})
+
+#: the provenance labels of ``best.toml``
+OPTIMISED, FROM_INPUT, DEFAULT = "optimised", "from the input config", "default"
+
+
+def best_toml(config: Config, given=frozenset()) -> str:
+    """``best.toml``: :func:`~jbeam.config.show_config` of the certified design, every
+    key labelled "(optimised)" (:data:`OPTIMISED_KEYS`), "(from the input config)" (a key
+    ``given`` - ``(section, key)`` pairs of the input file - set) or "(default)"."""
+    given = set(given)
+    if ("faces", "poisson") in given:        # shear_modulus is written from it
+        given.add(("faces", "shear_modulus"))
+    sources = {}
+    for section, key in OPTIMISED_KEYS | given:
+        sources[(section, key)] = OPTIMISED if (section, key) in OPTIMISED_KEYS else FROM_INPUT
+    head = ("# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds "
+            "it.\n# (optimised) = chosen by jbeam optimize: a design variable, or the route "
+            "and\n# reference of the certified design (injection, refine_steps, tip_reference, "
+            "designed_modes);\n# (from the input config) = as your --config file gave it; "
+            "(default) = jbeam's default.\n")
+    return head + show_config(config, exact=True, sources=sources)
 
 
 def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
@@ -138,6 +180,7 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(out / "optimize_history.png", dpi=130)
     plt.close(fig)
+    written = [out / "optimize_history.png"]
     lp = float(base.patches.length)
     layouts = {"base": (np.atleast_1d(np.asarray(base.patches.actuator_centres)),
                         np.atleast_1d(np.asarray(base.patches.sensor_centres)))}
@@ -150,6 +193,7 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                                       (np.asarray(ex["best"]["sensors"]) - 0.5) * l)
     plot_layout(float(base.beam.length), base.beam.n_elements, layouts,
                 out / "optimize_layout.png", lp)
+    written.append(out / "optimize_layout.png")
     if res.best is not None:
         d = res.best.proposed_design()
         _, trajs = closed_loop_results(d, r0=float(res.weights.r0), n_periods=min(
@@ -161,3 +205,5 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                            t_split=0.03, voltage_limit=float(res.weights.voltage_limit),
                            title=f"optimised design, {float(res.weights.r0):g} N s tip "
                            "impulse ([disturbance].impulse)")
+        written.append(out / "optimize_response.png")
+    return written
