@@ -499,8 +499,9 @@ def check_checkpoint_files(out: str | Path) -> None:
     try:
         _read_checkpoint(Path(out))
     except _Bad as exc:
-        raise ConfigError(f"--resume: {exc}; delete it (or pass --overwrite) to start "
-                          "afresh") from None
+        what = "start without --resume" if str(exc).startswith("no checkpoint") else \
+            "delete it (or pass --overwrite) to start afresh"
+        raise ConfigError(f"--resume: {exc}; {what}") from None
 
 
 def _load_checkpoint(out: Path, expected_hash: str, *, like: dict | None = None,

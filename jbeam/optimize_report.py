@@ -68,7 +68,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
         "history": res.history.tolist(), "N_history": res.N_history.tolist(),
         "winner": res.winner, "nu": res.nu, "evaluations": res.evaluations,
         "stopped": res.stopped, "settings": dataclasses.asdict(res.settings),
-        "weights": {k: (v if isinstance(v, int) else float(v))
+        "weights": {k: (v if isinstance(v, (int, str)) else float(v))
                     for k, v in dataclasses.asdict(res.weights).items()},
         "design_space": {"tau_min_s": float(res.space.tau_min),
                          "tau_max_s": float(res.space.tau_max),

@@ -1,17 +1,22 @@
-"""Bad inputs through the real CLI, table-driven (issue 12): one line, the right status.
+"""Bad inputs through the real CLI, table-driven (issues 12, 19): one line, the right status.
 
 Every case runs ``jbeam.cli.main([...])`` in ONE fresh subprocess (so the CLI starts as
 on a user's machine, with its own JAX configuration), which reports each case's exit
 status, stderr and stdout as JSON. The reference is the table itself: the exit status,
 a pattern the one-line message must match, and no traceback. The memory check is made
-deterministic by giving the runner 16 GB of "available" memory.
+deterministic by giving the runner 16 GB of "available" memory. Checkpoint cases
+(``CKPT:<how>``) spoil a structurally sound checkpoint and check it is left unchanged.
+The tests after the table run ``main`` in-process (a planted optimiser for the exit
+statuses and the ``wrote`` line) and the real optimiser for a signal in mid-step.
 """
 
 import json
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 GOOD = 0
@@ -99,6 +104,64 @@ CASES = [
     ("no command", [], None, USER, r"required: COMMAND|arguments are required"),
     ("config show", ["config", "--show", "--config", "{cfg}"],
      "[beam]\nn_elements = 16\n", GOOD, r"^$"),
+    # issue 19: unit slips, non-finite answers, empty names, a BOM, undesignable beams
+    ("d15 in pm/V", ["design", "--config", "{cfg}"], "[piezo]\nd15 = 741\n", USER,
+     r"\[piezo\]\.d15=741 m/V is implausible: the plausible range is 1e-13\.\.1e-07 m/V "
+     r".*did you mean 7\.41e-10 m/V"),
+    ("width in mm", ["modes", "--config", "{cfg}"], "[beam]\nwidth = 20\n", USER,
+     r"\[beam\]\.width=20 m is implausible.*did you mean 0\.02 m"),
+    ("shear correction 1e-300", ["modes", "--json", "--config", "{cfg}"],
+     "[beam]\nshear_correction = 1e-300\n", USER,
+     r"\[beam\]\.shear_correction=1e-300 is implausible"),
+    ("width 1e300", ["modes", "--json", "--config", "{cfg}"], "[beam]\nwidth = 1e300\n", USER,
+     r"\[beam\]\.width=1e\+300 m is implausible"),
+    ("impulse 1e-300", ["design", "--json", "--config", "{cfg}"],
+     "[disturbance]\nimpulse = 1e-300\n", USER, r"\[disturbance\]\.impulse=1e-300 N s is "
+     r"implausible"),
+    ("voltage limit 1e300", ["design", "--config", "{cfg}"],
+     "[actuators]\nvoltage_limit = 1e300\n", USER,
+     r"\[actuators\]\.voltage_limit=1e\+300 V is implausible"),
+    ("empty config name", ["modes", "--config", ""], None, USER,
+     r"--config '': an empty file name; give a TOML file, or omit --config"),
+    ("config with a BOM", ["config", "--show", "--config", "{cfg}"],
+     "\ufeff[beam]\nn_elements = 16\n", GOOD, r"^$"),
+    ("d15 = 0 (optimize)", ["optimize", "--config", "{cfg}", "--out", "{tmp}/nd"],
+     "[piezo]\nd15 = 0.0\n", USER,
+     r"no mode can be designed: no retained mode is reached by an actuator"),
+    ("d15 = 0 (sweep)", ["sweep", "--config", "{cfg}", "--n-designs", "4"],
+     "[piezo]\nd15 = 0.0\n", USER,
+     r"no mode can be designed: no retained mode is reached by an actuator"),
+    ("beta = 1 (optimize)", ["optimize", "--config", "{cfg}", "--out", "{tmp}/od"],
+     "[damping]\nbeta = 1.0\n", USER, r"no mode can be designed: every coupled mode is "
+     r"overdamped|no mode can be designed: every coupled, underdamped mode decays"),
+    # checkpoints of jbeam optimize (CKPT:<how the valid one is spoilt>, written to {ck})
+    ("checkpoint exists", ["optimize", "--out", "{ck}"], "CKPT:valid", USER,
+     r"ck\d+/checkpoint\.json exists \(an earlier run's checkpoint\): pass --resume to "
+     r"continue it, --overwrite to replace it"),
+    ("resume and overwrite", ["optimize", "--resume", "--overwrite", "--out", "{ck}"],
+     "CKPT:valid", USER, r"--resume and --overwrite: give one"),
+    ("resume, no checkpoint", ["optimize", "--resume", "--out", "{tmp}/empty"], None, USER,
+     r"--resume: no checkpoint in .*empty"),
+    ("checkpoint json is a list", ["optimize", "--resume", "--out", "{ck}"], "CKPT:list",
+     USER, r"corrupt checkpoint: .*checkpoint\.json must hold a JSON object, not list"),
+    ("checkpoint key missing", ["optimize", "--resume", "--out", "{ck}"], "CKPT:nokey",
+     USER, r"checkpoint\.json has no key 'evaluations'"),
+    ("checkpoint wrong type", ["optimize", "--resume", "--out", "{ck}"], "CKPT:type",
+     USER, r"checkpoint\.json: 'step' = '1' must be an integer >= 0"),
+    ("checkpoint step -5", ["optimize", "--resume", "--out", "{ck}"], "CKPT:negative",
+     USER, r"'step' = -5 must be an integer >= 0"),
+    ("checkpoint edited by hand", ["optimize", "--resume", "--out", "{ck}"], "CKPT:edited",
+     USER, r"checkpoint\.json does not match checkpoint\.npz"),
+    ("checkpoint npz truncated", ["optimize", "--resume", "--out", "{ck}"], "CKPT:truncate",
+     USER, r"checkpoint\.npz is not a readable \.npz archive"),
+    ("checkpoint npz bit-flipped", ["optimize", "--resume", "--out", "{ck}"], "CKPT:flip",
+     USER, r"checkpoint\.npz is not a readable \.npz archive"),
+    ("checkpoint NaN parameters", ["optimize", "--resume", "--out", "{ck}"], "CKPT:nan",
+     USER, r"array 'p0' has non-finite entries"),
+    ("checkpoint wrong shape", ["optimize", "--resume", "--out", "{ck}"], "CKPT:shape",
+     USER, r"'N' has shape \(3,\), expected \(1,\)"),
+    ("checkpoint npz missing", ["optimize", "--resume", "--out", "{ck}"], "CKPT:nonpz",
+     USER, r"checkpoint\.npz is missing: the checkpoint in .* is incomplete"),
     ("internal error", ["modes"], "BUG", INTERNAL,
      r"internal error \(ZeroDivisionError: planted\); this is a bug in jbeam - rerun with "
      r"--debug"),
@@ -130,23 +193,68 @@ RUNNER = textwrap.dedent('''
 ''')
 
 
+def write_checkpoint(out, how="valid"):
+    """A structurally sound checkpoint (1 start, 2 steps) in ``out``, then spoilt ``how``;
+    returns {file name: bytes} as written."""
+    import numpy as np
+
+    from jbeam.optimise import _save_checkpoint
+
+    meta = {"hash": "h", "step": 1, "evaluations": 1, "stopped": None}
+    arrays = {"N": np.array([3]), "best_N": np.array([3]),
+              "history": np.array([[1.0, np.nan]]), "N_hist": np.array([[3, 0]]),
+              "best_loss": np.array([1.0]), "frozen": np.array([False]),
+              "p0": np.zeros((1, 2)), "bp0": np.zeros((1, 2)), "o0": np.zeros((1, 2))}
+    if how == "nan":
+        arrays["p0"] = np.array([[0.0, np.nan]])
+    if how == "shape":
+        arrays["N"] = np.array([3, 3, 3])
+    _save_checkpoint(out, meta, arrays)
+    j, z = out / "checkpoint.json", out / "checkpoint.npz"
+    spoil = {"list": lambda: j.write_text("[]"),
+             "nokey": lambda: j.write_text(json.dumps({k: v for k, v in meta.items()
+                                                       if k != "evaluations"})),
+             "type": lambda: j.write_text(json.dumps(dict(meta, step="1"))),
+             "negative": lambda: j.write_text(json.dumps(dict(meta, step=-5))),
+             "edited": lambda: j.write_text(json.dumps(dict(meta, step=2))),
+             "truncate": lambda: z.write_bytes(z.read_bytes()[:200]),
+             "flip": lambda: z.write_bytes(_flip(z.read_bytes())),
+             "nonpz": lambda: z.unlink()}
+    spoil.get(how, lambda: None)()
+    return {p.name: p.read_bytes() for p in (j, z) if p.exists()}
+
+
+def _flip(data: bytes) -> bytes:
+    """One bit flipped in the stored data of the first array (past its local header)."""
+    b = bytearray(data)
+    b[len(b) // 3] ^= 0x10
+    return bytes(b)
+
+
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bad")
     (tmp / "plain.txt").write_text("not a directory")
     (tmp / "binary.toml").write_bytes(bytes(range(256)))
-    calls = []
-    for k, (_, argv, toml, _, _) in enumerate(CASES):
-        cfg = tmp / f"case{k}.toml"
-        if toml not in (None, "BUG"):
-            cfg.write_text(toml)
+    calls, before = [], {}
+    for k, (name, argv, toml, _, _) in enumerate(CASES):
+        cfg, ck = tmp / f"case{k}.toml", tmp / f"ck{k}"
+        if toml is not None and toml.startswith("CKPT:"):
+            before[name] = (ck, write_checkpoint(ck, toml[5:]))
+        elif toml not in (None, "BUG"):
+            cfg.write_text(toml, encoding="utf-8")
         fill = {"tmp": str(tmp), "file": str(tmp / "plain.txt"),
-                "binary": str(tmp / "binary.toml"), "cfg": str(cfg)}
+                "binary": str(tmp / "binary.toml"), "cfg": str(cfg), "ck": str(ck)}
         calls.append(([a.format(**fill) for a in argv], toml == "BUG"))
     proc = subprocess.run([sys.executable, "-c", RUNNER, json.dumps(calls)],
                           capture_output=True, text=True, timeout=600, cwd=tmp)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return dict(zip([c[0] for c in CASES], json.loads(proc.stdout)))
+    out = dict(zip([c[0] for c in CASES], json.loads(proc.stdout)))
+    for name, (ck, files) in before.items():     # nothing overwritten
+        out[name]["unchanged"] = all((ck / f).read_bytes() == b for f, b in files.items()) \
+            and sorted(p.name for p in ck.iterdir() if not p.name.startswith(".")) == \
+            sorted(files)
+    return out
 
 
 @pytest.mark.parametrize("name, argv, toml, status, pattern", CASES,
@@ -167,6 +275,9 @@ def test_bad_input(results, name, argv, toml, status, pattern):
     assert len(err.strip().splitlines()) == 1, err      # one line
     assert err.startswith("jbeam"), err                 # names the command
     assert re.search(pattern, err), err
+    assert got.get("unchanged", True), "a checkpoint was changed"
+    if "--json" in argv:
+        assert got["stdout"] == "", got["stdout"]       # nothing half-printed
 
 
 def test_config_show_is_the_effective_configuration(results):
@@ -192,3 +303,145 @@ def test_estimates_grow_with_the_sizes():
     check_estimate(big, memory=16e9)
     with pytest.raises(ValueError, match="too large for this machine"):
         check_estimate(estimate(paper, "sweep", n_designs=100_000_000), memory=16e9)
+
+
+def test_a_checkpoint_of_another_run_shape_is_refused(tmp_path):
+    """The checks that need the run: its hash, starts, steps and the parameter shapes
+    (a hand-edited checkpoint with the right hash but wrong-shape arrays)."""
+    import numpy as np
+
+    from jbeam.errors import ConfigError
+    from jbeam.optimise import _load_checkpoint
+
+    write_checkpoint(tmp_path)
+    like = {"p": [np.zeros((1, 2))], "bp": [np.zeros((1, 2))], "o": [np.zeros((1, 2))]}
+    meta, arrays = _load_checkpoint(tmp_path, "h", like=like, starts=1, steps=2)
+    assert meta["step"] == 1 and arrays["p0"].shape == (1, 2) and "_meta" not in arrays
+    with pytest.raises(ConfigError, match=r"array 'p0' has shape \(1, 2\), expected \(1, 3\)"):
+        _load_checkpoint(tmp_path, "h", like=dict(like, p=[np.zeros((1, 3))]), starts=1,
+                         steps=2)
+    with pytest.raises(ConfigError, match=r"holds 1 starts; this run has 2"):
+        _load_checkpoint(tmp_path, "h", like=like, starts=2, steps=2)
+    with pytest.raises(ConfigError, match=r"has 1 arrays o0\.\., expected 2"):
+        _load_checkpoint(tmp_path, "h", like=dict(like, o=[np.zeros((1, 2))] * 2),
+                         starts=1, steps=2)
+    with pytest.raises(ConfigError, match="different configuration"):
+        _load_checkpoint(tmp_path, "other", like=like, starts=1, steps=2)
+
+
+def _tiny_result(base, history):
+    from jbeam.objective import DesignSpace, LossWeights
+    from jbeam.optimise import OptimiseResult, OptimiseSettings
+
+    tau = float(base.control.tau)
+    return OptimiseResult(
+        best=None, candidates=[], history=history, N_history=np.full(history.shape, 10),
+        winner=None, space=DesignSpace(tau_min=tau / 4, tau_max=2 * tau, n_max=10),
+        weights=LossWeights(), settings=OptimiseSettings(starts=1, steps=2), nu=3,
+        evaluations=2, stopped=None, seconds=0.1)
+
+
+def test_optimize_that_certifies_nothing_exits_3_and_lists_only_real_files(
+        tmp_path, monkeypatch, capsys):
+    """jbeam optimize with an optimiser that certifies nothing (planted): exit 3, the
+    reasons on stderr, every path of the 'wrote' line exists, a stale best.toml of an
+    earlier run is removed rather than left to pass as this run's, and optimize.json is
+    strict JSON (a NaN in the history is null)."""
+    import jbeam.optimize_report as rep
+    from jbeam.certify import EXIT_NOT_CERTIFIED
+    from jbeam.cli import main
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "best.toml").write_text("# an earlier run's\n")
+    monkeypatch.setattr(rep, "optimise", lambda base, **kw: _tiny_result(
+        base, np.array([[2.0, np.nan]])))
+    status = main(["optimize", "--out", str(out), "--steps", "2", "--starts", "1",
+                   "--no-exhaustive"])
+    captured = capsys.readouterr()
+    assert status == EXIT_NOT_CERTIFIED, captured
+    assert "jbeam optimize: not certified" in captured.err
+    wrote = [line for line in captured.out.splitlines() if line.startswith("wrote ")]
+    assert len(wrote) == 1, captured.out
+    paths = [p.strip() for p in wrote[0][len("wrote "):].split(",")]
+    assert paths and all(Path(p).is_file() for p in paths), paths
+    assert str(out / "optimize.json") in paths
+    assert not (out / "best.toml").exists() and not (out / "optimize_response.png").exists()
+    text = (out / "optimize.json").read_text()
+    data = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON {c}"))
+    assert data["history"] == [[2.0, None]]
+
+
+def test_signals_give_130_and_143(tmp_path, monkeypatch, capsys):
+    """Ctrl-C and SIGTERM through the real CLI: SIGTERM is raised like Ctrl-C (so the
+    optimiser saves its checkpoint) and exits 143; an interrupted run exits 130 and
+    says how to resume."""
+    import os
+    import signal
+    import time
+
+    import jbeam.optimize_report as rep
+    from jbeam.cli import main
+    from jbeam.optimise import InterruptedRun
+
+    def terminated(base, **kw):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)           # the handler raises before this ends
+        raise AssertionError("SIGTERM was not delivered")
+
+    def interrupted(base, **kw):
+        raise InterruptedRun("interrupted at step 1/2; the checkpoint is in x; rerun the "
+                             "same command with --resume to continue", signum=signal.SIGINT)
+
+    argv = ["optimize", "--steps", "2", "--starts", "1", "--no-exhaustive", "--out"]
+    monkeypatch.setattr(rep, "optimise", terminated)
+    assert main(argv + [str(tmp_path / "a")]) == 143
+    assert "jbeam optimize: terminated" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL   # restored
+    monkeypatch.setattr(rep, "optimise", interrupted)
+    assert main(argv + [str(tmp_path / "b")]) == 130
+    assert "--resume" in capsys.readouterr().err
+
+
+def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp_path,
+                                                                             monkeypatch):
+    """Reference: an uninterrupted run. SIGINT or SIGTERM delivered inside a step (in
+    the loss evaluation of step 2, and among the N +- 1 trials after step 4) stops the
+    run at the end of that step with InterruptedRun(signum); the checkpoint is of that
+    finished step, and resuming reaches the uninterrupted history exactly."""
+    import os
+    import signal
+
+    import jbeam.optimise as opt
+    from jbeam.config import paper_config
+
+    base = paper_config()
+    s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
+                             checkpoint_every=2, n_every=4)
+    straight = opt.optimise(base, settings=s, progress=False)
+    real = opt.batch_loss
+    for k, (signum, at_call) in enumerate([(signal.SIGINT, 2), (signal.SIGTERM, 6)]):
+        calls = []
+
+        def counting(*a, **kw):
+            f = real(*a, **kw)
+
+            def g(*args, **kws):
+                calls.append(1)
+                if len(calls) == at_call:
+                    os.kill(os.getpid(), signum)
+                return f(*args, **kws)
+            return g
+
+        monkeypatch.setattr(opt, "batch_loss", counting)
+        out = tmp_path / f"run{k}"
+        with pytest.raises(opt.InterruptedRun) as info:
+            opt.optimise(base, settings=s, out=out, progress=False)
+        assert info.value.signum == signum
+        step = json.loads((out / "checkpoint.json").read_text())["step"]
+        assert 1 <= step <= s.steps and np.isnan(np.load(out / "checkpoint.npz")[
+            "history"][:, step:]).all()
+        monkeypatch.setattr(opt, "batch_loss", real)
+        resumed = opt.optimise(base, settings=s, out=out, resume=True, progress=False)
+        np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
