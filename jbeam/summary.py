@@ -89,9 +89,10 @@ def next_steps(reason: str, res: dict) -> list[str]:
             tips.append(f"this gain stays within {limit:g} V up to a "
                         f"{limit / peak * r0:.2g} N s tip impulse (the loop is linear)")
         if "full-order" in reason:
-            tips.append("on the full-order model the unfiltered strain-rate sensors read "
-                        "every FE mode: model the tap's duration ([disturbance].duration) "
-                        "or a charge amplifier ([electronics].amplifier = \"charge\")")
+            tips.append("the full-order loop also feels the modes the design model leaves "
+                        "out: retain more ([model].n_modes), model the tap's duration "
+                        "([disturbance].duration), or read strain, not strain rate "
+                        "([electronics].amplifier = \"charge\")")
         tips.append("raise [actuators].voltage_limit only if the amplifier and the patches "
                     "take it")
         return tips
@@ -218,20 +219,30 @@ def design_summary(res: dict) -> list[str]:
     for k, v in other.items():                  # numbers the certificate gains later
         add(f"{k:<16} {_value(v)}")
     add("")
-    add(f"{'case':<22}{'peak tip':>12}{'tip settling':>26}{'tip energy [m^2 s]':>20}"
-        f"{'peak |u|':>12}")
+    add(f"{'case':<20}{'peak tip':>10}{'t >= tau':>10}{'tip settling':>25}"
+        f"{'tip energy [m^2 s]':>20}{'peak |u|':>10}")
     rows = (("open loop", "open", None),
             ("G (ideal injection)", "G", None),
             ("K (POF)", "K", max(res["peak_u_K"])))
     for label, case, pu in rows:
         t = tip[case]
         energy = "n/a" if t["energy_m2s"] is None else f"{t['energy_m2s']:.4g}"
-        add(f"{label:<22}{format_length(t['peak_m']):>12}"
-            f"{_seconds(t['settle_s'], horizon):>26}{energy:>20}"
-            f"{(format_voltage(pu) if pu is not None else '-'):>12}")
-    add(f"rows: the tap on a sampling instant, simulated for {horizon:.3g} s; tip settling = "
-        "when |w_tip| enters a 2 % band of its own peak and stays in it (through the last "
-        "5 % of the horizon); G = the ideal injection held over each tau (exact at k tau)")
+        add(f"{label:<20}{format_length(t['peak_m']):>10}"
+            f"{format_length(t.get('peak_after_tau_m')):>10}"
+            f"{_seconds(t['settle_s'], horizon):>25}{energy:>20}"
+            f"{(format_voltage(pu) if pu is not None else '-'):>10}")
+    peaks = [tip[c]["peak_m"] for c in ("open", "G", "K")]
+    when = tip["open"].get("peak_time_s")
+    if (None not in peaks and max(peaks) > 0 and (max(peaks) - min(peaks)) <= 1e-3 * max(peaks)
+            and when is not None and when < res["tau"]):
+        add(f"note: the peak tip comes at t = {when * 1e3:.3g} ms, before the first sample "
+            f"after the tap can act (tau = {res['tau'] * 1e3:.4g} ms): it is the same with "
+            "and without control; the t >= tau peak, the energy and the settling rank the "
+            "cases")
+    add(f"rows: the tap on a sampling instant, simulated for {horizon:.3g} s; t >= tau = the "
+        "peak from the first sample after the tap; tip settling = when |w_tip| enters a 2 % "
+        "band of its own peak and stays in it (through the last 5 % of the horizon); G = the "
+        "ideal injection held over each tau (exact at k tau)")
     add("")
     if res["certified"]:
         add("certified        yes: stable on the reduced and the full-order model, peak "
