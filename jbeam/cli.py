@@ -265,19 +265,24 @@ def _cmd_sweep(args) -> int:
         if jax.process_index() != 0:      # every process holds the gathered result
             return 0
     if args.json:
-        print(_dumps({k: res[k] for k in ("n_designs", "compile_s", "designs_per_s",
-                                          "best")}))
+        print(_dumps({k: res[k] for k in ("n_designs", "n_feasible", "tau_s",
+                                          "voltage_limit_V", "compile_s", "designs_per_s",
+                                          "best", "top")}))
         return 0
-    print(f"{res['n_designs']} designs on {res['n_devices']} device(s): compile "
-          f"{res['compile_s']:.1f} s, then {res['designs_per_s']:.0f} designs/s")
+    print(f"{res['n_designs']} designs at tau = {res['tau_s'] * 1e3:g} ms on "
+          f"{res['n_devices']} device(s): compile {res['compile_s']:.1f} s, then "
+          f"{res['designs_per_s']:.0f} designs/s; {res['n_feasible']} of "
+          f"{res['n_designs']} feasible (ranked first)")
     print(f"{'rank':>4} {'loss':>10} {'rho':>8} {'peak u [V]':>11}  actuators [m]"
-          f"        sensors [m]          damping targets")
+          f"        sensors [m]          damping targets        flags")
     for r in res["top"]:
         fmt = lambda v: "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
         print(f"{r['rank']:>4} {r['loss']:10.4g} {r['rho']:8.5f} {r['peak_u_V']:11.4g}  "
               f"{fmt(r['actuator_centres_m']):<20} {fmt(r['sensor_centres_m']):<20} "
-              f"{fmt(r['target_damping'])}")
-    print(f"(loss terms of jbeam.objective; tip impulse {res['r0']:g} N s)")
+              f"{fmt(r['target_damping']):<22} {','.join(r['flags']) or 'feasible'}")
+    print(f"(loss terms of jbeam.objective; tip impulse {res['r0']:g} N s; flags: overlap = "
+          f"patches overlap, voltage = peak u over {res['voltage_limit_V']:g} V, unstable = "
+          "rho >= 1)")
     return 0
 
 

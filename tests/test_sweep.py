@@ -1,5 +1,11 @@
-"""Batched sweeps: vmap = loop, chunking, sharding over 4 host devices, executor = serial."""
+"""Batched sweeps: one encoder/decoder pair, vmap = loop, chunking, sharding over 4 host
+devices, feasibility flags and ranking, progress, certification through ``certify``.
 
+References: the objective's own decoder (round trip), a jitted per-design Python loop,
+the unsharded run, hand-built cases with known flags, and the serial ``certify``.
+"""
+
+import concurrent.futures
 import dataclasses
 import json
 import os
@@ -11,37 +17,212 @@ import numpy as np
 import pytest
 
 from jbeam.config import paper_config
-from jbeam.objective import calibrated_weights, design_loss
-from jbeam.sweep import _certify_one, certify_designs, evaluate_designs, random_designs
+from jbeam.objective import (
+    calibrated_weights,
+    config_from_params,
+    decode,
+    default_space,
+    design_loss,
+    encode,
+    params_from_config,
+)
+from jbeam.statespace import build_state_space
+from jbeam.sweep import (
+    _certify_one,
+    _host_config,
+    batch_evaluator,
+    certify_designs,
+    evaluate_designs,
+    feasibility_flags,
+    random_designs,
+    run_sweep,
+)
+
+CHUNK = 8
 
 
 @pytest.fixture(scope="module")
 def setup():
+    """The configuration ``jbeam sweep`` uses without ``--config``, its weights and space,
+    and one evaluator compiled for chunks of ``CHUNK`` designs that every test below
+    (the CLI's included) reuses."""
+    from jbeam.cli import _load
+
+    base = _load(None)
+    w = calibrated_weights(base)
+    space = default_space(base)
+    P = random_designs(base, CHUNK, seed=0, space=space)
+    f = batch_evaluator(base, w, space=space).lower(P).compile()
+    return base, w, space, f
+
+
+def test_encode_decode_round_trip():
+    """encode -> decode returns the configured centres, tau, damping and ratios, and
+    config_from_params the configured damping targets; params_from_config encodes the
+    same (one encoder/decoder pair)."""
     base = paper_config()
-    base = dataclasses.replace(base, patches=dataclasses.replace(base.patches, smoothing=2e-3))
-    return base, calibrated_weights(base)
+    ctrl = dataclasses.replace(base.control, target_damping=np.array([0.1, 0.3, 0.5]),
+                               tau=3e-3)
+    patches = dataclasses.replace(base.patches, actuator_centres=np.array([0.04, 0.09]),
+                                  sensor_centres=np.array([0.13, 0.17]))
+    cfg = dataclasses.replace(base, control=ctrl, patches=patches)
+    space = default_space(base)                      # tau in [1, 8] ms
+    zo = np.asarray(build_state_space(cfg).zeta)
+    zt = np.asarray(ctrl.target_damping)
+    frac = (zt - zo) / (1 - zo)
+    ratio = np.array([1.2, 0.8, 1.0])
+    act, sen = cfg.patches.actuator_centres, cfg.patches.sensor_centres
+    P = encode(act, sen, 3e-3, frac, cfg, space, frequency_ratio=ratio)
+    patches, tau, frac_back, ratio_back = decode(P, cfg, space)
+    np.testing.assert_allclose(float(tau), 3e-3, rtol=1e-12)
+    np.testing.assert_allclose(patches.actuator_centres, act, rtol=1e-12)
+    np.testing.assert_allclose(patches.sensor_centres, sen, rtol=1e-12)
+    np.testing.assert_allclose(frac_back, frac, rtol=1e-10)
+    np.testing.assert_allclose(ratio_back, ratio, rtol=1e-10)
+    back = config_from_params(P, cfg, space)
+    np.testing.assert_allclose(float(back.control.tau), 3e-3, rtol=1e-12)
+    np.testing.assert_allclose(back.control.target_damping, zt, rtol=1e-9)
+    ref = params_from_config(cfg, space)                   # the config's own encoder
+    np.testing.assert_allclose(ref.log_tau, P.log_tau, rtol=1e-12)
+    np.testing.assert_allclose(ref.actuator, P.actuator, rtol=1e-12)
+    np.testing.assert_allclose(ref.damping, P.damping, rtol=1e-9)
+    edge = encode(base.patches.actuator_centres, base.patches.sensor_centres, 8e-3, frac,
+                  base, space)                   # 0.1875 m and tau_max: on the bounds
+    assert all(np.all(np.isfinite(a)) for a in jax.tree_util.tree_leaves(edge))
+    np.testing.assert_allclose(decode(edge, base, space)[0].sensor_centres[1], 0.1875,
+                               rtol=1e-5)
 
 
-def test_vmapped_equals_python_loop(setup):
-    base, w = setup
-    P = random_designs(base, 6, seed=3)
-    batched = evaluate_designs(P, base, w, chunk_size=6)
-    single = jax.jit(lambda p: design_loss(p, base, w)[1])
-    for i in range(6):
+def test_random_designs_decode_to_the_configured_tau():
+    """Regression: random_designs stored log(tau) where decode expects a logit, so every
+    design ran at 1.008 ms instead of 4 ms. Batched decode gives tau, the damping
+    fractions in damping_range and centres inside the beam."""
+    base = paper_config()
+    space = default_space(base)
+    P = random_designs(base, 50, seed=2, space=space, damping_range=(0.1, 0.2))
+    patches, tau, frac, _ = decode(P, base, space)
+    np.testing.assert_allclose(np.asarray(tau), float(base.control.tau), rtol=1e-12)
+    assert np.all((frac >= 0.1) & (frac <= 0.2))
+    lo, hi = base.patches.length / 2, base.beam.length - base.patches.length / 2
+    c = np.concatenate([patches.actuator_centres, patches.sensor_centres], axis=1)
+    assert c.shape == (50, 4) and np.all((c > lo) & (c < hi))
+    with pytest.raises(ValueError, match="damping_range"):
+        random_designs(base, 2, damping_range=(0.0, 0.5))
+
+
+def test_sweep_designs_run_at_the_configured_tau(setup):
+    """What the compiled sweep evaluates (the loss's own decoded tau) is the configured
+    tau, and vmap equals a Python loop of the jitted single-design loss."""
+    base, w, space, f = setup
+    P = random_designs(base, 5, seed=3, space=space)
+    batched = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f)   # padded
+    np.testing.assert_allclose(batched["tau"], float(base.control.tau), rtol=1e-12)
+    single = jax.jit(lambda p: design_loss(p, base, w, space=space)[1])
+    for i in (0, 4):
         one = single(jax.tree_util.tree_map(lambda a: a[i], P))
         for key in ("loss", "tip", "effort", "rho", "peak_u"):
             np.testing.assert_allclose(batched[key][i], one[key], rtol=1e-10, atol=0)
 
 
-@pytest.mark.slow
-def test_chunking_equals_one_batch(setup):
-    base, w = setup
-    P = random_designs(base, 10, seed=4)
-    whole = evaluate_designs(P, base, w, chunk_size=10)
-    chunks = evaluate_designs(P, base, w, chunk_size=4)     # 4 + 4 + 2 (padded)
-    for key in whole:
-        np.testing.assert_allclose(chunks[key], whole[key], rtol=1e-12, atol=0)
-    assert chunks["loss"].shape == (10,)
+def test_chunking_equals_one_batch_and_progress(setup, capsys):
+    """Three chunks (8 + 8 + 4 padded) equal one chunk per design group; the live bar on
+    stderr counts the chunks."""
+    base, w, space, f = setup
+    P = random_designs(base, 20, seed=4, space=space)
+    chunks = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f, progress=True)
+    err = capsys.readouterr().err
+    assert "chunk 3/3" in err and "20/20 designs" in err and "designs/s" in err
+    assert "chunk 1/3" in err and "ETA" in err
+    first = evaluate_designs(jax.tree_util.tree_map(lambda a: a[8:16], P), base, w,
+                             chunk_size=CHUNK, evaluator=f)
+    for key in first:
+        np.testing.assert_allclose(chunks[key][8:16], first[key], rtol=1e-12, atol=0)
+    assert chunks["loss"].shape == (20,)
+
+
+def test_feasibility_flags_by_hand():
+    """Hand-built designs with known faults: overlap (actuator/sensor, two actuators),
+    peak voltage over the limit (200 V), rho >= 1, NaN."""
+    base = paper_config()                                   # l_p = 25 mm, 200 V
+    ok_a, ok_s = [0.04, 0.10], [0.16, 0.22]
+    act = np.array([ok_a, [0.04, 0.10], [0.04, 0.06], ok_a, ok_a, ok_a])
+    sen = np.array([ok_s, [0.11, 0.22], ok_s, ok_s, ok_s, ok_s])
+    terms = {"peak_u": np.array([150.0, 150.0, 150.0, 4.6e3, 150.0, np.nan]),
+             "rho": np.array([0.9, 0.9, 0.9, 0.9, 1.0, np.nan]),
+             "loss": np.array([0.5, 0.5, 0.5, 0.5, 1e3, np.nan])}
+    flags = feasibility_flags(terms, {"actuator_centres": act, "sensor_centres": sen}, base)
+    assert flags == [[], ["overlap"], ["overlap"], ["voltage"], ["unstable"],
+                     ["voltage", "unstable", "non-finite"]]
+
+
+def test_run_sweep_ranks_feasible_designs_first(setup):
+    """Every row says whether it can be built; feasible rows come first, each group by
+    loss; the flags agree with the row's own numbers; tau is the configured one."""
+    base, w, space, f = setup
+    res = run_sweep(base, 16, seed=1, weights=w, chunk_size=CHUNK, top=16, space=space,
+                    evaluator=f, progress=False)
+    rows = res["top"]
+    assert len(rows) == 16 and res["best"] == rows[0]
+    assert res["n_feasible"] == sum(r["feasible"] for r in rows)
+    feas = [r["feasible"] for r in rows]
+    assert feas == sorted(feas, reverse=True)
+    for group in (True, False):
+        losses = [r["loss"] for r in rows if r["feasible"] is group]
+        assert losses == sorted(losses)
+    lp, V = float(base.patches.length), float(base.voltage_limit)
+    tau = float(base.control.tau)
+    for r in rows:
+        assert r["tau_s"] == pytest.approx(tau, rel=1e-12)
+        assert r["feasible"] == (not r["flags"])
+        c = np.array(r["actuator_centres_m"] + r["sensor_centres_m"])
+        d = np.abs(c[:, None] - c[None, :])[np.triu_indices(4, 1)]
+        assert ("overlap" in r["flags"]) == bool(np.any(d < lp)) == bool(r["overlapping"])
+        assert ("voltage" in r["flags"]) == (not r["peak_u_V"] <= V)
+        assert ("unstable" in r["flags"]) == (not r["rho"] < 1)
+    assert res["tau_s"] == tau and res["voltage_limit_V"] == V
+
+
+def test_sweep_cli_json(setup, monkeypatch, capsys):
+    """``jbeam sweep --json``: the configured tau, feasible/flags on every row, the bar
+    on stderr (run_sweep reuses the compiled evaluator of the same paper beam)."""
+    import functools
+
+    import jbeam.sweep
+    from jbeam.cli import main
+
+    base, f = setup[0], setup[3]
+    tau = float(base.control.tau)
+    monkeypatch.setattr(jbeam.sweep, "run_sweep", functools.partial(
+        run_sweep, evaluator=f, chunk_size=CHUNK))
+    assert main(["sweep", "--n-designs", "12", "--seed", "1", "--json"]) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert {"n_designs", "n_feasible", "tau_s", "compile_s", "designs_per_s", "best",
+            "top"} <= set(res)
+    assert res["n_designs"] == 12 and res["designs_per_s"] > 0
+    assert res["tau_s"] == tau == 4e-3                      # the configured 4 ms
+    for r in res["top"]:
+        assert r["tau_s"] == pytest.approx(tau, rel=1e-12)
+        assert isinstance(r["feasible"], bool) and isinstance(r["flags"], list)
+    assert "chunk 2/2" in cap.err and "designs/s" in cap.err   # the live bar, on stderr
+
+
+def test_sweep_cli_table_shows_flags(monkeypatch, capsys):
+    """The table prints each row's flags and the feasible count (canned result)."""
+    import jbeam.sweep
+    from jbeam.cli import main
+
+    row = {"rank": 1, "index": 3, "feasible": False, "flags": ["overlap", "voltage"],
+           "loss": 0.4, "rho": 0.97, "peak_u_V": 4.6e3, "tip": 0.3, "tau_s": 4e-3,
+           "actuator_centres_m": [0.04, 0.1], "sensor_centres_m": [0.105, 0.2],
+           "target_damping": [0.1, 0.2, 0.4], "overlapping": ["actuator 2 / sensor 1"]}
+    canned = {"n_designs": 10, "n_feasible": 0, "tau_s": 4e-3, "compile_s": 1.0,
+              "designs_per_s": 100.0, "best": row, "top": [row], "n_devices": 1,
+              "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0}
+    monkeypatch.setattr(jbeam.sweep, "run_sweep", lambda *a, **k: canned)
+    assert main(["sweep", "--n-designs", "10"]) == 0
+    out = capsys.readouterr().out
+    assert "overlap,voltage" in out and "0 of 10" in out and "4 ms" in out
 
 
 SHARDED = r"""
@@ -74,22 +255,48 @@ def test_sharded_equals_unsharded():
     assert res["diff"] < 1e-10
 
 
-@pytest.mark.timeout(300)
-def test_executor_equals_serial(setup):
-    base, _ = setup
-    P = random_designs(base, 2, seed=6)
-    from jbeam.objective import config_from_params
+def _same_certification(a: dict, b: dict):
+    assert a["ok"] == b["ok"] and a["certified"] == b["certified"]
+    assert a["reasons"] == b["reasons"]
+    if b["ok"]:
+        assert a["loss"] == pytest.approx(b["loss"], rel=1e-9)
+        assert a["norm_K"] == pytest.approx(b["norm_K"], rel=1e-6)
+        assert max(a["peak_voltage_V"]) == pytest.approx(max(b["peak_voltage_V"]), rel=1e-6)
 
-    parallel = certify_designs(P, base, max_workers=2)
+
+@pytest.mark.timeout(300)
+def test_certify_designs_goes_through_certify(setup):
+    """certify_designs (an executor) = the serial certify of the same configuration: the
+    cost certificate, the voltage and the full-order checks are all there."""
+    from jbeam.certify import certify
+
+    base, w, space, _ = setup
+    P = random_designs(base, 1, seed=6, space=space)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        res = certify_designs(P, base, weights=w, space=space, executor=pool)
+    assert len(res) == 1
+    cfg = _host_config(P, 0, base, space)
+    direct = certify(cfg, w)
+    assert res[0]["certified"] == direct.certified
+    assert res[0]["reasons"] == list(direct.reasons)
+    if direct.certificate is not None:
+        assert res[0]["loss"] == pytest.approx(direct.loss, rel=1e-9)
+        for key in ("quadratic_bound", "rho_full_order", "peak_voltage_V"):
+            assert key in res[0]
+    _same_certification(res[0], _certify_one(cfg, weights=w))
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_default_process_pool_equals_serial(setup):
+    """The default spawn-based process pool gives the serial certification."""
+    base, w, space, _ = setup
+    P = random_designs(base, 2, seed=6, space=space)
+    parallel = certify_designs(P, base, weights=w, space=space, max_workers=2)
     for i in range(2):
-        cfg = config_from_params(jax.tree_util.tree_map(lambda a: np.asarray(a[i]), P), base)
-        cfg = dataclasses.replace(cfg, control=dataclasses.replace(
-            cfg.control, tau=float(cfg.control.tau)))
-        serial = _certify_one(cfg, np.asarray(cfg.control.target_damping))
-        assert parallel[i]["ok"] == serial["ok"]
-        if serial["ok"]:
-            assert abs(parallel[i]["norm_K"] - serial["norm_K"]) < 1e-6 * serial["norm_K"]
-            assert abs(parallel[i]["rho_K"] - serial["rho_K"]) < 1e-9
+        with jax.numpy_dtype_promotion("standard"):      # as in the workers
+            serial = _certify_one(_host_config(P, i, base, space), weights=w)
+        _same_certification(parallel[i], serial)
 
 
 NO_HANG = r"""
@@ -119,13 +326,3 @@ def test_whole_batch_of_1024_does_not_hang():
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     assert res["n"] == 1024 and res["finite"] > 512
-
-
-def test_sweep_cli_json(capsys):
-    from jbeam.cli import main
-
-    assert main(["sweep", "--n-designs", "20", "--seed", "1", "--json"]) == 0
-    res = json.loads(capsys.readouterr().out)
-    assert set(res) == {"n_designs", "compile_s", "designs_per_s", "best"}
-    assert res["n_designs"] == 20 and res["designs_per_s"] > 0
-    assert np.isfinite(res["best"]["loss"])
