@@ -279,7 +279,9 @@ def plot_pole_map(poles: dict, path: Path, *, tau: float, title: str | None = No
             (``Phi_tau``), ``"G"`` (``Phi_tau + G C``), ``"K"`` (``Phi_tau + Gamma_N K C``)
             and ``"K_full"`` (the K loop on the full-order model).
         tau: output-sampling interval [s] (the map's sampling period).
-        zoom: add a panel zoomed on the slowest (largest |z|) poles.
+        zoom: add a panel zoomed on the slowest (largest |z|) poles of the design model.
+
+    Poles outside the unit circle are labelled "unstable".
 
     A pole ``z`` stands for ``s = ln(z) / tau``: its radius ``|z| = e^{-zeta omega tau}``
     is the decay per period (stable inside the circle), its angle ``omega_d tau``.
@@ -308,15 +310,21 @@ def plot_pole_map(poles: dict, path: Path, *, tau: float, title: str | None = No
     axes[0, 0].set_ylim(-lim, lim)
     axes[0, 0].set_title(f"z-plane of the tau-rate loop (tau = {tau * 1e3:g} ms)",
                          fontsize=9)
-    if zoom and all_z.size:
-        upper = all_z[all_z.imag >= 0]
-        c = upper[np.argmax(np.abs(upper))]                  # the slowest pole
+    design_z = [np.atleast_1d(np.asarray(z, complex)) for key, z in poles.values()
+                if key != "K_full"]
+    design_z = np.concatenate(design_z) if design_z else all_z
+    for z in all_z[np.abs(all_z) > 1]:
+        axes[0, 0].annotate("unstable", (z.real, z.imag), textcoords="offset points",
+                            xytext=(4, 6), fontsize=7, color="C3")
+    if zoom and design_z.size:
+        upper = design_z[design_z.imag >= 0]
+        c = upper[np.argmax(np.abs(upper))]        # the slowest pole of the design model
         cluster = all_z[np.abs(all_z - c) < 0.25]
         half = max(0.03, 1.4 * float(np.max(np.abs(cluster - c))))
         axes[0, 1].set_xlim(c.real - half, c.real + half)
         axes[0, 1].set_ylim(c.imag - half, c.imag + half)
-        axes[0, 1].set_title(f"zoom on the slowest poles (near z = {c.real:.3f} + "
-                             f"{c.imag:.3f}j)", fontsize=9)
+        axes[0, 1].set_title(f"zoom on the design model's slowest poles (near z = "
+                             f"{c.real:.3f} + {c.imag:.3f}j)", fontsize=9)
     handles, labels = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3 if ncol == 2 else 1, fontsize=8,
                frameon=False)

@@ -138,7 +138,13 @@ def _loops(cert: dict, limit: float) -> list[str]:
     lines.append(row("certificate", [f"{n} ({d.get('states', '?')} states)"
                                      for n, d in models]))
 
+    def unstable(d):
+        rho = d.get("rho")
+        return rho is None or not rho < 1
+
     def cost(d):
+        if unstable(d):
+            return f"unbounded (rho {_value(d.get('rho'))})"
         b = d.get("quadratic_bound")
         return _value(d.get("quadratic")) + (f" (bound {b:.4g})" if b is not None else
                                              " (no certificate)")
@@ -148,15 +154,17 @@ def _loops(cert: dict, limit: float) -> list[str]:
     lines.append(row("  open loop", [_value(d.get("open_loop")) for _, d in models]))
 
     def volts(d):
+        if unstable(d):
+            return "unbounded (unstable)"
         pv = d.get("peak_voltage") or []
-        return ", ".join(format_voltage(v) for v in pv) + (
-            " OVER" if pv and max(pv) > limit else "")
+        over = any(v is None or not v <= limit for v in pv)
+        return ", ".join(format_voltage(v) for v in pv) + (" OVER" if over else "")
 
     lines.append(row("worst-phase |u|" if timing == "any" else "peak |u|",
                      [f"{volts(d):<{w}}" for _, d in models]) + f"  limit {limit:g} V")
     if timing == "any":
         lines.append(row("  tap before sample",
-                         [("n/a" if d.get("worst_phase") is None else
+                         [("n/a" if d.get("worst_phase") is None or unstable(d) else
                            f"{d['worst_phase'] * 1e3:.3g} ms") for _, d in models]))
     return lines
 
