@@ -306,7 +306,8 @@ def feasibility_flags(terms: dict, centres: dict, base: Config) -> list[list[str
           :func:`jbeam.certify.certify`;
         * ``"unstable"``: ``rho`` (the loss's smooth upper bound of the spectral radius
           of the reduced loop) >= 1, or not finite;
-        * ``"non-finite"``: the loss is not finite.
+        * ``"non-finite"``: the loss, ``rho`` or ``peak_u`` is not finite (the pipeline
+          failed for this design: nothing it reports about it can be trusted).
     """
     act = np.atleast_2d(np.asarray(centres["actuator_centres"], dtype=float))
     sen = np.atleast_2d(np.asarray(centres["sensor_centres"], dtype=float))
@@ -319,9 +320,10 @@ def feasibility_flags(terms: dict, centres: dict, base: Config) -> list[list[str
     rho = np.asarray(terms["rho"], dtype=float)
     voltage = ~(peak <= float(base.voltage_limit))            # NaN counts as over
     unstable = ~(rho < 1.0)
-    bad_loss = ~np.isfinite(np.asarray(terms["loss"], dtype=float))
+    bad = ~(np.isfinite(np.asarray(terms["loss"], dtype=float)) & np.isfinite(rho)
+            & np.isfinite(peak))
     names = (("overlap", overlap), ("voltage", voltage), ("unstable", unstable),
-             ("non-finite", bad_loss))
+             ("non-finite", bad))
     return [[name for name, mask in names if mask[i]] for i in range(allc.shape[0])]
 
 
@@ -398,7 +400,8 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
     """
     from jbeam.objective import calibrated_weights
 
-    weights = calibrated_weights(base, weights) if weights is None else weights
+    if weights is None:
+        weights = calibrated_weights(base)
     space = space or default_space(base)
     n = int(jax.tree_util.tree_leaves(params)[0].shape[0])
     configs = [_host_config(params, i, base, space) for i in range(n)]

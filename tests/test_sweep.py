@@ -43,12 +43,9 @@ CHUNK = 8
 
 @pytest.fixture(scope="module")
 def setup():
-    """The configuration ``jbeam sweep`` uses without ``--config``, its weights and space,
-    and one evaluator compiled for chunks of ``CHUNK`` designs that every test below
-    (the CLI's included) reuses."""
-    from jbeam.cli import _load
-
-    base = _load(None)
+    """The paper's configuration, its weights and space, and one evaluator compiled for
+    chunks of ``CHUNK`` designs that every test below (the CLI's included) reuses."""
+    base = paper_config()
     w = calibrated_weights(base)
     space = default_space(base)
     P = random_designs(base, CHUNK, seed=0, space=space)
@@ -117,6 +114,7 @@ def test_sweep_designs_run_at_the_configured_tau(setup):
     P = random_designs(base, 5, seed=3, space=space)
     batched = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f)   # padded
     np.testing.assert_allclose(batched["tau"], float(base.control.tau), rtol=1e-12)
+    assert np.all(np.isfinite(batched["loss"]))            # else the comparison is vacuous
     single = jax.jit(lambda p: design_loss(p, base, w, space=space)[1])
     for i in (0, 4):
         one = single(jax.tree_util.tree_map(lambda a: a[i], P))
@@ -142,17 +140,18 @@ def test_chunking_equals_one_batch_and_progress(setup, capsys):
 
 def test_feasibility_flags_by_hand():
     """Hand-built designs with known faults: overlap (actuator/sensor, two actuators),
-    peak voltage over the limit (200 V), rho >= 1, NaN."""
+    peak voltage over the limit (200 V), rho >= 1, NaN, a meaningless -inf peak."""
     base = paper_config()                                   # l_p = 25 mm, 200 V
     ok_a, ok_s = [0.04, 0.10], [0.16, 0.22]
     act = np.array([ok_a, [0.04, 0.10], [0.04, 0.06], ok_a, ok_a, ok_a])
     sen = np.array([ok_s, [0.11, 0.22], ok_s, ok_s, ok_s, ok_s])
-    terms = {"peak_u": np.array([150.0, 150.0, 150.0, 4.6e3, 150.0, np.nan]),
-             "rho": np.array([0.9, 0.9, 0.9, 0.9, 1.0, np.nan]),
-             "loss": np.array([0.5, 0.5, 0.5, 0.5, 1e3, np.nan])}
+    act, sen = np.vstack([act, [ok_a]]), np.vstack([sen, [ok_s]])
+    terms = {"peak_u": np.array([150.0, 150.0, 150.0, 4.6e3, 150.0, np.nan, -np.inf]),
+             "rho": np.array([0.9, 0.9, 0.9, 0.9, 1.0, np.nan, 0.9]),
+             "loss": np.array([0.5, 0.5, 0.5, 0.5, 1e3, np.nan, 0.5])}
     flags = feasibility_flags(terms, {"actuator_centres": act, "sensor_centres": sen}, base)
     assert flags == [[], ["overlap"], ["overlap"], ["voltage"], ["unstable"],
-                     ["voltage", "unstable", "non-finite"]]
+                     ["voltage", "unstable", "non-finite"], ["non-finite"]]
 
 
 def test_run_sweep_ranks_feasible_designs_first(setup):
@@ -171,6 +170,7 @@ def test_run_sweep_ranks_feasible_designs_first(setup):
         assert losses == sorted(losses)
     lp, V = float(base.patches.length), float(base.voltage_limit)
     tau = float(base.control.tau)
+    assert np.all(np.isfinite([r["loss"] for r in rows]))
     for r in rows:
         assert r["tau_s"] == pytest.approx(tau, rel=1e-12)
         assert r["feasible"] == (not r["flags"])
@@ -184,14 +184,17 @@ def test_run_sweep_ranks_feasible_designs_first(setup):
 
 def test_sweep_cli_json(setup, monkeypatch, capsys):
     """``jbeam sweep --json``: the configured tau, feasible/flags on every row, the bar
-    on stderr (run_sweep reuses the compiled evaluator of the same paper beam)."""
+    on stderr (the command runs on the fixture's configuration and reuses its compiled
+    evaluator)."""
     import functools
 
+    import jbeam.cli
     import jbeam.sweep
     from jbeam.cli import main
 
     base, f = setup[0], setup[3]
     tau = float(base.control.tau)
+    monkeypatch.setattr(jbeam.cli, "_load", lambda path: base)
     monkeypatch.setattr(jbeam.sweep, "run_sweep", functools.partial(
         run_sweep, evaluator=f, chunk_size=CHUNK))
     assert main(["sweep", "--n-designs", "12", "--seed", "1", "--json"]) == 0
