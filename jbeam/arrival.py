@@ -141,7 +141,7 @@ def arrival_covariance(omega, zeta, x_d, tau):
 def phase_grid(n: int, tau):
     """``n`` arrival phases ``theta_j = j tau / n`` (j = 0..n-1) [s]; ``theta = 0`` is
     the tap just before a sample (usually the worst)."""
-    return tau * jnp.arange(n) / n
+    return tau * jnp.arange(n, dtype=jnp.result_type(tau, jnp.float64)) / n
 
 
 def arrival_states(omega, zeta, x_d, tau, n: int):

@@ -208,20 +208,22 @@ def covariance_sum(M, X, *, max_doublings: int = 64, rtol: float = 1e-15):
     return 0.5 * (Y + Y.T)
 
 
-def lyapunov_certificate(M, W, X, *, pre: float = 0.0, eps: float = 1e-9,
-                         margin: float = 1e-6) -> tuple[float | None, float, str]:
+def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
+                         ) -> tuple[float | None, float, str]:
     """A verified upper bound on ``pre + E[sum_k x_k^T W x_k]``, ``x_{k+1} = M x_k``, for
     initial states of second moment ``X`` (a vector ``x0`` means ``x0 x0^T``) (host).
 
-    The certificate is built from the exact Lyapunov matrix rather than searched for by a
-    conic solver (whose answers failed the NumPy check on badly scaled loops): in the
-    coordinates that balance M, ``P_c = (1 + margin) dlyap(M, W + eps ||W|| I)`` satisfies
-    ``P_c - W - M^T P_c M = margin W + (1 + margin) eps ||W|| I > 0`` by construction,
-    and it is accepted only if NumPy's eigenvalues confirm ``P_c > 0`` and that
-    inequality (then ``sum_k x_k^T W x_k <= x_0^T P_c x_0`` for every x_0, and
-    ``rho(M) < 1``); the margin is raised (up to 1e-3) until the check passes. The
-    exact value is ``pre + tr(W Y)`` with ``Y`` the state covariance summed by
-    :func:`covariance_sum`, an independent computation the bound must not fall below.
+    The certificate is built from the exact Lyapunov matrices rather than searched for by
+    a conic solver (whose answers failed the NumPy check on badly scaled loops). In the
+    coordinates that balance M, with ``P = dlyap(M, W)`` and ``P_I = dlyap(M, I)``,
+    ``P_c = (1 + margin) P + eps P_I`` satisfies
+    ``P_c - W - M^T P_c M = margin W + eps I > 0`` by construction; it is accepted only
+    if NumPy's eigenvalues confirm ``P_c > 0`` and that inequality (then
+    ``sum_k x_k^T W x_k <= x_0^T P_c x_0`` for every x_0, and ``rho(M) < 1``). ``eps``
+    is chosen so that it adds ``1e-9`` of the cost (raised, with the margin, up to 1e-3,
+    until the round-off of the check is covered). The exact value is ``pre + tr(W Y)``
+    with ``Y`` the state covariance summed by :func:`covariance_sum`, an independent
+    computation the bound must not fall below.
 
     Returns:
         (bound or None, exact value, status text).
@@ -238,18 +240,22 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, eps: float = 1e-9,
     Ws = W / s[:, None] / s[None, :]                   # x = S^-1 xs
     Xs = s[:, None] * X * s[None, :]
     w = np.linalg.norm(Ws, 2)
-    exact = float(pre + w * _psd_trace(Ws / w, covariance_sum(Ms, Xs)))
     if not w > 0:
-        return float(pre), exact, "zero cost"
+        return float(pre), float(pre), "zero cost"
     We = Ws / w
-    P_eps = _dlyap(Ms, We + eps * np.eye(n))
-    for mg in (margin, 1e-5, 1e-4, 1e-3):
-        Pc = (1.0 + mg) * P_eps
+    exact = float(pre + w * _psd_trace(We, covariance_sum(Ms, Xs)))
+    P = _dlyap(Ms, We)
+    P_I = _dlyap(Ms, np.eye(n))
+    cost, cost_I = _psd_trace(P, Xs), _psd_trace(P_I, Xs)
+    for rel in (1e-9, 1e-7, 1e-5, 1e-3):
+        mg = max(margin, rel)
+        eps = rel * cost / cost_I if cost_I > 0 else rel
+        Pc = (1.0 + mg) * P + eps * P_I
         ok = (np.linalg.eigvalsh(Pc).min() > 0
               and np.linalg.eigvalsh(Pc - We - Ms.T @ Pc @ Ms).min() > 0)
         if ok:
             bound = float(pre + w * _psd_trace(Pc, Xs))
-            return bound, exact, f"verified (margin {mg:g}, eps {eps:g})"
+            return bound, exact, f"verified (margin {mg:g}, eps {rel:g} of the cost)"
     return None, exact, "the Lyapunov inequality fails the NumPy check at margin 1e-3"
 
 

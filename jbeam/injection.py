@@ -157,12 +157,14 @@ def robust_injection_gain(Phi_tau, C, poles) -> np.ndarray:
 
 
 def default_free_vectors(C, r: int):
-    """Free vectors f_i (p, r): mode i's velocity output column ``C[:, r + i]``.
+    """Free vectors f_i (p, r): mode i's output column, ``C[:, i] + C[:, r + i]`` (the
+    velocity column for rate sensors, the displacement column for charge amplifiers;
+    one of the two is zero).
 
     That is the output direction in which mode i is seen; it keeps V well conditioned
     for the usual layouts and is real, so conjugate poles share it.
     """
-    return C[:, r:2 * r]
+    return C[:, :r] + C[:, r:2 * r]
 
 
 def free_vectors_from_gain(Phi_tau, C, G, poles_upper) -> np.ndarray:

@@ -72,7 +72,8 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "gain_loss", "pad_gain",
            "params_from_config", "config_from_params", "smooth_spectral_radius",
            "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
-           "calibrated_weights", "open_loop_tip_energy", "arrival_cost", "default_space",
+           "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
+           "held_voltages", "tap_starts", "default_space",
            "decode"]
 
 
@@ -387,13 +388,7 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     M_safe = jnp.where(stable, M, 0.5 * M / rho)
     P_tip, P_u = lyapunov_sum(M_safe, jnp.stack([W_tip, W_u]))
     J_tip, J_u, starts = arrival_cost(ss, sy.tau, P_tip, P_u, weights)
-    m, p = ss.B.shape[1], ss.C.shape[0]
-    xs = [starts]                                                     # (phases, n)
-    for _ in range(weights.voltage_periods - 1):
-        xs.append(xs[-1] @ M.T)
-    K_l = K.reshape(-1, m, p)
-    KC = jnp.einsum("lmp,pn->lmn", K_l, ss.C)
-    u = jnp.einsum("lmn,ksn->kslm", KC, jnp.stack(xs))               # (P, ph, cols, m)
+    u = held_voltages(ss, M, K, starts, weights.voltage_periods)
     V = weights.voltage_limit
     volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (weights.voltage_margin * V) - 1.0) ** 2)
     s = weights.rho_sharpness
@@ -415,6 +410,26 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     return total, aux
 
 
+def held_voltages(ss: StateSpace, M, K, starts, periods: int):
+    """(periods, phases, cols, m) held voltages ``u_{k,l} = K_l C M^k x_0`` [V] of the
+    first ``periods`` periods from each start state (rows of ``starts``, (phases, n))."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    xs = [starts]
+    for _ in range(periods - 1):
+        xs.append(xs[-1] @ M.T)
+    KC = jnp.einsum("lmp,pn->lmn", K.reshape(-1, m, p), ss.C)
+    return jnp.einsum("lmn,ksn->kslm", KC, jnp.stack(xs))
+
+
+def tap_starts(ss: StateSpace, tau, weights: LossWeights):
+    """(phases, n) states at the first sample after the tap, one per arrival phase of the
+    voltage term (one row, the tap's own state, for ``timing = "sample"``)."""
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, weights.r0, weights.tap_duration)
+    if weights.timing == "sample":
+        return x_d[None, :]
+    return arrival_states(ss.omega, ss.zeta, x_d, tau, weights.phases)
+
+
 def arrival_cost(ss: StateSpace, tau, P_tip, P_u, weights: LossWeights):
     """Tip and effort energies ``(J_tip [m^2 s], J_u [V^2 s])`` of the loop with
     Lyapunov matrices ``P_tip``, ``P_u`` (of the state at a sampling instant) for the tap
@@ -426,13 +441,14 @@ def arrival_cost(ss: StateSpace, tau, P_tip, P_u, weights: LossWeights):
     ``J_u = tr(P_u Xbar)``; the starts are the ``weights.phases`` arrival phases.
     """
     x_d = tap_state(ss.omega, ss.zeta, ss.E, weights.r0, weights.tap_duration)
+    starts = tap_starts(ss, tau, weights)
     if weights.timing == "sample":
-        return x_d @ P_tip @ x_d, x_d @ P_u @ x_d, x_d[None, :]
+        return x_d @ P_tip @ x_d, x_d @ P_u @ x_d, starts
     Xbar = arrival_covariance(ss.omega, ss.zeta, x_d, tau)
     W_o = open_loop_gramian(ss.omega, ss.zeta, ss.C_tip[0])
     J_tip = x_d @ W_o @ x_d + jnp.sum((P_tip - W_o) * Xbar)
     J_u = jnp.sum(P_u * Xbar)
-    return J_tip, J_u, arrival_states(ss.omega, ss.zeta, x_d, tau, weights.phases)
+    return J_tip, J_u, starts
 
 
 def pad_gain(K, N: int, n_max: int, m: int):
@@ -487,7 +503,7 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
     zeta = jnp.where(moved, zo + (1.0 - zo) * frac[d], zo)
     poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
     G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], ss.C[:, states], poles,
-                              ss.C[:, r + d], keep=~moved,
+                              ss.C[:, d] + ss.C[:, r + d], keep=~moved,
                               kept_vectors=open_loop_left_vectors(w, zo))
     G = jnp.zeros((2 * r, ss.C.shape[0]), G_d.dtype).at[states].set(G_d)
     K = pof_gain_surrogate(sy.Gamma_N, G, weights.mu)
