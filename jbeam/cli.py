@@ -42,15 +42,16 @@ _LOADED: dict = {}
 
 
 def _load(path):
-    """The configuration of ``--config path`` (the paper's without one), loaded once."""
-    from jbeam.config import load_config, paper_config
+    """The configuration of ``--config path`` (:func:`jbeam.config.default_config` - the
+    paper's beam, any tap timing, a charge amplifier - without one), loaded once."""
+    from jbeam.config import default_config, load_config
     from jbeam.errors import ConfigError
 
     if path is not None and not str(path).strip():
         raise ConfigError(f"--config {path!r}: an empty file name; give a TOML file, or omit "
                           "--config for the paper's beam")
     if path not in _LOADED:
-        _LOADED[path] = load_config(path) if path is not None else paper_config()
+        _LOADED[path] = load_config(path) if path is not None else default_config()
     return _LOADED[path]
 
 

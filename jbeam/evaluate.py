@@ -17,7 +17,7 @@ from jbeam.design import PofDesign
 from jbeam.discretise import modal_sampled_systems
 from jbeam.errors import DesignFailedError, check_finite
 from jbeam.injection import spectral_radius
-from jbeam.modal import check_mode_separation, modal_model
+from jbeam.modal import check_mode_separation
 from jbeam.simulate import (
     Trajectory,
     finite_or_none,
@@ -27,7 +27,7 @@ from jbeam.simulate import (
     simulate_injection_held,
     simulate_pof,
 )
-from jbeam.statespace import StateSpace, build_model, state_space
+from jbeam.statespace import StateSpace, build_model, full_order_state_space
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
            "full_order_spectral_radius", "closed_loop_poles"]
@@ -179,8 +179,7 @@ def design_config(config: Config, *, n_periods: int | None = None,
     say("FE model and modes (reduced and full order)")
     assembly, modal, ss = build_model(config)
     check_mode_separation(modal)
-    full = state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
-                       config.rayleigh_beta)
+    full = full_order_state_space(config, assembly)
     say("POF design and certification (LMI, LQ refinement, Lyapunov certificate)")
     cd = certify(config, weights, models=(ss, full))
     if cd.design is None:
