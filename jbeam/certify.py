@@ -69,7 +69,9 @@ class Certificate:
     Attributes:
         certified: every check passed.
         reasons: the failed checks, one line each (empty when certified).
-        loss: the design loss of the gain; terms: its terms.
+        loss: the design cost of the gain - quadratic (tip + effort) plus the overlap and
+            stability terms; the voltage limit is a gate here, not a penalty;
+            terms: every term of :func:`jbeam.objective.closed_loop_loss`.
         quadratic_bound: ``x_0^T P x_0`` of the verified Lyapunov certificate
             (None if none was found).
         quadratic_exact: the exact quadratic cost (discrete Lyapunov equation).
@@ -120,6 +122,8 @@ class CertifiedDesign:
         lmi_loss: the loss of the LMI gain (equal to the certified one when gain="lmi").
         error: why the design step failed (None otherwise).
         seconds: wall time [s].
+        gain_starts: with the ``"optimal"`` gain route, each start of the gain solver
+            (``zero``, ``lmi``, ``given``) and its polished cost, peak and feasibility.
     """
 
     config: Config
@@ -131,6 +135,7 @@ class CertifiedDesign:
     lmi_loss: float | None
     error: str | None
     seconds: float
+    gain_starts: dict | None = None
 
     @property
     def certified(self) -> bool:
@@ -155,7 +160,7 @@ class CertifiedDesign:
     def summary(self) -> dict:
         """JSON-ready numbers: certified, reasons, loss and terms, the gap, the checks."""
         out = {"certified": self.certified, "reasons": list(self.reasons),
-               "gain": self.gain, "seconds": self.seconds}
+               "gain": self.gain, "seconds": self.seconds, "gain_starts": self.gain_starts}
         if self.certificate is not None:
             c = self.certificate
             out.update({"loss": c.loss, "terms": c.terms, "surrogate_loss": self.surrogate_loss,
@@ -220,9 +225,10 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
     ``P_c - W - M^T P_c M = margin W + eps I > 0`` by construction; it is accepted only
     if NumPy's eigenvalues confirm ``P_c > 0`` and that inequality (then
     ``sum_k x_k^T W x_k <= x_0^T P_c x_0`` for every x_0, and ``rho(M) < 1``). ``eps``
-    is chosen so that it adds ``1e-9`` of the cost (raised, with the margin, up to 1e-3,
-    until the round-off of the check is covered). The exact value is ``pre + tr(W Y)``
-    with ``Y`` the state covariance summed by :func:`covariance_sum`, an independent
+    is chosen so that it adds ``1e-9`` of the cost, or ``1e-13 ||P||`` where round-off
+    is larger (raised, with the margin, up to 1e-3 of the cost, until the check passes).
+    The exact value is ``pre + tr(W Y)`` with ``Y`` the state covariance summed by
+    :func:`covariance_sum`, an independent
     computation the bound must not fall below.
 
     Returns:
@@ -247,9 +253,10 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
     P = _dlyap(Ms, We)
     P_I = _dlyap(Ms, np.eye(n))
     cost, cost_I = _psd_trace(P, Xs), _psd_trace(P_I, Xs)
+    floor = 1e-13 * np.linalg.norm(P, 2)              # the round-off of the check itself
     for rel in (1e-9, 1e-7, 1e-5, 1e-3):
         mg = max(margin, rel)
-        eps = rel * cost / cost_I if cost_I > 0 else rel
+        eps = max(rel * cost / cost_I if cost_I > 0 else rel, floor)
         Pc = (1.0 + mg) * P + eps * P_I
         ok = (np.linalg.eigvalsh(Pc).min() > 0
               and np.linalg.eigvalsh(Pc - We - Ms.T @ Pc @ Ms).min() > 0)
@@ -397,7 +404,10 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
         if fo.rho < 1 and not fo.quadratic < fo.open_loop:
             reasons.append(f"on the full-order model the cost {fo.quadratic:.4g} is not "
                            f"below the open loop's {fo.open_loop:.4g} ({when})")
-    return Certificate(certified=not reasons, reasons=tuple(reasons), loss=float(loss),
+    # the design cost of a certified gain: the voltage limit is a constraint here (gated
+    # above), so its penalty term is not part of the value designs are ranked by
+    value = terms["quadratic"] + terms["overlap"] + terms["barrier"]
+    return Certificate(certified=not reasons, reasons=tuple(reasons), loss=value,
                        terms=terms, quadratic_bound=red.quadratic_bound,
                        quadratic_exact=red.quadratic, rho=red.rho,
                        rho_full=None if fo is None else fo.rho,
@@ -412,7 +422,8 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
 
 def certify(config: Config, weights: LossWeights | None = None, *, designed=None,
             refine_steps: int | None = None, full_order: bool = True,
-            models=None, n_max: int | None = None) -> CertifiedDesign:
+            models=None, n_max: int | None = None, gain_start=None,
+            gain_routes=("given", "zero", "lmi")) -> CertifiedDesign:
     """Design and certify one configuration (see the module docstring).
 
     Args:
@@ -427,6 +438,10 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
         full_order: also close the loop around the full-order model.
         models: optional precomputed ``(ss, full)``.
         n_max: pad gains to this many blocks so one compilation serves every N <= n_max.
+        gain_start: a gain (N m, p) [V/V] to start the direct gain solver from too (the
+            optimiser's); implies the ``"optimal"`` gain route.
+        gain_routes: the starts of the gain solver to try (``"given"``, ``"zero"``,
+            ``"lmi"``); the best feasible is proposed.
     """
     t0 = time.perf_counter()
     weights = weights or calibrated_weights(config)
@@ -451,7 +466,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                             gain=config.control.injection,
                             frequency_ratio=np.asarray(config.frequency_ratio),
                             designed=designed)
-    except JBeamError as exc:
+    except (JBeamError, np.linalg.LinAlgError) as exc:
         return CertifiedDesign(config=config, design=None, K=None, gain="lmi",
                                certificate=None, surrogate_loss=None, lmi_loss=None,
                                error=f"design failed: {type(exc).__name__}: {exc}",
@@ -461,8 +476,35 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     K_mu = pof_gain_surrogate(sy.Gamma_N, jnp.asarray(design.G), weights.mu)
     surrogate = float(gain_loss(ss, K_mu, tau, N, weights, centres, lp, n_max=n_max)[0])
     lmi_loss = float(gain_loss(ss, design.K, tau, N, weights, centres, lp, n_max=n_max)[0])
-    K, gain = design.K, "lmi"
-    if refine_steps > 0:
+    K, gain, starts = design.K, "lmi", None
+    if config.control.gain == "optimal" or gain_start is not None:
+        from jbeam.gains import solve_gain
+
+        # the deployed gain: optimised directly on the cost from K = 0 (the open loop is
+        # stable), from the LMI gain (the paper's route) and from a given gain; the best
+        # feasible one is kept and every start's cost is reported
+        tried = {"zero": None, "lmi": design.K}
+        if gain_start is not None:
+            tried = {"given": np.asarray(gain_start)[:N * ss.B.shape[1]], **tried}
+        tried = {k: v for k, v in tried.items() if k in gain_routes} or tried
+        starts = {}
+        best = None
+        for name, K0 in tried.items():
+            Kc, info = solve_gain(ss, tau, N, weights, K0, centres=centres, patch_length=lp,
+                                  n_max=n_max, full=full)
+            chk = check_loop(ss, tau, N, Kc, weights)
+            feasible = chk.rho < 1 and max(chk.peak_voltage) <= float(weights.voltage_limit)
+            if full is not None and feasible:
+                fchk = check_loop(full, tau, N, Kc, weights)
+                feasible = fchk.rho < 1 and max(fchk.peak_voltage) <= float(
+                    weights.voltage_limit)
+            starts[name] = {"quadratic": chk.quadratic, "feasible": bool(feasible),
+                            "peak_voltage_V": max(chk.peak_voltage), **info}
+            rank = (not feasible, chk.quadratic)
+            if best is None or rank < best[0]:
+                best = (rank, Kc, name)
+        K, gain = best[1], f"optimal (from {best[2]})"
+    elif refine_steps > 0:
         from jbeam.references import lq_optimal_gain
 
         # exact-penalty continuation: while the refined gain's peak voltage (whole
@@ -488,11 +530,11 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                 K, gain = design.K, "lmi"
     cert = certify_gain(ss, full, tau, N, K, weights, centres=centres, patch_length=lp,
                         design=design, n_max=n_max)
-    if gain == "refined" and not cert.certified:
+    if gain != "lmi" and not cert.certified:
         lmi_cert = certify_gain(ss, full, tau, N, design.K, weights, centres=centres,
                                 patch_length=lp, design=design, n_max=n_max)
         if lmi_cert.certified:
             K, gain, cert = design.K, "lmi", lmi_cert
     return CertifiedDesign(config=config, design=design, K=np.asarray(K), gain=gain,
                            certificate=cert, surrogate_loss=surrogate, lmi_loss=lmi_loss,
-                           error=None, seconds=time.perf_counter() - t0)
+                           error=None, seconds=time.perf_counter() - t0, gain_starts=starts)

@@ -308,17 +308,30 @@ def _cmd_optimize(args) -> int:
         c = best["certificate"]
         print(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
               f"N = {best['N']}, K {best['gain']}")
-        print(f"  loss {c['loss']:.4g} (surrogate at the same design {c['surrogate_loss']:.4g}), "
-              f"rho {c['rho_reduced']:.4f} (full order {c['rho_full_order']:.4f}), peak "
-              f"voltage {max(c['peak_voltage_V']):.4g} V <= {c['voltage_limit_V']:g} V for a "
-              f"{c['impulse_Ns']:g} N s tip impulse")
+        fo = c.get("full_order") or {}
+        print(f"  cost {c['loss']:.4g} (open loop = 1; tap at any instant: phase-averaged), "
+              f"rho {c['rho_reduced']:.4f} (full order {c['rho_full_order']:.4f}), "
+              f"worst-phase peak voltage {max(c['peak_voltage_V']):.4g} V (full order "
+              f"{max(c['peak_voltage_full_order_V']):.4g} V) <= {c['voltage_limit_V']:g} V "
+              f"for a {c['impulse_Ns']:g} N s tip tap"
+              + (f"; full-order cost {fo['quadratic']:.4g}" if fo else ""))
+        if summary.get("provenance"):
+            print(f"  found by: {summary['provenance'][0]}")
     else:
         print("no candidate was certified (see optimize.json)")
     ex = summary.get("exhaustive")
-    if ex and ex.get("best"):
-        print(f"exhaustive ({ex['n_layouts']} layouts at the base poles, tau and N): best "
-              f"certified loss {ex['best']['loss']:.4g} (actuators {ex['best']['actuators']}, "
-              f"sensors {ex['best']['sensors']})")
+    if ex and ex.get("kind") == "exhaustive":
+        bc = ex.get("best_certified")
+        ours = f"{best['certificate']['loss']:.4g}" if best else "none certified"
+        print(f"brute force ({ex['layouts']} layouts at tau = {1e3 * ex['tau_s']:g} ms, "
+              f"N = {ex['N']}, every gain optimised): best actuators "
+              f"{ex['best']['actuators']} / sensors {ex['best']['sensors']}, cost "
+              f"{ex['best']['loss']:.4g}; best certified "
+              + (f"{bc['loss']:.4g} (actuators {bc['actuators']}, sensors {bc['sensors']})"
+                 if bc else "none of the top ones")
+              + f"; the optimiser's certified cost {ours}")
+    elif ex:
+        print(f"brute force: {ex.get('note', 'not run')}")
     print(f"done in {summary['seconds']:.0f} s")
     _wrote(summary.get("files", []))
     if not best:
@@ -379,14 +392,16 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="continue from DIR/checkpoint.json + checkpoint.npz")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh, replacing a checkpoint already in DIR")
-    p.add_argument("--steps", type=_int_in(1, 100_000), default=100, metavar="S",
-                   help="Adam steps of the gradient phase (default 100)")
-    p.add_argument("--starts", type=_int_in(1, 4096), default=8, metavar="B",
-                   help="starts optimised in parallel, the base layout first (default 8)")
+    p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
+                   help="gradient steps on tau (and centres), each at the re-optimised "
+                        "deployed gain (default 30)")
+    p.add_argument("--starts", type=_int_in(1, 4096), default=4, metavar="B",
+                   help="starts optimised in parallel: the brute force's best layouts, "
+                        "else the base layout and random ones (default 4)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="seed of the random starts (default 0)")
-    p.add_argument("--refine-steps", type=_int_in(0, 100_000), default=300, metavar="R",
-                   help="LQ-optimal refinement steps of K at certification (default 300)")
+    p.add_argument("--refine-steps", type=_int_in(0, 100_000), default=0, metavar="R",
+                   help="LQ-optimal refinement steps (the LMI gain route only; default 0)")
     p.add_argument("--no-exhaustive", action="store_true",
                    help="skip the brute-force comparison on element-sized layouts")
     p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",

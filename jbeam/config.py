@@ -269,6 +269,9 @@ _ROWS: list[tuple] = [
      "1 per mode"),
     ("control", "injection", "str", "", "robust | parametric", "robust", "control.injection",
      "route to G: place_poles or parametric eigenstructure assignment"),
+    ("control", "gain", "str", "", "optimal | lmi", "optimal", "control.gain",
+     "the deployed K: optimal (optimised directly on the design cost from K = 0 and "
+     "from the LMI gain, the better kept) or lmi (the paper's LMI gain)"),
     ("control", "refine_steps", "int", "", "[0, 100000]", 0, "control.refine_steps",
      "gradient steps refining the LMI gain K on the design loss (0 = the paper)"),
     ("control", "tip_reference", "float", "m^2 s", "> 0", None, "control.tip_reference",
@@ -282,8 +285,9 @@ _ROWS: list[tuple] = [
     ("disturbance", "timing", "str", "", "any | sample", "any", "disturbance_timing",
      "when the tap lands: any instant of the output period (the phase-averaged cost, "
      "voltage for the worst arrival time) or exactly on a sample (the paper's)"),
-    ("disturbance", "duration", "float", "s", ">= 0", 0.0, "disturbance_duration",
-     "duration of the tap, a half sine of the same impulse (0 = an ideal impulse)"),
+    ("disturbance", "duration", "float", "s", ">= 0", 5.0e-4, "disturbance_duration",
+     "duration of the tap, a half sine of the same impulse (an impact hammer's; 0 = an "
+     "ideal impulse)"),
     ("actuators", "voltage_limit", "float", "V", "> 0", 200.0, "voltage_limit",
      "peak actuator drive voltage"),
 ]
@@ -552,6 +556,9 @@ class Control:
         N: number of sub-intervals of tau (static), >= 1; Delta = tau / N.
         injection: route to G (static): ``"robust"`` (``place_poles``) or
             ``"parametric"`` (eigenstructure assignment with the default free vectors).
+        gain: the deployed K (static): ``"optimal"`` - optimised directly on the design
+            cost (:mod:`jbeam.gains`) from K = 0 and from the LMI gain, the better kept -
+            or ``"lmi"``, the paper's LMI gain (refined if ``refine_steps > 0``).
         refine_steps: gradient steps of LQ-optimal refinement of the LMI gain K on the
             design loss (static; 0 = the paper's method, K from the LMI alone).
         designed_modes: 1-based retained modes whose poles the controller moves (static
@@ -565,6 +572,7 @@ class Control:
     frequency_ratio: Any = None
     N: int = static_field(default=10)
     injection: str = static_field(default="robust")
+    gain: str = static_field(default="optimal")
     refine_steps: int = static_field(default=0)
     designed_modes: tuple[int, ...] | None = static_field(default=None)
     tip_reference: Any = None
@@ -614,7 +622,7 @@ class Config:
     voltage_limit: Any = 200.0
     n_modes: int = static_field(default=3)
     disturbance_timing: str = static_field(default="any")
-    disturbance_duration: float = static_field(default=0.0)
+    disturbance_duration: float = static_field(default=5.0e-4)
     sensor_amplifier: str = static_field(default="current")
     charge_gain: float = static_field(default=1.0e9)
 
@@ -944,25 +952,31 @@ def paper_config() -> Config:
       * injection-pole damping targets zeta = 0.05 for every mode (the paper does not
         say how it chose its poles);
       * patch edges not smoothed (smoothing = 0): the discrete layout exactly;
-      * the tap is an ideal impulse landing exactly on a sampling instant
+      * the tap is an ideal impulse (duration 0) landing exactly on a sampling instant
         (``[disturbance] timing = "sample"``), read by the current amplifier
-        (``[electronics] amplifier = "current"``, y = Gc dq/dt): the paper's setting,
-        kept for the reproduction; jbeam's defaults (:func:`default_config`) differ.
+        (``[electronics] amplifier = "current"``, y = Gc dq/dt), and K is the LMI's
+        (``[control] gain = "lmi"``): the paper's setting, kept for the reproduction;
+        jbeam's defaults (:func:`default_config`) differ.
     """
-    return config_from_dict({"disturbance": {"timing": "sample"},
-                             "electronics": {"amplifier": "current"}})
+    return config_from_dict({"disturbance": {"timing": "sample", "duration": 0.0},
+                             "electronics": {"amplifier": "current"},
+                             "control": {"gain": "lmi"}})
 
 
 def default_config() -> Config:
     """jbeam's default design problem: the paper's beam and layout (:func:`paper_config`)
-    with the tap landing at any instant (``[disturbance] timing = "any"``, SPEC §16) and
-    a charge amplifier on the sensors (``[electronics] amplifier = "charge"``) - what an
-    empty configuration file gives and what every command uses without ``--config``.
+    with the tap landing at any instant (``[disturbance] timing = "any"``, SPEC §16), a
+    charge amplifier on the sensors (``[electronics] amplifier = "charge"``), a 0.5 ms
+    half-sine tap (``[disturbance] duration``, an impact hammer's) and K optimised on the
+    cost (``[control] gain = "optimal"``) - what an empty configuration file gives and
+    what every command uses without ``--config``.
 
     Why not the paper's current amplifier: it reads strain *rate*, so an ideal tap read
     just before a sample is dominated by the fast FE modes' velocities; on the 48-state
     model the paper's own LMI design then drives 1.6e7 V (5.2e3 V on its 3-mode model),
     and no gain can pass the full-order voltage gate. Read as strain (charge), the same
     layout's LMI design peaks at 585 V on the full model against 584 V on the 3-mode one.
+    With an ideal impulse the optimal gain of the best layout still reaches 484 V on the
+    full-order model (200 V on the 3-mode one); with the 0.5 ms tap, 206 V.
     """
     return config_from_dict({})

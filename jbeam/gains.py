@@ -177,7 +177,7 @@ def solve_gains(ss: StateSpace, tau, N, weights: LossWeights, K0, centres, patch
 
 def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
                centres=None, patch_length=None, n_max: int | None = None,
-               polish: bool = True):
+               polish: bool = True, full: StateSpace | None = None):
     """Optimise K for one design (host wrapper of :func:`solve_gains`, then
     :func:`polish_gain` unless ``polish=False``). Returns ``(K (N m, p), info)``."""
     m, p = ss.B.shape[1], ss.C.shape[0]
@@ -194,14 +194,14 @@ def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None
     info = {"lbfgs_loss": float(loss[0]), "lbfgs_peak_u": float(aux["peak_u"][0])}
     if polish:
         K, pinfo = polish_gain(ss, tau, N, weights, K, centres=centres,
-                               patch_length=patch_length, n_max=n_max)
+                               patch_length=patch_length, n_max=n_max, full=full)
         info.update(pinfo)
     return K, info
 
 
 def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                 centres=None, patch_length=None, n_max: int | None = None,
-                rounds: int = 4, maxiter: int = 200):
+                rounds: int = 4, maxiter: int = 200, full: StateSpace | None = None):
     """SLSQP on the cost with the voltage limit as exact constraints (host).
 
     The constraints are ``|u_{k,l,theta}| <= V_lim`` for the held voltages of the first
@@ -209,8 +209,10 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     within 10 % of the limit at the current gain (two per entry, by sign); each round
     re-checks every held voltage of the whole response at
     :data:`jbeam.arrival.PHASES_CERTIFY` phases (:func:`jbeam.certify.check_loop`) and
-    adds the violated ones. Returns ``(K, info)``; K is returned unchanged if SLSQP does
-    not improve a feasible point.
+    adds the violated ones. With ``full`` (the full-order model) the held voltages of
+    the full-order loop are constrained too, so the limit holds on the beam as built,
+    not only on the design model. Returns ``(K, info)``; K is returned unchanged if
+    SLSQP does not improve a feasible point.
     """
     from scipy.optimize import minimize
 
@@ -242,17 +244,29 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     starts = tap_starts(ss, sy.tau, dataclasses.replace(weights, phases=PHASES_CERTIFY))
     V_c = V * (1.0 - 1e-4)
 
+    w_c = dataclasses.replace(weights, phases=PHASES_CERTIFY)
+    models = [(ss, sy, starts)]
+    if full is not None:                 # the limit holds on the beam as built too
+        syf = _sampled(full, jnp.asarray(tau, jnp.float64), N_t, n_max)
+        models.append((full, syf, tap_starts(full, sy.tau, w_c)))
+
     def volts(kt):
         K_ = pad(kt)
-        M = sy.Phi_tau + sy.Gamma_N @ K_ @ ss.C
-        return held_voltages(ss, M, K_, starts, weights.voltage_periods)[:, :, :N]
+        out = []
+        for s_, y_, x_ in models:
+            M = y_.Phi_tau + y_.Gamma_N @ K_ @ s_.C
+            out.append(held_voltages(s_, M, K_, x_, weights.voltage_periods)[:, :, :N])
+        return jnp.stack(out)
+
+    def feasible_at(Kx):
+        checks = [check_loop(s_, tau, N, Kx, weights) for s_, _, _ in models]
+        return all(c.rho < 1 and max(c.peak_voltage) <= V for c in checks)
 
     f = jax.jit(jax.value_and_grad(quad))
     g = jax.jit(volts)
     gj = jax.jit(jax.jacfwd(volts))                  # 40-odd inputs, 1e4 outputs
     x = (K / c[None, :]).ravel()
-    start = check_loop(ss, tau, N, K, weights)
-    best_x = x if max(start.peak_voltage) <= V and start.rho < 1 else None
+    best_x = x if feasible_at(K) else None
     best_f = float(f(x)[0]) if best_x is not None else np.inf
     status = "kept the start"
     active = None
@@ -278,8 +292,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                            options={"maxiter": maxiter, "ftol": 1e-10})
         x = res.x
         Kx = x.reshape(N * m, p) * c[None, :]
-        chk = check_loop(ss, tau, N, Kx, weights)
-        feasible = chk.rho < 1 and max(chk.peak_voltage) <= V
+        feasible = feasible_at(Kx)
         val = float(f(x)[0])
         if feasible and val < best_f:
             best_x, best_f, status = x, val, f"SLSQP: {res.message}"

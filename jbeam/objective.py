@@ -478,7 +478,7 @@ def gain_loss(ss: StateSpace, K, tau, N: int, weights: LossWeights, centres=None
 
 
 def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
-                space: DesignSpace | None = None, N=None):
+                space: DesignSpace | None = None, N=None, K=None):
     """The whole differentiable pipeline: params (and N) -> (loss, terms).
 
     Args:
@@ -487,6 +487,12 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
         weights: :class:`LossWeights`.
         space: :class:`DesignSpace` (default :func:`default_space` of ``base``, host).
         N: sub-intervals, a traced integer ``<= space.n_max`` (default ``base.control.N``).
+        K: a gain (n_max m, p) [V/V] to use as it is - the deployed gain the optimiser
+            holds (:mod:`jbeam.gains`). Its gradient is stopped: at a K that is
+            stationary for the design cost, ``d J*/d params = d J / d params`` with K
+            held (the envelope theorem), so the gradient is that of the optimised cost.
+            None: the least-norm surrogate ``Gamma_N K = G`` of the injection gain G at
+            the trained poles (the paper's route).
     """
     space = space or default_space(base)
     N = jnp.asarray(base.control.N if N is None else N)
@@ -496,6 +502,11 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
     ss = build_state_space(config)
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=space.n_max)
+    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+    if K is not None:
+        K = jax.lax.stop_gradient(jnp.asarray(K))
+        loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patches.length, N)
+        return loss, {**aux, "tau": tau, "N": N}
     d = np.asarray(space.placed)
     moved = np.isin(d, space.designed)
     states = np.concatenate([d, r + d])

@@ -1,26 +1,30 @@
-"""The outer optimiser: many starts at once, every design variable, a certified answer.
+"""The outer optimiser: the deployed gain's cost, a brute force to beat, a certified answer.
 
-One run (:func:`optimise`):
+One run (:func:`optimise`); every value below is the design cost of the gain that would
+be deployed - K optimised directly on the cost by :mod:`jbeam.gains` - never that of a
+surrogate gain:
 
-1. **Starts.** ``settings.starts`` designs: the base configuration (the paper's layout)
-   and random ones (centres, pole damping and frequency, tau, N; seeded).
-2. **Gradient phase.** Adam on the batch of :class:`~jbeam.objective.DesignParams`
-   with ``jit(vmap(value_and_grad(design_loss)))`` in blocks of ``settings.block``. N is
-   a traced integer (``Gamma_N`` padded to ``n_max``), so *one* compilation serves every
-   N. Every ``settings.n_every`` steps each start tries ``N - 1`` and ``N + 1`` (one
-   batched forward call) and moves where the loss is lower; Adam's state is kept, since
-   the continuous parameters mean the same thing at every N (the continuation the
-   issue asks for). A start whose loss or gradient is not finite is frozen; the run
-   stops cleanly if every start is.
-3. **Discrete answers.** Where patches are element-sized, each start's best design is
-   snapped to elements by an optimal assignment (``linear_sum_assignment``), then a
-   discrete local search (moves of one element, actuator/sensor swaps, N +- 1) runs
-   to a local optimum, each round one batched call.
+1. **Brute force** (element-sized patches, at most ``settings.exhaustive_max``
+   layouts - 420 on the paper's beam): every layout at the base tau and N, each with its
+   gain optimised from K = 0 (the open loop is stable), in vmapped blocks. Its best
+   layouts are the starts; elsewhere the starts are the base design and random ones.
+2. **Gradient phase.** Adam on tau (and on the centres where patches are not
+   element-sized). At each step the gradient is that of the loss at the *held* gain of
+   each start (``design_loss(..., K=K)``): at a gain stationary for the cost, the
+   envelope theorem makes it the gradient of the optimised cost; then the gain is
+   re-optimised, warm-started, at the new design. The loss a step reports is that of
+   the deployed gain, up to the voltage penalty (continued from
+   ``settings.voltage_continuation`` of its weight to all of it) that certification
+   turns into a constraint. Every ``settings.n_every`` steps each start tries N - 1 and
+   N + 1 (gains re-optimised) and moves where the loss is lower.
+3. **Discrete answers.** The best start's layout gets ``settings.local_rounds`` rounds
+   of local search (one-element moves, swaps, N +- 1) at its tau, each neighbour's gain
+   optimised.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
-   :func:`jbeam.certify.certify` (LMI, LQ-optimal refinement of K, Lyapunov
-   certificate, full-order stability, voltage limit); then ``settings.certified_rounds``
-   rounds of local search on the *certified* loss (one-element moves and swaps around
-   the best certified layout, each neighbour certified); the best certified one wins.
+   :func:`jbeam.certify.certify` with their gain as the solver's start (polished to the
+   exact voltage limit over every arrival phase, the full-order check); the winner is
+   certified again from K = 0 and from the LMI gain too, and the best is kept. Each
+   candidate records the stages that produced it (``OptimiseResult.provenance``).
 
 Long runs are safe: a checkpoint (``checkpoint.json`` + ``checkpoint.npz``: plain data,
 never a pickle) is written atomically every ``settings.checkpoint_every`` steps and on
@@ -49,12 +53,14 @@ from jbeam.certify import CertifiedDesign, certify
 from jbeam.config import Config, Patches
 from jbeam.design import delta_controllability_index
 from jbeam.errors import ConfigError, JBeamError
+from jbeam.gains import LBFGS_ITERATIONS, PENALTY_STAGES, _solve_one
 from jbeam.objective import (
     DesignParams,
     DesignSpace,
     LossWeights,
     calibrated_weights,
     config_from_params,
+    decode,
     default_space,
     design_loss,
     params_from_config,
@@ -72,8 +78,11 @@ class OptimiseSettings:
     """Settings of :func:`optimise` (all part of the checkpoint hash).
 
     Attributes:
-        starts: designs optimised in parallel (the base design is the first).
-        steps: Adam steps.
+        starts: designs optimised in parallel: the best layouts of the brute force where
+            it runs (element-sized patches, at most ``exhaustive_max`` layouts), else the
+            base design and random ones.
+        steps: Adam steps (on tau, and the centres where patches are not element-sized),
+            each with the gradient at the held deployed gain and the gain re-optimised.
         learning_rate: Adam step size on the unconstrained parameters.
         block: designs per vmapped call.
         n_max: largest N (default the base's N); N runs over nu..n_max.
@@ -82,10 +91,12 @@ class OptimiseSettings:
         checkpoint_every: steps between checkpoints.
         certify_top: distinct candidates certified at the end (0: none, the gradient
             phase only).
-        refine_steps: LQ-optimal refinement steps of K at certification.
-        local_rounds: rounds of discrete local search on the loss (0 = none).
-        certified_rounds: rounds of discrete local search on the *certified* loss around
-            the best certified design (every neighbour certified; 0 = none).
+        refine_steps: unused by the optimal gain route (kept for the LMI route's
+            configurations; 0).
+        local_rounds: rounds of discrete local search around the best start at its tau
+            and N, every neighbour's gain optimised (0 = none).
+        exhaustive_max: the brute force runs where there are at most this many layouts
+            (420 on the paper's beam).
         seed: seed of the random starts.
         voltage_continuation: the voltage-penalty weight starts at this fraction of its
             final value and grows geometrically to it over the steps (exact-penalty
@@ -93,18 +104,18 @@ class OptimiseSettings:
             every candidate ranking use the final weight).
     """
 
-    starts: int = 8
-    steps: int = 100
+    starts: int = 4
+    steps: int = 30
     learning_rate: float = 0.1
     block: int = 8
     n_max: int | None = None
     tau_bounds: tuple[float, float] | None = None
     n_every: int = 20
     checkpoint_every: int = 10
-    certify_top: int = 5
-    refine_steps: int = 300
-    local_rounds: int = 6
-    certified_rounds: int = 2
+    certify_top: int = 3
+    refine_steps: int = 0
+    local_rounds: int = 2
+    exhaustive_max: int = 5000
     seed: int = 0
     voltage_continuation: float = 1e-3
 
@@ -114,7 +125,7 @@ class OptimiseSettings:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
         for name in ("refine_steps", "local_rounds", "seed", "certify_top",
-                     "certified_rounds"):
+                     "exhaustive_max"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 0")
@@ -201,6 +212,10 @@ class OptimiseResult:
         winner: index of the start the best candidate came from.
         space, weights, settings: what the run used; nu: controllability index.
         evaluations: designs evaluated (loss or loss + gradient).
+        provenance: for each candidate, the stages that produced it (which start, the
+            gradient on tau and N, local search).
+        brute_force: the brute force's summary (every layout at the base tau and N, each
+            gain optimised) or why there was none.
         stopped: why the gradient phase stopped early (None if it did not).
         seconds: wall time [s].
     """
@@ -218,6 +233,20 @@ class OptimiseResult:
     stopped: str | None
     seconds: float
     evaluate: object = dataclasses.field(default=None, repr=False, compare=False)
+    provenance: list = dataclasses.field(default_factory=list)
+    brute_force: dict | None = None
+
+
+def _brute_summary(brute: dict | None, base: Config) -> dict | None:
+    """JSON-ready summary of the brute force (best layout and cost, top 10)."""
+    if brute is None or brute.get("kind") != "exhaustive":
+        return brute
+    top = [{"actuators": list(map(int, a)), "sensors": list(map(int, s_)), "loss": float(v)}
+           for (a, s_), v in zip(brute["layouts"][:10], brute["losses"][:10], strict=True)]
+    return {"kind": "exhaustive", "layouts": len(brute["layouts"]),
+            "tau_s": float(base.control.tau), "N": int(base.control.N),
+            "gain": "optimised from K = 0 (jbeam.gains, before the exact-limit polish)",
+            "best": top[0], "top": top, "seconds": float(brute["seconds"])}
 
 
 # --- batched evaluation ------------------------------------------------------------
@@ -259,6 +288,76 @@ def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: in
             grads.append(g)
         grad = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *grads)
         return np.concatenate(losses)[:n], grad
+
+    return run
+
+
+def _solved_one(params, N, K0, weights, base, space, stages):
+    patches, tau, _, _ = decode(params, base, space)
+    config = dataclasses.replace(base, patches=patches,
+                                 control=dataclasses.replace(base.control, tau=tau))
+    ss = build_state_space(config)
+    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+    K, loss, _ = _solve_one(ss, tau, N, weights, K0, centres, patches.length, space.n_max,
+                            stages, LBFGS_ITERATIONS)
+    return loss, K
+
+
+#: the deployed gain of every design in a batch: FE -> modes -> K optimised on the cost
+_batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(0, 0, 0, None, None, None, None)))
+
+
+def _envelope_loss(params, N, K, weights, base, space):
+    return design_loss(params, base, weights, space=space, N=N, K=K)[0]
+
+
+#: the loss at the held gain and its gradient in the design variables (envelope theorem)
+_batched_envelope = jax.jit(jax.vmap(jax.value_and_grad(_envelope_loss),
+                                     in_axes=(0, 0, 0, None, None, None)))
+
+
+def _blocks(fn, block: int, params, N, *rest):
+    """``fn`` over any batch in blocks of ``block`` (one compilation), outputs joined."""
+    n = int(np.shape(N)[0])
+    pad = (-n) % block
+    ext = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+    params = jax.tree_util.tree_map(ext, params)
+    N = np.concatenate([N, np.repeat(N[-1:], pad)]) if pad else np.asarray(N)
+    rest = [ext(jnp.asarray(r)) for r in rest]
+    outs = []
+    for i in range(0, n + pad, block):
+        sl_ = slice(i, i + block)
+        outs.append(fn(jax.tree_util.tree_map(lambda a: a[sl_], params),
+                       jnp.asarray(N[sl_]), *[r[sl_] for r in rest]))
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
+
+
+def solved_evaluator(base: Config, weights: LossWeights, space: DesignSpace, block: int):
+    """``f(params_batch, N_batch, K0=None, w=weights, stages=PENALTY_STAGES) ->
+    (loss (B,), K (B, n_max m, p))``: each design's cost at its gain optimised by
+    :mod:`jbeam.gains` from ``K0`` (zeros: the open loop), in blocks of ``block``. The
+    value is the one the deployed gain gives (before the exact-limit polish)."""
+    m, p = base.patches.n_actuators, base.patches.n_sensors
+
+    def run(params, N, K0=None, w=weights, stages=PENALTY_STAGES):
+        n = int(np.shape(N)[0])
+        K0 = jnp.zeros((n, space.n_max * m, p)) if K0 is None else jnp.asarray(K0)
+        st = jnp.asarray(stages, jnp.float64)
+        loss, K = _blocks(lambda pb, nb, kb: _batched_solve(pb, nb, kb, w, base, space, st),
+                          block, params, N, K0)
+        return np.asarray(loss), np.asarray(K)
+
+    return run
+
+
+def envelope_evaluator(base: Config, space: DesignSpace, block: int):
+    """``f(params_batch, N_batch, K_batch, w) -> (loss (B,), grad)``: the loss at the held
+    gains and its gradient in the design variables (the envelope theorem: exact at a
+    stationary K)."""
+    def run(params, N, K, w):
+        loss, g = _blocks(lambda pb, nb, kb: _batched_envelope(pb, nb, kb, w, base, space),
+                          block, params, N, K)
+        return np.asarray(loss), g
 
     return run
 
@@ -597,16 +696,61 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     out = Path(out) if out is not None else None
     opt = optax.adam(settings.learning_rate)
     p0 = params_from_config(base, space)
-    params, N = _random_starts(base, space, p0, settings.starts, nu, settings.seed)
-    N = np.clip(N, nu, n_max)
+    solve = solved_evaluator(base, weights, space, settings.block)
+    envelope = envelope_evaluator(base, space, settings.block)
+    S = settings.starts
+    N0 = int(base.control.N)
+    # 1. brute force where it is feasible: every layout at the base tau and N, each with
+    #    its gain optimised from K = 0; the best layouts are the gradient phase's starts
+    brute = None
+    layouts = (list(discrete_layouts(base.beam.n_elements, base.patches.n_actuators,
+                                     base.patches.n_sensors))
+               if element_sized(base) else [])
+    if layouts and len(layouts) <= settings.exhaustive_max:
+        tb = time.perf_counter()
+        if progress:
+            print(f"brute force: {len(layouts)} layouts at tau = {1e3 * float(base.control.tau):g}"
+                  f" ms, N = {N0}, each gain optimised from K = 0 (first call compiles)",
+                  file=sys.stderr, flush=True)
+        batch = _stack([layout_params(p0, base, a, s_) for a, s_ in layouts])
+        bl, bK = solve(batch, np.full(len(layouts), N0))
+        bl = np.where(np.isfinite(bl), bl, np.inf)
+        order = np.argsort(bl, kind="stable")
+        brute = {"layouts": [layouts[k] for k in order], "losses": bl[order],
+                 "K": bK[order], "seconds": time.perf_counter() - tb,
+                 "kind": "exhaustive"}
+        if progress:
+            a, s_ = layouts[order[0]]
+            print(f"brute force: best layout actuators {a} / sensors {s_}, loss "
+                  f"{bl[order[0]]:.4g} ({brute['seconds']:.0f} s)", file=sys.stderr, flush=True)
+        chosen = [(a, s_) for a, s_ in brute["layouts"][:S]]
+        params = _stack([layout_params(p0, base, a, s_) for a, s_ in chosen])
+        N = np.full(S, N0)
+        K = jnp.asarray(brute["K"][:S])
+        origin = [f"brute force #{k + 1}" for k in range(S)]
+    else:
+        params, N = _random_starts(base, space, p0, S, nu, settings.seed)
+        N = np.clip(N, nu, n_max)
+        _, K = solve(params, N)
+        K = jnp.asarray(K)
+        origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
+        if layouts:
+            brute = {"kind": "random", "note": f"{len(layouts)} layouts: more than "
+                     f"exhaustive_max = {settings.exhaustive_max}; the starts are random "
+                     "(random search with the optimiser's budget)"}
+    S = int(np.shape(N)[0])
     with optax_promotion():
         opt_state = opt.init(params)
-    S = settings.starts
     history = np.full((S, settings.steps), np.nan)
     N_hist = np.zeros((S, settings.steps), dtype=int)
     best_loss = np.full(S, np.inf)
     best_params, best_N = params, N.copy()
     frozen = np.zeros(S, dtype=bool)
+    # what the gradient trains: tau always; the centres unless the layout is discrete
+    # (element-sized patches: the layouts are searched exhaustively or locally); the
+    # poles do not enter the deployed gain's cost and are not trained
+    train = DesignParams(actuator=not element_sized(base), sensor=not element_sized(base),
+                         damping=False, log_tau=True, frequency=False)
     step, evaluations, stopped = 0, 0, None
     if resume:
         if out is None:
@@ -623,20 +767,22 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
         N, best_N = arrays["N"], arrays["best_N"]
         history, N_hist, best_loss = arrays["history"], arrays["N_hist"], arrays["best_loss"]
         frozen = arrays["frozen"]
+        if "K" in arrays and np.shape(arrays["K"]) == np.shape(K):
+            K = jnp.asarray(arrays["K"])
         step, evaluations, stopped = meta["step"], meta["evaluations"], meta["stopped"]
 
     def checkpoint():
         if out is None:
             return
         arrays = {"N": N, "best_N": best_N, "history": history, "N_hist": N_hist,
-                  "best_loss": best_loss, "frozen": frozen}
+                  "best_loss": best_loss, "frozen": frozen, "K": np.asarray(K)}
         for prefix, tree in (("p", params), ("bp", best_params), ("o", opt_state)):
             for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
                 arrays[f"{prefix}{i}"] = np.asarray(leaf)
         _save_checkpoint(out, {"hash": h, "step": step, "evaluations": evaluations,
                                "stopped": stopped}, arrays)
 
-    evaluate = batch_loss(base, weights, space, settings.block)
+    evaluate = solve
     done_here = 0
     signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
     try:
@@ -644,7 +790,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
             frac = step / max(settings.steps - 1, 1)
             w_step = dataclasses.replace(weights, voltage_weight=float(weights.voltage_weight)
                                          * settings.voltage_continuation ** (1 - frac))
-            loss, grad = evaluate(params, N, w_step)
+            loss, grad = envelope(params, N, K, w_step)
             evaluations += S
             finite = np.isfinite(loss) & np.all(np.stack([
                 np.all(np.isfinite(np.asarray(g).reshape(S, -1)), axis=1)
@@ -662,21 +808,28 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
                 lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
                 best_params, params)
             grad = jax.tree_util.tree_map(
-                lambda g: jnp.where(frozen.reshape((-1,) + (1,) * (g.ndim - 1)), 0.0, g), grad)
+                lambda g, on: jnp.where(frozen.reshape((-1,) + (1,) * (g.ndim - 1)) | (not on),
+                                        0.0, g), grad, train)
             with optax_promotion():
                 updates, opt_state = opt.update(grad, opt_state, params)
                 params = optax.apply_updates(params, updates)
+            # the deployed gain follows the design: re-optimised, warm-started
+            _, K = solve(params, N, K, w_step, stages=(1.0,))
+            K = jnp.asarray(K)
+            evaluations += S
             step += 1
             done_here += 1
             if step % settings.n_every == 0 and step < settings.steps:
                 trial = [np.clip(N + d, nu, n_max) for d in (-1, 1)]
-                tl = [evaluate(params, t, w_step)[0] for t in trial]
-                evaluations += 2 * S
-                cur = evaluate(params, N, w_step)[0]
-                evaluations += S
-                stack = np.stack([cur] + [np.where(np.isfinite(t), t, np.inf) for t in tl])
+                solved = [solve(params, t, K, w_step, stages=(1.0,)) for t in trial]
+                cur = envelope(params, N, K, w_step)[0]
+                evaluations += 3 * S
+                stack = np.stack([cur] + [np.where(np.isfinite(t[0]), t[0], np.inf)
+                                          for t in solved])
                 choice = np.argmin(stack, axis=0)
                 N = np.choose(choice, [N] + trial)
+                K = jnp.asarray(np.choose(choice[:, None, None],
+                                          [np.asarray(K)] + [t[1] for t in solved]))
             if progress:
                 _bar(step, settings.steps, float(np.nanmin(np.where(frozen, np.nan, loss))), t0)
             if step % settings.checkpoint_every == 0:
@@ -706,34 +859,44 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
         best_params, params)
     best_N = np.where(live, N, best_N)
 
-    # discrete answers and certification
+    # discrete answers: the best start's layout, a local search at its tau and N (every
+    # neighbour's gain optimised), then certification with the deployed gains
+    final = np.where(frozen, np.inf, history[:, max(step - 1, 0)])
+    order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
+    l = float(base.beam.length) / base.beam.n_elements
     cands = []
-    for i in range(S):
-        if not np.isfinite(best_loss[i]):
-            continue
-        pi = _take(best_params, i)
-        Ni = int(best_N[i])
+    for rank, i in enumerate(order):
+        pi, Ni, Ki = _take(best_params, i), int(best_N[i]), np.asarray(K[i])
+        stage = f"{origin[i]} -> gradient (tau, N)"
         cfg = config_from_params(pi, base, space, N=Ni)
+        sl = float(final[i])
         if element_sized(base):
             both = snap_layout(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
                                                np.atleast_1d(cfg.patches.sensor_centres)]),
                                base.beam.n_elements, float(base.beam.length))
             m = base.patches.n_actuators
-            act, sen, Ni, sl, ev = local_search(evaluate, pi, base, sorted(both[:m]),
-                                                sorted(both[m:]), Ni, nu, n_max,
-                                                settings.local_rounds)
-            evaluations += ev
+            act, sen = sorted(both[:m]), sorted(both[m:])
+            if rank == 0 and settings.local_rounds:
+                if progress:
+                    print("local search around the best start (every neighbour's gain "
+                          "optimised) ...", file=sys.stderr, flush=True)
+                a2, s2, N2, l2, ev = local_search(evaluate, pi, base, act, sen, Ni, nu, n_max,
+                                                  settings.local_rounds)
+                evaluations += ev
+                if (a2, s2, N2) != (act, sen, Ni) and l2 < sl:
+                    act, sen, Ni, sl = a2, s2, N2, l2
+                    stage += " -> local search"
+                    pi = layout_params(pi, base, act, sen)
+                    Ki = solve(_stack([pi]), np.asarray([Ni]), Ki[None])[1][0]
             pi = layout_params(pi, base, act, sen)
             cfg = config_from_params(pi, base, space, N=Ni)
-            l = float(base.beam.length) / base.beam.n_elements
             cfg = dataclasses.replace(cfg, patches=Patches(
                 (np.asarray(act) - 0.5) * l, (np.asarray(sen) - 0.5) * l,
                 base.patches.length, base.patches.smoothing))
-            key = (tuple(act), tuple(sen), Ni)
+            key = (tuple(act), tuple(sen), Ni, round(float(cfg.control.tau), 12))
         else:
-            sl = float(best_loss[i])
             key = (i,)
-        cands.append((sl, key, i, cfg))
+        cands.append((sl, key, i, cfg, Ki, stage))
     cands.sort(key=lambda c: c[0])
     seen, chosen = set(), []
     for c in cands:
@@ -741,41 +904,32 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
             seen.add(c[1])
             chosen.append(c)
     certified = []
-    for sl, _, i, cfg in chosen[:settings.certify_top]:
+    for k, (sl, _, i, cfg, Ki, stage) in enumerate(chosen[:settings.certify_top]):
+        if progress:
+            print(f"certifying candidate {k + 1}/{min(len(chosen), settings.certify_top)} "
+                  f"({stage}; full-order check, every arrival phase) ...", file=sys.stderr,
+                  flush=True)
         cfg = dataclasses.replace(cfg, control=dataclasses.replace(
-            cfg.control, injection="parametric", refine_steps=settings.refine_steps))
-        cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
-        certified.append((cd, i, sl))
+            cfg.control, gain="optimal", refine_steps=0))
+        cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max,
+                     gain_start=Ki, gain_routes=("given",))
+        certified.append((cd, i, sl, stage))
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
-    # the surrogate ranks designs by their least-norm gain; the certified loss is that of
-    # the refined gain, so the last word goes to a local search on the certified loss
-    if ok and element_sized(base) and settings.certified_rounds:
-        cur, i0, sl0 = ok[0]
-        l = float(base.beam.length) / base.beam.n_elements
-        tried = {_elements(cur.config, l)}
-        for _ in range(settings.certified_rounds):
-            act, sen = (list(e) for e in _elements(cur.config, l))
-            round_best = cur
-            for a, s_ in _neighbours(act, sen, base.beam.n_elements):
-                key = (tuple(a), tuple(s_))
-                if key in tried:
-                    continue
-                tried.add(key)
-                cfg = dataclasses.replace(cur.config, patches=Patches(
-                    (np.asarray(a) - 0.5) * l, (np.asarray(s_) - 0.5) * l,
-                    base.patches.length, base.patches.smoothing))
-                cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max)
-                evaluations += 1
-                certified.append((cd, i0, sl0))
-                if cd.certified and cd.loss < round_best.loss:
-                    round_best = cd
-            if round_best is cur:
-                break
-            cur = round_best
-        ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
+    if ok:
+        # the winner again with every start of the gain solver (K = 0, the LMI gain, the
+        # optimiser's): the better is kept and each is reported
+        cd0, i0, sl0, st0 = ok[0]
+        cd = certify(cd0.config, weights, designed=list(space.designed), n_max=space.n_max,
+                     gain_start=cd0.K)
+        if cd.certified and cd.loss <= cd0.loss:
+            ok[0] = (cd, i0, sl0, st0)
+            certified.append(ok[0])
     best = ok[0][0] if ok else None
-    return OptimiseResult(best=best, candidates=[c[0] for c in sorted(
-        certified, key=lambda c: c[0].loss)], history=history, N_history=N_hist,
-        winner=ok[0][1] if ok else None, space=space, weights=weights, settings=settings,
-        nu=int(nu), evaluations=int(evaluations), stopped=stopped,
-        seconds=time.perf_counter() - t0, evaluate=evaluate)
+    ranked = sorted(certified, key=lambda c: c[0].loss)
+    return OptimiseResult(best=best, candidates=[c[0] for c in ranked], history=history,
+                          N_history=N_hist, winner=ok[0][1] if ok else None, space=space,
+                          weights=weights, settings=settings, nu=int(nu),
+                          evaluations=int(evaluations), stopped=stopped,
+                          seconds=time.perf_counter() - t0, evaluate=evaluate,
+                          provenance=[c[3] for c in ranked],
+                          brute_force=_brute_summary(brute, base))

@@ -9,6 +9,7 @@ figures (history, layouts, the final design's response).
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -17,13 +18,7 @@ import numpy as np
 from jbeam.certify import certify
 from jbeam.config import Config, show_config
 from jbeam.controller import controller_dict, dumps
-from jbeam.optimise import (
-    OptimiseSettings,
-    element_sized,
-    exhaustive_search,
-    optimise,
-    params_from_config,
-)
+from jbeam.optimise import OptimiseSettings, optimise
 from jbeam.references import lqr_bound
 
 __all__ = ["run_optimize", "best_toml", "OPTIMISED_KEYS"]
@@ -77,29 +72,30 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
                          "n_max": res.space.n_max},
         "optimise_seconds": res.seconds,
     }
-    if exhaustive and element_sized(base) and base.beam.n_elements <= 12:
-        p0 = params_from_config(base, res.space)
-        layouts, losses = exhaustive_search(res.evaluate, p0, base, int(base.control.N))
+    summary["provenance"] = res.provenance
+    bf = res.brute_force
+    if exhaustive and bf is not None and bf.get("kind") == "exhaustive":
         l = float(base.beam.length) / base.beam.n_elements
         certified = []
-        for act, sen in layouts[:settings.certify_top]:
+        for k, top in enumerate(bf["top"][:settings.certify_top]):
+            if progress:
+                print(f"certifying brute-force layout {k + 1}/{settings.certify_top} ...",
+                      file=sys.stderr, flush=True)
             cfg = dataclasses.replace(
                 base, patches=dataclasses.replace(
-                    base.patches, actuator_centres=(np.asarray(act) - 0.5) * l,
-                    sensor_centres=(np.asarray(sen) - 0.5) * l),
-                control=dataclasses.replace(base.control, injection="parametric",
-                                            refine_steps=settings.refine_steps))
+                    base.patches, actuator_centres=(np.asarray(top["actuators"]) - 0.5) * l,
+                    sensor_centres=(np.asarray(top["sensors"]) - 0.5) * l),
+                control=dataclasses.replace(base.control, gain="optimal", refine_steps=0))
             cd = certify(cfg, res.weights, designed=list(res.space.designed),
-                         n_max=res.space.n_max)
-            certified.append({"actuators": act, "sensors": sen, **cd.summary()})
+                         n_max=res.space.n_max, gain_routes=("zero",))
+            certified.append({"actuators": top["actuators"], "sensors": top["sensors"],
+                              **cd.summary()})
         ok = [c for c in certified if c["certified"]]
-        summary["exhaustive"] = {
-            "n_layouts": len(layouts), "N": int(base.control.N),
-            "tau_s": float(base.control.tau),
-            "top_surrogate": [{"actuators": a, "sensors": s, "surrogate_loss": float(v)}
-                              for (a, s), v in zip(layouts[:10], losses[:10])],
-            "certified_top": certified,
-            "best": min(ok, key=lambda c: c["loss"]) if ok else None}
+        summary["exhaustive"] = {**bf, "certified_top": certified,
+                                 "best_certified": (min(ok, key=lambda c: c["loss"])
+                                                    if ok else None)}
+    elif bf is not None:
+        summary["exhaustive"] = bf
     summary["seconds"] = time.perf_counter() - t0
     (out / "optimize.json").write_text(dumps(summary, indent=1))
     files = [out / "optimize.json"]

@@ -19,6 +19,7 @@ import numpy as np
 import optax
 import scipy.linalg as sl
 
+from jbeam.arrival import arrival_covariance, open_loop_gramian, tap_state
 from jbeam.discretise import modal_sampled_systems
 from jbeam.objective import LossWeights, closed_loop_loss, pad_gain, tip_quadrature
 from jbeam.statespace import StateSpace
@@ -39,6 +40,10 @@ def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float
     Gauss rule plus its effort term, ``[x; u]^T [[Q, S], [S^T, R]] [x; u]``; the discrete
     Riccati equation gives the optimum over all Delta-held inputs, so it bounds
     ``terms["quadratic"]`` of every POF design on this layout, tau and N from below.
+    With ``timing = "any"`` the tap lands uniformly within a Delta step of that
+    state-feedback loop (its own sampling period), the phase-averaged cost of SPEC §16
+    with ``Xbar`` over ``[0, Delta]``: a floor for POF, whose first sample can come up to
+    tau after the tap.
     """
     r = ss.omega.shape[0]
     Delta = tau / N
@@ -51,8 +56,16 @@ def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float
     R = (g.T * wq) @ g / J + float(weights.effort_weight) * Delta / (
         float(weights.voltage_limit) ** 2 * float(weights.effort_time)) * np.eye(m)
     P = sl.solve_discrete_are(np.asarray(sy.Phi), np.asarray(sy.Gamma), Q, R, s=S)
-    x0 = np.asarray(ss.E)[:, 0] * float(weights.r0)
-    return float(x0 @ P @ x0)
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
+    x0 = np.asarray(x_d)
+    if weights.timing == "sample":
+        return float(x0 @ P @ x0)
+    # the tap lands uniformly within a Delta step of the state-feedback loop (its
+    # sampling period): the phase-averaged cost over [0, Delta] (SPEC §16)
+    q = np.asarray(ss.C_tip)[0] / np.sqrt(J)
+    W_o = np.asarray(open_loop_gramian(ss.omega, ss.zeta, jnp.asarray(q)))
+    X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, Delta))
+    return float(x0 @ W_o @ x0 + np.sum((P - W_o) * X))
 
 
 @jax.jit

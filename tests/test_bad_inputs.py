@@ -417,9 +417,9 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
 
     base = paper_config()
     s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
-                             checkpoint_every=2, n_every=4)
+                             checkpoint_every=2, n_every=4, exhaustive_max=0)
     straight = opt.optimise(base, settings=s, progress=False)
-    real = opt.batch_loss
+    real = opt.envelope_evaluator
     for k, (signum, at_call) in enumerate([(signal.SIGINT, 2), (signal.SIGTERM, 6)]):
         calls = []
 
@@ -433,7 +433,7 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
                 return f(*args, **kws)
             return g
 
-        monkeypatch.setattr(opt, "batch_loss", counting)
+        monkeypatch.setattr(opt, "envelope_evaluator", counting)
         out = tmp_path / f"run{k}"
         with pytest.raises(opt.InterruptedRun) as info:
             opt.optimise(base, settings=s, out=out, progress=False)
@@ -441,7 +441,7 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
         step = json.loads((out / "checkpoint.json").read_text())["step"]
         assert 1 <= step <= s.steps and np.isnan(np.load(out / "checkpoint.npz")[
             "history"][:, step:]).all()
-        monkeypatch.setattr(opt, "batch_loss", real)
+        monkeypatch.setattr(opt, "envelope_evaluator", real)
         resumed = opt.optimise(base, settings=s, out=out, resume=True, progress=False)
         np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -202,7 +202,7 @@ def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     """Stop after 3 steps, resume: the same history as a straight run; a checkpoint of
     other settings is refused; a corrupt one is one clear error."""
     s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
-                             checkpoint_every=2, n_every=4)
+                             checkpoint_every=2, n_every=4, exhaustive_max=0)
     straight = opt.optimise(base, settings=s, progress=False)
     with pytest.raises(opt.InterruptedRun, match="--resume"):
         opt.optimise(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
