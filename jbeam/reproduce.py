@@ -116,6 +116,8 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
     H = {"open": tip_frequency_response(d_phys.ss, 0 * d_phys.K, d_phys.tau, d_phys.N, freqs),
          "K": tip_frequency_response(d_phys.ss, d_phys.K, d_phys.tau, d_phys.N, freqs)}
 
+    phys["arrival"] = _arrival_numbers(config, d_phys)
+
     _progress(2, total, "printed-plant track at the printed tau = 0.004 s", t0)
     prn, d_prn, tr_prn = _printed_track(0.004, 10, cap)
     _progress(3, total, "printed-plant track at tau = 0.05 s (reproduces eq 121)", t0)
@@ -255,6 +257,28 @@ def _assumptions(config, d_phys) -> str:
          "([actuators].voltage_limit)"],
     ]
     return _table(["quantity", "value", "source"], rows)
+
+
+def _arrival_numbers(config, d_phys) -> dict:
+    """The paper's design (its LMI K) held to SPEC §16: the cost (tip energy + effort,
+    open loop = 1) and the worst-phase peak voltage with the tap on a sampling instant
+    and landing at any instant, on the 3-mode and the full-order model."""
+    import dataclasses
+
+    from jbeam.certify import check_loop
+    from jbeam.objective import calibrated_weights
+    from jbeam.statespace import full_order_state_space
+
+    full = full_order_state_space(config)
+    out = {}
+    for timing in ("sample", "any"):
+        w = dataclasses.replace(calibrated_weights(config), timing=timing)
+        for name, model in (("reduced", d_phys.ss), ("full_order", full)):
+            c = check_loop(model, d_phys.tau, d_phys.N, np.asarray(d_phys.K), w)
+            out[f"{timing}_{name}"] = {"cost": c.quadratic, "rho": c.rho,
+                                       "peak_voltage_V": max(c.peak_voltage),
+                                       "worst_phase_s": c.worst_phase, "states": c.states}
+    return out
 
 
 def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_phys) -> str:
@@ -414,6 +438,28 @@ def _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config, d_p
              f"rho = {phys['rho_full_order']:.6f} (reduced model: {phys['rho_K']:.6f}). "
              + ("No spillover instability." if phys["rho_full_order"] < 1 else
                 "**The full-order loop is unstable: spillover.**") + "\n")
+
+    # ---- the honest numbers: any arrival time, the beam as built
+    a = phys.get("arrival")
+    if a:
+        s.append("## The paper's design when the tap lands at any instant (SPEC §16)\n")
+        s.append("The paper scores one tap landing exactly on a sampling instant. Averaged "
+                 "over the tap's arrival time (uniform over tau) and checked on the "
+                 "full-order FE model, with the paper's current amplifier and an ideal "
+                 f"{float(config.disturbance_impulse):g} N s tap (cost = tip energy + "
+                 "effort, open loop = 1; peak = worst arrival phase):\n")
+        rows = []
+        for key, label in (("sample_reduced", "on a sample, 3-mode model"),
+                           ("any_reduced", "any instant, 3-mode model"),
+                           ("sample_full_order", "on a sample, full-order model"),
+                           ("any_full_order", "any instant, full-order model")):
+            v = a[key]
+            rows.append([label, f"{v['cost']:.4g}", f"{1 - v['cost']:+.1%}",
+                         f"{v['peak_voltage_V']:.4g}", f"{v['rho']:.4f}"])
+        s.append(_table(["tap", "cost", "cut vs open loop", "peak |u| [V]", "rho"], rows))
+        s.append("\njbeam's own design problem (`jbeam optimize`) uses the phase-averaged "
+                 "cost, a 0.5 ms tap and a charge amplifier (README, *The design problem*); "
+                 "its certified answer is in `optimize.json`.\n")
 
     # ---- where K makes things worse
     s.append("## Where K raises a peak, and the voltages it needs\n")
