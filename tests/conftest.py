@@ -1,19 +1,80 @@
-"""Test configuration: float64 on, strict dtype promotion, shared fixtures."""
+"""Test configuration: float64 on, strict dtype promotion, one compilation cache and
+shared fixtures for the whole session.
 
-import jax
+The persistent JAX compilation cache points at a fresh temporary folder (removed at the
+end of the session), set before anything compiles and exported through the environment,
+so that subprocesses (the CLI's, the sharded and two-process sweeps) reuse what this
+process compiled and nothing is read from or written to the user's cache
+(~/.cache/jbeam/jax): the suite's time does not depend on earlier runs.
+"""
+
+import atexit
+import os
+import shutil
+import tempfile
+
+_CACHE_DIR = tempfile.mkdtemp(prefix="jbeam-tests-jax-cache-")
+atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
+os.environ["JBEAM_CACHE_DIR"] = _CACHE_DIR                 # the CLI's own cache setting
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR       # plain subprocesses
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ.pop("JBEAM_NO_CACHE", None)
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+jax.config.update("jax_compilation_cache_dir", _CACHE_DIR)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from jbeam.config import Beam, Layer, Material, PiezoMaterial, paper_config  # noqa: E402
+from jbeam.config import (  # noqa: E402
+    Beam,
+    Layer,
+    Material,
+    PiezoMaterial,
+    default_config,
+    paper_config,
+)
 
 
 @pytest.fixture
 def paper():
     return paper_config()
+
+
+@pytest.fixture(scope="session")
+def paper_certified():
+    """``certify(paper_config(), full_order=False)``: the paper's design (LMI gain,
+    synchronised tap, current amplifier) through the whole certification pipeline, once
+    per session for every module that needs a certified design."""
+    from jbeam.certify import certify
+
+    return certify(paper_config(), full_order=False)
+
+
+@pytest.fixture(scope="session")
+def paper_plant():
+    """The paper's 3-mode state space and its LMI design at tau = 4 ms, N = 10, damping
+    targets 0.05 (shared by the design and simulation tests)."""
+    from jbeam.design import design_pof
+    from jbeam.statespace import build_state_space
+
+    ss = build_state_space(paper_config())
+    return ss, design_pof(ss, 0.004, 10, [0.05, 0.05, 0.05])
+
+
+@pytest.fixture(scope="session")
+def default_plant():
+    """jbeam's default configuration (any tap timing, charge amplifier), its 3-mode state
+    space and calibrated weights."""
+    from jbeam.objective import calibrated_weights
+    from jbeam.statespace import build_state_space
+
+    cfg = default_config()
+    return cfg, build_state_space(cfg), calibrated_weights(cfg)
 
 
 def uniform_beam(length=0.2, n_elements=8, *, top_thickness=1e-3, top_modulus=193.06e9,

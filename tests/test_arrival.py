@@ -12,7 +12,7 @@ import scipy.linalg as sl
 
 from jbeam import arrival
 from jbeam.certify import check_loop, covariance_sum, lyapunov_certificate
-from jbeam.config import default_config, paper_config
+from jbeam.config import config_from_dict, default_config, paper_config
 from jbeam.objective import calibrated_weights, gain_loss
 from jbeam.statespace import build_state_space, full_order_state_space
 
@@ -21,7 +21,8 @@ TAU, N = 0.004, 4
 
 @pytest.fixture(scope="module")
 def model():
-    cfg = default_config()
+    # jbeam's defaults with an ideal impulse: the simulated references start from E r0
+    cfg = config_from_dict({"disturbance": {"duration": 0.0}})
     ss = build_state_space(cfg)
     w = calibrated_weights(cfg)
     rng = np.random.default_rng(3)
@@ -171,14 +172,20 @@ def test_certificate_bounds_the_scipy_lyapunov_value(model):
 
 
 def test_gradient_of_the_phase_averaged_cost_matches_finite_differences(model):
-    """d loss / d K (scaled) and d loss / d tau of the phase-averaged cost."""
+    """d loss / d K (scaled) and d loss / d tau of the phase-averaged cost.
+
+    The stability barrier is off: its smooth spectral radius ||M^(2^14)||_F^(2^-14) is
+    smooth but, with two closed-loop eigenvalues of nearly equal modulus, oscillates in
+    tau on a 1e-8 s scale (the phase of their ratio turns 2^14 times faster), so a central
+    difference of that step measures the wiggle, not the slope (here 0.9 % off; AD agrees
+    with a 1e-9 s step). The cost terms, which this test is about, are smooth."""
     from jax.test_util import check_grads
 
     from jbeam.discretise import modal_sampled_systems
     from jbeam.objective import closed_loop_loss
 
     _, ss, w, K = model
-    w = dataclasses.replace(w, voltage_weight=0.0)
+    w = dataclasses.replace(w, voltage_weight=0.0, rho_weight=0.0)
     scale = jnp.asarray(np.abs(K).max())
     r = ss.omega.shape[0]
 
@@ -197,5 +204,7 @@ def test_paper_config_keeps_the_papers_synchronised_setting():
     assert paper_config().sensor_amplifier == "current"
     assert default_config().disturbance_timing == "any"
     assert default_config().sensor_amplifier == "charge"
+    assert default_config().disturbance_duration == 5e-4
+    assert default_config().control.gain == "optimal" and paper_config().control.gain == "lmi"
     assert calibrated_weights(default_config()).timing == "any"
     assert jax.config.jax_enable_x64

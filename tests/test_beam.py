@@ -75,7 +75,9 @@ def _timoshenko_cantilever_frequencies(D, A55, rhoA, rhoI, L, n_roots, w_max):
         rows = np.array([Z[1] + Z[2], Z[3]])
         return np.linalg.det(rows / np.abs(rows).max())
 
-    grid = np.linspace(1.0, w_max, 3000)
+    # 400 points bracket the (simple, well separated) roots below w_max; expm of the
+    # slender beam's large-norm S L costs ~2 ms, so a finer grid only costs time
+    grid = np.linspace(1.0, w_max, 400)
     vals = np.array([det(w) for w in grid])
     roots = [brentq(det, a, b, xtol=1e-13, rtol=1e-14)
              for a, b, fa, fb in zip(grid[:-1], grid[1:], vals[:-1], vals[1:]) if fa * fb < 0]

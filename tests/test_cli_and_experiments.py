@@ -82,39 +82,69 @@ def test_timoshenko_vs_euler_bernoulli_experiment(tmp_path):
     assert err[0, 0] < 1e-3 and err[-1, 0] > 0.05
 
 
+DESIGN_KEYS = ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K",
+               "lmi_status", "lmi_seconds", "settle_s", "peak_y", "peak_u_K",
+               "rho_full_order", "certified", "reasons", "impulse_Ns", "peak_tip_m")
+
+
+def _paper_toml(tmp_path, name, **control):
+    """paper_config() (synchronised tap, current amplifier, LMI gain) as a --config file,
+    written by show_config so that every key of the paper's setting is explicit."""
+    import dataclasses
+
+    from jbeam.config import paper_config, show_config
+
+    cfg = paper_config()
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, **control))
+    path = tmp_path / name
+    path.write_text(show_config(cfg))
+    return str(path)
+
+
 def test_design_json_and_the_certification_gate(capsys, tmp_path):
-    """jbeam design --json: the SPEC §9 keys always; exit 3 (not 2) with "certified":
-    false and the reason when the design is not certified - the paper's K drives kV for
-    the design tap, and a 0.2 target on mode 1 destabilises the full-order beam
-    (PITFALLS 17: rho 1.49 there, stable on the 3-mode model)."""
-    assert main(["design", "--json"]) == 3
+    """jbeam design --json on the paper's setting: the SPEC §9 keys always; exit 3 (not
+    2) with "certified": false and the reason when the design is not certified - the
+    paper's K drives kV for the design tap, and a 0.2 target on mode 1 destabilises the
+    full-order beam (PITFALLS 17: rho 1.49 there, stable on the 3-mode model)."""
+    assert main(["design", "--json", "--config", _paper_toml(tmp_path, "paper.toml")]) == 3
     res = json.loads(capsys.readouterr().out)
-    for key in ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K",
-                "lmi_status", "lmi_seconds", "settle_s", "peak_y", "peak_u_K",
-                "rho_full_order", "certified", "reasons", "impulse_Ns", "peak_tip_m"):
+    for key in DESIGN_KEYS:
         assert key in res
     assert res["rho_K"] < 1 and res["lmi_status"] == "optimal"
     assert res["certified"] is False and any("exceeds the limit" in r for r in res["reasons"])
-    cfg = tmp_path / "spill.toml"
-    cfg.write_text("[control]\ntarget_damping = [0.2, 0.05, 0.05]\n")
-    assert main(["design", "--json", "--config", str(cfg)]) == 3
+    spill = _paper_toml(tmp_path, "spill.toml", target_damping=np.array([0.2, 0.05, 0.05]))
+    assert main(["design", "--json", "--config", spill]) == 3
     res = json.loads(capsys.readouterr().out)
     assert res["rho_full_order"] > 1
     assert any("full-order" in r for r in res["reasons"])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_design_json_on_the_default_configuration(capsys):
+    """jbeam design --json without --config (default_config: any tap timing, charge
+    amplifier, K optimised on the cost): the keys, and the exit status agrees with the
+    verdict (0 and no reasons when certified, 3 and the reasons when not)."""
+    status = main(["design", "--json"])
+    res = json.loads(capsys.readouterr().out)
+    for key in DESIGN_KEYS:
+        assert key in res
+    assert status == (0 if res["certified"] else 3)
+    assert bool(res["reasons"]) is (not res["certified"])
 
 
 KEYS = ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K", "lmi_status",
         "settle_s", "peak_y", "peak_u_K", "rho_full_order")
 
 
-def test_reproduce_writes_every_file(tmp_path):
-    """The CLI on a short horizon: report, JSON with every key for both tracks, figures."""
+def test_reproduce_writes_every_file(tmp_path, capsys):
+    """The CLI on a short horizon: report, JSON with every key for both tracks, figures.
+    In-process through main() (the fresh-process entry point is the test above)."""
     out = tmp_path / "paper"
-    proc = subprocess.run([sys.executable, "-m", "jbeam", "reproduce", "--out", str(out),
-                           "--max-periods", "60"], capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip().splitlines()[-1] == f"report: {out / 'report.md'}"
-    assert "[1/5]" in proc.stderr
+    assert main(["reproduce", "--out", str(out), "--max-periods", "60"]) == 0
+    cap = capsys.readouterr()
+    assert cap.out.strip().splitlines()[-1] == f"report: {out / 'report.md'}"
+    assert "[1/5]" in cap.err
     res = json.loads((out / "results.json").read_text())
     for track in ("physical", "printed_plant"):
         for key in KEYS:

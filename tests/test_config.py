@@ -14,18 +14,28 @@ from jbeam.config import (
     Material,
     Patches,
     config_from_dict,
+    default_config,
     load_config,
     paper_config,
 )
 from jbeam.errors import ConfigError, JBeamError
 
 
-def test_empty_file_is_the_paper(tmp_path):
+def test_empty_file_is_the_default_on_the_papers_beam(tmp_path):
+    """An empty file is default_config() (static fields included, through the treedef):
+    the paper's beam, layout and controller numbers; it differs from paper_config() only
+    in static settings (the tap's timing and duration, the amplifier, the gain route;
+    SPEC §16), not in any number of the beam or the controller."""
     f = tmp_path / "empty.toml"
     f.write_text("")
-    a, b = load_config(f), paper_config()
+    a, b, paper = load_config(f), default_config(), paper_config()
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
     la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
-    assert all(np.array_equal(x, y) for x, y in zip(la, lb))
+    assert len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
+    assert (a.disturbance_timing, a.sensor_amplifier) == ("any", "charge")
+    assert (paper.disturbance_timing, paper.sensor_amplifier) == ("sample", "current")
+    lp = jax.tree_util.tree_leaves(paper)
+    assert len(lp) == len(lb) and all(np.array_equal(x, y) for x, y in zip(lp, lb))
     assert b.beam.n_elements == 8 and b.n_modes == 3 and b.control.N == 10
     assert np.allclose(b.patches.actuator_centres, [0.0375, 0.0875])
     assert np.allclose(b.patches.sensor_centres, [0.1375, 0.1875])

@@ -165,7 +165,7 @@ def test_certify_through_dask_local_cluster():
             cfg.control, tau=float(cfg.control.tau)))
         with jax.numpy_dtype_promotion("standard"):   # as in the workers
             serial = _certify_one(cfg, np.asarray(cfg.control.target_damping))
+        assert serial["ok"], serial["reasons"]          # the design step ran: numbers
         assert res["ok"] == serial["ok"]
-        if serial["ok"]:
-            assert res["norm_K"] == pytest.approx(serial["norm_K"], rel=1e-6)
-            assert res["rho_K"] == pytest.approx(serial["rho_K"], abs=1e-9)
+        assert res["norm_K"] == pytest.approx(serial["norm_K"], rel=1e-6)
+        assert res["rho_K"] == pytest.approx(serial["rho_K"], abs=1e-9)

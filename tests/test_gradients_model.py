@@ -42,6 +42,10 @@ def test_model_gradients_against_finite_differences(name):
               - np.asarray(_model_outputs({**PARAMS, name: jnp.asarray(minus.reshape(x0.shape))}))
               ) / (2 * h)
         ad = np.asarray(jac).reshape(-1, flat.size)[:, k]
-        scale = np.max(np.abs(fd)) + 1e-30
-        assert scale > 0
+        scale = np.max(np.abs(fd))
+        # the outputs do depend on the parameter: the frequencies and B, C entries are
+        # O(1e2-1e3), so a derivative below 1e-3 of that per unit change would be none
+        # (an all-zero jacobian would pass the comparison below with any tolerance)
+        out = np.abs(np.asarray(_model_outputs(PARAMS))).max()
+        assert scale * max(abs(flat[k]), 1e-3) > 1e-3 * out, (name, k, scale)
         np.testing.assert_allclose(ad, fd, rtol=0, atol=2e-5 * scale)

@@ -20,8 +20,6 @@ import pytest
 
 control = pytest.importorskip("control")
 
-from jbeam.certify import certify  # noqa: E402
-from jbeam.config import paper_config  # noqa: E402
 from jbeam.controller import write_controller, write_plant  # noqa: E402
 from jbeam.interop import (  # noqa: E402
     PofPlant,
@@ -40,8 +38,9 @@ N_PERIODS = 60   # 0.24 s at tau = 4 ms
 
 
 @pytest.fixture(scope="module")
-def cd():
-    return certify(paper_config(), full_order=False)
+def cd(paper_certified):
+    """The session's certify(paper_config(), full_order=False) (tests/conftest.py)."""
+    return paper_certified
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,6 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from jbeam.design import design_pof
 from jbeam.discretise import sampled_systems
 from jbeam.injection import parametric_injection_gain
 from jbeam.pof import pof_gain_surrogate
@@ -20,17 +19,17 @@ from jbeam.simulate import (
     simulate_pof,
     tip_frequency_response,
 )
-from jbeam.statespace import StateSpace, build_state_space
+from jbeam.statespace import StateSpace
 
 TAU, N, S = 0.004, 10, 4
 
 
 @pytest.fixture(scope="module")
-def plant():
-    from jbeam.config import paper_config
-
-    ss = build_state_space(paper_config())
-    return ss, design_pof(ss, TAU, N, [0.05, 0.05, 0.05])
+def plant(paper_plant):
+    """The session's paper plant and its LMI design at tau = 4 ms, N = 10 (conftest)."""
+    ss, d = paper_plant
+    assert float(d.tau) == TAU and d.N == N
+    return ss, d
 
 
 def test_open_loop_against_scipy_dlsim(plant):
@@ -205,19 +204,7 @@ def test_saturation_clips_and_counts(plant):
     traj = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods, substeps=s,
                         r0=r0, saturate=lim)
     dt = TAU / (N * s)
-    Phi, Gam, *_ = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.B),
-                                              np.asarray(ss.C), np.asarray(ss.D)), dt)
-    x, C, K_l = r0 * np.asarray(ss.E)[:, 0], np.asarray(ss.C), d.K.reshape(N, 2, 2)
-    xs, us = [], []
-    for _ in range(n_periods):
-        y = C @ x
-        for l in range(N):
-            u = np.clip(K_l[l] @ y, -lim, lim)
-            for _ in range(s):
-                xs.append(x)
-                us.append(u)
-                x = Phi @ x + Gam @ u
-    xs, us = np.array(xs), np.array(us)
+    xs, us = _numpy_loop(ss, d.K, r0, lim, n_periods, s)
     np.testing.assert_allclose(traj.u, us, rtol=1e-9, atol=1e-9 * lim)
     np.testing.assert_allclose(traj.x, xs, rtol=0, atol=1e-8 * np.abs(xs).max())
     assert np.abs(us).max() == lim                 # this case does saturate
@@ -230,16 +217,50 @@ def test_saturation_clips_and_counts(plant):
     assert float(response_metrics(big, voltage_limit=1e30)["saturated_s"].max()) == 0.0
 
 
+def _numpy_loop(ss, K, r0, lim, n_periods, s):
+    """The POF loop u_l = clip(K_l y(k tau), +-lim) (lim=None: linear) stepped in NumPy
+    with scipy's ZOH of the plant on the Delta / s grid: the states and held inputs at
+    the start of every step."""
+    dt = TAU / (N * s)
+    Phi, Gam, *_ = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.B),
+                                              np.asarray(ss.C), np.asarray(ss.D)), dt)
+    x, C, K_l = r0 * np.asarray(ss.E)[:, 0], np.asarray(ss.C), np.asarray(K).reshape(N, 2, 2)
+    xs, us = [], []
+    for _ in range(n_periods):
+        y = C @ x
+        for l in range(N):
+            u = K_l[l] @ y if lim is None else np.clip(K_l[l] @ y, -lim, lim)
+            for _ in range(s):
+                xs.append(x)
+                us.append(u)
+                x = Phi @ x + Gam @ u
+    return np.array(xs), np.array(us)
+
+
 def test_saturation_summary_keys_and_consistency(plant):
-    """The summary's linear run equals simulate_pof's metrics; saturated peaks <= limit."""
+    """Reference: the NumPy loop, linear and clipped: the summary's tip energies, peak
+    demand, time at the limit and time over it are those of the stepped loops."""
     ss, d = plant
-    summ, sat, lin = saturation_summary(ss, jnp.asarray(d.K), TAU, N=N, n_periods=12,
-                                        voltage_limit=200.0, substeps=2, r0=1e-4)
-    assert float(jnp.abs(sat.u).max()) <= 200.0
-    ref = response_metrics(lin)
-    assert summ["linear"]["tip_energy"] == pytest.approx(float(ref["tip_energy"]), rel=1e-12)
-    assert summ["peak_u_demand"] == pytest.approx(np.asarray(ref["peak_u"]).tolist())
+    r0, lim, n_periods, s = 1e-4, 200.0, 12, 2
+    summ, sat, lin = saturation_summary(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods,
+                                        voltage_limit=lim, substeps=s, r0=r0)
+    dt, c_tip = TAU / (N * s), np.asarray(ss.C_tip)[0]
+    xl, ul = _numpy_loop(ss, d.K, r0, None, n_periods, s)
+    xc, uc = _numpy_loop(ss, d.K, r0, lim, n_periods, s)
+    assert float(jnp.abs(sat.u).max()) <= lim
+    for case, x in (("linear", xl), ("saturated", xc)):
+        energy = np.sum((x @ c_tip) ** 2) * dt
+        assert summ[case]["tip_energy"] == pytest.approx(energy, rel=1e-8), case
+        assert summ[case]["peak_tip"] == pytest.approx(np.abs(x @ c_tip).max(), rel=1e-8)
+    assert summ["saturated"]["tip_energy"] != pytest.approx(summ["linear"]["tip_energy"])
+    assert summ["peak_u_demand"] == pytest.approx(np.abs(ul).max(0).tolist(), rel=1e-8)
+    assert max(summ["peak_u_demand"]) > lim                    # the clip is active
+    np.testing.assert_allclose(summ["saturated_s"], (np.abs(uc) >= lim * (1 - 1e-9)).sum(0)
+                               * dt, rtol=1e-12)
+    np.testing.assert_allclose(summ["demand_over_limit_s"], (np.abs(ul) >= lim).sum(0) * dt,
+                               rtol=1e-12)
     assert all(0 < v <= summ["horizon_s"] for v in summ["saturated_s"])
+    assert summ["horizon_s"] == pytest.approx(n_periods * TAU, rel=1e-12)
 
 
 def test_held_injection_matches_the_G_recursion_at_tau(plant):
@@ -282,16 +303,20 @@ def _two_mode_plant():
 
 
 def test_tip_frequency_response_open_loop_is_the_sampled_plant():
-    """Reference: scipy.signal.dfreqresp of cont2discrete((A, E, C_tip), Delta, 'zoh')."""
+    """Reference: the resolvent C_tip (z I - Phi)^-1 Gamma of scipy's
+    cont2discrete((A, E, C_tip), Delta, 'zoh'), z = e^{j w Delta}. (Not dfreqresp: it goes
+    through a transfer function whose badly conditioned numerator alone is 2e-7 off at
+    1100 Hz, 1e-8 elsewhere.)"""
     ss, _ = _two_mode_plant()
     f = np.array([5.0, 60.0, 133.0, 400.0, 1100.0])
     H = tip_frequency_response(ss, np.zeros((2 * N, 2)), TAU, N, f)
     delta = TAU / N
-    sysd = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.E),
-                                       np.asarray(ss.C_tip), np.zeros((1, 1))), delta)
-    _, ref = scipy.signal.dfreqresp(scipy.signal.dlti(*sysd[:4], dt=delta),
-                                    2 * np.pi * f * delta)
-    np.testing.assert_allclose(H, ref, rtol=1e-7)   # z -> 1 at 5 Hz: 1e-8 conditioning
+    Phi, Gam, Ct, *_ = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.E),
+                                                  np.asarray(ss.C_tip), np.zeros((1, 1))),
+                                                 delta)
+    z = np.exp(2j * np.pi * f * delta)
+    ref = np.array([(Ct @ np.linalg.solve(zk * np.eye(4) - Phi, Gam))[0, 0] for zk in z])
+    np.testing.assert_allclose(H, ref, rtol=1e-10)
     with pytest.raises(ValueError, match="Nyquist"):
         tip_frequency_response(ss, np.zeros((2 * N, 2)), TAU, N, [1300.0])
 

@@ -246,25 +246,62 @@ print(json.dumps({"devices": jax.device_count(),
 """
 
 
+SHARDED_LIGHT = r"""
+import jax, json, sys
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from test_distributed import fe_designs, fe_evaluator
+from jbeam.config import paper_config
+from jbeam.sweep import evaluate_designs
+base = paper_config()
+f = fe_evaluator(base)
+P = fe_designs(base)                     # 10 designs: chunks of 8, the last one padded
+a = evaluate_designs(P, base, None, chunk_size=8, shard=True, evaluator=f)
+b = evaluate_designs(P, base, None, chunk_size=8, shard=False, evaluator=f)
+print(json.dumps({"devices": jax.device_count(), "n": int(a["loss"].shape[0]),
+                  "diff": max(float(np.max(np.abs(a[k] - b[k]) / (np.abs(b[k]) + 1e-300)))
+                              for k in a)}))
+"""
+
+
+def _run_sharded(script, *args):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True,
+                          text=True, env=env, timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.timeout(300)
+def test_sharded_equals_unsharded_machinery():
+    """In a subprocess with 4 forced host devices, evaluate_designs sharding each chunk
+    over the devices (8 rows, 2 per device; the last chunk padded) equals one device, on
+    a light per-design function (FE + modes; the whole pipeline is the slow test below)."""
+    res = _run_sharded(SHARDED_LIGHT, os.path.dirname(os.path.abspath(__file__)))
+    assert res["devices"] == 4 and res["n"] == 10
+    assert res["diff"] < 1e-12
+
+
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_sharded_equals_unsharded():
-    """In a subprocess with 4 forced host devices, the sharded sweep equals one device."""
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    proc = subprocess.run([sys.executable, "-c", SHARDED], capture_output=True, text=True,
-                          env=env, timeout=280)
-    assert proc.returncode == 0, proc.stderr
-    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    """In a subprocess with 4 forced host devices, the sharded sweep (the whole design
+    pipeline per design) equals one device."""
+    res = _run_sharded(SHARDED)
     assert res["devices"] == 4
     assert res["diff"] < 1e-10
 
 
 def _same_certification(a: dict, b: dict):
+    """The designs compared here all reach the LMI design step (``ok``), so that their
+    numbers, not only their flags, are compared."""
+    assert b["ok"], b["reasons"]
     assert a["ok"] == b["ok"] and a["certified"] == b["certified"]
     assert a["reasons"] == b["reasons"]
-    if b["ok"]:
-        assert a["loss"] == pytest.approx(b["loss"], rel=1e-9)
-        assert a["norm_K"] == pytest.approx(b["norm_K"], rel=1e-6)
-        assert max(a["peak_voltage_V"]) == pytest.approx(max(b["peak_voltage_V"]), rel=1e-6)
+    assert a["loss"] == pytest.approx(b["loss"], rel=1e-9)
+    assert a["norm_K"] == pytest.approx(b["norm_K"], rel=1e-6)
+    assert max(a["peak_voltage_V"]) == pytest.approx(max(b["peak_voltage_V"]), rel=1e-6)
 
 
 @pytest.mark.timeout(300)
@@ -282,10 +319,10 @@ def test_certify_designs_goes_through_certify(setup):
     direct = certify(cfg, w)
     assert res[0]["certified"] == direct.certified
     assert res[0]["reasons"] == list(direct.reasons)
-    if direct.certificate is not None:
-        assert res[0]["loss"] == pytest.approx(direct.loss, rel=1e-9)
-        for key in ("quadratic_bound", "rho_full_order", "peak_voltage_V"):
-            assert key in res[0]
+    assert direct.certificate is not None                  # the numbers exist to compare
+    assert res[0]["loss"] == pytest.approx(direct.loss, rel=1e-9)
+    for key in ("quadratic_bound", "rho_full_order", "peak_voltage_V"):
+        assert key in res[0]
     _same_certification(res[0], _certify_one(cfg, weights=w))
 
 
