@@ -344,7 +344,7 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
         X, pre, starts, thetas = np.outer(x_np, x_np), 0.0, x_np[None, :], np.zeros(1)
     else:
         X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, tau))
-        pre = open_loop - float(np.sum(W_o * X))
+        pre = open_loop - _psd_trace(W_o, X)      # both PSD: no cancellation
         starts = np.asarray(arrival_states(ss.omega, ss.zeta, x_d, tau, phases))
         thetas = np.asarray(phase_grid(phases, tau))
     if not rho < 1:
@@ -401,7 +401,15 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
     if full is not None:
         fo = check_loop(full, tau, N, K, weights, phases=phases)
         gate(fo, f"full-order model ({fo.states} states)")
-        if fo.rho < 1 and not fo.quadratic < fo.open_loop:
+        unreliable = fo.rho < 1 and (fo.quadratic < 0 or (
+            fo.quadratic_bound is not None and fo.quadratic_bound > 1.01 * fo.quadratic))
+        if unreliable:
+            # a cost that round-off makes negative, or a bound far above it, is not a
+            # number to certify by: the gate fails rather than passing on noise
+            reasons.append(f"the full-order cost could not be evaluated reliably (exact "
+                           f"{fo.quadratic:.4g}, bound {fo.quadratic_bound}): round-off in "
+                           "the fast modes' period cost")
+        elif fo.rho < 1 and not fo.quadratic < fo.open_loop:
             reasons.append(f"on the full-order model the cost {fo.quadratic:.4g} is not "
                            f"below the open loop's {fo.open_loop:.4g} ({when})")
     # the design cost of a certified gain: the voltage limit is a constraint here (gated
