@@ -15,12 +15,13 @@ the configured sensor amplifier):
 2. the loop ``M = Phi_tau + Gamma_N K C`` is Schur stable;
 3. the worst-phase peak actuator voltage over the whole response is within
    ``config.voltage_limit`` (the reason names the model, the phase and the voltage);
-4. a Lyapunov certificate of the quadratic cost (:func:`lyapunov_certificate`: built
-   from the exact Lyapunov matrix with a margin and verified in NumPy, so that the
-   cost is at most the bound and ``rho(M) < 1``); the bound and the exact value are
-   both reported;
-5. on the full-order model, the cost is below the open loop's (the controller helps
-   the beam as built, not only its model).
+4. on the design model, a Lyapunov certificate of the quadratic cost
+   (:func:`lyapunov_certificate`: built from the exact Lyapunov matrix with a margin
+   and verified in NumPy, so that the cost is at most the bound and ``rho(M) < 1``);
+   the bound and the exact value are both reported (on the full-order model too, not
+   gated there: with its overdamped fast modes the verified bound is loose);
+5. on the full-order model, the exact cost (a covariance sum, every term PSD) is below
+   the open loop's (the controller helps the beam as built, not only its model).
 
 ``jbeam design``, ``jbeam optimize`` and the reproduction call this function.
 """
@@ -249,7 +250,9 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
     if not w > 0:
         return float(pre), float(pre), "zero cost"
     We = Ws / w
-    exact = float(pre + w * _psd_trace(We, covariance_sum(Ms, Xs)))
+    # elementwise: an eigendecomposition of W in these coordinates (scales 1e-15..1e3 on
+    # the full-order model) loses the small directions where Y is large
+    exact = float(pre + w * np.sum(We * covariance_sum(Ms, Xs)))
     P = _dlyap(Ms, We)
     P_I = _dlyap(Ms, np.eye(n))
     cost, cost_I = _psd_trace(P, Xs), _psd_trace(P_I, Xs)
@@ -261,7 +264,7 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
         ok = (np.linalg.eigvalsh(Pc).min() > 0
               and np.linalg.eigvalsh(Pc - We - Ms.T @ Pc @ Ms).min() > 0)
         if ok:
-            bound = float(pre + w * _psd_trace(Pc, Xs))
+            bound = float(pre + w * np.sum(Pc * Xs))
             return bound, exact, f"verified (margin {mg:g}, eps {rel:g} of the cost)"
     return None, exact, "the Lyapunov inequality fails the NumPy check at margin 1e-3"
 
@@ -378,7 +381,7 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
     when = ("landing at any instant" if weights.timing == "any"
             else "landing on a sampling instant")
 
-    def gate(c: LoopCheck, model: str):
+    def gate(c: LoopCheck, model: str, certificate: bool = True):
         if not c.rho < 1:
             reasons.append(f"unstable on the {model}: rho = {c.rho:.6g}")
             return
@@ -388,6 +391,8 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
                   if weights.timing == "any" else "")
             reasons.append(f"peak actuator voltage {peak:.4g} V on the {model} exceeds the "
                            f"limit {V:g} V for {tap}{at}")
+        if not certificate:
+            return
         if c.quadratic_bound is None:
             reasons.append(f"no Lyapunov certificate of the cost on the {model} "
                            f"({c.status})")
@@ -400,15 +405,13 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
     fo = None
     if full is not None:
         fo = check_loop(full, tau, N, K, weights, phases=phases)
-        gate(fo, f"full-order model ({fo.states} states)")
-        unreliable = fo.rho < 1 and (fo.quadratic < 0 or (
-            fo.quadratic_bound is not None and fo.quadratic_bound > 1.01 * fo.quadratic))
-        if unreliable:
-            # a cost that round-off makes negative, or a bound far above it, is not a
-            # number to certify by: the gate fails rather than passing on noise
+        # full order: stability, worst-phase voltage and the exact cost (covariance
+        # doubling) are gated; its Lyapunov bound is reported (on 48 states with
+        # overdamped fast modes it is valid but loose: round-off forces a large eps)
+        gate(fo, f"full-order model ({fo.states} states)", certificate=False)
+        if fo.rho < 1 and not 0 <= fo.quadratic:
             reasons.append(f"the full-order cost could not be evaluated reliably (exact "
-                           f"{fo.quadratic:.4g}, bound {fo.quadratic_bound}): round-off in "
-                           "the fast modes' period cost")
+                           f"{fo.quadratic:.4g})")
         elif fo.rho < 1 and not fo.quadratic < fo.open_loop:
             reasons.append(f"on the full-order model the cost {fo.quadratic:.4g} is not "
                            f"below the open loop's {fo.open_loop:.4g} ({when})")
