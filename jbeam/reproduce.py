@@ -10,7 +10,6 @@ Writes ``report.md``, ``results.json`` and PNG figures into one directory.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -206,7 +205,9 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
                "assumptions": paper_config.__doc__.strip().splitlines(),
                "target_damping": TARGET_DAMPING, "paper_impulse": PAPER_IMPULSE,
                "figures": {Path(f).name: c for f, c in figs}}
-    (out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    from jbeam.controller import dumps
+
+    (out / "results.json").write_text(dumps(results, indent=1))      # strict JSON
     report = _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config,
                      d_phys)
     path = out / "report.md"
