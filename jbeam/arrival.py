@@ -35,7 +35,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.discretise import modal_transition
+from jbeam.discretise import _modal_blocks_to_state, modal_transition
 
 __all__ = ["modal_lyapunov", "tap_state", "open_loop_gramian", "arrival_covariance",
            "phase_grid", "arrival_states", "PHASES_GRADIENT", "PHASES_CERTIFY"]
@@ -94,13 +94,6 @@ def modal_lyapunov(omega, zeta, R, *, transpose: bool = False):
     return Xs / s[:, None] / s[None, :]
 
 
-def _state_transition(omega, zeta, t):
-    """(2r, 2r) e^{A t} in jbeam's state order, closed form."""
-    phi, _ = modal_transition(omega, zeta, t)
-    return jnp.block([[jnp.diag(phi[:, 0, 0]), jnp.diag(phi[:, 0, 1])],
-                      [jnp.diag(phi[:, 1, 0]), jnp.diag(phi[:, 1, 1])]])
-
-
 def tap_state(omega, zeta, E, r0, duration=0.0):
     """(2r,) state the tap leaves: ``E r0`` for an impulse (``duration = 0``), else the
     closed form of the module docstring for a half sine of ``duration`` [s] (traceable
@@ -132,7 +125,7 @@ def open_loop_gramian(omega, zeta, q):
 def arrival_covariance(omega, zeta, x_d, tau):
     """``Xbar = (1/tau) int_0^tau e^{A s} x_d x_d^T e^{A^T s} ds`` (2r, 2r): the mean
     second moment of the state at the first sample after the tap."""
-    Phi = _state_transition(omega, zeta, tau)
+    Phi = _modal_blocks_to_state(modal_transition(omega, zeta, tau)[0])
     xe = Phi @ x_d
     R = jnp.outer(xe, xe) - jnp.outer(x_d, x_d)
     return modal_lyapunov(omega, zeta, R) / tau

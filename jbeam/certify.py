@@ -38,7 +38,6 @@ import scipy.linalg as sl
 from jbeam.arrival import (
     PHASES_CERTIFY,
     arrival_covariance,
-    arrival_states,
     open_loop_gramian,
     phase_grid,
     tap_state,
@@ -49,7 +48,13 @@ from jbeam.discretise import modal_sampled_systems
 from jbeam.errors import JBeamError
 from jbeam.injection import spectral_radius
 from jbeam.modal import check_mode_separation
-from jbeam.objective import LossWeights, calibrated_weights, gain_loss, period_cost
+from jbeam.objective import (
+    LossWeights,
+    calibrated_weights,
+    gain_loss,
+    period_cost,
+    tap_starts,
+)
 from jbeam.pof import pof_gain_surrogate
 from jbeam.statespace import StateSpace, build_model, full_order_state_space
 
@@ -348,7 +353,7 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
     else:
         X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, tau))
         pre = open_loop - _psd_trace(W_o, X)      # both PSD: no cancellation
-        starts = np.asarray(arrival_states(ss.omega, ss.zeta, x_d, tau, phases))
+        starts = np.asarray(tap_starts(ss, tau, dataclasses.replace(weights, phases=phases)))
         thetas = np.asarray(phase_grid(phases, tau))
     if not rho < 1:
         return LoopCheck(states=2 * r, rho=rho, quadratic=float("inf"), quadratic_bound=None,
