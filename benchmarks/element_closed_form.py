@@ -2,11 +2,11 @@
 
     python benchmarks/element_closed_form.py [--batch 1024] [--n-el 8 512] [--reps 7]
 
-"before" is the element as first written (``jbeam/element.py`` at 39d8e5b, copied
+"before" is the element as first written (``jbeam/model/element.py`` at 39d8e5b, copied
 below): per element the 6 x 6 nodal matrix of the interpolation is inverted (a batched
 LAPACK call) and K_e, M_e are integrated by 5-point Gauss-Legendre. "after" is today's
-closed form. Both run through the same :func:`jbeam.assembly.assemble` (the element is
-swapped in ``jbeam.assembly``'s namespace while the program is traced), on random patch
+closed form. Both run through the same :func:`jbeam.model.assembly.assemble` (the element is
+swapped in ``jbeam.model.assembly``'s namespace while the program is traced), on random patch
 layouts of the paper's beam, in blocks of 64 designs by ``jax.lax.map`` as the sweep runs
 on CPU. The program returns the banded K and M (``K_bands``, ``M_bands``) and H, P - not
 the dense K, M, which at n_el = 512 would be 19 MB per design and are not element work.
@@ -27,10 +27,10 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import jbeam.assembly  # noqa: E402
+import jbeam.model.assembly  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.element import element_matrices  # noqa: E402
-from jbeam.laminate import sandwich_laminate  # noqa: E402
+from jbeam.model.element import element_matrices  # noqa: E402
+from jbeam.model.laminate import sandwich_laminate  # noqa: E402
 
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(5)
 
@@ -87,21 +87,21 @@ def _programs(base, element, centres, fractions):
 
     def assembly(c):
         patches = Patches(c[:2], c[2:], base.patches.length, base.patches.smoothing)
-        asm = jbeam.assembly.assemble(dataclasses.replace(base, patches=patches))
+        asm = jbeam.model.assembly.assemble(dataclasses.replace(base, patches=patches))
         return asm.K_bands, asm.M_bands, asm.H, asm.P
 
     def elements(f):                                  # (n_el,) core fractions
         lam = jax.vmap(lambda f: sandwich_laminate(base.beam, f))(f)
         return jax.vmap(element)(lam, jnp.full(f.shape, l))
 
-    jbeam.assembly.element_matrices = element      # assemble() looks it up when traced
+    jbeam.model.assembly.element_matrices = element      # assemble() looks it up when traced
     try:
         return {"assembly": _compiled(lambda c: jax.lax.map(assembly, c, batch_size=64),
                                       centres),
                 "element": _compiled(lambda f: jax.lax.map(elements, f, batch_size=64),
                                      fractions)}
     finally:
-        jbeam.assembly.element_matrices = element_matrices
+        jbeam.model.assembly.element_matrices = element_matrices
 
 
 def main(argv=None):

@@ -25,7 +25,7 @@ from numpy_reference import beam_dict, weights_dict  # noqa: E402
 from numpy_reference import design_loss as np_loss  # noqa: E402
 
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.objective import (  # noqa: E402
+from jbeam.design.objective import (  # noqa: E402
     calibrated_weights,
     decode,
     default_space,

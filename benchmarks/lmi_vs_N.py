@@ -13,8 +13,8 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from jbeam.config import paper_config  # noqa: E402
-from jbeam.design import design_pof  # noqa: E402
-from jbeam.statespace import build_state_space  # noqa: E402
+from jbeam.control.pof_design import design_pof  # noqa: E402
+from jbeam.model.statespace import build_state_space  # noqa: E402
 
 
 def main(argv=None):

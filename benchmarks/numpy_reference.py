@@ -5,7 +5,7 @@ Written for the benchmark, straightforward and vectorised where NumPy makes that
 closed form per mode (tau, Delta and the Gauss nodes of a sub-interval) -> Gamma_N -> G by
 eigenstructure assignment on the placed modes -> regularised least-norm K (QR) -> the
 design loss (tip and control energy through scipy.linalg.solve_discrete_lyapunov,
-voltage penalty, overlap, stability barrier). It follows jbeam.objective.design_loss
+voltage penalty, overlap, stability barrier). It follows jbeam.design.objective.design_loss
 (the loss rewritten with Gauss-Legendre tip quadrature, J_ref / t_ref normalisation and
 designed / placed mode sets) term by term, including its smooth spectral-radius bound;
 the exact max |eig| is reported as ``rho_exact``.
@@ -57,7 +57,7 @@ def _element(lam, l):
 
 
 def _coverage(centres, lp, L, n_el, smoothing=0.0):
-    """Patch coverage of each element (jbeam.assembly.patch_coverage, Gaussian-smoothed
+    """Patch coverage of each element (jbeam.model.assembly.patch_coverage, Gaussian-smoothed
     edges when ``smoothing`` > 0)."""
     l = L / n_el
     e0 = np.arange(n_el) * l
@@ -75,7 +75,7 @@ def _coverage(centres, lp, L, n_el, smoothing=0.0):
 
 def _modal_zoh(om, zeta, Bm, t):
     """ZOH of the modal model at times t (q,), in closed form per mode (as
-    jbeam.discretise.modal_transition: cos/sin, cosh/sinh or a series near critical
+    jbeam.control.discretise.modal_transition: cos/sin, cosh/sinh or a series near critical
     damping). Returns Phi (q, 2r, 2r) and Gamma (q, 2r, m), states (g, gdot)."""
     t = np.asarray(t, float)[:, None]
     sigma = zeta * om
@@ -104,7 +104,7 @@ def _modal_zoh(om, zeta, Bm, t):
 
 
 def _smooth_spectral_radius(M, squarings=14):
-    """``||M^(2^j)||_F^(1/2^j)``, j = ``squarings`` (jbeam.objective.smooth_spectral_radius)."""
+    """``||M^(2^j)||_F^(1/2^j)``, j = ``squarings`` (jbeam.design.objective.smooth_spectral_radius)."""
     A, log_scale = M, 0.0
     for _ in range(squarings):
         nrm = np.linalg.norm(A)
@@ -119,7 +119,7 @@ def _softplus(x):
 
 
 def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
-    """The loss terms of one design (dict), as jbeam.objective.design_loss.
+    """The loss terms of one design (dict), as jbeam.design.objective.design_loss.
 
     Args:
         beam: :func:`beam_dict`; act, sen: patch centres [m].
@@ -127,7 +127,7 @@ def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
             ``zeta_open + (1 - zeta_open) frac``.
         ratio: (r,) pole frequency ratios of the designed modes.
         tau: [s]; N: sub-intervals (unpadded); w: :func:`weights_dict`.
-        designed, placed: 0-based mode indices (``jbeam.objective.default_space``);
+        designed, placed: 0-based mode indices (``jbeam.design.objective.default_space``);
             placed modes that are not designed keep their open-loop pole, modes that are
             not placed get zero rows of G.
     """

@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from numpy_reference import beam_dict, design_loss, weights_dict  # noqa: E402
 
 from jbeam.config import paper_config  # noqa: E402
-from jbeam.objective import calibrated_weights, decode, default_space  # noqa: E402
-from jbeam.sweep import batch_evaluator, evaluate_designs, random_designs  # noqa: E402
+from jbeam.design.objective import calibrated_weights, decode, default_space  # noqa: E402
+from jbeam.search.sweep import batch_evaluator, evaluate_designs, random_designs  # noqa: E402
 
 
 def physical_designs(P, base, space):
@@ -96,8 +96,8 @@ def main(argv=None):
 
 def _grad_vs_forward(base, w, n):
     """value_and_grad of the summed loss over a batch against the forward pass."""
-    from jbeam.objective import design_loss
-    from jbeam.sweep import VMAP_BLOCK, needs_blocks
+    from jbeam.design.objective import design_loss
+    from jbeam.search.sweep import VMAP_BLOCK, needs_blocks
 
     P = random_designs(base, n, seed=1)
     block = VMAP_BLOCK if needs_blocks() else None

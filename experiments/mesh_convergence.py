@@ -4,7 +4,7 @@ The paper's beam and layout (actuators at 0.0375 and 0.0875 m, sensors at 0.1375
 0.1875 m, 0.025 m long - the shorthand ``[2, 4]`` / ``[6, 8]`` on the 8-cell layout grid)
 on meshes of n_el = 8 ... 256 elements: the patches do not move, so the first three
 bending frequencies converge. With ``--design`` each mesh up to ``--design-max`` elements
-is also designed (``jbeam.evaluate.design_config``) and its rho_K and open-loop / K tip
+is also designed (``jbeam.design.evaluate.design_config``) and its rho_K and open-loop / K tip
 energies are reported; a mesh whose design fails reports why.
 
     python experiments/mesh_convergence.py [--out DIR] [--elements 8 16 ...] [--design]
@@ -26,7 +26,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from jbeam.config import config_from_dict  # noqa: E402
-from jbeam.statespace import build_state_space  # noqa: E402
+from jbeam.model.statespace import build_state_space  # noqa: E402
 
 
 def frequencies_hz(config) -> list[float]:
@@ -36,7 +36,7 @@ def frequencies_hz(config) -> list[float]:
 
 def design_numbers(config) -> dict:
     """rho_K, the full-order rho and the tip energies of the designed loop, or the error."""
-    from jbeam.evaluate import design_config
+    from jbeam.design.evaluate import design_config
 
     try:
         res, _, _ = design_config(config)

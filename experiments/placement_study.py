@@ -1,4 +1,4 @@
-"""Does the optimiser beat brute force? (issue 9)
+"""Does the optimizer beat brute force? (issue 9)
 
 1. **Paper's beam, 8 elements.** The default ``jbeam optimize`` run from the paper's
    layout and from ``--seeds`` other seeds, against the certified exhaustive optimum
@@ -9,7 +9,7 @@
    Delta-rate LQR bound on the same layout, tau and N, and the LMI gain against its
    LQ-optimal refinement (LQ-optimal POF, Varga & Pieters 1998).
 3. **A problem brute force cannot do**: 40 elements, 4 actuators and 4 sensors
-   (patches one element long). The multi-start gradient optimiser against random
+   (patches one element long). The multi-start gradient optimizer against random
    search with the same number of loss evaluations; the best of each certified; the
    best certified loss against evaluations, as a figure.
 
@@ -30,13 +30,13 @@ jax.config.update("jax_enable_x64", True)
 
 import numpy as np  # noqa: E402
 
-from jbeam.certify import certify  # noqa: E402
+from jbeam.design.certify import certify  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.controller import json_default  # noqa: E402
-from jbeam.objective import DesignParams, calibrated_weights  # noqa: E402
-from jbeam.optimise import OptimiseSettings, _stack, optimise  # noqa: E402
-from jbeam.optimize_report import run_optimize  # noqa: E402
-from jbeam.references import lqr_bound  # noqa: E402
+from jbeam.io.controller import json_default  # noqa: E402
+from jbeam.design.objective import DesignParams, calibrated_weights  # noqa: E402
+from jbeam.search.optimize import OptimizeSettings, _stack, optimize  # noqa: E402
+from jbeam.io.optimize_report import run_optimize  # noqa: E402
+from jbeam.design.references import lqr_bound  # noqa: E402
 
 
 def _answer(cd, weights) -> dict:
@@ -52,12 +52,12 @@ def _answer(cd, weights) -> dict:
             "sensor_centres_m": np.atleast_1d(cd.config.patches.sensor_centres).tolist()}
 
 
-def certified_exhaustive(settings: OptimiseSettings, top: int) -> dict:
+def certified_exhaustive(settings: OptimizeSettings, top: int) -> dict:
     """Brute force with the same certify: the ``top`` best layouts by surrogate loss (all
     420 by default) at the paper's poles, tau and N, each certified (LMI, LQ-optimal
     refinement, Lyapunov certificate, voltage limit)."""
-    from jbeam.objective import default_space, params_from_config
-    from jbeam.optimise import batch_loss, exhaustive_search
+    from jbeam.design.objective import default_space, params_from_config
+    from jbeam.search.optimize import batch_loss, exhaustive_search
 
     base = paper_config()
     weights = calibrated_weights(base)
@@ -86,7 +86,7 @@ def certified_exhaustive(settings: OptimiseSettings, top: int) -> dict:
                                   and r["sensors"] == [6, 8]), None)}
 
 
-def paper_beam(out: Path, seeds: int, settings: OptimiseSettings, top: int) -> dict:
+def paper_beam(out: Path, seeds: int, settings: OptimizeSettings, top: int) -> dict:
     """Part 1 and 2: default runs from several seeds against the exhaustive optimum."""
     base = paper_config()
     runs = []
@@ -107,7 +107,7 @@ def paper_beam(out: Path, seeds: int, settings: OptimiseSettings, top: int) -> d
     return {"runs": runs, "exhaustive": certified_exhaustive(settings, top)}
 
 
-def fine_mesh(out: Path, settings: OptimiseSettings, n_el: int = 40) -> dict:
+def fine_mesh(out: Path, settings: OptimizeSettings, n_el: int = 40) -> dict:
     """Part 3: 4 + 4 patches on a fine mesh; gradient starts vs random search."""
     p = paper_config()
     beam = dataclasses.replace(p.beam, n_elements=n_el)
@@ -118,7 +118,7 @@ def fine_mesh(out: Path, settings: OptimiseSettings, n_el: int = 40) -> dict:
         (act - 0.5) * l, (sen - 0.5) * l, l, 0.0))
     weights = calibrated_weights(base)
     t0 = time.perf_counter()
-    res = optimise(base, weights=weights, settings=settings, progress=False)
+    res = optimize(base, weights=weights, settings=settings, progress=False)
     grad_seconds = time.perf_counter() - t0
     evals = res.evaluations
     # random search: the same number of loss evaluations, in the same batched evaluator
@@ -148,7 +148,7 @@ def fine_mesh(out: Path, settings: OptimiseSettings, n_el: int = 40) -> dict:
                 best, best_item = float(v), it
             best_curve.append(best)
     random_seconds = time.perf_counter() - t0
-    from jbeam.objective import config_from_params
+    from jbeam.design.objective import config_from_params
 
     els, prm, N = best_item
     cfg = config_from_params(prm, base, space, N=N)
@@ -206,7 +206,7 @@ def main(argv=None) -> Path:
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    s = OptimiseSettings()
+    s = OptimizeSettings()
     if args.quick:
         s = dataclasses.replace(s, starts=2, steps=3, block=2, certify_top=1, refine_steps=5,
                                 local_rounds=1, n_max=4)

@@ -13,7 +13,7 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from jbeam.reproduce import reproduce  # noqa: E402
+from jbeam.io.reproduce import reproduce  # noqa: E402
 
 
 def main(argv=None):

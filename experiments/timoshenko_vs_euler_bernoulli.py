@@ -22,10 +22,10 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jbeam.assembly import assemble  # noqa: E402
+from jbeam.model.assembly import assemble  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
-from jbeam.laminate import sandwich_laminate  # noqa: E402
-from jbeam.modal import modal_model  # noqa: E402
+from jbeam.model.laminate import sandwich_laminate  # noqa: E402
+from jbeam.model.modal import modal_model  # noqa: E402
 
 #: beta_n L of a clamped-free Euler-Bernoulli beam (roots of cos x cosh x = -1)
 BETA_L = np.array([1.8751040687, 4.6940911330, 7.8547574382])

@@ -3,7 +3,7 @@
 The data flow, one module per stage::
 
     config -> laminate -> element -> assembly -> modal -> statespace -> discretise
-           -> injection (G) -> pof (K) -> simulate -> objective -> optimise / sweep
+           -> injection (G) -> pof (K) -> simulate -> objective -> optimize / sweep
 
 jbeam computes in float64 and never changes JAX's global configuration on import:
 call ``jax.config.update("jax_enable_x64", True)`` first (the CLI does).
@@ -11,7 +11,7 @@ call ``jax.config.update("jax_enable_x64", True)`` first (the CLI does).
 
 from importlib.metadata import PackageNotFoundError, version
 
-from jbeam.assembly import Assembly, assemble, patch_coverage
+from jbeam.model.assembly import Assembly, assemble, patch_coverage
 from jbeam.config import (
     Beam,
     Config,
@@ -24,9 +24,9 @@ from jbeam.config import (
     load_config,
     paper_config,
 )
-from jbeam.design import PofDesign, design_pof
-from jbeam.discretise import SampledSystems, sampled_systems, zoh
-from jbeam.element import element_matrices, shear_strain_operator
+from jbeam.control.pof_design import PofDesign, design_pof
+from jbeam.control.discretise import SampledSystems, sampled_systems, zoh
+from jbeam.model.element import element_matrices, shear_strain_operator
 from jbeam.errors import (
     ConfigError,
     DesignInfeasibleError,
@@ -37,11 +37,11 @@ from jbeam.errors import (
     PoleError,
     SamplingError,
 )
-from jbeam.laminate import Laminate, laminate_coefficients, sandwich_laminate
-from jbeam.modal import ModalModel, generalised_eigh, modal_model
-from jbeam.objective import DesignParams, LossWeights, design_loss
-from jbeam.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
-from jbeam.statespace import StateSpace, build_model, build_state_space, state_space
+from jbeam.model.laminate import Laminate, laminate_coefficients, sandwich_laminate
+from jbeam.model.modal import ModalModel, generalised_eigh, modal_model
+from jbeam.design.objective import DesignParams, LossWeights, design_loss
+from jbeam.control.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
+from jbeam.model.statespace import StateSpace, build_model, build_state_space, state_space
 
 try:
     __version__ = version("jbeam")

@@ -8,13 +8,13 @@ the run's memory and time are estimated (:mod:`jbeam.limits`). Exit statuses:
 * 2 - a user mistake or a configuration that cannot be designed: one line on stderr,
   ``jbeam COMMAND: error: ...``, never a traceback;
 * 3 - ``jbeam design`` / ``jbeam optimize`` ran but certified nothing
-  (:data:`jbeam.certify.EXIT_NOT_CERTIFIED`); the reasons are on stderr;
+  (:data:`jbeam.design.certify.EXIT_NOT_CERTIFIED`); the reasons are on stderr;
 * 70 - an internal error (a bug in jbeam): one line, and ``--debug`` shows the traceback;
 * 130 - interrupted (Ctrl-C, SIGINT), 143 - terminated (SIGTERM); ``jbeam optimize``
   first finishes its current step and writes a consistent checkpoint.
 
 Every number a command prints or writes is finite, or the command fails with one line
-(status 2); JSON output is strict (:func:`jbeam.controller.dumps`: ``null`` for a
+(status 2); JSON output is strict (:func:`jbeam.io.controller.dumps`: ``null`` for a
 non-finite value). A ``wrote ...`` line lists exactly the files written.
 """
 
@@ -65,7 +65,7 @@ def _given(path) -> set:
 
 
 def _dumps(obj, **kwargs) -> str:
-    from jbeam.controller import dumps
+    from jbeam.io.controller import dumps
 
     return dumps(obj, **kwargs)
 
@@ -160,8 +160,8 @@ class _Parser(argparse.ArgumentParser):
 def _cmd_modes(args) -> int:
     import numpy as np
 
-    from jbeam.assembly import assemble
-    from jbeam.modal import modal_model
+    from jbeam.model.assembly import assemble
+    from jbeam.model.modal import modal_model
 
     config = _load(args.config)   # --n-modes was checked against the DOFs in _validate
     k = config.n_modes if args.n_modes is None else args.n_modes
@@ -191,7 +191,7 @@ _DESIGN_NUMBERS = ("freqs_hz", "tau", "rho_G", "rho_K", "rho_full_order", "norm_
 
 
 def _print_design(res: dict) -> None:
-    from jbeam.summary import design_summary
+    from jbeam.io.summary import design_summary
 
     print("\n".join(design_summary(res)))
 
@@ -211,9 +211,9 @@ def _stage_printer(command: str):
 
 
 def _cmd_design(args) -> int:
-    from jbeam.certify import EXIT_NOT_CERTIFIED
-    from jbeam.controller import write_controller, write_plant
-    from jbeam.evaluate import design_config
+    from jbeam.design.certify import EXIT_NOT_CERTIFIED
+    from jbeam.io.controller import write_controller, write_plant
+    from jbeam.design.evaluate import design_config
 
     _announce_compilation("design")
     res, _, trajs, cd = design_config(_load(args.config),
@@ -229,7 +229,7 @@ def _cmd_design(args) -> int:
         if cd is not None and cd.K is not None:
             written += [write_controller(cd, out / "controller.json"),
                         write_plant(cd, out / "plant.npz")]
-        from jbeam.plots import design_figures
+        from jbeam.io.plots import design_figures
 
         written += design_figures(res, trajs, out)
     if args.json:
@@ -244,20 +244,20 @@ def _cmd_design(args) -> int:
 
 
 def _cmd_reproduce(args) -> int:
-    from jbeam.reproduce import reproduce
+    from jbeam.io.reproduce import reproduce
 
     reproduce(_out_dir(args.out, "results/paper"), max_periods=args.max_periods)
     return 0
 
 
 def _start_distributed(spec: str) -> str:
-    from jbeam.sweep import initialize_distributed
+    from jbeam.search.sweep import initialize_distributed
 
     return initialize_distributed(spec)
 
 
 def _cmd_sweep(args) -> int:
-    from jbeam.sweep import run_sweep
+    from jbeam.search.sweep import run_sweep
 
     res = run_sweep(_load(args.config), args.n_designs, args.seed)
     if res["n_processes"] > 1:
@@ -281,18 +281,18 @@ def _cmd_sweep(args) -> int:
         print(f"{r['rank']:>4} {r['loss']:10.4g} {r['rho']:8.5f} {r['peak_u_V']:11.4g}  "
               f"{fmt(r['actuator_centres_m']):<20} {fmt(r['sensor_centres_m']):<20} "
               f"{fmt(r['target_damping']):<22} {','.join(r['flags']) or 'feasible'}")
-    print(f"(loss terms of jbeam.objective; tip impulse {res['r0']:g} N s; flags: overlap = "
+    print(f"(loss terms of jbeam.design.objective; tip impulse {res['r0']:g} N s; flags: overlap = "
           f"patches overlap, voltage = peak u over {res['voltage_limit_V']:g} V, unstable = "
           "rho >= 1)")
     return 0
 
 
 def _cmd_optimize(args) -> int:
-    from jbeam.certify import EXIT_NOT_CERTIFIED
-    from jbeam.optimise import OptimiseSettings
-    from jbeam.optimize_report import run_optimize
+    from jbeam.design.certify import EXIT_NOT_CERTIFIED
+    from jbeam.search.optimize import OptimizeSettings
+    from jbeam.io.optimize_report import run_optimize
 
-    settings = OptimiseSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
+    settings = OptimizeSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
                                 seed=args.seed, refine_steps=args.refine_steps)
     out = _out_dir(args.out, "results/optimize")
     summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
@@ -324,12 +324,12 @@ def _cmd_optimize(args) -> int:
         bc = ex.get("best_certified")
         ours = f"{best['certificate']['loss']:.4g}" if best else "none certified"
         print(f"brute force ({ex['layouts']} layouts at tau = {1e3 * ex['tau_s']:g} ms, "
-              f"N = {ex['N']}, every gain optimised): best actuators "
+              f"N = {ex['N']}, every gain optimized): best actuators "
               f"{ex['best']['actuators']} / sensors {ex['best']['sensors']}, cost "
               f"{ex['best']['loss']:.4g}; best certified "
               + (f"{bc['loss']:.4g} (actuators {bc['actuators']}, sensors {bc['sensors']})"
                  if bc else "none of the top ones")
-              + f"; the optimiser's certified cost {ours}")
+              + f"; the optimizer's certified cost {ours}")
     elif ex:
         print(f"brute force: {ex.get('note', 'not run')}")
     print(f"done in {summary['seconds']:.0f} s")
@@ -393,10 +393,10 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh, replacing a checkpoint already in DIR")
     p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
-                   help="gradient steps on tau (and centres), each at the re-optimised "
+                   help="gradient steps on tau (and centres), each at the re-optimized "
                         "deployed gain (default 30)")
     p.add_argument("--starts", type=_int_in(1, 4096), default=4, metavar="B",
-                   help="starts optimised in parallel: the brute force's best layouts, "
+                   help="starts optimized in parallel: the brute force's best layouts, "
                         "else the base layout and random ones (default 4)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="seed of the random starts (default 0)")
@@ -496,7 +496,7 @@ def _check_checkpoint_use(args) -> None:
                           "replace it)")
     present = [out / n for n in ("checkpoint.json", "checkpoint.npz") if (out / n).exists()]
     if args.resume:
-        from jbeam.optimise import check_checkpoint_files
+        from jbeam.search.optimize import check_checkpoint_files
 
         check_checkpoint_files(out)
     elif present and not args.overwrite:
@@ -514,16 +514,16 @@ def _check_designable(config) -> None:
     """
     import numpy as np
 
-    from jbeam.design import FAST_DECAY, coupled_modes
+    from jbeam.control.pof_design import FAST_DECAY, coupled_modes
     from jbeam.errors import ConfigError
-    from jbeam.statespace import build_state_space
+    from jbeam.model.statespace import build_state_space
 
     if config.control.designed_modes is not None:
         return
     ss = build_state_space(config)
     reached, seen = coupled_modes(ss)
     zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
-    tau_min = float(config.control.tau) / 4          # jbeam.objective.default_space
+    tau_min = float(config.control.tau) / 4          # jbeam.design.objective.default_space
     slow = zeta * omega * tau_min < -np.log(FAST_DECAY)
     under = zeta < 1
     if (reached & seen & under & slow).any():
@@ -626,7 +626,7 @@ def main(argv: list[str] | None = None) -> int:
     except JBeamError as exc:
         if args.debug:
             raise
-        if hasattr(exc, "signum"):        # jbeam.optimise.InterruptedRun: checkpoint saved
+        if hasattr(exc, "signum"):        # jbeam.search.optimize.InterruptedRun: checkpoint saved
             print(f"{prog}: {_one_line(exc)}", file=sys.stderr)
             return 128 + exc.signum
         print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)

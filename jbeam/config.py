@@ -270,7 +270,7 @@ _ROWS: list[tuple] = [
     ("control", "injection", "str", "", "robust | parametric", "robust", "control.injection",
      "route to G: place_poles or parametric eigenstructure assignment"),
     ("control", "gain", "str", "", "optimal | lmi", "optimal", "control.gain",
-     "the deployed K: optimal (optimised directly on the design cost from K = 0 and "
+     "the deployed K: optimal (optimized directly on the design cost from K = 0 and "
      "from the LMI gain, the better kept) or lmi (the paper's LMI gain)"),
     ("control", "refine_steps", "int", "", "[0, 100000]", 0, "control.refine_steps",
      "gradient steps refining the LMI gain K on the design loss (0 = the paper)"),
@@ -317,7 +317,7 @@ def check_patch_layout(beam_length, actuator_centres, sensor_centres, length, *,
     Every patch ``[x - l_p/2, x + l_p/2]`` must lie on the beam ``[0, L]`` (not past
     the clamp, not past the free end) and, with ``overlap=True``, no two patches -
     actuators with sensors too - may overlap (touching edges are allowed). Tracers are
-    not checked. The optimiser's relaxed layouts, which may overlap while it moves
+    not checked. The optimizer's relaxed layouts, which may overlap while it moves
     them, use ``overlap=False`` and the separate overlap penalty of the loss.
 
     Args:
@@ -500,7 +500,7 @@ class Patches:
         length: patch length l_p [m] > 0 (the element length for a discrete layout).
         smoothing: width sigma [m] of the Gaussian that smooths the patch edges in the
             relaxed coverage (static; 0 = exact overlap, see
-            :func:`jbeam.assembly.patch_coverage`).
+            :func:`jbeam.model.assembly.patch_coverage`).
     """
 
     actuator_centres: Any
@@ -556,14 +556,14 @@ class Control:
         N: number of sub-intervals of tau (static), >= 1; Delta = tau / N.
         injection: route to G (static): ``"robust"`` (``place_poles``) or
             ``"parametric"`` (eigenstructure assignment with the default free vectors).
-        gain: the deployed K (static): ``"optimal"`` - optimised directly on the design
-            cost (:mod:`jbeam.gains`) from K = 0 and from the LMI gain, the better kept -
+        gain: the deployed K (static): ``"optimal"`` - optimized directly on the design
+            cost (:mod:`jbeam.design.gains`) from K = 0 and from the LMI gain, the better kept -
             or ``"lmi"``, the paper's LMI gain (refined if ``refine_steps > 0``).
         refine_steps: gradient steps of LQ-optimal refinement of the LMI gain K on the
             design loss (static; 0 = the paper's method, K from the LMI alone).
         designed_modes: 1-based retained modes whose poles the controller moves (static
             tuple); None = every coupled, underdamped mode that does not decay by 1e-3
-            within tau (see :func:`jbeam.design.designed_modes`); the others keep their
+            within tau (see :func:`jbeam.control.pof_design.designed_modes`); the others keep their
             open-loop poles and the design is done around them.
     """
 
@@ -967,7 +967,7 @@ def default_config() -> Config:
     """jbeam's default design problem: the paper's beam and layout (:func:`paper_config`)
     with the tap landing at any instant (``[disturbance] timing = "any"``, SPEC §16), a
     charge amplifier on the sensors (``[electronics] amplifier = "charge"``), a 0.5 ms
-    half-sine tap (``[disturbance] duration``, an impact hammer's) and K optimised on the
+    half-sine tap (``[disturbance] duration``, an impact hammer's) and K optimized on the
     cost (``[control] gain = "optimal"``) - what an empty configuration file gives and
     what every command uses without ``--config``.
 

@@ -50,7 +50,7 @@ def paper_certified():
     """``certify(paper_config(), full_order=False)``: the paper's design (LMI gain,
     synchronised tap, current amplifier) through the whole certification pipeline, once
     per session for every module that needs a certified design."""
-    from jbeam.certify import certify
+    from jbeam.design.certify import certify
 
     return certify(paper_config(), full_order=False)
 
@@ -59,8 +59,8 @@ def paper_certified():
 def paper_plant():
     """The paper's 3-mode state space and its LMI design at tau = 4 ms, N = 10, damping
     targets 0.05 (shared by the design and simulation tests)."""
-    from jbeam.design import design_pof
-    from jbeam.statespace import build_state_space
+    from jbeam.control.pof_design import design_pof
+    from jbeam.model.statespace import build_state_space
 
     ss = build_state_space(paper_config())
     return ss, design_pof(ss, 0.004, 10, [0.05, 0.05, 0.05])
@@ -70,8 +70,8 @@ def paper_plant():
 def default_plant():
     """jbeam's default configuration (any tap timing, charge amplifier), its 3-mode state
     space and calibrated weights."""
-    from jbeam.objective import calibrated_weights
-    from jbeam.statespace import build_state_space
+    from jbeam.design.objective import calibrated_weights
+    from jbeam.model.statespace import build_state_space
 
     cfg = default_config()
     return cfg, build_state_space(cfg), calibrated_weights(cfg)

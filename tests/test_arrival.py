@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-from jbeam import arrival
-from jbeam.certify import check_loop, covariance_sum, lyapunov_certificate
+from jbeam.control import arrival
+from jbeam.design.certify import check_loop, covariance_sum, lyapunov_certificate
 from jbeam.config import config_from_dict, default_config, paper_config
-from jbeam.objective import calibrated_weights, gain_loss
-from jbeam.statespace import build_state_space, full_order_state_space
+from jbeam.design.objective import calibrated_weights, gain_loss
+from jbeam.model.statespace import build_state_space, full_order_state_space
 
 TAU, N = 0.004, 4
 
@@ -27,7 +27,7 @@ def model():
     w = calibrated_weights(cfg)
     rng = np.random.default_rng(3)
     # a stabilising gain of realistic size: small random blocks in the scaled units
-    from jbeam.gains import gain_scale
+    from jbeam.design.gains import gain_scale
     c = np.asarray(gain_scale(ss, TAU, w))
     K = 0.3 * rng.standard_normal((N * 2, 2)) * c[None, :]
     return cfg, ss, w, K
@@ -181,8 +181,8 @@ def test_gradient_of_the_phase_averaged_cost_matches_finite_differences(model):
     with a 1e-9 s step). The cost terms, which this test is about, are smooth."""
     from jax.test_util import check_grads
 
-    from jbeam.discretise import modal_sampled_systems
-    from jbeam.objective import closed_loop_loss
+    from jbeam.control.discretise import modal_sampled_systems
+    from jbeam.design.objective import closed_loop_loss
 
     _, ss, w, K = model
     w = dataclasses.replace(w, voltage_weight=0.0, rho_weight=0.0)

@@ -6,8 +6,8 @@ status, stderr and stdout as JSON. The reference is the table itself: the exit s
 a pattern the one-line message must match, and no traceback. The memory check is made
 deterministic by giving the runner 16 GB of "available" memory. Checkpoint cases
 (``CKPT:<how>``) spoil a structurally sound checkpoint and check it is left unchanged.
-The tests after the table run ``main`` in-process (a planted optimiser for the exit
-statuses and the ``wrote`` line) and the real optimiser for a signal in mid-step.
+The tests after the table run ``main`` in-process (a planted optimizer for the exit
+statuses and the ``wrote`` line) and the real optimizer for a signal in mid-step.
 """
 
 import json
@@ -198,7 +198,7 @@ def write_checkpoint(out, how="valid"):
     returns {file name: bytes} as written."""
     import numpy as np
 
-    from jbeam.optimise import _save_checkpoint
+    from jbeam.search.optimize import _save_checkpoint
 
     meta = {"hash": "h", "step": 1, "evaluations": 1, "stopped": None}
     arrays = {"N": np.array([3]), "best_N": np.array([3]),
@@ -311,7 +311,7 @@ def test_a_checkpoint_of_another_run_shape_is_refused(tmp_path):
     import numpy as np
 
     from jbeam.errors import ConfigError
-    from jbeam.optimise import _load_checkpoint
+    from jbeam.search.optimize import _load_checkpoint
 
     write_checkpoint(tmp_path)
     like = {"p": [np.zeros((1, 2))], "bp": [np.zeros((1, 2))], "o": [np.zeros((1, 2))]}
@@ -330,31 +330,31 @@ def test_a_checkpoint_of_another_run_shape_is_refused(tmp_path):
 
 
 def _tiny_result(base, history):
-    from jbeam.objective import DesignSpace, LossWeights
-    from jbeam.optimise import OptimiseResult, OptimiseSettings
+    from jbeam.design.objective import DesignSpace, LossWeights
+    from jbeam.search.optimize import OptimizeResult, OptimizeSettings
 
     tau = float(base.control.tau)
-    return OptimiseResult(
+    return OptimizeResult(
         best=None, candidates=[], history=history, N_history=np.full(history.shape, 10),
         winner=None, space=DesignSpace(tau_min=tau / 4, tau_max=2 * tau, n_max=10),
-        weights=LossWeights(), settings=OptimiseSettings(starts=1, steps=2), nu=3,
+        weights=LossWeights(), settings=OptimizeSettings(starts=1, steps=2), nu=3,
         evaluations=2, stopped=None, seconds=0.1)
 
 
 def test_optimize_that_certifies_nothing_exits_3_and_lists_only_real_files(
         tmp_path, monkeypatch, capsys):
-    """jbeam optimize with an optimiser that certifies nothing (planted): exit 3, the
+    """jbeam optimize with an optimizer that certifies nothing (planted): exit 3, the
     reasons on stderr, every path of the 'wrote' line exists, a stale best.toml of an
     earlier run is removed rather than left to pass as this run's, and optimize.json is
     strict JSON (a NaN in the history is null)."""
-    import jbeam.optimize_report as rep
-    from jbeam.certify import EXIT_NOT_CERTIFIED
+    import jbeam.io.optimize_report as rep
+    from jbeam.design.certify import EXIT_NOT_CERTIFIED
     from jbeam.cli import main
 
     out = tmp_path / "o"
     out.mkdir()
     (out / "best.toml").write_text("# an earlier run's\n")
-    monkeypatch.setattr(rep, "optimise", lambda base, **kw: _tiny_result(
+    monkeypatch.setattr(rep, "optimize", lambda base, **kw: _tiny_result(
         base, np.array([[2.0, np.nan]])))
     status = main(["optimize", "--out", str(out), "--steps", "2", "--starts", "1",
                    "--no-exhaustive"])
@@ -374,15 +374,15 @@ def test_optimize_that_certifies_nothing_exits_3_and_lists_only_real_files(
 
 def test_signals_give_130_and_143(tmp_path, monkeypatch, capsys):
     """Ctrl-C and SIGTERM through the real CLI: SIGTERM is raised like Ctrl-C (so the
-    optimiser saves its checkpoint) and exits 143; an interrupted run exits 130 and
+    optimizer saves its checkpoint) and exits 143; an interrupted run exits 130 and
     says how to resume."""
     import os
     import signal
     import time
 
-    import jbeam.optimize_report as rep
+    import jbeam.io.optimize_report as rep
     from jbeam.cli import main
-    from jbeam.optimise import InterruptedRun
+    from jbeam.search.optimize import InterruptedRun
 
     def terminated(base, **kw):
         os.kill(os.getpid(), signal.SIGTERM)
@@ -394,11 +394,11 @@ def test_signals_give_130_and_143(tmp_path, monkeypatch, capsys):
                              "same command with --resume to continue", signum=signal.SIGINT)
 
     argv = ["optimize", "--steps", "2", "--starts", "1", "--no-exhaustive", "--out"]
-    monkeypatch.setattr(rep, "optimise", terminated)
+    monkeypatch.setattr(rep, "optimize", terminated)
     assert main(argv + [str(tmp_path / "a")]) == 143
     assert "jbeam optimize: terminated" in capsys.readouterr().err
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL   # restored
-    monkeypatch.setattr(rep, "optimise", interrupted)
+    monkeypatch.setattr(rep, "optimize", interrupted)
     assert main(argv + [str(tmp_path / "b")]) == 130
     assert "--resume" in capsys.readouterr().err
 
@@ -412,13 +412,13 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
     import os
     import signal
 
-    import jbeam.optimise as opt
+    import jbeam.search.optimize as opt
     from jbeam.config import paper_config
 
     base = paper_config()
-    s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
+    s = opt.OptimizeSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
                              checkpoint_every=2, n_every=4, exhaustive_max=0)
-    straight = opt.optimise(base, settings=s, progress=False)
+    straight = opt.optimize(base, settings=s, progress=False)
     real = opt.envelope_evaluator
     for k, (signum, at_call) in enumerate([(signal.SIGINT, 2), (signal.SIGTERM, 6)]):
         calls = []
@@ -436,12 +436,12 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
         monkeypatch.setattr(opt, "envelope_evaluator", counting)
         out = tmp_path / f"run{k}"
         with pytest.raises(opt.InterruptedRun) as info:
-            opt.optimise(base, settings=s, out=out, progress=False)
+            opt.optimize(base, settings=s, out=out, progress=False)
         assert info.value.signum == signum
         step = json.loads((out / "checkpoint.json").read_text())["step"]
         assert 1 <= step <= s.steps and np.isnan(np.load(out / "checkpoint.npz")[
             "history"][:, step:]).all()
         monkeypatch.setattr(opt, "envelope_evaluator", real)
-        resumed = opt.optimise(base, settings=s, out=out, resume=True, progress=False)
+        resumed = opt.optimize(base, settings=s, out=out, resume=True, progress=False)
         np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler

@@ -9,12 +9,12 @@ import scipy.linalg as sl
 from conftest import rel, uniform_beam
 from scipy.optimize import brentq
 
-from jbeam.assembly import assemble, tip_dof
+from jbeam.model.assembly import assemble, tip_dof
 from jbeam.config import Patches, paper_config
-from jbeam.element import shear_strain_operator
+from jbeam.model.element import shear_strain_operator
 from jbeam.errors import NearDegenerateModesError
-from jbeam.laminate import sandwich_laminate
-from jbeam.modal import check_mode_separation, generalised_eigh, modal_model
+from jbeam.model.laminate import sandwich_laminate
+from jbeam.model.modal import check_mode_separation, generalised_eigh, modal_model
 
 
 def _config(beam, actuators=(), sensors=()):
@@ -168,7 +168,7 @@ def test_relaxed_coverage_reproduces_discrete_layout(paper):
 
 def test_smoothed_coverage_tends_to_exact(paper):
     """Reference: the exact overlap; the Gaussian-smoothed coverage converges to it."""
-    from jbeam.assembly import patch_coverage
+    from jbeam.model.assembly import patch_coverage
 
     x = jnp.array([0.031, 0.1])
     exact = patch_coverage(x, 0.025, 0.2, 8)

@@ -123,7 +123,7 @@ def test_design_json_and_the_certification_gate(capsys, tmp_path):
 @pytest.mark.timeout(1800)
 def test_design_json_on_the_default_configuration(capsys):
     """jbeam design --json without --config (default_config: any tap timing, charge
-    amplifier, K optimised on the cost): the keys, and the exit status agrees with the
+    amplifier, K optimized on the cost): the keys, and the exit status agrees with the
     verdict (0 and no reasons when certified, 3 and the reasons when not)."""
     status = main(["design", "--json"])
     res = json.loads(capsys.readouterr().out)

@@ -125,7 +125,7 @@ def _bending_hz(cfg):
     (the paper's beam: modes 1-3 are bending; the first axial mode is the 7th)."""
     import scipy.linalg
 
-    from jbeam.assembly import assemble
+    from jbeam.model.assembly import assemble
 
     asm = assemble(cfg)
     lam = scipy.linalg.eigh(np.asarray(asm.K), np.asarray(asm.M), eigvals_only=True,
@@ -155,7 +155,7 @@ def test_refining_the_mesh_keeps_the_patches_and_the_frequencies():
 def test_patch_spanning_several_elements_is_covered_exactly():
     """Invariant: a 0.025 m patch on a 64-element mesh covers exactly 8 whole elements
     (coverage 1 each, 0 elsewhere); its actuator vector is the sum of theirs."""
-    from jbeam.assembly import assemble, patch_coverage
+    from jbeam.model.assembly import assemble, patch_coverage
 
     phi = np.asarray(patch_coverage(jnp.array([0.0375, 0.1375]), 0.025, 0.2, 64))
     e = np.arange(64)
@@ -329,10 +329,10 @@ def _labels(text):
 
 
 def test_best_toml_says_where_each_key_came_from(tmp_path):
-    """best.toml written by jbeam optimize's writer and read back: optimised keys say
-    "(optimised)" (even one the input also gave), the input's keys "(from the input
+    """best.toml written by jbeam optimize's writer and read back: optimized keys say
+    "(optimized)" (even one the input also gave), the input's keys "(from the input
     config)", the rest "(default)"; it loads back as the same design."""
-    from jbeam.optimize_report import best_toml
+    from jbeam.io.optimize_report import best_toml
 
     given = {("beam", "width"), ("control", "tau"), ("faces", "poisson")}
     base = config_from_dict({"beam": {"width": 0.03}, "control": {"tau": 0.005},
@@ -345,11 +345,11 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
     f = tmp_path / "best.toml"
     f.write_text(best_toml(best, given))
     labels = _labels(f.read_text())
-    assert set(labels.values()) <= {"optimised", "from the input config", "default"}
+    assert set(labels.values()) <= {"optimized", "from the input config", "default"}
     for key in ("tau", "N", "injection", "refine_steps", "tip_reference", "target_damping"):
-        assert labels[("control", key)] == "optimised", key
+        assert labels[("control", key)] == "optimized", key
     for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
-        assert labels[("patches", key)] == "optimised", key
+        assert labels[("patches", key)] == "optimized", key
     assert labels[("beam", "width")] == "from the input config"
     assert labels[("faces", "poisson")] == "from the input config"
     assert labels[("faces", "shear_modulus")] == "from the input config"

@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jbeam.design import design_pof
-from jbeam.discretise import sampled_systems
+from jbeam.control.pof_design import design_pof
+from jbeam.control.discretise import sampled_systems
 from jbeam.errors import DesignInfeasibleError, PoleError, SamplingError
-from jbeam.injection import (
+from jbeam.control.injection import (
     free_vectors_from_gain,
     full_pole_set,
     injection_poles,
@@ -17,9 +17,9 @@ from jbeam.injection import (
     spectral_radius,
     validate_poles,
 )
-from jbeam.paper import printed_plant_state_space
-from jbeam.pof import pof_gain_lmi, pof_gain_surrogate
-from jbeam.statespace import build_state_space
+from jbeam.model.paper import printed_plant_state_space
+from jbeam.control.pof import pof_gain_lmi, pof_gain_surrogate
+from jbeam.model.statespace import build_state_space
 
 TAU, N = 0.004, 10
 ZETA = np.array([0.2, 0.3, 0.4])          # above every open-loop damping: all poles move
@@ -94,7 +94,7 @@ def test_bad_poles(poles, match):
 def test_lmi_satisfies_both_inequalities_and_stabilises(plant):
     """Reference: the LMIs re-checked here by eigenvalues of the block matrices, in the
     solver's scaling, and rho(Phi_tau + Gamma_N K C) < 1 on the paper's beam."""
-    from jbeam.discretise import equilibrate
+    from jbeam.control.discretise import equilibrate
 
     ss, sy = plant
     poles = full_pole_set(injection_poles(ss.omega, ss.zeta, ZETA, TAU))
@@ -172,7 +172,7 @@ def test_printed_plant_uncoupled_mode_is_designed_around():
     assert any("mode 2" in n and "uncoupled" in n for n in d.notes)
     assert np.all(d.G[[1, 4]] == 0) and d.lmi.rho_K < 1
     # eq (121): the printed Phi_tau is this plant sampled at 0.05 s
-    from jbeam.paper import printed_plant
+    from jbeam.model.paper import printed_plant
 
     printed = np.asarray(printed_plant()["printed"]["Phi_tau_eq121"])
     Phi = np.asarray(d.systems.Phi_tau)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from jbeam.discretise import (
+from jbeam.control.discretise import (
     check_observable,
     controllability_index,
     lifted_input_matrix,
@@ -14,7 +14,7 @@ from jbeam.discretise import (
     zoh,
 )
 from jbeam.errors import SamplingError
-from jbeam.statespace import build_state_space
+from jbeam.model.statespace import build_state_space
 
 
 @pytest.fixture(scope="module")

@@ -16,14 +16,14 @@ import pytest
 
 WORKER = r"""
 import json, sys
-from jbeam.sweep import initialize_distributed
+from jbeam.search.sweep import initialize_distributed
 initialize_distributed(sys.argv[1])
 import jax
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, sys.argv[2])
 from test_distributed import fe_evaluator, fe_designs
 from jbeam.config import paper_config
-from jbeam.sweep import evaluate_designs, run_sweep
+from jbeam.search.sweep import evaluate_designs, run_sweep
 if sys.argv[3] == "fe":
     base = paper_config()
     out = evaluate_designs(fe_designs(base), base, None, chunk_size=4,
@@ -37,7 +37,7 @@ print("RESULT " + json.dumps({"process": jax.process_index(), "devices": jax.dev
 
 
 def fe_designs(base):
-    from jbeam.sweep import random_designs
+    from jbeam.search.sweep import random_designs
 
     return random_designs(base, 10, seed=3)
 
@@ -49,9 +49,9 @@ def fe_evaluator(base):
     import jax
     import jax.numpy as jnp
 
-    from jbeam.assembly import assemble
+    from jbeam.model.assembly import assemble
     from jbeam.config import Patches
-    from jbeam.modal import modal_model
+    from jbeam.model.modal import modal_model
 
     lo, hi = base.patches.length / 2, base.beam.length - base.patches.length / 2
     sq = lambda raw: lo + (hi - lo) * jax.nn.sigmoid(raw)
@@ -96,7 +96,7 @@ def test_two_process_evaluation_equals_single_process():
     (process_allgather), equal to the single-process evaluation; 10 designs in chunks
     of 4 (padding included)."""
     from jbeam.config import paper_config
-    from jbeam.sweep import evaluate_designs
+    from jbeam.search.sweep import evaluate_designs
 
     results = _run_two("fe")
     base = paper_config()
@@ -115,7 +115,7 @@ def test_two_process_sweep_equals_single_process():
     import jax
 
     from jbeam.config import paper_config
-    from jbeam.sweep import run_sweep
+    from jbeam.search.sweep import run_sweep
 
     results = _run_two("sweep")
     with jax.numpy_dtype_promotion("standard"):       # as in the worker processes
@@ -149,8 +149,8 @@ def test_certify_through_dask_local_cluster():
     import jax
 
     from jbeam.config import paper_config
-    from jbeam.objective import config_from_params
-    from jbeam.sweep import _certify_one, certify_designs, random_designs
+    from jbeam.design.objective import config_from_params
+    from jbeam.search.sweep import _certify_one, certify_designs, random_designs
 
     base = paper_config()
     P = random_designs(base, 1, seed=6)

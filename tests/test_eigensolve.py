@@ -14,11 +14,11 @@ import pytest
 import scipy.linalg as sl
 from conftest import rel, uniform_beam
 
-from jbeam.assembly import assemble as _assemble
+from jbeam.model.assembly import assemble as _assemble
 from jbeam.config import Patches, paper_config
 from jbeam.errors import NearDegenerateModesError
-from jbeam.modal import block_cholesky, block_cholesky_solve, check_mode_separation, subspace_eigh
-from jbeam.modal import modal_model as _modal_model
+from jbeam.model.modal import block_cholesky, block_cholesky_solve, check_mode_separation, subspace_eigh
+from jbeam.model.modal import modal_model as _modal_model
 
 assemble = jax.jit(_assemble)
 # jitted once per static signature: eager dispatch of the many small ops costs more
@@ -42,8 +42,8 @@ def _aligned(Phi, Phi_ref, M):
 def test_banded_assembly_equals_scatter_reference(n_el):
     """Reference: per-element scatter-add of the element matrices in NumPy (the textbook
     assembly), clamped node dropped; and a dense product for BlockTridiagonal.matmul."""
-    from jbeam.element import element_matrices
-    from jbeam.laminate import sandwich_laminate
+    from jbeam.model.element import element_matrices
+    from jbeam.model.laminate import sandwich_laminate
 
     cfg = _relaxed(n_el)
     asm = assemble(cfg)

@@ -9,15 +9,15 @@ import pytest
 from conftest import rel, uniform_beam
 from jax.test_util import check_grads
 
-from jbeam.element import (
+from jbeam.model.element import (
     _strain_operator,
     element_matrices,
     shape_functions,
     shear_strain_operator,
 )
-from jbeam.laminate import Laminate, laminate_coefficients, sandwich_laminate
+from jbeam.model.laminate import Laminate, laminate_coefficients, sandwich_laminate
 
-# ---- reference: the element as first written (jbeam/element.py at 39d8e5b) - the 6 x 6
+# ---- reference: the element as first written (jbeam/model/element.py at 39d8e5b) - the 6 x 6
 # nodal matrix of the interpolation inverted per element, K_e and M_e by 5-point Gauss.
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(5)
 

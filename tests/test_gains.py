@@ -1,4 +1,4 @@
-"""The direct gain solver (jbeam.gains) against SciPy's own optimisers on the same cost
+"""The direct gain solver (jbeam.design.gains) against SciPy's own optimizers on the same cost
 (slow: about 2 minutes on 2 cores, most of it SciPy's SLSQP with 2 x 3840 constraints)."""
 
 import dataclasses
@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from jbeam.certify import check_loop
+from jbeam.design.certify import check_loop
 from jbeam.config import default_config
-from jbeam.discretise import modal_sampled_systems
-from jbeam.gains import gain_scale, solve_gain
-from jbeam.objective import calibrated_weights, closed_loop_loss
-from jbeam.statespace import build_state_space
+from jbeam.control.discretise import modal_sampled_systems
+from jbeam.design.gains import gain_scale, solve_gain
+from jbeam.design.objective import calibrated_weights, closed_loop_loss
+from jbeam.model.statespace import build_state_space
 
 TAU, N = 0.004, 4
 
@@ -46,7 +46,7 @@ def test_gain_solver_matches_scipy_and_keeps_the_limit_on_every_phase():
         lambda z: closed_loop_loss(ss, sy, z.reshape(shape) * c, w64)[0]))
 
     def volts(z):
-        from jbeam.objective import held_voltages, tap_starts
+        from jbeam.design.objective import held_voltages, tap_starts
         Kz = z.reshape(shape) * c
         M = sy.Phi_tau + sy.Gamma_N @ Kz @ ss.C
         return held_voltages(ss, M, Kz, tap_starts(ss, TAU, w64), 24).ravel()

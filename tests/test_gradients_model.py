@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jbeam.config import Patches, paper_config
-from jbeam.statespace import build_state_space
+from jbeam.model.statespace import build_state_space
 
 
 def _model_outputs(params):

@@ -3,7 +3,7 @@
 References: python-control's own simulation (``initial_response`` / ``forced_response``),
 sampling (``c2d``) and interconnection (``interconnect``, ``feedback``) - independent
 implementations of discrete simulation, ZOH sampling and loop algebra - against
-jbeam.simulate.simulate_pof (the JAX multirate simulator) for the same gain, at the
+jbeam.control.simulate.simulate_pof (the JAX multirate simulator) for the same gain, at the
 sampling instants and on the fine grid between them.
 
 One design for the module: the paper's configuration through ``certify`` (reduced model
@@ -20,8 +20,8 @@ import pytest
 
 control = pytest.importorskip("control")
 
-from jbeam.controller import write_controller, write_plant  # noqa: E402
-from jbeam.interop import (  # noqa: E402
+from jbeam.io.controller import write_controller, write_plant  # noqa: E402
+from jbeam.io.interop import (  # noqa: E402
     PofPlant,
     closed_loop_statespace,
     design_closed_loop,
@@ -31,7 +31,7 @@ from jbeam.interop import (  # noqa: E402
     load_controller,
     load_plant,
 )
-from jbeam.simulate import response_metrics, simulate_pof  # noqa: E402
+from jbeam.control.simulate import response_metrics, simulate_pof  # noqa: E402
 
 S = 4            # substeps per sub-interval, as the reports use
 N_PERIODS = 60   # 0.24 s at tau = 4 ms

@@ -1,7 +1,7 @@
-"""The loss, its gradient, certification and the optimiser (issue 9).
+"""The loss, its gradient, certification and the optimizer (issue 9).
 
 References: scipy.linalg.expm (closed-form sampling), a fine-grid simulation
-(jbeam.simulate, itself tested against scipy.signal.dlsim) for the loss integrals,
+(jbeam.control.simulate, itself tested against scipy.signal.dlsim) for the loss integrals,
 central finite differences for every gradient, scipy's discrete Riccati solver for the
 LQR bound, a planted optimum for the local search, and an uninterrupted run for resume.
 """
@@ -15,21 +15,21 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
-import jbeam.optimise as opt
-from jbeam.certify import certify, lyapunov_certificate
+import jbeam.search.optimize as opt
+from jbeam.design.certify import certify, lyapunov_certificate
 from jbeam.config import paper_config
-from jbeam.discretise import modal_sampled_systems
+from jbeam.control.discretise import modal_sampled_systems
 from jbeam.errors import JBeamError
-from jbeam.objective import (
+from jbeam.design.objective import (
     calibrated_weights,
     closed_loop_loss,
     default_space,
     design_loss,
     params_from_config,
 )
-from jbeam.references import lqr_bound
-from jbeam.simulate import simulate_pof
-from jbeam.statespace import build_state_space
+from jbeam.design.references import lqr_bound
+from jbeam.control.simulate import simulate_pof
+from jbeam.model.statespace import build_state_space
 
 
 @pytest.fixture(scope="module")
@@ -157,7 +157,7 @@ def test_voltage_violation_is_never_certified(paper_cd):
 def test_controller_json_gives_the_reported_rho(paper_cd, tmp_path):
     """controller.json + plant.npz, loaded as plain arrays (any other tool's view):
     rho(Phi_tau + Gamma_N K C) equals the certificate's, K blocks are N x m x p."""
-    from jbeam.controller import load_controller, write_controller, write_plant
+    from jbeam.io.controller import load_controller, write_controller, write_plant
 
     write_controller(paper_cd, tmp_path / "controller.json")
     write_plant(paper_cd, tmp_path / "plant.npz")
@@ -201,20 +201,20 @@ def test_local_search_finds_a_planted_optimum(base):
 def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     """Stop after 3 steps, resume: the same history as a straight run; a checkpoint of
     other settings is refused; a corrupt one is one clear error."""
-    s = opt.OptimiseSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
+    s = opt.OptimizeSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
                              checkpoint_every=2, n_every=4, exhaustive_max=0)
-    straight = opt.optimise(base, settings=s, progress=False)
+    straight = opt.optimize(base, settings=s, progress=False)
     with pytest.raises(opt.InterruptedRun, match="--resume"):
-        opt.optimise(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
-    resumed = opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)
+        opt.optimize(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
+    resumed = opt.optimize(base, settings=s, out=tmp_path, resume=True, progress=False)
     np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-10)
     assert json.loads((tmp_path / "checkpoint.json").read_text())["step"] == 5
     with pytest.raises(JBeamError, match="different configuration"):
-        opt.optimise(base, settings=dataclasses.replace(s, seed=1), out=tmp_path,
+        opt.optimize(base, settings=dataclasses.replace(s, seed=1), out=tmp_path,
                      resume=True, progress=False)
     (tmp_path / "checkpoint.npz").write_bytes(b"not a zip")
     with pytest.raises(JBeamError, match="corrupt"):
-        opt.optimise(base, settings=s, out=tmp_path, resume=True, progress=False)
+        opt.optimize(base, settings=s, out=tmp_path, resume=True, progress=False)
 
 
 @pytest.mark.slow
@@ -224,7 +224,7 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
     and best.toml; jbeam design --config best.toml rebuilds the same K (the other tool's
     view: K loaded from controller.json gives the spectral radius jbeam reports)."""
     from jbeam.cli import main
-    from jbeam.controller import load_controller
+    from jbeam.io.controller import load_controller
 
     out = tmp_path / "opt"
     assert main(["optimize", "--out", str(out), "--steps", "4", "--starts", "2",

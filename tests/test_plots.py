@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from jbeam.plots import plot_frequency_response, plot_layout, plot_time_response
-from jbeam.simulate import Trajectory
+from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response
+from jbeam.control.simulate import Trajectory
 
 
 def _traj(scale):
@@ -46,7 +46,7 @@ def test_pole_map_writes_a_png_with_every_case(tmp_path, monkeypatch):
     """Smoke test: the z-plane map names each case once with its rho, plus the unit circle."""
     import matplotlib.figure
 
-    from jbeam.plots import plot_pole_map
+    from jbeam.io.plots import plot_pole_map
 
     seen = {}
     orig = matplotlib.figure.Figure.savefig

@@ -7,10 +7,10 @@ import pytest
 import scipy.linalg
 import scipy.signal
 
-from jbeam.discretise import sampled_systems
-from jbeam.injection import parametric_injection_gain
-from jbeam.pof import pof_gain_surrogate
-from jbeam.simulate import (
+from jbeam.control.discretise import sampled_systems
+from jbeam.control.injection import parametric_injection_gain
+from jbeam.control.pof import pof_gain_surrogate
+from jbeam.control.simulate import (
     response_metrics,
     saturation_summary,
     settling_time,
@@ -19,7 +19,7 @@ from jbeam.simulate import (
     simulate_pof,
     tip_frequency_response,
 )
-from jbeam.statespace import StateSpace
+from jbeam.model.statespace import StateSpace
 
 TAU, N, S = 0.004, 10, 4
 
@@ -123,8 +123,8 @@ def test_design_summary_rows_differ_per_case(plant):
     """The summary's open-loop, G and K rows print different tip numbers (the sensor
     peak at t = 0+, C E r0, is the same in every case and is not what is ranked);
     not-settled reads as such, never 0."""
-    from jbeam.evaluate import closed_loop_results
-    from jbeam.summary import design_summary
+    from jbeam.design.evaluate import closed_loop_results
+    from jbeam.io.summary import design_summary
 
     _, d = plant
     res, _ = closed_loop_results(d, n_periods=120, r0=1e-4)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from jbeam.config import paper_config
-from jbeam.objective import (
+from jbeam.design.objective import (
     calibrated_weights,
     config_from_params,
     decode,
@@ -26,8 +26,8 @@ from jbeam.objective import (
     encode,
     params_from_config,
 )
-from jbeam.statespace import build_state_space
-from jbeam.sweep import (
+from jbeam.model.statespace import build_state_space
+from jbeam.search.sweep import (
     _certify_one,
     _host_config,
     batch_evaluator,
@@ -189,13 +189,13 @@ def test_sweep_cli_json(setup, monkeypatch, capsys):
     import functools
 
     import jbeam.cli
-    import jbeam.sweep
+    import jbeam.search.sweep
     from jbeam.cli import main
 
     base, f = setup[0], setup[3]
     tau = float(base.control.tau)
     monkeypatch.setattr(jbeam.cli, "_load", lambda path: base)
-    monkeypatch.setattr(jbeam.sweep, "run_sweep", functools.partial(
+    monkeypatch.setattr(jbeam.search.sweep, "run_sweep", functools.partial(
         run_sweep, evaluator=f, chunk_size=CHUNK))
     assert main(["sweep", "--n-designs", "12", "--seed", "1", "--json"]) == 0
     cap = capsys.readouterr()
@@ -212,7 +212,7 @@ def test_sweep_cli_json(setup, monkeypatch, capsys):
 
 def test_sweep_cli_table_shows_flags(monkeypatch, capsys):
     """The table prints each row's flags and the feasible count (canned result)."""
-    import jbeam.sweep
+    import jbeam.search.sweep
     from jbeam.cli import main
 
     row = {"rank": 1, "index": 3, "feasible": False, "flags": ["overlap", "voltage"],
@@ -222,7 +222,7 @@ def test_sweep_cli_table_shows_flags(monkeypatch, capsys):
     canned = {"n_designs": 10, "n_feasible": 0, "tau_s": 4e-3, "compile_s": 1.0,
               "designs_per_s": 100.0, "best": row, "top": [row], "n_devices": 1,
               "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0}
-    monkeypatch.setattr(jbeam.sweep, "run_sweep", lambda *a, **k: canned)
+    monkeypatch.setattr(jbeam.search.sweep, "run_sweep", lambda *a, **k: canned)
     assert main(["sweep", "--n-designs", "10"]) == 0
     out = capsys.readouterr().out
     assert "overlap,voltage" in out and "0 of 10" in out and "4 ms" in out
@@ -233,8 +233,8 @@ import jax, json, dataclasses
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 from jbeam.config import paper_config
-from jbeam.objective import calibrated_weights
-from jbeam.sweep import evaluate_designs, random_designs
+from jbeam.design.objective import calibrated_weights
+from jbeam.search.sweep import evaluate_designs, random_designs
 base = paper_config()
 w = calibrated_weights(base)
 P = random_designs(base, 10, seed=5)
@@ -253,7 +253,7 @@ sys.path.insert(0, sys.argv[1])
 import numpy as np
 from test_distributed import fe_designs, fe_evaluator
 from jbeam.config import paper_config
-from jbeam.sweep import evaluate_designs
+from jbeam.search.sweep import evaluate_designs
 base = paper_config()
 f = fe_evaluator(base)
 P = fe_designs(base)                     # 10 designs: chunks of 8, the last one padded
@@ -308,7 +308,7 @@ def _same_certification(a: dict, b: dict):
 def test_certify_designs_goes_through_certify(setup):
     """certify_designs (an executor) = the serial certify of the same configuration: the
     cost certificate, the voltage and the full-order checks are all there."""
-    from jbeam.certify import certify
+    from jbeam.design.certify import certify
 
     base, w, space, _ = setup
     P = random_designs(base, 1, seed=6, space=space)
@@ -344,8 +344,8 @@ import jax, json, time
 jax.config.update("jax_enable_x64", True)
 import numpy as np
 from jbeam.config import paper_config
-from jbeam.objective import LossWeights
-from jbeam.sweep import batch_evaluator, evaluate_designs, needs_blocks, random_designs
+from jbeam.design.objective import LossWeights
+from jbeam.search.sweep import batch_evaluator, evaluate_designs, needs_blocks, random_designs
 base = paper_config()
 w = LossWeights()
 P = random_designs(base, 1024, seed=7)

@@ -30,11 +30,11 @@ Both share the state update ``x_{k+1} = (Phi_tau + Gamma_N K C) x_k + Gamma_N v_
 python-control's ``initial_response``, ``forced_response``, ``poles`` and ``interconnect``
 apply directly. :func:`intersample_response` simulates the fine-grid model with
 python-control and unlifts it: a ``TimeResponseData`` on ``t = j tau / (N s)``, the grid of
-:func:`jbeam.simulate.simulate_pof`.
+:func:`jbeam.control.simulate.simulate_pof`.
 
 Files: :func:`load_controller` reads ``controller.json`` (the certified gain exactly as
 written, :class:`PofController`), :func:`load_plant` reads ``plant.npz`` (the design model
-and its sampled matrices, :class:`PofPlant`); see :mod:`jbeam.controller`.
+and its sampled matrices, :class:`PofPlant`); see :mod:`jbeam.io.controller`.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jbeam.statespace import StateSpace
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["PofController", "PofPlant", "load_controller", "load_plant", "plant_statespace",
            "lifted_plant", "lifted_closed_loop", "closed_loop_statespace",
@@ -58,7 +58,7 @@ def _control():
     try:
         import control
     except ImportError:
-        raise ImportError("jbeam.interop needs python-control: pip install 'jbeam[interop]' "
+        raise ImportError("jbeam.io.interop needs python-control: pip install 'jbeam[interop]' "
                           "(or pip install 'control>=0.10')") from None
     return control
 
@@ -121,7 +121,7 @@ class PofController:
 
 
 def load_controller(path: str | Path) -> PofController:
-    """Read ``controller.json`` (written by :func:`jbeam.controller.write_controller`).
+    """Read ``controller.json`` (written by :func:`jbeam.io.controller.write_controller`).
 
     Args:
         path: the file.
@@ -160,8 +160,8 @@ class PofPlant:
     """The design model of ``plant.npz`` and its sampled matrices (host side, NumPy).
 
     Attributes:
-        ss: the continuous modal model (:class:`jbeam.statespace.StateSpace` of NumPy
-            arrays; pass it to :func:`jbeam.simulate.simulate_pof` as is).
+        ss: the continuous modal model (:class:`jbeam.model.statespace.StateSpace` of NumPy
+            arrays; pass it to :func:`jbeam.control.simulate.simulate_pof` as is).
         tau: output-sampling interval [s]; N: sub-intervals.
         Phi_tau: (n, n) transition over tau; Gamma_N: (n, N m) lifted input matrix - the
             matrices the design was certified with.
@@ -192,7 +192,7 @@ class PofPlant:
 
 
 def load_plant(path: str | Path) -> PofPlant:
-    """Read ``plant.npz`` (written by :func:`jbeam.controller.write_plant`).
+    """Read ``plant.npz`` (written by :func:`jbeam.io.controller.write_plant`).
 
     Args:
         path: the file.
@@ -252,7 +252,7 @@ def _zoh(ss: StateSpace, h: float):
     modal model (what the design certifies with), else ``scipy.linalg.expm``."""
     A, B = np.asarray(ss.A, float), np.asarray(ss.B, float)
     if _is_modal(ss):
-        from jbeam.discretise import modal_sampled_systems
+        from jbeam.control.discretise import modal_sampled_systems
 
         r = ss.omega.shape[0]
         sy = modal_sampled_systems(np.asarray(ss.omega, float), np.asarray(ss.zeta, float),
@@ -278,8 +278,8 @@ def _sampled(ss: StateSpace, tau: float, N: int):
 def _gain(gain, N: int, m: int, p: int, tau: float) -> np.ndarray:
     """The (N m, p) gain of a PofController, a CertifiedDesign (its proposed gain) or an
     array; never silently the LMI gain of a bare PofDesign."""
-    from jbeam.certify import CertifiedDesign
-    from jbeam.design import PofDesign
+    from jbeam.design.certify import CertifiedDesign
+    from jbeam.control.pof_design import PofDesign
 
     if isinstance(gain, PofController):
         if gain.N != N or not np.isclose(gain.tau, tau, rtol=1e-12, atol=0):
@@ -452,7 +452,7 @@ def design_closed_loop(design, gain=None, *, substeps: int | None = None):
     Raises:
         TypeError: a PofDesign without ``gain``.
     """
-    from jbeam.certify import CertifiedDesign
+    from jbeam.design.certify import CertifiedDesign
 
     if isinstance(design, CertifiedDesign):
         if design.design is None:
@@ -477,7 +477,7 @@ def intersample_response(plant: PofPlant, gain=None, *, n_periods: int, r0=None,
 
     Runs ``control.forced_response`` of :func:`lifted_closed_loop` (fine-grid model) over
     ``n_periods`` periods and unlifts it onto ``t = j tau / (N s)``,
-    ``j = 0 .. n_periods N s - 1`` (the grid of :func:`jbeam.simulate.simulate_pof`).
+    ``j = 0 .. n_periods N s - 1`` (the grid of :func:`jbeam.control.simulate.simulate_pof`).
 
     Args:
         plant: :class:`PofPlant`.

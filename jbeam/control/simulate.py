@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.discretise import sampled_systems, zoh
+from jbeam.control.discretise import sampled_systems, zoh
 from jbeam.pytree import pytree_dataclass
-from jbeam.statespace import StateSpace
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["Trajectory", "simulate_pof", "simulate_injection", "simulate_injection_held",
            "settling_time", "finite_or_none", "response_metrics", "saturation_summary",

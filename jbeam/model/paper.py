@@ -3,7 +3,7 @@
 ``data/printed_plant.json`` is the decoded PDF (see its ``source`` and ``confidence``
 fields): the modal state space of eq (106), the matrices of eqs (121)-(126) and
 Tables 3-4. :func:`printed_plant_state_space` turns eq (106) into a jbeam
-:class:`~jbeam.statespace.StateSpace`.
+:class:`~jbeam.model.statespace.StateSpace`.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from importlib.resources import files
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.statespace import StateSpace
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["printed_plant", "printed_plant_state_space"]
 

@@ -1,12 +1,12 @@
 """The screen summary of one design (``jbeam design``): the numbers a design is ranked by.
 
-Host-side text formatting of the results dict of :func:`jbeam.evaluate.design_config`:
+Host-side text formatting of the results dict of :func:`jbeam.design.evaluate.design_config`:
 the design loss and the certificate's numbers, the tip-energy cut, the peak tip
 deflection and the peak voltage against the limit, rho of the reduced and the full-order
 loop, one row per case (open loop, G, K) of tip numbers, and the verdict - certified, or
 each reason with what to try next.
 
-Settling time here is that of the tip deflection (:func:`jbeam.simulate.settling_time`):
+Settling time here is that of the tip deflection (:func:`jbeam.control.simulate.settling_time`):
 when ``|w_tip|`` enters a band of 2 % of its own peak and stays in it; a tip still outside
 the band in the last 5 % of the simulated horizon ``T`` reads "not settled within T".
 Sensor peaks are not ranked: a strain-rate sensor peaks at ``t = 0+``, where it reads the
@@ -28,7 +28,7 @@ _KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate
           "impulse_Ns", "timing", "tap_duration_s", "phases", "reduced", "full_order"}
 
 
-#: the design loss's terms shown (jbeam.objective.gain_loss)
+#: the design loss's terms shown (jbeam.design.objective.gain_loss)
 _TERMS = ("tip", "effort", "voltage", "overlap", "barrier")
 
 
@@ -171,7 +171,7 @@ def _loops(cert: dict, limit: float) -> list[str]:
 
 def design_summary(res: dict) -> list[str]:
     """The screen lines of ``jbeam design`` for the results dict ``res`` of
-    :func:`jbeam.evaluate.design_config` (see the module docstring)."""
+    :func:`jbeam.design.evaluate.design_config` (see the module docstring)."""
     cert = res.get("certification", {})
     r0 = res.get("impulse_Ns", res["r0"])
     limit = res.get("voltage_limit_V", cert.get("voltage_limit_V"))

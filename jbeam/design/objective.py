@@ -1,11 +1,11 @@
-"""The design loss - the one quantity the optimiser descends and certification bounds.
+"""The design loss - the one quantity the optimizer descends and certification bounds.
 
 Pipeline (all ``jax.numpy``, differentiable): design variables -> FE -> modes -> modal
-state space -> closed-form tau/delta systems (:func:`jbeam.discretise.modal_sampled_systems`)
+state space -> closed-form tau/delta systems (:func:`jbeam.control.discretise.modal_sampled_systems`)
 -> injection gain G by eigenstructure assignment at the trained poles -> gain K ->
 closed loop ``M = Phi_tau + Gamma_N K C`` -> loss. On the gradient path K is the
-least-norm solution of ``Gamma_N K = G`` (:func:`jbeam.pof.pof_gain_surrogate`); at a
-fixed point :func:`jbeam.certify.certify` evaluates the *same* :func:`closed_loop_loss`
+least-norm solution of ``Gamma_N K = G`` (:func:`jbeam.control.pof.pof_gain_surrogate`); at a
+fixed point :func:`jbeam.design.certify.certify` evaluates the *same* :func:`closed_loop_loss`
 with the gain it proposes (the LMI's K, or its LQ-optimal refinement). The gain is the
 only difference between the two paths, and it is reported at every fixed point.
 
@@ -32,11 +32,11 @@ after the impulse); ``margin < 1`` keeps the certified peak,
 checked over the whole response, inside the limit. ``rho`` is a smooth upper bound of the
 spectral radius (:func:`smooth_spectral_radius`); where ``rho >= 1`` the integrals
 diverge and the loss is ``1e3`` plus the barrier. The quadratic part (tip + effort) is
-what :func:`jbeam.references.lqr_bound` bounds from below.
+what :func:`jbeam.design.references.lqr_bound` bounds from below.
 
 Design variables (:class:`DesignParams`, unconstrained; bounds in :class:`DesignSpace`):
 patch centres squashed into the beam; for each *designed* mode (see
-:func:`jbeam.design.designed_modes`; the others keep their open-loop poles) the damping
+:func:`jbeam.control.pof_design.designed_modes`; the others keep their open-loop poles) the damping
 ``zeta = zeta_open + (1 - zeta_open) sigmoid(raw)`` - never below the open loop - and the
 frequency ratio ``exp(log(ratio_max) tanh(raw))``; ``tau`` log-uniformly squashed into
 ``[tau_min, tau_max]``. N is an integer argument (traced, ``<= n_max``), not a parameter.
@@ -54,7 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
-from jbeam.arrival import (
+from jbeam.control.arrival import (
     PHASES_GRADIENT,
     arrival_covariance,
     arrival_states,
@@ -62,11 +62,11 @@ from jbeam.arrival import (
     tap_state,
 )
 from jbeam.config import Config, Patches
-from jbeam.discretise import SampledSystems, modal_sampled_systems, modal_transition
-from jbeam.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
-from jbeam.pof import pof_gain_surrogate
+from jbeam.control.discretise import SampledSystems, modal_sampled_systems, modal_transition
+from jbeam.control.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
+from jbeam.control.pof import pof_gain_surrogate
 from jbeam.pytree import pytree_dataclass, static_field
-from jbeam.statespace import StateSpace, build_state_space
+from jbeam.model.statespace import StateSpace, build_state_space
 
 __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "design_loss",
            "gain_loss", "pad_gain",
@@ -121,7 +121,7 @@ class LossWeights:
 
 @pytree_dataclass
 class DesignParams:
-    """What the optimiser trains, unconstrained (optax keeps params apart from state).
+    """What the optimizer trains, unconstrained (optax keeps params apart from state).
 
     Attributes:
         actuator: (m,) raw actuator positions; centre = lo + (hi - lo) sigmoid(raw).
@@ -164,8 +164,8 @@ def default_space(base: Config, *, tau_bounds=None, n_max: int | None = None,
                   ratio_max: float = 2.0, designed=None) -> DesignSpace:
     """The design space around ``base`` (host): tau in ``tau_bounds`` (default
     ``[tau / 4, 2 tau]``), N up to ``n_max`` (default ``base.control.N``), designed modes
-    by :func:`jbeam.design.designed_modes` at ``tau_min`` unless given (0-based)."""
-    from jbeam.design import designed_modes, placeable_modes
+    by :func:`jbeam.control.pof_design.designed_modes` at ``tau_min`` unless given (0-based)."""
+    from jbeam.control.pof_design import designed_modes, placeable_modes
 
     tau = float(base.control.tau)
     lo, hi = tau_bounds if tau_bounds is not None else (tau / 4, 2 * tau)
@@ -437,7 +437,7 @@ def arrival_cost(ss: StateSpace, tau, P_tip, P_u, weights: LossWeights):
 
     ``timing = "sample"``: ``x_d^T P x_d`` from the state ``x_d`` the tap leaves.
     ``timing = "any"``: the expectation over the arrival phase (SPEC §16,
-    :mod:`jbeam.arrival`), ``J_tip = x_d^T W_o x_d + tr((P_tip - W_o) Xbar)``,
+    :mod:`jbeam.control.arrival`), ``J_tip = x_d^T W_o x_d + tr((P_tip - W_o) Xbar)``,
     ``J_u = tr(P_u Xbar)``; the starts are the ``weights.phases`` arrival phases.
     """
     x_d = tap_state(ss.omega, ss.zeta, ss.E, weights.r0, weights.tap_duration)
@@ -487,10 +487,10 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
         weights: :class:`LossWeights`.
         space: :class:`DesignSpace` (default :func:`default_space` of ``base``, host).
         N: sub-intervals, a traced integer ``<= space.n_max`` (default ``base.control.N``).
-        K: a gain (n_max m, p) [V/V] to use as it is - the deployed gain the optimiser
-            holds (:mod:`jbeam.gains`). Its gradient is stopped: at a K that is
+        K: a gain (n_max m, p) [V/V] to use as it is - the deployed gain the optimizer
+            holds (:mod:`jbeam.design.gains`). Its gradient is stopped: at a K that is
             stationary for the design cost, ``d J*/d params = d J / d params`` with K
-            held (the envelope theorem), so the gradient is that of the optimised cost.
+            held (the envelope theorem), so the gradient is that of the optimized cost.
             None: the least-norm surrogate ``Gamma_N K = G`` of the injection gain G at
             the trained poles (the paper's route).
     """

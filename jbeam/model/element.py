@@ -58,7 +58,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.laminate import Laminate
+from jbeam.model.laminate import Laminate
 
 __all__ = ["element_matrices", "shear_strain_operator", "shape_functions"]
 

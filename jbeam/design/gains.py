@@ -1,8 +1,8 @@
-"""The POF gain K optimised directly on the design cost - the gain that is deployed.
+"""The POF gain K optimized directly on the design cost - the gain that is deployed.
 
 The paper's route (poles -> G -> LMI ``Gamma_N K ~ G``) gives *a* stabilising K; it is
 not the best K for the cost, and first-order steps from it stay in its basin (issue 16:
-1.46x worse than K optimised directly on the same layout). Here K itself is the
+1.46x worse than K optimized directly on the same layout). Here K itself is the
 variable:
 
 * **Scaled variables** (PITFALLS 20). The sensor voltages are 1e-5 - 1e-3 V for a small
@@ -20,7 +20,7 @@ variable:
   arrival phase and period that comes within 10 % of the limit (an active set, grown
   until no held voltage of the whole response exceeds the limit).
 
-The value a design is ranked by is :func:`jbeam.objective.closed_loop_loss` of the gain
+The value a design is ranked by is :func:`jbeam.design.objective.closed_loop_loss` of the gain
 this module returns - the same function certification evaluates.
 """
 
@@ -34,9 +34,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.discretise import SampledSystems, modal_sampled_systems
-from jbeam.objective import LossWeights, closed_loop_loss, held_voltages, tap_starts
-from jbeam.statespace import StateSpace
+from jbeam.control.discretise import SampledSystems, modal_sampled_systems
+from jbeam.design.objective import LossWeights, closed_loop_loss, held_voltages, tap_starts
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["gain_scale", "solve_gains", "solve_gain", "polish_gain", "PENALTY_STAGES",
            "LBFGS_ITERATIONS"]
@@ -155,7 +155,7 @@ def _solve_batch(ss, tau, N, weights, K0, centres, patch_length, stages, *, n_ma
 
 def solve_gains(ss: StateSpace, tau, N, weights: LossWeights, K0, centres, patch_length,
                 *, n_max: int, stages=PENALTY_STAGES):
-    """Optimise K for a batch of designs at once (module docstring).
+    """Optimize K for a batch of designs at once (module docstring).
 
     Args:
         ss: batched :class:`StateSpace` (leading axis B).
@@ -178,7 +178,7 @@ def solve_gains(ss: StateSpace, tau, N, weights: LossWeights, K0, centres, patch
 def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
                centres=None, patch_length=None, n_max: int | None = None,
                polish: bool = True, full: StateSpace | None = None):
-    """Optimise K for one design (host wrapper of :func:`solve_gains`, then
+    """Optimize K for one design (host wrapper of :func:`solve_gains`, then
     :func:`polish_gain` unless ``polish=False``). Returns ``(K (N m, p), info)``."""
     m, p = ss.B.shape[1], ss.C.shape[0]
     n_max = max(int(N), n_max or 0)
@@ -208,7 +208,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     ``weights.voltage_periods`` periods at ``weights.phases`` arrival phases that come
     within 10 % of the limit at the current gain (two per entry, by sign); each round
     re-checks every held voltage of the whole response at
-    :data:`jbeam.arrival.PHASES_CERTIFY` phases (:func:`jbeam.certify.check_loop`) and
+    :data:`jbeam.control.arrival.PHASES_CERTIFY` phases (:func:`jbeam.design.certify.check_loop`) and
     adds the violated ones. With ``full`` (the full-order model) the held voltages of
     the full-order loop are constrained too, so the limit holds on the beam as built,
     not only on the design model. Returns ``(K, info)``; K is returned unchanged if
@@ -216,7 +216,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     """
     from scipy.optimize import minimize
 
-    from jbeam.certify import check_loop
+    from jbeam.design.certify import check_loop
 
     m, p = ss.B.shape[1], ss.C.shape[0]
     K = np.asarray(K, dtype=float)
@@ -237,7 +237,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         _, aux = closed_loop_loss(ss, sy, pad(kt), w_q, cen, lp, N_t)
         return aux["quadratic"] + aux["barrier"]
 
-    from jbeam.arrival import PHASES_CERTIFY
+    from jbeam.control.arrival import PHASES_CERTIFY
 
     # the constraints use certification's phase grid (a limit held on 32 phases let the
     # peak reach 307 V on 128: SPEC §16), with a hair of margin for the whole response

@@ -1,7 +1,7 @@
 """Certification: the one definition of a *certified* design (SPEC §14-16).
 
 :func:`certify` takes one configuration (layout, tau, N, poles) and returns a
-:class:`CertifiedDesign`: the LMI design of :func:`jbeam.design.design_pof` (G, then K
+:class:`CertifiedDesign`: the LMI design of :func:`jbeam.control.pof_design.design_pof` (G, then K
 from ``Gamma_N K ~ G`` in cvxpy, re-verified), optionally refined on the design cost,
 and a :class:`Certificate` for the gain actually proposed. Every number is for the tap
 of the configuration (``[disturbance]``: impulse, duration, ``timing``); with
@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
-from jbeam.arrival import (
+from jbeam.control.arrival import (
     PHASES_CERTIFY,
     arrival_covariance,
     open_loop_gramian,
@@ -43,20 +43,20 @@ from jbeam.arrival import (
     tap_state,
 )
 from jbeam.config import Config
-from jbeam.design import PofDesign, design_pof
-from jbeam.discretise import modal_sampled_systems
+from jbeam.control.pof_design import PofDesign, design_pof
+from jbeam.control.discretise import modal_sampled_systems
 from jbeam.errors import JBeamError
-from jbeam.injection import spectral_radius
-from jbeam.modal import check_mode_separation
-from jbeam.objective import (
+from jbeam.control.injection import spectral_radius
+from jbeam.model.modal import check_mode_separation
+from jbeam.design.objective import (
     LossWeights,
     calibrated_weights,
     gain_loss,
     period_cost,
     tap_starts,
 )
-from jbeam.pof import pof_gain_surrogate
-from jbeam.statespace import StateSpace, build_model, full_order_state_space
+from jbeam.control.pof import pof_gain_surrogate
+from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
 
 __all__ = ["Certificate", "CertifiedDesign", "LoopCheck", "certify", "certify_gain",
            "check_loop", "covariance_sum", "lyapunov_certificate", "phase_peaks", "peak_voltages",
@@ -77,7 +77,7 @@ class Certificate:
         reasons: the failed checks, one line each (empty when certified).
         loss: the design cost of the gain - quadratic (tip + effort) plus the overlap and
             stability terms; the voltage limit is a gate here, not a penalty;
-            terms: every term of :func:`jbeam.objective.closed_loop_loss`.
+            terms: every term of :func:`jbeam.design.objective.closed_loop_loss`.
         quadratic_bound: ``x_0^T P x_0`` of the verified Lyapunov certificate
             (None if none was found).
         quadratic_exact: the exact quadratic cost (discrete Lyapunov equation).
@@ -240,7 +240,7 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
     Returns:
         (bound or None, exact value, status text).
     """
-    from jbeam.discretise import equilibrate
+    from jbeam.control.discretise import equilibrate
 
     M, W = np.asarray(M, dtype=float), np.asarray(W, dtype=float)
     X = np.asarray(X, dtype=float)
@@ -445,17 +445,17 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     Args:
         config: layout, tau, N, poles (``target_damping``, ``frequency_ratio``),
             ``injection`` route, ``refine_steps``.
-        weights: loss weights (default :func:`jbeam.objective.calibrated_weights` of
-            ``config`` - pass the optimiser's to compare designs on one scale).
+        weights: loss weights (default :func:`jbeam.design.objective.calibrated_weights` of
+            ``config`` - pass the optimizer's to compare designs on one scale).
         designed: modes whose poles move (default ``config.control.designed_modes`` or
-            :func:`jbeam.design.designed_modes`).
+            :func:`jbeam.control.pof_design.designed_modes`).
         refine_steps: LQ-optimal refinement steps (default ``config.control.refine_steps``);
             the refined gain is proposed only where it lowers the loss.
         full_order: also close the loop around the full-order model.
         models: optional precomputed ``(ss, full)``.
         n_max: pad gains to this many blocks so one compilation serves every N <= n_max.
         gain_start: a gain (N m, p) [V/V] to start the direct gain solver from too (the
-            optimiser's); implies the ``"optimal"`` gain route.
+            optimizer's); implies the ``"optimal"`` gain route.
         gain_routes: the starts of the gain solver to try (``"given"``, ``"zero"``,
             ``"lmi"``); the best feasible is proposed.
     """
@@ -494,9 +494,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     lmi_loss = float(gain_loss(ss, design.K, tau, N, weights, centres, lp, n_max=n_max)[0])
     K, gain, starts = design.K, "lmi", None
     if config.control.gain == "optimal" or gain_start is not None:
-        from jbeam.gains import solve_gain
+        from jbeam.design.gains import solve_gain
 
-        # the deployed gain: optimised directly on the cost from K = 0 (the open loop is
+        # the deployed gain: optimized directly on the cost from K = 0 (the open loop is
         # stable), from the LMI gain (the paper's route) and from a given gain; the best
         # feasible one is kept and every start's cost is reported
         tried = {"zero": None, "lmi": design.K}
@@ -521,7 +521,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                 best = (rank, Kc, name)
         K, gain = best[1], f"optimal (from {best[2]})"
     elif refine_steps > 0:
-        from jbeam.references import lq_optimal_gain
+        from jbeam.design.references import lq_optimal_gain
 
         # exact-penalty continuation: while the refined gain's peak voltage (whole
         # response) is over the limit, refine again from it with a 10x voltage weight

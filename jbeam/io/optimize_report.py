@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from jbeam.certify import certify
+from jbeam.design.certify import certify
 from jbeam.config import Config, show_config
-from jbeam.controller import controller_dict, dumps
-from jbeam.optimise import OptimiseSettings, optimise
-from jbeam.references import lqr_bound
+from jbeam.io.controller import controller_dict, dumps
+from jbeam.search.optimize import OptimizeSettings, optimize
+from jbeam.design.references import lqr_bound
 
-__all__ = ["run_optimize", "best_toml", "OPTIMISED_KEYS"]
+__all__ = ["run_optimize", "best_toml", "OPTIMIZED_KEYS"]
 
 
 def _best_dict(cd, res) -> dict:
@@ -36,21 +36,21 @@ def _best_dict(cd, res) -> dict:
     return d
 
 
-def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None = None,
+def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None = None,
                  resume: bool = False, exhaustive: bool = True, progress: bool = True,
                  given=frozenset()) -> dict:
-    """Run :func:`jbeam.optimise.optimise` and write its outputs to ``out``; returns the
+    """Run :func:`jbeam.search.optimize.optimize` and write its outputs to ``out``; returns the
     summary written to ``optimize.json``, plus ``"files"``: the paths written (each
     exists). ``given``: the ``(section, key)`` pairs the input file set (the provenance
     labels of ``best.toml``)."""
-    settings = settings or OptimiseSettings()
-    from jbeam.evaluate import closed_loop_results
-    from jbeam.plots import plot_layout, plot_time_response
+    settings = settings or OptimizeSettings()
+    from jbeam.design.evaluate import closed_loop_results
+    from jbeam.io.plots import plot_layout, plot_time_response
 
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    res = optimise(base, settings=settings, out=out, resume=resume, progress=progress)
+    res = optimize(base, settings=settings, out=out, resume=resume, progress=progress)
     summary = {
         "best": None if res.best is None else _best_dict(res.best, res),
         "candidates": [dict(c.summary(), tau_s=float(c.config.control.tau),
@@ -70,7 +70,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
                          "ratio_max": float(res.space.ratio_max),
                          "designed_modes": [i + 1 for i in res.space.designed],
                          "n_max": res.space.n_max},
-        "optimise_seconds": res.seconds,
+        "optimize_seconds": res.seconds,
     }
     summary["provenance"] = res.provenance
     bf = res.brute_force
@@ -117,7 +117,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimiseSettings | None =
 #: they are, tau, N, the injection poles) and the route and reference of the design it
 #: certified (parametric injection, the LQ refinement, the tip-energy reference, the
 #: designed modes of its design space)
-OPTIMISED_KEYS = frozenset({
+OPTIMIZED_KEYS = frozenset({
     ("patches", "actuator_centres"), ("patches", "sensor_centres"),
     ("patches", "actuators"), ("patches", "sensors"), ("patches", "layout_elements"),
     ("control", "tau"), ("control", "N"), ("control", "target_damping"),
@@ -125,21 +125,21 @@ OPTIMISED_KEYS = frozenset({
     ("control", "tip_reference"), ("control", "designed_modes")})
 
 #: the provenance labels of ``best.toml``
-OPTIMISED, FROM_INPUT, DEFAULT = "optimised", "from the input config", "default"
+OPTIMIZED, FROM_INPUT, DEFAULT = "optimized", "from the input config", "default"
 
 
 def best_toml(config: Config, given=frozenset()) -> str:
     """``best.toml``: :func:`~jbeam.config.show_config` of the certified design, every
-    key labelled "(optimised)" (:data:`OPTIMISED_KEYS`), "(from the input config)" (a key
+    key labelled "(optimized)" (:data:`OPTIMIZED_KEYS`), "(from the input config)" (a key
     ``given`` - ``(section, key)`` pairs of the input file - set) or "(default)"."""
     given = set(given)
     if ("faces", "poisson") in given:        # shear_modulus is written from it
         given.add(("faces", "shear_modulus"))
     sources = {}
-    for section, key in OPTIMISED_KEYS | given:
-        sources[(section, key)] = OPTIMISED if (section, key) in OPTIMISED_KEYS else FROM_INPUT
+    for section, key in OPTIMIZED_KEYS | given:
+        sources[(section, key)] = OPTIMIZED if (section, key) in OPTIMIZED_KEYS else FROM_INPUT
     head = ("# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds "
-            "it.\n# (optimised) = chosen by jbeam optimize: a design variable, or the route "
+            "it.\n# (optimized) = chosen by jbeam optimize: a design variable, or the route "
             "and\n# reference of the certified design (injection, refine_steps, tip_reference, "
             "designed_modes);\n# (from the input config) = as your --config file gave it; "
             "(default) = jbeam's default.\n")
@@ -147,7 +147,7 @@ def best_toml(config: Config, given=frozenset()) -> str:
 
 
 def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
-    from jbeam.plots import _plt
+    from jbeam.io.plots import _plt
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.0, 4.6))
@@ -181,7 +181,7 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     layouts = {"base": (np.atleast_1d(np.asarray(base.patches.actuator_centres)),
                         np.atleast_1d(np.asarray(base.patches.sensor_centres)))}
     if res.best is not None:
-        layouts["optimised"] = (np.atleast_1d(np.asarray(res.best.config.patches.actuator_centres)),
+        layouts["optimized"] = (np.atleast_1d(np.asarray(res.best.config.patches.actuator_centres)),
                                 np.atleast_1d(np.asarray(res.best.config.patches.sensor_centres)))
     if ex and ex.get("best"):
         l = float(base.beam.length) / base.beam.n_elements
@@ -199,7 +199,7 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                             ("K", trajs["K"])}, out / "optimize_response.png",
                            signals=[("w_tip", None)] + [("u", j) for j in range(m)],
                            t_split=0.03, voltage_limit=float(res.weights.voltage_limit),
-                           title=f"optimised design, {float(res.weights.r0):g} N s tip "
+                           title=f"optimized design, {float(res.weights.r0):g} N s tip "
                            "impulse ([disturbance].impulse)")
         written.append(out / "optimize_response.png")
     return written

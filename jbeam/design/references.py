@@ -1,4 +1,4 @@
-"""Reference designs the optimiser is measured against (host side).
+"""Reference designs the optimizer is measured against (host side).
 
 * :func:`lqr_bound` - full-state LQR at the Delta rate on the loss's own quadratic
   weights: a lower bound on the quadratic part of the loss of *any* POF gain with the
@@ -19,10 +19,10 @@ import numpy as np
 import optax
 import scipy.linalg as sl
 
-from jbeam.arrival import arrival_covariance, open_loop_gramian, tap_state
-from jbeam.discretise import modal_sampled_systems
-from jbeam.objective import LossWeights, closed_loop_loss, pad_gain, tip_quadrature
-from jbeam.statespace import StateSpace
+from jbeam.control.arrival import arrival_covariance, open_loop_gramian, tap_state
+from jbeam.control.discretise import modal_sampled_systems
+from jbeam.design.objective import LossWeights, closed_loop_loss, pad_gain, tip_quadrature
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["lqr_bound", "lq_optimal_gain", "discrete_layouts", "optax_promotion"]
 

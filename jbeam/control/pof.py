@@ -34,9 +34,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.discretise import equilibrate
+from jbeam.control.discretise import equilibrate
 from jbeam.errors import DesignInfeasibleError, check_finite
-from jbeam.injection import spectral_radius
+from jbeam.control.injection import spectral_radius
 
 __all__ = ["LmiResult", "pof_gain_lmi", "pof_gain_surrogate", "default_residual_bound"]
 

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from jbeam.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
+from jbeam.model.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
 from jbeam.errors import NearDegenerateModesError
 from jbeam.pytree import pytree_dataclass
 

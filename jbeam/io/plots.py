@@ -89,7 +89,7 @@ def plot_pof_response(traj, title: str, path: Path) -> Path:
 
 
 def plot_history(history: dict, path: Path) -> Path:
-    """Optimiser history: loss per step (log scale), one curve per stage."""
+    """Optimizer history: loss per step (log scale), one curve per stage."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for label, losses in history.items():
@@ -341,7 +341,7 @@ def design_figures(res: dict, trajs: dict, out: Path) -> list[Path]:
     design disturbance ``[disturbance].impulse``; returns the paths written.
 
     Args:
-        res: results of :func:`jbeam.evaluate.design_config` (``poles_z``, ``tau``,
+        res: results of :func:`jbeam.design.evaluate.design_config` (``poles_z``, ``tau``,
             ``impulse_Ns``, ``voltage_limit_V``, ``horizon_s``).
         trajs: its trajectories (``"open"``, ``"G_held"``, ``"K"``).
         out: directory.

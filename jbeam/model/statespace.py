@@ -14,10 +14,10 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from jbeam.assembly import Assembly, assemble, tip_dof
+from jbeam.model.assembly import Assembly, assemble, tip_dof
 from jbeam.config import Config
 from jbeam.errors import require_x64
-from jbeam.modal import ModalModel, modal_model
+from jbeam.model.modal import ModalModel, modal_model
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["StateSpace", "state_space", "sensor_chain", "full_order_state_space",

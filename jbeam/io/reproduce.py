@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config import paper_config
-from jbeam.design import design_pof
-from jbeam.evaluate import closed_loop_results, design_config
-from jbeam.paper import printed_plant, printed_plant_state_space
-from jbeam.plots import plot_frequency_response, plot_layout, plot_time_response
-from jbeam.simulate import saturation_summary, tip_frequency_response
+from jbeam.control.pof_design import design_pof
+from jbeam.design.evaluate import closed_loop_results, design_config
+from jbeam.model.paper import printed_plant, printed_plant_state_space
+from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response
+from jbeam.control.simulate import saturation_summary, tip_frequency_response
 
 __all__ = ["reproduce"]
 
@@ -205,7 +205,7 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
                "assumptions": paper_config.__doc__.strip().splitlines(),
                "target_damping": TARGET_DAMPING, "paper_impulse": PAPER_IMPULSE,
                "figures": {Path(f).name: c for f, c in figs}}
-    from jbeam.controller import dumps
+    from jbeam.io.controller import dumps
 
     (out / "results.json").write_text(dumps(results, indent=1))      # strict JSON
     report = _report(paper, t3, t4, pr, phys, prn, prn5, d_prn, d_prn5, figs, config,
@@ -266,9 +266,9 @@ def _arrival_numbers(config, d_phys) -> dict:
     and landing at any instant, on the 3-mode and the full-order model."""
     import dataclasses
 
-    from jbeam.certify import check_loop
-    from jbeam.objective import calibrated_weights
-    from jbeam.statespace import full_order_state_space
+    from jbeam.design.certify import check_loop
+    from jbeam.design.objective import calibrated_weights
+    from jbeam.model.statespace import full_order_state_space
 
     full = full_order_state_space(config)
     out = {}

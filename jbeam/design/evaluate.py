@@ -1,6 +1,6 @@
 """A certified design's closed-loop numbers: the three cases of SPEC §8 and spillover.
 
-Host-side glue between :mod:`jbeam.design` and :mod:`jbeam.simulate`: it simulates the
+Host-side glue between :mod:`jbeam.control.pof_design` and :mod:`jbeam.control.simulate`: it simulates the
 open loop, the ideal output injection G and the POF gain K, computes the metrics, and
 closes the POF loop around the full-order FE model.
 """
@@ -13,12 +13,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config import Config
-from jbeam.design import PofDesign
-from jbeam.discretise import modal_sampled_systems
+from jbeam.control.pof_design import PofDesign
+from jbeam.control.discretise import modal_sampled_systems
 from jbeam.errors import DesignFailedError, check_finite
-from jbeam.injection import spectral_radius
-from jbeam.modal import check_mode_separation
-from jbeam.simulate import (
+from jbeam.control.injection import spectral_radius
+from jbeam.model.modal import check_mode_separation
+from jbeam.control.simulate import (
     Trajectory,
     finite_or_none,
     response_metrics,
@@ -27,7 +27,7 @@ from jbeam.simulate import (
     simulate_injection_held,
     simulate_pof,
 )
-from jbeam.statespace import StateSpace, build_model, full_order_state_space
+from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
            "full_order_spectral_radius", "closed_loop_poles"]
@@ -83,13 +83,13 @@ def closed_loop_results(design: PofDesign, *, n_periods: int | None = None,
     ``rho_full_order``) plus energies, the horizon and ``substeps``, and ``"tip"``: per
     case the numbers a design is ranked by - ``peak_m`` (peak |w_tip| [m]), ``settle_s``
     (when the tip deflection enters and stays in 2 % of its own peak,
-    :func:`jbeam.simulate.settling_time`; None = not settled within ``horizon_s``) and
+    :func:`jbeam.control.simulate.settling_time`; None = not settled within ``horizon_s``) and
     ``energy_m2s`` (int w_tip^2 dt), ``peak_time_s`` (when the peak occurs [s]) and
     ``peak_after_tau_m`` (peak |w_tip| from the first sample after the tap, t >= tau: a
     peak inside the first period comes before any sample can act and is the same in
     every case when the sensors read zero at t = 0+) - with the G case realised on the
     fine grid
-    (:func:`jbeam.simulate.simulate_injection_held`: the paper's G case exists only at
+    (:func:`jbeam.control.simulate.simulate_injection_held`: the paper's G case exists only at
     the tau instants, whose samples miss the intersample peak); ``tip_energy_cut``
     (1 - K's tip energy / the open loop's). Tip entries are None for a plant without a
     tip output (``C_tip = 0``, the printed plant). Sensor settling (``settle_s``) is
@@ -151,7 +151,7 @@ def design_config(config: Config, *, n_periods: int | None = None,
                   with_certificate: bool = False, progress=None):
     """Model, certified POF design and closed-loop results of one configuration.
 
-    The design goes through :func:`jbeam.certify.certify` (the one definition of
+    The design goes through :func:`jbeam.design.certify.certify` (the one definition of
     certified); the returned design carries the gain it proposes. ``results`` has the
     SPEC §9 keys, ``"certified"``, ``"reasons"``, ``"certification"`` (the
     certificate's numbers), the tip numbers of :func:`closed_loop_results` and
@@ -160,7 +160,7 @@ def design_config(config: Config, *, n_periods: int | None = None,
 
     ``saturate``: False (linear drive only), True (also simulate the K loop with every
     held voltage clipped at ``config.voltage_limit``) or a limit in V. The saturated run
-    adds ``results["saturation"]`` (:func:`jbeam.simulate.saturation_summary`) and
+    adds ``results["saturation"]`` (:func:`jbeam.control.simulate.saturation_summary`) and
     ``trajs["K_saturated"]``.
 
     ``progress``: optional callable taking one line of text, called as each stage starts
@@ -168,12 +168,12 @@ def design_config(config: Config, *, n_periods: int | None = None,
 
     Returns:
         ``(results, design, trajectories)``, plus the
-        :class:`~jbeam.certify.CertifiedDesign` with ``with_certificate=True``.
+        :class:`~jbeam.design.certify.CertifiedDesign` with ``with_certificate=True``.
 
     Raises:
         JBeamError: the design step itself failed (no G or no K).
     """
-    from jbeam.certify import certify
+    from jbeam.design.certify import certify
 
     say = progress or (lambda text: None)
     say("FE model and modes (reduced and full order)")
@@ -198,7 +198,7 @@ def design_config(config: Config, *, n_periods: int | None = None,
                     "voltage_limit_V": float(config.voltage_limit),
                     "over_voltage_limit": bool(max(results["peak_u_K"])
                                                > float(config.voltage_limit))})
-    # --- saturated drive (issue 11 item 3; owned by jbeam.simulate) ---------------------
+    # --- saturated drive (issue 11 item 3; owned by jbeam.control.simulate) ---------------------
     if saturate:
         limit = float(config.voltage_limit) if saturate is True else float(saturate)
         results["saturation"], trajs["K_saturated"], _ = saturation_summary(

@@ -13,14 +13,14 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.discretise import (
+from jbeam.control.discretise import (
     SampledSystems,
     check_observable,
     controllability_index,
     modal_sampled_systems,
 )
 from jbeam.errors import SamplingError, check_finite
-from jbeam.injection import (
+from jbeam.control.injection import (
     eigenstructure_gain,
     full_pole_set,
     injection_poles,
@@ -28,8 +28,8 @@ from jbeam.injection import (
     robust_injection_gain,
     spectral_radius,
 )
-from jbeam.pof import LmiResult, pof_gain_lmi
-from jbeam.statespace import StateSpace
+from jbeam.control.pof import LmiResult, pof_gain_lmi
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["PofDesign", "coupled_modes", "designed_modes", "delta_controllability_index",
            "placeable_modes", "design_pof", "restrict_modes", "FAST_DECAY", "VANISHED_DECAY"]
@@ -171,7 +171,7 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         frequency_ratio: (r,) pole frequency over the open-loop frequency (default 1).
         designed: (r,) bool or 0-based indices of the modes whose poles are moved
             (default :func:`designed_modes`); the others keep their open-loop poles.
-        **lmi_options: passed to :func:`jbeam.pof.pof_gain_lmi`.
+        **lmi_options: passed to :func:`jbeam.control.pof.pof_gain_lmi`.
 
     Raises:
         SamplingError: N < nu, an unobservable tau, or an uncoupled *unstable* mode.

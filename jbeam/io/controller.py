@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jbeam.certify import CertifiedDesign
+from jbeam.design.certify import CertifiedDesign
 
 __all__ = ["controller_dict", "write_controller", "write_plant", "load_controller", "json_default",
            "strict_json", "dumps"]

@@ -35,7 +35,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.discretise import _modal_blocks_to_state, modal_transition
+from jbeam.control.discretise import _modal_blocks_to_state, modal_transition
 
 __all__ = ["modal_lyapunov", "tap_state", "open_loop_gramian", "arrival_covariance",
            "phase_grid", "arrival_states", "PHASES_GRADIENT", "PHASES_CERTIFY"]

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
-from jbeam.discretise import equilibrate
+from jbeam.control.discretise import equilibrate
 from jbeam.errors import PoleError, check_finite
 
 __all__ = ["pole_damping", "injection_poles", "validate_poles", "robust_injection_gain",

@@ -21,8 +21,8 @@ import numpy as np
 from jax.scipy.special import erf
 
 from jbeam.config import Config
-from jbeam.element import element_matrices, shear_strain_operator
-from jbeam.laminate import sandwich_laminate
+from jbeam.model.element import element_matrices, shear_strain_operator
+from jbeam.model.laminate import sandwich_laminate
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["Assembly", "BlockTridiagonal", "assemble", "patch_coverage", "tip_dof", "dof_kinds"]

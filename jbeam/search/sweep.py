@@ -2,7 +2,7 @@
 
 * :func:`evaluate_designs` runs the whole differentiable pipeline (FE -> modes -> state
   space -> discretise -> G -> K surrogate -> closed-loop loss) over a batch of
-  :class:`~jbeam.objective.DesignParams` with ``jax.jit(jax.vmap(...))``, in chunks of
+  :class:`~jbeam.design.objective.DesignParams` with ``jax.jit(jax.vmap(...))``, in chunks of
   ``chunk_size`` (memory stays bounded for any batch size). With more than one device,
   each chunk is sharded over a 1-D ``Mesh`` of all (global) devices along the batch axis
   (``NamedSharding(mesh, P("designs"))``). Under ``jax.distributed`` (one process per
@@ -24,14 +24,14 @@
   backend the batch runs as ``lax.map`` of vmapped blocks of :data:`VMAP_BLOCK`
   designs (never hung, and as fast: the work per design is the same); elsewhere
   (GPU/TPU, newer jaxlib) as one whole-batch vmap. :func:`needs_blocks` decides.
-* :func:`random_designs` encodes its designs with :func:`jbeam.objective.encode`, the
-  inverse of the :func:`jbeam.objective.decode` the loss uses, in the same
-  :class:`~jbeam.objective.DesignSpace` (one encoder/decoder pair: every design runs at
+* :func:`random_designs` encodes its designs with :func:`jbeam.design.objective.encode`, the
+  inverse of the :func:`jbeam.design.objective.decode` the loss uses, in the same
+  :class:`~jbeam.design.objective.DesignSpace` (one encoder/decoder pair: every design runs at
   the configured tau).
 * :func:`feasibility_flags` marks what cannot be built - overlapping patches, a peak
   voltage over the limit, an unstable loop - and :func:`run_sweep` ranks the feasible
   designs first.
-* :func:`certify_designs` runs :func:`jbeam.certify.certify` (LMI design, cost
+* :func:`certify_designs` runs :func:`jbeam.design.certify.certify` (LMI design, cost
   certificate, voltage and full-order checks) on many fixed points through any
   ``concurrent.futures.Executor`` (a spawn-based process pool by default; pass a
   dask.distributed or Ray executor on a cluster).
@@ -51,7 +51,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jbeam.config import Config
-from jbeam.objective import (
+from jbeam.design.objective import (
     DesignParams,
     DesignSpace,
     LossWeights,
@@ -71,9 +71,9 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
     """The loss terms of one design: the one place the sweep calls the objective.
 
     ``space`` must be the one the params were encoded in (default
-    :func:`~jbeam.objective.default_space` of ``base``, as in :func:`random_designs`).
+    :func:`~jbeam.design.objective.default_space` of ``base``, as in :func:`random_designs`).
     """
-    from jbeam import objective
+    from jbeam.control.pof_design import objective
 
     return objective.design_loss(params, base, weights, space=space)[1]
 
@@ -113,10 +113,10 @@ def random_designs(base: Config, n: int, seed: int = 0, *, damping_range=(0.02, 
 
     Centres are uniform over the middle 96 % of their range ``[l_p/2, L - l_p/2]`` [m];
     each mode's damping is ``zeta_open + (1 - zeta_open) u`` with ``u`` uniform in
-    ``damping_range`` (the fraction :func:`jbeam.objective.decode` returns; only the
+    ``damping_range`` (the fraction :func:`jbeam.design.objective.decode` returns; only the
     designed modes use it); tau is ``base.control.tau`` [s]. Encoded with
-    :func:`jbeam.objective.encode` in ``space`` (default
-    :func:`~jbeam.objective.default_space` of ``base``): pass the same ``space`` to
+    :func:`jbeam.design.objective.encode` in ``space`` (default
+    :func:`~jbeam.design.objective.default_space` of ``base``): pass the same ``space`` to
     :func:`batch_evaluator` / :func:`evaluate_designs`.
 
     Returns:
@@ -229,7 +229,7 @@ def _to_host(out: dict, k: int) -> dict:
 
 def _progress_bar(chunks_done: int, chunks: int, designs_done: int, n: int, t0: float,
                   *, final: bool = False) -> None:
-    """One line on stderr, redrawn in place (as the optimiser's bar)."""
+    """One line on stderr, redrawn in place (as the optimizer's bar)."""
     width = 30
     fill = int(width * chunks_done / chunks)
     dt = time.perf_counter() - t0
@@ -303,7 +303,7 @@ def feasibility_flags(terms: dict, centres: dict, base: Config) -> list[list[str
           ``voltage_periods`` periods of the reduced loop's response to the tap, at the
           loss's arrival times), over ``voltage_limit``. It is a lower bound of the
           whole-response, full-order peak, so an unflagged design can still fail
-          :func:`jbeam.certify.certify`;
+          :func:`jbeam.design.certify.certify`;
         * ``"unstable"``: ``rho`` (the loss's smooth upper bound of the spectral radius
           of the reduced loop) >= 1, or not finite;
         * ``"non-finite"``: the loss, ``rho`` or ``peak_u`` is not finite (the pipeline
@@ -337,7 +337,7 @@ def _overlapping(act, sen, lp: float) -> list[str]:
 
 def _certify_one(config: Config, target_damping=None, *, weights=None,
                  refine_steps: int | None = None) -> dict:
-    """One fixed point through :func:`jbeam.certify.certify` (runs in a worker process).
+    """One fixed point through :func:`jbeam.design.certify.certify` (runs in a worker process).
 
     ``target_damping`` (optional) replaces ``config.control.target_damping``. Returns a
     plain dict: ``ok`` (the LMI design step succeeded), the :meth:`PofDesign.summary`
@@ -346,7 +346,7 @@ def _certify_one(config: Config, target_damping=None, *, weights=None,
     voltage, cost-certificate and full-order numbers), or ``error``.
     """
     jax.config.update("jax_enable_x64", True)
-    from jbeam.certify import certify
+    from jbeam.design.certify import certify
     from jbeam.errors import JBeamError
 
     if target_damping is not None:
@@ -379,12 +379,12 @@ def _host_config(params: DesignParams, i: int, base: Config,
 def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights | None = None,
                     space: DesignSpace | None = None, refine_steps: int | None = None,
                     executor=None, max_workers: int = 2) -> list[dict]:
-    """:func:`jbeam.certify.certify` of each of a batch of designs (host side, in parallel).
+    """:func:`jbeam.design.certify.certify` of each of a batch of designs (host side, in parallel).
 
     Args:
         params: batched :class:`DesignParams`.
         base: the fixed design.
-        weights: loss weights (default :func:`~jbeam.objective.calibrated_weights` of
+        weights: loss weights (default :func:`~jbeam.design.objective.calibrated_weights` of
             ``base``: every design is scored on the sweep's scale).
         space: the design space the params were encoded in (default that of ``base``).
         refine_steps: LQ-optimal refinement steps (default ``[control].refine_steps``).
@@ -398,7 +398,7 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
         One dict per design (see :func:`_certify_one`): ``certified`` and ``reasons``
         (the failed checks), ``ok`` (the design step ran), the numbers.
     """
-    from jbeam.objective import calibrated_weights
+    from jbeam.design.objective import calibrated_weights
 
     if weights is None:
         weights = calibrated_weights(base)
@@ -424,7 +424,7 @@ def centres_of(params: DesignParams, base: Config, space: DesignSpace | None = N
     The damping targets need each layout's open-loop damping (its own FE model), so a
     batch runs one design at a time (same shapes every call: JAX's op caches serve
     them all); for the centres of a large batch alone use
-    :func:`jbeam.objective.decode`.
+    :func:`jbeam.design.objective.decode`.
     """
     space = space or default_space(base)
 
@@ -462,7 +462,7 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     are split over all processes' devices and every process returns the same
     (gathered) result.
     """
-    from jbeam.objective import calibrated_weights
+    from jbeam.design.objective import calibrated_weights
 
     weights = calibrated_weights(base, weights)
     space = space or default_space(base)

@@ -1,30 +1,30 @@
-"""The outer optimiser: the deployed gain's cost, a brute force to beat, a certified answer.
+"""The outer optimizer: the deployed gain's cost, a brute force to beat, a certified answer.
 
-One run (:func:`optimise`); every value below is the design cost of the gain that would
-be deployed - K optimised directly on the cost by :mod:`jbeam.gains` - never that of a
+One run (:func:`optimize`); every value below is the design cost of the gain that would
+be deployed - K optimized directly on the cost by :mod:`jbeam.design.gains` - never that of a
 surrogate gain:
 
 1. **Brute force** (element-sized patches, at most ``settings.exhaustive_max``
    layouts - 420 on the paper's beam): every layout at the base tau and N, each with its
-   gain optimised from K = 0 (the open loop is stable), in vmapped blocks. Its best
+   gain optimized from K = 0 (the open loop is stable), in vmapped blocks. Its best
    layouts are the starts; elsewhere the starts are the base design and random ones.
 2. **Gradient phase.** Adam on tau (and on the centres where patches are not
    element-sized). At each step the gradient is that of the loss at the *held* gain of
    each start (``design_loss(..., K=K)``): at a gain stationary for the cost, the
-   envelope theorem makes it the gradient of the optimised cost; then the gain is
-   re-optimised, warm-started, at the new design. The loss a step reports is that of
+   envelope theorem makes it the gradient of the optimized cost; then the gain is
+   re-optimized, warm-started, at the new design. The loss a step reports is that of
    the deployed gain, up to the voltage penalty (continued from
    ``settings.voltage_continuation`` of its weight to all of it) that certification
    turns into a constraint. Every ``settings.n_every`` steps each start tries N - 1 and
-   N + 1 (gains re-optimised) and moves where the loss is lower.
+   N + 1 (gains re-optimized) and moves where the loss is lower.
 3. **Discrete answers.** The best start's layout gets ``settings.local_rounds`` rounds
    of local search (one-element moves, swaps, N +- 1) at its tau, each neighbour's gain
-   optimised.
+   optimized.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
-   :func:`jbeam.certify.certify` with their gain as the solver's start (polished to the
+   :func:`jbeam.design.certify.certify` with their gain as the solver's start (polished to the
    exact voltage limit over every arrival phase, the full-order check); the winner is
    certified again from K = 0 and from the LMI gain too, and the best is kept. Each
-   candidate records the stages that produced it (``OptimiseResult.provenance``).
+   candidate records the stages that produced it (``OptimizeResult.provenance``).
 
 Long runs are safe: a checkpoint (``checkpoint.json`` + ``checkpoint.npz``: plain data,
 never a pickle) is written atomically every ``settings.checkpoint_every`` steps and on
@@ -49,12 +49,12 @@ import numpy as np
 import optax
 from scipy.optimize import linear_sum_assignment
 
-from jbeam.certify import CertifiedDesign, certify
+from jbeam.design.certify import CertifiedDesign, certify
 from jbeam.config import Config, Patches
-from jbeam.design import delta_controllability_index
+from jbeam.control.pof_design import delta_controllability_index
 from jbeam.errors import ConfigError, JBeamError
-from jbeam.gains import LBFGS_ITERATIONS, PENALTY_STAGES, _solve_one
-from jbeam.objective import (
+from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, _solve_one
+from jbeam.design.objective import (
     DesignParams,
     DesignSpace,
     LossWeights,
@@ -65,24 +65,24 @@ from jbeam.objective import (
     design_loss,
     params_from_config,
 )
-from jbeam.references import discrete_layouts, optax_promotion
-from jbeam.statespace import build_state_space
+from jbeam.design.references import discrete_layouts, optax_promotion
+from jbeam.model.statespace import build_state_space
 
-__all__ = ["OptimiseSettings", "OptimiseResult", "optimise", "snap_layout", "batch_loss",
+__all__ = ["OptimizeSettings", "OptimizeResult", "optimize", "snap_layout", "batch_loss",
            "local_search", "exhaustive_search", "layout_params", "run_hash",
            "InterruptedRun"]
 
 
 @dataclasses.dataclass(frozen=True)
-class OptimiseSettings:
-    """Settings of :func:`optimise` (all part of the checkpoint hash).
+class OptimizeSettings:
+    """Settings of :func:`optimize` (all part of the checkpoint hash).
 
     Attributes:
-        starts: designs optimised in parallel: the best layouts of the brute force where
+        starts: designs optimized in parallel: the best layouts of the brute force where
             it runs (element-sized patches, at most ``exhaustive_max`` layouts), else the
             base design and random ones.
         steps: Adam steps (on tau, and the centres where patches are not element-sized),
-            each with the gradient at the held deployed gain and the gain re-optimised.
+            each with the gradient at the held deployed gain and the gain re-optimized.
         learning_rate: Adam step size on the unconstrained parameters.
         block: designs per vmapped call.
         n_max: largest N (default the base's N); N runs over nu..n_max.
@@ -94,7 +94,7 @@ class OptimiseSettings:
         refine_steps: unused by the optimal gain route (kept for the LMI route's
             configurations; 0).
         local_rounds: rounds of discrete local search around the best start at its tau
-            and N, every neighbour's gain optimised (0 = none).
+            and N, every neighbour's gain optimized (0 = none).
         exhaustive_max: the brute force runs where there are at most this many layouts
             (420 on the paper's beam).
         seed: seed of the random starts.
@@ -138,7 +138,7 @@ class OptimiseSettings:
 
 
 class InterruptedRun(JBeamError):
-    """SIGINT or SIGTERM during :func:`optimise`: the checkpoint of the last finished
+    """SIGINT or SIGTERM during :func:`optimize`: the checkpoint of the last finished
     step is written; resume to continue.
 
     Attributes:
@@ -159,7 +159,7 @@ _SIGNALS: dict = {"signum": None, "forced": False}
 class _DeferredSignals:
     """SIGINT and SIGTERM wait for the end of the gradient step under way.
 
-    While one is alive (the gradient loop of :func:`optimise`, main thread only), the
+    While one is alive (the gradient loop of :func:`optimize`, main thread only), the
     first signal only sets :attr:`pending` (the loop checks it at the step boundary,
     writes the checkpoint and stops: never a half-updated state); a second one stops
     at once, and then :func:`_save_checkpoint` keeps the last consistent checkpoint
@@ -201,8 +201,8 @@ class _DeferredSignals:
 
 
 @dataclasses.dataclass(frozen=True)
-class OptimiseResult:
-    """What :func:`optimise` returns.
+class OptimizeResult:
+    """What :func:`optimize` returns.
 
     Attributes:
         best: the best certified design (None if none certified).
@@ -215,7 +215,7 @@ class OptimiseResult:
         provenance: for each candidate, the stages that produced it (which start, the
             gradient on tau and N, local search).
         brute_force: the brute force's summary (every layout at the base tau and N, each
-            gain optimised) or why there was none.
+            gain optimized) or why there was none.
         stopped: why the gradient phase stopped early (None if it did not).
         seconds: wall time [s].
     """
@@ -227,7 +227,7 @@ class OptimiseResult:
     winner: int | None
     space: DesignSpace
     weights: LossWeights
-    settings: OptimiseSettings
+    settings: OptimizeSettings
     nu: int
     evaluations: int
     stopped: str | None
@@ -245,7 +245,7 @@ def _brute_summary(brute: dict | None, base: Config) -> dict | None:
            for (a, s_), v in zip(brute["layouts"][:10], brute["losses"][:10], strict=True)]
     return {"kind": "exhaustive", "layouts": len(brute["layouts"]),
             "tau_s": float(base.control.tau), "N": int(base.control.N),
-            "gain": "optimised from K = 0 (jbeam.gains, before the exact-limit polish)",
+            "gain": "optimized from K = 0 (jbeam.design.gains, before the exact-limit polish)",
             "best": top[0], "top": top, "seconds": float(brute["seconds"])}
 
 
@@ -303,7 +303,7 @@ def _solved_one(params, N, K0, weights, base, space, stages):
     return loss, K
 
 
-#: the deployed gain of every design in a batch: FE -> modes -> K optimised on the cost
+#: the deployed gain of every design in a batch: FE -> modes -> K optimized on the cost
 _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(0, 0, 0, None, None, None, None)))
 
 
@@ -334,8 +334,8 @@ def _blocks(fn, block: int, params, N, *rest):
 
 def solved_evaluator(base: Config, weights: LossWeights, space: DesignSpace, block: int):
     """``f(params_batch, N_batch, K0=None, w=weights, stages=PENALTY_STAGES) ->
-    (loss (B,), K (B, n_max m, p))``: each design's cost at its gain optimised by
-    :mod:`jbeam.gains` from ``K0`` (zeros: the open loop), in blocks of ``block``. The
+    (loss (B,), K (B, n_max m, p))``: each design's cost at its gain optimized by
+    :mod:`jbeam.design.gains` from ``K0`` (zeros: the open loop), in blocks of ``block``. The
     value is the one the deployed gain gives (before the exact-limit polish)."""
     m, p = base.patches.n_actuators, base.patches.n_sensors
 
@@ -463,7 +463,7 @@ def _fingerprint(tree) -> str:
 
 
 def run_hash(base: Config, weights: LossWeights, space: DesignSpace,
-             settings: OptimiseSettings) -> str:
+             settings: OptimizeSettings) -> str:
     """sha256 of everything that defines a run (a resume must match it)."""
     text = "|".join([_fingerprint(base), _fingerprint(weights), _fingerprint(space),
                      json.dumps(dataclasses.asdict(settings), sort_keys=True, default=str)])
@@ -666,17 +666,17 @@ def _bar(step, steps, best, t0) -> None:
           flush=True)
 
 
-def optimise(base: Config, *, weights: LossWeights | None = None,
-             settings: OptimiseSettings = OptimiseSettings(), out: str | Path | None = None,
+def optimize(base: Config, *, weights: LossWeights | None = None,
+             settings: OptimizeSettings = OptimizeSettings(), out: str | Path | None = None,
              resume: bool = False, progress: bool = True,
-             _stop_after: int | None = None) -> OptimiseResult:
-    """Optimise placement, poles, tau and N from many starts; certify the best (module doc).
+             _stop_after: int | None = None) -> OptimizeResult:
+    """Optimize placement, poles, tau and N from many starts; certify the best (module doc).
 
     Args:
         base: the reference design (its layout is the first start; its open-loop tip
             energy is the loss's reference unless ``weights`` are given).
-        weights: loss weights (default :func:`~jbeam.objective.calibrated_weights`).
-        settings: :class:`OptimiseSettings`.
+        weights: loss weights (default :func:`~jbeam.design.objective.calibrated_weights`).
+        settings: :class:`OptimizeSettings`.
         out: directory for the checkpoint (None: no checkpoints).
         resume: continue from ``out``'s checkpoint.
         progress: a progress bar on stderr.
@@ -701,7 +701,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     S = settings.starts
     N0 = int(base.control.N)
     # 1. brute force where it is feasible: every layout at the base tau and N, each with
-    #    its gain optimised from K = 0; the best layouts are the gradient phase's starts
+    #    its gain optimized from K = 0; the best layouts are the gradient phase's starts
     brute = None
     layouts = (list(discrete_layouts(base.beam.n_elements, base.patches.n_actuators,
                                      base.patches.n_sensors))
@@ -710,7 +710,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
         tb = time.perf_counter()
         if progress:
             print(f"brute force: {len(layouts)} layouts at tau = {1e3 * float(base.control.tau):g}"
-                  f" ms, N = {N0}, each gain optimised from K = 0 (first call compiles)",
+                  f" ms, N = {N0}, each gain optimized from K = 0 (first call compiles)",
                   file=sys.stderr, flush=True)
         batch = _stack([layout_params(p0, base, a, s_) for a, s_ in layouts])
         bl, bK = solve(batch, np.full(len(layouts), N0))
@@ -737,7 +737,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
         if layouts:
             brute = {"kind": "random", "note": f"{len(layouts)} layouts: more than "
                      f"exhaustive_max = {settings.exhaustive_max}; the starts are random "
-                     "(random search with the optimiser's budget)"}
+                     "(random search with the optimizer's budget)"}
     S = int(np.shape(N)[0])
     with optax_promotion():
         opt_state = opt.init(params)
@@ -813,7 +813,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
             with optax_promotion():
                 updates, opt_state = opt.update(grad, opt_state, params)
                 params = optax.apply_updates(params, updates)
-            # the deployed gain follows the design: re-optimised, warm-started
+            # the deployed gain follows the design: re-optimized, warm-started
             _, K = solve(params, N, K, w_step, stages=(1.0,))
             K = jnp.asarray(K)
             evaluations += S
@@ -860,7 +860,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     best_N = np.where(live, N, best_N)
 
     # discrete answers: the best start's layout, a local search at its tau and N (every
-    # neighbour's gain optimised), then certification with the deployed gains
+    # neighbour's gain optimized), then certification with the deployed gains
     final = np.where(frozen, np.inf, history[:, max(step - 1, 0)])
     order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
     l = float(base.beam.length) / base.beam.n_elements
@@ -879,7 +879,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
             if rank == 0 and settings.local_rounds:
                 if progress:
                     print("local search around the best start (every neighbour's gain "
-                          "optimised) ...", file=sys.stderr, flush=True)
+                          "optimized) ...", file=sys.stderr, flush=True)
                 a2, s2, N2, l2, ev = local_search(evaluate, pi, base, act, sen, Ni, nu, n_max,
                                                   settings.local_rounds)
                 evaluations += ev
@@ -917,7 +917,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
     if ok:
         # the winner again with every start of the gain solver (K = 0, the LMI gain, the
-        # optimiser's): the better is kept and each is reported
+        # optimizer's): the better is kept and each is reported
         cd0, i0, sl0, st0 = ok[0]
         cd = certify(cd0.config, weights, designed=list(space.designed), n_max=space.n_max,
                      gain_start=cd0.K)
@@ -926,7 +926,7 @@ def optimise(base: Config, *, weights: LossWeights | None = None,
             certified.append(ok[0])
     best = ok[0][0] if ok else None
     ranked = sorted(certified, key=lambda c: c[0].loss)
-    return OptimiseResult(best=best, candidates=[c[0] for c in ranked], history=history,
+    return OptimizeResult(best=best, candidates=[c[0] for c in ranked], history=history,
                           N_history=N_hist, winner=ok[0][1] if ok else None, space=space,
                           weights=weights, settings=settings, nu=int(nu),
                           evaluations=int(evaluations), stopped=stopped,
