@@ -47,6 +47,8 @@ __all__ = [
     "Beam",
     "Patches",
     "Control",
+    "Robust",
+    "ROBUST_SPREADS",
     "Config",
     "Key",
     "SCHEMA",
@@ -290,6 +292,31 @@ _ROWS: list[tuple] = [
      "ideal impulse)"),
     ("actuators", "voltage_limit", "float", "V", "> 0", 200.0, "voltage_limit",
      "peak actuator drive voltage"),
+    # [robust]: the beam as built (SPEC §16), a fixed seeded family of members; every
+    # spread is relative: a member's value is nominal x (1 + spread x z), z in [-1, 1]
+    ("robust", "face_modulus", "float", "", "[0, 1)", 0.0, "robust.face_modulus",
+     "relative spread of the faces' Young's and shear moduli (scaled together; 0 = off)"),
+    ("robust", "face_density", "float", "", "[0, 1)", 0.0, "robust.face_density",
+     "relative spread of the face density (0 = off)"),
+    ("robust", "piezo_density", "float", "", "[0, 1)", 0.0, "robust.piezo_density",
+     "relative spread of the piezo density (0 = off)"),
+    ("robust", "face_thickness", "float", "", "[0, 1)", 0.0, "robust.face_thickness",
+     "relative spread of the face thickness (both faces together; 0 = off)"),
+    ("robust", "piezo_thickness", "float", "", "[0, 1)", 0.0, "robust.piezo_thickness",
+     "relative spread of the piezo (core) thickness (0 = off)"),
+    ("robust", "d15", "float", "", "[0, 1)", 0.0, "robust.d15",
+     "relative spread of d15 (actuator and sensor together; 0 = off)"),
+    ("robust", "alpha", "float", "", "[0, 1]", 0.0, "robust.alpha",
+     "relative spread of the Rayleigh alpha (0 = off)"),
+    ("robust", "beta", "float", "", "[0, 1]", 0.0, "robust.beta",
+     "relative spread of the Rayleigh beta (0 = off)"),
+    ("robust", "members", "int", "", "[2, 1024]", 16, "robust.members",
+     "members of the family: the nominal beam + a seeded Latin hypercube whose levels "
+     "span every spread end to end (used when a spread is > 0)"),
+    ("robust", "seed", "int", "", "[0, 2147483647]", 0, "robust.seed",
+     "seed of the family's Latin hypercube pairing (a fixed family per seed)"),
+    ("robust", "aggregate", "str", "", "mean | worst", "mean", "robust.aggregate",
+     "the family's design cost: the mean over its members or the worst member"),
 ]
 
 #: Every configuration key, by ``(section, key)``, in file order.
@@ -588,6 +615,65 @@ class Control:
                               "1-based mode numbers (at least one)")
 
 
+#: The spread keys of ``[robust]``, in the order of the family's perturbation axes.
+ROBUST_SPREADS = ("face_modulus", "face_density", "piezo_density", "face_thickness",
+                  "piezo_thickness", "d15", "alpha", "beta")
+
+
+@dataclasses.dataclass(frozen=True)
+class Robust:
+    """The ``[robust]`` section: the beam as built, a fixed seeded family of models.
+
+    Every spread is relative and dimensionless: a member has ``nominal x (1 + s z)`` with
+    ``z`` in [-1, 1]. All spreads 0 (the default) is off: the nominal beam alone. The
+    members are chosen by :func:`jbeam.design.robust.family_offsets` (the nominal, then a
+    seeded Latin hypercube whose levels span [-1, 1] end to end). Plain (hashable) settings:
+    a static field of :class:`Config`.
+
+    Attributes:
+        face_modulus: spread of the faces' E and G (scaled together, Poisson kept).
+        face_density, piezo_density: spreads of the densities.
+        face_thickness: spread of the face thickness (both faces by the same factor).
+        piezo_thickness: spread of the piezo (core) thickness.
+        d15: spread of the shear piezoelectric constant (actuators and sensors alike).
+        alpha, beta: spreads of the Rayleigh coefficients.
+        members: members of the family, the nominal included, in [2, 1024].
+        seed: seed of the Latin hypercube's pairing, >= 0.
+        aggregate: ``"mean"`` (the cost averaged over the members) or ``"worst"``.
+    """
+
+    face_modulus: float = 0.0
+    face_density: float = 0.0
+    piezo_density: float = 0.0
+    face_thickness: float = 0.0
+    piezo_thickness: float = 0.0
+    d15: float = 0.0
+    alpha: float = 0.0
+    beta: float = 0.0
+    members: int = 16
+    seed: int = 0
+    aggregate: str = "mean"
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _rule("robust", f.name).check(getattr(self, f.name))
+
+    @property
+    def spreads(self) -> dict[str, float]:
+        """``{key: spread}`` of every spread key, in :data:`ROBUST_SPREADS` order."""
+        return {k: float(getattr(self, k)) for k in ROBUST_SPREADS}
+
+    @property
+    def active(self) -> tuple[str, ...]:
+        """The spread keys that are > 0 (the family's perturbation axes)."""
+        return tuple(k for k, v in self.spreads.items() if v > 0.0)
+
+    @property
+    def enabled(self) -> bool:
+        """True when some spread is > 0 (a family of ``members`` models), else off."""
+        return bool(self.active)
+
+
 @pytree_dataclass
 class Config:
     """Everything that defines one design: beam, patches, electronics, damping, controller.
@@ -610,6 +696,7 @@ class Config:
         sensor_amplifier: ``"current"`` (y = Gc dq/dt, the paper's) or ``"charge"``
             (y = Gq q) (static).
         charge_gain: Gq [V/C] of the charge amplifier (static).
+        robust: the ``[robust]`` model family settings (static; off by default).
     """
 
     beam: Beam
@@ -625,6 +712,7 @@ class Config:
     disturbance_duration: float = static_field(default=5.0e-4)
     sensor_amplifier: str = static_field(default="current")
     charge_gain: float = static_field(default=1.0e9)
+    robust: Robust = static_field(default=Robust())
 
     @property
     def frequency_ratio(self):
@@ -643,6 +731,8 @@ class Config:
         _rule("disturbance", "duration").check(self.disturbance_duration)
         _rule("electronics", "amplifier").check(self.sensor_amplifier)
         _rule("electronics", "charge_gain").check(self.charge_gain)
+        if not isinstance(self.robust, Robust):
+            raise ConfigError(f"Config.robust={self.robust!r}: must be a jbeam.config.Robust")
         n_dof = 3 * self.beam.n_elements
         if self.n_modes > n_dof:
             raise ConfigError(
@@ -768,7 +858,23 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
         disturbance_timing=merged["disturbance"]["timing"],
         disturbance_duration=float(merged["disturbance"]["duration"]),
         sensor_amplifier=merged["electronics"]["amplifier"],
-        charge_gain=float(merged["electronics"]["charge_gain"]))
+        charge_gain=float(merged["electronics"]["charge_gain"]),
+        robust=_robust_from(merged["robust"], given))
+
+
+def _robust_from(values: Mapping[str, Any], given: set[tuple[str, str]]) -> Robust:
+    """The ``[robust]`` settings; a family key set away from its default while every
+    spread is 0 is refused (it would be silently ignored)."""
+    robust = Robust(**{k: (float(v) if k in ROBUST_SPREADS else v)
+                       for k, v in values.items()})
+    if not robust.enabled:
+        for key in ("members", "seed", "aggregate"):
+            if ("robust", key) in given and values[key] != _rule("robust", key).default:
+                raise ConfigError(
+                    f"[robust].{key}={values[key]!r} has no effect: every [robust] spread "
+                    f"is 0 (the family is off); set a spread, e.g. [robust].face_modulus "
+                    f"= 0.1, or drop the key")
+    return robust
 
 
 def read_config_file(path: str | Path) -> dict:
