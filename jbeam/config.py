@@ -310,7 +310,7 @@ _ROWS: list[tuple] = [
      "relative spread of the Rayleigh alpha (0 = off)"),
     ("robust", "beta", "float", "", "[0, 1]", 0.0, "robust.beta",
      "relative spread of the Rayleigh beta (0 = off)"),
-    ("robust", "members", "int", "", "[2, 1024]", 16, "robust.members",
+    ("robust", "members", "int", "", "[3, 1024]", 16, "robust.members",
      "members of the family: the nominal beam + a seeded Latin hypercube whose levels "
      "span every spread end to end (used when a spread is > 0)"),
     ("robust", "seed", "int", "", "[0, 2147483647]", 0, "robust.seed",
@@ -637,7 +637,7 @@ class Robust:
         piezo_thickness: spread of the piezo (core) thickness.
         d15: spread of the shear piezoelectric constant (actuators and sensors alike).
         alpha, beta: spreads of the Rayleigh coefficients.
-        members: members of the family, the nominal included, in [2, 1024].
+        members: members of the family, the nominal included, in [3, 1024].
         seed: seed of the Latin hypercube's pairing, >= 0.
         aggregate: ``"mean"`` (the cost averaged over the members) or ``"worst"``.
     """
