@@ -59,6 +59,7 @@ from jbeam.control.pof import pof_gain_surrogate
 from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
 
 __all__ = ["Certificate", "CertifiedDesign", "LoopCheck", "certify", "certify_gain",
+           "MemberCheck", "FamilyCertificate", "certify_family", "with_family",
            "check_loop", "covariance_sum", "lyapunov_certificate", "phase_peaks", "peak_voltages",
            "EXIT_NOT_CERTIFIED"]
 
@@ -89,6 +90,8 @@ class Certificate:
         phases: arrival phases checked.
         reduced, full_order: :class:`LoopCheck` of each model as a dict (rho, quadratic
             cost and its bound, the open loop's cost, worst-phase peak and its phase).
+        family: with a ``[robust]`` model family, :meth:`FamilyCertificate.to_dict` of
+            the same gain on every member (its reasons are among ``reasons``).
     """
 
     certified: bool
@@ -108,6 +111,7 @@ class Certificate:
     phases: int = 1
     reduced: dict | None = None
     full_order: dict | None = None
+    family: dict | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -180,7 +184,7 @@ class CertifiedDesign:
                         "voltage_limit_V": c.voltage_limit, "impulse_Ns": c.impulse,
                         "timing": c.timing, "tap_duration_s": c.tap_duration,
                         "phases": c.phases, "reduced": c.reduced,
-                        "full_order": c.full_order})
+                        "full_order": c.full_order, "family": c.family})
         return out
 
 
@@ -546,11 +550,179 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                 K, gain = design.K, "lmi"
     cert = certify_gain(ss, full, tau, N, K, weights, centres=centres, patch_length=lp,
                         design=design, n_max=n_max)
+    cert = with_family(cert, config, K, weights, full_order=full is not None)
     if gain != "lmi" and not cert.certified:
         lmi_cert = certify_gain(ss, full, tau, N, design.K, weights, centres=centres,
                                 patch_length=lp, design=design, n_max=n_max)
+        lmi_cert = with_family(lmi_cert, config, design.K, weights,
+                               full_order=full is not None)
         if lmi_cert.certified:
             K, gain, cert = design.K, "lmi", lmi_cert
     return CertifiedDesign(config=config, design=design, K=np.asarray(K), gain=gain,
                            certificate=cert, surrogate_loss=surrogate, lmi_loss=lmi_loss,
                            error=None, seconds=time.perf_counter() - t0, gain_starts=starts)
+
+
+# --- the beam as built: every member of a [robust] model family ------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MemberCheck:
+    """One member's checks of a gain (host side).
+
+    Attributes:
+        member: its index (0 = the nominal beam).
+        label: the member and its perturbation (``"member 2 (face_modulus +10 %)"``).
+        reduced: :class:`LoopCheck` on the member's reduced (design) model.
+        full_order: :class:`LoopCheck` on its full-order model (None if not checked).
+        reasons: the failed gates, each naming the member (empty when it passes).
+    """
+
+    member: int
+    label: str
+    reduced: LoopCheck
+    full_order: LoopCheck | None
+    reasons: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilyCertificate:
+    """One gain on every member of a model family (host side).
+
+    Attributes:
+        certified: every member passed every gate.
+        reasons: the failed gates, one line each, naming the member and its perturbation.
+        members: :class:`MemberCheck` of every member.
+        aggregate: ``"mean"`` or ``"worst"``: how ``quadratic`` combines the members.
+        quadratic: the members' phase-averaged costs (reduced model), aggregated
+            (inf if a member is unstable).
+        quadratic_full: the same on the full-order models (None if not checked).
+        worst_peak_voltage: the largest worst-phase peak |u| [V] of any member and model.
+        worst_member: the index of that member.
+    """
+
+    certified: bool
+    reasons: tuple[str, ...]
+    members: tuple[MemberCheck, ...]
+    aggregate: str
+    quadratic: float
+    quadratic_full: float | None
+    worst_peak_voltage: float
+    worst_member: int
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _member_gates(c: LoopCheck, model: str, label: str, weights: LossWeights, *,
+                  certificate: bool) -> list[str]:
+    """The gates of one member on one model: stable, worst-phase peak within the limit,
+    the phase-averaged cost below that member's open loop, and (``certificate``) a
+    verified Lyapunov bound of the cost."""
+    V = float(weights.voltage_limit)
+    if not c.rho < 1:
+        return [f"{label}: unstable on the {model}: rho = {c.rho:.6g}"]
+    out = []
+    peak = max(c.peak_voltage)
+    if not peak <= V:
+        at = (f" when the tap lands {1e3 * c.worst_phase:.4g} ms before a sample"
+              if weights.timing == "any" else "")
+        out.append(f"{label}: peak actuator voltage {peak:.4g} V on the {model} exceeds "
+                   f"the limit {V:g} V{at}")
+    if not 0 <= c.quadratic:
+        out.append(f"{label}: the cost on the {model} could not be evaluated reliably "
+                   f"(exact {c.quadratic:.4g})")
+    elif not c.quadratic < c.open_loop:
+        out.append(f"{label}: on the {model} the cost {c.quadratic:.4g} is not below the "
+                   f"open loop's {c.open_loop:.4g}")
+    if certificate:
+        if c.quadratic_bound is None:
+            out.append(f"{label}: no Lyapunov certificate of the cost on the {model} "
+                       f"({c.status})")
+        elif c.quadratic_bound < c.quadratic * (1 - 1e-9):
+            out.append(f"{label}: Lyapunov bound {c.quadratic_bound:.6g} below the exact "
+                       f"cost {c.quadratic:.6g} on the {model}")
+    return out
+
+
+def certify_family(config: Config, K, weights: LossWeights | None = None, *, family=None,
+                   full_order: bool = True, phases: int = PHASES_CERTIFY,
+                   models=None) -> FamilyCertificate:
+    """Gate one gain on every member of a model family (SPEC §16, the beam as built).
+
+    Every member (:mod:`jbeam.design.robust`) must pass, on its reduced model and (with
+    ``full_order``) on its full-order FE model: Schur stability of the loop, the
+    worst-phase peak voltage over ``phases`` arrival phases (``theta = 0`` included) and
+    the whole response within ``weights.voltage_limit``, and the phase-averaged cost
+    below that member's open loop; on the reduced model also a verified Lyapunov bound
+    of the cost (:func:`lyapunov_certificate`), as :func:`certify_gain` gates the
+    nominal. Each reason names the member and its perturbation.
+
+    Args:
+        config: the nominal design (layout, tau, N; ``config.robust`` the family unless
+            ``family`` is given).
+        K: (N m, p) the gain [V/V] - one controller for every member.
+        weights: loss weights (default :func:`calibrated_weights` of ``config``: the
+            nominal's ``J_ref`` for every member).
+        family: a :class:`jbeam.design.robust.Family` (default ``model_family(config.robust)``).
+        full_order: also check every member's full-order model.
+        phases: arrival phases of the voltage check.
+        models: optional precomputed ``[(reduced, full or None), ...]`` per member.
+
+    Raises:
+        ConfigError: no family (every ``[robust]`` spread is 0 and none given).
+    """
+    from jbeam.design.robust import member_config, model_family
+    from jbeam.errors import ConfigError
+
+    family = family if family is not None else model_family(config.robust)
+    if family is None:
+        raise ConfigError("no model family: every [robust] spread is 0 (set one, e.g. "
+                          "[robust].face_modulus = 0.1)")
+    weights = weights or calibrated_weights(config)
+    tau, N = float(config.control.tau), int(config.control.N)
+    K = np.asarray(K, dtype=float)
+    checks, reasons = [], []
+    for i, f in enumerate(family.factors()):
+        label = family.describe(i)
+        if models is not None:
+            ss, full = models[i]
+        else:
+            cfg = member_config(config, jnp.asarray(f))
+            assembly, _, ss = build_model(cfg)
+            full = full_order_state_space(cfg, assembly) if full_order else None
+        red = check_loop(ss, tau, N, K, weights, phases=phases)
+        why = _member_gates(red, f"{red.states // 2}-mode model", label, weights,
+                            certificate=True)
+        fo = None
+        if full is not None:
+            fo = check_loop(full, tau, N, K, weights, phases=phases)
+            why += _member_gates(fo, f"full-order model ({fo.states} states)", label,
+                                 weights, certificate=False)
+        checks.append(MemberCheck(member=i, label=label, reduced=red, full_order=fo,
+                                  reasons=tuple(why)))
+        reasons += why
+    agg = np.mean if family.aggregate == "mean" else np.max
+    q = agg([c.reduced.quadratic for c in checks])
+    q_full = (None if any(c.full_order is None for c in checks)
+              else float(agg([c.full_order.quadratic for c in checks])))
+    peaks = [max([max(c.reduced.peak_voltage)]
+                 + ([max(c.full_order.peak_voltage)] if c.full_order is not None else []))
+             for c in checks]
+    worst = int(np.argmax(peaks))
+    return FamilyCertificate(certified=not reasons, reasons=tuple(reasons),
+                             members=tuple(checks), aggregate=family.aggregate,
+                             quadratic=float(q), quadratic_full=q_full,
+                             worst_peak_voltage=float(peaks[worst]), worst_member=worst)
+
+
+def with_family(cert: Certificate, config: Config, K, weights: LossWeights, *,
+                full_order: bool = True) -> Certificate:
+    """``cert`` with the model family of ``config.robust`` gated too (unchanged when the
+    family is off): certified only if every member passes (:func:`certify_family`); the
+    members' reasons are appended and the family's checks stored in ``cert.family``."""
+    if not config.robust.enabled:
+        return cert
+    fam = certify_family(config, K, weights, full_order=full_order, phases=cert.phases)
+    return dataclasses.replace(cert, certified=cert.certified and fam.certified,
+                               reasons=cert.reasons + fam.reasons, family=fam.to_dict())
