@@ -89,7 +89,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(240)   # two JAX starts + compiles; 60 s timed out at load 14-18
 def test_two_process_evaluation_equals_single_process():
     """Two CPU processes, one device each, a local coordinator: each contributes its own
     rows (make_array_from_process_local_data), both get every design's result

@@ -43,13 +43,14 @@ CHUNK = 8
 
 @pytest.fixture(scope="module")
 def setup():
-    """The paper's configuration, its weights and space, and one evaluator compiled for
-    chunks of ``CHUNK`` designs that every test below (the CLI's included) reuses."""
+    """The paper's configuration, its weights and space, and one evaluator on the
+    surrogate-gain route (light: the machinery tests) compiled for chunks of ``CHUNK``
+    designs that the tests below (the CLI's included) reuse."""
     base = paper_config()
     w = calibrated_weights(base)
     space = default_space(base)
     P = random_designs(base, CHUNK, seed=0, space=space)
-    f = batch_evaluator(base, w, space=space).lower(P).compile()
+    f = batch_evaluator(base, w, space=space, gain="surrogate").lower(P).compile()
     return base, w, space, f
 
 
@@ -112,7 +113,8 @@ def test_sweep_designs_run_at_the_configured_tau(setup):
     tau, and vmap equals a Python loop of the jitted single-design loss."""
     base, w, space, f = setup
     P = random_designs(base, 5, seed=3, space=space)
-    batched = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f)   # padded
+    batched = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f,   # padded
+                               gain="surrogate")
     np.testing.assert_allclose(batched["tau"], float(base.control.tau), rtol=1e-12)
     assert np.all(np.isfinite(batched["loss"]))            # else the comparison is vacuous
     single = jax.jit(lambda p: design_loss(p, base, w, space=space)[1])
@@ -127,12 +129,13 @@ def test_chunking_equals_one_batch_and_progress(setup, capsys):
     stderr counts the chunks."""
     base, w, space, f = setup
     P = random_designs(base, 20, seed=4, space=space)
-    chunks = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f, progress=True)
+    chunks = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f, progress=True,
+                              gain="surrogate")
     err = capsys.readouterr().err
     assert "chunk 3/3" in err and "20/20 designs" in err and "designs/s" in err
     assert "chunk 1/3" in err and "ETA" in err
     first = evaluate_designs(jax.tree_util.tree_map(lambda a: a[8:16], P), base, w,
-                             chunk_size=CHUNK, evaluator=f)
+                             chunk_size=CHUNK, evaluator=f, gain="surrogate")
     for key in first:
         np.testing.assert_allclose(chunks[key][8:16], first[key], rtol=1e-12, atol=0)
     assert chunks["loss"].shape == (20,)
@@ -154,20 +157,105 @@ def test_feasibility_flags_by_hand():
                      ["voltage", "unstable", "non-finite"], ["non-finite"]]
 
 
+def test_feasibility_flag_full_order():
+    """rho_full >= 1 (or infinite) flags the full-order loop; NaN means not checked."""
+    base = paper_config()
+    act, sen = np.array([[0.04, 0.10]] * 4), np.array([[0.16, 0.22]] * 4)
+    terms = {"peak_u": np.full(4, 150.0), "rho": np.full(4, 0.9), "loss": np.full(4, 0.5),
+             "rho_full": np.array([0.95, 1.0, np.inf, np.nan])}
+    flags = feasibility_flags(terms, {"actuator_centres": act, "sensor_centres": sen}, base)
+    assert flags == [[], ["unstable-full"], ["unstable-full"], []]
+
+
+def _any_timing(base):
+    return dataclasses.replace(base, disturbance_timing="any")
+
+
+@pytest.mark.timeout(600)
+def test_lmi_sweep_ranks_by_the_certified_cost(capsys):
+    """[control] gain = "lmi" on the phase-averaged cost: the sweep's best design's cost
+    is the value jbeam.design.certify.certify reports for it (the same LMI gain, the
+    same cost); certify_top certifies it through an executor; live progress for the LMI
+    and certification stages on stderr; the full-order flag agrees with certify."""
+    from jbeam.design.certify import certify
+
+    base = _any_timing(paper_config())
+    assert base.control.gain == "lmi" and base.disturbance_timing == "any"
+    w = calibrated_weights(base)
+    space = default_space(base)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+        res = run_sweep(base, 6, seed=2, weights=w, chunk_size=CHUNK, top=6, space=space,
+                        certify_top=1, executor=pool, progress=True)
+    err = capsys.readouterr().err
+    assert "LMI gains:" in err and "6/6 designs" in err and "designs/s" in err
+    assert "certification:" in err and "1/1 designs" in err
+    assert res["gain"] == "lmi" and res["timing"] == "any"
+    best = res["best"]
+    assert np.isfinite(best["cost"]) and best["rho"] < 1     # a real number to compare
+    P = random_designs(base, 6, seed=2, space=space)
+    direct = certify(_host_config(P, best["index"], base, space), w)
+    assert direct.gain == "lmi" and direct.certificate is not None
+    assert best["cost"] == pytest.approx(direct.loss, rel=1e-8)
+    assert best["certified_cost"] == pytest.approx(direct.loss, rel=1e-12)
+    assert best["certified"] == direct.certified
+    assert best["certify_reasons"] == list(direct.reasons)
+    # the full-order smooth bound against certify's spectral radius of the same loop
+    assert (best["rho_full"] >= 1) == (not direct.certificate.rho_full < 1)
+    assert best["rho_full"] >= direct.certificate.rho_full * (1 - 1e-9)
+    # the sweep's peak (32 phases, 24 periods) is a lower bound of certify's (256, all)
+    assert best["peak_u_V"] <= max(direct.certificate.peak_voltage) * (1 + 1e-9)
+    for r in res["top"]:
+        assert ("unstable-full" in r["flags"]) == (r["rho_full"] >= 1)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_optimal_sweep_cost_equals_certify_gain():
+    """[control] gain = "optimal" (the default problem): each design's K is optimized on
+    the phase-averaged cost in the batch; the best design's cost is certification's value
+    of that gain (jbeam.design.certify.certify_gain, reduced and full-order checks), and
+    K is a descent from the open loop (cost below K = 0's, which is 1 + overlap/barrier)."""
+    from jbeam.config import default_config
+    from jbeam.design.certify import certify_gain
+    from jbeam.model.statespace import build_model, full_order_state_space
+
+    base = default_config()
+    assert base.control.gain == "optimal" and base.disturbance_timing == "any"
+    w = calibrated_weights(base)
+    space = default_space(base)
+    res = run_sweep(base, 4, seed=3, weights=w, chunk_size=4, top=4, space=space,
+                    progress=False)
+    assert res["gain"] == "optimal"
+    best = res["best"]
+    P = random_designs(base, 4, seed=3, space=space)
+    cfg = _host_config(P, best["index"], base, space)
+    assembly, _, ss = build_model(cfg)
+    full = full_order_state_space(cfg, assembly)
+    N, m = int(cfg.control.N), cfg.patches.n_actuators
+    K = np.asarray(best["K"])[:N * m]
+    centres = np.concatenate([cfg.patches.actuator_centres, cfg.patches.sensor_centres])
+    cert = certify_gain(ss, full, float(cfg.control.tau), N, K, w, centres=centres,
+                        patch_length=cfg.patches.length, design=None)
+    assert best["cost"] == pytest.approx(cert.loss, rel=1e-8)
+    assert best["quadratic"] < 1.0                            # better than the open loop
+    assert (best["rho_full"] >= 1) == (not cert.rho_full < 1)
+    assert best["peak_u_V"] <= max(cert.peak_voltage) * (1 + 1e-9)
+
+
 def test_run_sweep_ranks_feasible_designs_first(setup):
     """Every row says whether it can be built; feasible rows come first, each group by
     loss; the flags agree with the row's own numbers; tau is the configured one."""
     base, w, space, f = setup
     res = run_sweep(base, 16, seed=1, weights=w, chunk_size=CHUNK, top=16, space=space,
-                    evaluator=f, progress=False)
+                    evaluator=f, progress=False, gain="surrogate")
     rows = res["top"]
     assert len(rows) == 16 and res["best"] == rows[0]
     assert res["n_feasible"] == sum(r["feasible"] for r in rows)
     feas = [r["feasible"] for r in rows]
     assert feas == sorted(feas, reverse=True)
     for group in (True, False):
-        losses = [r["loss"] for r in rows if r["feasible"] is group]
-        assert losses == sorted(losses)
+        costs = [r["cost"] for r in rows if r["feasible"] is group]
+        assert costs == sorted(costs)
     lp, V = float(base.patches.length), float(base.voltage_limit)
     tau = float(base.control.tau)
     assert np.all(np.isfinite([r["loss"] for r in rows]))
@@ -196,7 +284,7 @@ def test_sweep_cli_json(setup, monkeypatch, capsys):
     tau = float(base.control.tau)
     monkeypatch.setattr(jbeam.cli, "_load", lambda path: base)
     monkeypatch.setattr(jbeam.search.sweep, "run_sweep", functools.partial(
-        run_sweep, evaluator=f, chunk_size=CHUNK))
+        run_sweep, evaluator=f, chunk_size=CHUNK, gain="surrogate"))
     assert main(["sweep", "--n-designs", "12", "--seed", "1", "--json"]) == 0
     cap = capsys.readouterr()
     res = json.loads(cap.out)
@@ -349,9 +437,9 @@ from jbeam.search.sweep import batch_evaluator, evaluate_designs, needs_blocks, 
 base = paper_config()
 w = LossWeights()
 P = random_designs(base, 1024, seed=7)
-f = batch_evaluator(base, w)
+f = batch_evaluator(base, w, gain="surrogate")
 t0 = time.perf_counter()
-out = evaluate_designs(P, base, w, chunk_size=1024, evaluator=f)
+out = evaluate_designs(P, base, w, chunk_size=1024, evaluator=f, gain="surrogate")
 print(json.dumps({"n": int(out["loss"].shape[0]), "finite": int(np.isfinite(out["loss"]).sum()),
                   "blocks": needs_blocks(), "s": time.perf_counter() - t0}))
 """

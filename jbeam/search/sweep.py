@@ -1,7 +1,15 @@
 """Batched design sweeps: jit/vmap, chunking, sharding over devices, LMIs in an executor.
 
-* :func:`evaluate_designs` runs the whole differentiable pipeline (FE -> modes -> state
-  space -> discretise -> G -> K surrogate -> closed-loop loss) over a batch of
+* **What a sweep ranks by** is what a user ranks by: the cost certification reports
+  (:func:`design_terms` ``cost`` = quadratic + overlap + barrier; with
+  ``[disturbance] timing = "any"``, the default, the phase-averaged cost of SPEC §16)
+  with the *deployed* gain of ``[control] gain``: ``"optimal"`` - K optimized on the cost
+  from K = 0 by the batched L-BFGS of :mod:`jbeam.design.gains` (the optimizer's brute
+  force; certification adds the exact-limit polish) - or ``"lmi"`` - the POF LMI per
+  design (:func:`lmi_gains`, host), then the batched cost. ``gain="surrogate"`` (the
+  paper's least-norm gradient-path K) stays available for studies and benchmarks.
+* :func:`evaluate_designs` runs the whole pipeline (FE -> modes -> state space ->
+  discretise -> gain -> closed-loop cost) over a batch of
   :class:`~jbeam.design.objective.DesignParams` with ``jax.jit(jax.vmap(...))``, in chunks of
   ``chunk_size`` (memory stays bounded for any batch size). With more than one device,
   each chunk is sharded over a 1-D ``Mesh`` of all (global) devices along the batch axis
@@ -28,9 +36,10 @@
   inverse of the :func:`jbeam.design.objective.decode` the loss uses, in the same
   :class:`~jbeam.design.objective.DesignSpace` (one encoder/decoder pair: every design runs at
   the configured tau).
-* :func:`feasibility_flags` marks what cannot be built - overlapping patches, a peak
-  voltage over the limit, an unstable loop - and :func:`run_sweep` ranks the feasible
-  designs first.
+* :func:`feasibility_flags` marks what cannot be built - overlapping patches, a
+  worst-phase peak voltage over the limit, a loop unstable on the design model or on the
+  full-order FE model - and :func:`run_sweep` ranks the feasible designs first, and can
+  certify its best rows (``certify_top``), with live progress for every stage.
 * :func:`certify_designs` runs :func:`jbeam.design.certify.certify` (LMI design, cost
   certificate, voltage and full-order checks) on many fixed points through any
   ``concurrent.futures.Executor`` (a spawn-based process pool by default; pass a
@@ -63,19 +72,102 @@ from jbeam.design.objective import (
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
            "run_sweep", "centres_of", "design_terms", "feasibility_flags", "needs_blocks",
-           "VMAP_BLOCK", "initialize_distributed"]
+           "VMAP_BLOCK", "initialize_distributed", "lmi_gains", "GAIN_ROUTES",
+           "FULL_ORDER_MAX_ELEMENTS"]
+
+
+#: the gain routes of a sweep: the two deployed ones of ``[control] gain`` and the
+#: paper's gradient-path surrogate (a study route, not what is built)
+GAIN_ROUTES = ("optimal", "lmi", "surrogate")
+
+#: the full-order stability flag is on by default up to this many elements (its dense
+#: eigh of 3 n_el DOFs per design would dominate a large mesh's sweep)
+FULL_ORDER_MAX_ELEMENTS = 64
+
+
+def _route(base: Config, gain: str | None) -> str:
+    gain = base.control.gain if gain is None else gain
+    if gain not in GAIN_ROUTES:
+        raise ValueError(f"gain={gain!r}: must be one of {', '.join(GAIN_ROUTES)}")
+    return gain
+
+
+def _full_order_default(base: Config, full_order: bool | None) -> bool:
+    return (base.beam.n_elements <= FULL_ORDER_MAX_ELEMENTS if full_order is None
+            else bool(full_order))
 
 
 def design_terms(params: DesignParams, base: Config, weights: LossWeights,
-                 space: DesignSpace | None = None) -> dict:
-    """The loss terms of one design: the one place the sweep calls the objective.
+                 space: DesignSpace | None = None, *, gain: str = "surrogate", K=None,
+                 full_order: bool = False) -> dict:
+    """The loss terms of one design with the gain of route ``gain`` (traceable).
 
-    ``space`` must be the one the params were encoded in (default
-    :func:`~jbeam.design.objective.default_space` of ``base``, as in :func:`random_designs`).
+    Args:
+        params: one design, encoded in ``space`` (default
+            :func:`~jbeam.design.objective.default_space` of ``base``, as in
+            :func:`random_designs`).
+        gain: ``"optimal"`` - K optimized on the cost from K = 0 by
+            :func:`jbeam.design.gains.solve_gain_traced` (the batched L-BFGS of the
+            optimizer's brute force, before certification's exact-limit polish);
+            ``"lmi"`` - the given ``K`` (the POF LMI's, :func:`lmi_gains`); ``"surrogate"``
+            - the least-norm ``Gamma_N K = G`` of the paper's gradient path.
+        K: (n_max m, p) gain [V/V] for ``gain="lmi"``.
+        full_order: also close the loop around the full-order FE model (every mode, the
+            configured amplifier) and return its smooth spectral-radius bound ``rho_full``.
+
+    Returns:
+        :func:`jbeam.design.objective.closed_loop_loss`'s terms, ``tau``, ``N``, ``cost``
+        (what designs are ranked by: ``quadratic + overlap + barrier``, the value
+        :func:`jbeam.design.certify.certify` reports - the phase-averaged cost with
+        ``[disturbance] timing = "any"`` - where the reduced loop is stable, else the
+        loss), ``rho_full`` (NaN when not checked) and, except on the surrogate route,
+        ``K``.
     """
-    from jbeam.control.pof_design import objective
+    from jbeam.design.objective import design_loss, smooth_spectral_radius
 
-    return objective.design_loss(params, base, weights, space=space)[1]
+    space = space or default_space(base)
+    N = jnp.asarray(base.control.N)
+    patches, tau, _, _ = decode(params, base, space)
+    config = dataclasses.replace(base, patches=patches,
+                                 control=dataclasses.replace(base.control, tau=tau))
+    if gain == "surrogate":
+        aux = design_loss(params, base, weights, space=space)[1]
+    elif gain == "lmi":
+        if K is None:
+            raise ValueError("gain='lmi' needs the LMI gain K (lmi_gains)")
+        aux = design_loss(params, base, weights, space=space, K=K)[1]
+    elif gain == "optimal":
+        from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
+        from jbeam.model.statespace import build_state_space
+
+        ss = build_state_space(config)
+        m, p = ss.B.shape[1], ss.C.shape[0]
+        centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+        K, _, aux = solve_gain_traced(ss, tau, N, weights,
+                                      jnp.zeros((space.n_max * m, p), ss.A.dtype), centres,
+                                      patches.length, space.n_max,
+                                      jnp.asarray(PENALTY_STAGES, ss.A.dtype),
+                                      LBFGS_ITERATIONS)
+        aux = {**aux, "tau": tau, "N": N}
+    else:
+        raise ValueError(f"gain={gain!r}: must be one of {', '.join(GAIN_ROUTES)}")
+    stable = aux["rho"] < 1.0
+    out = {**aux, "cost": jnp.where(stable, aux["quadratic"] + aux["overlap"]
+                                    + aux["barrier"], aux["loss"])}
+    out["rho_full"] = jnp.full((), jnp.nan, aux["rho"].dtype)
+    if K is not None:
+        out["K"] = K
+        if full_order:
+            from jbeam.control.discretise import modal_sampled_systems
+            from jbeam.model.statespace import full_order_state_space
+
+            full = full_order_state_space(config)
+            r = full.omega.shape[0]
+            sy = modal_sampled_systems(full.omega, full.zeta, full.B[r:], tau, N,
+                                       n_max=space.n_max)
+            rho_full = smooth_spectral_radius(sy.Phi_tau + sy.Gamma_N @ K @ full.C)
+            out["rho_full"] = jnp.where(jnp.isfinite(rho_full), rho_full, jnp.inf)
+    return out
 
 
 def initialize_distributed(spec: str) -> str:
@@ -158,18 +250,32 @@ def needs_blocks() -> bool:
 
 
 def batch_evaluator(base: Config, weights: LossWeights, *, block: int | None = -1,
-                    space: DesignSpace | None = None):
-    """Jitted batch evaluation returning the loss terms per design (one compilation).
+                    space: DesignSpace | None = None, gain: str | None = None,
+                    full_order: bool | None = None):
+    """Jitted batch evaluation returning the terms of :func:`design_terms` per design
+    (one compilation).
 
     Args:
         block: designs per vmapped block inside ``jax.lax.map(..., batch_size=block)``;
             ``None`` vmaps the whole batch; the default picks :data:`VMAP_BLOCK` where
             :func:`needs_blocks`, else ``None``.
         space: the design space the params were encoded in (see :func:`design_terms`).
+        gain: the gain route (default ``base.control.gain``; see :func:`design_terms`).
+            With ``"lmi"`` the evaluator takes ``(params, K)`` (K (B, n_max m, p) from
+            :func:`lmi_gains`), else ``params``.
+        full_order: the full-order stability check (default: on up to
+            :data:`FULL_ORDER_MAX_ELEMENTS` elements; never on the surrogate route).
     """
     if block == -1:
         block = VMAP_BLOCK if needs_blocks() else None
-    single = lambda prm: design_terms(prm, base, weights, space)
+    gain = _route(base, gain)
+    fo = _full_order_default(base, full_order)
+    if gain == "lmi":
+        single = lambda pk: design_terms(pk[0], base, weights, space, gain=gain, K=pk[1],
+                                         full_order=fo)
+    else:
+        single = lambda prm: design_terms(prm, base, weights, space, gain=gain,
+                                          full_order=fo)
     if block is None:
         return jax.jit(jax.vmap(single))
     return jax.jit(lambda batch: jax.lax.map(single, batch, batch_size=block))
@@ -241,9 +347,38 @@ def _progress_bar(chunks_done: int, chunks: int, designs_done: int, n: int, t0: 
           end="\n" if final else "", file=sys.stderr, flush=True)
 
 
+class _Progress:
+    """Live progress of a host stage on stderr: a bar redrawn in place at most every
+    ``every`` seconds, with designs/s and the ETA, and a final line."""
+
+    def __init__(self, stage: str, n: int, show: bool, every: float = 1.0):
+        self.stage, self.n, self.show, self.every = stage, n, show, every
+        self.t0 = self.last = time.perf_counter()
+        self.done = 0
+
+    def step(self, k: int = 1) -> None:
+        self.done += k
+        now = time.perf_counter()
+        final = self.done >= self.n
+        if not self.show or (not final and now - self.last < self.every):
+            return
+        self.last = now
+        width = 30
+        fill = int(width * self.done / self.n)
+        dt = now - self.t0
+        rate = self.done / dt if dt > 0 else float("nan")
+        eta = (self.n - self.done) / rate if rate > 0 else float("nan")
+        tail = f"{dt:.0f} s" if final else f"ETA {eta:.0f} s"
+        print(f"\r{self.stage}: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.n} "
+              f"designs, {rate:.2f} designs/s, {tail}   ", end="\n" if final else "",
+              file=sys.stderr, flush=True)
+
+
 def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *,
                      chunk_size: int = 1024, evaluator=None, shard: bool = True,
-                     space: DesignSpace | None = None, progress: bool = False) -> dict:
+                     space: DesignSpace | None = None, progress: bool = False,
+                     gain: str | None = None, K=None, full_order: bool | None = None,
+                     executor=None) -> dict:
     """Evaluate a batch of designs; returns a dict of (n,) NumPy arrays (loss terms).
 
     Args:
@@ -260,6 +395,13 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
         shard: shard each chunk over all devices when there are several.
         space: the design space the params were encoded in (see :func:`design_terms`).
         progress: a live bar on stderr (chunks done, designs/s, ETA; process 0 only).
+        gain: the gain route (default ``base.control.gain``, see :func:`design_terms`);
+            an ``evaluator`` must have been built for the same route (with an
+            ``evaluator`` and no ``gain``, it gets ``params``, or ``(params, K)`` if K
+            is given).
+        K: (n, n_max m, p) LMI gains for ``gain="lmi"`` (default: :func:`lmi_gains`,
+            through ``executor``).
+        full_order: see :func:`batch_evaluator`.
 
     Returns:
         The terms of :func:`design_terms` per design, on every process.
@@ -267,7 +409,16 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
     n = int(jax.tree_util.tree_leaves(params)[0].shape[0])
     if chunk_size < 1:
         raise ValueError(f"chunk_size={chunk_size}: must be >= 1")
-    f = evaluator or batch_evaluator(base, weights, space=space)
+    if evaluator is None or gain is not None:
+        gain = _route(base, gain)
+    elif K is not None:
+        gain = "lmi"                  # a given evaluator of unknown route: as called
+    f = evaluator or batch_evaluator(base, weights, space=space, gain=gain,
+                                     full_order=full_order)
+    if gain == "lmi":
+        if K is None:
+            K = lmi_gains(params, base, space, executor=executor, progress=progress)[0]
+        params = (params, jnp.asarray(K))
     mesh = _mesh() if shard else None
     if mesh is None and jax.process_count() > 1:
         raise ValueError("shard=False under jax.distributed: every process would need "
@@ -306,8 +457,12 @@ def feasibility_flags(terms: dict, centres: dict, base: Config) -> list[list[str
           :func:`jbeam.design.certify.certify`;
         * ``"unstable"``: ``rho`` (the loss's smooth upper bound of the spectral radius
           of the reduced loop) >= 1, or not finite;
+        * ``"unstable-full"``: ``rho_full`` (the same bound for the loop closed around
+          the full-order FE model, where :func:`design_terms` checked it; NaN = not
+          checked) >= 1 or infinite;
         * ``"non-finite"``: the loss, ``rho`` or ``peak_u`` is not finite (the pipeline
-          failed for this design: nothing it reports about it can be trusted).
+          failed for this design: nothing it reports about it can be trusted; also
+          where the LMI design step failed on the ``"lmi"`` route).
     """
     act = np.atleast_2d(np.asarray(centres["actuator_centres"], dtype=float))
     sen = np.atleast_2d(np.asarray(centres["sensor_centres"], dtype=float))
@@ -322,8 +477,10 @@ def feasibility_flags(terms: dict, centres: dict, base: Config) -> list[list[str
     unstable = ~(rho < 1.0)
     bad = ~(np.isfinite(np.asarray(terms["loss"], dtype=float)) & np.isfinite(rho)
             & np.isfinite(peak))
+    rho_full = np.asarray(terms.get("rho_full", np.full(rho.shape, np.nan)), dtype=float)
+    unstable_full = rho_full >= 1.0                          # NaN (not checked): False
     names = (("overlap", overlap), ("voltage", voltage), ("unstable", unstable),
-             ("non-finite", bad))
+             ("unstable-full", unstable_full), ("non-finite", bad))
     return [[name for name, mask in names if mask[i]] for i in range(allc.shape[0])]
 
 
@@ -333,6 +490,69 @@ def _overlapping(act, sen, lp: float) -> list[str]:
              + [(f"sensor {j + 1}", c) for j, c in enumerate(sen)])
     return [f"{a} / {b}" for i, (a, ca) in enumerate(named) for b, cb in named[i + 1:]
             if abs(ca - cb) < lp]
+
+
+def _lmi_one(config: Config, n_max: int) -> tuple[np.ndarray | None, str | None]:
+    """The POF LMI gain of one fixed point, padded to ``n_max`` blocks (a worker's job):
+    the same :func:`jbeam.control.pof_design.design_pof` call as
+    :func:`jbeam.design.certify.certify` makes. Returns ``(K, None)`` or ``(None, why)``."""
+    jax.config.update("jax_enable_x64", True)
+    from jbeam.control.pof_design import design_pof
+    from jbeam.design.objective import pad_gain
+    from jbeam.errors import JBeamError
+    from jbeam.model.modal import check_mode_separation
+    from jbeam.model.statespace import build_model
+
+    dm = getattr(config.control, "designed_modes", None)
+    designed = None if dm is None else [i - 1 for i in dm]
+    try:
+        _, modal, ss = build_model(config)
+        check_mode_separation(modal)
+        design = design_pof(ss, float(config.control.tau), int(config.control.N),
+                            np.asarray(config.control.target_damping),
+                            gain=config.control.injection,
+                            frequency_ratio=np.asarray(config.frequency_ratio),
+                            designed=designed)
+    except (JBeamError, np.linalg.LinAlgError) as exc:
+        return None, f"design failed: {type(exc).__name__}: {exc}"
+    return np.asarray(pad_gain(design.K, int(config.control.N), n_max,
+                               ss.B.shape[1])), None
+
+
+def lmi_gains(params: DesignParams, base: Config, space: DesignSpace | None = None, *,
+              executor=None, progress: bool = False) -> tuple[np.ndarray, list]:
+    """The POF LMI gain of every design of a batch (host; ``[control] gain = "lmi"``).
+
+    Each design's fixed point (:func:`_host_config`: centres, tau, poles) goes through
+    :func:`jbeam.control.pof_design.design_pof`, as in certification; the LMI is a small
+    conic program per design (~0.2 s on this CPU), so a sweep on this route is bounded
+    by it. ``executor``: any ``concurrent.futures.Executor`` (default: this process,
+    one design after another - a process pool pays a JAX start per worker).
+
+    Returns:
+        (K (n, n_max m, p) [V/V], NaN where the design step failed; per design None or
+        the reason it failed).
+    """
+    space = space or default_space(base)
+    n = int(jax.tree_util.tree_leaves(params)[0].shape[0])
+    m, p = base.patches.n_actuators, base.patches.n_sensors
+    configs = [_host_config(params, i, base, space) for i in range(n)]
+    bar = _Progress("LMI gains", n, progress and jax.process_index() == 0)
+    if executor is None:
+        results = []
+        for c in configs:
+            results.append(_lmi_one(c, space.n_max))
+            bar.step()
+    else:
+        futures = [executor.submit(_lmi_one, c, space.n_max) for c in configs]
+        for _ in concurrent.futures.as_completed(futures):
+            bar.step()
+        results = [f.result() for f in futures]
+    K = np.full((n, space.n_max * m, p), np.nan)
+    for i, (k, _) in enumerate(results):
+        if k is not None:
+            K[i] = k
+    return K, [why for _, why in results]
 
 
 def _certify_one(config: Config, target_damping=None, *, weights=None,
@@ -378,7 +598,8 @@ def _host_config(params: DesignParams, i: int, base: Config,
 
 def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights | None = None,
                     space: DesignSpace | None = None, refine_steps: int | None = None,
-                    executor=None, max_workers: int = 2) -> list[dict]:
+                    executor=None, max_workers: int = 2,
+                    progress: bool = False) -> list[dict]:
     """:func:`jbeam.design.certify.certify` of each of a batch of designs (host side, in parallel).
 
     Args:
@@ -393,6 +614,7 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
             cluster pass e.g. ``dask.distributed.Client(...).get_executor()`` (the
             ``distributed`` extra); configs, weights and results are plain picklable
             objects.
+        progress: a live bar on stderr as the certifications complete (designs/s, ETA).
 
     Returns:
         One dict per design (see :func:`_certify_one`): ``certified`` and ``reasons``
@@ -412,6 +634,9 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
     try:
         futures = [executor.submit(_certify_one, c, weights=weights,
                                    refine_steps=refine_steps) for c in configs]
+        bar = _Progress("certification", n, progress and jax.process_index() == 0)
+        for _ in concurrent.futures.as_completed(futures):
+            bar.step()
         return [f.result() for f in futures]
     finally:
         if own:
@@ -443,69 +668,110 @@ def centres_of(params: DesignParams, base: Config, space: DesignSpace | None = N
 
 def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
               chunk_size: int = 1024, top: int = 5, space: DesignSpace | None = None,
-              progress: bool = True, evaluator=None) -> dict:
+              progress: bool = True, evaluator=None, gain: str | None = None,
+              full_order: bool | None = None, certify_top: int = 0,
+              executor=None) -> dict:
     """Random designs around ``base`` through the whole pipeline, timed, ranked.
 
-    Designs are ranked feasible first (:func:`feasibility_flags`: no patch overlap,
-    peak voltage within the limit, stable), then by loss. Every row carries
-    ``feasible`` and ``flags``.
+    Every design is evaluated with the gain route ``gain`` (default the configuration's
+    ``[control] gain``: ``"optimal"`` - K optimized on the cost, batched over the
+    designs; ``"lmi"`` - the POF LMI per design, then the batched cost) on the
+    configured tap (``[disturbance]``; ``timing = "any"``: the phase-averaged cost), and
+    ranked feasible first (:func:`feasibility_flags`: no patch overlap, worst-phase
+    peak voltage within the limit, stable on the design model and, where checked, on
+    the full-order model), then by ``cost`` (:func:`design_terms`: the value
+    certification reports). Every row carries ``feasible`` and ``flags``.
 
     Args:
-        progress: a live bar on stderr (compilation, then chunks, designs/s, ETA).
-        evaluator: a compiled evaluator for chunks of ``chunk_size`` designs (reuse;
-            skips the compilation, ``compile_s`` is then 0).
+        progress: live progress on stderr (compilation, LMI gains, chunks,
+            certification: designs/s, ETA).
+        evaluator: a compiled evaluator for chunks of ``chunk_size`` designs on the same
+            route (reuse; skips the compilation, ``compile_s`` is then 0).
+        full_order: see :func:`batch_evaluator`.
+        certify_top: certify the best ``certify_top`` rows with
+            :func:`jbeam.design.certify.certify` (:func:`certify_designs`, through
+            ``executor``; default a 2-process pool): the rows gain ``certified``,
+            ``certified_cost`` and ``certify_reasons``.
 
-    Returns ``{"n_designs", "n_feasible", "tau_s", "compile_s", "designs_per_s", "best",
-    "top", "n_devices", "n_processes", "r0", "voltage_limit_V"}``; ``designs_per_s`` is
-    measured after compilation over the whole pipeline per design. Under
-    ``jax.distributed`` every process runs this with the same arguments; the designs
-    are split over all processes' devices and every process returns the same
-    (gathered) result.
+    Returns ``{"n_designs", "n_feasible", "tau_s", "gain", "compile_s", "designs_per_s",
+    "stage_s", "best", "top", "n_devices", "n_processes", "r0", "voltage_limit_V",
+    "timing"}``; ``designs_per_s`` is measured after compilation over the whole
+    pipeline per design (the LMIs included on that route). Under ``jax.distributed``
+    every process runs this with the same arguments; the designs are split over all
+    processes' devices (the LMIs are not: every process solves them all) and every
+    process returns the same (gathered) result.
     """
     from jbeam.design.objective import calibrated_weights
 
     weights = calibrated_weights(base, weights)
     space = space or default_space(base)
+    gain = _route(base, gain)
     params = random_designs(base, n_designs, seed, space=space)
     mesh = _mesh()
     size = _chunk_size(n_designs, chunk_size, mesh)
     show = progress and jax.process_index() == 0
+    stage_s = {}
+    K, why = None, [None] * n_designs
+    if gain == "lmi":
+        t0 = time.perf_counter()
+        K, why = lmi_gains(params, base, space, executor=executor, progress=show)
+        stage_s["lmi"] = time.perf_counter() - t0
+    batch = params if K is None else (params, jnp.asarray(K))
     compile_s = 0.0
     if evaluator is None:
         if show:
-            print(f"compiling the pipeline for chunks of {size} designs ...", end="",
-                  file=sys.stderr, flush=True)
-        first = _to_devices(_padded(params, 0, size)[0], mesh)
+            print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs ...",
+                  end="", file=sys.stderr, flush=True)
+        first = _to_devices(_padded(batch, 0, size)[0], mesh)
         t0 = time.perf_counter()
-        evaluator = batch_evaluator(base, weights, space=space).lower(first).compile()
+        evaluator = batch_evaluator(base, weights, space=space, gain=gain,
+                                    full_order=full_order).lower(first).compile()
         compile_s = time.perf_counter() - t0
         if show:
             print(f" {compile_s:.1f} s", file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     out = evaluate_designs(params, base, weights, chunk_size=size, evaluator=evaluator,
-                           space=space, progress=show)
-    seconds = time.perf_counter() - t0
-    loss = np.where(np.isfinite(out["loss"]), out["loss"], np.inf)
+                           space=space, progress=show, gain=gain, K=K)
+    stage_s["evaluation"] = time.perf_counter() - t0
+    seconds = sum(stage_s.values())
+    cost = np.where(np.isfinite(out["cost"]), out["cost"], np.inf)
     patches = decode(params, base, space)[0]                 # every design's centres
     centres = {"actuator_centres": np.asarray(patches.actuator_centres),
                "sensor_centres": np.asarray(patches.sensor_centres)}
     flags = feasibility_flags(out, centres, base)
     feasible = np.asarray([not f for f in flags])
-    order = np.lexsort((loss, ~feasible))[:top]            # feasible first, then by loss
+    order = np.lexsort((cost, ~feasible))[:top]            # feasible first, then by cost
     phys = centres_of(jax.tree_util.tree_map(lambda a: a[order], params), base, space)
     lp = float(base.patches.length)
+    num = lambda v: float(v) if np.isfinite(v) else None
     rows = [{"rank": k + 1, "index": int(i), "feasible": bool(feasible[i]),
-             "flags": flags[i], "loss": float(loss[i]),
-             "rho": float(out["rho"][i]), "peak_u_V": float(out["peak_u"][i]),
+             "flags": flags[i], "gain": gain, "cost": float(cost[i]),
+             "loss": float(out["loss"][i]), "quadratic": float(out["quadratic"][i]),
+             "rho": float(out["rho"][i]), "rho_full": num(out["rho_full"][i]),
+             "peak_u_V": float(out["peak_u"][i]),
              "tip": float(out["tip"][i]), "tau_s": float(out["tau"][i]),
              "actuator_centres_m": phys["actuator_centres"][k].tolist(),
              "sensor_centres_m": phys["sensor_centres"][k].tolist(),
              "target_damping": phys["target_damping"][k].tolist(),
              "overlapping": _overlapping(phys["actuator_centres"][k],
-                                         phys["sensor_centres"][k], lp)}
+                                         phys["sensor_centres"][k], lp),
+             **({"K": np.asarray(out["K"][i]).tolist()} if "K" in out else {}),
+             **({"error": why[i]} if why[i] is not None else {})}
             for k, i in enumerate(order)]
+    if certify_top > 0:
+        sel = order[:certify_top]
+        t0 = time.perf_counter()
+        certs = certify_designs(jax.tree_util.tree_map(lambda a: a[sel], params), base,
+                                weights=weights, space=space, executor=executor,
+                                progress=show)
+        stage_s["certification"] = time.perf_counter() - t0
+        for row, c in zip(rows, certs):
+            row.update({"certified": bool(c["certified"]),
+                        "certified_cost": c.get("loss"),
+                        "certify_reasons": list(c["reasons"])})
     return {"n_designs": int(n_designs), "n_feasible": int(feasible.sum()),
-            "tau_s": float(base.control.tau), "compile_s": compile_s,
-            "designs_per_s": n_designs / seconds, "best": rows[0], "top": rows,
-            "n_devices": jax.device_count(), "n_processes": jax.process_count(),
-            "r0": float(weights.r0), "voltage_limit_V": float(base.voltage_limit)}
+            "tau_s": float(base.control.tau), "gain": gain, "compile_s": compile_s,
+            "designs_per_s": n_designs / seconds, "stage_s": stage_s, "best": rows[0],
+            "top": rows, "n_devices": jax.device_count(),
+            "n_processes": jax.process_count(), "r0": float(weights.r0),
+            "voltage_limit_V": float(base.voltage_limit), "timing": weights.timing}
