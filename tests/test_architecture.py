@@ -64,3 +64,25 @@ def test_the_layer_test_can_fail():
     """A module in `model` that imported `jbeam.search.optimize` would be reported."""
     assert _rank("jbeam.search.optimize") > _rank("jbeam.model.modal")
     assert _rank("jbeam.cli") > _rank("jbeam.io.plots") > _rank("jbeam.config")
+
+
+def test_the_readme_data_flow_names_every_module_in_its_layer():
+    """README's data-flow block lists, on each layer's line, exactly the modules that
+    live in that layer's folder (base: the top-level modules below the CLI)."""
+    import re
+
+    text = (PACKAGE.parent / "README.md").read_text()
+    block = text.split("## The data flow", 1)[1].split("```", 2)[1]
+    listed, layer = {}, None
+    for line in block.strip().splitlines():
+        if not line.startswith(" "):             # a new layer; indented lines continue it
+            layer, _, line = line.partition(" ")
+            listed[layer] = set()
+        listed[layer] |= set(re.findall(r"[a-z_]+", re.sub(r"\([^)]*\)", "", line)))
+    for layer in ("model", "control", "design", "search", "io"):
+        real = {p.stem for p in (PACKAGE / layer).glob("*.py") if p.stem != "__init__"}
+        assert listed.get(layer) == real, (layer, listed.get(layer), real)
+    base = {p.stem for p in PACKAGE.glob("*.py")} - {"__init__", "__main__", "cli"}
+    base |= {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()
+             and p.name not in LAYERS}
+    assert listed.get("base") == base, (listed.get("base"), base)

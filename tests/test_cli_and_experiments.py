@@ -163,11 +163,13 @@ def test_reproduce_writes_every_file(tmp_path, capsys):
 def test_placement_study_quick(tmp_path):
     """The study's main() on tiny budgets: every part present and consistent."""
     exp = load_experiment("placement_study")
-    path = exp.main(["--out", str(tmp_path), "--seeds", "1", "--quick"])
+    path = exp.main(["--out", str(tmp_path), "--seeds", "1", "--quick", "--polish-top", "1"])
     res = json.loads(path.read_text())
-    assert len(res["paper_beam"]["runs"]) == 2
-    ex = res["paper_beam"]["exhaustive"]
-    assert ex["n_layouts"] == 420 and ex["n_certified_tried"] == 2
+    assert len(res["seeds"]) == 1 and res["seeds"][0]["best"] is not None
+    sb = res["scipy_brute_force"][0]
+    assert sb["layouts"] == 11 and sb["tau_s"] == 4e-3 and sb["N"] == 10
+    assert set(res["ablation"]) == {"brute force alone", "gradient",
+                                    "gradient + local search"}
     fm = res["fine_mesh"]
-    assert fm["evaluations"] > 0 and len(fm["gradient"]["curve"]) == 3
+    assert fm["gain_solves"] > 0 and len(fm["random"]["curve"]) > 0
     assert (tmp_path / "placement_study.png").stat().st_size > 20_000

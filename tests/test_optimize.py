@@ -16,10 +16,10 @@ import pytest
 import scipy.linalg as sl
 
 import jbeam.search.optimize as opt
-from jbeam.design.certify import certify, lyapunov_certificate
 from jbeam.config import paper_config
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.errors import JBeamError
+from jbeam.control.simulate import simulate_pof
+from jbeam.design.certify import certify, lyapunov_certificate
 from jbeam.design.objective import (
     calibrated_weights,
     closed_loop_loss,
@@ -28,7 +28,7 @@ from jbeam.design.objective import (
     params_from_config,
 )
 from jbeam.design.references import lqr_bound
-from jbeam.control.simulate import simulate_pof
+from jbeam.errors import JBeamError
 from jbeam.model.statespace import build_state_space
 
 
@@ -192,8 +192,11 @@ def test_local_search_finds_a_planted_optimum(base):
         x = lo + (hi - lo) / (1 + np.exp(-c))
         return np.sum((x / l - target) ** 2, axis=1) + (np.asarray(N) - 6) ** 2, None
 
-    p0 = params_from_config(base)
-    act, sen, N, loss, _ = opt.local_search(fake, p0, base, [2, 4], [6, 8], 10, 3, 10, 20)
+    from jbeam.design.problem import DesignProblem
+
+    problem = DesignProblem.from_config(base)
+    act, sen, N, loss, _ = opt.local_search(fake, problem, problem.params(), [2, 4], [6, 8],
+                                            10, 3, 10, 20)
     assert (act, sen, N) == ([3, 5], [1, 7], 6)
     assert loss < 1e-9
 

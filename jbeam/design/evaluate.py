@@ -13,11 +13,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config import Config
-from jbeam.control.pof_design import PofDesign
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.errors import DesignFailedError, check_finite
 from jbeam.control.injection import spectral_radius
-from jbeam.model.modal import check_mode_separation
+from jbeam.control.pof_design import PofDesign
 from jbeam.control.simulate import (
     Trajectory,
     finite_or_none,
@@ -27,6 +25,8 @@ from jbeam.control.simulate import (
     simulate_injection_held,
     simulate_pof,
 )
+from jbeam.errors import DesignFailedError, check_finite
+from jbeam.model.modal import check_mode_separation
 from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
@@ -173,15 +173,17 @@ def design_config(config: Config, *, n_periods: int | None = None,
     Raises:
         JBeamError: the design step itself failed (no G or no K).
     """
-    from jbeam.design.certify import certify
+    from jbeam.design.problem import DesignProblem
 
     say = progress or (lambda text: None)
     say("FE model and modes (reduced and full order)")
     assembly, modal, ss = build_model(config)
     check_mode_separation(modal)
     full = full_order_state_space(config, assembly)
-    say("POF design and certification (LMI, LQ refinement, Lyapunov certificate)")
-    cd = certify(config, weights, models=(ss, full))
+    say("POF design and certification (gain solver from K = 0 and the LMI gain, exact "
+        "voltage limit on every arrival phase, full-order check, Lyapunov certificate)")
+    problem = DesignProblem.for_config(config, weights=weights, ss=ss)
+    cd = problem.certify(config, models=(ss, full))
     if cd.design is None:
         raise DesignFailedError(cd.error)
     design = cd.proposed_design()

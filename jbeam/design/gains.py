@@ -38,8 +38,8 @@ from jbeam.control.discretise import SampledSystems, modal_sampled_systems
 from jbeam.design.objective import LossWeights, closed_loop_loss, held_voltages, tap_starts
 from jbeam.model.statespace import StateSpace
 
-__all__ = ["gain_scale", "solve_gains", "solve_gain", "polish_gain", "PENALTY_STAGES",
-           "LBFGS_ITERATIONS"]
+__all__ = ["gain_scale", "padded_stages", "solve_gains", "solve_gain", "solve_gain_traced",
+           "polish_gain", "PENALTY_STAGES", "LBFGS_ITERATIONS"]
 
 #: voltage-penalty weights of the successive L-BFGS stages (times ``voltage_weight``)
 PENALTY_STAGES = (0.01, 1.0, 100.0)
@@ -49,6 +49,16 @@ LBFGS_ITERATIONS = 60
 LBFGS_MEMORY = 8
 #: trial steps of the parallel backtracking line search
 LINE_SEARCH_STEPS = (2.0, 1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 0.001)
+
+
+def padded_stages(stages=PENALTY_STAGES):
+    """``stages`` as a float array of the length of :data:`PENALTY_STAGES`, zero-padded
+    (a zero stage is skipped): one compiled solver serves every schedule."""
+    s = np.zeros(max(len(PENALTY_STAGES), len(stages)))
+    s[:len(stages)] = np.asarray(stages, dtype=float)
+    if not np.all(s[:len(stages)] > 0):
+        raise ValueError(f"stages={tuple(stages)}: every stage weight must be > 0")
+    return jnp.asarray(s)
 
 
 def gain_scale(ss: StateSpace, tau, weights: LossWeights):
@@ -126,8 +136,14 @@ def _lbfgs(f, x0, iterations: int, *, memory: int = LBFGS_MEMORY,
     return x.reshape(shape), v
 
 
-def _solve_one(ss, tau, N, weights, K0, centres, patch_length, n_max: int,
-               stages, iterations: int):
+def solve_gain_traced(ss, tau, N, weights, K0, centres, patch_length, n_max: int,
+                      stages, iterations: int = LBFGS_ITERATIONS):
+    """K optimized on the cost for one design, traceable (vmapped by :func:`solve_gains`
+    and by :class:`jbeam.design.problem.DesignProblem`). ``K0`` (n_max m, p) [V/V];
+    ``stages`` the voltage-penalty weights (times ``voltage_weight``) of successive
+    L-BFGS runs of ``iterations`` each (weights of 0 are skipped: pad a shorter
+    schedule with zeros, :func:`padded_stages`, so that every schedule shares one
+    compilation). Returns (K (n_max m, p), loss, terms)."""
     sy = _sampled(ss, tau, N, n_max)
     c = gain_scale(ss, tau, weights)
     m = ss.B.shape[1]
@@ -139,8 +155,14 @@ def _solve_one(ss, tau, N, weights, K0, centres, patch_length, n_max: int,
         return closed_loop_loss(ss, sy, K, w, centres, patch_length, N)[0]
 
     Kt = jnp.where(lim, K0 / c[None, :], 0.0)
-    Kt = jax.lax.scan(lambda kt, s: (_lbfgs(lambda k: f(k, s), kt, iterations)[0], None),
-                      Kt, stages)[0]
+
+    def stage(kt, s):
+        # a stage weight of 0 is padding: skipped (``stages`` is shared by a batch, so
+        # the ``cond`` stays a branch under vmap and costs nothing)
+        return jax.lax.cond(s > 0, lambda k: _lbfgs(lambda x: f(x, s), k, iterations)[0],
+                            lambda k: k, kt), None
+
+    Kt = jax.lax.scan(stage, Kt, stages)[0]
     K = jnp.where(lim, Kt, 0.0) * c[None, :]
     loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patch_length, N)
     return K, loss, aux
@@ -148,7 +170,7 @@ def _solve_one(ss, tau, N, weights, K0, centres, patch_length, n_max: int,
 
 @partial(jax.jit, static_argnames=("n_max",))
 def _solve_batch(ss, tau, N, weights, K0, centres, patch_length, stages, *, n_max: int):
-    return jax.vmap(lambda s, t, n, k, c: _solve_one(
+    return jax.vmap(lambda s, t, n, k, c: solve_gain_traced(
         s, t, n, weights, k, c, patch_length, n_max, stages, LBFGS_ITERATIONS))(
         ss, tau, N, K0, centres)
 
@@ -172,7 +194,7 @@ def solve_gains(ss: StateSpace, tau, N, weights: LossWeights, K0, centres, patch
     return _solve_batch(ss, jnp.asarray(tau, jnp.float64), jnp.asarray(N), weights,
                         jnp.asarray(K0, jnp.float64), jnp.asarray(centres, jnp.float64),
                         jnp.asarray(patch_length, jnp.float64),
-                        jnp.asarray(stages, jnp.float64), n_max=int(n_max))
+                        padded_stages(stages), n_max=int(n_max))
 
 
 def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
@@ -208,11 +230,11 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     ``weights.voltage_periods`` periods at ``weights.phases`` arrival phases that come
     within 10 % of the limit at the current gain (two per entry, by sign); each round
     re-checks every held voltage of the whole response at
-    :data:`jbeam.control.arrival.PHASES_CERTIFY` phases (:func:`jbeam.design.certify.check_loop`) and
-    adds the violated ones. With ``full`` (the full-order model) the held voltages of
-    the full-order loop are constrained too, so the limit holds on the beam as built,
-    not only on the design model. Returns ``(K, info)``; K is returned unchanged if
-    SLSQP does not improve a feasible point.
+    :data:`jbeam.control.arrival.PHASES_CERTIFY` phases
+    (:func:`jbeam.design.certify.check_loop`) and adds the violated ones. With ``full``
+    (the full-order model) the held voltages of the full-order loop are constrained too,
+    so the limit holds on the beam as built, not only on the design model. Returns
+    ``(K, info)``; K is returned unchanged if SLSQP does not improve a feasible point.
     """
     from scipy.optimize import minimize
 
@@ -228,43 +250,27 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres)
     lp = jnp.asarray(1.0 if patch_length is None else patch_length, jnp.float64)
     V = float(weights.voltage_limit)
-
-    def pad(Kt):
-        full = jnp.zeros((n_max * m, p), jnp.float64)
-        return full.at[:N * m].set(Kt.reshape(N * m, p) * c[None, :])
-
-    def quad(kt):
-        _, aux = closed_loop_loss(ss, sy, pad(kt), w_q, cen, lp, N_t)
-        return aux["quadratic"] + aux["barrier"]
-
     from jbeam.control.arrival import PHASES_CERTIFY
 
     # the constraints use certification's phase grid (a limit held on 32 phases let the
     # peak reach 307 V on 128: SPEC §16), with a hair of margin for the whole response
-    starts = tap_starts(ss, sy.tau, dataclasses.replace(weights, phases=PHASES_CERTIFY))
-    V_c = V * (1.0 - 1e-4)
-
     w_c = dataclasses.replace(weights, phases=PHASES_CERTIFY)
+    starts = tap_starts(ss, sy.tau, w_c)
+    V_c = V * (1.0 - 1e-4)
     models = [(ss, sy, starts)]
     if full is not None:                 # the limit holds on the beam as built too
         syf = _sampled(full, jnp.asarray(tau, jnp.float64), N_t, n_max)
         models.append((full, syf, tap_starts(full, sy.tau, w_c)))
-
-    def volts(kt):
-        K_ = pad(kt)
-        out = []
-        for s_, y_, x_ in models:
-            M = y_.Phi_tau + y_.Gamma_N @ K_ @ s_.C
-            out.append(held_voltages(s_, M, K_, x_, weights.voltage_periods)[:, :, :N])
-        return jnp.stack(out)
+    cj = jnp.asarray(c)
+    periods = int(weights.voltage_periods)
+    f = lambda z: _polish_quadratic(jnp.asarray(z), ss, sy, cj, w_q, cen, lp, N, n_max)
+    g = lambda z: _polish_volts(jnp.asarray(z), models, cj, N, n_max, periods)
+    gj = lambda z: _polish_volts_jacobian(jnp.asarray(z), models, cj, N, n_max, periods)
 
     def feasible_at(Kx):
         checks = [check_loop(s_, tau, N, Kx, weights) for s_, _, _ in models]
         return all(c.rho < 1 and max(c.peak_voltage) <= V for c in checks)
 
-    f = jax.jit(jax.value_and_grad(quad))
-    g = jax.jit(volts)
-    gj = jax.jit(jax.jacfwd(volts))                  # 40-odd inputs, 1e4 outputs
     x = (K / c[None, :]).ravel()
     best_x = x if feasible_at(K) else None
     best_f = float(f(x)[0]) if best_x is not None else np.inf
@@ -302,3 +308,37 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         return K, {"polish": "no feasible point found", "polished": False}
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
                                                   "polished_quadratic": best_f}
+
+
+# --- the polish's compiled pieces: module level, so that every design with the same
+#     (N, n_max) and model sizes reuses one compilation (they were closures rebuilt on
+#     every call: three compilations per certified candidate) ------------------------------
+
+def _pad_scaled(kt, c, N: int, n_max: int):
+    """Scaled free entries (N m p,) -> the padded gain (n_max m, p) [V/V]."""
+    p = c.shape[0]
+    m = kt.size // (N * p)
+    K = jnp.zeros((n_max * m, p), jnp.float64)
+    return K.at[:N * m].set(kt.reshape(N * m, p) * c[None, :])
+
+
+def _quadratic(kt, ss, sy, c, w_q, centres, patch_length, N: int, n_max: int):
+    _, aux = closed_loop_loss(ss, sy, _pad_scaled(kt, c, N, n_max), w_q, centres,
+                              patch_length, jnp.asarray(N))
+    return aux["quadratic"] + aux["barrier"]
+
+
+def _held(kt, models, c, N: int, n_max: int, periods: int):
+    """(models, periods, phases, N, m) held voltages of the loops of every model."""
+    K = _pad_scaled(kt, c, N, n_max)
+    out = []
+    for s_, y_, x_ in models:
+        M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
+        out.append(held_voltages(s_, M, K, x_, periods)[:, :, :N])
+    return jnp.stack(out)
+
+
+_polish_quadratic = jax.jit(jax.value_and_grad(_quadratic), static_argnums=(7, 8))
+_polish_volts = jax.jit(_held, static_argnums=(3, 4, 5))
+#: 40-odd inputs, 1e4 outputs: forward mode
+_polish_volts_jacobian = jax.jit(jax.jacfwd(_held), static_argnums=(3, 4, 5))

@@ -2,12 +2,18 @@
 
 Pipeline (all ``jax.numpy``, differentiable): design variables -> FE -> modes -> modal
 state space -> closed-form tau/delta systems (:func:`jbeam.control.discretise.modal_sampled_systems`)
--> injection gain G by eigenstructure assignment at the trained poles -> gain K ->
-closed loop ``M = Phi_tau + Gamma_N K C`` -> loss. On the gradient path K is the
-least-norm solution of ``Gamma_N K = G`` (:func:`jbeam.control.pof.pof_gain_surrogate`); at a
-fixed point :func:`jbeam.design.certify.certify` evaluates the *same* :func:`closed_loop_loss`
-with the gain it proposes (the LMI's K, or its LQ-optimal refinement). The gain is the
-only difference between the two paths, and it is reported at every fixed point.
+-> gain K -> closed loop ``M = Phi_tau + Gamma_N K C`` -> loss. The gain is an argument:
+
+* the **deployed gain** (``design_loss(..., K=K)``): K optimized directly on this loss
+  by :mod:`jbeam.design.gains`, held with its gradient stopped. At a K stationary for
+  the loss the gradient in the design variables is that of the optimized loss (the
+  envelope theorem), so what :class:`jbeam.design.problem.DesignProblem` and the
+  optimizer descend is the value :func:`jbeam.design.certify.certify` computes for the
+  same design, up to the voltage limit (a penalty here, an exact constraint there);
+* the paper's route (``K=None``): the injection gain G by eigenstructure assignment at
+  the trained poles and the least-norm ``Gamma_N K = G``
+  (:func:`jbeam.control.pof.pof_gain_surrogate`) - kept for studies of that route; the
+  LMI gain is one start of the gain solver at certification.
 
 The loss. A tip impulse ``r0`` [N s] gives ``x_0 = E r0``; the POF loop holds
 ``u(t) = K_l y(k tau)`` on sub-interval l of period k. With ``J_ref`` the open-loop tip
@@ -24,7 +30,10 @@ Both integrals run over ``[0, inf)`` and are exact up to a Gauss-Legendre rule w
 ``quadrature`` nodes on every sub-interval (the state at a node is the closed-form ZOH
 response, so no time step enters): ``int = x_0^T P x_0`` with ``P = M^T P M + W`` (a
 discrete Lyapunov equation) and ``W`` the per-period cost of the state at the sampling
-instant. Nothing is normalised by tau, N or the mesh, so the loss compares designs with
+instant - for a tap on a sampling instant (``timing = "sample"``, the paper's); for a
+tap at any instant (``timing = "any"``, the default) the expectation over the arrival
+phase, ``x_d^T W_o x_d + tr((P - W_o) Xbar)`` (:func:`arrival_cost`, SPEC §16), and the
+voltage term takes the worst of ``phases`` arrival phases. Nothing is normalised by tau, N or the mesh, so the loss compares designs with
 different tau, N and meshes on one scale. The voltage term is the exact-penalty form of
 the constraint ``|u| <= V_lim`` on the held voltages of the first ``voltage_periods``
 periods (24 by default: with velocity sensors the voltage can peak several periods

@@ -15,11 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from jbeam.design.certify import certify
 from jbeam.config import Config, show_config
+from jbeam.design.references import lqr_bound
 from jbeam.io.controller import controller_dict, dumps
 from jbeam.search.optimize import OptimizeSettings, optimize
-from jbeam.design.references import lqr_bound
 
 __all__ = ["run_optimize", "best_toml", "OPTIMIZED_KEYS"]
 
@@ -86,8 +85,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
                     base.patches, actuator_centres=(np.asarray(top["actuators"]) - 0.5) * l,
                     sensor_centres=(np.asarray(top["sensors"]) - 0.5) * l),
                 control=dataclasses.replace(base.control, gain="optimal", refine_steps=0))
-            cd = certify(cfg, res.weights, designed=list(res.space.designed),
-                         n_max=res.space.n_max, gain_routes=("zero",))
+            cd = res.problem.certify(cfg, routes=("zero",))
             certified.append({"actuators": top["actuators"], "sensors": top["sensors"],
                               **cd.summary()})
         ok = [c for c in certified if c["certified"]]

@@ -49,27 +49,22 @@ import numpy as np
 import optax
 from scipy.optimize import linear_sum_assignment
 
-from jbeam.design.certify import CertifiedDesign, certify
-from jbeam.config import Config, Patches
+from jbeam.config import Config
 from jbeam.control.pof_design import delta_controllability_index
-from jbeam.errors import ConfigError, JBeamError
-from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, _solve_one
+from jbeam.design.certify import CertifiedDesign
+from jbeam.design.gains import PENALTY_STAGES
 from jbeam.design.objective import (
     DesignParams,
     DesignSpace,
     LossWeights,
-    calibrated_weights,
-    config_from_params,
-    decode,
-    default_space,
-    design_loss,
-    params_from_config,
 )
-from jbeam.design.references import discrete_layouts, optax_promotion
+from jbeam.design.problem import DesignProblem, stack, take
+from jbeam.design.references import optax_promotion
+from jbeam.errors import ConfigError, JBeamError
 from jbeam.model.statespace import build_state_space
 
-__all__ = ["OptimizeSettings", "OptimizeResult", "optimize", "snap_layout", "batch_loss",
-           "local_search", "exhaustive_search", "layout_params", "run_hash",
+__all__ = ["OptimizeSettings", "OptimizeResult", "optimize", "snap_layout", "local_search",
+           "brute_force", "solved_evaluator", "envelope_evaluator", "run_hash",
            "InterruptedRun"]
 
 
@@ -235,6 +230,8 @@ class OptimizeResult:
     evaluate: object = dataclasses.field(default=None, repr=False, compare=False)
     provenance: list = dataclasses.field(default_factory=list)
     brute_force: dict | None = None
+    problem: DesignProblem | None = dataclasses.field(default=None, repr=False,
+                                                      compare=False)
 
 
 def _brute_summary(brute: dict | None, base: Config) -> dict | None:
@@ -249,126 +246,31 @@ def _brute_summary(brute: dict | None, base: Config) -> dict | None:
             "best": top[0], "top": top, "seconds": float(brute["seconds"])}
 
 
-# --- batched evaluation ------------------------------------------------------------
+# --- evaluation: every value through the DesignProblem ---------------------------------
 
-def _stack(items):
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
-
-
-def _take(tree, i):
-    return jax.tree_util.tree_map(lambda a: a[i], tree)
-
-
-def _single_loss(params, N, weights, base, space):
-    return design_loss(params, base, weights, space=space, N=N)[0]
-
-
-#: one compilation per (block, base's static structure, space): the configuration,
-#: weights and space are arguments, so repeated runs reuse it
-_batched_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(_single_loss),
-                                           in_axes=(0, 0, None, None, None)))
-
-
-def batch_loss(base: Config, weights: LossWeights, space: DesignSpace, block: int):
-    """``f(params_batch, N_batch) -> (loss (B,), grad)`` over any batch size, in blocks
-    of ``block`` through one compiled ``jit(vmap(value_and_grad))``."""
-    def run(params, N, w=weights):
-        n = int(np.shape(N)[0])
-        pad = (-n) % block
-        if pad:
-            params = jax.tree_util.tree_map(
-                lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), params)
-            N = np.concatenate([N, np.repeat(N[-1:], pad)])
-        losses, grads = [], []
-        for i in range(0, n + pad, block):
-            blk = jax.tree_util.tree_map(lambda a: a[i:i + block], params)
-            loss, g = _batched_value_and_grad(blk, jnp.asarray(N[i:i + block]), w, base,
-                                              space)
-            losses.append(np.asarray(loss))
-            grads.append(g)
-        grad = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *grads)
-        return np.concatenate(losses)[:n], grad
-
-    return run
-
-
-def _solved_one(params, N, K0, weights, base, space, stages):
-    patches, tau, _, _ = decode(params, base, space)
-    config = dataclasses.replace(base, patches=patches,
-                                 control=dataclasses.replace(base.control, tau=tau))
-    ss = build_state_space(config)
-    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
-    K, loss, _ = _solve_one(ss, tau, N, weights, K0, centres, patches.length, space.n_max,
-                            stages, LBFGS_ITERATIONS)
-    return loss, K
-
-
-#: the deployed gain of every design in a batch: FE -> modes -> K optimized on the cost
-_batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(0, 0, 0, None, None, None, None)))
-
-
-def _envelope_loss(params, N, K, weights, base, space):
-    return design_loss(params, base, weights, space=space, N=N, K=K)[0]
-
-
-#: the loss at the held gain and its gradient in the design variables (envelope theorem)
-_batched_envelope = jax.jit(jax.vmap(jax.value_and_grad(_envelope_loss),
-                                     in_axes=(0, 0, 0, None, None, None)))
-
-
-def _blocks(fn, block: int, params, N, *rest):
-    """``fn`` over any batch in blocks of ``block`` (one compilation), outputs joined."""
-    n = int(np.shape(N)[0])
-    pad = (-n) % block
-    ext = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
-    params = jax.tree_util.tree_map(ext, params)
-    N = np.concatenate([N, np.repeat(N[-1:], pad)]) if pad else np.asarray(N)
-    rest = [ext(jnp.asarray(r)) for r in rest]
-    outs = []
-    for i in range(0, n + pad, block):
-        sl_ = slice(i, i + block)
-        outs.append(fn(jax.tree_util.tree_map(lambda a: a[sl_], params),
-                       jnp.asarray(N[sl_]), *[r[sl_] for r in rest]))
-    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
-
-
-def solved_evaluator(base: Config, weights: LossWeights, space: DesignSpace, block: int):
-    """``f(params_batch, N_batch, K0=None, w=weights, stages=PENALTY_STAGES) ->
+def solved_evaluator(problem: DesignProblem, block: int):
+    """``f(params_batch, N_batch, K0=None, pr=problem, stages=PENALTY_STAGES) ->
     (loss (B,), K (B, n_max m, p))``: each design's cost at its gain optimized by
-    :mod:`jbeam.design.gains` from ``K0`` (zeros: the open loop), in blocks of ``block``. The
-    value is the one the deployed gain gives (before the exact-limit polish)."""
-    m, p = base.patches.n_actuators, base.patches.n_sensors
-
-    def run(params, N, K0=None, w=weights, stages=PENALTY_STAGES):
-        n = int(np.shape(N)[0])
-        K0 = jnp.zeros((n, space.n_max * m, p)) if K0 is None else jnp.asarray(K0)
-        st = jnp.asarray(stages, jnp.float64)
-        loss, K = _blocks(lambda pb, nb, kb: _batched_solve(pb, nb, kb, w, base, space, st),
-                          block, params, N, K0)
-        return np.asarray(loss), np.asarray(K)
+    :mod:`jbeam.design.gains` from ``K0`` (zeros: the open loop), in blocks of ``block``
+    (:meth:`DesignProblem.solve`). The value is the one the deployed gain gives before
+    the exact-limit polish."""
+    def run(params, N, K0=None, pr=problem, stages=PENALTY_STAGES):
+        return pr.solve(params, N, K0, stages=stages, block=block)
 
     return run
 
 
-def envelope_evaluator(base: Config, space: DesignSpace, block: int):
-    """``f(params_batch, N_batch, K_batch, w) -> (loss (B,), grad)``: the loss at the held
-    gains and its gradient in the design variables (the envelope theorem: exact at a
-    stationary K)."""
-    def run(params, N, K, w):
-        loss, g = _blocks(lambda pb, nb, kb: _batched_envelope(pb, nb, kb, w, base, space),
-                          block, params, N, K)
-        return np.asarray(loss), g
+def envelope_evaluator(problem: DesignProblem, block: int):
+    """``f(params_batch, N_batch, K_batch, pr=problem) -> (loss (B,), grad)``: the loss at
+    the held gains and its gradient in the design variables
+    (:meth:`DesignProblem.value_and_grad`, the envelope theorem)."""
+    def run(params, N, K, pr=problem):
+        return pr.value_and_grad(params, N, K, block=block)
 
     return run
 
 
 # --- discrete layouts ----------------------------------------------------------------
-
-def element_sized(config: Config) -> bool:
-    """Patches exactly one element long (a discrete layout is meaningful)."""
-    l = float(config.beam.length) / config.beam.n_elements
-    return abs(float(config.patches.length) - l) <= 1e-9 * l
-
 
 def snap_layout(centres, n_elements: int, length: float) -> list[int]:
     """Nearest discrete layout: distinct 1-based elements by an optimal assignment
@@ -379,22 +281,6 @@ def snap_layout(centres, n_elements: int, length: float) -> list[int]:
     out = np.empty(centres.size, dtype=int)
     out[rows] = cols + 1
     return out.tolist()
-
-
-def layout_params(params: DesignParams, base: Config, actuators, sensors) -> DesignParams:
-    """``params`` with the centres moved to element mid-points (1-based elements)."""
-    l = float(base.beam.length) / base.beam.n_elements
-    lp = float(base.patches.length)
-    lo, hi = lp / 2, float(base.beam.length) - lp / 2
-    raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
-        ((np.asarray(els) - 0.5) * l - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
-    return dataclasses.replace(params, actuator=raw(actuators), sensor=raw(sensors))
-
-
-def _elements(config: Config, l: float):
-    """(actuator elements, sensor elements) of a layout of element-sized patches."""
-    el = lambda c: tuple(int(v) for v in np.round(np.atleast_1d(np.asarray(c)) / l + 0.5))
-    return el(config.patches.actuator_centres), el(config.patches.sensor_centres)
 
 
 def _neighbours(act, sen, n_el):
@@ -417,21 +303,21 @@ def _neighbours(act, sen, n_el):
     return out
 
 
-def local_search(evaluate, params, base: Config, act, sen, N: int, nu: int, n_max: int,
-                 rounds: int) -> tuple[list, list, int, float, int]:
+def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu: int,
+                 n_max: int, rounds: int) -> tuple[list, list, int, float, int]:
     """Discrete hill climbing from ``(act, sen, N)`` with the continuous variables of
     ``params`` fixed; each round evaluates every neighbour (layout moves x N +- 1) in one
-    batched call. Returns (act, sen, N, loss, evaluations)."""
-    n_el = base.beam.n_elements
-    p0 = layout_params(params, base, act, sen)
-    cur = float(evaluate(_stack([p0]), np.asarray([N]))[0][0])
+    batched call of ``evaluate(params_batch, N_batch) -> (loss, ...)``. Returns
+    (act, sen, N, loss, evaluations)."""
+    n_el = problem.base.beam.n_elements
+    cur = float(evaluate(stack([problem.at_layout(params, act, sen)]), np.asarray([N]))[0][0])
     evals = 1
     for _ in range(rounds):
-        cands = [(a, s, n) for a, s in _neighbours(act, sen, n_el) for n in (N,)]
+        moves = _neighbours(act, sen, n_el)
+        cands = [(a, s, N) for a, s in moves]
         cands += [(act, sen, n) for n in (N - 1, N + 1) if nu <= n <= n_max]
-        cands += [(a, s, n) for a, s in _neighbours(act, sen, n_el) for n in (N - 1, N + 1)
-                  if nu <= n <= n_max]
-        batch = _stack([layout_params(params, base, a, s) for a, s, _ in cands])
+        cands += [(a, s, n) for a, s in moves for n in (N - 1, N + 1) if nu <= n <= n_max]
+        batch = stack([problem.at_layout(params, a, s) for a, s, _ in cands])
         losses = evaluate(batch, np.asarray([n for _, _, n in cands]))[0]
         evals += len(cands)
         losses = np.where(np.isfinite(losses), losses, np.inf)
@@ -442,16 +328,42 @@ def local_search(evaluate, params, base: Config, act, sen, N: int, nu: int, n_ma
     return act, sen, N, cur, evals
 
 
-def exhaustive_search(evaluate, params, base: Config, N: int):
-    """The surrogate loss of every discrete layout at ``params``' poles and tau and at
-    N (one batched call per block). Returns (layouts, losses) sorted best first."""
-    layouts = list(discrete_layouts(base.beam.n_elements, base.patches.n_actuators,
-                                    base.patches.n_sensors))
-    batch = _stack([layout_params(params, base, a, s) for a, s in layouts])
-    losses = evaluate(batch, np.full(len(layouts), N))[0]
-    losses = np.where(np.isfinite(losses), losses, np.inf)
-    order = np.argsort(losses, kind="stable")
-    return [layouts[i] for i in order], losses[order]
+def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: bool = False,
+                stages=PENALTY_STAGES) -> dict:
+    """Every discrete layout at the base tau and ``N``, each with its gain optimized from
+    K = 0 (the open loop is stable) - the bar the optimizer must clear. Returns a dict:
+    ``layouts`` and ``losses`` sorted best first, their gains ``K``, ``seconds``."""
+    t0 = time.perf_counter()
+    layouts = problem.layouts()
+    p0 = problem.params()
+    if progress:
+        print(f"brute force: {len(layouts)} layouts at tau = "
+              f"{1e3 * float(problem.base.control.tau):g} ms, N = {N}, each gain optimized "
+              f"from K = 0, {block} per call (the first call compiles)", file=sys.stderr,
+              flush=True)
+    losses, Ks = [], []
+    batch = stack([problem.at_layout(p0, a, s) for a, s in layouts])
+    step = max(block, 8 * block)
+    for i in range(0, len(layouts), step):      # progress every few blocks
+        part = take(batch, slice(i, i + step))
+        n = min(step, len(layouts) - i)
+        bl, bK = problem.solve(part, np.full(n, N), stages=stages, block=block)
+        losses.append(bl)
+        Ks.append(bK)
+        if progress:
+            done = i + n
+            el = time.perf_counter() - t0
+            print(f"\rbrute force: {done}/{len(layouts)} layouts ({el:.0f} s, ~"
+                  f"{el / done * (len(layouts) - done):.0f} s left)", end="",
+                  file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    bl = np.concatenate(losses)
+    bK = np.concatenate(Ks)
+    bl = np.where(np.isfinite(bl), bl, np.inf)
+    order = np.argsort(bl, kind="stable")
+    return {"layouts": [layouts[k] for k in order], "losses": bl[order], "K": bK[order],
+            "seconds": time.perf_counter() - t0, "kind": "exhaustive", "N": int(N)}
 
 
 # --- checkpoints -----------------------------------------------------------------------
@@ -644,18 +556,26 @@ def _load_checkpoint(out: Path, expected_hash: str, *, like: dict | None = None,
 
 # --- the run -----------------------------------------------------------------------------
 
-def _random_starts(base: Config, space: DesignSpace, p0: DesignParams, n: int, nu: int,
-                   seed: int):
+#: the random starts (where there is no brute force): raw centres ~ N(0, 1.5) (their
+#: sigmoid covers the beam with a mild preference for its middle), raw log tau ~ N(0, 1)
+#: (about the middle half of [tau_min, tau_max] in log tau); poles are not trained
+RANDOM_START_SPREAD = {"centre": 1.5, "log_tau": 1.0}
+
+
+def _random_starts(problem: DesignProblem, n: int, nu: int, seed: int):
+    """The base design and ``n - 1`` random ones (seeded), with random N in nu..n_max."""
     rng = np.random.default_rng(seed)
-    m, p, r = base.patches.n_actuators, base.patches.n_sensors, base.n_modes
+    base, space = problem.base, problem.space
+    m, p = base.patches.n_actuators, base.patches.n_sensors
+    p0 = problem.params()
     starts, Ns = [p0], [int(base.control.N)]
     for _ in range(n - 1):
-        starts.append(DesignParams(
-            actuator=jnp.asarray(rng.normal(0, 1.5, m)), sensor=jnp.asarray(rng.normal(0, 1.5, p)),
-            damping=jnp.asarray(rng.normal(-3, 1.5, r)), log_tau=jnp.asarray(rng.normal(0, 1)),
-            frequency=jnp.asarray(rng.normal(0, 0.2, r))))
+        starts.append(dataclasses.replace(
+            p0, actuator=jnp.asarray(rng.normal(0, RANDOM_START_SPREAD["centre"], m)),
+            sensor=jnp.asarray(rng.normal(0, RANDOM_START_SPREAD["centre"], p)),
+            log_tau=jnp.asarray(rng.normal(0, RANDOM_START_SPREAD["log_tau"]))))
         Ns.append(int(rng.integers(nu, space.n_max + 1)))
-    return _stack(starts), np.asarray(Ns)
+    return stack(starts), np.asarray(Ns)
 
 
 def _bar(step, steps, best, t0) -> None:
@@ -666,11 +586,94 @@ def _bar(step, steps, best, t0) -> None:
           flush=True)
 
 
+def _say(progress: bool, text: str) -> None:
+    if progress:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
+                         progress):
+    """Each live start's answer as a discrete candidate (snapped layout; the best start
+    gets a local search): a list of (loss, key, start, config, K, stage), best first,
+    one per distinct design, and the evaluations spent."""
+    base = problem.base
+    order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
+    cands, evaluations = [], 0
+    for rank, i in enumerate(order):
+        pi, Ni, Ki = take(params, i), int(N[i]), np.asarray(K[i])
+        stage = f"{origin[i]} -> gradient (tau, N)"
+        sl = float(final[i])
+        if not problem.element_sized:
+            cands.append((sl, (i,), i, problem.config(pi, N=Ni), Ki, stage))
+            continue
+        cfg = problem.config(pi, N=Ni)
+        both = snap_layout(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
+                                           np.atleast_1d(cfg.patches.sensor_centres)]),
+                           base.beam.n_elements, float(base.beam.length))
+        m = base.patches.n_actuators
+        act, sen = sorted(both[:m]), sorted(both[m:])
+        if rank == 0 and settings.local_rounds:
+            _say(progress, f"local search around the best start: {settings.local_rounds} "
+                 "rounds of one-element moves, swaps and N +- 1, every neighbour's gain "
+                 "optimized ...")
+            tl = time.perf_counter()
+            a2, s2, N2, l2, ev = local_search(solve, problem, pi, act, sen, Ni, nu, n_max,
+                                              settings.local_rounds)
+            evaluations += ev
+            _say(progress, f"local search: {ev} designs in {time.perf_counter() - tl:.0f} s"
+                 f", best actuators {a2} / sensors {s2}, N = {N2}, loss {l2:.4g}")
+            if (a2, s2, N2) != (act, sen, Ni) and l2 < sl:
+                act, sen, Ni, sl = a2, s2, N2, l2
+                stage += " -> local search"
+                Ki = solve(stack([problem.at_layout(pi, act, sen)]), np.asarray([Ni]),
+                           Ki[None])[1][0]
+        cfg = problem.layout_config(pi, act, sen, N=Ni)
+        key = (tuple(act), tuple(sen), Ni, round(float(cfg.control.tau), 12))
+        cands.append((sl, key, i, cfg, Ki, stage))
+    cands.sort(key=lambda c: c[0])
+    seen, chosen = set(), []
+    for c in cands:
+        if c[1] not in seen:
+            seen.add(c[1])
+            chosen.append(c)
+    return chosen, evaluations
+
+
+def _certify_candidates(problem, chosen, settings, progress):
+    """Certify the best ``settings.certify_top`` candidates with their gains as the
+    solver's start; the winner again from K = 0 and the LMI gain. Returns
+    (ranked [(CertifiedDesign, start, loss, stage)], winner tuple or None)."""
+    certified = []
+    top = chosen[:settings.certify_top]
+    for k, (sl, _, i, cfg, Ki, stage) in enumerate(top):
+        tc = time.perf_counter()
+        _say(progress, f"certifying candidate {k + 1}/{len(top)} ({stage}): exact voltage "
+             "limit on every arrival phase, reduced and full-order loops ...")
+        cfg = dataclasses.replace(cfg, control=dataclasses.replace(
+            cfg.control, gain="optimal", refine_steps=0))
+        cd = problem.certify(cfg, Ki, routes=("given",))
+        certified.append((cd, i, sl, stage))
+        _say(progress, f"  {'certified' if cd.certified else 'not certified'}, loss "
+             f"{cd.loss:.4g} ({time.perf_counter() - tc:.0f} s)")
+    ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
+    if ok:
+        # the winner again with every start of the gain solver (K = 0, the LMI gain, the
+        # optimizer's): the better is kept and each is reported
+        cd0, i0, sl0, st0 = ok[0]
+        _say(progress, "certifying the winner again from K = 0 and from the LMI gain ...")
+        cd = problem.certify(cd0.config, cd0.K)
+        if cd.certified and cd.loss <= cd0.loss:
+            ok[0] = (cd, i0, sl0, st0 + " -> gain re-solved from every start")
+            certified.append(ok[0])
+    ranked = sorted(certified, key=lambda c: c[0].loss)
+    return ranked, (ok[0] if ok else None)
+
+
 def optimize(base: Config, *, weights: LossWeights | None = None,
              settings: OptimizeSettings = OptimizeSettings(), out: str | Path | None = None,
              resume: bool = False, progress: bool = True,
              _stop_after: int | None = None) -> OptimizeResult:
-    """Optimize placement, poles, tau and N from many starts; certify the best (module doc).
+    """Optimize placement, tau and N from many starts; certify the best (module doc).
 
     Args:
         base: the reference design (its layout is the first start; its open-loop tip
@@ -679,15 +682,16 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         settings: :class:`OptimizeSettings`.
         out: directory for the checkpoint (None: no checkpoints).
         resume: continue from ``out``'s checkpoint.
-        progress: a progress bar on stderr.
+        progress: progress on stderr (a bar for the gradient phase, a line per stage).
 
     Raises:
         InterruptedRun: on SIGINT, after writing the checkpoint.
     """
     t0 = time.perf_counter()
-    weights = weights or calibrated_weights(base)
     n_max = settings.n_max if settings.n_max is not None else int(base.control.N)
-    space = default_space(base, tau_bounds=settings.tau_bounds, n_max=n_max)
+    problem = DesignProblem.from_config(base, weights=weights,
+                                        tau_bounds=settings.tau_bounds, n_max=n_max)
+    weights, space = problem.weights, problem.space
     nu = delta_controllability_index(build_state_space(base), float(base.control.tau),
                                      int(base.control.N))
     if n_max < nu:
@@ -695,42 +699,28 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     h = run_hash(base, weights, space, settings)
     out = Path(out) if out is not None else None
     opt = optax.adam(settings.learning_rate)
-    p0 = params_from_config(base, space)
-    solve = solved_evaluator(base, weights, space, settings.block)
-    envelope = envelope_evaluator(base, space, settings.block)
+    solve = solved_evaluator(problem, settings.block)
+    envelope = envelope_evaluator(problem, settings.block)
     S = settings.starts
     N0 = int(base.control.N)
-    # 1. brute force where it is feasible: every layout at the base tau and N, each with
-    #    its gain optimized from K = 0; the best layouts are the gradient phase's starts
+    # 1. the brute force where it is feasible: its best layouts are the starts
     brute = None
-    layouts = (list(discrete_layouts(base.beam.n_elements, base.patches.n_actuators,
-                                     base.patches.n_sensors))
-               if element_sized(base) else [])
+    layouts = problem.layouts() if problem.element_sized else []
     if layouts and len(layouts) <= settings.exhaustive_max:
-        tb = time.perf_counter()
-        if progress:
-            print(f"brute force: {len(layouts)} layouts at tau = {1e3 * float(base.control.tau):g}"
-                  f" ms, N = {N0}, each gain optimized from K = 0 (first call compiles)",
-                  file=sys.stderr, flush=True)
-        batch = _stack([layout_params(p0, base, a, s_) for a, s_ in layouts])
-        bl, bK = solve(batch, np.full(len(layouts), N0))
-        bl = np.where(np.isfinite(bl), bl, np.inf)
-        order = np.argsort(bl, kind="stable")
-        brute = {"layouts": [layouts[k] for k in order], "losses": bl[order],
-                 "K": bK[order], "seconds": time.perf_counter() - tb,
-                 "kind": "exhaustive"}
-        if progress:
-            a, s_ = layouts[order[0]]
-            print(f"brute force: best layout actuators {a} / sensors {s_}, loss "
-                  f"{bl[order[0]]:.4g} ({brute['seconds']:.0f} s)", file=sys.stderr, flush=True)
-        chosen = [(a, s_) for a, s_ in brute["layouts"][:S]]
-        params = _stack([layout_params(p0, base, a, s_) for a, s_ in chosen])
-        N = np.full(S, N0)
-        K = jnp.asarray(brute["K"][:S])
-        origin = [f"brute force #{k + 1}" for k in range(S)]
+        brute = brute_force(problem, N0, block=settings.block, progress=progress)
+        a, s_ = brute["layouts"][0]
+        _say(progress, f"brute force: best layout actuators {list(a)} / sensors {list(s_)},"
+             f" loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
+        p0 = problem.params()
+        chosen = brute["layouts"][:S]
+        params = stack([problem.at_layout(p0, a, s_) for a, s_ in chosen])
+        N = np.full(len(chosen), N0)
+        K = jnp.asarray(brute["K"][:len(chosen)])
+        origin = [f"brute force #{k + 1}" for k in range(len(chosen))]
     else:
-        params, N = _random_starts(base, space, p0, S, nu, settings.seed)
+        params, N = _random_starts(problem, S, nu, settings.seed)
         N = np.clip(N, nu, n_max)
+        _say(progress, f"gains of {S} starts (the base design and random ones) ...")
         _, K = solve(params, N)
         K = jnp.asarray(K)
         origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
@@ -749,7 +739,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     # what the gradient trains: tau always; the centres unless the layout is discrete
     # (element-sized patches: the layouts are searched exhaustively or locally); the
     # poles do not enter the deployed gain's cost and are not trained
-    train = DesignParams(actuator=not element_sized(base), sensor=not element_sized(base),
+    train = DesignParams(actuator=not problem.element_sized,
+                         sensor=not problem.element_sized,
                          damping=False, log_tau=True, frequency=False)
     step, evaluations, stopped = 0, 0, None
     if resume:
@@ -782,15 +773,19 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         _save_checkpoint(out, {"hash": h, "step": step, "evaluations": evaluations,
                                "stopped": stopped}, arrays)
 
-    evaluate = solve
     done_here = 0
     signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
+    if progress and step < settings.steps:
+        print(f"gradient phase: {S} starts x {settings.steps} steps (Adam on tau"
+              f"{'' if problem.element_sized else ' and the centres'}; each step's "
+              "gradient at the held deployed gain, then the gain re-optimized)",
+              file=sys.stderr, flush=True)
     try:
         while step < settings.steps and stopped is None:
             frac = step / max(settings.steps - 1, 1)
-            w_step = dataclasses.replace(weights, voltage_weight=float(weights.voltage_weight)
-                                         * settings.voltage_continuation ** (1 - frac))
-            loss, grad = envelope(params, N, K, w_step)
+            pr_step = problem.with_weights(voltage_weight=float(weights.voltage_weight)
+                                           * settings.voltage_continuation ** (1 - frac))
+            loss, grad = envelope(params, N, K, pr_step)
             evaluations += S
             finite = np.isfinite(loss) & np.all(np.stack([
                 np.all(np.isfinite(np.asarray(g).reshape(S, -1)), axis=1)
@@ -814,19 +809,19 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                 updates, opt_state = opt.update(grad, opt_state, params)
                 params = optax.apply_updates(params, updates)
             # the deployed gain follows the design: re-optimized, warm-started
-            _, K = solve(params, N, K, w_step, stages=(1.0,))
+            _, K = solve(params, N, K, pr_step, stages=(1.0,))
             K = jnp.asarray(K)
             evaluations += S
             step += 1
             done_here += 1
             if step % settings.n_every == 0 and step < settings.steps:
                 trial = [np.clip(N + d, nu, n_max) for d in (-1, 1)]
-                solved = [solve(params, t, K, w_step, stages=(1.0,)) for t in trial]
-                cur = envelope(params, N, K, w_step)[0]
+                solved = [solve(params, t, K, pr_step, stages=(1.0,)) for t in trial]
+                cur = envelope(params, N, K, pr_step)[0]
                 evaluations += 3 * S
-                stack = np.stack([cur] + [np.where(np.isfinite(t[0]), t[0], np.inf)
-                                          for t in solved])
-                choice = np.argmin(stack, axis=0)
+                stack_ = np.stack([cur] + [np.where(np.isfinite(t[0]), t[0], np.inf)
+                                           for t in solved])
+                choice = np.argmin(stack_, axis=0)
                 N = np.choose(choice, [N] + trial)
                 K = jnp.asarray(np.choose(choice[:, None, None],
                                           [np.asarray(K)] + [t[1] for t in solved]))
@@ -858,78 +853,15 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         lambda b, p: jnp.where(live.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
         best_params, params)
     best_N = np.where(live, N, best_N)
-
-    # discrete answers: the best start's layout, a local search at its tau and N (every
-    # neighbour's gain optimized), then certification with the deployed gains
     final = np.where(frozen, np.inf, history[:, max(step - 1, 0)])
-    order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
-    l = float(base.beam.length) / base.beam.n_elements
-    cands = []
-    for rank, i in enumerate(order):
-        pi, Ni, Ki = _take(best_params, i), int(best_N[i]), np.asarray(K[i])
-        stage = f"{origin[i]} -> gradient (tau, N)"
-        cfg = config_from_params(pi, base, space, N=Ni)
-        sl = float(final[i])
-        if element_sized(base):
-            both = snap_layout(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
-                                               np.atleast_1d(cfg.patches.sensor_centres)]),
-                               base.beam.n_elements, float(base.beam.length))
-            m = base.patches.n_actuators
-            act, sen = sorted(both[:m]), sorted(both[m:])
-            if rank == 0 and settings.local_rounds:
-                if progress:
-                    print("local search around the best start (every neighbour's gain "
-                          "optimized) ...", file=sys.stderr, flush=True)
-                a2, s2, N2, l2, ev = local_search(evaluate, pi, base, act, sen, Ni, nu, n_max,
-                                                  settings.local_rounds)
-                evaluations += ev
-                if (a2, s2, N2) != (act, sen, Ni) and l2 < sl:
-                    act, sen, Ni, sl = a2, s2, N2, l2
-                    stage += " -> local search"
-                    pi = layout_params(pi, base, act, sen)
-                    Ki = solve(_stack([pi]), np.asarray([Ni]), Ki[None])[1][0]
-            pi = layout_params(pi, base, act, sen)
-            cfg = config_from_params(pi, base, space, N=Ni)
-            cfg = dataclasses.replace(cfg, patches=Patches(
-                (np.asarray(act) - 0.5) * l, (np.asarray(sen) - 0.5) * l,
-                base.patches.length, base.patches.smoothing))
-            key = (tuple(act), tuple(sen), Ni, round(float(cfg.control.tau), 12))
-        else:
-            key = (i,)
-        cands.append((sl, key, i, cfg, Ki, stage))
-    cands.sort(key=lambda c: c[0])
-    seen, chosen = set(), []
-    for c in cands:
-        if c[1] not in seen:
-            seen.add(c[1])
-            chosen.append(c)
-    certified = []
-    for k, (sl, _, i, cfg, Ki, stage) in enumerate(chosen[:settings.certify_top]):
-        if progress:
-            print(f"certifying candidate {k + 1}/{min(len(chosen), settings.certify_top)} "
-                  f"({stage}; full-order check, every arrival phase) ...", file=sys.stderr,
-                  flush=True)
-        cfg = dataclasses.replace(cfg, control=dataclasses.replace(
-            cfg.control, gain="optimal", refine_steps=0))
-        cd = certify(cfg, weights, designed=list(space.designed), n_max=space.n_max,
-                     gain_start=Ki, gain_routes=("given",))
-        certified.append((cd, i, sl, stage))
-    ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
-    if ok:
-        # the winner again with every start of the gain solver (K = 0, the LMI gain, the
-        # optimizer's): the better is kept and each is reported
-        cd0, i0, sl0, st0 = ok[0]
-        cd = certify(cd0.config, weights, designed=list(space.designed), n_max=space.n_max,
-                     gain_start=cd0.K)
-        if cd.certified and cd.loss <= cd0.loss:
-            ok[0] = (cd, i0, sl0, st0)
-            certified.append(ok[0])
-    best = ok[0][0] if ok else None
-    ranked = sorted(certified, key=lambda c: c[0].loss)
-    return OptimizeResult(best=best, candidates=[c[0] for c in ranked], history=history,
-                          N_history=N_hist, winner=ok[0][1] if ok else None, space=space,
-                          weights=weights, settings=settings, nu=int(nu),
+    chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, K,
+                                      final, origin, nu, n_max, progress)
+    evaluations += ev
+    ranked, win = _certify_candidates(problem, chosen, settings, progress)
+    return OptimizeResult(best=win[0] if win else None, candidates=[c[0] for c in ranked],
+                          history=history, N_history=N_hist, winner=win[1] if win else None,
+                          space=space, weights=weights, settings=settings, nu=int(nu),
                           evaluations=int(evaluations), stopped=stopped,
-                          seconds=time.perf_counter() - t0, evaluate=evaluate,
+                          seconds=time.perf_counter() - t0, evaluate=solve,
                           provenance=[c[3] for c in ranked],
-                          brute_force=_brute_summary(brute, base))
+                          brute_force=_brute_summary(brute, base), problem=problem)

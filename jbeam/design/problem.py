@@ -1,0 +1,275 @@
+"""One design problem: the base configuration, the cost's weights and references, the
+design space and the gain route - and the one traced loss every search descends.
+
+Every path from a configuration to a candidate or a certified design goes through a
+:class:`DesignProblem`: ``jbeam design`` (:meth:`DesignProblem.certify`), ``jbeam optimize``
+and its brute force (:meth:`DesignProblem.solve`, :meth:`DesignProblem.value_and_grad`),
+sweeps, the reproduction and the experiments. A candidate is written as unconstrained
+:class:`~jbeam.design.objective.DesignParams` (:meth:`params`, :meth:`at_layout`) and read
+back as a :class:`~jbeam.config.Config` (:meth:`config`, :meth:`layout_config`) by one
+encoder/decoder pair (:func:`~jbeam.design.objective.encode` /
+:func:`~jbeam.design.objective.decode`).
+
+The value a search descends is the value certification computes for the same design:
+:meth:`loss` with the *deployed* gain K (optimized directly on the phase-averaged cost by
+:mod:`jbeam.design.gains`) held fixed. At a K stationary for the cost the gradient in the
+design variables with K held is the gradient of the optimized cost (the envelope
+theorem), so no surrogate gain enters. The only difference from certification is the
+voltage limit: a penalty on 32 arrival phases here, an exact constraint on 256 phases
+over the whole response (reduced and full-order models) there.
+
+The paper's route (poles -> G -> least-norm ``Gamma_N K = G``) stays available as
+:meth:`loss` with ``K=None``; the LMI gain is one of the gain solver's starts in
+:meth:`certify`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jbeam.config import Config, Patches
+from jbeam.design.gains import (
+    LBFGS_ITERATIONS,
+    PENALTY_STAGES,
+    padded_stages,
+    solve_gain_traced,
+)
+from jbeam.design.objective import (
+    DesignParams,
+    DesignSpace,
+    LossWeights,
+    calibrated_weights,
+    config_from_params,
+    decode,
+    default_space,
+    design_loss,
+    params_from_config,
+)
+from jbeam.design.references import discrete_layouts
+from jbeam.errors import DesignFailedError
+from jbeam.model.statespace import build_state_space
+from jbeam.pytree import pytree_dataclass
+
+__all__ = ["DesignProblem", "stack", "take"]
+
+#: designs per vmapped call of the batched entry points (one compilation per block)
+DEFAULT_BLOCK = 8
+
+
+def stack(items):
+    """A list of pytrees -> one pytree with a leading batch axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *items)
+
+
+def take(tree, i):
+    """Member ``i`` of a batched pytree."""
+    return jax.tree_util.tree_map(lambda a: a[i], tree)
+
+
+@pytree_dataclass
+class DesignProblem:
+    """The design problem around ``base`` (a frozen pytree: pass it to jitted code).
+
+    Attributes:
+        base: the fixed part of every design (materials, mesh, patch length, tap,
+            electronics, gain route ``base.control.gain``) and the reference design.
+        weights: :class:`~jbeam.design.objective.LossWeights`, calibrated on ``base``
+            (``tip_reference`` = its open-loop tip energy: one scale for every design).
+        space: :class:`~jbeam.design.objective.DesignSpace` (tau bounds, designed modes,
+            the padded width ``n_max``: N may be any integer ``<= n_max``).
+    """
+
+    base: Config
+    weights: LossWeights
+    space: DesignSpace
+
+    # --- construction (host) -----------------------------------------------------------
+    @classmethod
+    def from_config(cls, base: Config, *, weights: LossWeights | None = None,
+                    tau_bounds=None, n_max: int | None = None,
+                    designed=None) -> DesignProblem:
+        """The problem around ``base``: weights calibrated on it unless given, tau in
+        ``tau_bounds`` (default ``[tau/4, 2 tau]``), N up to ``n_max`` (default its N)."""
+        weights = weights if weights is not None else calibrated_weights(base)
+        space = default_space(base, tau_bounds=tau_bounds, n_max=n_max, designed=designed)
+        return cls(base=base, weights=weights, space=space)
+
+    @classmethod
+    def for_config(cls, config: Config, *, weights: LossWeights | None = None,
+                   ss=None) -> DesignProblem:
+        """The problem of designing ``config`` as it is (``jbeam design``): N up to its
+        own, tau fixed at its own, the designed modes those POF design moves at that tau
+        (``[control] designed_modes`` if set). ``ss``: its reduced model if built."""
+        from jbeam.control.pof_design import designed_modes
+
+        tau = float(config.control.tau)
+        dm = getattr(config.control, "designed_modes", None)
+        if dm is not None:
+            designed = tuple(int(i) - 1 for i in dm)
+        else:
+            ss = ss if ss is not None else build_state_space(config)
+            designed = tuple(int(i) for i in np.flatnonzero(designed_modes(ss, tau)))
+        if not designed:
+            raise DesignFailedError(f"no mode can be designed at tau = {tau:g} s (none is "
+                                    "coupled, underdamped and slow enough to control)")
+        return cls.from_config(config, weights=weights, tau_bounds=(tau, tau),
+                               designed=designed)
+
+    def with_weights(self, **changes) -> DesignProblem:
+        """The same problem with some weights changed (e.g. a voltage-penalty
+        continuation); no recompilation - the weights are traced leaves."""
+        return dataclasses.replace(self, weights=dataclasses.replace(self.weights, **changes))
+
+    # --- the one traced loss -------------------------------------------------------------
+    def loss(self, params: DesignParams, N=None, K=None):
+        """``(loss, terms)`` of one design (traceable, differentiable in ``params``).
+
+        Args:
+            params: :class:`~jbeam.design.objective.DesignParams`.
+            N: sub-intervals, a traced integer ``<= space.n_max`` (default the base's).
+            K: (n_max m, p) deployed gain [V/V], held (gradient stopped: the envelope
+                theorem). None: the paper's least-norm surrogate of G at the poles.
+        """
+        return design_loss(params, self.base, self.weights, space=self.space, N=N, K=K)
+
+    # --- encoder / decoder ----------------------------------------------------------------
+    def params(self, config: Config | None = None) -> DesignParams:
+        """The unconstrained parameters of ``config`` (default the base) (host)."""
+        return params_from_config(config if config is not None else self.base, self.space)
+
+    def config(self, params: DesignParams, N: int | None = None) -> Config:
+        """The :class:`~jbeam.config.Config` that ``params`` (and N) encode."""
+        return config_from_params(params, self.base, self.space, N=N)
+
+    def decode(self, params: DesignParams):
+        """(patches, tau [s], damping fraction, frequency ratio) of ``params``."""
+        return decode(params, self.base, self.space)
+
+    @property
+    def element_sized(self) -> bool:
+        """Patches exactly one element long: a discrete layout is meaningful."""
+        l = float(self.base.beam.length) / self.base.beam.n_elements
+        return abs(float(self.base.patches.length) - l) <= 1e-9 * l
+
+    def layouts(self) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+        """Every discrete layout (1-based actuator and sensor elements, no sharing)."""
+        p = self.base.patches
+        return list(discrete_layouts(self.base.beam.n_elements, p.n_actuators,
+                                     p.n_sensors))
+
+    def at_layout(self, params: DesignParams, actuators, sensors) -> DesignParams:
+        """``params`` with the centres moved to element mid-points (1-based elements)."""
+        base = self.base
+        l = float(base.beam.length) / base.beam.n_elements
+        lp = float(base.patches.length)
+        lo, hi = lp / 2, float(base.beam.length) - lp / 2
+        raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
+            ((np.asarray(els) - 0.5) * l - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
+        return dataclasses.replace(params, actuator=raw(actuators), sensor=raw(sensors))
+
+    def layout_config(self, params: DesignParams, actuators, sensors,
+                      N: int | None = None) -> Config:
+        """The configuration of a discrete layout at ``params``' tau (and poles): centres
+        exactly on the element mid-points (not through the squashing's round-off)."""
+        cfg = self.config(self.at_layout(params, actuators, sensors), N=N)
+        l = float(self.base.beam.length) / self.base.beam.n_elements
+        p = self.base.patches
+        return dataclasses.replace(cfg, patches=Patches(
+            (np.asarray(actuators) - 0.5) * l, (np.asarray(sensors) - 0.5) * l,
+            p.length, p.smoothing))
+
+    # --- batched evaluation (host wrappers of module-level jits) -------------------------
+    def solve(self, params: DesignParams, N, K0=None, *, stages=PENALTY_STAGES,
+              block: int = DEFAULT_BLOCK):
+        """Each design's deployed gain and its loss, for a batch of designs.
+
+        Args:
+            params: batched ``DesignParams`` (leading axis B); N: (B,) ints.
+            K0: (B, n_max m, p) start gains [V/V] (None: zeros, the open loop).
+            stages: voltage-penalty stage weights of the gain solver.
+            block: designs per vmapped call.
+
+        Returns:
+            (loss (B,), K (B, n_max m, p)) as NumPy arrays: the loss the gain gives
+            (before the exact-limit polish that certification adds).
+        """
+        m, p = self.base.patches.n_actuators, self.base.patches.n_sensors
+        n = int(np.shape(N)[0])
+        K0 = jnp.zeros((n, self.space.n_max * m, p)) if K0 is None else jnp.asarray(K0)
+        st = padded_stages(stages)
+        loss, K = _in_blocks(lambda pb, nb, kb: _batched_solve(self, pb, nb, kb, st),
+                             block, params, N, K0)
+        return np.asarray(loss), np.asarray(K)
+
+    def value_and_grad(self, params: DesignParams, N, K, *, block: int = DEFAULT_BLOCK):
+        """``(loss (B,), grad)`` at the held gains K (B, n_max m, p): the gradient of the
+        optimized cost in the design variables (envelope theorem; exact at a stationary
+        K)."""
+        loss, g = _in_blocks(lambda pb, nb, kb: _batched_envelope(self, pb, nb, kb),
+                             block, params, N, K)
+        return np.asarray(loss), g
+
+    def surrogate_value_and_grad(self, params: DesignParams, N, *,
+                                 block: int = DEFAULT_BLOCK):
+        """``(loss (B,), grad)`` on the paper's route (least-norm surrogate gain of G at
+        the trained poles) - for studies of that route; not what is deployed."""
+        return _in_blocks(lambda pb, nb: _batched_surrogate(self, pb, nb), block, params, N)
+
+    # --- certification (host) --------------------------------------------------------------
+    def certify(self, config: Config, K=None, *, routes=None, **kwargs):
+        """Certify ``config`` on this problem's scale (its weights, designed modes and
+        padded width): :func:`jbeam.design.certify.certify`. ``K`` (N m, p or padded) is
+        a start of the gain solver (the optimizer's); ``routes`` the solver's starts to
+        try (default all: the given one, K = 0, the LMI gain)."""
+        from jbeam.design.certify import certify
+
+        if routes is None:
+            routes = ("given", "zero", "lmi")
+        return certify(config, self.weights, designed=list(self.space.designed),
+                       n_max=self.space.n_max, gain_start=K, gain_routes=tuple(routes),
+                       **kwargs)
+
+
+# --- module-level compiled kernels (one compilation per block size and problem
+#     structure; the problem's numbers are traced arguments) --------------------------------
+
+def _solved_one(problem: DesignProblem, params, N, K0, stages):
+    patches, tau, _, _ = problem.decode(params)
+    base = problem.base
+    config = dataclasses.replace(base, patches=patches,
+                                 control=dataclasses.replace(base.control, tau=tau))
+    ss = build_state_space(config)
+    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+    K, loss, _ = solve_gain_traced(ss, tau, N, problem.weights, K0, centres,
+                                    patches.length, problem.space.n_max, stages,
+                                    LBFGS_ITERATIONS)
+    return loss, K
+
+
+_batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
+_batched_envelope = jax.jit(jax.vmap(
+    jax.value_and_grad(lambda pr, p, n, k: pr.loss(p, n, k)[0], argnums=1),
+    in_axes=(None, 0, 0, 0)))
+_batched_surrogate = jax.jit(jax.vmap(
+    jax.value_and_grad(lambda pr, p, n: pr.loss(p, n)[0], argnums=1), in_axes=(None, 0, 0)))
+
+
+def _in_blocks(fn, block: int, params, N, *rest):
+    """``fn`` over any batch in blocks of ``block`` (the last one padded by repeating
+    its final design, so one compilation serves every batch size); outputs joined."""
+    n = int(np.shape(N)[0])
+    pad = (-n) % block
+    ext = lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+    params = jax.tree_util.tree_map(ext, params)
+    N = np.concatenate([N, np.repeat(N[-1:], pad)]) if pad else np.asarray(N)
+    rest = [ext(jnp.asarray(r)) for r in rest]
+    outs = []
+    for i in range(0, n + pad, block):
+        sl_ = slice(i, i + block)
+        outs.append(fn(jax.tree_util.tree_map(lambda a: a[sl_], params),
+                       jnp.asarray(N[sl_]), *[r[sl_] for r in rest]))
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs)[:n], *outs)
