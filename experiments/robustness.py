@@ -2,8 +2,10 @@
 
 Every number is for the tap of jbeam's default design problem (``default_config()``: a
 1e-4 N s tip tap, a 0.5 ms half sine landing at any instant of the output period, read
-by charge amplifiers; 200 V limit) unless a row says otherwise; costs are relative to
-the open loop of the *same* model (1 = no control).
+by charge amplifiers; 200 V limit) unless a row says otherwise. The weights are those of
+``jbeam optimize`` (``calibrated_weights(default_config())``: tip energy over the paper's
+layout's open loop, plus 0.01 x effort); each reported cost is then divided by the
+open loop of the *same* model (1 = no control).
 
 1. **Designs side by side, nominal and perturbed.** (a) the default answer of
    ``jbeam optimize`` (actuators on elements 1, 2 / sensors on 3, 6, tau = 4.2153 ms,
@@ -20,12 +22,13 @@ the open loop of the *same* model (1 = no control).
 2. **Full-order peak voltage against the arrival phase** for design (a): as designed
    (charge amplifier, 0.5 ms tap); the same gain with an ideal impulse; and without the
    measurement chain - current amplifier (strain rate) and an ideal impulse, the gain
-   re-optimised for that problem on the 3-mode model (from K = 0; a charge-amplifier
-   gain in V/V means nothing on strain-rate signals). 256 uniform phases plus
-   theta / tau = 1e-6 .. 1e-2.
+   re-optimised for that problem on the 3-mode model (``solve_gain`` from K = 0, its
+   exact-penalty L-BFGS stages; a charge-amplifier gain in V/V means nothing on
+   strain-rate signals). 256 uniform phases plus theta / tau = 1e-6 .. 1e-2.
 3. **Design modes.** Design (a)'s layout, tau and N with ``n_modes`` = 3..6: the gain
-   re-optimised on each design model alone (``solve_gain`` from K = 0, polished on that
-   model only - no full-order constraint, so the comparison is the design model's own
+   re-optimised on each design model alone (``solve_gain`` from K = 0, its exact-penalty
+   L-BFGS stages, without the SLSQP polish - which takes minutes per model here - and
+   without any full-order constraint, so the comparison is the design model's own
    prediction), then its phase-averaged cost and worst-phase peak on that model against
    the full-order model; agreement within 10 % on both is the criterion.
 4. **Time per loss-and-gradient evaluation** (``jax.value_and_grad``, compiled, median
@@ -40,7 +43,11 @@ under ``--out`` (default ``reports/robustness``) and prints the tables. Determin
 (no random numbers); the JAX compilation cache of the ``jbeam`` command is used, so a
 second run skips most compilation.
 
-    python experiments/robustness.py [--out DIR] [--quick]
+    python experiments/robustness.py [--out DIR] [--answer optimize.json] [--quick]
+
+``--answer``: also the optimizer's own gain of design (a), read from the
+``optimize.json`` of a ``jbeam optimize`` run (certification from K = 0 here finds a
+different local optimum of the gain on the same layout, tau and N).
 
 ``--quick`` (the smoke test): design (a) only, nominal and one perturbation, 32 phases,
 n_modes 3..4, fewer timing repeats.
@@ -190,8 +197,9 @@ def _centres(config: Config):
                            np.atleast_1d(config.patches.sensor_centres)])
 
 
-def _median_time(f, *args, repeats: int) -> tuple[float, float]:
-    """(first call incl. compilation [s], median of ``repeats`` later calls [s])."""
+def _median_time(f, *args, repeats: int) -> tuple[float, float, float]:
+    """(first call incl. compilation [s], median and minimum of ``repeats`` later
+    calls [s]; on a shared machine the minimum is the least disturbed)."""
     t0 = time.perf_counter()
     jax.block_until_ready(f(*args))
     first = time.perf_counter() - t0
@@ -200,7 +208,7 @@ def _median_time(f, *args, repeats: int) -> tuple[float, float]:
         t0 = time.perf_counter()
         jax.block_until_ready(f(*args))
         times.append(time.perf_counter() - t0)
-    return first, float(np.median(times))
+    return first, float(np.median(times)), float(np.min(times))
 
 
 def _load() -> str:
@@ -213,40 +221,92 @@ def _load() -> str:
 # --- the four parts -------------------------------------------------------------------
 
 
-def part_designs(base: Config, designs, perturbations, phases: int, log) -> tuple[dict, dict]:
-    """Part 1: each design certified at nominal, its gain closed around every perturbed
-    beam (reduced and full order). Returns (rows by design, the designed pieces)."""
+def _plant_rows(cfg: Config, K, weights: LossWeights, perturbations, phases: int) -> dict:
+    tau, N = float(cfg.control.tau), int(cfg.control.N)
+    rows = {}
+    for pkey, plabel, fe, ft, fb in perturbations:
+        pc = perturbed(cfg, face_modulus=fe, face_thickness=ft, beta=fb)
+        ss, full = models(pc)
+        rows[pkey] = {"label": plabel, "factors": {"face_modulus": fe,
+                                                   "face_thickness": ft, "beta": fb},
+                      "reduced": loop_numbers(ss, tau, N, K, weights, phases),
+                      "full_order": loop_numbers(full, tau, N, K, weights, phases)}
+    return rows
+
+
+def load_answer(path: Path, base: Config) -> tuple[Config, np.ndarray, dict]:
+    """Design (a) as ``jbeam optimize`` left it: layout, tau, N and its deployed gain
+    from ``optimize.json`` (``best``), on ``base``'s beam and tap."""
+    data = json.loads(Path(path).read_text())
+    best = data.get("best")
+    if not isinstance(best, dict) or "K_blocks_V_per_V" not in best:
+        raise ValueError(f"--answer {path}: no 'best' controller with K_blocks_V_per_V "
+                         "(a jbeam optimize optimize.json is expected)")
+    lay = best["layout"]
+    N = int(best["N"])
+    cfg = dataclasses.replace(
+        base, patches=Patches(np.asarray(lay["actuator_centres_m"], float),
+                              np.asarray(lay["sensor_centres_m"], float),
+                              float(lay["patch_length_m"]), 0.0),
+        control=dataclasses.replace(base.control, tau=float(best["tau_s"]), N=N))
+    K = np.asarray(best["K_blocks_V_per_V"], float).reshape(N * int(best["m_actuators"]),
+                                                             int(best["p_sensors"]))
+    cert = best.get("certificate") or {}
+    return cfg, K, {"gain": best.get("gain"), "loss": cert.get("loss"),
+                    "certified": cert.get("certified")}
+
+
+def part_designs(base: Config, designs, perturbations, phases: int, log, *,
+                 answer: Path | None = None) -> tuple[dict, dict]:
+    """Part 1: each design certified at nominal (:func:`certify`; the optimal-gain route
+    from K = 0), its gain then closed around every perturbed beam (reduced and full
+    order). With ``answer`` (an optimize.json) also the optimizer's own gain of design
+    (a). Returns (rows by design, the designed pieces)."""
     out, pieces = {}, {}
+    # one scale for every design, as jbeam optimize has: J_ref = the open-loop tip energy
+    # of the base configuration (the paper's layout); each row is then divided by the
+    # open loop of its own model
+    weights = calibrated_weights(base)
     for key, label, act, sen, tau, N, gain in designs:
         cfg = design_config(base, act, sen, tau, N, gain)
-        weights = calibrated_weights(cfg)
         t0 = time.perf_counter()
-        cd = certify(cfg, weights)
+        cd = certify(cfg, weights, gain_routes=("zero",))
         if cd.K is None:
             out[key] = {"label": label, "error": cd.error}
             log(f"[{key}] {label}: design failed: {cd.error}")
             continue
         K = np.asarray(cd.K)
-        pieces[key] = {"config": cfg, "weights": weights, "K": K}
-        rows = {}
-        for pkey, plabel, fe, ft, fb in perturbations:
-            pc = perturbed(cfg, face_modulus=fe, face_thickness=ft, beta=fb)
-            ss, full = models(pc)
-            rows[pkey] = {"label": plabel, "factors": {"face_modulus": fe,
-                                                       "face_thickness": ft, "beta": fb},
-                          "reduced": loop_numbers(ss, tau, N, K, weights, phases),
-                          "full_order": loop_numbers(full, tau, N, K, weights, phases)}
+        t_design = time.perf_counter() - t0
+        pieces[key] = {"config": cfg, "weights": weights, "K": K, "base": base}
+        rows = _plant_rows(cfg, K, weights, perturbations, phases)
         out[key] = {"label": label, "actuators": list(act), "sensors": list(sen),
                     "tau_s": tau, "N": N, "gain_route": gain, "gain": cd.gain,
                     "certified": cd.certified, "reasons": list(cd.reasons),
-                    "max_abs_K_V_per_V": float(np.abs(K).max()),
-                    "design_seconds": time.perf_counter() - t0, "plants": rows}
-        nom = rows["nominal"]
-        log(f"[{key}] {label}: {cd.gain}, certified {cd.certified}; nominal cost "
-            f"{nom['reduced']['cost_rel']:.4f} / {nom['full_order']['cost_rel']:.4f} (full), "
-            f"peak {nom['reduced']['peak_V']:.4g} / {nom['full_order']['peak_V']:.4g} V "
-            f"({time.perf_counter() - t0:.0f} s)")
+                    "certified_cost": cd.loss, "max_abs_K_V_per_V": float(np.abs(K).max()),
+                    "K_V_per_V": K.tolist(), "design_seconds": t_design,
+                    "seconds": time.perf_counter() - t0, "plants": rows}
+        _log_design(log, key, out[key])
+    if answer is not None:
+        cfg, K, meta = load_answer(answer, base)
+        t0 = time.perf_counter()
+        rows = _plant_rows(cfg, K, weights, perturbations, phases)
+        out["a_opt"] = {"label": "default answer, the optimizer's own gain",
+                        "source": str(answer), "tau_s": float(cfg.control.tau),
+                        "N": int(cfg.control.N), "gain": f"{meta['gain']} (optimize.json)",
+                        "certified": meta["certified"], "certified_cost": meta["loss"],
+                        "max_abs_K_V_per_V": float(np.abs(K).max()), "K_V_per_V": K.tolist(),
+                        "seconds": time.perf_counter() - t0, "plants": rows}
+        pieces["a_opt"] = {"config": cfg, "weights": weights, "K": K, "base": base}
+        _log_design(log, "a_opt", out["a_opt"])
     return out, pieces
+
+
+def _log_design(log, key: str, d: dict) -> None:
+    nom = d["plants"]["nominal"]
+    log(f"[{key}] {d['label']}: {d['gain']}, certified {d['certified']}; nominal cost "
+        f"{nom['reduced']['cost_rel']:.4f} / {nom['full_order']['cost_rel']:.4f} (full), "
+        f"peak {nom['reduced']['peak_V']:.4g} / {nom['full_order']['peak_V']:.4g} V "
+        f"({d['seconds']:.0f} s)")
 
 
 def phase_thetas(tau: float, uniform: int) -> np.ndarray:
@@ -255,9 +315,10 @@ def phase_thetas(tau: float, uniform: int) -> np.ndarray:
                                      tau * np.logspace(-6, -2, 13)]))
 
 
-def part_phase(piece: dict, uniform: int, log) -> dict:
-    """Part 2: design (a)'s full-order (and reduced) peak voltage against the phase."""
-    cfg, weights, K = piece["config"], piece["weights"], piece["K"]
+def part_phase(piece: dict, uniform: int, log, *, extra: dict | None = None) -> dict:
+    """Part 2: design (a)'s full-order (and reduced) peak voltage against the phase
+    (``extra``: the optimizer's own gain of (a), as designed, too)."""
+    cfg, K = piece["config"], piece["K"]
     tau, N = float(cfg.control.tau), int(cfg.control.N)
     r0 = float(cfg.disturbance_impulse)
     thetas = phase_thetas(tau, uniform)
@@ -270,13 +331,23 @@ def part_phase(piece: dict, uniform: int, log) -> dict:
         cases[key] = {"label": label, "gain": "design (a)'s",
                       "reduced_V": phase_curve(s_, tau, N, Kc, r0, dur, thetas).tolist(),
                       "full_order_V": phase_curve(f_, tau, N, Kc, r0, dur, thetas).tolist()}
+    if extra is not None:
+        Ke = extra["K"]
+        cases["chain_optimizer"] = {
+            "label": "charge amplifier, 0.5 ms tap, the optimizer's own gain",
+            "gain": "optimize.json",
+            "reduced_V": phase_curve(ss, tau, N, Ke, r0, float(cfg.disturbance_duration),
+                                     thetas).tolist(),
+            "full_order_V": phase_curve(full, tau, N, Ke, r0, float(cfg.disturbance_duration),
+                                        thetas).tolist()}
     # without the chain: strain-rate sensors, ideal impulse; the gain re-optimised there
     bare = dataclasses.replace(cfg, sensor_amplifier="current", disturbance_duration=0.0)
-    wb = calibrated_weights(bare)
+    wb = calibrated_weights(dataclasses.replace(piece["base"], sensor_amplifier="current",
+                                                disturbance_duration=0.0))
     sb, fb = models(bare)
     t0 = time.perf_counter()
     Kb, info = solve_gain(sb, tau, N, wb, None, centres=_centres(bare),
-                          patch_length=float(bare.patches.length))
+                          patch_length=float(bare.patches.length), polish=False)
     cases["no_chain"] = {
         "label": "current amplifier, ideal impulse (gain re-optimised on the 3-mode model)",
         "gain": "optimal on that problem, from K = 0", "solve": info,
@@ -284,7 +355,7 @@ def part_phase(piece: dict, uniform: int, log) -> dict:
         "full_order_V": phase_curve(fb, tau, N, Kb, r0, 0.0, thetas).tolist(),
         "reduced": loop_numbers(sb, tau, N, Kb, wb, PHASES_CERTIFY),
         "seconds": time.perf_counter() - t0}
-    for key, c in cases.items():
+    for c in cases.values():
         f = np.asarray(c["full_order_V"])
         c["full_order_max_V"] = float(f.max())
         c["full_order_theta0_V"] = float(f[0])
@@ -311,7 +382,7 @@ def part_modes(piece: dict, n_modes, phases: int, log) -> dict:
         ss = models(cn)[0]
         t0 = time.perf_counter()
         K, info = solve_gain(ss, tau, N, weights, None, centres=_centres(cn),
-                             patch_length=float(cn.patches.length))
+                             patch_length=float(cn.patches.length), polish=False)
         red = loop_numbers(ss, tau, N, K, weights, phases)
         fo = loop_numbers(full, tau, N, K, weights, phases)
         d_cost = abs(red["cost_rel"] - fo["cost_rel"]) / fo["cost_rel"]
@@ -352,14 +423,16 @@ def part_timing(piece: dict, repeats: int, family: int, log) -> dict:
             lambda p, w=w: design_loss(p, cfg, w, space=space, K=Kp)[0]))
         f_gain = jax.jit(jax.value_and_grad(
             lambda k, w=w: closed_loop_loss(ss, sy, k, w, centres, lp)[0]))
-        c_d, t_d = _median_time(f_design, params, repeats=repeats)
-        c_g, t_g = _median_time(f_gain, jnp.asarray(K), repeats=repeats)
+        c_d, t_d, m_d = _median_time(f_design, params, repeats=repeats)
+        c_g, t_g, m_g = _median_time(f_gain, jnp.asarray(K), repeats=repeats)
         rows.append({"key": key, "label": label, "design_path_s": t_d,
-                     "design_path_first_call_s": c_d, "gain_path_s": t_g,
+                     "design_path_min_s": m_d, "design_path_first_call_s": c_d,
+                     "gain_path_s": t_g, "gain_path_min_s": m_g,
                      "gain_path_first_call_s": c_g,
                      "loss": float(f_design(params)[0])})
-        log(f"[timing] {label}: design path {1e3 * t_d:.3g} ms, gain path {1e3 * t_g:.3g} ms"
-            f" (first calls {c_d:.1f} s, {c_g:.1f} s)")
+        log(f"[timing] {label}: design path {1e3 * t_d:.3g} ms (min {1e3 * m_d:.3g}), gain "
+            f"path {1e3 * t_g:.3g} ms (min {1e3 * m_g:.3g}) (first calls {c_d:.1f} s, "
+            f"{c_g:.1f} s)")
     fam = None
     if family:
         # a family of beams as one more vmapped axis: the face modulus spread over +-10 %
@@ -375,9 +448,10 @@ def part_timing(piece: dict, repeats: int, family: int, log) -> dict:
 
         try:
             f_fam = jax.jit(jax.value_and_grad(mean_loss))
-            c_f, t_f = _median_time(f_fam, params, stacked, repeats=max(1, repeats // 2))
+            c_f, t_f, m_f = _median_time(f_fam, params, stacked,
+                                         repeats=max(1, repeats // 2))
             fam = {"members": family, "face_modulus_factors": factors.tolist(),
-                   "design_path_s": t_f, "first_call_s": c_f,
+                   "design_path_s": t_f, "design_path_min_s": m_f, "first_call_s": c_f,
                    "per_member_s": t_f / family}
             log(f"[timing] family of {family} (vmapped): {1e3 * t_f:.3g} ms "
                 f"({1e3 * t_f / family:.3g} ms per member)")
@@ -442,14 +516,19 @@ def modes_table(modes: dict) -> str:
 
 
 def timing_table(timing: dict) -> str:
-    lines = ["| loss | design path (params, K held) | gain path (K) |", "|---|---|---|"]
+    lines = ["| loss | design path (params, K held): median (min) | gain path (K): median (min) |",
+             "|---|---|---|"]
     for r in timing["rows"]:
-        lines.append(f"| {r['label']} | {1e3 * r['design_path_s']:.3g} ms | "
-                     f"{1e3 * r['gain_path_s']:.3g} ms |")
+        lines.append(f"| {r['label']} | {1e3 * r['design_path_s']:.3g} "
+                     f"({1e3 * r['design_path_min_s']:.3g}) ms | {1e3 * r['gain_path_s']:.3g} "
+                     f"({1e3 * r['gain_path_min_s']:.3g}) ms |")
     fam = timing.get("family")
     if fam and "design_path_s" in fam:
-        lines.append(f"| phase-averaged, 32 phases, family of {fam['members']} (vmap) | "
-                     f"{1e3 * fam['design_path_s']:.3g} ms | - |")
+        lines.append(f"| phase-averaged, 32 phases, family of {fam['members']} beams (vmap) | "
+                     f"{1e3 * fam['design_path_s']:.3g} ({1e3 * fam['design_path_min_s']:.3g})"
+                     f" ms | - |")
+    elif fam:
+        lines.append(f"| family of {fam['members']} (vmap) | failed: {fam.get('error')} | - |")
     return "\n".join(lines)
 
 
@@ -461,15 +540,14 @@ def plot_phase(phase: dict, path: Path) -> None:
 
     tau = phase["tau_s"]
     th = np.asarray(phase["thetas_s"]) / tau
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
-    styles = {"chain": "C0", "ideal_tap": "C1", "no_chain": "C3"}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), sharey=True)
+    styles = {"chain": "C0", "ideal_tap": "C1", "no_chain": "C3", "chain_optimizer": "C2"}
     for ax, logx in zip(axes, (False, True)):
         sel = th > 0 if logx else np.ones_like(th, bool)
         for key, c in phase["cases"].items():
             ax.plot(th[sel], np.asarray(c["full_order_V"])[sel], color=styles.get(key),
-                    label=f"{c['label']} - full order")
-            ax.plot(th[sel], np.asarray(c["reduced_V"])[sel], color=styles.get(key), ls=":",
-                    label="  3-mode model")
+                    label=c["label"])
+            ax.plot(th[sel], np.asarray(c["reduced_V"])[sel], color=styles.get(key), ls=":")
         ax.axhline(phase["voltage_limit_V"], color="k", ls="--", lw=1,
                    label=f"limit {phase['voltage_limit_V']:g} V")
         ax.set_yscale("log")
@@ -480,10 +558,10 @@ def plot_phase(phase: dict, path: Path) -> None:
     axes[0].set_ylabel("peak |u| over the whole response [V]")
     axes[0].set_title("uniform phases")
     axes[1].set_title("the tap just before a sample (log θ)")
-    axes[1].legend(fontsize=7, loc="best")
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8)
     fig.suptitle(f"design (a): peak actuator voltage against the arrival phase "
-                 f"(τ = {1e3 * tau:.4g} ms)")
-    fig.tight_layout()
+                 f"(τ = {1e3 * tau:.4g} ms; solid: full-order FE model, dotted: 3-mode model)")
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -494,33 +572,31 @@ def plot_designs(designs: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     ds = [d for d in designs.values() if "plants" in d]
     if not ds:
-        plt.close(fig)
         return
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6))
     pk = list(ds[0]["plants"])
     x = np.arange(len(pk))
-    w = 0.8 / max(1, len(ds))
+    off = (np.arange(len(ds)) - (len(ds) - 1) / 2) * 0.12
     for i, d in enumerate(ds):
         for ax, q in zip(axes, ("cost_rel", "peak_V")):
             red = [d["plants"][k]["reduced"][q] for k in pk]
             full = [d["plants"][k]["full_order"][q] for k in pk]
-            ax.bar(x + i * w, full, w, color=f"C{i}", label=f"{d['label']} (full order)")
-            ax.plot(x + i * w, red, "k_", ms=10)
+            ax.plot(x + off[i], full, "o", color=f"C{i}", label=f"{d['label']}")
+            ax.plot(x + off[i], red, "o", mfc="none", color=f"C{i}")
     axes[0].axhline(1.0, color="k", lw=1, ls="--")
     axes[0].set_ylabel("phase-averaged cost / open loop")
     axes[1].axhline(200.0, color="k", lw=1, ls="--")
     axes[1].set_yscale("log")
     axes[1].set_ylabel("worst-phase peak |u| [V]")
     for ax in axes:
-        ax.set_xticks(x + 0.4 - w / 2, [ds[0]["plants"][k]["label"] for k in pk],
-                      rotation=30, fontsize=8)
-        ax.grid(True, axis="y", alpha=0.3)
-    axes[0].legend(fontsize=7)
+        ax.set_xticks(x, [ds[0]["plants"][k]["label"] for k in pk], rotation=30, fontsize=8)
+        ax.grid(True, alpha=0.3)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=8)
     fig.suptitle("gain designed at nominal, closed around the perturbed beam "
-                 "(bars: full order; ticks: 3-mode model)")
-    fig.tight_layout()
+                 "(filled: full order; open: 3-mode model)")
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -547,7 +623,8 @@ def report_markdown(res: dict) -> str:
     parts = [
         "# Robustness of the answer (issue 15)",
         "",
-        f"`{meta['command']}` - {meta['seconds']:.0f} s wall on {meta['cpus']} CPU cores, "
+        f"`{meta['command']}` - {meta['seconds']:.0f} s wall ({meta['cpu_seconds']:.0f} s CPU "
+        f"of this process) on {meta['cpus']} CPU cores, "
         f"load average at the end {meta['load_end']} (start {meta['load_start']}); "
         "shared machine, so times are inflated.",
         "",
@@ -585,8 +662,8 @@ def report_markdown(res: dict) -> str:
     return "\n".join(parts)
 
 
-def run(out: Path, *, quick: bool = False, log=print) -> dict:
-    t_start = time.perf_counter()
+def run(out: Path, *, quick: bool = False, answer: Path | None = None, log=print) -> dict:
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     load_start = _load()
     enable_compilation_cache()
     base = default_config()
@@ -594,15 +671,18 @@ def run(out: Path, *, quick: bool = False, log=print) -> dict:
     perts = PERTURBATIONS[:2] if quick else PERTURBATIONS
     phases = 32 if quick else PHASES_CERTIFY
     res = {}
-    res["designs"], pieces = part_designs(base, designs, perts, phases, log)
+    res["designs"], pieces = part_designs(base, designs, perts, phases, log, answer=answer)
     if "a" not in pieces:
         raise RuntimeError("design (a) failed; nothing more to measure")
-    res["phase"] = part_phase(pieces["a"], 32 if quick else 256, log)
+    res["phase"] = part_phase(pieces["a"], 32 if quick else 256, log,
+                              extra=pieces.get("a_opt"))
     res["modes"] = part_modes(pieces["a"], (3, 4) if quick else (3, 4, 5, 6), phases, log)
-    res["timing"] = part_timing(pieces["a"], 3 if quick else 20, 0 if quick else 8, log)
+    res["timing"] = part_timing(pieces["a"], 3 if quick else 30, 0 if quick else 8, log)
     res["meta"] = {"command": "python experiments/robustness.py" + (" --quick" if quick else "")
-                   + (f" --out {out}" if str(out) != "reports/robustness" else ""),
-                   "seconds": time.perf_counter() - t_start, "cpus": os.cpu_count(),
+                   + (f" --out {out}" if str(out) != "reports/robustness" else "")
+                   + (f" --answer {answer}" if answer is not None else ""),
+                   "seconds": time.perf_counter() - t_start,
+                   "cpu_seconds": time.process_time() - cpu_start, "cpus": os.cpu_count(),
                    "load_start": load_start, "load_end": _load(), "phases": phases,
                    "quick": quick, "tau_default_answer_s": TAU_DEFAULT_ANSWER,
                    "jax": jax.__version__}
@@ -622,8 +702,12 @@ def main(argv=None) -> int:
                     help="output folder (default reports/robustness)")
     ap.add_argument("--quick", action="store_true",
                     help="design (a) only, one perturbation, 32 phases (smoke test)")
+    ap.add_argument("--answer", type=Path, default=None,
+                    help="optimize.json of a jbeam optimize run: also its own gain of (a)")
     args = ap.parse_args(argv)
-    run(args.out, quick=args.quick, log=lambda s: print(s, flush=True))
+    if args.answer is not None and not args.answer.is_file():
+        ap.error(f"--answer {args.answer}: no such file (an optimize.json is expected)")
+    run(args.out, quick=args.quick, answer=args.answer, log=lambda s: print(s, flush=True))
     return 0
 
 
