@@ -5,7 +5,9 @@ Written for the benchmark, straightforward and vectorised where NumPy makes that
 closed form per mode (tau, Delta and the Gauss nodes of a sub-interval) -> Gamma_N -> G by
 eigenstructure assignment on the placed modes -> regularised least-norm K (QR) -> the
 design loss (tip and control energy through scipy.linalg.solve_discrete_lyapunov,
-voltage penalty, overlap, stability barrier). It follows jbeam.design.objective.design_loss
+voltage penalty, overlap, stability barrier; with ``timing = "any"`` the phase-averaged
+cost of SPEC 16 by Van Loan's ``expm`` and ``solve_continuous_lyapunov``, the voltage
+over the arrival phases - ideal impulse, current amplifier only). It follows jbeam.design.objective.design_loss
 (the loss rewritten with Gauss-Legendre tip quadrature, J_ref / t_ref normalisation and
 designed / placed mode sets) term by term, including its smooth spectral-radius bound;
 the exact max |eig| is reported as ``rho_exact``.
@@ -118,7 +120,7 @@ def _softplus(x):
     return np.logaddexp(0.0, x)
 
 
-def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
+def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed, gain=None):
     """The loss terms of one design (dict), as jbeam.design.objective.design_loss.
 
     Args:
@@ -130,6 +132,8 @@ def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
         designed, placed: 0-based mode indices (``jbeam.design.objective.default_space``);
             placed modes that are not designed keep their open-loop pole, modes that are
             not placed get zero rows of G.
+        gain: (N m, p) a gain K to use instead of the least-norm surrogate (e.g. the
+            LMI's).
     """
     frac, ratio = np.asarray(frac, float), np.asarray(ratio, float)
     n_el, L = beam["n_el"], beam["L"]
@@ -220,6 +224,8 @@ def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
     baug = np.vstack([Gg, np.zeros((Gt.shape[1], Gg.shape[1]))])
     Qa, Ra = np.linalg.qr(Aaug)
     Kg = sl.solve_triangular(Ra, Qa.T @ baug, lower=False) * (g / gn)
+    if gain is not None:
+        Kg = np.asarray(gain, dtype=float)
     # closed loop; per-period costs with a Gauss-Legendre rule on every sub-interval
     Mcl = Phi_tau + GN @ Kg @ C
     rho = _smooth_spectral_radius(Mcl)
@@ -240,11 +246,25 @@ def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
     M_safe = Mcl if stable else 0.5 * Mcl / rho
     Ptip = sl.solve_discrete_lyapunov(M_safe.T, W)
     Pu = sl.solve_discrete_lyapunov(M_safe.T, Wu)
-    J_tip, J_u = x0 @ Ptip @ x0, x0 @ Pu @ x0
-    xs = [x0]
+    if w.get("timing", "sample") == "any":
+        # the tap lands uniformly over the output period (SPEC 16): Van Loan integrals
+        # by scipy's expm, the open-loop Gramian by scipy's continuous Lyapunov solver
+        n2 = 2 * r
+        A = np.block([[np.zeros((r, r)), np.eye(r)], [-np.diag(om**2), -np.diag(c)]])
+        W_o = sl.solve_continuous_lyapunov(A.T, -np.outer(Ctip, Ctip))
+        F = sl.expm(np.block([[-A, np.outer(x0, x0)], [np.zeros((n2, n2)), A.T]]) * tau)
+        Xbar = F[n2:, n2:].T @ F[:n2, n2:] / tau
+        J_tip = x0 @ W_o @ x0 + np.sum((Ptip - W_o) * Xbar)
+        J_u = np.sum(Pu * Xbar)
+        starts = [sl.expm(A * (j * tau / w["phases"])) @ x0 for j in range(w["phases"])]
+    else:
+        J_tip, J_u = x0 @ Ptip @ x0, x0 @ Pu @ x0
+        starts = [x0]
+    X = np.stack(starts).T                                       # (n, phases)
+    xs = [X]
     for _ in range(w["voltage_periods"] - 1):
         xs.append(Mcl @ xs[-1])
-    u = np.stack([Kl @ (C @ x) for x in xs])
+    u = np.stack([np.einsum("lmp,pk->klm", Kl, C @ x) for x in xs])
     V_lim = w["V"]
     volt = np.sum(np.maximum(np.abs(u) / (w["margin"] * V_lim) - 1, 0) ** 2)
     allc = np.concatenate([act, sen])
@@ -257,7 +277,8 @@ def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed):
              "effort": w["effort"] * J_u / (V_lim**2 * w["effort_time"]),
              "voltage": w["voltage"] * volt, "overlap": w["overlap"] * overlap,
              "barrier": w["rho_weight"] * barrier, "rho": rho,
-             "rho_exact": float(np.max(np.abs(np.linalg.eigvals(Mcl))))}
+             "rho_exact": float(np.max(np.abs(np.linalg.eigvals(Mcl)))),
+             "peak_u": float(np.max(np.abs(u)))}
     terms["quadratic"] = terms["tip"] + terms["effort"]
     terms["loss"] = (terms["quadratic"] + terms["voltage"] + terms["overlap"]
                      + terms["barrier"] if stable
@@ -293,4 +314,4 @@ def weights_dict(w):
             "rho_weight": f(w.rho_weight), "rho_max": f(w.rho_max),
             "rho_sharpness": f(w.rho_sharpness), "tip_ref": f(w.tip_reference),
             "quadrature": int(w.quadrature), "voltage_periods": int(w.voltage_periods),
-            "mu": f(w.mu)}
+            "mu": f(w.mu), "timing": w.timing, "phases": int(w.phases)}

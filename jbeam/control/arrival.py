@@ -32,12 +32,13 @@ The tap of duration ``T > 0`` is ``f(t) = (pi r0 / 2T) sin(pi t / T)`` on ``[0, 
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jbeam.control.discretise import _modal_blocks_to_state, modal_transition
 
-__all__ = ["modal_lyapunov", "tap_state", "open_loop_gramian", "arrival_covariance",
+__all__ = ["modal_lyapunov", "discrete_lyapunov_doubling", "tap_state", "open_loop_gramian", "arrival_covariance",
            "phase_grid", "arrival_states", "PHASES_GRADIENT", "PHASES_CERTIFY"]
 
 #: arrival phases of the voltage limit on the gradient path (theta = 0 included)
@@ -63,13 +64,19 @@ def _from_blocks(Xb):
     return Xb.transpose(2, 0, 3, 1).reshape(2 * r, 2 * r)
 
 
+def _mm2(A, B):
+    """Batched 2 x 2 products as a broadcast sum (fuses under vmap; no dot call)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
 def modal_lyapunov(omega, zeta, R, *, transpose: bool = False):
     """X with ``A X + X A^T = R`` (or ``A^T X + X A = R`` with ``transpose``) for the
     modal ``A = [[0, I], [-diag(omega^2), -diag(2 zeta omega)]]`` (traceable).
 
-    Solved per pair of modes (i, j): a 4 x 4 system in the state scaled by
-    ``(omega, 1)``, so it is well conditioned for any omega and exact for any damped
-    modes (zeta > 0). ``R``: (2r, 2r) [state units^2 / s]; returns (2r, 2r).
+    Solved per pair of modes (i, j): a 2 x 2 Sylvester equation in the state scaled by
+    ``(omega, 1)``, in closed form (Cayley-Hamilton; elementwise, no LAPACK call), so it
+    is well conditioned for any omega and exact for any damped modes (zeta > 0).
+    ``R``: (2r, 2r) [state units^2 / s]; returns (2r, 2r).
     """
     r = omega.shape[0]
     s = jnp.concatenate([omega, jnp.ones_like(omega)])          # xs = S x
@@ -81,17 +88,46 @@ def modal_lyapunov(omega, zeta, R, *, transpose: bool = False):
     else:
         Rs = s[:, None] * R * s[None, :]                          # Xs = S X S
     Rb = _to_blocks(Rs, r)                                         # (r, r, 2, 2)
+    # A_i X_ij + X_ij B_j = R_ij with B_j = A_j^T, per pair in closed form (no LAPACK
+    # call: elementwise 2 x 2 algebra, fused across a vmapped batch). Cayley-Hamilton on
+    # B_j (p(s) = s^2 - t s + d, p(B_j) = 0) gives p(-A_i) X = A_i R - R B_j + t R, and
+    # p(-A_i) = A_i^2 + t A_i + d I is 2 x 2 (det = prod (lambda_i + mu_j) != 0 for
+    # damped modes)
+    Ai = Ab[:, None]                                               # (r, 1, 2, 2)
+    Bj = jnp.swapaxes(Ab, -1, -2)[None]                            # (1, r, 2, 2)
+    t = (Ab[:, 0, 0] + Ab[:, 1, 1])[None, :, None, None]
+    d = (Ab[:, 0, 0] * Ab[:, 1, 1] - Ab[:, 0, 1] * Ab[:, 1, 0])[None, :, None, None]
+    rhs = _mm2(Ai, Rb) - _mm2(Rb, Bj) + t * Rb
     eye = jnp.eye(2, dtype=omega.dtype)
-    # A_i X_ij + X_ij A_j^T = R_ij, column-major vec: (I kron A_i + A_j kron I) vec X
-    L = (jnp.einsum("ab,icd->iacbd", eye, Ab)[:, None]
-         + jnp.einsum("jab,cd->jacbd", Ab, eye)[None, :])        # (r, r, 2, 2, 2, 2)
-    L = L.reshape(r, r, 4, 4)
-    rhs = jnp.swapaxes(Rb, -1, -2).reshape(r, r, 4)               # column-major vec
-    x = jnp.linalg.solve(L, rhs[..., None])[..., 0]
-    Xs = _from_blocks(jnp.swapaxes(x.reshape(r, r, 2, 2), -1, -2))
+    Q = _mm2(Ai, Ai) + t * Ai + d * eye                            # (r, r, 2, 2)
+    det = Q[..., 0, 0] * Q[..., 1, 1] - Q[..., 0, 1] * Q[..., 1, 0]
+    Qinv = jnp.stack([jnp.stack([Q[..., 1, 1], -Q[..., 0, 1]], -1),
+                      jnp.stack([-Q[..., 1, 0], Q[..., 0, 0]], -1)], -2) / det[..., None, None]
+    Xs = _from_blocks(_mm2(Qinv, rhs))
     if transpose:
         return s[:, None] * Xs * s[None, :]
     return Xs / s[:, None] / s[None, :]
+
+
+def discrete_lyapunov_doubling(M, W, steps: int = 24):
+    """P with ``P = M^T P M + W`` by Smith's doubling (traceable; needs rho(M) < 1).
+
+    ``P_{s+1} = P_s + A_s^T P_s A_s``, ``A_{s+1} = A_s A_s`` sums the first ``2^steps``
+    periods ``sum_k (M^k)^T W M^k`` with matmuls only (no factorisation: a vmapped
+    batch is plain batched matmuls) and, for PSD W, every added term is PSD (no
+    cancellation). The truncation is ``(M^(2^steps))^T P M^(2^steps)``: negligible when
+    ``rho(M)^(2^steps)`` is (24 steps: 1.7e7 periods). ``W`` may be (n, n) or a stack
+    (k, n, n).
+    """
+    Mt = jnp.swapaxes(M, -1, -2)
+
+    def step(_, carry):
+        P, A, At = carry
+        P = P + At @ P @ A
+        return P, A @ A, At @ At
+
+    P, _, _ = jax.lax.fori_loop(0, steps, step, (W, M, Mt))
+    return P
 
 
 def tap_state(omega, zeta, E, r0, duration=0.0):

@@ -85,6 +85,11 @@ GAIN_ROUTES = ("optimal", "lmi", "surrogate")
 FULL_ORDER_MAX_ELEMENTS = 64
 
 
+#: chunk size of the optimal-gain route in :func:`run_sweep` (~0.1-0.4 s per design on
+#: a 2-core CPU: the progress bar moves every chunk; the per-chunk overhead is nil)
+OPTIMAL_CHUNK = 64
+
+
 def _route(base: Config, gain: str | None) -> str:
     gain = base.control.gain if gain is None else gain
     if gain not in GAIN_ROUTES:
@@ -708,6 +713,8 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     gain = _route(base, gain)
     params = random_designs(base, n_designs, seed, space=space)
     mesh = _mesh()
+    if gain == "optimal" and evaluator is None:
+        chunk_size = min(chunk_size, OPTIMAL_CHUNK)        # the bar moves every chunk
     size = _chunk_size(n_designs, chunk_size, mesh)
     show = progress and jax.process_index() == 0
     stage_s = {}

@@ -1,0 +1,305 @@
+"""Issue 18: sweep throughput on the phase-averaged cost, every gain route, against NumPy.
+
+The paper's beam with the tap landing at any instant of the output period
+(``[disturbance] timing = "any"``: the phase-averaged cost of SPEC §16 and the voltage
+over 32 arrival phases; ideal impulse, current amplifier - what the NumPy reference
+implements). Sections, each printed as a table:
+
+1. **surrogate route** (least-norm ``Gamma_N K = G``: the paper's gradient path, the work
+   the earlier 4 590 designs/s figure measured, now on the phase-averaged cost): designs/s
+   at each batch size against the plain NumPy/SciPy loop of the same work
+   (``numpy_reference.py``: ``scipy.linalg.eigh``, ``solve_discrete_lyapunov``, Van Loan
+   ``expm``, ``solve_continuous_lyapunov``), ratio, largest relative loss difference,
+   compile time, XLA's memory per design.
+2. **deployed routes** (``jbeam.search.sweep``): ``lmi`` - the POF LMI per design (cvxpy,
+   host) then the batched cost, against the NumPy loop of the same cost with the same K;
+   ``optimal`` - K optimized on the cost per design by the batched L-BFGS
+   (``solve_gain_traced``: 3 penalty stages x 60 iterations, each one value_and_grad
+   and 8 line-search trials). No NumPy loop of the optimal route: a SciPy optimizer per
+   design on the NumPy cost needs finite-difference gradients (40 gains) - not run.
+3. value_and_grad / forward at one batch: the surrogate loss, and the loss at a held K
+   (the optimizer's envelope gradient).
+4. growth with n_el (surrogate route), per design, against NumPy at a few sizes.
+5. the cost at a held K, stage by stage (the body of the L-BFGS loop).
+
+    python benchmarks/sweep_phase_averaged.py [--sizes 1 64 1024 16384] [--numpy-max 1024]
+        [--deployed 64] [--grad-batch 1024] [--n-el 8 32 128 512] [--sections 1 2 3 4 5]
+"""
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from numpy_reference import beam_dict, design_loss, weights_dict  # noqa: E402
+
+from jbeam.config import paper_config  # noqa: E402
+from jbeam.design.objective import calibrated_weights, decode, default_space  # noqa: E402
+from jbeam.search.sweep import (  # noqa: E402
+    VMAP_BLOCK,
+    batch_evaluator,
+    evaluate_designs,
+    lmi_gains,
+    needs_blocks,
+    random_designs,
+)
+
+
+def problem(n_el: int = 8):
+    base = paper_config()
+    base = dataclasses.replace(base, disturbance_timing="any",
+                               beam=dataclasses.replace(base.beam, n_elements=n_el))
+    assert base.disturbance_duration == 0 and base.sensor_amplifier == "current"
+    w = calibrated_weights(base)
+    return base, w, default_space(base)
+
+
+def physical(P, base, space):
+    def one(p):
+        patches, tau, frac, ratio = decode(p, base, space)
+        return {"act": patches.actuator_centres, "sen": patches.sensor_centres,
+                "tau": tau, "frac": frac, "ratio": ratio}
+
+    return {k: np.asarray(v) for k, v in jax.vmap(one)(P).items()}
+
+
+def numpy_loop(P, base, w, space, K=None):
+    ph, bd, wd = physical(P, base, space), beam_dict(base), weights_dict(w)
+    N = int(base.control.N)
+    n = ph["tau"].shape[0]
+    t0 = time.perf_counter()
+    out = [design_loss(bd, ph["act"][i], ph["sen"][i], ph["frac"][i], ph["ratio"][i],
+                       float(ph["tau"][i]), N, wd, space.designed, space.placed,
+                       gain=None if K is None else K[i]) for i in range(n)]
+    return time.perf_counter() - t0, np.array([o["loss"] for o in out])
+
+
+def compiled(base, w, space, gain, first):
+    t0 = time.perf_counter()
+    c = batch_evaluator(base, w, space=space, gain=gain).lower(first).compile()
+    t_c = time.perf_counter() - t0
+    try:
+        m = c.memory_analysis()
+        mem = m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes
+    except Exception:  # not every backend reports it
+        mem = float("nan")
+    return c, t_c, mem
+
+
+def rate(run, n, min_s=2.0):
+    run()                                                     # warm-up
+    reps, t = 0, 0.0
+    while t < min_s or reps < 1:
+        t0 = time.perf_counter()
+        run()
+        t += time.perf_counter() - t0
+        reps += 1
+    return n * reps / t
+
+
+def rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    ok = np.isfinite(b) & (np.abs(b) > 0)
+    return float(np.max(np.abs(a[ok] - b[ok]) / np.abs(b[ok]))) if ok.any() else float("nan")
+
+
+def section_surrogate(args):
+    base, w, space = problem()
+    print("\n1. surrogate route, phase-averaged cost (paper's beam, n_el = 8)")
+    print(f"{'batch':>6} {'compile [s]':>11} {'jbeam [1/s]':>12} {'numpy [1/s]':>12} "
+          f"{'ratio':>7} {'max rel diff':>13} {'KiB/design':>11}")
+    for n in args.sizes:
+        P = random_designs(base, n, seed=n, space=space)
+        chunk = min(n, 1024)
+        c, t_c, mem = compiled(base, w, space, "surrogate",
+                               jax.tree_util.tree_map(lambda a: a[:chunk], P))
+        ev = lambda: evaluate_designs(P, base, w, chunk_size=chunk, evaluator=c,
+                                      space=space, gain="surrogate")
+        r_j = rate(ev, n)
+        if n <= args.numpy_max:
+            t_np, ref = numpy_loop(P, base, w, space)
+            r_n = n / t_np
+            diff = rel(ev()["loss"], ref)
+            txt = f"{r_n:12.1f} {r_j / r_n:7.1f} {diff:13.2e}"
+        else:
+            txt = f"{'-':>12} {'-':>7} {'-':>13}"
+        print(f"{n:>6} {t_c:11.1f} {r_j:12.1f} {txt} {mem / chunk / 1024:11.1f}", flush=True)
+
+
+def section_deployed(args):
+    base, w, space = problem()
+    n = args.deployed
+    P = random_designs(base, n, seed=11, space=space)
+    print(f"\n2. deployed gain routes, batch {n} (phase-averaged cost)")
+    t0 = time.perf_counter()
+    K, why = lmi_gains(P, base, space)
+    t_lmi = time.perf_counter() - t0
+    c, t_c, mem = compiled(base, w, space, "lmi",
+                           (P, jnp.asarray(np.nan_to_num(K))))
+    ev = lambda: evaluate_designs(P, base, w, chunk_size=n, evaluator=c, space=space,
+                                  gain="lmi", K=K)
+    r_cost = rate(ev, n)
+    ok = np.array([y is None for y in why])
+    t_np, ref = numpy_loop(jax.tree_util.tree_map(lambda a: a[ok], P), base, w, space,
+                           K=K[ok][:, :int(base.control.N) * 2])
+    diff = rel(ev()["loss"][ok], ref)
+    print(f"lmi: LMI stage {n / t_lmi:.2f} designs/s ({ok.sum()} of {n} designed); "
+          f"batched cost {r_cost:.0f} designs/s (compile {t_c:.1f} s, "
+          f"{mem / n / 1024:.1f} KiB/design) vs NumPy cost loop {ok.sum() / t_np:.1f}/s "
+          f"(ratio {r_cost / (ok.sum() / t_np):.1f}, max rel diff {diff:.2e}); whole "
+          f"route {n / (t_lmi + n / r_cost):.2f} designs/s", flush=True)
+    block = min(n, 64)
+    c, t_c, mem = compiled(base, w, space, "optimal",
+                           jax.tree_util.tree_map(lambda a: a[:block], P))
+    ev = lambda: evaluate_designs(P, base, w, chunk_size=block, evaluator=c, space=space,
+                                  gain="optimal")
+    t0 = time.perf_counter()
+    out = ev()
+    r_opt = n / (time.perf_counter() - t0)
+    print(f"optimal: {r_opt:.2f} designs/s (compile {t_c:.1f} s, {mem / block / 1024:.1f} "
+          f"KiB/design); median cost {np.median(out['cost']):.3f} (K = 0: 1), "
+          f"{np.mean(out['peak_u'] <= float(base.voltage_limit)):.0%} within the limit",
+          flush=True)
+
+
+def section_grad(args):
+    from jbeam.design.objective import design_loss as jl
+
+    base, w, space = problem()
+    n = args.grad_batch
+    P = random_designs(base, n, seed=1, space=space)
+    block = VMAP_BLOCK if needs_blocks() else None
+    K = jnp.asarray(np.random.default_rng(0).standard_normal((n, space.n_max * 2, 2)) * 1e2)
+    print(f"\n3. value_and_grad / forward at batch {n}")
+    for name, fn, args_ in (
+            ("surrogate", lambda b: jnp.sum(jax.lax.map(
+                lambda p: jl(p, base, w, space=space)[0], b, batch_size=block)), (P,)),
+            ("held K", lambda b: jnp.sum(jax.lax.map(
+                lambda pk: jl(pk[0], base, w, space=space, K=pk[1])[0], b,
+                batch_size=block)), ((P, K),))):
+        res = {}
+        for kind, g in (("forward", jax.jit(fn)), ("value_and_grad",
+                                                   jax.jit(jax.value_and_grad(fn)))):
+            t0 = time.perf_counter()
+            cg = g.lower(*args_).compile()
+            t_c = time.perf_counter() - t0
+            res[kind] = (t_c, rate(lambda: jax.block_until_ready(cg(*args_)), n))
+        (cf, rf), (cg_, rg) = res["forward"], res["value_and_grad"]
+        print(f"{name}: forward {rf:.0f} designs/s (compile {cf:.1f} s), value_and_grad "
+              f"{rg:.0f} designs/s (compile {cg_:.1f} s): ratio {rf / rg:.2f}", flush=True)
+
+
+def section_growth(args):
+    print("\n4. growth with n_el (surrogate route, phase-averaged cost), batch 64")
+    print(f"{'n_el':>5} {'jbeam [us/design]':>18} {'numpy [us/design]':>18} {'ratio':>7}"
+          f" {'compile [s]':>11}")
+    for n_el in args.n_el:
+        base, w, space = problem(n_el)
+        n = 64
+        P = random_designs(base, n, seed=2, space=space)
+        c, t_c, _ = compiled(base, w, space, "surrogate", P)
+        ev = lambda: evaluate_designs(P, base, w, chunk_size=n, evaluator=c, space=space,
+                                      gain="surrogate")
+        us = 1e6 / rate(ev, n)
+        k = 4 if n_el >= 256 else 16
+        t_np, _ = numpy_loop(jax.tree_util.tree_map(lambda a: a[:k], P), base, w, space)
+        us_np = 1e6 * t_np / k
+        print(f"{n_el:>5} {us:18.1f} {us_np:18.1f} {us_np / us:7.1f} {t_c:11.1f}",
+              flush=True)
+
+
+def section_stages(args):
+    from jbeam.control.arrival import discrete_lyapunov_doubling
+    from jbeam.control.discretise import modal_sampled_systems
+    from jbeam.design.objective import (arrival_cost, closed_loop_loss, held_voltages,
+                                        lyapunov_sum, period_cost, smooth_spectral_radius,
+                                        tap_starts)
+    from jbeam.model.statespace import build_state_space
+
+    base, w, space = problem()
+    B = 256
+    P = random_designs(base, B, seed=5, space=space)
+    N = jnp.asarray(int(base.control.N))
+
+    def models(p):
+        patches, tau, _, _ = decode(p, base, space)
+        cfg = dataclasses.replace(base, patches=patches,
+                                  control=dataclasses.replace(base.control, tau=tau))
+        ss = build_state_space(cfg)
+        r = ss.omega.shape[0]
+        return ss, modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N,
+                                         n_max=space.n_max)
+
+    ss, sy = jax.jit(jax.vmap(models))(P)
+    K = jnp.asarray(np.random.default_rng(1).standard_normal((B, space.n_max * 2, 2)) * 1e2)
+
+    def loop(ss, sy, K):
+        return sy.Phi_tau + sy.Gamma_N @ K @ ss.C
+
+    def volts_powers(ss, M, K, starts, periods):
+        """The held voltages with M^k applied by doubling (5 products for 24 periods)."""
+        m, p = ss.B.shape[1], ss.C.shape[0]
+        X, A = starts[None], M.T                                 # (1, s, n)
+        while X.shape[0] < periods:
+            X = jnp.concatenate([X, X @ A])
+            A = A @ A
+        KC = jnp.einsum("lmp,pn->lmn", K.reshape(-1, m, p), ss.C)
+        return jnp.einsum("lmn,ksn->kslm", KC, X[:periods])
+
+    stages = {
+        "whole cost (closed_loop_loss)":
+            lambda ss, sy, K: closed_loop_loss(ss, sy, K, w, None, None, N)[0],
+        "  smooth spectral radius": lambda ss, sy, K: smooth_spectral_radius(loop(ss, sy, K)),
+        "  period cost (W_tip, W_u)":
+            lambda ss, sy, K: sum(jnp.sum(a) for a in period_cost(ss, sy, K, w, N)),
+        "  Lyapunov, Kronecker solve": lambda ss, sy, K: jnp.sum(lyapunov_sum(
+            0.5 * loop(ss, sy, K) / smooth_spectral_radius(loop(ss, sy, K)),
+            jnp.stack([jnp.eye(6), jnp.eye(6)]))),
+        "  Lyapunov, doubling (24)": lambda ss, sy, K: jnp.sum(discrete_lyapunov_doubling(
+            0.5 * loop(ss, sy, K) / smooth_spectral_radius(loop(ss, sy, K)),
+            jnp.stack([jnp.eye(6), jnp.eye(6)]))),
+        "  arrival terms (K-independent)": lambda ss, sy, K: sum(
+            jnp.sum(a) for a in arrival_cost(ss, sy.tau, jnp.eye(6), jnp.eye(6), w)),
+        "  held voltages, chain of 24": lambda ss, sy, K: jnp.sum(held_voltages(
+            ss, loop(ss, sy, K), K, tap_starts(ss, sy.tau, w), w.voltage_periods) ** 2),
+        "  held voltages, by doubling": lambda ss, sy, K: jnp.sum(volts_powers(
+            ss, loop(ss, sy, K), K, tap_starts(ss, sy.tau, w), w.voltage_periods) ** 2),
+    }
+    print(f"\n5. the cost at a held K, stage by stage (batch {B}, us per design)")
+    print(f"{'stage':>34} {'forward':>9} {'value_and_grad':>15}")
+    for name, f in stages.items():
+        res = []
+        for g in (jax.vmap(f), jax.vmap(jax.value_and_grad(f, argnums=2))):
+            c = jax.jit(g).lower(ss, sy, K).compile()
+            res.append(1e6 / rate(lambda: jax.block_until_ready(c(ss, sy, K)), B, 1.0))
+        print(f"{name:>34} {res[0]:9.1f} {res[1]:15.1f}", flush=True)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384])
+    ap.add_argument("--numpy-max", type=int, default=1024)
+    ap.add_argument("--deployed", type=int, default=64)
+    ap.add_argument("--grad-batch", type=int, default=1024)
+    ap.add_argument("--n-el", type=int, nargs="+", default=[8, 32, 128, 512])
+    ap.add_argument("--sections", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    args = ap.parse_args(argv)
+    print(f"devices: {jax.devices()}; load average {os.getloadavg()}")
+    for s in args.sections:
+        {1: section_surrogate, 2: section_deployed, 3: section_grad, 4: section_growth,
+         5: section_stages}[s](args)
+    print(f"\nload average at the end {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
