@@ -6,8 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["plot_open_vs_injection", "plot_pof_response", "plot_history", "plot_layout",
-           "plot_time_response", "plot_frequency_response", "plot_pole_map",
+__all__ = ["plot_layout", "plot_time_response", "plot_frequency_response", "plot_pole_map",
            "design_figures", "length_scale", "voltage_scale"]
 
 #: one colour and line style per case, the same in every figure
@@ -52,53 +51,6 @@ def _save(fig, path: Path, title: str | None = None) -> Path:
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
-
-
-def plot_open_vs_injection(trajs: dict, title: str, path: Path) -> Path:
-    """Sensor outputs y1, y2: open loop against closed loop with G (paper Figs 3-4)."""
-    plt = _plt()
-    p = np.asarray(trajs["open"].y).shape[1]
-    fig, axes = plt.subplots(p, 1, figsize=(7, 2.4 * p), sharex=True, squeeze=False)
-    for i, ax in enumerate(axes[:, 0]):
-        ax.plot(trajs["open"].t, trajs["open"].y[:, i], lw=0.8, label="open loop")
-        ax.plot(trajs["G"].t, trajs["G"].y[:, i], lw=1.2, label="closed loop, G (at k tau)")
-        ax.set_ylabel(f"y{i + 1} [V]")
-        ax.grid(alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("time [s]")
-    return _save(fig, path, title)
-
-
-def plot_pof_response(traj, title: str, path: Path) -> Path:
-    """Closed loop with the POF gain K: sensor outputs and control efforts (Figs 5-6)."""
-    plt = _plt()
-    y, u = np.asarray(traj.y), np.asarray(traj.u)
-    rows = y.shape[1] + u.shape[1]
-    fig, axes = plt.subplots(rows, 1, figsize=(7, 2.0 * rows), sharex=True, squeeze=False)
-    for i in range(y.shape[1]):
-        axes[i, 0].plot(traj.t, y[:, i], lw=0.8, color="C1")
-        axes[i, 0].set_ylabel(f"y{i + 1} [V]")
-    for j in range(u.shape[1]):
-        ax = axes[y.shape[1] + j, 0]
-        ax.plot(traj.t, u[:, j], lw=0.8, color="C2", drawstyle="steps-post")
-        ax.set_ylabel(f"u{j + 1} [V]")
-    for ax in axes[:, 0]:
-        ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("time [s]")
-    return _save(fig, path, title)
-
-
-def plot_history(history: dict, path: Path) -> Path:
-    """Optimizer history: loss per step (log scale), one curve per stage."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for label, losses in history.items():
-        ax.semilogy(np.arange(len(losses)), losses, label=label)
-    ax.set_xlabel("step")
-    ax.set_ylabel("design loss [-]")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    return _save(fig, path)
 
 
 def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
