@@ -44,6 +44,7 @@ under ``--out`` (default ``reports/robustness``) and prints the tables. Determin
 second run skips most compilation.
 
     python experiments/robustness.py [--out DIR] [--answer optimize.json] [--quick]
+    python experiments/robustness.py --replot [--out DIR]      # report from the JSON
 
 ``--answer``: also the optimizer's own gain of design (a), read from the
 ``optimize.json`` of a ``jbeam optimize`` run (certification from K = 0 here finds a
@@ -545,8 +546,9 @@ def plot_phase(phase: dict, path: Path) -> None:
     for ax, logx in zip(axes, (False, True)):
         sel = th > 0 if logx else np.ones_like(th, bool)
         for key, c in phase["cases"].items():
+            wide = {"lw": 4, "alpha": 0.35, "zorder": 1} if key == "chain_optimizer" else {}
             ax.plot(th[sel], np.asarray(c["full_order_V"])[sel], color=styles.get(key),
-                    label=c["label"])
+                    label=c["label"], **wide)
             ax.plot(th[sel], np.asarray(c["reduced_V"])[sel], color=styles.get(key), ls=":")
         ax.axhline(phase["voltage_limit_V"], color="k", ls="--", lw=1,
                    label=f"limit {phase['voltage_limit_V']:g} V")
@@ -688,12 +690,17 @@ def run(out: Path, *, quick: bool = False, answer: Path | None = None, log=print
                    "jax": jax.__version__}
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(_clean(res), indent=1, allow_nan=False))
+    write_report(res, out, log)
+    return res
+
+
+def write_report(res: dict, out: Path, log=print) -> None:
+    """The figures and report.md from the results (``--replot``: from robustness.json)."""
     plot_phase(res["phase"], out / "phase_peak.png")
     plot_designs(res["designs"], out / "robustness.png")
     md = report_markdown(res)
     (out / "report.md").write_text(md)
     log(md)
-    return res
 
 
 def main(argv=None) -> int:
@@ -704,7 +711,15 @@ def main(argv=None) -> int:
                     help="design (a) only, one perturbation, 32 phases (smoke test)")
     ap.add_argument("--answer", type=Path, default=None,
                     help="optimize.json of a jbeam optimize run: also its own gain of (a)")
+    ap.add_argument("--replot", action="store_true",
+                    help="only rewrite report.md and the figures from OUT/robustness.json")
     args = ap.parse_args(argv)
+    if args.replot:
+        path = args.out / "robustness.json"
+        if not path.is_file():
+            ap.error(f"--replot: {path} does not exist (run the experiment first)")
+        write_report(json.loads(path.read_text()), args.out)
+        return 0
     if args.answer is not None and not args.answer.is_file():
         ap.error(f"--answer {args.answer}: no such file (an optimize.json is expected)")
     run(args.out, quick=args.quick, answer=args.answer, log=lambda s: print(s, flush=True))

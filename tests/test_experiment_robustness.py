@@ -37,7 +37,7 @@ def rob():
 def setup(rob):
     """Design (a)'s configuration, its 3-mode model and a small stabilising gain."""
     from jbeam.config import default_config
-    from jbeam.design.objective import calibrated_weights
+    from jbeam.design.objective import LossWeights
 
     cfg = rob.design_config(default_config(), (1, 2), (3, 6), rob.TAU_DEFAULT_ANSWER, 10,
                             "optimal")
@@ -50,8 +50,11 @@ def setup(rob):
     # signal half a period later (a unit of K puts roughly the limit on an actuator)
     c = 200.0 / np.abs(C @ sl.expm(A * tau / 2) @ x_d).max()
     K = 0.3 * c * np.random.default_rng(0).standard_normal((N * m, p))
+    # an impulse tap landing at any time; J_ref an arbitrary fixed scale (not the code's)
+    weights = LossWeights(r0=float(cfg.disturbance_impulse), voltage_limit=200.0,
+                          tip_reference=5e-12, timing="any", tap_duration=0.0)
     return {"cfg": cfg, "ss": ss, "A": A, "B": B, "C": C, "K": K, "tau": tau, "N": N,
-            "x_d": x_d, "weights": calibrated_weights(cfg)}
+            "x_d": x_d, "weights": weights}
 
 
 def _zoh(A, B, h):
@@ -123,10 +126,8 @@ def test_tip_energy_left_against_a_phase_average(rob, setup):
     average over arrival phases of the exact tip energy (Van Loan integrals of the
     held-input system per sub-interval, 600 periods), the open loop by SciPy's
     continuous Lyapunov solver. Impulse tap, so x_d = E r0 is independent of the code."""
-    import dataclasses
-
     s = setup
-    w = dataclasses.replace(s["weights"], tap_duration=0.0)
+    w = s["weights"]
     got = rob.loop_numbers(s["ss"], s["tau"], s["N"], s["K"], w, phases=8)
     A, B, C = s["A"], s["B"], s["C"]
     n, m = B.shape
