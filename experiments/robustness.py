@@ -212,6 +212,22 @@ def _median_time(f, *args, repeats: int) -> tuple[float, float, float]:
     return first, float(np.median(times)), float(np.min(times))
 
 
+def _git() -> str:
+    """The checkout's commit (and ``+dirty`` when tracked files differ), or n/a."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root,
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "n/a"
+    return (head or "n/a") + ("+dirty" if dirty else "")
+
+
 def _load() -> str:
     try:
         return " ".join(f"{x:.2f}" for x in os.getloadavg())
@@ -628,7 +644,8 @@ def report_markdown(res: dict) -> str:
         f"`{meta['command']}` - {meta['seconds']:.0f} s wall ({meta['cpu_seconds']:.0f} s CPU "
         f"of this process) on {meta['cpus']} CPU cores, "
         f"load average at the end {meta['load_end']} (start {meta['load_start']}); "
-        "shared machine, so times are inflated.",
+        "shared machine, so times are inflated. Checkout: "
+        f"{meta.get('commit', 'n/a')}.",
         "",
         "Tap: 1e-4 N s, 0.5 ms half sine, any arrival time; charge amplifiers; limit 200 V. "
         "'tip left' and 'cost' are the phase-averaged tip energy and cost (tip + effort) "
@@ -666,7 +683,7 @@ def report_markdown(res: dict) -> str:
 
 def run(out: Path, *, quick: bool = False, answer: Path | None = None, log=print) -> dict:
     t_start, cpu_start = time.perf_counter(), time.process_time()
-    load_start = _load()
+    load_start, commit = _load(), _git()
     enable_compilation_cache()
     base = default_config()
     designs = DESIGNS[:1] if quick else DESIGNS
@@ -687,7 +704,7 @@ def run(out: Path, *, quick: bool = False, answer: Path | None = None, log=print
                    "cpu_seconds": time.process_time() - cpu_start, "cpus": os.cpu_count(),
                    "load_start": load_start, "load_end": _load(), "phases": phases,
                    "quick": quick, "tau_default_answer_s": TAU_DEFAULT_ANSWER,
-                   "jax": jax.__version__}
+                   "jax": jax.__version__, "commit": commit}
     out.mkdir(parents=True, exist_ok=True)
     (out / "robustness.json").write_text(json.dumps(_clean(res), indent=1, allow_nan=False))
     write_report(res, out, log)
