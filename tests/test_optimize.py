@@ -254,3 +254,38 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
     M = plant["Phi_tau"] + plant["Gamma_N"] @ K @ plant["C"]
     rho = np.max(np.abs(np.linalg.eigvals(M)))
     assert abs(rho - ctl["certificate"]["rho_reduced"]) < 1e-9
+
+
+def test_voltage_limited_lqr_floor_fits_the_limit_and_sits_above_the_lqr_bound():
+    """The default problem at the best layout: the raised-weight LQR's worst-phase peak
+    is at the limit (a 5 % smaller weight exceeds it: the bisection is tight), its cost
+    lies above the unconstrained Riccati optimum, and at weight 1 its Lyapunov-evaluated
+    cost equals that optimum (SciPy's DARE against SciPy's Lyapunov solve)."""
+    from jbeam.config import Patches, default_config
+    from jbeam.design.certify import phase_peaks
+    from jbeam.design.references import _lqr_weights, voltage_limited_lqr_bound
+
+    cfg = default_config()
+    l = float(cfg.beam.length) / cfg.beam.n_elements
+    cfg = dataclasses.replace(cfg, patches=Patches(np.array([0.5, 1.5]) * l,
+                                                   np.array([2.5, 5.5]) * l, l, 0.0))
+    w = calibrated_weights(cfg)
+    ss = build_state_space(cfg)
+    vl = voltage_limited_lqr_bound(ss, 4e-3, 10, w, phases=16, bisections=12)
+    V = float(w.voltage_limit)
+    assert vl["scale"] > 1 and vl["peak_voltage_V"] <= V
+    assert vl["cost"] > vl["unlimited"] > 0
+    Phi, Gam, Q, S, R = _lqr_weights(ss, 4e-3, 10, w)
+    from jbeam.control.arrival import arrival_states, tap_state
+
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, float(w.r0), float(w.tap_duration))
+    starts = np.asarray(arrival_states(ss.omega, ss.zeta, x_d, 4e-3 / 10, 16))
+    c = vl["scale"] / 1.05
+    P = sl.solve_discrete_are(Phi, Gam, Q, c * R, s=S)
+    F = np.linalg.solve(c * R + Gam.T @ P @ Gam, Gam.T @ P @ Phi + S.T)
+    assert phase_peaks(Phi - Gam @ F, -F[None], starts).max() > V
+    P1 = sl.solve_discrete_are(Phi, Gam, Q, R, s=S)
+    F1 = np.linalg.solve(R + Gam.T @ P1 @ Gam, Gam.T @ P1 @ Phi + S.T)
+    M1 = Phi - Gam @ F1
+    P1_lyap = sl.solve_discrete_lyapunov(M1.T, Q - S @ F1 - F1.T @ S.T + F1.T @ R @ F1)
+    np.testing.assert_allclose(P1_lyap, P1, rtol=1e-7, atol=1e-9 * np.abs(P1).max())

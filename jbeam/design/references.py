@@ -2,7 +2,9 @@
 
 * :func:`lqr_bound` - full-state LQR at the Delta rate on the loss's own quadratic
   weights: a lower bound on the quadratic part of the loss of *any* POF gain with the
-  same layout, tau and N (POF is a restricted Delta-rate controller).
+  same layout, tau and N (POF is a restricted Delta-rate controller);
+  :func:`voltage_limited_lqr_bound` - the same with its control weight raised until its
+  worst-phase peak voltage fits the limit.
 * :func:`lq_optimal_gain` - LQ-optimal periodic output feedback: gradient descent on K
   itself (Varga & Pieters, Automatica 34 (1998) 477-481; cf. PeriodicSystems.jl
   ``pdlqofc``), on jbeam's loss, voltage penalty included.
@@ -24,13 +26,43 @@ from jbeam.control.discretise import modal_sampled_systems
 from jbeam.design.objective import LossWeights, closed_loop_loss, pad_gain, tip_quadrature
 from jbeam.model.statespace import StateSpace
 
-__all__ = ["lqr_bound", "lq_optimal_gain", "discrete_layouts", "optax_promotion"]
+__all__ = ["lqr_bound", "voltage_limited_lqr_bound", "lq_optimal_gain", "discrete_layouts",
+           "optax_promotion"]
 
 
 def optax_promotion():
     """optax mixes its int32 step count with floats; allow that even under strict
     dtype promotion (which the tests turn on to catch float32 leaks in jbeam itself)."""
     return jax.numpy_dtype_promotion("standard")
+
+
+def _lqr_weights(ss: StateSpace, tau: float, N: int, weights: LossWeights):
+    """Delta-rate systems and the stage weights ``(Phi, Gamma, Q, S, R)`` of the loss's
+    quadratic part (tip on its Gauss rule, effort), normalised by ``tip_reference``."""
+    r = ss.omega.shape[0]
+    Delta = tau / N
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    a, g, wq = (np.asarray(v) for v in tip_quadrature(ss, Delta, weights.quadrature))
+    J = float(weights.tip_reference)
+    Q = (a.T * wq) @ a / J
+    S = (a.T * wq) @ g / J
+    m = g.shape[1]
+    R = (g.T * wq) @ g / J + float(weights.effort_weight) * Delta / (
+        float(weights.voltage_limit) ** 2 * float(weights.effort_time)) * np.eye(m)
+    return np.asarray(sy.Phi), np.asarray(sy.Gamma), Q, S, R
+
+
+def _averaged(ss: StateSpace, tau: float, N: int, weights: LossWeights, P) -> float:
+    """``x0^T P x0`` for a tap on a sample, else its phase average within a Delta step
+    (the state-feedback loop's own sampling period, SPEC §16)."""
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
+    x0 = np.asarray(x_d)
+    if weights.timing == "sample":
+        return float(x0 @ P @ x0)
+    q = np.asarray(ss.C_tip)[0] / np.sqrt(float(weights.tip_reference))
+    W_o = np.asarray(open_loop_gramian(ss.omega, ss.zeta, jnp.asarray(q)))
+    X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, tau / N))
+    return float(x0 @ W_o @ x0 + np.sum((P - W_o) * X))
 
 
 def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float:
@@ -43,29 +75,66 @@ def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float
     With ``timing = "any"`` the tap lands uniformly within a Delta step of that
     state-feedback loop (its own sampling period), the phase-averaged cost of SPEC §16
     with ``Xbar`` over ``[0, Delta]``: a floor for POF, whose first sample can come up to
-    tau after the tap.
+    tau after the tap. No voltage limit: see :func:`voltage_limited_lqr_bound`.
     """
-    r = ss.omega.shape[0]
-    Delta = tau / N
-    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
-    a, g, wq = (np.asarray(v) for v in tip_quadrature(ss, Delta, weights.quadrature))
-    J = float(weights.tip_reference)
-    Q = (a.T * wq) @ a / J
-    S = (a.T * wq) @ g / J
-    m = g.shape[1]
-    R = (g.T * wq) @ g / J + float(weights.effort_weight) * Delta / (
-        float(weights.voltage_limit) ** 2 * float(weights.effort_time)) * np.eye(m)
-    P = sl.solve_discrete_are(np.asarray(sy.Phi), np.asarray(sy.Gamma), Q, R, s=S)
+    Phi, Gam, Q, S, R = _lqr_weights(ss, tau, N, weights)
+    P = sl.solve_discrete_are(Phi, Gam, Q, R, s=S)
+    return _averaged(ss, tau, N, weights, P)
+
+
+def voltage_limited_lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights,
+                              *, phases: int = 64, bisections: int = 30) -> dict:
+    """The Delta-rate full-state LQR with its control weight raised until its worst-phase
+    peak voltage fits the limit (SPEC §16's voltage-limited floor), host.
+
+    The LQR of :func:`lqr_bound` with ``R`` scaled by ``c >= 1`` (bisection on
+    ``log c``) gives a gain F_c; its peak ``|u|`` over ``phases`` arrival phases within a
+    Delta step and the whole response (:func:`jbeam.design.certify.phase_peaks`) falls
+    as c grows. The cost of F_c is evaluated with the *loss's* weights (``c = 1``), by
+    a discrete Lyapunov equation. Not a strict bound for every voltage-limited
+    controller (a saturating one could do better), but the floor SPEC §16 asks
+    ``quadratic_over_lqr`` to be measured against.
+
+    Returns a dict: ``cost`` (phase-averaged quadratic cost of F_c), ``scale`` (c),
+    ``peak_voltage_V``, ``unlimited`` (the :func:`lqr_bound` value).
+    """
+    from jbeam.control.arrival import arrival_states
+    from jbeam.design.certify import phase_peaks
+
+    Phi, Gam, Q, S, R = _lqr_weights(ss, tau, N, weights)
+    V = float(weights.voltage_limit)
     x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
-    x0 = np.asarray(x_d)
-    if weights.timing == "sample":
-        return float(x0 @ P @ x0)
-    # the tap lands uniformly within a Delta step of the state-feedback loop (its
-    # sampling period): the phase-averaged cost over [0, Delta] (SPEC §16)
-    q = np.asarray(ss.C_tip)[0] / np.sqrt(J)
-    W_o = np.asarray(open_loop_gramian(ss.omega, ss.zeta, jnp.asarray(q)))
-    X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, Delta))
-    return float(x0 @ W_o @ x0 + np.sum((P - W_o) * X))
+    starts = (np.asarray(x_d)[None, :] if weights.timing == "sample" else
+              np.asarray(arrival_states(ss.omega, ss.zeta, x_d, tau / N, phases)))
+
+    def design(c):
+        P = sl.solve_discrete_are(Phi, Gam, Q, c * R, s=S)
+        F = np.linalg.solve(c * R + Gam.T @ P @ Gam, Gam.T @ P @ Phi + S.T)
+        Mc = Phi - Gam @ F
+        peak = float(phase_peaks(Mc, -F[None], starts).max())
+        # the cost of u = -F x with the loss's own weights (c = 1)
+        Wc = Q - S @ F - F.T @ S.T + F.T @ R @ F
+        Pc = sl.solve_discrete_lyapunov(Mc.T, Wc)
+        return peak, _averaged(ss, tau, N, weights, Pc)
+
+    peak, cost = design(1.0)
+    out = {"unlimited": lqr_bound(ss, tau, N, weights), "scale": 1.0,
+           "peak_voltage_V": peak, "cost": cost}
+    if peak <= V:
+        return out
+    lo, hi = 0.0, 1.0                                   # log10 c: lo infeasible, hi ?
+    while design(10.0 ** hi)[0] > V:
+        lo, hi = hi, hi + 2.0
+        if hi > 40:
+            raise ValueError(f"the LQR peak stays above {V:g} V for any control weight")
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        if design(10.0 ** mid)[0] > V:
+            lo = mid
+        else:
+            hi = mid
+    peak, cost = design(10.0 ** hi)
+    return {**out, "scale": 10.0 ** hi, "peak_voltage_V": peak, "cost": cost}
 
 
 @jax.jit

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from jbeam.config import Config, show_config
-from jbeam.design.references import lqr_bound
+from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
 from jbeam.search.optimize import OptimizeSettings, optimize
 
@@ -31,6 +31,11 @@ def _best_dict(cd, res) -> dict:
     q = cd.certificate.terms["quadratic"]
     d["lqr_bound"] = lqr
     d["quadratic_over_lqr"] = q / lqr
+    # the floor that respects the same limit (SPEC §16): LQR with its control weight
+    # raised until its worst-phase peak fits
+    vl = voltage_limited_lqr_bound(ss, tau, N, res.weights)
+    d["voltage_limited_lqr"] = vl
+    d["quadratic_over_voltage_limited_lqr"] = q / vl["cost"]
     d["start"] = res.winner
     return d
 
@@ -88,6 +93,8 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
             cd = res.problem.certify(cfg, routes=("zero",))
             certified.append({"actuators": top["actuators"], "sensors": top["sensors"],
                               **cd.summary()})
+            if cd.certified:        # the best-ranked layout that certifies is the bar
+                break
         ok = [c for c in certified if c["certified"]]
         summary["exhaustive"] = {**bf, "certified_top": certified,
                                  "best_certified": (min(ok, key=lambda c: c["loss"])

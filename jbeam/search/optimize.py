@@ -92,7 +92,9 @@ class OptimizeSettings:
             and N, every neighbour's gain optimized (0 = none).
         exhaustive_max: the brute force runs where there are at most this many layouts
             (420 on the paper's beam).
-        seed: seed of the random starts.
+        seed: seed of the random starts (used only where there is no brute force: on
+            the paper's beam the starts are the brute force's best layouts and the run
+            does not depend on the seed).
         voltage_continuation: the voltage-penalty weight starts at this fraction of its
             final value and grows geometrically to it over the steps (exact-penalty
             continuation: performance first, then the limit; the certified loss and
@@ -243,6 +245,8 @@ def _brute_summary(brute: dict | None, base: Config) -> dict | None:
     return {"kind": "exhaustive", "layouts": len(brute["layouts"]),
             "tau_s": float(base.control.tau), "N": int(base.control.N),
             "gain": "optimized from K = 0 (jbeam.design.gains, before the exact-limit polish)",
+            "starts": "the optimizer starts from the best layouts of this brute force: "
+                      "the seed does not enter the run",
             "best": top[0], "top": top, "seconds": float(brute["seconds"])}
 
 
