@@ -256,7 +256,10 @@ def design_loss(beam, act, sen, frac, ratio, tau, N, w, designed, placed, gain=N
         Xbar = F[n2:, n2:].T @ F[:n2, n2:] / tau
         J_tip = x0 @ W_o @ x0 + np.sum((Ptip - W_o) * Xbar)
         J_u = np.sum(Pu * Xbar)
-        starts = [sl.expm(A * (j * tau / w["phases"])) @ x0 for j in range(w["phases"])]
+        lam_a, V_a = np.linalg.eig(A)                 # e^{A theta} x0 for every phase
+        c_a = np.linalg.solve(V_a, x0)
+        th = tau * np.arange(w["phases"]) / w["phases"]
+        starts = list(((V_a[None] * np.exp(np.outer(th, lam_a))[:, None, :]) @ c_a).real)
     else:
         J_tip, J_u = x0 @ Ptip @ x0, x0 @ Pu @ x0
         starts = [x0]

@@ -1,5 +1,7 @@
 """Issue 18: sweep throughput on the phase-averaged cost, every gain route, against NumPy.
 
+(The NumPy loop runs with one BLAS thread, set here before NumPy loads.)
+
 The paper's beam with the tap landing at any instant of the output period
 (``[disturbance] timing = "any"``: the phase-averaged cost of SPEC §16 and the voltage
 over 32 arrival phases; ideal impulse, current amplifier - what the NumPy reference
@@ -32,6 +34,11 @@ import os
 import sys
 import time
 from pathlib import Path
+
+# the NumPy loop works on matrices of a few dozen rows: one BLAS thread is its fastest
+# setting (threaded BLAS contends with XLA's thread pool)
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
 
 import jax
 
@@ -167,7 +174,7 @@ def section_deployed(args):
     out = ev()
     r_opt = n / (time.perf_counter() - t0)
     print(f"optimal: {r_opt:.2f} designs/s (compile {t_c:.1f} s, {mem / block / 1024:.1f} "
-          f"KiB/design); median cost {np.median(out['cost']):.3f} (K = 0: 1), "
+          f"KiB/design); median quadratic cost {np.median(out['quadratic']):.3f} (K = 0: 1), "
           f"{np.mean(out['peak_u'] <= float(base.voltage_limit)):.0%} within the limit",
           flush=True)
 
@@ -218,8 +225,45 @@ def section_growth(args):
               flush=True)
 
 
+def _modal_lyapunov_lapack(omega, zeta, R, *, transpose=False):
+    """jbeam.control.arrival.modal_lyapunov before issue 18 (per pair a 4 x 4 Kronecker
+    system through jnp.linalg.solve: one batched LAPACK call), for the before/after row."""
+    from jbeam.control.arrival import _from_blocks, _mode_blocks, _to_blocks
+
+    r = omega.shape[0]
+    s = jnp.concatenate([omega, jnp.ones_like(omega)])
+    Ab = _mode_blocks(omega, zeta)
+    if transpose:
+        Rs = R / s[:, None] / s[None, :]
+        Ab = jnp.swapaxes(Ab, -1, -2)
+    else:
+        Rs = s[:, None] * R * s[None, :]
+    Rb = _to_blocks(Rs, r)
+    eye = jnp.eye(2, dtype=omega.dtype)
+    L = (jnp.einsum("ab,icd->iacbd", eye, Ab)[:, None]
+         + jnp.einsum("jab,cd->jacbd", Ab, eye)[None, :]).reshape(r, r, 4, 4)
+    rhs = jnp.swapaxes(Rb, -1, -2).reshape(r, r, 4)
+    x = jnp.linalg.solve(L, rhs[..., None])[..., 0]
+    Xs = _from_blocks(jnp.swapaxes(x.reshape(r, r, 2, 2), -1, -2))
+    return s[:, None] * Xs * s[None, :] if transpose else Xs / s[:, None] / s[None, :]
+
+
+def _arrival_terms(ss, tau, lyap):
+    """Xbar and W_o of the phase-averaged cost with the given modal Lyapunov solver."""
+    from jbeam.control.arrival import _modal_blocks_to_state
+    from jbeam.control.discretise import modal_transition
+
+    x_d = ss.E[:, 0]
+    Phi = _modal_blocks_to_state(modal_transition(ss.omega, ss.zeta, tau)[0])
+    xe = Phi @ x_d
+    Xbar = lyap(ss.omega, ss.zeta, jnp.outer(xe, xe) - jnp.outer(x_d, x_d)) / tau
+    q = ss.C_tip[0]
+    W_o = lyap(ss.omega, ss.zeta, -jnp.outer(q, q), transpose=True)
+    return jnp.sum(Xbar) + jnp.sum(W_o)
+
+
 def section_stages(args):
-    from jbeam.control.arrival import discrete_lyapunov_doubling
+    from jbeam.control.arrival import discrete_lyapunov_doubling, modal_lyapunov
     from jbeam.control.discretise import modal_sampled_systems
     from jbeam.design.objective import (arrival_cost, closed_loop_loss, held_voltages,
                                         lyapunov_sum, period_cost, smooth_spectral_radius,
@@ -270,6 +314,10 @@ def section_stages(args):
             jnp.stack([jnp.eye(6), jnp.eye(6)]))),
         "  arrival terms (K-independent)": lambda ss, sy, K: sum(
             jnp.sum(a) for a in arrival_cost(ss, sy.tau, jnp.eye(6), jnp.eye(6), w)),
+        "  Xbar + W_o, LAPACK 4x4 (before)": lambda ss, sy, K: _arrival_terms(
+            ss, sy.tau, _modal_lyapunov_lapack),
+        "  Xbar + W_o, closed form (after)": lambda ss, sy, K: _arrival_terms(
+            ss, sy.tau, modal_lyapunov),
         "  held voltages, chain of 24": lambda ss, sy, K: jnp.sum(held_voltages(
             ss, loop(ss, sy, K), K, tap_starts(ss, sy.tau, w), w.voltage_periods) ** 2),
         "  held voltages, by doubling": lambda ss, sy, K: jnp.sum(volts_powers(

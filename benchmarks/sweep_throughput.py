@@ -1,5 +1,9 @@
 """Sweep throughput: jbeam (jit, vmapped blocks) against a NumPy/SciPy loop.
 
+The paper's synchronised tap (``timing = "sample"``) on the surrogate-gain route: the
+work the issue-18 baseline (4 590 designs/s at batch 1024) measured. The phase-averaged
+cost and the deployed gain routes: ``sweep_phase_averaged.py``.
+
 Same work per design: FE -> modes -> state space -> ZOH -> Gamma_N -> G -> K surrogate ->
 closed-loop loss. Both run in this process; results are cross-checked (column *max rel
 diff*: the largest relative difference of the loss). Also: compile time, XLA's compiled
@@ -60,7 +64,7 @@ def main(argv=None):
         P = random_designs(base, n, seed=n)
         chunk = min(n, 1024)
         t0 = time.perf_counter()
-        f = batch_evaluator(base, w)
+        f = batch_evaluator(base, w, gain="surrogate")
         first = jax.tree_util.tree_map(lambda a: a[:chunk], P)
         compiled = f.lower(first).compile()
         t_compile = time.perf_counter() - t0
@@ -70,11 +74,13 @@ def main(argv=None):
                    + m.output_size_in_bytes) / chunk / 1024
         except Exception:  # not every backend reports it
             mem = float("nan")
-        evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled)   # warm-up
+        evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled,   # warm-up
+                         gain="surrogate")
         reps = max(1, int(2048 // n))
         t0 = time.perf_counter()
         for _ in range(reps):
-            out = evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled)
+            out = evaluate_designs(P, base, w, chunk_size=chunk, evaluator=compiled,
+                                   gain="surrogate")
         t_jax = (time.perf_counter() - t0) / reps
         if n <= args.numpy_max:
             ph = physical_designs(P, base, space)
