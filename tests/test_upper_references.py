@@ -1,0 +1,366 @@
+"""The upper pipeline against references written here, in NumPy/SciPy only.
+
+None of the references calls jbeam's sampling, quadrature or Lyapunov code; they take
+the plant matrices (A, B, C, E, C_tip: tested against SciPy and analytic beams in the
+model's own test files) and nothing else from jbeam:
+
+* the tap's state by one ``scipy.linalg.expm`` of the beam driven by the half sine
+  (the half sine is the output of an undamped oscillator, so the pair is linear);
+* ZOH sampling by ``expm`` of ``[[A, B], [0, 0]]``; the tip energy of a sub-interval
+  with a held input exactly, from the continuous Gramian
+  (``scipy.linalg.solve_continuous_lyapunov``; cross-checked with Van Loan's
+  exponential on the reduced model);
+* the arrival time of the tap by a composite Gauss-Legendre rule over theta in
+  [0, tau) with the state at the first sample from ``expm(A theta)`` - a simulation of
+  many arrival times - and the closed loop's infinite-horizon cost from
+  ``scipy.linalg.solve_discrete_lyapunov`` (and a plain forward iteration of the
+  state covariance on the full-order model), itself checked against a stepped
+  simulation of the multirate loop for one arrival time;
+* the brute force: ``scipy.optimize.minimize`` on K for every layout of a small mesh,
+  on that NumPy cost.
+"""
+
+import dataclasses
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+from scipy.optimize import minimize
+
+from jbeam.config import config_from_dict, default_config
+from jbeam.design.certify import check_loop
+from jbeam.design.gains import solve_gains
+from jbeam.design.objective import calibrated_weights, gain_loss
+from jbeam.model.statespace import build_state_space, full_order_state_space
+
+# --- the NumPy/SciPy reference -----------------------------------------------------------
+
+def _zoh(A, B, t):
+    n, m = B.shape
+    F = sl.expm(np.block([[A, B], [np.zeros((m, n + m))]]) * t)
+    return F[:n, :n], F[:n, n:]
+
+
+def _half_sine_state(A, e, r0, T):
+    """x(T) of x' = A x + e f(t), x(0) = 0, f = (pi r0 / 2T) sin(pi t / T) on [0, T]
+    (e r0 for T = 0): f is the first state of the oscillator f'' = -(pi/T)^2 f with
+    f(0) = 0, f'(0) = pi^2 r0 / 2T^2, so one expm of the coupled system gives x(T)."""
+    if T == 0:
+        return e * r0
+    n, nu = A.shape[0], np.pi / T
+    Z = np.zeros((n + 2, n + 2))
+    Z[:n, :n], Z[:n, n] = A, e
+    Z[n, n + 1], Z[n + 1, n] = 1.0, -nu**2
+    z0 = np.zeros(n + 2)
+    z0[n + 1] = nu**2 * r0 / 2
+    return (sl.expm(Z * T) @ z0)[:n]
+
+
+def _dlyap(M, W):
+    """P = M^T P M + W by scipy.linalg.solve_discrete_lyapunov in the coordinates that
+    balance M (scipy.linalg.matrix_balance: M = T B T^-1), where the state's
+    components (modal displacements and velocities, omega apart) are of one size."""
+    Bm, T = sl.matrix_balance(M, permute=False)
+    Ps = sl.solve_discrete_lyapunov(Bm.T, T.T @ W @ T)
+    Ti = np.linalg.inv(T)
+    P = Ti.T @ Ps @ Ti
+    return 0.5 * (P + P.T)
+
+
+class Reference:
+    """The sampled-data cost of SPEC §16 for one plant, in NumPy/SciPy.
+
+    ``J(theta)`` = tip energy of the open loop from the tap's end to the first sample,
+    ``theta`` later, plus the loop's infinite-horizon cost from the state there;
+    ``Jbar`` = its mean over theta uniform in [0, tau) (``panels`` x 8 Gauss nodes).
+    """
+
+    def __init__(self, ss, tau, N, r0, duration, *, panels=16):
+        self.A, self.B, self.C = (np.asarray(a, float) for a in (ss.A, ss.B, ss.C))
+        self.c = np.asarray(ss.C_tip, float)[0]
+        self.tau, self.N = tau, N
+        n, m = self.B.shape
+        self.x_d = _half_sine_state(self.A, np.asarray(ss.E, float)[:, 0], r0, duration)
+        # open-loop tip Gramian: A^T Wo + Wo A + c c^T = 0
+        Wo = sl.solve_continuous_lyapunov(self.A.T, -np.outer(self.c, self.c))
+        self.Wo = 0.5 * (Wo + Wo.T)
+        self.J_open = float(self.x_d @ self.Wo @ self.x_d)
+        self.J_ref = self.J_open          # the tip energy's normalisation
+        D = tau / N
+        self.Phi, self.Gam = _zoh(self.A, self.B, D)
+        self.G_tip = self._interval_gram(D)
+        # arrival phases: the state at the first sample, theta after the tap's end
+        xi, wq = np.polynomial.legendre.leggauss(8)
+        self.theta = np.concatenate([tau / panels * (k + (xi + 1) / 2)
+                                     for k in range(panels)])
+        self.w = np.tile(wq / 2 / panels, panels)                  # weights of the mean
+        self.x_theta = np.array([sl.expm(self.A * t) @ self.x_d for t in self.theta])
+        self.Xbar = np.einsum("j,ja,jb->ab", self.w, self.x_theta, self.x_theta)
+        # tip energy before the first sample: x_d^T Wo x_d - x(theta)^T Wo x(theta)
+        self.pre = self.J_open - float(np.sum(self.Wo * self.Xbar))
+
+    def _interval_gram(self, t):
+        """(n+m, n+m) Q with int_0^t w_tip^2 ds = [x; u]^T Q [x; u] for a held u.
+
+        x(s) = e^{As} z - b with z = x + A^-1 B u, b = A^-1 B u (A is invertible: the
+        beam is clamped and damped), so the integral is z^T (Wo - e^{A^T t} Wo e^{At}) z
+        - 2 (c b) c A^-1 (e^{At} - I) z + t (c b)^2: no e^{-At} anywhere."""
+        A, B, c, Wo = self.A, self.B, self.c, self.Wo
+        n, m = B.shape
+        AiB = np.linalg.solve(A, B)
+        Lz = np.hstack([np.eye(n), AiB])
+        rb = c @ np.hstack([np.zeros((n, n)), AiB])
+        E = sl.expm(A * t)
+        r1 = c @ np.linalg.solve(A, E - np.eye(n)) @ Lz
+        Q = Lz.T @ (Wo - E.T @ Wo @ E) @ Lz - np.outer(rb, r1) - np.outer(r1, rb) \
+            + t * np.outer(rb, rb)
+        return 0.5 * (Q + Q.T)
+
+    def van_loan_gram(self, t):
+        """The same Q by Van Loan's exponential of the held-input system (reduced
+        models only: it forms e^{-Z^T t})."""
+        n, m = self.B.shape
+        Z = np.block([[self.A, self.B], [np.zeros((m, n + m))]])
+        ct = np.concatenate([self.c, np.zeros(m)])
+        k = n + m
+        F = sl.expm(np.block([[-Z.T, np.outer(ct, ct)], [np.zeros((k, k)), Z]]) * t)
+        return F[k:, k:].T @ F[:k, k:]
+
+    def loop(self, K):
+        """``M`` (the loop at the sampling instants) and the per-period cost matrices
+        ``W_tip`` [m^2 s], ``W_u`` [V^2 s] of the state at a sample, for K (N m, p)."""
+        n, m = self.B.shape
+        D = self.tau / self.N
+        T = np.eye(n)
+        W_tip, W_u = np.zeros((n, n)), np.zeros((n, n))
+        for Kl in np.asarray(K, float).reshape(self.N, m, -1):
+            KC = Kl @ self.C
+            V = np.vstack([T, KC])
+            W_tip += V.T @ self.G_tip @ V
+            W_u += D * KC.T @ KC
+            T = self.Phi @ T + self.Gam @ KC
+        return T, W_tip, W_u
+
+    def cost(self, K, *, iterate=False):
+        """(Jbar_tip [m^2 s], Jbar_u [V^2 s], rho) of gain K; inf if the loop is
+        unstable. ``iterate``: sum the state covariance forward period by period
+        instead of SciPy's discrete Lyapunov solver."""
+        M, W_tip, W_u = self.loop(K)
+        rho = max(abs(np.linalg.eigvals(M)))
+        if not rho < 1:
+            return np.inf, np.inf, rho
+        if iterate:
+            Y, Jt, Ju = self.Xbar.copy(), 0.0, 0.0
+            for _ in range(200_000):
+                dt, du = np.sum(W_tip * Y), np.sum(W_u * Y)
+                Jt, Ju = Jt + dt, Ju + du
+                if dt <= 1e-17 * Jt and du <= 1e-17 * max(Ju, 1e-300):
+                    break
+                Y = M @ Y @ M.T
+            return self.pre + Jt, Ju, rho
+        P_tip, P_u = _dlyap(M, W_tip), _dlyap(M, W_u)
+        return (self.pre + float(np.sum(P_tip * self.Xbar)),
+                float(np.sum(P_u * self.Xbar)), rho)
+
+    def quadratic(self, K, weights, **kw):
+        """tip / J_ref + effort, the quadratic part of jbeam's cost (J_ref: this
+        reference's own open-loop tip energy unless set)."""
+        Jt, Ju, _ = self.cost(K, **kw)
+        V = float(weights.voltage_limit)
+        return Jt / self.J_ref + float(weights.effort_weight) * Ju / (
+            V**2 * float(weights.effort_time))
+
+    def simulated(self, K, theta, periods):
+        """(tip, effort) energies for one arrival time by stepping the multirate loop:
+        the open loop for theta, then ``periods`` periods of held inputs."""
+        n, m = self.B.shape
+        D = self.tau / self.N
+        x = sl.expm(self.A * theta) @ self.x_d
+        Jt = self.J_open - float(x @ self.Wo @ x)
+        Ju = 0.0
+        Kl = np.asarray(K, float).reshape(self.N, m, -1)
+        for _ in range(periods):
+            y = self.C @ x
+            for l in range(self.N):
+                u = Kl[l] @ y
+                v = np.concatenate([x, u])
+                Jt += float(v @ self.G_tip @ v)
+                Ju += float(u @ u) * D
+                x = self.Phi @ x + self.Gam @ u
+        return Jt, Ju
+
+
+# --- (a) the phase-averaged cost and its certificate on the default configuration ---------
+
+TAU, N = 0.004, 10
+
+
+@pytest.fixture(scope="module")
+def deployed():
+    """jbeam's default configuration (0.5 ms half-sine tap, charge amplifier) at its
+    default layout, tau = 4 ms, N = 10, its reference, and a stabilising gain of the
+    deployed gain's size: random blocks of 0.5 in the units where 1 puts the voltage
+    limit on an actuator at the worst first sample (the gain solver's answers are of
+    that size; a random gain costs no compilation and is no easier for the cost)."""
+    cfg = default_config()
+    ss = build_state_space(cfg)
+    w = calibrated_weights(cfg)
+    ref = Reference(ss, TAU, N, float(w.r0), float(w.tap_duration))
+    scale = float(w.voltage_limit) / np.abs(ref.x_theta @ ref.C.T).max(axis=0)
+    K = 0.5 * np.random.default_rng(7).standard_normal((N * 2, 2)) * scale[None, :]
+    return cfg, ss, w, ref, K
+
+
+def test_reference_is_converged_and_agrees_with_a_stepped_simulation(deployed):
+    """The reference's own checks: the held-input tip Gram matrix equals Van Loan's, the
+    phase rule is converged (16 against 8 panels), and for two arrival times the
+    Lyapunov value equals the stepped multirate loop summed over 600 periods."""
+    cfg, ss, w, ref, K = deployed
+    G = ref.van_loan_gram(TAU / N)
+    assert np.abs(ref.G_tip - G).max() <= 1e-9 * np.abs(G).max()
+    coarse = Reference(ss, TAU, N, float(w.r0), float(w.tap_duration), panels=8)
+    a, b = ref.cost(K), coarse.cost(K)
+    assert a[0] == pytest.approx(b[0], rel=1e-10) and a[1] == pytest.approx(b[1], rel=1e-10)
+    assert a[2] < 0.99                      # the loop is stable, with margin
+    M, W_tip, W_u = ref.loop(K)
+    P_tip, P_u = _dlyap(M, W_tip), _dlyap(M, W_u)
+    for j in (0, 77):
+        t = ref.theta[j]
+        x = ref.x_theta[j]
+        Jt, Ju = ref.simulated(K, t, 600)
+        assert Jt == pytest.approx(ref.J_open - x @ ref.Wo @ x + x @ P_tip @ x, rel=1e-9)
+        assert Ju == pytest.approx(x @ P_u @ x, rel=1e-9)
+
+
+def test_phase_averaged_cost_and_certificate_against_the_reference(deployed):
+    """J-bar of jbeam's traced cost (gain_loss: closed-form modal sampling, Gauss rule on
+    the tip, modal Lyapunov Gramians, Kronecker Lyapunov solve) and certification's exact
+    value and verified bound (check_loop) against the NumPy/SciPy reference, for a gain
+    of the deployed size on the default configuration. Tolerances: the reference's own
+    convergence is 1e-10 (previous test); jbeam's 8-node Gauss rule on a 0.4 ms
+    sub-interval is exact to ~1e-12 for modes below 2 kHz; 1e-7 leaves room for the
+    Lyapunov solves' round-off at rho ~ 0.9 and nothing for a wrong term."""
+    cfg, ss, w, ref, K = deployed
+    Jt, Ju, rho = ref.cost(K)
+    assert float(w.tip_reference) == pytest.approx(ref.J_open, rel=1e-9)
+    _, aux = gain_loss(ss, K, TAU, N, w)
+    assert float(aux["J_tip"]) == pytest.approx(Jt, rel=1e-7)
+    assert float(aux["J_u"]) == pytest.approx(Ju, rel=1e-7)
+    q = ref.quadratic(K, w)
+    assert float(aux["quadratic"]) == pytest.approx(q, rel=1e-7)
+    assert 0.0 < q < 10.0 and abs(q - 1.0) > 1e-3          # not the open loop's 1
+    chk = check_loop(ss, TAU, N, K, w)
+    assert chk.rho == pytest.approx(rho, rel=1e-10)
+    assert chk.quadratic == pytest.approx(q, rel=1e-7)
+    assert chk.open_loop == pytest.approx(1.0, rel=1e-9)
+    assert chk.quadratic_bound is not None
+    assert q * (1 - 1e-7) <= chk.quadratic_bound <= q * (1 + 1e-4)
+    # the synchronised tap (the paper's timing) is the theta = 0 value
+    ws = dataclasses.replace(w, timing="sample")
+    M, W_tip, W_u = ref.loop(K)
+    P_tip = _dlyap(M, W_tip)
+    _, aux0 = gain_loss(ss, K, TAU, N, ws)
+    assert float(aux0["J_tip"]) == pytest.approx(ref.x_d @ P_tip @ ref.x_d, rel=1e-7)
+
+
+def test_full_order_certificate_exact_cost_against_the_reference(deployed):
+    """The same gain closed around the full-order FE model (every mode, 48 states):
+    certification's exact cost (covariance doubling) against the reference summed
+    forward period by period (no Lyapunov solver, every term >= 0), and its open loop
+    against SciPy's continuous Gramian. This is the number that read -1.2 for 0.353 when
+    the cost was taken through an eigendecomposition (issue 17's history)."""
+    cfg, ss, w, _, K = deployed
+    full = full_order_state_space(cfg)
+    ref = Reference(full, TAU, N, float(w.r0), float(w.tap_duration))
+    J_ref = float(w.tip_reference)          # jbeam normalises by the design model's
+    Jt, Ju, rho = ref.cost(K, iterate=True)
+    V = float(w.voltage_limit)
+    q = Jt / J_ref + float(w.effort_weight) * Ju / (V**2 * float(w.effort_time))
+    chk = check_loop(full, TAU, N, K, w)
+    assert chk.rho == pytest.approx(rho, rel=1e-9) and rho < 1
+    assert chk.open_loop == pytest.approx(ref.J_open / J_ref, rel=1e-7)
+    assert chk.quadratic == pytest.approx(q, rel=1e-6)
+    # a random gain of this size does worse than no control on the beam as built (1.45
+    # against the open loop's 1.0000053): the full-order check is not a formality
+    assert chk.quadratic > chk.open_loop > 0
+
+
+# --- (b) the brute force on a small mesh against an exhaustive SciPy loop ----------------
+
+SMALL_N = 6
+
+
+def _small_config(actuator, sensor):
+    return config_from_dict({"beam": {"n_elements": 4},
+                             "patches": {"layout_elements": 4, "actuators": [actuator],
+                                         "sensors": [sensor]}})
+
+
+def _layouts():
+    return [(a, s) for a, s in itertools.permutations(range(1, 5), 2)]
+
+
+def _reference_minimum(ref, weights, scale, starts):
+    """min over K of the reference's quadratic cost: L-BFGS-B (SciPy, finite-difference
+    gradients) in the scaled gain K = Kt * scale from each start; the best value."""
+    shape = (ref.N * ref.B.shape[1], ref.C.shape[0])
+
+    def f(kt):
+        v = ref.quadratic(kt.reshape(shape) * scale[None, :], weights)
+        return v if np.isfinite(v) else 1e3
+
+    best = np.inf
+    for z0 in starts(shape[0] * shape[1]):
+        res = minimize(f, z0, method="L-BFGS-B",
+                       options={"ftol": 1e-14, "gtol": 1e-9, "maxiter": 500})
+        best = min(best, res.fun)
+    return best
+
+
+def test_brute_force_on_a_small_mesh_against_an_exhaustive_scipy_loop():
+    """Every layout of one actuator and one sensor on a 4-element beam (12 layouts) at
+    tau = 4 ms, N = 6, with the voltage limit off (voltage_weight = 0: the quadratic cost
+    alone, so both sides solve the same smooth problem): jbeam's batched gain solver
+    (solve_gains, L-BFGS from K = 0, one compilation for all layouts) against SciPy's
+    L-BFGS-B on the NumPy reference cost from K = 0 and two random starts.
+
+    Agreement asked: the same best layout (the runner-up is 1.3 % behind), and every
+    layout's cost within 1e-6 of the reference's minimum, relative, either way. Measured:
+    within 4e-8 (jbeam's L-BFGS stops after 3 x 60 iterations, L-BFGS-B's finite
+    differences near 1e-8; both descend the same function: jbeam's Gauss rule on the
+    tip and the reference's exact Gramian agree to 1e-11, and jbeam's stability
+    barrier, which its solver descends too, is below 1e-10 at rho <= 0.91)."""
+    base = _small_config(1, 3)
+    w = dataclasses.replace(calibrated_weights(base), voltage_weight=0.0)
+    layouts = _layouts()
+    cfgs = [_small_config(a, s) for a, s in layouts]
+    sss = [build_state_space(c) for c in cfgs]
+    m, p = 1, 1
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *sss)
+    centres = np.array([np.concatenate([c.patches.actuator_centres, c.patches.sensor_centres])
+                        for c in cfgs])
+    B = len(layouts)
+    K, loss, aux = solve_gains(batch, np.full(B, TAU), np.full(B, SMALL_N), w,
+                               np.zeros((B, SMALL_N * m, p)), centres,
+                               float(base.patches.length), n_max=SMALL_N)
+    ours = np.asarray(aux["quadratic"])
+    rng = np.random.default_rng(0)
+    ref_min = []
+    for ss in sss:
+        ref = Reference(ss, TAU, SMALL_N, float(w.r0), float(w.tap_duration), panels=8)
+        ref.J_ref = float(w.tip_reference)            # one J_ref for every layout
+        y = np.abs(ref.x_theta @ ref.C.T).max(axis=0)
+        scale = float(w.voltage_limit) / y
+        ref_min.append(_reference_minimum(
+            ref, w, scale,
+            lambda n: [np.zeros(n)] + [0.3 * rng.standard_normal(n) for _ in range(2)]))
+    ref_min = np.array(ref_min)
+    assert np.all(np.isfinite(ref_min)) and np.all(ref_min < 1.0)
+    assert int(np.argmin(ours)) == int(np.argmin(ref_min)), (layouts[int(np.argmin(ours))],
+                                                             layouts[int(np.argmin(ref_min))])
+    np.testing.assert_allclose(ours, ref_min, rtol=1e-6, atol=0)
+    # the ranking is not a tie: the best layout is clearly better than the median
+    assert ref_min.min() < 0.95 * np.median(ref_min)
