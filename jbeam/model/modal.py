@@ -129,12 +129,8 @@ def block_cholesky(A: BlockTridiagonal):
         Linv = _chol3_inverse(D - _tmm(W, W))
         return Linv, (Linv, W)
 
-    _, (Linv, W) = jax.lax.scan(step, Linv0, (A.diag[1:], A.off), unroll=_unroll(A))
+    _, (Linv, W) = jax.lax.scan(step, Linv0, (A.diag[1:], A.off))
     return jnp.concatenate([Linv0[None], Linv]), W
-
-
-def _unroll(A):
-    return 1
 
 
 def block_cholesky_solve(factor, B, *, unroll=8):
