@@ -250,10 +250,173 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
-def _start_distributed(spec: str) -> str:
-    from jbeam.search.sweep import initialize_distributed
+#: default of ``jbeam sweep --distributed-timeout`` [s]
+DISTRIBUTED_TIMEOUT = 120.0
 
-    return initialize_distributed(spec)
+
+def _parse_distributed(spec: str) -> tuple[str, int, int, int] | None:
+    """``HOST:PORT,NUM_PROCESSES,PROCESS_ID`` (or ``env`` with ``JAX_COORDINATOR_ADDRESS``,
+    ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID`` set) as (host, port, n, id); None for
+    ``env`` without them (a cluster JAX detects itself).
+
+    Raises:
+        ConfigError: a malformed spec, naming the part and what is allowed.
+    """
+    import os
+
+    from jbeam.errors import ConfigError
+
+    form = "'env' or 'HOST:PORT,NUM_PROCESSES,PROCESS_ID' (e.g. 10.0.0.1:8476,2,0)"
+    if spec == "env":
+        names = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+        got = [os.environ.get(n) for n in names]
+        if not any(got):
+            return None
+        if not all(got):
+            missing = ", ".join(n for n, g in zip(names, got) if not g)
+            raise ConfigError(f"--distributed env: {missing} not set (set all three, or "
+                              f"give {form})")
+        where, parts = "the environment", [got[0], got[1], got[2]]
+    else:
+        where, parts = repr(spec), spec.split(",")
+        if len(parts) != 3:
+            raise ConfigError(f"--distributed {spec!r}: expected {form}")
+    address, n_text, id_text = (p.strip() for p in parts)
+    host, _, port_text = address.rpartition(":")
+    if not host or not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
+        raise ConfigError(f"--distributed {where}: the coordinator {address!r} must be "
+                          "HOST:PORT with a port in 1..65535")
+    try:
+        n, pid = int(n_text), int(id_text)
+    except ValueError:
+        raise ConfigError(f"--distributed {where}: NUM_PROCESSES {n_text!r} and PROCESS_ID "
+                          f"{id_text!r} must be integers") from None
+    if n < 1:
+        raise ConfigError(f"--distributed {where}: NUM_PROCESSES={n} must be >= 1")
+    if not 0 <= pid < n:
+        raise ConfigError(f"--distributed {where}: PROCESS_ID={pid} must be in 0..{n - 1}")
+    return host.strip("[]"), int(port_text), n, pid
+
+
+def _rendezvous(host: str, port: int, n: int, pid: int, timeout: float, say) -> None:
+    """Wait (at most ``timeout`` s, saying so) until all ``n`` processes are up, before
+    ``jax.distributed.initialize`` - whose own timeout ends in a native abort with a
+    stack dump. Process 0 listens on the coordinator's port (closed again before JAX
+    binds it); the others connect, say who they are, and wait for its go.
+
+    Raises:
+        ConfigError: one line when the others (or the coordinator) do not come in time.
+    """
+    import socket
+    import time
+
+    from jbeam.errors import ConfigError
+
+    deadline, t0 = time.monotonic() + timeout, time.monotonic()
+    if pid == 0:
+        srv = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            srv.bind(("", port))
+        except OSError as exc:
+            srv.close()
+            raise ConfigError(f"--distributed: process 0 cannot listen on port {port} "
+                              f"({exc.strerror or exc}); choose another port") from None
+        srv.listen(n)
+        srv.settimeout(0.5)
+        peers: dict[int, socket.socket] = {}
+        say(f"process 0 of {n}: waiting for {n - 1} other process(es) to connect to "
+            f"{host}:{port} (timeout {timeout:g} s, --distributed-timeout)")
+        next_note = time.monotonic() + 15.0
+        try:
+            while len(peers) < n - 1:
+                now = time.monotonic()
+                if now > deadline:
+                    missing = [i for i in range(1, n) if i not in peers]
+                    raise ConfigError(
+                        f"--distributed: timed out after {timeout:g} s waiting for "
+                        f"process(es) {', '.join(map(str, missing))} of {n}: start them "
+                        f"with --distributed {host}:{port},{n},ID, or raise "
+                        "--distributed-timeout")
+                if now > next_note:
+                    say(f"still waiting for {n - 1 - len(peers)} process(es) "
+                        f"({now - t0:.0f} s of {timeout:g} s)")
+                    next_note = now + 15.0
+                try:
+                    conn, _ = srv.accept()
+                except (TimeoutError, BlockingIOError):
+                    continue
+                conn.settimeout(5.0)
+                try:
+                    words = conn.recv(64).decode("ascii", "replace").split()
+                except OSError:
+                    conn.close()
+                    continue
+                if len(words) != 3 or words[0] != "jbeam" or not words[2].isdigit():
+                    conn.close()                  # not one of ours
+                    continue
+                if int(words[1]) != n:
+                    conn.close()
+                    raise ConfigError(f"--distributed: process {words[2]} was started "
+                                      f"with NUM_PROCESSES={words[1]}, this one with {n}")
+                peers.setdefault(int(words[2]), conn)
+            for conn in peers.values():
+                conn.sendall(b"go\n")
+        finally:
+            for conn in peers.values():
+                conn.close()
+            srv.close()
+        return
+    say(f"process {pid} of {n}: connecting to process 0 at {host}:{port} (timeout "
+        f"{timeout:g} s, --distributed-timeout)")
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise ConfigError(f"--distributed: timed out after {timeout:g} s: process 0 did "
+                              f"not answer at {host}:{port} (start it with --distributed "
+                              f"{host}:{port},{n},0, or raise --distributed-timeout)")
+        try:
+            with socket.create_connection((host, port), timeout=min(2.0, left)) as conn:
+                conn.sendall(f"jbeam {n} {pid}\n".encode())
+                conn.settimeout(max(left, 0.1))
+                if conn.recv(16).startswith(b"go"):
+                    return
+        except OSError:
+            pass
+        time.sleep(0.5)
+
+
+def _start_distributed(args) -> None:
+    """``jbeam sweep --distributed SPEC``: wait for every process (saying so, with a
+    timeout), then start ``jax.distributed`` before any JAX work."""
+    import jax
+
+    from jbeam.errors import ConfigError
+
+    timeout = float(args.distributed_timeout)
+    say = lambda text: print(f"jbeam sweep: {text}", file=sys.stderr, flush=True)
+    parsed = _parse_distributed(args.distributed)
+    try:
+        if parsed is None:                          # 'env' on a cluster JAX detects
+            try:
+                jax.distributed.initialize(initialization_timeout=int(max(timeout, 1)))
+            except ValueError:
+                raise ConfigError(
+                    "--distributed env: no cluster detected (SLURM, Open MPI, ...) and "
+                    "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID are not "
+                    "set: set them, or give HOST:PORT,NUM_PROCESSES,PROCESS_ID") from None
+            return
+        host, port, n, pid = parsed
+        if n > 1:
+            _rendezvous(host, port, n, pid, timeout, say)
+        jax.distributed.initialize(coordinator_address=f"{host}:{port}", num_processes=n,
+                                   process_id=pid,
+                                   initialization_timeout=int(max(timeout, 1)))
+    except (ValueError, RuntimeError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"--distributed {args.distributed!r}: jax.distributed could not "
+                          f"start: {_one_line(exc)}") from None
 
 
 def _cmd_sweep(args) -> int:
@@ -415,12 +578,16 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="random seed, 0..2^32-1")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    p.add_argument("--distributed", metavar="SPEC", type=_start_distributed,
+    p.add_argument("--distributed", metavar="SPEC",
                    help="run under jax.distributed, one process per host: 'env' (from "
                         "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or a "
-                        "detected cluster) or 'HOST:PORT,NUM_PROCESSES,PROCESS_ID'; it "
-                        "starts while the arguments are parsed, before any JAX work; "
-                        "process 0 prints")
+                        "detected cluster) or 'HOST:PORT,NUM_PROCESSES,PROCESS_ID'; every "
+                        "process waits (and says so) until all have started, before any "
+                        "JAX work; process 0 prints")
+    p.add_argument("--distributed-timeout", type=_int_in(1, 86_400),
+                   default=int(DISTRIBUTED_TIMEOUT), metavar="S",
+                   help=f"seconds to wait for the other processes (default "
+                        f"{DISTRIBUTED_TIMEOUT:g})")
     p.set_defaults(func=_cmd_sweep)
 
     p = sub.add_parser("config", help="the effective configuration with units, or the keys")
@@ -504,46 +671,58 @@ def _check_checkpoint_use(args) -> None:
                           "to continue it, --overwrite to replace it, or another --out")
 
 
-def _check_designable(config) -> None:
+def _check_designable(config, command: str) -> None:
     """Refuse a beam on which no retained mode can be designed (before any work), with
-    the reason: none reached by an actuator, none seen by a sensor, all overdamped, or
-    all decaying within tau.
+    the reason (:func:`jbeam.control.pof_design.undesignable_reason`): none reached by an
+    actuator, none seen by a sensor, all overdamped, or all dying out within tau -
+    ``design`` at its tau; ``optimize`` and ``sweep`` at the shortest tau they search
+    (tau/4), where a mode must be slow enough to be worth designing.
 
     Raises:
         ConfigError: one line with the reason and the keys to change.
     """
-    import numpy as np
-
-    from jbeam.control.pof_design import FAST_DECAY, coupled_modes
+    from jbeam.control.pof_design import FAST_DECAY, VANISHED_DECAY, undesignable_reason
     from jbeam.errors import ConfigError
     from jbeam.model.statespace import build_state_space
 
     if config.control.designed_modes is not None:
         return
-    ss = build_state_space(config)
-    reached, seen = coupled_modes(ss)
-    zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
-    tau_min = float(config.control.tau) / 4          # jbeam.design.objective.default_space
-    slow = zeta * omega * tau_min < -np.log(FAST_DECAY)
-    under = zeta < 1
-    if (reached & seen & under & slow).any():
-        return
-    zs = ", ".join(f"{z:.3g}" for z in zeta)
-    if not reached.any():
-        why = ("no retained mode is reached by an actuator (is [piezo].d15 = "
-               f"{float(config.beam.piezo.d15):g} m/V zero, or the actuators at nodes?)")
-    elif not seen.any():
-        why = "no retained mode is seen by a sensor (check [patches] and [piezo].d15)"
-    elif not (reached & seen).any():
-        why = "no retained mode is both reached by an actuator and seen by a sensor"
-    elif not (reached & seen & under).any():
-        why = (f"every coupled mode is overdamped (damping ratios {zs}); reduce "
-               "[damping].alpha / [damping].beta")
-    else:
-        why = (f"every coupled, underdamped mode decays by {1 / FAST_DECAY:g}x within "
-               f"tau/4 = {tau_min:g} s (damping ratios {zs}): nothing is left to control; "
-               "reduce [damping] or [control].tau")
-    raise ConfigError(f"no mode can be designed: {why}")
+    tau = float(config.control.tau)
+    if command == "design":
+        ss = build_state_space(config)
+        why = undesignable_reason(ss, tau, decay=VANISHED_DECAY)
+        if why is None:                     # the delta system's rank test, as design_pof's
+            from jbeam.control.pof_design import delta_controllability_index
+            from jbeam.errors import SamplingError
+
+            try:
+                delta_controllability_index(ss, tau, int(config.control.N))
+                _check_sampled_observable(ss, tau, int(config.control.N))
+            except SamplingError as exc:
+                raise ConfigError(f"[control].tau={tau:g} s with [control].N="
+                                  f"{config.control.N}: {exc}") from None
+    else:                                   # jbeam.design.objective.default_space
+        why = undesignable_reason(build_state_space(config), tau / 4, decay=FAST_DECAY,
+                                  tau_name="tau/4 (the shortest tau searched)")
+    if why is not None:
+        raise ConfigError(f"no mode can be designed: {why}")
+
+
+def _check_sampled_observable(ss, tau: float, N: int) -> None:
+    """The placed modes' ``(Phi_tau, C)`` observability test of
+    :func:`jbeam.control.pof_design.design_pof`, before any work (it names the mode and
+    the cause: omega_d tau = k pi, a mode gone within tau, or sensors that miss it)."""
+    import numpy as np
+
+    from jbeam.control.discretise import check_observable, modal_sampled_systems
+    from jbeam.control.pof_design import placeable_modes
+
+    r = int(ss.omega.shape[0])
+    idx = np.flatnonzero(placeable_modes(ss, tau))
+    states = np.concatenate([idx, r + idx])
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    check_observable(np.asarray(sy.Phi_tau)[np.ix_(states, states)],
+                     np.asarray(ss.C)[:, states], np.asarray(ss.omega)[idx], tau)
 
 
 def _validate(args) -> None:
@@ -577,12 +756,12 @@ def _validate(args) -> None:
                 raise ConfigError(
                     f"--n-max={n_max}: below the controllability index nu >= ceil(2 "
                     f"n_modes / actuators) = {nu_min}; the search runs N = nu..n_max")
-            kw = {"n_max": n_max, "steps": args.steps}
+            kw = {"n_max": n_max, "steps": args.steps, "starts": args.starts,
+                  "exhaustive": not args.no_exhaustive, "refine_steps": args.refine_steps}
             _check_checkpoint_use(args)
         if command == "sweep":
             kw = {"n_designs": args.n_designs}
-        if command in ("sweep", "optimize"):
-            _check_designable(config)
+        _check_designable(config, command)
     if getattr(args, "out", None):
         _check_out(args.out)
     est = estimate(config, command, **kw)
@@ -613,14 +792,63 @@ def main(argv: list[str] | None = None) -> int:
     """
     parser = _build_parser()
     args = parser.parse_args(argv)
-    _LOADED.clear()
-    _enable_x64()
-    _enable_cache(args)
-    from jbeam.errors import JBeamError
-
     prog = f"jbeam {args.command}"
+    _LOADED.clear()
     restore = _terminate_as_interrupt()
     try:
+        status = _run(args, prog)
+    except KeyboardInterrupt as exc:      # a signal in the error handling itself
+        if args.debug:
+            raise
+        status = _interrupted(prog, exc)
+    finally:
+        restore()
+    if argv is None and status in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        _exit_now(status)
+    return status
+
+
+def _interrupted(prog: str, exc: BaseException) -> int:
+    signum = getattr(exc, "signum", 2)
+    try:
+        print(f"{prog}: {'terminated' if signum == 15 else 'interrupted'}", file=sys.stderr,
+              flush=True)
+    except KeyboardInterrupt:
+        pass
+    return 128 + signum
+
+
+def _exit_now(status: int) -> None:
+    """End an interrupted command-line run at once: flush stdout and stderr, then
+    ``os._exit`` - skipping the interpreter's teardown, which can crash (a segfault)
+    while XLA's compile and dispatch threads or a native solver are still running
+    under the interrupted call. Only for the process's own command line (``argv`` None);
+    in-process callers of :func:`main` get the status back."""
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # a second Ctrl-C while we flush
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(status)
+
+
+def _run(args, prog: str) -> int:
+    """:func:`main` after parsing: the command and its one-line errors."""
+    try:
+        _enable_x64()
+        _enable_cache(args)
+        from jbeam.errors import JBeamError
+    except KeyboardInterrupt as exc:
+        if args.debug:
+            raise
+        return _interrupted(prog, exc)
+    try:
+        if getattr(args, "distributed", None):
+            _start_distributed(args)
         _validate(args)
         return args.func(args)
     except JBeamError as exc:
@@ -634,9 +862,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        signum = getattr(exc, "signum", 2)
-        print(f"{prog}: {'terminated' if signum == 15 else 'interrupted'}", file=sys.stderr)
-        return 128 + signum
+        return _interrupted(prog, exc)
     except MemoryError:
         if args.debug:
             raise
@@ -656,8 +882,6 @@ def main(argv: list[str] | None = None) -> int:
               "bug in jbeam - rerun with --debug for the traceback and report it",
               file=sys.stderr)
         return EXIT_INTERNAL
-    finally:
-        restore()
 
 
 class Terminated(KeyboardInterrupt):

@@ -364,6 +364,16 @@ def check_patch_layout(beam_length, actuator_centres, sensor_centres, length, *,
     patches = [(f"actuator {i + 1}", float(x)) for i, x in enumerate(np.ravel(act))] + \
               [(f"sensor {i + 1}", float(x)) for i, x in enumerate(np.ravel(sen))]
     mm = lambda v: f"{v * 1e3:.3g} mm"
+    if lp > L + _GEOMETRY_TOL:
+        raise ConfigError(
+            f"the patch length {lp:.6g} m is longer than the beam ({L:.6g} m): no patch fits "
+            "on it - shorten [patches].length (default: one layout cell, [beam].length / "
+            "[patches].layout_elements) or lengthen [beam].length")
+    if overlap and len(patches) * lp > L + _GEOMETRY_TOL:
+        raise ConfigError(
+            f"{len(patches)} patches of {mm(lp)} need {len(patches) * lp:.6g} m side by "
+            f"side, more than the {L:.6g} m beam: shorten [patches].length to at most "
+            f"{L / len(patches):.6g} m or use fewer patches")
     for name, x in patches:
         if not math.isfinite(x):
             raise ConfigError(f"{name} centre x={x} m: must be finite")
@@ -901,6 +911,12 @@ def read_config_file(path: str | Path) -> dict:
     if len(raw) > limit:
         raise ConfigError(f"config file {name!r} is larger than 1 MB; a configuration is a "
                           "small TOML text file")
+    for bom, enc in ((b"\xff\xfe", "UTF-16 (little-endian)"), (b"\xfe\xff",
+                                                               "UTF-16 (big-endian)")):
+        if raw.startswith(bom):
+            raise ConfigError(f"config file {name!r} is {enc} text (it starts with the "
+                              f"byte-order mark {bom.hex(' ').upper()}): save it as UTF-8 "
+                              "(a UTF-8 byte-order mark is accepted)")
     try:
         text = raw.decode("utf-8-sig")     # a UTF-8 byte-order mark is dropped
     except UnicodeDecodeError as exc:

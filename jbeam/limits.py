@@ -12,6 +12,19 @@ and were fitted on a 2-core CI machine:
   ``N + 20`` times.
 * POF LMI of size ``d = N m + p`` (cvxpy/Clarabel): ``12 s (d / 322)^2.8`` and
   ``0.8 GB (d / 322)^3`` (N = 160 with 2 actuators: 12 s, 1.5 GB).
+* ``jbeam optimize`` (:func:`optimize_seconds`; fitted on a default run of the paper's
+  beam - 890 s: brute force 85 s with its compilation, 30 steps of 4 starts 28 s after a
+  69 s compilation, then local search and 7 certifications 708 s - and on a 16-start,
+  6-step run on the same machine under 9x load, scaled by its brute force's speed; 4096
+  starts took ~45 min in issue 19's report): ``OPT_COMPILE`` s of compilation,
+  ``OPT_LAYOUT`` s per brute-force layout (every layout of element-sized patches, up to
+  5000; 420 on the paper's beam), ``OPT_STEP + OPT_START_STEP starts`` s per Adam step
+  (``--steps``; the gains of all ``--starts`` re-optimized in vmapped blocks of 8), the
+  local search's neighbours at ``OPT_LAYOUT`` s each, and ``OPT_CERTIFY`` s per
+  certification (``2 certify_top + 1`` of them: the top candidates, the brute force's
+  best layouts and the winner again), each ``OPT_REFINE_STEP`` s longer per
+  ``--refine-steps`` step on the LMI gain route; the per-design terms scale with
+  ``n_elements / 8``.
 * Sweep (banded FE and the O(n_el) subspace eigensolve of the lowest modes):
   ``2.5e-4 s max(1, n_elements / 16)`` per design after ~10 s of compilation, one batch
   of ``min(1024, n_designs)`` designs held at a time (~1600 n bytes each), ~400 bytes
@@ -28,7 +41,7 @@ from jbeam.config import Config
 from jbeam.errors import ConfigError
 
 __all__ = ["Estimate", "estimate", "available_memory", "check_estimate", "MAX_SECONDS",
-           "ANNOUNCE_SECONDS", "MAX_DESIGNS"]
+           "ANNOUNCE_SECONDS", "MAX_DESIGNS", "optimize_seconds", "brute_force_layouts"]
 
 #: Runs estimated longer than this are refused [s].
 MAX_SECONDS = 6 * 3600.0
@@ -47,6 +60,7 @@ class Estimate:
     bytes: float
     seconds: float
     driver: str
+    knob: str = ""      # the setting to reduce, when the driver's first item is not it
 
     def describe(self) -> str:
         return f"~{_size(self.bytes)} and ~{_duration(self.seconds)} ({self.driver})"
@@ -73,8 +87,53 @@ def _lmi(config: Config, N: int) -> tuple[float, float]:
     return 0.8 * _GB * (d / 322.0) ** 3, 12.0 * (d / 322.0) ** 2.8
 
 
+#: ``jbeam optimize``'s cost model [s] (module docstring; fitted, within a factor ~2)
+OPT_COMPILE = 120.0
+OPT_LAYOUT = 0.085
+OPT_STEP = 0.75
+OPT_START_STEP = 0.022
+OPT_CERTIFY = 100.0
+OPT_REFINE_STEP = 0.05
+#: the optimizer's defaults the CLI does not expose (jbeam.search.optimize.OptimizeSettings)
+OPT_CERTIFY_TOP = 3
+OPT_LOCAL_ROUNDS = 2
+OPT_EXHAUSTIVE_MAX = 5000
+
+
+def brute_force_layouts(config: Config) -> int:
+    """Layouts the optimizer's brute force visits: every placement of the actuators and
+    sensors on distinct elements when the patches are one element long, at most
+    :data:`OPT_EXHAUSTIVE_MAX` (else 0: no brute force)."""
+    n_el = config.beam.n_elements
+    el = float(config.beam.length) / n_el
+    if abs(float(config.patches.length) - el) > 1e-9 * el:
+        return 0
+    m, p = config.patches.n_actuators, config.patches.n_sensors
+    if m + p > n_el:
+        return 0
+    k = math.comb(n_el, m) * math.comb(n_el - m, p)
+    return k if k <= OPT_EXHAUSTIVE_MAX else 0
+
+
+def optimize_seconds(config: Config, *, starts: int = 4, steps: int = 30,
+                     exhaustive: bool = True, refine_steps: int = 0) -> dict[str, float]:
+    """The time of each phase of ``jbeam optimize`` [s] (the module's cost model)."""
+    f = max(1.0, config.beam.n_elements / 8.0)
+    layouts = brute_force_layouts(config) if exhaustive else 0
+    moves = 2 * (config.patches.n_actuators + config.patches.n_sensors) + \
+        config.patches.n_actuators * config.patches.n_sensors
+    certs = 2 * OPT_CERTIFY_TOP + 1 if layouts else OPT_CERTIFY_TOP + 1
+    refine = refine_steps if config.control.gain == "lmi" else 0
+    return {"compile": OPT_COMPILE,
+            "brute force": OPT_LAYOUT * f * layouts,
+            "gradient steps": steps * f * (OPT_STEP + OPT_START_STEP * starts),
+            "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS,
+            "certification": certs * f * (OPT_CERTIFY + OPT_REFINE_STEP * refine)}
+
+
 def estimate(config: Config, command: str, *, n_designs: int | None = None,
-             n_max: int | None = None, steps: int | None = None) -> Estimate:
+             n_max: int | None = None, steps: int | None = None, starts: int | None = None,
+             exhaustive: bool = True, refine_steps: int | None = None) -> Estimate:
     """Rough memory and time of ``jbeam <command>`` on ``config`` (see the module)."""
     n_el = config.beam.n_elements
     n = 3 * n_el
@@ -97,11 +156,24 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         driver = f"{k} designs, [beam].n_elements={n_el}"
     elif command == "optimize":
         N_hi = n_max or config.control.N
-        stages = max(1, N_hi - 2)
         m_lmi, s_lmi = _lmi(config, N_hi)
         mem = mem + m_lmi + 0.3 * _GB
-        sec = stages * (15.0 + (steps or 30) * (0.02 + 60.0 * sec) + s_lmi) + 30.0
-        driver = f"N up to {N_hi}, {steps or 30} steps per stage, [beam].n_elements={n_el}"
+        starts, steps = int(starts or 4), int(steps or 30)
+        refine = int(config.control.refine_steps if refine_steps is None else refine_steps)
+        phases = optimize_seconds(config, starts=starts, steps=steps, exhaustive=exhaustive,
+                                  refine_steps=refine)
+        layouts = brute_force_layouts(config) if exhaustive else 0
+        certs = 2 * OPT_CERTIFY_TOP + 1 if layouts else OPT_CERTIFY_TOP + 1
+        sec = sum(phases.values()) + s_lmi * certs
+        top = max(phases, key=phases.get)
+        knob = {"brute force": "--no-exhaustive", "gradient steps": "--starts",
+                "certification": "--refine-steps" if refine else "[beam].n_elements",
+                "local search": "[beam].n_elements", "compile": "[beam].n_elements"}[top]
+        what = f"{certs} certifications" if top == "certification" else top
+        driver = (f"{what} ~{_duration(phases[top])} of it; --starts {starts} x --steps "
+                  f"{steps}, " + (f"{layouts} brute-force layouts, " if layouts else "")
+                  + f"N up to {N_hi}, [beam].n_elements={n_el}")
+        return Estimate(float(mem), float(sec), driver, knob)
     return Estimate(float(mem), float(sec), driver)
 
 
@@ -122,6 +194,8 @@ def available_memory() -> float | None:
 
 def _knob(est: Estimate) -> str:
     """The setting that drives an estimate, without its value."""
+    if est.knob:
+        return est.knob
     first = est.driver.split(",")[0]
     return first.split("=")[0] if "=" in first else "--n-designs" if "designs" in first \
         else first

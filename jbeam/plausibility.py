@@ -21,7 +21,7 @@ from typing import Any
 
 from jbeam.errors import ConfigError
 
-__all__ = ["PLAUSIBLE", "check_plausible", "plausible_range"]
+__all__ = ["PLAUSIBLE", "MIN_SLENDERNESS", "check_plausible", "plausible_range"]
 
 # (section, key) -> (low, high, unit, what it covers); |value| is compared for d15
 _LENGTH = (1e-3, 100.0, "m", "beams from a millimetre to 100 m")
@@ -111,3 +111,31 @@ def check_plausible(values: Mapping[str, Mapping[str, Any]]) -> None:
             y, k = guess
             msg += f"; did you mean {_fmt(y)}{u} ({_fmt(x)} x 1e{-k}, a unit prefix slip)?"
         raise ConfigError(msg)
+    _check_slender(values)
+
+
+#: the least length / thickness a Timoshenko beam model describes (thick beams included)
+MIN_SLENDERNESS = 2.0
+
+
+def _check_slender(values: Mapping[str, Mapping[str, Any]]) -> None:
+    """Refuse a "beam" thicker than half its length (``[faces].thickness = 1`` m on a
+    0.2 m beam: every mode is then overdamped and the design fails for a reason that
+    says nothing about the thickness), naming the layer that makes it so and, when
+    1e-3 of it fits, the likely intended value."""
+    try:
+        L = float(values["beam"]["length"])
+        tf, tc = float(values["faces"]["thickness"]), float(values["piezo"]["thickness"])
+    except (KeyError, TypeError, ValueError):
+        return
+    h = 2.0 * tf + tc
+    if not (math.isfinite(L) and math.isfinite(h) and h > 0) or L / h >= MIN_SLENDERNESS:
+        return
+    key, t = (("faces", "thickness"), tf) if 2.0 * tf >= tc else (("piezo", "thickness"), tc)
+    msg = (f"[{key[0]}].{key[1]}={_fmt(t)} m is implausible: the sandwich (2 x "
+           f"[faces].thickness + [piezo].thickness) is {_fmt(h)} m thick on a {_fmt(L)} m "
+           f"beam (length / thickness = {L / h:.3g}, below {MIN_SLENDERNESS:g}): not a beam")
+    small = h - (2.0 if key[0] == "faces" else 1.0) * t * (1.0 - 1e-3)
+    if L / small >= 10 * MIN_SLENDERNESS:
+        msg += f"; did you mean {_fmt(t * 1e-3)} m ({_fmt(t)} x 1e-3, mm typed as m)?"
+    raise ConfigError(msg)

@@ -68,7 +68,9 @@ CASES = [
     ("actuator on a sensor", ["modes", "--config", "{cfg}"],
      "[patches]\nactuators = [6]\n", USER, r"actuator 1 .* and sensor 1 .* overlap by 25 mm"),
     ("long patches overlap", ["modes", "--config", "{cfg}"],
-     "[patches]\nlength = 0.06\n", USER, r"overlap by 10 mm|past the clamp|overhangs"),
+     "[patches]\nlength = 0.06\n", USER,
+     r"4 patches of 60 mm need 0\.24 m side by side, more than the 0\.2 m beam: shorten "
+     r"\[patches\]\.length to at most 0\.05 m"),
     ("patch on the clamp", ["modes", "--config", "{cfg}"],
      "[patches]\nactuator_centres = [0.005]\n", USER, r"extends 7.5 mm past the clamp"),
     ("patch overhangs", ["modes", "--config", "{cfg}"],
@@ -134,6 +136,31 @@ CASES = [
     ("beta = 1 (optimize)", ["optimize", "--config", "{cfg}", "--out", "{tmp}/od"],
      "[damping]\nbeta = 1.0\n", USER, r"no mode can be designed: every coupled mode is "
      r"overdamped|no mode can be designed: every coupled, underdamped mode decays"),
+    # issue 19: messages that name the real cause (not the patches, not omega Delta = k pi)
+    ("tau 4 s", ["design", "--config", "{cfg}"], "[control]\ntau = 4.0\n", USER,
+     r"no mode can be designed: every coupled mode decays by more than 1e\+07x within tau "
+     r"= 4 s \(the slowest, mode 1 at 62\.63 Hz .*sample at a fraction of mode 1's period "
+     r"0\.016 s"),
+    ("faces 1 m thick", ["modes", "--config", "{cfg}"], "[faces]\nthickness = 1.0\n", USER,
+     r"\[faces\]\.thickness=1 m is implausible: the sandwich .* is 2\.001 m thick on a "
+     r"0\.2 m beam .*not a beam; did you mean 0\.001 m"),
+    ("tau 1e-6 s", ["design", "--config", "{cfg}"], "[control]\ntau = 1e-6\n", USER,
+     r"\[control\]\.tau=1e-06 s with \[control\]\.N=10: .*not controllable .*Delta = tau "
+     r"/ N is far shorter than the modes' periods \(omega Delta = 3\.9e-05"),
+    ("a 50 m beam", ["design", "--config", "{cfg}"], "[beam]\nlength = 50.0\n", USER,
+     r"Delta = tau / N is far shorter than the modes' periods \(omega Delta = 2\.5e-06"),
+    ("tau at half mode 1's period", ["design", "--config", "{cfg}"],
+     "[control]\ntau = 0.00798535438142753\n", USER,
+     r"lost mode 1 \(damped frequency f_d = 62\.61 Hz.*mode 1 has omega_d\*tau = 1 pi: its "
+     r"two sampled poles coincide .*change \[control\]\.tau"),
+    ("patch longer than the beam", ["modes", "--config", "{cfg}"],
+     "[patches]\nlength = 0.3\n", USER,
+     r"the patch length 0\.3 m is longer than the beam \(0\.2 m\): no patch fits"),
+    ("config in UTF-16", ["modes", "--config", "{utf16}"], None, USER,
+     r"is UTF-16 \(little-endian\) text \(it starts with the byte-order mark FF FE\): save "
+     r"it as UTF-8"),
+    ("distributed spec malformed", ["sweep", "--distributed", "x"], None, USER,
+     r"--distributed 'x': expected 'env' or 'HOST:PORT,NUM_PROCESSES,PROCESS_ID'"),
     # checkpoints of jbeam optimize (CKPT:<how the valid one is spoilt>, written to {ck})
     ("checkpoint exists", ["optimize", "--out", "{ck}"], "CKPT:valid", USER,
      r"ck\d+/checkpoint\.json exists \(an earlier run's checkpoint\): pass --resume to "
@@ -236,6 +263,7 @@ def results(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bad")
     (tmp / "plain.txt").write_text("not a directory")
     (tmp / "binary.toml").write_bytes(bytes(range(256)))
+    (tmp / "utf16.toml").write_text("[beam]\nn_elements = 16\n", encoding="utf-16")
     calls, before = [], {}
     for k, (name, argv, toml, _, _) in enumerate(CASES):
         cfg, ck = tmp / f"case{k}.toml", tmp / f"ck{k}"
@@ -244,7 +272,8 @@ def results(tmp_path_factory):
         elif toml not in (None, "BUG"):
             cfg.write_text(toml, encoding="utf-8")
         fill = {"tmp": str(tmp), "file": str(tmp / "plain.txt"),
-                "binary": str(tmp / "binary.toml"), "cfg": str(cfg), "ck": str(ck)}
+                "binary": str(tmp / "binary.toml"), "utf16": str(tmp / "utf16.toml"),
+                "cfg": str(cfg), "ck": str(ck)}
         calls.append(([a.format(**fill) for a in argv], toml == "BUG"))
     proc = subprocess.run([sys.executable, "-c", RUNNER, json.dumps(calls)],
                           capture_output=True, text=True, timeout=600, cwd=tmp)
@@ -445,3 +474,37 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
         resumed = opt.optimize(base, settings=s, out=out, resume=True, progress=False)
         np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
+    """The optimize estimate grows by its per-start-step cost for every extra start and
+    step, counts every brute-force layout (420 on the paper's beam: an itertools count of
+    distinct-element placements here) and every certification; 4096 starts is no longer
+    announced as minutes (issue 19: "~3 min" for a ~45 min run)."""
+    import itertools
+
+    from jbeam.config import paper_config
+    from jbeam.limits import (
+        OPT_CERTIFY,
+        OPT_CERTIFY_TOP,
+        OPT_LAYOUT,
+        OPT_START_STEP,
+        OPT_STEP,
+        brute_force_layouts,
+        estimate,
+    )
+
+    paper = paper_config()
+    count = sum(1 for a in itertools.combinations(range(8), 2)
+                for s in itertools.combinations([e for e in range(8) if e not in a], 2))
+    assert brute_force_layouts(paper) == count == 420
+    base = estimate(paper, "optimize")
+    more = estimate(paper, "optimize", starts=16, steps=60)
+    assert more.seconds - base.seconds == pytest.approx(
+        OPT_STEP * 30 + OPT_START_STEP * (16 * 60 - 4 * 30))
+    lean = estimate(paper, "optimize", exhaustive=False)
+    assert base.seconds - lean.seconds == pytest.approx(
+        OPT_LAYOUT * 420 + OPT_CERTIFY_TOP * OPT_CERTIFY, rel=1e-3)
+    big = estimate(paper, "optimize", starts=4096)
+    assert big.seconds > 40 * 60 and "--starts 4096" in big.driver and big.knob == "--starts"
+    assert 10 * 60 < base.seconds < 40 * 60          # the measured default run: ~15 min

@@ -153,9 +153,39 @@ def controllability_index(Phi, Gamma, *, rtol: float = 1e-10) -> int:
         if _rank(W, rtol) == n:
             return nu
         blocks.append(Phi_s @ blocks[-1])
-    raise SamplingError(
-        f"the delta system (Phi, Gamma) is not controllable (rank < n = {n}): a mode is "
-        "not reached by the actuators, or omega_i * Delta is near a multiple of pi")
+    raise SamplingError(f"the delta system (Phi, Gamma) is not controllable (rank < n = "
+                        f"{n}): {_uncontrollable_cause(Phi, Gamma)}")
+
+
+def _uncontrollable_cause(Phi, Gamma) -> str:
+    """Why a sampled pair failed the rank test, read off Phi's eigenvalues z = e^{lambda
+    Delta} (|log z| = omega Delta, arg z = omega_d Delta) and Gamma's rows."""
+    Phi, Gamma = np.asarray(Phi, dtype=float), np.asarray(Gamma, dtype=float)
+    z = np.linalg.eigvals(Phi)
+    w = np.abs(np.log(np.where(z == 0, 1e-300, z).astype(complex)))   # omega Delta
+    r = Phi.shape[0] // 2
+    rows = np.linalg.norm(Gamma, axis=1)
+    if rows.max(initial=0.0) == 0.0:
+        return "no actuator reaches any mode (Gamma = 0): check [piezo].d15 and [patches]"
+    if w.max() < 1e-2:
+        return (f"Delta = tau / N is far shorter than the modes' periods (omega Delta = "
+                f"{w.min():.2g} .. {w.max():.2g}): over one Delta the beam barely moves, so "
+                "the sampled pair is numerically the identity and no gain within float64 "
+                "can steer it - raise [control].tau (or lower [control].N) to a fraction of "
+                "the slowest mode's period (jbeam modes lists them)")
+    if r and rows.size == 2 * r:
+        weak = [i for i in range(r) if max(rows[i], rows[r + i]) <= 1e-9 * rows.max()]
+        if weak:
+            return (f"mode {weak[0] + 1} is not reached by any actuator (its row of Gamma "
+                    "is zero): move the actuators off its nodes ([patches])")
+    theta = np.abs(np.angle(z))
+    near = (np.abs(np.sin(theta)) < 0.05) & (np.abs(z.imag) > 0) | \
+        ((np.abs(theta - np.pi) < 0.05) & (w > 1e-2))
+    if near.any():
+        return ("omega_d Delta is near a multiple of pi for a mode (its two sampled poles "
+                "nearly coincide): change [control].tau or [control].N")
+    return ("a mode is not reached by the actuators, or two modes' sampled poles coincide; "
+            "change [patches] or [control].tau")
 
 
 def unobservable_modes(Phi_tau, C, *, rtol: float = 1e-8) -> list[int]:

@@ -140,6 +140,14 @@ def robust_injection_gain(Phi_tau, C, poles) -> np.ndarray:
         PoleError: invalid poles; or placement failed to reach them to 1e-6.
     """
     poles = validate_poles(poles)
+    C = np.asarray(C, dtype=float)
+    U, sv, _ = np.linalg.svd(C, full_matrices=False)
+    q = int(np.sum(sv > 1e-12 * sv[0])) if sv.size and sv[0] > 0 else 0
+    if 0 < q < C.shape[0]:
+        # sensors that repeat each other (e.g. two charge sensors and one mode: C has
+        # rank 1): KNV needs independent outputs - place on C's row space, G = G_q U_q^T
+        U_q = U[:, :q]
+        return robust_injection_gain(Phi_tau, U_q.T @ C, poles) @ U_q.T
     s, Phi_s, _, C_s = equilibrate(Phi_tau, C=C)
     c_scale = np.abs(C_s).max()
     try:

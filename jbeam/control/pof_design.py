@@ -21,6 +21,7 @@ from jbeam.control.discretise import (
 )
 from jbeam.errors import SamplingError, check_finite
 from jbeam.control.injection import (
+    default_free_vectors,
     eigenstructure_gain,
     full_pole_set,
     injection_poles,
@@ -31,15 +32,19 @@ from jbeam.control.injection import (
 from jbeam.control.pof import LmiResult, pof_gain_lmi
 from jbeam.model.statespace import StateSpace
 
-__all__ = ["PofDesign", "coupled_modes", "designed_modes", "delta_controllability_index",
+__all__ = ["PofDesign", "coupled_modes", "undesignable_reason", "designed_modes",
+           "delta_controllability_index",
            "placeable_modes", "design_pof", "restrict_modes", "FAST_DECAY", "VANISHED_DECAY"]
 
 #: a mode that decays by more than this factor within tau is a *fast stable mode*
 #: (PITFALLS 16): its poles are not moved - it keeps its open-loop pole in the placement
 FAST_DECAY = 1e-3
 #: below this decay within tau the sampled pole pair is numerically 0 (and coincident):
-#: such a mode, like an overdamped one, is left out of the placement (zero rows of G)
-VANISHED_DECAY = 1e-10
+#: such a mode, like an overdamped one, is left out of the placement (zero rows of G).
+#: It sits above the observability test's tolerance (``check_observable``, rtol 1e-8):
+#: a mode decaying by 1e-10..1e-8 within tau was placed and then failed that test
+#: (tau = 8 ms on the paper's beam: "mode 3 is not observable")
+VANISHED_DECAY = 1e-7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,6 +141,46 @@ def designed_modes(ss: StateSpace, tau: float) -> np.ndarray:
     their open-loop poles in the placement (host)."""
     zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
     return placeable_modes(ss, tau) & (zeta * omega * tau < -np.log(FAST_DECAY))
+
+
+def undesignable_reason(ss: StateSpace, tau: float, *,
+                        decay: float = VANISHED_DECAY, tau_name: str = "tau") -> str | None:
+    """Why no retained mode of ``ss`` can be designed at ``tau`` (one line naming the
+    cause and what to change), or None when some mode is coupled, underdamped and decays
+    by less than ``decay`` within ``tau`` (:data:`VANISHED_DECAY`: placeable;
+    :data:`FAST_DECAY`: designable)."""
+    reached, seen = coupled_modes(ss)
+    zeta, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
+    if (reached & seen & (zeta < 1) & (zeta * omega * tau < -np.log(decay))).any():
+        return None
+    return _why_nothing_placeable(reached, seen, zeta, omega, tau, decay, tau_name)
+
+
+def _why_nothing_placeable(reached, seen, zeta, omega, tau, decay=VANISHED_DECAY,
+                           tau_name="tau") -> str:
+    """The reason no retained mode can be placed, with what to change (one line)."""
+    hz = omega / (2 * np.pi)
+    modes = ", ".join(f"{h:.4g} Hz" for h in hz)
+    if not reached.any() or not seen.any() or not (reached & seen).any():
+        who = ("no retained mode is reached by an actuator" if not reached.any() else
+               "no retained mode is seen by a sensor" if not seen.any() else
+               "no retained mode is both reached by an actuator and seen by a sensor")
+        return f"{who} (modes at {modes}): move the patches or check [piezo].d15"
+    c = reached & seen
+    zs = ", ".join(f"{z:.3g}" for z in zeta)
+    if not (c & (zeta < 1)).any():
+        return (f"every coupled mode is overdamped (damping ratios {zs} at {modes}; "
+                "Rayleigh damping alpha/(2 omega) + beta omega/2 >= 1): nothing oscillates "
+                "to control - lower [damping].beta/alpha, or check the stiffness and "
+                "thickness values and their units")
+    i = int(np.argmin(np.where(c & (zeta < 1), zeta * omega, np.inf)))
+    t_max = -np.log(decay) / (zeta[i] * omega[i])
+    return (f"every coupled mode decays by more than {1 / decay:.3g}x within {tau_name} = "
+            f"{tau:g} s (the slowest, mode {i + 1} at {hz[i]:.4g} Hz with zeta = "
+            f"{zeta[i]:.3g}, by exp(-{zeta[i] * omega[i] * tau:.3g})): the samples see "
+            f"nothing to control - sample at a fraction of mode {i + 1}'s period "
+            f"{1 / hz[i]:.3g} s ([control].tau; the paper: 4 ms for 62.6 Hz), at least well "
+            f"below {t_max:.3g} s")
 
 
 def restrict_modes(ss: StateSpace, keep) -> StateSpace:
@@ -237,7 +282,7 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
                          f"stable mode, {kind} within tau = {tau:g} s: it is left out of the "
                          "placement (zero rows of G) and keeps its open-loop pole")
     if not np.any(coupled):
-        raise SamplingError("no mode is both reached by an actuator and seen by a sensor")
+        raise SamplingError(_why_nothing_placeable(reached, seen, zeta_open, omega, tau))
     sub = restrict_modes(ss, coupled)
     full_sys = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, int(N))
     # modal A is block diagonal, so a set of modes' sampled systems is a restriction:
@@ -267,7 +312,8 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         # a kept open-loop pole: its left eigenvector, f_i = 0 (G leaves it alone)
         kept_c = (zeta_t[coupled] <= zeta_open[coupled]) & (ratio[coupled] == 1)
         G_c = np.asarray(eigenstructure_gain(
-            sys_c.Phi_tau, sub.C, jnp.asarray(upper), sub.C[:, r_c:], keep=kept_c,
+            sys_c.Phi_tau, sub.C, jnp.asarray(upper), default_free_vectors(sub.C, r_c),
+            keep=kept_c,
             kept_vectors=open_loop_left_vectors(sub.omega, sub.zeta)))
     G = np.zeros((2 * r, ss.C.shape[0]))
     G[states] = G_c
