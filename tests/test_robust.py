@@ -174,16 +174,25 @@ def test_family_loss_is_the_members_losses_combined(family4, lmi_gain, aggregate
 
 def test_family_loss_gradients_match_central_differences(family4, lmi_gain):
     """d/d(design variables) at a held gain through the whole family pipeline (models
-    rebuilt per member), and d/dK on the stacked family, against central differences."""
+    rebuilt per member; the aggregated quadratic cost, smooth - the voltage penalty is
+    only C1), and d/dK of the whole family loss on the stacked family (voltage term
+    active), against central differences."""
     cfg, fam, ss = family4
     w = dataclasses.replace(calibrated_weights(cfg), voltage_limit=60.0)
     space = default_space(cfg)
     K = pad_gain(jnp.asarray(lmi_gain), 10, space.n_max, 2)
     params = params_from_config(cfg, space)
-    f = jax.jit(lambda p: family_design_loss(p, cfg, w, fam, space=space, K=K)[0])
-    g = jax.jit(jax.grad(lambda p: family_design_loss(p, cfg, w, fam, space=space,
-                                                      K=K)[0]))(params)
-    for field, j, h in (("actuator", 0, 1e-5), ("sensor", 1, 1e-5), ("log_tau", None, 1e-5)):
+    # off the element boundaries: exact patch coverage has a kink where a patch edge
+    # meets one (the paper's layout), so the derivative there is one-sided
+    params = dataclasses.replace(params, actuator=params.actuator + 0.1,
+                                 sensor=jnp.asarray([1.0, 2.0]))
+    vg = jax.jit(jax.value_and_grad(
+        lambda p: family_design_loss(p, cfg, w, fam, space=space, K=K)[1]["quadratic"]))
+    f = lambda p: vg(p)[0]
+    f0, g = vg(params)
+    f0 = float(f0)
+    for field, j, h in (("actuator", 0, 1e-5), ("actuator", 1, 1e-5), ("sensor", 0, 1e-5),
+                        ("sensor", 1, 1e-5), ("log_tau", None, 1e-5)):
         def at(d):
             leaf = getattr(params, field)
             leaf = leaf + d if j is None else leaf.at[j].add(d)
@@ -191,7 +200,9 @@ def test_family_loss_gradients_match_central_differences(family4, lmi_gain):
         fd = (at(h) - at(-h)) / (2 * h)
         ad = float(getattr(g, field) if j is None else getattr(g, field)[j])
         assert abs(fd) > 1e-6, (field, fd)
-        np.testing.assert_allclose(ad, fd, rtol=2e-4, err_msg=field)
+        # atol: the difference quotient's round-off, 1e-11 of the value over the step
+        np.testing.assert_allclose(ad, fd, rtol=1e-4, atol=1e-11 * abs(f0) / h,
+                                   err_msg=f"{field} {j}")
 
     centres = np.concatenate([cfg.patches.actuator_centres, cfg.patches.sensor_centres])
     loss_K = lambda Kx: family_gain_loss(ss, Kx, 0.004, 10, w, centres, 0.025,
@@ -282,3 +293,23 @@ def test_a_design_certified_at_the_nominal_fails_on_a_face_modulus_member(
     assert not cert.certified and cert.reasons == fc.reasons
     assert cert.family["worst_member"] == 1
     assert with_family(cd.certificate, cfg, cd.K, calibrated_weights(cfg)) is cd.certificate
+
+
+@pytest.mark.slow
+def test_family_gain_solver_improves_on_every_start(family4):
+    """solve_family_gain from K = 0 lowers the family loss below the open loop's
+    (reference: family_gain_loss at K = 0, and the members' own open-loop costs), and
+    is stable on every member."""
+    from jbeam.design.robust import solve_family_gain
+
+    cfg, fam, ss = family4
+    w = calibrated_weights(cfg)
+    centres = np.concatenate([cfg.patches.actuator_centres, cfg.patches.sensor_centres])
+    K, info = solve_family_gain(ss, 0.004, 10, w, None, centres=centres,
+                                patch_length=0.025, n_max=16, maxiter=100)
+    loss0 = float(family_gain_loss(ss, np.zeros((20, 2)), 0.004, 10, w, centres, 0.025,
+                                   n_max=16)[0])
+    loss, aux = family_gain_loss(ss, K, 0.004, 10, w, centres, 0.025, n_max=16)
+    assert float(loss) < 0.95 * loss0
+    np.testing.assert_allclose(info["loss"], float(loss), rtol=1e-12)
+    assert np.all(np.asarray(aux["members"]["rho"]) < 1)

@@ -61,7 +61,8 @@ from jbeam.model.statespace import StateSpace, build_state_space, full_order_sta
 
 __all__ = ["Family", "family_offsets", "model_family", "member_config",
            "family_state_space", "family_full_order", "family_loss", "family_gain_loss",
-           "family_design_loss", "AGGREGATES", "MAXIMIN_CANDIDATES"]
+           "family_design_loss", "family_gain_scale", "solve_family_gain", "take_member",
+           "AGGREGATES", "MAXIMIN_CANDIDATES"]
 
 #: how the members' costs are combined
 AGGREGATES = ("mean", "worst")
@@ -338,3 +339,89 @@ def family_design_loss(params: DesignParams, base: Config, weights: LossWeights,
     loss, aux = family_loss(ss, K, tau, N, weights, centres, patches.length,
                             aggregate=family.aggregate, n_max=space.n_max)
     return loss, {**aux, "tau": tau, "N": N}
+
+
+def take_member(ss: StateSpace, i: int) -> StateSpace:
+    """Member ``i`` of a stacked family model."""
+    return jax.tree_util.tree_map(lambda a: a[i], ss)
+
+
+def family_gain_scale(ss: StateSpace, tau, weights: LossWeights):
+    """(p,) column scales of K for the family: the smallest over the members of
+    :func:`jbeam.design.gains.gain_scale` (a unit of the scaled gain puts the limit on an
+    actuator at the worst sample of the loudest member). Traceable."""
+    from jbeam.design.gains import gain_scale
+
+    return jnp.min(jax.vmap(lambda s: gain_scale(s, tau, weights))(ss), axis=0)
+
+
+@partial(jax.jit, static_argnames=("aggregate", "n_max", "N"))
+def _scaled_family_value_and_grad(kt, ss, c, tau, weights, centres, patch_length, *,
+                                  aggregate, n_max, N):
+    m, p = ss.B.shape[-1], c.shape[0]
+
+    def f(z):
+        K = jnp.zeros((n_max * m, p), z.dtype).at[:N * m].set(z.reshape(N * m, p) * c)
+        return family_loss(ss, K, tau, N, weights, centres, patch_length,
+                           aggregate=aggregate, n_max=n_max)[0]
+
+    return jax.value_and_grad(f)(kt)
+
+
+def solve_family_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
+                      centres=None, patch_length=None, aggregate: str = "mean",
+                      n_max: int | None = None, stages=None, maxiter: int = 300):
+    """K optimized on the family cost (host): SciPy L-BFGS-B on :func:`family_loss` in
+    sensor-scaled variables (:func:`family_gain_scale`), the voltage-penalty weight
+    raised in stages as :func:`jbeam.design.gains.solve_gain` does, from ``K0`` (default
+    0, the open loop: stable on every member whose open loop is).
+
+    The limit is a penalty here (on the gradient path's phases and periods, at
+    ``weights.voltage_margin``); :func:`jbeam.design.certify.certify_family` checks it
+    exactly on every member.
+
+    Args:
+        ss: stacked family model (M, ...) (:func:`family_state_space`).
+        tau [s], N: the design's sampling; weights: the nominal's loss weights.
+        K0: (N m, p) start [V/V]; centres, patch_length: for the overlap term.
+        aggregate: ``"mean"`` or ``"worst"``.
+        n_max: padded width (default N). stages: penalty weights (times
+            ``weights.voltage_weight``; default :data:`jbeam.design.gains.PENALTY_STAGES`).
+        maxiter: L-BFGS-B iterations per stage.
+
+    Returns:
+        (K (N m, p) [V/V], info dict: the family loss and terms at K, per stage loss).
+    """
+    from scipy.optimize import minimize
+
+    from jbeam.design.gains import PENALTY_STAGES
+
+    stages = PENALTY_STAGES if stages is None else stages
+    m, p = ss.B.shape[-1], ss.C.shape[-2]
+    n_max = N if n_max is None else max(int(n_max), N)
+    tau_j = jnp.asarray(tau, jnp.float64)
+    c = np.asarray(family_gain_scale(ss, tau_j, weights))
+    cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres, jnp.float64)
+    lp = jnp.asarray(1.0 if patch_length is None else patch_length, jnp.float64)
+    z = (np.zeros((N * m, p)) if K0 is None else np.asarray(K0, float)[:N * m] / c).ravel()
+    history = []
+    for stage in stages:
+        w = dataclasses.replace(weights, voltage_weight=weights.voltage_weight * stage)
+
+        def fun(v, w=w):
+            val, g = _scaled_family_value_and_grad(
+                jnp.asarray(v), ss, jnp.asarray(c), tau_j, w, cen, lp,
+                aggregate=aggregate, n_max=n_max, N=int(N))
+            return float(val), np.asarray(g, dtype=float)
+
+        res = minimize(fun, z, jac=True, method="L-BFGS-B",
+                       options={"maxiter": maxiter, "maxcor": 20})
+        z = res.x
+        history.append({"stage": float(stage), "loss": float(res.fun),
+                        "iterations": int(res.nit), "message": str(res.message)})
+    K = z.reshape(N * m, p) * c
+    loss, aux = family_gain_loss(ss, K, tau, N, weights, centres, patch_length,
+                                 aggregate=aggregate, n_max=n_max)
+    info = {"loss": float(loss), "stages": history,
+            **{k: float(v) for k, v in aux.items() if k != "members"}}
+    return K, info
