@@ -9,10 +9,10 @@ import scipy.linalg as sl
 from conftest import rel, uniform_beam
 from scipy.optimize import brentq
 
-from jbeam.model.assembly import assemble, tip_dof
 from jbeam.config import Patches, paper_config
-from jbeam.model.element import shear_strain_operator
 from jbeam.errors import NearDegenerateModesError
+from jbeam.model.assembly import assemble, tip_dof
+from jbeam.model.element import shear_strain_operator
 from jbeam.model.laminate import sandwich_laminate
 from jbeam.model.modal import check_mode_separation, generalised_eigh, modal_model
 

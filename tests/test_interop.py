@@ -20,6 +20,7 @@ import pytest
 
 control = pytest.importorskip("control")
 
+from jbeam.control.simulate import response_metrics, simulate_pof  # noqa: E402
 from jbeam.io.controller import write_controller, write_plant  # noqa: E402
 from jbeam.io.interop import (  # noqa: E402
     PofPlant,
@@ -31,7 +32,6 @@ from jbeam.io.interop import (  # noqa: E402
     load_controller,
     load_plant,
 )
-from jbeam.control.simulate import response_metrics, simulate_pof  # noqa: E402
 
 S = 4            # substeps per sub-interval, as the reports use
 N_PERIODS = 60   # 0.24 s at tau = 4 ms

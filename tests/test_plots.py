@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response
 from jbeam.control.simulate import Trajectory
+from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response
 
 
 def _traj(scale):
