@@ -212,6 +212,25 @@ def _median_time(f, *args, repeats: int) -> tuple[float, float, float]:
     return first, float(np.median(times)), float(np.min(times))
 
 
+def _unchecked_unflatten(treedef, leaves):
+    """``treedef.unflatten(leaves)`` with the dataclasses' ``__post_init__`` checks off
+    (they refuse batched leaves)."""
+    import jbeam.config as jc
+
+    saved = {}
+    for name in ("Material", "PiezoMaterial", "Layer", "Beam", "Patches", "Control",
+                 "Config"):
+        cls = getattr(jc, name)
+        if "__post_init__" in cls.__dict__:
+            saved[cls] = cls.__post_init__
+            cls.__post_init__ = lambda self: None
+    try:
+        return treedef.unflatten(leaves)
+    finally:
+        for cls, f in saved.items():
+            cls.__post_init__ = f
+
+
 def _git() -> str:
     """The checkout's commit (and ``+dirty`` when tracked files differ), or n/a."""
     import subprocess
@@ -274,7 +293,7 @@ def load_answer(path: Path, base: Config) -> tuple[Config, np.ndarray, dict]:
 
 
 def part_designs(base: Config, designs, perturbations, phases: int, log, *,
-                 answer: Path | None = None) -> tuple[dict, dict]:
+                 answer: Path | None = None, save=None) -> tuple[dict, dict]:
     """Part 1: each design certified at nominal (:func:`certify`; the optimal-gain route
     from K = 0), its gain then closed around every perturbed beam (reduced and full
     order). With ``answer`` (an optimize.json) also the optimizer's own gain of design
@@ -303,6 +322,8 @@ def part_designs(base: Config, designs, perturbations, phases: int, log, *,
                     "K_V_per_V": K.tolist(), "design_seconds": t_design,
                     "seconds": time.perf_counter() - t0, "plants": rows}
         _log_design(log, key, out[key])
+        if save is not None:
+            save(out)
     if answer is not None:
         cfg, K, meta = load_answer(answer, base)
         t0 = time.perf_counter()
@@ -454,9 +475,6 @@ def part_timing(piece: dict, repeats: int, family: int, log) -> dict:
     if family:
         # a family of beams as one more vmapped axis: the face modulus spread over +-10 %
         factors = np.linspace(0.9, 1.1, family)
-        members = [perturbed(cfg, face_modulus=float(f)) for f in factors]
-        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]),
-                                         *members)
         w = variants[-1][2]
 
         def mean_loss(p, base_batch):
@@ -464,6 +482,13 @@ def part_timing(piece: dict, repeats: int, family: int, log) -> dict:
                 lambda b: design_loss(p, b, w, space=space, K=Kp)[0])(base_batch))
 
         try:
+            # the members' leaves stacked; the config's own checks want scalars, so the
+            # stacked pytree is rebuilt without them (its treedef, no __init__)
+            members = [perturbed(cfg, face_modulus=float(f)) for f in factors]
+            leaves = [jax.tree_util.tree_leaves(mb) for mb in members]
+            treedef = jax.tree_util.tree_structure(members[0])
+            stacked = _unchecked_unflatten(
+                treedef, [jnp.stack([jnp.asarray(x) for x in col]) for col in zip(*leaves)])
             f_fam = jax.jit(jax.value_and_grad(mean_loss))
             c_f, t_f, m_f = _median_time(f_fam, params, stacked,
                                          repeats=max(1, repeats // 2))
@@ -657,31 +682,26 @@ def report_markdown(res: dict) -> str:
         "",
         designs_table(res["designs"]),
         "",
-        "## 2. Design (a): full-order peak voltage against the arrival phase",
-        "",
-        phase_table(res["phase"]),
-        "",
-        "![phase](phase_peak.png)",
-        "",
-        "## 3. Design modes needed (design (a)'s layout, τ, N; gain re-optimised per model)",
-        "",
-        modes_table(res["modes"]),
-        "",
-        ("First n_modes within 10 % on both: "
-         f"{res['modes']['first_agreeing_n_modes']}" if res["modes"]["first_agreeing_n_modes"]
-         else "No n_modes tried agrees within 10 % on both."),
-        "",
-        "## 4. Time per loss-and-gradient evaluation (compiled, median)",
-        "",
-        timing_table(res["timing"]),
-        "",
-        f"Load during the timing: {res['timing']['load']}.",
-        "",
     ]
+    if "phase" in res:
+        parts += ["## 2. Design (a): full-order peak voltage against the arrival phase", "",
+                  phase_table(res["phase"]), "", "![phase](phase_peak.png)", ""]
+    if "modes" in res:
+        first = res["modes"]["first_agreeing_n_modes"]
+        parts += ["## 3. Design modes needed (design (a)'s layout, τ, N; gain re-optimised "
+                  "per model)", "", modes_table(res["modes"]), "",
+                  (f"First n_modes within 10 % on both: {first}" if first
+                   else "No n_modes tried agrees within 10 % on both."), ""]
+    if "timing" in res:
+        parts += ["## 4. Time per loss-and-gradient evaluation (compiled, median)", "",
+                  timing_table(res["timing"]), "",
+                  f"Load during the timing: {res['timing']['load']}.", ""]
     return "\n".join(parts)
 
 
-def run(out: Path, *, quick: bool = False, answer: Path | None = None, log=print) -> dict:
+def run(out: Path, *, quick: bool = False, answer: Path | None = None, parts=(1, 2, 3, 4),
+        log=print) -> dict:
+    parts = {int(i) for i in parts}
     t_start, cpu_start = time.perf_counter(), time.process_time()
     load_start, commit = _load(), _git()
     enable_compilation_cache()
@@ -690,30 +710,54 @@ def run(out: Path, *, quick: bool = False, answer: Path | None = None, log=print
     perts = PERTURBATIONS[:2] if quick else PERTURBATIONS
     phases = 32 if quick else PHASES_CERTIFY
     res = {}
-    res["designs"], pieces = part_designs(base, designs, perts, phases, log, answer=answer)
-    if "a" not in pieces:
-        raise RuntimeError("design (a) failed; nothing more to measure")
-    res["phase"] = part_phase(pieces["a"], 32 if quick else 256, log,
-                              extra=pieces.get("a_opt"))
-    res["modes"] = part_modes(pieces["a"], (3, 4) if quick else (3, 4, 5, 6), phases, log)
-    res["timing"] = part_timing(pieces["a"], 3 if quick else 30, 0 if quick else 8, log)
-    res["meta"] = {"command": "python experiments/robustness.py" + (" --quick" if quick else "")
+    out.mkdir(parents=True, exist_ok=True)
+
+    def meta(done: bool) -> dict:
+        return {"command": "python experiments/robustness.py" + (" --quick" if quick else "")
+                   + ("" if parts == {1, 2, 3, 4} else
+                      " --parts " + ",".join(str(i) for i in sorted(parts)))
                    + (f" --out {out}" if str(out) != "reports/robustness" else "")
                    + (f" --answer {answer}" if answer is not None else ""),
                    "seconds": time.perf_counter() - t_start,
                    "cpu_seconds": time.process_time() - cpu_start, "cpus": os.cpu_count(),
                    "load_start": load_start, "load_end": _load(), "phases": phases,
                    "quick": quick, "tau_default_answer_s": TAU_DEFAULT_ANSWER,
-                   "jax": jax.__version__, "commit": commit}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "robustness.json").write_text(json.dumps(_clean(res), indent=1, allow_nan=False))
+                   "jax": jax.__version__, "commit": commit, "parts": sorted(parts),
+                   "complete": done}
+
+    def save(done: bool = False) -> None:     # after every step: a crash keeps the rest
+        res["meta"] = meta(done)
+        (out / "robustness.json").write_text(json.dumps(_clean(res), indent=1,
+                                                        allow_nan=False))
+
+    if 1 in parts:
+        res["designs"], pieces = part_designs(base, designs, perts, phases, log,
+                                              answer=answer, save=lambda d: (
+                                                  res.__setitem__("designs", d), save()))
+    else:
+        res["designs"], pieces = part_designs(base, designs[:1], perts[:1], phases, log)
+    save()
+    if "a" not in pieces:
+        raise RuntimeError("design (a) failed; nothing more to measure")
+    if 2 in parts:
+        res["phase"] = part_phase(pieces["a"], 32 if quick else 256, log,
+                                  extra=pieces.get("a_opt"))
+        save()
+    if 3 in parts:
+        res["modes"] = part_modes(pieces["a"], (3, 4) if quick else (3, 4, 5, 6), phases,
+                                  log)
+        save()
+    if 4 in parts:
+        res["timing"] = part_timing(pieces["a"], 3 if quick else 30, 0 if quick else 8, log)
+    save(done=True)
     write_report(res, out, log)
     return res
 
 
 def write_report(res: dict, out: Path, log=print) -> None:
     """The figures and report.md from the results (``--replot``: from robustness.json)."""
-    plot_phase(res["phase"], out / "phase_peak.png")
+    if "phase" in res:
+        plot_phase(res["phase"], out / "phase_peak.png")
     plot_designs(res["designs"], out / "robustness.png")
     md = report_markdown(res)
     (out / "report.md").write_text(md)
@@ -728,6 +772,9 @@ def main(argv=None) -> int:
                     help="design (a) only, one perturbation, 32 phases (smoke test)")
     ap.add_argument("--answer", type=Path, default=None,
                     help="optimize.json of a jbeam optimize run: also its own gain of (a)")
+    ap.add_argument("--parts", default="1,2,3,4",
+                    help="comma-separated parts to run (default 1,2,3,4; design (a) is "
+                         "always designed)")
     ap.add_argument("--replot", action="store_true",
                     help="only rewrite report.md and the figures from OUT/robustness.json")
     args = ap.parse_args(argv)
@@ -739,7 +786,14 @@ def main(argv=None) -> int:
         return 0
     if args.answer is not None and not args.answer.is_file():
         ap.error(f"--answer {args.answer}: no such file (an optimize.json is expected)")
-    run(args.out, quick=args.quick, answer=args.answer, log=lambda s: print(s, flush=True))
+    try:
+        parts = {int(i) for i in args.parts.split(",") if i.strip()}
+    except ValueError:
+        parts = set()
+    if not parts or not parts <= {1, 2, 3, 4}:
+        ap.error(f"--parts {args.parts!r}: must be a comma-separated subset of 1,2,3,4")
+    run(args.out, quick=args.quick, answer=args.answer, parts=parts,
+        log=lambda s: print(s, flush=True))
     return 0
 
 
