@@ -91,7 +91,7 @@ def check_plausible(values: Mapping[str, Mapping[str, Any]]) -> None:
         ConfigError: one line naming ``[section].key``, the value, the plausible range
         and, when a power of 1000 brings it into range, the likely intended value.
     """
-    from jbeam.config import DEFAULTS  # here: jbeam.config imports this module
+    from jbeam.config.schema import DEFAULTS  # here: jbeam.config.parse imports this module
 
     for (section, key), (lo, hi, unit, what) in PLAUSIBLE.items():
         value = values.get(section, {}).get(key)
