@@ -188,12 +188,15 @@ def test_layout_grid_and_patch_length():
      r"\(x=0.07 m\) overlap by 5 mm"),
     ({"actuator_centres": [0.13]}, r"actuator 1 \(x=0.13 m\) and sensor 1 \(x=0.1375 m\) "
      r"overlap by 17.5 mm"),
-    ({"length": 0.1}, r"actuator 1 at x=0.0375 m extends 12.5 mm past the clamp"),
+    ({"length": 0.1, "actuators": [2], "sensors": [6]},
+     r"actuator 1 at x=0.0375 m extends 12.5 mm past the clamp"),
+    ({"length": 0.1}, r"4 patches of 100 mm need 0.4 m side by side, more than the "
+     r"0.2 m beam"),
     ({"length": 0.03, "actuators": [3, 5]}, r"sensor 2 at x=0.1875 m overhangs the free "
      r"end by 2.5 mm"),
     ({"actuator_centres": [0.01]}, r"actuator 1 at x=0.01 m extends 2.5 mm past the clamp"),
     ({"sensor_centres": [0.21]}, r"overhangs the free end by 22.5 mm"),
-    ({"length": 0.3}, r"past the clamp"),
+    ({"length": 0.3}, r"the patch length 0.3 m is longer than the beam \(0.2 m\)"),
     ({"actuator_centres": ["a"]}, r"actuator_centres=\['a'\] m: must be a list of numbers"),
     ({"actuators": 2}, r"\[patches\]\.actuators=2: must be a list"),
 ])
