@@ -700,13 +700,15 @@ def report_markdown(res: dict) -> str:
 
 
 def run(out: Path, *, quick: bool = False, answer: Path | None = None, parts=(1, 2, 3, 4),
-        log=print) -> dict:
+        only=None, log=print) -> dict:
     parts = {int(i) for i in parts}
     t_start, cpu_start = time.perf_counter(), time.process_time()
     load_start, commit = _load(), _git()
     enable_compilation_cache()
     base = default_config()
     designs = DESIGNS[:1] if quick else DESIGNS
+    if only is not None:
+        designs = tuple(d for d in DESIGNS if d[0] in only)
     perts = PERTURBATIONS[:2] if quick else PERTURBATIONS
     phases = 32 if quick else PHASES_CERTIFY
     res = {}
@@ -716,6 +718,7 @@ def run(out: Path, *, quick: bool = False, answer: Path | None = None, parts=(1,
         return {"command": "python experiments/robustness.py" + (" --quick" if quick else "")
                    + ("" if parts == {1, 2, 3, 4} else
                       " --parts " + ",".join(str(i) for i in sorted(parts)))
+                   + ("" if only is None else " --designs " + ",".join(sorted(only)))
                    + (f" --out {out}" if str(out) != "reports/robustness" else "")
                    + (f" --answer {answer}" if answer is not None else ""),
                    "seconds": time.perf_counter() - t_start,
@@ -737,8 +740,8 @@ def run(out: Path, *, quick: bool = False, answer: Path | None = None, parts=(1,
     else:
         res["designs"], pieces = part_designs(base, designs[:1], perts[:1], phases, log)
     save()
-    if "a" not in pieces:
-        raise RuntimeError("design (a) failed; nothing more to measure")
+    if "a" not in pieces and parts - {1}:
+        raise RuntimeError("design (a) failed or was not run; parts 2-4 need it")
     if 2 in parts:
         res["phase"] = part_phase(pieces["a"], 32 if quick else 256, log,
                                   extra=pieces.get("a_opt"))
@@ -775,6 +778,9 @@ def main(argv=None) -> int:
     ap.add_argument("--parts", default="1,2,3,4",
                     help="comma-separated parts to run (default 1,2,3,4; design (a) is "
                          "always designed)")
+    ap.add_argument("--designs", default=None,
+                    help="comma-separated subset of " + ",".join(d[0] for d in DESIGNS)
+                         + " (default all)")
     ap.add_argument("--replot", action="store_true",
                     help="only rewrite report.md and the figures from OUT/robustness.json")
     args = ap.parse_args(argv)
@@ -792,7 +798,13 @@ def main(argv=None) -> int:
         parts = set()
     if not parts or not parts <= {1, 2, 3, 4}:
         ap.error(f"--parts {args.parts!r}: must be a comma-separated subset of 1,2,3,4")
-    run(args.out, quick=args.quick, answer=args.answer, parts=parts,
+    only = None
+    if args.designs is not None:
+        only = {x.strip() for x in args.designs.split(",") if x.strip()}
+        if not only or not only <= {d[0] for d in DESIGNS}:
+            ap.error(f"--designs {args.designs!r}: must be a comma-separated subset of "
+                     + ",".join(d[0] for d in DESIGNS))
+    run(args.out, quick=args.quick, answer=args.answer, parts=parts, only=only,
         log=lambda s: print(s, flush=True))
     return 0
 
