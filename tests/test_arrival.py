@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 
+from jbeam.config import config_from_dict, default_config, paper_config
 from jbeam.control import arrival
 from jbeam.design.certify import check_loop, covariance_sum, lyapunov_certificate
-from jbeam.config import config_from_dict, default_config, paper_config
 from jbeam.design.objective import calibrated_weights, gain_loss
 from jbeam.model.statespace import build_state_space, full_order_state_space
 
@@ -189,6 +189,7 @@ def test_gradient_of_the_phase_averaged_cost_matches_finite_differences(model):
     scale = jnp.asarray(np.abs(K).max())
     r = ss.omega.shape[0]
 
+    @jax.jit                          # one compilation, not op-by-op for every difference
     def f(kt, tau):
         sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
         return closed_loop_loss(ss, sy, kt * scale, w)[0]

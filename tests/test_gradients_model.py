@@ -23,14 +23,23 @@ def _model_outputs(params):
                             ss.C[:, 3:].ravel()])
 
 
+#: one compilation for the forward values (every finite difference) and one for the
+#: reverse-mode jacobian (every parameter), instead of op-by-op dispatch per call
+_outputs = jax.jit(_model_outputs)
+
 PARAMS = {"act": jnp.array([0.041, 0.083]), "sen": jnp.array([0.129, 0.171]),
           "t_face": jnp.asarray(1.0e-3), "E_p": jnp.asarray(84.1e9)}
 
 
+@pytest.fixture(scope="module")
+def jacobian():
+    return jax.jit(jax.jacrev(_model_outputs))(PARAMS)
+
+
 @pytest.mark.parametrize("name", sorted(PARAMS))
-def test_model_gradients_against_finite_differences(name):
+def test_model_gradients_against_finite_differences(name, jacobian):
     """Reference: central finite differences (step 1e-4 relative) of the same outputs."""
-    jac = jax.jacrev(_model_outputs)(PARAMS)[name]
+    jac = jacobian[name]
     x0 = np.asarray(PARAMS[name], dtype=float)
     flat = x0.reshape(-1)
     for k in range(flat.size):
@@ -38,14 +47,14 @@ def test_model_gradients_against_finite_differences(name):
         plus, minus = flat.copy(), flat.copy()
         plus[k] += h
         minus[k] -= h
-        fd = (np.asarray(_model_outputs({**PARAMS, name: jnp.asarray(plus.reshape(x0.shape))}))
-              - np.asarray(_model_outputs({**PARAMS, name: jnp.asarray(minus.reshape(x0.shape))}))
+        fd = (np.asarray(_outputs({**PARAMS, name: jnp.asarray(plus.reshape(x0.shape))}))
+              - np.asarray(_outputs({**PARAMS, name: jnp.asarray(minus.reshape(x0.shape))}))
               ) / (2 * h)
         ad = np.asarray(jac).reshape(-1, flat.size)[:, k]
         scale = np.max(np.abs(fd))
         # the outputs do depend on the parameter: the frequencies and B, C entries are
         # O(1e2-1e3), so a derivative below 1e-3 of that per unit change would be none
         # (an all-zero jacobian would pass the comparison below with any tolerance)
-        out = np.abs(np.asarray(_model_outputs(PARAMS))).max()
+        out = np.abs(np.asarray(_outputs(PARAMS))).max()
         assert scale * max(abs(flat[k]), 1e-3) > 1e-3 * out, (name, k, scale)
         np.testing.assert_allclose(ad, fd, rtol=0, atol=2e-5 * scale)
