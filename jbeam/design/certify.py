@@ -284,6 +284,7 @@ def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float 
     until every ||x|| < tol ||x_start|| or ``max_periods``; host, exact for held
     voltages). ``KC_blocks``: (N, m, n)."""
     X = np.atleast_2d(np.asarray(starts, dtype=float))
+    M = np.asarray(M, dtype=float)            # host arithmetic: no JAX dispatch per period
     peak = np.zeros((X.shape[0], KC_blocks.shape[1]))
     n0 = np.linalg.norm(X, axis=1)
     KC = np.asarray(KC_blocks).reshape(-1, X.shape[1])           # (N m, n)
