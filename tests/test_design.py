@@ -5,9 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jbeam.control.pof_design import design_pof
 from jbeam.control.discretise import sampled_systems
-from jbeam.errors import DesignInfeasibleError, PoleError, SamplingError
 from jbeam.control.injection import (
     free_vectors_from_gain,
     full_pole_set,
@@ -17,8 +15,10 @@ from jbeam.control.injection import (
     spectral_radius,
     validate_poles,
 )
-from jbeam.model.paper import printed_plant_state_space
 from jbeam.control.pof import pof_gain_lmi, pof_gain_surrogate
+from jbeam.control.pof_design import design_pof
+from jbeam.errors import DesignInfeasibleError, PoleError, SamplingError
+from jbeam.model.paper import printed_plant_state_space
 from jbeam.model.statespace import build_state_space
 
 TAU, N = 0.004, 10
@@ -70,7 +70,9 @@ def test_both_routes_place_the_poles(plant, zeta):
 def test_parametric_gain_gradient_against_finite_differences(plant):
     """Reference: central finite differences of G with respect to the damping targets."""
     ss, sy = plant
-    f = lambda z: parametric_injection_gain(sy.Phi_tau, ss.C, ss.omega, ss.zeta, z, TAU)
+    # jitted: one compilation for the jacobian's and every difference's evaluations
+    f = jax.jit(lambda z: parametric_injection_gain(sy.Phi_tau, ss.C, ss.omega, ss.zeta, z,
+                                                    TAU))
     z0 = jnp.asarray(ZETA)
     jac = np.asarray(jax.jacfwd(f)(z0))                  # (n, p, r)
     for k in range(3):

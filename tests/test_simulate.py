@@ -21,7 +21,10 @@ from jbeam.control.simulate import (
 )
 from jbeam.model.statespace import StateSpace
 
-TAU, N, S = 0.004, 10, 4
+TAU, N, S = 0.004, 10, 2
+#: one grid for every simulation here (the simulators compile once per static
+#: (N, n_periods, substeps)): 12 periods of 48 ms at 2 substeps per sub-interval
+PERIODS = 12
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +41,7 @@ def test_open_loop_against_scipy_dlsim(plant):
     dt = TAU / (N * S)
     sysd = scipy.signal.cont2discrete((np.asarray(ss.A), np.asarray(ss.B), np.asarray(ss.C),
                                        np.asarray(ss.D)), dt, method="zoh")
-    n_periods = 20
+    n_periods = PERIODS
     T = n_periods * N * S
     _, y_ref, x_ref = scipy.signal.dlsim(sysd, np.zeros((T, 2)), x0=2.0 * np.asarray(ss.E)[:, 0])
     traj = simulate_pof(ss, jnp.zeros((2 * N, 2)), TAU, N=N, n_periods=n_periods, substeps=S,
@@ -51,11 +54,11 @@ def test_open_loop_against_scipy_dlsim(plant):
 def test_pof_loop_at_sampling_instants_is_the_lifted_recursion(plant):
     """Reference: (Phi_tau + Gamma_N K C)^k x0, the closed loop at t = k tau."""
     ss, d = plant
-    traj = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=30, substeps=S)
+    traj = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=PERIODS, substeps=S)
     M = np.asarray(d.systems.Phi_tau) + np.asarray(d.systems.Gamma_N) @ d.K @ np.asarray(ss.C)
     x = np.asarray(ss.E)[:, 0]
     xs = traj.x[:: N * S]
-    for k in range(30):
+    for k in range(PERIODS):
         np.testing.assert_allclose(xs[k], x, rtol=0, atol=1e-8 * np.abs(x).max() + 1e-14)
         x = M @ x
     # the held control is K_l y(k tau)
@@ -65,7 +68,7 @@ def test_pof_loop_at_sampling_instants_is_the_lifted_recursion(plant):
 
 def test_injection_case_is_the_G_recursion(plant):
     ss, d = plant
-    traj = simulate_injection(ss, jnp.asarray(d.G), TAU, n_periods=5)
+    traj = simulate_injection(ss, jnp.asarray(d.G), TAU, n_periods=PERIODS)
     M = np.asarray(d.systems.Phi_tau) + d.G @ np.asarray(ss.C)
     np.testing.assert_allclose(traj.x[4], np.linalg.matrix_power(M, 4) @ np.asarray(ss.E)[:, 0],
                                rtol=1e-10, atol=1e-16)
@@ -127,7 +130,7 @@ def test_design_summary_rows_differ_per_case(plant):
     from jbeam.io.summary import design_summary
 
     _, d = plant
-    res, _ = closed_loop_results(d, n_periods=120, r0=1e-4)
+    res, _ = closed_loop_results(d, n_periods=120, substeps=S, r0=1e-4)
     assert res["peak_y"]["open"][1] == res["peak_y"]["K"][1]    # why peaks printed alike
     res = {**d.summary(), **res, "certified": False, "impulse_Ns": 1e-4,
            "voltage_limit_V": 200.0, "reasons": ["peak actuator voltage 5159 V on the "
@@ -143,14 +146,15 @@ def test_design_summary_rows_differ_per_case(plant):
     assert not any(" 0 s" in r for r in rows.values())
     text = " ".join(" ".join(lines).split())
     assert "tip-energy cut" in text and "try:" in text and "2 % band" in text
-    short, _ = closed_loop_results(d, n_periods=10, r0=1e-4)     # 40 ms: nothing settles
+    # 48 ms (the grid of the other tests here, compiled once): nothing settles
+    short, _ = closed_loop_results(d, n_periods=PERIODS, substeps=S, r0=1e-4)
     assert short["tip"]["open"]["settle_s"] is None
     res["tip"], res["horizon_s"] = short["tip"], short["horizon_s"]
-    assert "not settled within 0.04 s" in " ".join(design_summary(res))
+    assert "not settled within 0.048 s" in " ".join(design_summary(res))
 
 
 def _loss(ss, K):
-    traj = simulate_pof(ss, K, TAU, N=N, n_periods=15, substeps=2)
+    traj = simulate_pof(ss, K, TAU, N=N, n_periods=PERIODS, substeps=S)
     return jnp.sum(traj.w_tip**2) * 1e6 + 1e-14 * jnp.sum(traj.u**2)
 
 
@@ -188,7 +192,7 @@ def test_grad_wrt_damping_target_through_G_and_surrogate(plant):
 def test_vmap_equals_loop(plant):
     ss, d = plant
     Ks = jnp.stack([jnp.asarray(d.K) * a for a in (0.0, 0.5, 1.0)])
-    f = lambda K: response_metrics(simulate_pof(ss, K, TAU, N=N, n_periods=10, substeps=2))
+    f = lambda K: response_metrics(simulate_pof(ss, K, TAU, N=N, n_periods=PERIODS, substeps=S))
     batched = jax.vmap(f)(Ks)
     for i in range(3):
         single = f(Ks[i])
@@ -200,7 +204,7 @@ def test_saturation_clips_and_counts(plant):
     """Reference: an explicit NumPy loop of the clipped law u_l = clip(K_l y(k tau), +-L)
     stepped with scipy's ZOH of the plant; a limit above the peak demand is the linear loop."""
     ss, d = plant
-    r0, lim, n_periods, s = 1e-4, 200.0, 12, 2
+    r0, lim, n_periods, s = 1e-4, 200.0, PERIODS, S
     traj = simulate_pof(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods, substeps=s,
                         r0=r0, saturate=lim)
     dt = TAU / (N * s)
@@ -241,7 +245,7 @@ def test_saturation_summary_keys_and_consistency(plant):
     """Reference: the NumPy loop, linear and clipped: the summary's tip energies, peak
     demand, time at the limit and time over it are those of the stepped loops."""
     ss, d = plant
-    r0, lim, n_periods, s = 1e-4, 200.0, 12, 2
+    r0, lim, n_periods, s = 1e-4, 200.0, PERIODS, S
     summ, sat, lin = saturation_summary(ss, jnp.asarray(d.K), TAU, N=N, n_periods=n_periods,
                                         voltage_limit=lim, substeps=s, r0=r0)
     dt, c_tip = TAU / (N * s), np.asarray(ss.C_tip)[0]
@@ -267,7 +271,7 @@ def test_held_injection_matches_the_G_recursion_at_tau(plant):
     """Reference: (Phi_tau + G C)^k x0 (simulate_injection) at t = k tau; in between the
     free plant plus a held generalised force, checked against one scipy expm step."""
     ss, d = plant
-    n_periods, s = 8, 3
+    n_periods, s = PERIODS, S
     held = simulate_injection_held(ss, jnp.asarray(d.G), TAU, N=N, n_periods=n_periods,
                                    substeps=s)
     ref = simulate_injection(ss, jnp.asarray(d.G), TAU, n_periods=n_periods)
