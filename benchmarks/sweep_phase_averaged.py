@@ -7,6 +7,8 @@ The paper's beam with the tap landing at any instant of the output period
 over 32 arrival phases; ideal impulse, current amplifier - what the NumPy reference
 implements). Sections, each printed as a table:
 
+0. the synchronised tap against the phase-averaged cost, surrogate route, batch 1024,
+   alternating in one process.
 1. **surrogate route** (least-norm ``Gamma_N K = G``: the paper's gradient path, the work
    the earlier 4 590 designs/s figure measured, now on the phase-averaged cost): designs/s
    at each batch size against the plain NumPy/SciPy loop of the same work
@@ -25,7 +27,7 @@ implements). Sections, each printed as a table:
 5. the cost at a held K, stage by stage (the body of the L-BFGS loop).
 
     python benchmarks/sweep_phase_averaged.py [--sizes 1 64 1024 16384] [--numpy-max 1024]
-        [--deployed 64] [--grad-batch 1024] [--n-el 8 32 128 512] [--sections 1 2 3 4 5]
+        [--deployed 64] [--grad-batch 1024] [--n-el 8 32 128 512] [--sections 0 1 2 3 4 5]
 """
 
 import argparse
@@ -118,6 +120,29 @@ def rel(a, b):
     a, b = np.asarray(a), np.asarray(b)
     ok = np.isfinite(b) & (np.abs(b) > 0)
     return float(np.max(np.abs(a[ok] - b[ok]) / np.abs(b[ok]))) if ok.any() else float("nan")
+
+
+def section_timing(args):
+    """Synchronised tap vs phase-averaged cost, surrogate route, alternating in one
+    process (the same load for both)."""
+    print("\n0. synchronised vs phase-averaged cost, surrogate route, batch 1024")
+    runs = {}
+    for timing in ("sample", "any"):
+        base = dataclasses.replace(paper_config(), disturbance_timing=timing)
+        w, space = calibrated_weights(base), default_space(base)
+        P = random_designs(base, 1024, seed=1024, space=space)
+        c, t_c, _ = compiled(base, w, space, "surrogate", P)
+        runs[timing] = lambda P=P, base=base, w=w, space=space, c=c: evaluate_designs(
+            P, base, w, chunk_size=1024, evaluator=c, space=space, gain="surrogate")
+        print(f"{timing}: compile {t_c:.1f} s", flush=True)
+    rates = {k: [] for k in runs}
+    for _ in range(3):
+        for k, run in runs.items():
+            t0 = time.perf_counter()
+            run()
+            rates[k].append(1024 / (time.perf_counter() - t0))
+    print("median designs/s: " + ", ".join(f"{k} {np.median(v):.0f}" for k, v in
+                                           rates.items()), flush=True)
 
 
 def section_surrogate(args):
@@ -340,11 +365,11 @@ def main(argv=None):
     ap.add_argument("--deployed", type=int, default=64)
     ap.add_argument("--grad-batch", type=int, default=1024)
     ap.add_argument("--n-el", type=int, nargs="+", default=[8, 32, 128, 512])
-    ap.add_argument("--sections", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    ap.add_argument("--sections", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
     args = ap.parse_args(argv)
     print(f"devices: {jax.devices()}; load average {os.getloadavg()}")
     for s in args.sections:
-        {1: section_surrogate, 2: section_deployed, 3: section_grad, 4: section_growth,
+        {0: section_timing, 1: section_surrogate, 2: section_deployed, 3: section_grad, 4: section_growth,
          5: section_stages}[s](args)
     print(f"\nload average at the end {os.getloadavg()}")
 
