@@ -761,11 +761,12 @@ def _validate(args) -> None:
             _check_checkpoint_use(args)
         if command == "sweep":
             kw = {"n_designs": args.n_designs}
-        _check_designable(config, command)
     if getattr(args, "out", None):
         _check_out(args.out)
     est = estimate(config, command, **kw)
     check_estimate(est)
+    if command in ("design", "sweep", "optimize"):      # after the cheap checks: it builds
+        _check_designable(config, command)              # the model and its sampled systems
     if est.seconds > ANNOUNCE_SECONDS:
         print(f"jbeam {command}: estimated {est.describe()}", file=_sys.stderr, flush=True)
 

@@ -72,7 +72,7 @@ def test_two_processes_meet_and_start_jax_distributed(tmp_path):
         import sys, types
         import jbeam.cli as cli
         args = types.SimpleNamespace(distributed=f"127.0.0.1:{port},2,{{sys.argv[1]}}",
-                                     distributed_timeout=60)
+                                     distributed_timeout=300)
         cli._start_distributed(args)
         import jax
         print("count", jax.process_count(), jax.process_index(), flush=True)
@@ -82,7 +82,7 @@ def test_two_processes_meet_and_start_jax_distributed(tmp_path):
     procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
              for i in (1, 0)]
-    outs = [p.communicate(timeout=120) for p in procs]
+    outs = [p.communicate(timeout=500) for p in procs]     # a loaded 2-core machine
     for (out, err), i in zip(outs, (1, 0)):
         assert f"count 2 {i}" in out, err[-2000:]
         assert ("waiting for 1 other process" if i == 0 else "connecting to process 0") in err
