@@ -320,12 +320,15 @@ def _reference_minimum(ref, weights, scale, starts):
     return best
 
 
+@pytest.mark.slow          # ~100 s CPU: 30 s the batched solver's compile, the rest SciPy
+@pytest.mark.timeout(1800)
 def test_brute_force_on_a_small_mesh_against_an_exhaustive_scipy_loop():
     """Every layout of one actuator and one sensor on a 4-element beam (12 layouts) at
     tau = 4 ms, N = 6, with the voltage limit off (voltage_weight = 0: the quadratic cost
     alone, so both sides solve the same smooth problem): jbeam's batched gain solver
     (solve_gains, L-BFGS from K = 0, one compilation for all layouts) against SciPy's
-    L-BFGS-B on the NumPy reference cost from K = 0 and two random starts.
+    L-BFGS-B on the NumPy reference cost from K = 0 and a random start (a second random
+    start found the same minima to 1e-11).
 
     Agreement asked: the same best layout (the runner-up is 1.3 % behind), and every
     layout's cost within 1e-6 of the reference's minimum, relative, either way. Measured:
@@ -356,7 +359,7 @@ def test_brute_force_on_a_small_mesh_against_an_exhaustive_scipy_loop():
         scale = float(w.voltage_limit) / y
         ref_min.append(_reference_minimum(
             ref, w, scale,
-            lambda n: [np.zeros(n)] + [0.3 * rng.standard_normal(n) for _ in range(2)]))
+            lambda n: [np.zeros(n), 0.3 * rng.standard_normal(n)]))
     ref_min = np.array(ref_min)
     assert np.all(np.isfinite(ref_min)) and np.all(ref_min < 1.0)
     assert int(np.argmin(ours)) == int(np.argmin(ref_min)), (layouts[int(np.argmin(ours))],
