@@ -220,18 +220,22 @@ class DesignProblem:
         return _in_blocks(lambda pb, nb: _batched_surrogate(self, pb, nb), block, params, N)
 
     # --- certification (host) --------------------------------------------------------------
-    def certify(self, config: Config, K=None, *, routes=None, **kwargs):
-        """Certify ``config`` on this problem's scale (its weights, designed modes and
-        padded width): :func:`jbeam.design.certify.certify`. ``K`` (N m, p or padded) is
-        a start of the gain solver (the optimizer's); ``routes`` the solver's starts to
-        try (default all: the given one, K = 0, the LMI gain)."""
+    def certify(self, config: Config, K=None, *, routes=None, designed="space", **kwargs):
+        """Certify ``config`` on this problem's scale (its weights and padded width):
+        :func:`jbeam.design.certify.certify`. ``K`` (N m, p or padded) is a start of the
+        gain solver (the optimizer's); ``routes`` the solver's starts to try (default
+        all: the given one, K = 0, the LMI gain); ``designed`` the modes the LMI start
+        moves: ``"space"`` (the problem's), None (``config``'s own at its tau, as a sweep
+        of many tau evaluates them) or 0-based indices. Other keywords go to ``certify``.
+        """
         from jbeam.design.certify import certify
 
         if routes is None:
             routes = ("given", "zero", "lmi")
-        return certify(config, self.weights, designed=list(self.space.designed),
-                       n_max=self.space.n_max, gain_start=K, gain_routes=tuple(routes),
-                       **kwargs)
+        if isinstance(designed, str) and designed == "space":
+            designed = list(self.space.designed)
+        return certify(config, self.weights, designed=designed, n_max=self.space.n_max,
+                       gain_start=K, gain_routes=tuple(routes), **kwargs)
 
 
 # --- module-level compiled kernels (one compilation per block size and problem

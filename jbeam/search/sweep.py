@@ -69,6 +69,7 @@ from jbeam.design.objective import (
     default_space,
     encode,
 )
+from jbeam.design.problem import DesignProblem
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
            "run_sweep", "centres_of", "design_terms", "feasibility_flags", "needs_blocks",
@@ -561,7 +562,7 @@ def lmi_gains(params: DesignParams, base: Config, space: DesignSpace | None = No
 
 
 def _certify_one(config: Config, target_damping=None, *, weights=None,
-                 refine_steps: int | None = None) -> dict:
+                 refine_steps: int | None = None, problem=None) -> dict:
     """One fixed point through :func:`jbeam.design.certify.certify` (runs in a worker process).
 
     ``target_damping`` (optional) replaces ``config.control.target_damping``. Returns a
@@ -578,7 +579,11 @@ def _certify_one(config: Config, target_damping=None, *, weights=None,
         config = dataclasses.replace(config, control=dataclasses.replace(
             config.control, target_damping=np.asarray(target_damping, dtype=float)))
     try:
-        res = certify(config, weights, refine_steps=refine_steps)
+        # through the sweep's DesignProblem where given (its weights and padded width:
+        # the scale the sweep ranked on); each design's own designed modes at its tau
+        res = (problem.certify(config, refine_steps=refine_steps, designed=None)
+               if problem is not None
+               else certify(config, weights, refine_steps=refine_steps))
     except JBeamError as exc:              # e.g. mode separation: nothing to certify
         reason = f"{type(exc).__name__}: {exc}"
         return {"ok": False, "certified": False, "reasons": [reason], "error": reason}
@@ -605,7 +610,8 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
                     space: DesignSpace | None = None, refine_steps: int | None = None,
                     executor=None, max_workers: int = 2,
                     progress: bool = False) -> list[dict]:
-    """:func:`jbeam.design.certify.certify` of each of a batch of designs (host side, in parallel).
+    """Certify each of a batch of designs (host side, in parallel) through the sweep's
+    :class:`~jbeam.design.problem.DesignProblem` (``base``, ``weights``, ``space``).
 
     Args:
         params: batched :class:`DesignParams`.
@@ -632,12 +638,13 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
     space = space or default_space(base)
     n = int(jax.tree_util.tree_leaves(params)[0].shape[0])
     configs = [_host_config(params, i, base, space) for i in range(n)]
+    problem = DesignProblem(base=base, weights=weights, space=space)
     own = executor is None
     if own:
         executor = concurrent.futures.ProcessPoolExecutor(
             max_workers=max_workers, mp_context=multiprocessing.get_context("spawn"))
     try:
-        futures = [executor.submit(_certify_one, c, weights=weights,
+        futures = [executor.submit(_certify_one, c, problem=problem,
                                    refine_steps=refine_steps) for c in configs]
         bar = _Progress("certification", n, progress and jax.process_index() == 0)
         for _ in concurrent.futures.as_completed(futures):
