@@ -25,8 +25,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.linalg as sl  # noqa: E402
 
-from jbeam.model.assembly import assemble  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
+from jbeam.model.assembly import assemble  # noqa: E402
 from jbeam.model.modal import modal_model  # noqa: E402
 
 

@@ -7,7 +7,8 @@ eigenstructure assignment on the placed modes -> regularised least-norm K (QR) -
 design loss (tip and control energy through scipy.linalg.solve_discrete_lyapunov,
 voltage penalty, overlap, stability barrier; with ``timing = "any"`` the phase-averaged
 cost of SPEC 16 by Van Loan's ``expm`` and ``solve_continuous_lyapunov``, the voltage
-over the arrival phases - ideal impulse, current amplifier only). It follows jbeam.design.objective.design_loss
+over the arrival phases - ideal impulse, current amplifier only). It follows
+jbeam.design.objective.design_loss
 (the loss rewritten with Gauss-Legendre tip quadrature, J_ref / t_ref normalisation and
 designed / placed mode sets) term by term, including its smooth spectral-radius bound;
 the exact max |eig| is reported as ``rho_exact``.
@@ -106,7 +107,8 @@ def _modal_zoh(om, zeta, Bm, t):
 
 
 def _smooth_spectral_radius(M, squarings=14):
-    """``||M^(2^j)||_F^(1/2^j)``, j = ``squarings`` (jbeam.design.objective.smooth_spectral_radius)."""
+    """``||M^(2^j)||_F^(1/2^j)``, j = ``squarings``
+    (jbeam.design.objective.smooth_spectral_radius)."""
     A, log_scale = M, 0.0
     for _ in range(squarings):
         nrm = np.linalg.norm(A)

@@ -16,13 +16,13 @@ jax.config.update("jax_enable_x64", True)
 
 import jax.numpy as jnp  # noqa: E402
 
-from jbeam.model.assembly import assemble  # noqa: E402
 from jbeam.config import paper_config  # noqa: E402
 from jbeam.control.discretise import sampled_systems  # noqa: E402
 from jbeam.control.injection import parametric_injection_gain  # noqa: E402
-from jbeam.model.modal import generalised_eigh, modal_model  # noqa: E402
-from jbeam.design.objective import calibrated_weights, closed_loop_loss, config_from_params  # noqa: E402
 from jbeam.control.pof import pof_gain_surrogate  # noqa: E402
+from jbeam.design.objective import calibrated_weights, closed_loop_loss, config_from_params  # noqa: E402
+from jbeam.model.assembly import assemble  # noqa: E402
+from jbeam.model.modal import generalised_eigh, modal_model  # noqa: E402
 from jbeam.model.statespace import build_state_space  # noqa: E402
 from jbeam.search.sweep import random_designs  # noqa: E402
 

@@ -42,7 +42,7 @@ from pathlib import Path
 for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import jax
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -290,9 +290,15 @@ def _arrival_terms(ss, tau, lyap):
 def section_stages(args):
     from jbeam.control.arrival import discrete_lyapunov_doubling, modal_lyapunov
     from jbeam.control.discretise import modal_sampled_systems
-    from jbeam.design.objective import (arrival_cost, closed_loop_loss, held_voltages,
-                                        lyapunov_sum, period_cost, smooth_spectral_radius,
-                                        tap_starts)
+    from jbeam.design.objective import (
+        arrival_cost,
+        closed_loop_loss,
+        held_voltages,
+        lyapunov_sum,
+        period_cost,
+        smooth_spectral_radius,
+        tap_starts,
+    )
     from jbeam.model.statespace import build_state_space
 
     base, w, space = problem()
@@ -369,7 +375,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     print(f"devices: {jax.devices()}; load average {os.getloadavg()}")
     for s in args.sections:
-        {0: section_timing, 1: section_surrogate, 2: section_deployed, 3: section_grad, 4: section_growth,
+        {0: section_timing, 1: section_surrogate, 2: section_deployed, 3: section_grad, 4:
+        section_growth,
          5: section_stages}[s](args)
     print(f"\nload average at the end {os.getloadavg()}")
 

@@ -22,8 +22,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jbeam.model.assembly import assemble  # noqa: E402
 from jbeam.config import Patches, paper_config  # noqa: E402
+from jbeam.model.assembly import assemble  # noqa: E402
 from jbeam.model.laminate import sandwich_laminate  # noqa: E402
 from jbeam.model.modal import modal_model  # noqa: E402
 

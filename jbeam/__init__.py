@@ -11,7 +11,6 @@ call ``jax.config.update("jax_enable_x64", True)`` first (the CLI does).
 
 from importlib.metadata import PackageNotFoundError, version
 
-from jbeam.model.assembly import Assembly, assemble, patch_coverage
 from jbeam.config import (
     Beam,
     Config,
@@ -24,9 +23,10 @@ from jbeam.config import (
     load_config,
     paper_config,
 )
-from jbeam.control.pof_design import PofDesign, design_pof
 from jbeam.control.discretise import SampledSystems, sampled_systems, zoh
-from jbeam.model.element import element_matrices, shear_strain_operator
+from jbeam.control.pof_design import PofDesign, design_pof
+from jbeam.control.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
+from jbeam.design.objective import DesignParams, LossWeights, design_loss
 from jbeam.errors import (
     ConfigError,
     DesignInfeasibleError,
@@ -37,10 +37,10 @@ from jbeam.errors import (
     PoleError,
     SamplingError,
 )
+from jbeam.model.assembly import Assembly, assemble, patch_coverage
+from jbeam.model.element import element_matrices, shear_strain_operator
 from jbeam.model.laminate import Laminate, laminate_coefficients, sandwich_laminate
 from jbeam.model.modal import ModalModel, generalised_eigh, modal_model
-from jbeam.design.objective import DesignParams, LossWeights, design_loss
-from jbeam.control.simulate import Trajectory, response_metrics, simulate_injection, simulate_pof
 from jbeam.model.statespace import StateSpace, build_model, build_state_space, state_space
 
 try:

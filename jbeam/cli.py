@@ -212,8 +212,8 @@ def _stage_printer(command: str):
 
 def _cmd_design(args) -> int:
     from jbeam.design.certify import EXIT_NOT_CERTIFIED
-    from jbeam.io.controller import write_controller, write_plant
     from jbeam.design.evaluate import design_config
+    from jbeam.io.controller import write_controller, write_plant
 
     _announce_compilation("design")
     res, _, trajs, cd = design_config(_load(args.config),
@@ -422,7 +422,8 @@ def _start_distributed(args) -> None:
 def _cmd_sweep(args) -> int:
     from jbeam.search.sweep import run_sweep
 
-    res = run_sweep(_load(args.config), args.n_designs, args.seed)
+    res = run_sweep(_load(args.config), args.n_designs, args.seed,
+                    certify_top=args.certify)
     if res["n_processes"] > 1:
         import jax
 
@@ -437,23 +438,28 @@ def _cmd_sweep(args) -> int:
           f"{res['n_devices']} device(s): compile {res['compile_s']:.1f} s, then "
           f"{res['designs_per_s']:.0f} designs/s; {res['n_feasible']} of "
           f"{res['n_designs']} feasible (ranked first)")
-    print(f"{'rank':>4} {'loss':>10} {'rho':>8} {'peak u [V]':>11}  actuators [m]"
+    print(f"{'rank':>4} {'cost':>10} {'rho':>8} {'peak u [V]':>11}  actuators [m]"
           f"        sensors [m]          damping targets        flags")
     for r in res["top"]:
         fmt = lambda v: "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
-        print(f"{r['rank']:>4} {r['loss']:10.4g} {r['rho']:8.5f} {r['peak_u_V']:11.4g}  "
+        if "certified" in r:
+            r["flags"] = list(r["flags"]) + ([f"certified {r['certified_cost']:.4g}"]
+                                             if r["certified"] else ["not certified"])
+        print(f"{r['rank']:>4} {r['cost']:10.4g} {r['rho']:8.5f} {r['peak_u_V']:11.4g}  "
               f"{fmt(r['actuator_centres_m']):<20} {fmt(r['sensor_centres_m']):<20} "
               f"{fmt(r['target_damping']):<22} {','.join(r['flags']) or 'feasible'}")
-    print(f"(loss terms of jbeam.design.objective; tip impulse {res['r0']:g} N s; flags: overlap = "
-          f"patches overlap, voltage = peak u over {res['voltage_limit_V']:g} V, unstable = "
-          "rho >= 1)")
+    print(f"(cost = quadratic + overlap + barrier of jbeam.design.objective with the "
+          f"{res['gain']} gain, the value certify reports; tip impulse {res['r0']:g} N s; "
+          f"flags: overlap = patches overlap, voltage = peak u over "
+          f"{res['voltage_limit_V']:g} V, unstable = rho >= 1, unstable-full = unstable on "
+          "the full-order model; --certify K certifies the best K)")
     return 0
 
 
 def _cmd_optimize(args) -> int:
     from jbeam.design.certify import EXIT_NOT_CERTIFIED
-    from jbeam.search.optimize import OptimizeSettings
     from jbeam.io.optimize_report import run_optimize
+    from jbeam.search.optimize import OptimizeSettings
 
     settings = OptimizeSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
                                 seed=args.seed, refine_steps=args.refine_steps)
@@ -578,6 +584,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="random seed, 0..2^32-1")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--certify", type=_int_in(0, 1000), default=0, metavar="K",
+                   help="certify the best K rows (full-order check, every arrival phase; "
+                        "default 0)")
     p.add_argument("--distributed", metavar="SPEC",
                    help="run under jax.distributed, one process per host: 'env' (from "
                         "JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID or a "

@@ -377,8 +377,8 @@ def test_optimize_that_certifies_nothing_exits_3_and_lists_only_real_files(
     earlier run is removed rather than left to pass as this run's, and optimize.json is
     strict JSON (a NaN in the history is null)."""
     import jbeam.io.optimize_report as rep
-    from jbeam.design.certify import EXIT_NOT_CERTIFIED
     from jbeam.cli import main
+    from jbeam.design.certify import EXIT_NOT_CERTIFIED
 
     out = tmp_path / "o"
     out.mkdir()

@@ -49,8 +49,8 @@ def fe_evaluator(base):
     import jax
     import jax.numpy as jnp
 
-    from jbeam.model.assembly import assemble
     from jbeam.config import Patches
+    from jbeam.model.assembly import assemble
     from jbeam.model.modal import modal_model
 
     lo, hi = base.patches.length / 2, base.beam.length - base.patches.length / 2

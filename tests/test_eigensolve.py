@@ -14,10 +14,15 @@ import pytest
 import scipy.linalg as sl
 from conftest import rel, uniform_beam
 
-from jbeam.model.assembly import assemble as _assemble
 from jbeam.config import Patches, paper_config
 from jbeam.errors import NearDegenerateModesError
-from jbeam.model.modal import block_cholesky, block_cholesky_solve, check_mode_separation, subspace_eigh
+from jbeam.model.assembly import assemble as _assemble
+from jbeam.model.modal import (
+    block_cholesky,
+    block_cholesky_solve,
+    check_mode_separation,
+    subspace_eigh,
+)
 from jbeam.model.modal import modal_model as _modal_model
 
 assemble = jax.jit(_assemble)

@@ -48,7 +48,7 @@ def _interrupt(tmp_path, marker, delay, signum):
         status = proc.wait(300)
     except subprocess.TimeoutExpired:
         proc.kill()
-        raise AssertionError("no exit within 300 s of the signal: " + "".join(lines))
+        raise AssertionError("no exit within 300 s of the signal: " + "".join(lines)) from None
     reader.join(10)
     return status, finished, "".join(lines)
 

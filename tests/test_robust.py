@@ -29,7 +29,6 @@ from jbeam.design.robust import (
     family_gain_loss,
     family_offsets,
     family_state_space,
-    member_config,
     model_family,
 )
 from jbeam.errors import ConfigError

@@ -38,7 +38,8 @@ import numpy as np
 
 from jbeam.control.discretise import _modal_blocks_to_state, modal_transition
 
-__all__ = ["modal_lyapunov", "discrete_lyapunov_doubling", "tap_state", "open_loop_gramian", "arrival_covariance",
+__all__ = ["modal_lyapunov", "discrete_lyapunov_doubling", "tap_state", "open_loop_gramian",
+"arrival_covariance",
            "phase_grid", "arrival_states", "PHASES_GRADIENT", "PHASES_CERTIFY"]
 
 #: arrival phases of the voltage limit on the gradient path (theta = 0 included)

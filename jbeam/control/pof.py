@@ -35,8 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.control.discretise import equilibrate
-from jbeam.errors import DesignInfeasibleError, check_finite
 from jbeam.control.injection import spectral_radius
+from jbeam.errors import DesignInfeasibleError, check_finite
 
 __all__ = ["LmiResult", "pof_gain_lmi", "pof_gain_surrogate", "default_residual_bound"]
 

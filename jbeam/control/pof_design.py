@@ -19,7 +19,6 @@ from jbeam.control.discretise import (
     controllability_index,
     modal_sampled_systems,
 )
-from jbeam.errors import SamplingError, check_finite
 from jbeam.control.injection import (
     default_free_vectors,
     eigenstructure_gain,
@@ -30,6 +29,7 @@ from jbeam.control.injection import (
     spectral_radius,
 )
 from jbeam.control.pof import LmiResult, pof_gain_lmi
+from jbeam.errors import SamplingError, check_finite
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["PofDesign", "coupled_modes", "undesignable_reason", "designed_modes",

@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.control.discretise import sampled_systems, zoh
-from jbeam.pytree import pytree_dataclass
 from jbeam.model.statespace import StateSpace
+from jbeam.pytree import pytree_dataclass
 
 __all__ = ["Trajectory", "simulate_pof", "simulate_injection", "simulate_injection_held",
            "settling_time", "finite_or_none", "response_metrics", "saturation_summary",

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
+from jbeam.config import Config
 from jbeam.control.arrival import (
     PHASES_CERTIFY,
     arrival_covariance,
@@ -42,12 +43,10 @@ from jbeam.control.arrival import (
     phase_grid,
     tap_state,
 )
-from jbeam.config import Config
-from jbeam.control.pof_design import PofDesign, design_pof
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.errors import JBeamError
 from jbeam.control.injection import spectral_radius
-from jbeam.model.modal import check_mode_separation
+from jbeam.control.pof import pof_gain_surrogate
+from jbeam.control.pof_design import PofDesign, design_pof
 from jbeam.design.objective import (
     LossWeights,
     calibrated_weights,
@@ -55,7 +54,8 @@ from jbeam.design.objective import (
     period_cost,
     tap_starts,
 )
-from jbeam.control.pof import pof_gain_surrogate
+from jbeam.errors import JBeamError
+from jbeam.model.modal import check_mode_separation
 from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
 
 __all__ = ["Certificate", "CertifiedDesign", "LoopCheck", "certify", "certify_gain",

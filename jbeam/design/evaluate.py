@@ -1,6 +1,7 @@
 """A certified design's closed-loop numbers: the three cases of SPEC §8 and spillover.
 
-Host-side glue between :mod:`jbeam.control.pof_design` and :mod:`jbeam.control.simulate`: it simulates the
+Host-side glue between :mod:`jbeam.control.pof_design` and :mod:`jbeam.control.simulate`: it
+simulates the
 open loop, the ideal output injection G and the POF gain K, computes the metrics, and
 closes the POF loop around the full-order FE model.
 """

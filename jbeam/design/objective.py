@@ -1,7 +1,8 @@
 """The design loss - the one quantity the optimizer descends and certification bounds.
 
 Pipeline (all ``jax.numpy``, differentiable): design variables -> FE -> modes -> modal
-state space -> closed-form tau/delta systems (:func:`jbeam.control.discretise.modal_sampled_systems`)
+state space -> closed-form tau/delta systems
+(:func:`jbeam.control.discretise.modal_sampled_systems`)
 -> gain K -> closed loop ``M = Phi_tau + Gamma_N K C`` -> loss. The gain is an argument:
 
 * the **deployed gain** (``design_loss(..., K=K)``): K optimized directly on this loss
@@ -33,7 +34,8 @@ discrete Lyapunov equation) and ``W`` the per-period cost of the state at the sa
 instant - for a tap on a sampling instant (``timing = "sample"``, the paper's); for a
 tap at any instant (``timing = "any"``, the default) the expectation over the arrival
 phase, ``x_d^T W_o x_d + tr((P - W_o) Xbar)`` (:func:`arrival_cost`, SPEC §16), and the
-voltage term takes the worst of ``phases`` arrival phases. Nothing is normalised by tau, N or the mesh, so the loss compares designs with
+voltage term takes the worst of ``phases`` arrival phases. Nothing is normalised by tau, N or
+the mesh, so the loss compares designs with
 different tau, N and meshes on one scale. The voltage term is the exact-penalty form of
 the constraint ``|u| <= V_lim`` on the held voltages of the first ``voltage_periods``
 periods (24 by default: with velocity sensors the voltage can peak several periods
@@ -63,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
+from jbeam.config import Config, Patches
 from jbeam.control.arrival import (
     PHASES_GRADIENT,
     arrival_covariance,
@@ -70,12 +73,11 @@ from jbeam.control.arrival import (
     open_loop_gramian,
     tap_state,
 )
-from jbeam.config import Config, Patches
 from jbeam.control.discretise import SampledSystems, modal_sampled_systems, modal_transition
 from jbeam.control.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
 from jbeam.control.pof import pof_gain_surrogate
-from jbeam.pytree import pytree_dataclass, static_field
 from jbeam.model.statespace import StateSpace, build_state_space
+from jbeam.pytree import pytree_dataclass, static_field
 
 __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "design_loss",
            "gain_loss", "pad_gain",

@@ -278,8 +278,8 @@ def _sampled(ss: StateSpace, tau: float, N: int):
 def _gain(gain, N: int, m: int, p: int, tau: float) -> np.ndarray:
     """The (N m, p) gain of a PofController, a CertifiedDesign (its proposed gain) or an
     array; never silently the LMI gain of a bare PofDesign."""
-    from jbeam.design.certify import CertifiedDesign
     from jbeam.control.pof_design import PofDesign
+    from jbeam.design.certify import CertifiedDesign
 
     if isinstance(gain, PofController):
         if gain.N != N or not np.isclose(gain.tau, tau, rtol=1e-12, atol=0):

@@ -19,10 +19,10 @@ import numpy as np
 
 from jbeam.config import paper_config
 from jbeam.control.pof_design import design_pof
-from jbeam.design.evaluate import closed_loop_results, design_config
-from jbeam.model.paper import printed_plant, printed_plant_state_space
-from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response
 from jbeam.control.simulate import saturation_summary, tip_frequency_response
+from jbeam.design.evaluate import closed_loop_results, design_config
+from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response
+from jbeam.model.paper import printed_plant, printed_plant_state_space
 
 __all__ = ["reproduce"]
 

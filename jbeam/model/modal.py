@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from jbeam.model.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
 from jbeam.errors import NearDegenerateModesError
+from jbeam.model.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",

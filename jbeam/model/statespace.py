@@ -14,9 +14,9 @@ from typing import Any
 
 import jax.numpy as jnp
 
-from jbeam.model.assembly import Assembly, assemble, tip_dof
 from jbeam.config import Config
 from jbeam.errors import require_x64
+from jbeam.model.assembly import Assembly, assemble, tip_dof
 from jbeam.model.modal import ModalModel, modal_model
 from jbeam.pytree import pytree_dataclass
 
