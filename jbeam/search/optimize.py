@@ -669,6 +669,12 @@ def _certify_candidates(problem, chosen, settings, progress):
         if cd.certified and cd.loss <= cd0.loss:
             ok[0] = (cd, i0, sl0, st0 + " -> gain re-solved from every start")
             certified.append(ok[0])
+        elif cd.gain_starts:
+            # the optimizer's gain stays; every start's result is reported beside it
+            kept = dataclasses.replace(cd0, gain_starts={**cd.gain_starts,
+                                                         **(cd0.gain_starts or {})})
+            certified = [(kept, *c[1:]) if c[0] is cd0 else c for c in certified]
+            ok[0] = (kept, i0, sl0, st0)
     ranked = sorted(certified, key=lambda c: c[0].loss)
     return ranked, (ok[0] if ok else None)
 
