@@ -444,6 +444,7 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
     import jbeam.search.optimize as opt
     from jbeam.config import paper_config
 
+    sigint_before = signal.getsignal(signal.SIGINT)    # SIG_IGN under a background shell
     base = paper_config()
     s = opt.OptimizeSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
                              checkpoint_every=2, n_every=4, exhaustive_max=0)
@@ -473,7 +474,7 @@ def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp
         monkeypatch.setattr(opt, "envelope_evaluator", real)
         resumed = opt.optimize(base, settings=s, out=out, resume=True, progress=False)
         np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is sigint_before                 # restored
 
 
 def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():

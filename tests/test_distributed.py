@@ -131,9 +131,11 @@ def test_distributed_flag_rejects_a_malformed_spec(capsys):
     """Reference: the documented spec format; a bad one is a usage error (status 2)."""
     from jbeam.cli import main
 
-    with pytest.raises(SystemExit) as exc:
-        main(["sweep", "--distributed", "nohost", "--n-designs", "2"])
-    assert exc.value.code == 2
+    try:                        # argparse exits; the CLI's own spec check returns
+        status = main(["sweep", "--distributed", "nohost", "--n-designs", "2"])
+    except SystemExit as exc:
+        status = exc.code
+    assert status == 2
     assert "--distributed" in capsys.readouterr().err
 
 
