@@ -304,16 +304,18 @@ def test_sweep_cli_table_shows_flags(monkeypatch, capsys):
     from jbeam.cli import main
 
     row = {"rank": 1, "index": 3, "feasible": False, "flags": ["overlap", "voltage"],
-           "loss": 0.4, "rho": 0.97, "peak_u_V": 4.6e3, "tip": 0.3, "tau_s": 4e-3,
+           "loss": 0.4, "cost": 0.41, "rho": 0.97, "peak_u_V": 4.6e3, "tip": 0.3, "tau_s": 4e-3,
            "actuator_centres_m": [0.04, 0.1], "sensor_centres_m": [0.105, 0.2],
            "target_damping": [0.1, 0.2, 0.4], "overlapping": ["actuator 2 / sensor 1"]}
     canned = {"n_designs": 10, "n_feasible": 0, "tau_s": 4e-3, "compile_s": 1.0,
               "designs_per_s": 100.0, "best": row, "top": [row], "n_devices": 1,
-              "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0}
+              "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0,
+              "gain": "optimal"}
     monkeypatch.setattr(jbeam.search.sweep, "run_sweep", lambda *a, **k: canned)
     assert main(["sweep", "--n-designs", "10"]) == 0
     out = capsys.readouterr().out
     assert "overlap,voltage" in out and "0 of 10" in out and "4 ms" in out
+    assert "0.41" in out and "optimal gain" in out
 
 
 SHARDED = r"""
