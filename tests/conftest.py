@@ -3,9 +3,10 @@ shared fixtures for the whole session.
 
 The persistent JAX compilation cache points at a fresh temporary folder (removed at the
 end of the session), set before anything compiles and exported through the environment,
-so that subprocesses (the CLI's, the sharded and two-process sweeps) reuse what this
-process compiled and nothing is read from or written to the user's cache
-(~/.cache/jbeam/jax): the suite's time does not depend on earlier runs.
+so that subprocesses (the CLI's, the sharded and two-process sweeps) and the other
+pytest-xdist workers reuse what this process compiled, and nothing is read from or
+written to the user's cache (~/.cache/jbeam/jax): the suite's time does not depend on
+earlier runs.
 """
 
 import atexit
@@ -13,8 +14,14 @@ import os
 import shutil
 import tempfile
 
-_CACHE_DIR = tempfile.mkdtemp(prefix="jbeam-tests-jax-cache-")
-atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
+# One folder for the whole run: pytest-xdist's workers are started from the controller
+# after this file is imported there, so they inherit JBEAM_TEST_CACHE_DIR and share (and
+# never remove) the controller's folder; whoever made the folder removes it.
+_CACHE_DIR = os.environ.get("JBEAM_TEST_CACHE_DIR")
+if _CACHE_DIR is None:
+    _CACHE_DIR = tempfile.mkdtemp(prefix="jbeam-tests-jax-cache-")
+    os.environ["JBEAM_TEST_CACHE_DIR"] = _CACHE_DIR
+    atexit.register(shutil.rmtree, _CACHE_DIR, ignore_errors=True)
 os.environ["JBEAM_CACHE_DIR"] = _CACHE_DIR                 # the CLI's own cache setting
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR       # plain subprocesses
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"

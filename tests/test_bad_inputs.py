@@ -7,7 +7,8 @@ a pattern the one-line message must match, and no traceback. The memory check is
 deterministic by giving the runner 16 GB of "available" memory. Checkpoint cases
 (``CKPT:<how>``) spoil a structurally sound checkpoint and check it is left unchanged.
 The tests after the table run ``main`` in-process (a planted optimizer for the exit
-statuses and the ``wrote`` line) and the real optimizer for a signal in mid-step.
+statuses and the ``wrote`` line); a signal in the real optimizer's mid-step is tested
+in test_optimize.py, beside resume, on the same uninterrupted run.
 """
 
 import json
@@ -430,51 +431,6 @@ def test_signals_give_130_and_143(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(rep, "optimize", interrupted)
     assert main(argv + [str(tmp_path / "b")]) == 130
     assert "--resume" in capsys.readouterr().err
-
-
-def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(tmp_path,
-                                                                             monkeypatch):
-    """Reference: an uninterrupted run. SIGINT or SIGTERM delivered inside a step (in
-    the loss evaluation of step 2, and among the N +- 1 trials after step 4) stops the
-    run at the end of that step with InterruptedRun(signum); the checkpoint is of that
-    finished step, and resuming reaches the uninterrupted history exactly."""
-    import os
-    import signal
-
-    import jbeam.search.optimize as opt
-    from jbeam.config import paper_config
-
-    sigint_before = signal.getsignal(signal.SIGINT)    # SIG_IGN under a background shell
-    base = paper_config()
-    s = opt.OptimizeSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
-                             checkpoint_every=2, n_every=4, exhaustive_max=0)
-    straight = opt.optimize(base, settings=s, progress=False)
-    real = opt.envelope_evaluator
-    for k, (signum, at_call) in enumerate([(signal.SIGINT, 2), (signal.SIGTERM, 6)]):
-        calls = []
-
-        def counting(*a, **kw):
-            f = real(*a, **kw)
-
-            def g(*args, **kws):
-                calls.append(1)
-                if len(calls) == at_call:
-                    os.kill(os.getpid(), signum)
-                return f(*args, **kws)
-            return g
-
-        monkeypatch.setattr(opt, "envelope_evaluator", counting)
-        out = tmp_path / f"run{k}"
-        with pytest.raises(opt.InterruptedRun) as info:
-            opt.optimize(base, settings=s, out=out, progress=False)
-        assert info.value.signum == signum
-        step = json.loads((out / "checkpoint.json").read_text())["step"]
-        assert 1 <= step <= s.steps and np.isnan(np.load(out / "checkpoint.npz")[
-            "history"][:, step:]).all()
-        monkeypatch.setattr(opt, "envelope_evaluator", real)
-        resumed = opt.optimize(base, settings=s, out=out, resume=True, progress=False)
-        np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
-    assert signal.getsignal(signal.SIGINT) is sigint_before                 # restored
 
 
 def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():

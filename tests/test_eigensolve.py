@@ -151,10 +151,10 @@ def test_subspace_gradient_against_finite_differences():
     """Reference: central finite differences (h = 1e-6 m) of a scalar of omega and of
     the mode shapes (through B = T^T H, C = P^T T) in two patch centres."""
     x0 = jnp.array([0.033, 0.168])
-    value = jax.jit(lambda x: _modal_scalar(x, "subspace"))
-    g = np.asarray(jax.jit(jax.grad(lambda x: _modal_scalar(x, "subspace")))(x0))
+    vg = jax.jit(jax.value_and_grad(lambda x: _modal_scalar(x, "subspace")))  # one compile
+    g = np.asarray(vg(x0)[1])
     h = 1e-6
-    fd = np.array([(float(value(x0.at[i].add(h))) - float(value(x0.at[i].add(-h))))
+    fd = np.array([(float(vg(x0.at[i].add(h))[0]) - float(vg(x0.at[i].add(-h))[0]))
                    / (2 * h) for i in range(2)])
     assert np.all(np.isfinite(g))
     assert rel(g, fd) < 1e-5

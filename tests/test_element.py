@@ -205,6 +205,19 @@ def test_static_tip_deflection_exact(n_el, L, top_t):
     assert abs(q[-1] - (-P * L**2 / (2 * EI))) < 1e-10 * P * L**2 / (2 * EI)
 
 
+@jax.jit
+def _scaled_element(p, base, sK, sM, d):
+    """The element's K, M (scaled entrywise by sK, sM), shear-strain operator (scaled by
+    d) and shape functions at the section coefficients and length ``base * (1 + p)``;
+    jitted once for every section (check_grads differentiates it op by op otherwise)."""
+    c = base * (1 + p)
+    lam = Laminate(*c[:7])
+    K, M = element_matrices(lam, c[7])
+    s = shear_strain_operator(lam, c[7])
+    N = shape_functions(lam, c[7], 0.3 * c[7])
+    return K * sK, M * sM, s * d, N
+
+
 @pytest.mark.parametrize("name", ["hand B11<0, soft shear", "unsymmetric t=0.0005 E=2e+11"])
 def test_gradients_against_finite_differences(name):
     """Reference: central finite differences (jax.test_util.check_grads, forward and
@@ -216,14 +229,8 @@ def test_gradients_against_finite_differences(name):
     scale = lambda X: 1 / np.sqrt(np.outer(np.diag(X), np.diag(X)))
     d = np.array([1, l0, 1, 1, l0, 1])   # s_e in [-, 1/m, 1, -, 1/m, 1]
 
-    def matrices(p):
-        c = base * (1 + p)
-        lam = Laminate(*c[:7])
-        K, M = element_matrices(lam, c[7])
-        s = shear_strain_operator(lam, c[7])
-        N = shape_functions(lam, c[7], 0.3 * c[7])
-        return K * scale(K_0), M * scale(M_0), s * d, N
-
+    consts = (base, jnp.asarray(scale(K_0)), jnp.asarray(scale(M_0)), jnp.asarray(d))
+    matrices = lambda p: _scaled_element(p, *consts)
     p = jnp.asarray(np.random.default_rng(3).uniform(-0.1, 0.1, 8))
     check_grads(matrices, (p,), order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-6)
     loss = lambda p: sum(jnp.sum(X**2) for X in matrices(p))

@@ -98,9 +98,10 @@ def test_loss_gradient_against_finite_differences(base, weights):
     # a kink where a patch edge meets an element boundary (the paper's layout)
     p0 = dataclasses.replace(p0, damping=p0.damping + 2.0, frequency=p0.frequency + 0.05,
                              actuator=p0.actuator + 0.1, sensor=jnp.asarray([1.0, 2.0]))
-    f = jax.jit(lambda p: design_loss(p, base, weights, space=space, N=5)[1]["quadratic"])
-    g = jax.jit(jax.grad(lambda p: design_loss(p, base, weights, space=space,
-                                               N=5)[1]["quadratic"]))(p0)
+    vg = jax.jit(jax.value_and_grad(lambda p: design_loss(p, base, weights, space=space,
+                                                          N=5)[1]["quadratic"]))
+    f = lambda p: vg(p)[0]                        # one compilation for the value and FD
+    g = vg(p0)[1]
     for field in ("actuator", "sensor", "damping", "frequency", "log_tau"):
         x = np.atleast_1d(np.asarray(getattr(p0, field)))
         gi = np.atleast_1d(np.asarray(getattr(g, field)))
@@ -201,12 +202,20 @@ def test_local_search_finds_a_planted_optimum(base):
     assert loss < 1e-9
 
 
-def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
-    """Stop after 3 steps, resume: the same history as a straight run; a checkpoint of
-    other settings is refused; a corrupt one is one clear error."""
+@pytest.fixture(scope="module")
+def straight_run(base):
+    """Small settings (2 starts, 5 steps, N +- 1 trials after step 4, no certification)
+    and their uninterrupted run: the reference of every resume test."""
     s = opt.OptimizeSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
                              checkpoint_every=2, n_every=4, exhaustive_max=0)
-    straight = opt.optimize(base, settings=s, progress=False)
+    return s, opt.optimize(base, settings=s, progress=False)
+
+
+def test_resume_equals_uninterrupted_and_refuses_other_settings(base, straight_run,
+                                                                 tmp_path):
+    """Stop after 3 steps, resume: the same history as a straight run; a checkpoint of
+    other settings is refused; a corrupt one is one clear error."""
+    s, straight = straight_run
     with pytest.raises(opt.InterruptedRun, match="--resume"):
         opt.optimize(base, settings=s, out=tmp_path, progress=False, _stop_after=3)
     resumed = opt.optimize(base, settings=s, out=tmp_path, resume=True, progress=False)
@@ -218,6 +227,45 @@ def test_resume_equals_uninterrupted_and_refuses_other_settings(base, tmp_path):
     (tmp_path / "checkpoint.npz").write_bytes(b"not a zip")
     with pytest.raises(JBeamError, match="corrupt"):
         opt.optimize(base, settings=s, out=tmp_path, resume=True, progress=False)
+
+
+def test_a_signal_mid_step_checkpoints_the_finished_step_and_resume_is_exact(
+        base, straight_run, tmp_path, monkeypatch):
+    """Reference: an uninterrupted run. SIGINT or SIGTERM delivered inside a step (in
+    the loss evaluation of step 2, and among the N +- 1 trials after step 4) stops the
+    run at the end of that step with InterruptedRun(signum); the checkpoint is of that
+    finished step, and resuming reaches the uninterrupted history exactly."""
+    import os
+    import signal
+
+    sigint_before = signal.getsignal(signal.SIGINT)    # SIG_IGN under a background shell
+    s, straight = straight_run
+    real = opt.envelope_evaluator
+    for k, (signum, at_call) in enumerate([(signal.SIGINT, 2), (signal.SIGTERM, 6)]):
+        calls = []
+
+        def counting(*a, **kw):
+            f = real(*a, **kw)
+
+            def g(*args, **kws):
+                calls.append(1)
+                if len(calls) == at_call:
+                    os.kill(os.getpid(), signum)
+                return f(*args, **kws)
+            return g
+
+        monkeypatch.setattr(opt, "envelope_evaluator", counting)
+        out = tmp_path / f"run{k}"
+        with pytest.raises(opt.InterruptedRun) as info:
+            opt.optimize(base, settings=s, out=out, progress=False)
+        assert info.value.signum == signum
+        step = json.loads((out / "checkpoint.json").read_text())["step"]
+        assert 1 <= step <= s.steps and np.isnan(np.load(out / "checkpoint.npz")[
+            "history"][:, step:]).all()
+        monkeypatch.setattr(opt, "envelope_evaluator", real)
+        resumed = opt.optimize(base, settings=s, out=out, resume=True, progress=False)
+        np.testing.assert_allclose(resumed.history, straight.history, rtol=1e-12)
+    assert signal.getsignal(signal.SIGINT) is sigint_before                 # restored
 
 
 @pytest.mark.slow

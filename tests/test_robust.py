@@ -204,9 +204,12 @@ def test_family_loss_gradients_match_central_differences(family4, lmi_gain):
                                    err_msg=f"{field} {j}")
 
     centres = np.concatenate([cfg.patches.actuator_centres, cfg.patches.sensor_centres])
-    loss_K = lambda Kx: family_gain_loss(ss, Kx, 0.004, 10, w, centres, 0.025,
-                                         n_max=16)[0]
-    gK = np.asarray(jax.grad(loss_K)(jnp.asarray(lmi_gain)))
+    # one compilation serves the gradient and every difference (op by op, each call
+    # re-traces the whole family pipeline)
+    vgK = jax.jit(jax.value_and_grad(lambda Kx: family_gain_loss(
+        ss, Kx, 0.004, 10, w, centres, 0.025, n_max=16)[0]))
+    loss_K = lambda Kx: vgK(jnp.asarray(Kx))[0]
+    gK = np.asarray(vgK(jnp.asarray(lmi_gain))[1])
     rng = np.random.default_rng(0)
     for _ in range(3):
         i, jj = rng.integers(lmi_gain.shape[0]), rng.integers(lmi_gain.shape[1])

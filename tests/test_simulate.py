@@ -162,12 +162,13 @@ def test_grad_of_simulation_loss_wrt_K(plant):
     """Reference: central finite differences along random directions in K."""
     ss, d = plant
     K0 = jnp.asarray(d.K)
-    g = jax.grad(lambda K: _loss(ss, K))(K0)
+    vg = jax.jit(jax.value_and_grad(lambda K: _loss(ss, K)))   # one compilation for all
+    g = vg(K0)[1]
     rng = np.random.default_rng(1)
     for _ in range(3):
         v = rng.normal(size=K0.shape) * np.abs(d.K).max() * 1e-3
         h = 1e-3
-        fd = (_loss(ss, K0 + h * v) - _loss(ss, K0 - h * v)) / (2 * h)
+        fd = (vg(K0 + h * v)[0] - vg(K0 - h * v)[0]) / (2 * h)
         assert abs(float(jnp.sum(g * v)) - float(fd)) < 1e-6 * abs(float(fd)) + 1e-12
 
 
@@ -181,11 +182,12 @@ def test_grad_wrt_damping_target_through_G_and_surrogate(plant):
         return _loss(ss, pof_gain_surrogate(sy.Gamma_N, G))
 
     z0 = jnp.array([0.1, 0.2, 0.4])
-    g = np.asarray(jax.grad(loss)(z0))
+    vg = jax.jit(jax.value_and_grad(loss))          # one compilation for all
+    g = np.asarray(vg(z0)[1])
     for k in range(3):
         e = np.zeros(3)
         e[k] = 1e-5
-        fd = (float(loss(z0 + e)) - float(loss(z0 - e))) / 2e-5
+        fd = (float(vg(z0 + e)[0]) - float(vg(z0 - e)[0])) / 2e-5
         assert abs(g[k] - fd) < 1e-4 * abs(fd) + 1e-10, (k, g[k], fd)
 
 
