@@ -447,12 +447,14 @@ print(json.dumps({"n": int(out["loss"].shape[0]), "finite": int(np.isfinite(out[
 """
 
 
-@pytest.mark.timeout(150)
+@pytest.mark.timeout(420)
 def test_whole_batch_of_1024_does_not_hang():
     """Regression (PITFALLS 10, 14): one compiled call over 1024 designs completes; in a
-    subprocess with a timeout, because a deadlocked XLA runtime cannot be interrupted."""
+    subprocess with a timeout, because a deadlocked XLA runtime cannot be interrupted.
+    It takes ~25 s on a quiet 2-core machine; the timeout (400 s) leaves room for a
+    loaded one (141 s at load 11), where a hang never ends."""
     proc = subprocess.run([sys.executable, "-c", NO_HANG], capture_output=True, text=True,
-                          timeout=140)
+                          timeout=400)
     assert proc.returncode == 0, proc.stderr[-3000:]
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     assert res["n"] == 1024 and res["finite"] > 512
