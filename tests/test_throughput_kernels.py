@@ -3,12 +3,17 @@ the closed-form per-pair continuous Lyapunov solve of the modal model (written a
 elementwise algebra, no LAPACK call), in a vmapped batch.
 
 References: ``scipy.linalg.solve_discrete_lyapunov`` and ``solve_continuous_lyapunov``
-called here per matrix.
+called here per matrix. The design loss with its K-independent terms precomputed once per
+design (``loss_precompute``, what the gain solver's L-BFGS uses) against the loss as it
+was written before (every term recomputed per gain) and against finite differences.
 """
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.linalg as sl
 
 from jbeam.control.arrival import discrete_lyapunov_doubling, modal_lyapunov
@@ -84,3 +89,144 @@ def test_modal_lyapunov_closed_form_in_a_vmapped_batch():
                            (Si @ Xt[i] @ Si, Si @ R[i] @ Si, As.T)):
             res = Ak @ Xs + Xs @ Ak.T - Rs
             assert np.abs(res).max() <= 1e-9 * np.abs(Rs).max() * (1 + np.abs(Ak).max())
+
+
+# --- the K-independent terms of the loss, hoisted out of the gain solver's L-BFGS ---------
+
+def _loop_models(timing, seed):
+    """(ss, sy, weights, centres, l_p, N, n_max, gain scale) of a random layout of the
+    default beam (tau 4 ms, N = 3 padded to 5: padding blocks exercised)."""
+    from jbeam.config import default_config
+    from jbeam.control.discretise import modal_sampled_systems
+    from jbeam.design.gains import gain_scale
+    from jbeam.design.objective import calibrated_weights
+    from jbeam.model.statespace import build_state_space
+
+    rng = np.random.default_rng(seed)
+    base = dataclasses.replace(default_config(), disturbance_timing=timing)
+    p = base.patches
+    lo, hi = p.length / 2, base.beam.length - p.length / 2
+    act = np.sort(rng.uniform(lo, hi, np.shape(p.actuator_centres)))
+    sen = np.sort(rng.uniform(lo, hi, np.shape(p.sensor_centres)))
+    cfg = dataclasses.replace(base, patches=dataclasses.replace(
+        p, actuator_centres=act, sensor_centres=sen))
+    ss = build_state_space(cfg)
+    w = calibrated_weights(cfg)
+    tau, N, n_max = 0.004, 3, 5
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, jnp.asarray(N),
+                               n_max=n_max)
+    centres = jnp.asarray(np.concatenate([act, sen]))
+    # one gain scale for both timings (the phase-averaged one: the start over all phases)
+    c = gain_scale(ss, tau, dataclasses.replace(w, timing="any"))
+    return ss, sy, w, centres, p.length, N, n_max, np.asarray(c)
+
+
+def _loss_before_hoist(ss, sy, K, w, centres, lp, N):
+    """closed_loop_loss as written before the hoist (commit c9a0945), from the public
+    pieces: every K-independent term recomputed inside."""
+    from jbeam.design.objective import (
+        arrival_cost,
+        held_voltages,
+        lyapunov_sum,
+        overlap_penalty,
+        period_cost,
+        smooth_spectral_radius,
+    )
+
+    M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
+    rho = smooth_spectral_radius(M)
+    W_tip, W_u = period_cost(ss, sy, K, w, N)
+    stable = rho < 1.0
+    P_tip, P_u = lyapunov_sum(jnp.where(stable, M, 0.5 * M / rho),
+                              jnp.stack([W_tip, W_u]))
+    J_tip, J_u, starts = arrival_cost(ss, sy.tau, P_tip, P_u, w)
+    u = held_voltages(ss, M, K, starts, w.voltage_periods)
+    V = w.voltage_limit
+    volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (w.voltage_margin * V) - 1.0) ** 2)
+    s = w.rho_sharpness
+    total = (J_tip / w.tip_reference + w.effort_weight * J_u / (V**2 * w.effort_time)
+             + w.voltage_weight * volt + w.overlap_weight * overlap_penalty(centres, lp)
+             + w.rho_weight * jax.nn.softplus(s * (rho - w.rho_max)) / s)
+    return jnp.where(stable, total, jnp.nan)
+
+
+@pytest.mark.parametrize("timing", ["any", "sample"])
+def test_precomputed_loss_equals_the_loss_before_the_hoist(timing):
+    """closed_loop_loss with the K-independent terms built once (loss_precompute) and
+    reused for 6 random gains of each of 3 random layouts - under jit and vmap over the
+    gains, with a stage-scaled voltage weight as the gain solver uses - equals the loss
+    written from the public pieces (everything recomputed per gain) to 1e-12 relative,
+    and equals closed_loop_loss without ``pre``; the voltage term is active in some."""
+    from jbeam.design.objective import closed_loop_loss, loss_precompute
+
+    Nt = jnp.asarray(3)
+
+    @jax.jit
+    def losses(ss, sy, w, centres, lp, K):
+        # a stage's voltage weight; a low margin so that the voltage term is active
+        w2 = dataclasses.replace(w, voltage_weight=w.voltage_weight * 0.01,
+                                 voltage_margin=0.3)
+        pre = loss_precompute(ss, sy, w, centres, lp, Nt)     # once, for every gain
+        hoisted = jax.vmap(lambda k: closed_loop_loss(ss, sy, k, w2, centres, lp, Nt,
+                                                      pre=pre)[1])(K)
+        plain = jax.vmap(lambda k: closed_loop_loss(ss, sy, k, w2, centres, lp, Nt)[0])(K)
+        ref = jax.vmap(lambda k: _loss_before_hoist(ss, sy, k, w2, centres, lp, Nt))(K)
+        return hoisted, plain, ref
+
+    n_active = 0
+    for seed in range(3):
+        ss, sy, w, centres, lp, N, n_max, c = _loop_models(timing, seed)
+        assert N == 3
+        m, p = ss.B.shape[1], ss.C.shape[0]
+        rng = np.random.default_rng(100 + seed)
+        lim = (np.arange(n_max * m) < N * m)[:, None]
+        K = jnp.asarray(rng.uniform(-0.6, 0.6, (6, n_max * m, p)) * c * lim)
+        got, plain, ref = losses(ss, sy, w, centres, jnp.asarray(lp), K)
+        ref = np.asarray(ref)
+        ok = np.isfinite(ref)
+        assert ok.sum() >= 4                                 # mostly stable loops
+        np.testing.assert_allclose(np.asarray(got["loss"])[ok], ref[ok], rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(got["loss"]), np.asarray(plain), rtol=1e-12)
+        n_active += int(np.sum(np.asarray(got["voltage"])[ok] > 0))
+    assert n_active >= 2                                     # the voltage term is tested
+
+
+def test_precomputed_loss_gradient_matches_finite_differences():
+    """The hoisted loss's gradient in K (the L-BFGS's) and in tau with the precomputed
+    terms built inside the differentiated function (the design gradient flows through
+    them) match central differences along random directions."""
+    from jbeam.control.discretise import modal_sampled_systems
+    from jbeam.design.objective import closed_loop_loss, loss_precompute
+
+    ss, sy, w, centres, lp, N, n_max, c = _loop_models("any", 5)
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    rng = np.random.default_rng(9)
+    lim = (np.arange(n_max * m) < N * m)[:, None]
+    Kt = rng.uniform(-0.5, 0.5, (n_max * m, p)) * lim
+    pre = loss_precompute(ss, sy, w, centres, lp, jnp.asarray(N))
+    f = jax.jit(lambda kt: closed_loop_loss(ss, sy, kt * c, w, centres, lp,
+                                            jnp.asarray(N), pre=pre)[0])
+    assert np.isfinite(f(Kt)) and f(Kt) < 1e3
+    g = np.asarray(jax.grad(f)(Kt))
+    for _ in range(3):
+        d = rng.standard_normal(Kt.shape) * lim
+        h = 1e-6
+        fd = (f(Kt + h * d) - f(Kt - h * d)) / (2 * h)
+        np.testing.assert_allclose(np.sum(g * d), fd, rtol=1e-5)
+
+    r = ss.omega.shape[0]
+    K = jnp.asarray(Kt * c)
+
+    def of_tau(tau):
+        s_ = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, jnp.asarray(N),
+                                   n_max=n_max)
+        pr = loss_precompute(ss, s_, w, centres, lp, jnp.asarray(N))
+        return closed_loop_loss(ss, s_, K, w, centres, lp, jnp.asarray(N), pre=pr)[0]
+
+    # the barrier's curvature in tau is large (rho near rho_max): Richardson-extrapolated
+    # central differences
+    tau, h = 0.004, 4e-9
+    d = [(of_tau(tau + a) - of_tau(tau - a)) / (2 * a) for a in (h, h / 2)]
+    fd = (4 * d[1] - d[0]) / 3
+    np.testing.assert_allclose(jax.grad(of_tau)(tau), fd, rtol=1e-5)

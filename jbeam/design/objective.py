@@ -85,7 +85,7 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
            "held_voltages", "tap_starts", "default_space",
-           "decode"]
+           "decode", "LossPrecomputed", "loss_precompute"]
 
 
 @pytree_dataclass
@@ -344,18 +344,27 @@ def tip_quadrature(ss: StateSpace, Delta, nodes: int):
     return a, g, Delta * jnp.asarray(wq / 2)
 
 
-def period_cost(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights, N=None):
+def _sub_interval(ss: StateSpace, sy: SampledSystems, cols: int, N=None):
+    """Delta = tau / N [s] (N = ``cols`` when not given)."""
+    N_act = cols if N is None else jnp.asarray(N).astype(ss.A.dtype)
+    return sy.tau / N_act
+
+
+def period_cost(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights, N=None, *,
+                quadrature=None):
     """Per-period cost matrices ``(W_tip [m^2 s], W_u [V^2 s])`` of the state x_k at a
     sampling instant: ``int_period w_tip^2 dt = x_k^T W_tip x_k`` (Gauss rule on each
     sub-interval) and ``int_period u^T u dt = x_k^T W_u x_k`` (exact).
 
     ``K`` is (n_cols m, p); with ``N`` given (traced), sub-intervals ``l >= N`` are padding.
+    ``quadrature``: the ``(a, g, w)`` of :func:`tip_quadrature` at ``Delta = tau / N``
+    if already computed (they do not depend on K).
     """
     m, p = ss.B.shape[1], ss.C.shape[0]
     cols = K.shape[0] // m
-    N_act = cols if N is None else jnp.asarray(N).astype(ss.A.dtype)
-    Delta = sy.tau / N_act
-    a, g, wq = tip_quadrature(ss, Delta, weights.quadrature)
+    Delta = _sub_interval(ss, sy, cols, N)
+    a, g, wq = (tip_quadrature(ss, Delta, weights.quadrature) if quadrature is None
+                else quadrature)
     n = ss.A.shape[0]
     T = jnp.eye(n, dtype=ss.A.dtype)
     W_tip = jnp.zeros((n, n), ss.A.dtype)
@@ -381,8 +390,77 @@ def overlap_penalty(centres, length):
     return jnp.sum(o[iu] ** 2)
 
 
+@pytree_dataclass
+class LossPrecomputed:
+    """The K-independent part of :func:`closed_loop_loss` for one design (a frozen
+    pytree; build it with :func:`loss_precompute`).
+
+    Computed once per design and passed to every evaluation of the loss at a new gain
+    (the L-BFGS of :func:`jbeam.design.gains.solve_gain_traced` evaluates it ~1 600
+    times per design): the tap state, the arrival-phase start states, the
+    phase-averaged open-loop pieces ``Xbar``, ``W_o`` (SPEC §16), the tip quadrature of a
+    sub-interval and the overlap penalty. Valid for the ``ss``, ``sy``, ``N``, patch
+    centres and for every :class:`LossWeights` with the same ``r0``, ``timing``,
+    ``tap_duration``, ``phases`` and ``quadrature`` as the weights it was built with
+    (the other weights - voltage, effort, barrier - may differ).
+
+    Attributes:
+        x_d: (n,) state the tap leaves.
+        starts: (phases, n) states at the first sample, one per arrival phase (one row
+            for ``timing = "sample"``).
+        Xbar: (n, n) mean second moment of the state at the first sample, or None
+            (``timing = "sample"``).
+        W_o: (n, n) open-loop tip Gramian, or None (``timing = "sample"``).
+        open_tip: ``x_d^T W_o x_d`` [m^2 s] (0 for ``timing = "sample"``).
+        tip_a, tip_g, tip_w: :func:`tip_quadrature` at ``Delta = tau / N``.
+        overlap: the patch-overlap penalty (unweighted; 0 without centres).
+    """
+
+    x_d: Any
+    starts: Any
+    Xbar: Any
+    W_o: Any
+    open_tip: Any
+    tip_a: Any
+    tip_g: Any
+    tip_w: Any
+    overlap: Any
+
+
+def loss_precompute(ss: StateSpace, sy: SampledSystems, weights: LossWeights,
+                    centres=None, patch_length=None, N=None) -> LossPrecomputed:
+    """The K-independent terms of :func:`closed_loop_loss` (traceable, differentiable in
+    the design through ``ss`` and ``sy``). Arguments as in :func:`closed_loop_loss`;
+    the gain's width comes from ``sy.Gamma_N``."""
+    m = ss.B.shape[1]
+    cols = sy.Gamma_N.shape[-1] // m
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, weights.r0, weights.tap_duration)
+    starts = tap_starts(ss, sy.tau, weights)
+    if weights.timing == "sample":
+        Xbar = W_o = None
+        open_tip = jnp.zeros((), ss.A.dtype)
+    else:
+        Xbar = arrival_covariance(ss.omega, ss.zeta, x_d, sy.tau)
+        W_o = open_loop_gramian(ss.omega, ss.zeta, ss.C_tip[0])
+        open_tip = x_d @ W_o @ x_d
+    a, g, wq = tip_quadrature(ss, _sub_interval(ss, sy, cols, N), weights.quadrature)
+    overlap = (jnp.zeros((), ss.A.dtype) if centres is None
+               else overlap_penalty(centres, patch_length))
+    return LossPrecomputed(x_d=x_d, starts=starts, Xbar=Xbar, W_o=W_o, open_tip=open_tip,
+                           tip_a=a, tip_g=g, tip_w=wq, overlap=overlap)
+
+
+def _arrival_energies(pre: LossPrecomputed, P_tip, P_u, weights: LossWeights):
+    """(J_tip, J_u) of :func:`arrival_cost` from the precomputed terms."""
+    if weights.timing == "sample":
+        return pre.x_d @ P_tip @ pre.x_d, pre.x_d @ P_u @ pre.x_d
+    return (pre.open_tip + jnp.sum((P_tip - pre.W_o) * pre.Xbar),
+            jnp.sum(P_u * pre.Xbar))
+
+
 def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights,
-                     centres=None, patch_length=None, N=None):
+                     centres=None, patch_length=None, N=None, *,
+                     pre: LossPrecomputed | None = None):
     """The design loss for a given gain K; returns (loss, dict of its terms).
 
     Args:
@@ -391,26 +469,31 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
         weights: :class:`LossWeights`.
         centres, patch_length: all patch centres [m] and l_p for the overlap term.
         N: active sub-intervals when ``K``/``Gamma_N`` are padded (traced int).
+        pre: the K-independent terms, :func:`loss_precompute` of the same ``ss``, ``sy``,
+            ``centres``, ``patch_length``, ``N`` (computed here when None): pass them
+            when the loss is evaluated at many gains for one design. ``centres`` and
+            ``patch_length`` are then not used.
     """
+    if pre is None:
+        pre = loss_precompute(ss, sy, weights, centres, patch_length, N)
     M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
     rho = smooth_spectral_radius(M)
-    W_tip, W_u = period_cost(ss, sy, K, weights, N)
+    W_tip, W_u = period_cost(ss, sy, K, weights, N,
+                             quadrature=(pre.tip_a, pre.tip_g, pre.tip_w))
     stable = rho < 1.0
     M_safe = jnp.where(stable, M, 0.5 * M / rho)
     P_tip, P_u = lyapunov_sum(M_safe, jnp.stack([W_tip, W_u]))
-    J_tip, J_u, starts = arrival_cost(ss, sy.tau, P_tip, P_u, weights)
-    u = held_voltages(ss, M, K, starts, weights.voltage_periods)
+    J_tip, J_u = _arrival_energies(pre, P_tip, P_u, weights)
+    u = held_voltages(ss, M, K, pre.starts, weights.voltage_periods)
     V = weights.voltage_limit
     volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (weights.voltage_margin * V) - 1.0) ** 2)
     s = weights.rho_sharpness
     barrier = jax.nn.softplus(s * (rho - weights.rho_max)) / s
-    overlap = (jnp.zeros((), M.dtype) if centres is None
-               else overlap_penalty(centres, patch_length))
     terms = {
         "tip": J_tip / weights.tip_reference,
         "effort": weights.effort_weight * J_u / (V**2 * weights.effort_time),
         "voltage": weights.voltage_weight * volt,
-        "overlap": weights.overlap_weight * overlap,
+        "overlap": weights.overlap_weight * pre.overlap,
         "barrier": weights.rho_weight * barrier,
     }
     quadratic = terms["tip"] + terms["effort"]
