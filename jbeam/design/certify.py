@@ -67,6 +67,8 @@ __all__ = ["Certificate", "CertifiedDesign", "LoopCheck", "certify", "certify_ga
 EXIT_NOT_CERTIFIED = 3
 #: gains are padded to at least this many blocks at certification
 CANONICAL_WIDTH = 16
+#: periods of the whole-response voltage scan (:func:`phase_peaks`) per host step
+PEAK_BLOCK = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -278,21 +280,45 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
     return None, exact, "the Lyapunov inequality fails the NumPy check at margin 1e-3"
 
 
-def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float = 1e-9):
+def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float = 1e-9,
+                block: int = PEAK_BLOCK):
     """(phases, m) peak |u| [V] of ``u_{k,l} = K_l C x_k``, ``x_{k+1} = M x_k``, from
     each start state (rows of ``starts``, (phases, n)), over the whole response (iterated
     until every ||x|| < tol ||x_start|| or ``max_periods``; host, exact for held
-    voltages). ``KC_blocks``: (N, m, n)."""
+    voltages). ``KC_blocks``: (N, m, n).
+
+    The periods are taken ``block`` at a time: ``u_{k+j} = (K C M^j) x_k`` for
+    ``j < block`` from one product with the stacked ``K C M^j``, then
+    ``x_{k+block} = M^block x_k`` (one Python step per ``block`` periods instead of per
+    period; the stop test runs once per block, so up to ``block - 1`` periods more are
+    scanned - each below ``tol`` of the start, they cannot raise the peak). Where a
+    power of M is not finite (a divergent loop) the periods are taken one at a time.
+    """
     X = np.atleast_2d(np.asarray(starts, dtype=float))
     M = np.asarray(M, dtype=float)            # host arithmetic: no JAX dispatch per period
     peak = np.zeros((X.shape[0], KC_blocks.shape[1]))
     n0 = np.linalg.norm(X, axis=1)
-    KC = np.asarray(KC_blocks).reshape(-1, X.shape[1])           # (N m, n)
+    KC = np.asarray(KC_blocks, dtype=float).reshape(-1, X.shape[1])    # (N m, n)
     m = KC_blocks.shape[1]
-    for _ in range(max_periods):
-        u = np.abs(X @ KC.T).reshape(X.shape[0], -1, m).max(axis=1)
+    b = max(1, min(int(block), int(max_periods)))
+    stack, P = [KC], np.eye(M.shape[0])
+    for _ in range(b - 1):
+        P = P @ M
+        stack.append(KC @ P)
+    Mb = P @ M                                                       # M^b
+    if not (np.all(np.isfinite(Mb)) and all(np.all(np.isfinite(a)) for a in stack)):
+        b, stack, Mb = 1, [KC], M
+    KCs = np.concatenate(stack).T                                    # (n, b N m)
+    done = 0
+    while done < max_periods:
+        if max_periods - done < b:                     # the last, partial block
+            b = max_periods - done
+            KCs = KCs[:, :b * KC.shape[0]]
+            Mb = np.linalg.matrix_power(M, b)
+        u = np.abs(X @ KCs).reshape(X.shape[0], -1, m).max(axis=1)
         peak = np.maximum(peak, u)
-        X = X @ M.T
+        X = X @ Mb.T
+        done += b
         nx = np.linalg.norm(X, axis=1)
         if not np.all(np.isfinite(nx)) or np.all(nx < tol * n0) or np.any(nx > 1e12 * n0):
             break

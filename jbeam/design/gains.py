@@ -223,22 +223,39 @@ def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None
 
 def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                 centres=None, patch_length=None, n_max: int | None = None,
-                rounds: int = 4, maxiter: int = 200, full: StateSpace | None = None):
+                rounds: int = 4, maxiter: int = 200, full: StateSpace | None = None,
+                screen: bool = True):
     """SLSQP on the cost with the voltage limit as exact constraints (host).
 
     The constraints are ``|u_{k,l,theta}| <= V_lim`` for the held voltages of the first
-    ``weights.voltage_periods`` periods at ``weights.phases`` arrival phases that come
-    within 10 % of the limit at the current gain (two per entry, by sign); each round
-    re-checks every held voltage of the whole response at
-    :data:`jbeam.control.arrival.PHASES_CERTIFY` phases
-    (:func:`jbeam.design.certify.check_loop`) and adds the violated ones. With ``full``
-    (the full-order model) the held voltages of the full-order loop are constrained too,
-    so the limit holds on the beam as built, not only on the design model. Returns
-    ``(K, info)``; K is returned unchanged if SLSQP does not improve a feasible point.
+    ``weights.voltage_periods`` periods at :data:`jbeam.control.arrival.PHASES_CERTIFY`
+    arrival phases that come within 20 % of the limit at the current gain (on the side
+    of the limit each is near). Each round re-checks every held voltage of the whole
+    response at those phases (rho and the worst-phase peak, as
+    :func:`jbeam.design.certify.check_loop` computes them; the cost certificate is
+    certification's, once, after the polish) and goes again with the rows near the limit
+    at its answer while any is over it. With ``full`` (the full-order model) the held
+    voltages of the full-order loop are constrained too, so the limit holds on the beam
+    as built, not only on the design model. Returns ``(K, info)``; K is returned
+    unchanged if SLSQP does not improve a feasible point.
+
+    Cost: the constraint values and their Jacobian are computed only for the arrival
+    phases that hold an active constraint, :data:`POLISH_CHUNK` phases per compiled call
+    (the Jacobian of every held voltage - models x periods x 256 phases x N x m rows - is
+    what made a 72-state full-order model take more than 12 minutes), and SciPy's SLSQP
+    subproblem, whose time grows with the number of constraints, gets one row per held
+    voltage (the side of the limit it is near) and, with ``screen``, only the phases at
+    or next to a local maximum of ``|u|`` over the arrival phase (the neighbouring
+    phases of a smooth response give nearly parallel rows). A round whose answer puts a
+    held voltage of the first periods outside the set over the limit adds it and goes
+    again (the last round takes every row near the limit), so the answer satisfies the
+    same constraints as with every row near the limit in the set.
     """
     from scipy.optimize import minimize
 
-    from jbeam.design.certify import check_loop
+    from jbeam.control.arrival import PHASES_CERTIFY
+    from jbeam.control.injection import spectral_radius
+    from jbeam.design.certify import phase_peaks
 
     m, p = ss.B.shape[1], ss.C.shape[0]
     K = np.asarray(K, dtype=float)
@@ -250,7 +267,6 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres)
     lp = jnp.asarray(1.0 if patch_length is None else patch_length, jnp.float64)
     V = float(weights.voltage_limit)
-    from jbeam.control.arrival import PHASES_CERTIFY
 
     # the constraints use certification's phase grid (a limit held on 32 phases let the
     # peak reach 307 V on 128: SPEC §16), with a hair of margin for the whole response
@@ -263,32 +279,57 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         models.append((full, syf, tap_starts(full, sy.tau, w_c)))
     cj = jnp.asarray(c)
     periods = int(weights.voltage_periods)
+    shape = (len(models), periods, int(starts.shape[0]), int(N), m)
     f = lambda z: _polish_quadratic(jnp.asarray(z), ss, sy, cj, w_q, cen, lp, N, n_max)
     g = lambda z: _polish_volts(jnp.asarray(z), models, cj, N, n_max, periods)
-    gj = lambda z: _polish_volts_jacobian(jnp.asarray(z), models, cj, N, n_max, periods)
+
+    # the feasibility test of each round: rho < 1 and the worst-phase peak of the whole
+    # response within the limit on every model, with check_loop's own arithmetic (the
+    # unpadded sampled systems, the same phases and phase_peaks)
+    hosts = []
+    for s_, _, _ in models:
+        r_ = s_.omega.shape[0]
+        y0 = modal_sampled_systems(s_.omega, s_.zeta, s_.B[r_:], tau, N)
+        hosts.append((np.asarray(y0.Phi_tau), np.asarray(y0.Gamma_N), np.asarray(s_.C),
+                      np.asarray(tap_starts(s_, tau, w_c))))
 
     def feasible_at(Kx):
-        checks = [check_loop(s_, tau, N, Kx, weights) for s_, _, _ in models]
-        return all(c.rho < 1 and max(c.peak_voltage) <= V for c in checks)
+        for Phi, Gam, Cm, X0 in hosts:
+            M = Phi + Gam @ Kx @ Cm
+            if not spectral_radius(M) < 1:
+                return False
+            if not phase_peaks(M, Kx.reshape(N, m, p) @ Cm, X0).max() <= V:
+                return False
+        return True
 
     x = (K / c[None, :]).ravel()
     best_x = x if feasible_at(K) else None
     best_f = float(f(x)[0]) if best_x is not None else np.inf
+    fallback = None                      # feasible, but a held voltage outside the set > V_c
     status = "kept the start"
-    active = None
-    for _ in range(rounds):
-        u0 = np.asarray(g(x)).ravel()
-        sel = np.flatnonzero(np.abs(u0) >= 0.8 * V)
-        active = sel if active is None else np.union1d(active, sel)
+    active = np.zeros(0, dtype=np.int64)
+    for r in range(rounds):
+        u0 = np.asarray(g(x))
+        # one constraint per held voltage near the limit, on the side it is near (key
+        # ``2 row + 1`` for the negative side: ``-V_c <= u`` is 1.8 V away from an
+        # entry at 0.8 V); with ``screen``, only the arrival phases at or next to a local
+        # maximum over the phase (the SLSQP subproblem's time grows with the rows; the
+        # last round takes every row near the limit)
+        keys = _near_limit(u0, 0.8 * V, screen=screen and r < rounds - 1)
+        active = np.union1d(active, keys)
         if active.size == 0:
-            active = np.asarray([int(np.argmax(np.abs(u0)))])
-        def fun(z, i=active):
-            u = np.asarray(g(z)).ravel()[i]
-            return np.concatenate([V_c - u, V_c + u])
+            i = int(np.argmax(np.abs(u0)))
+            active = np.asarray([2 * i + int(u0.ravel()[i] < 0)])
+        neg = active % 2 == 1
+        order = np.concatenate([np.flatnonzero(~neg), np.flatnonzero(neg)])
+        sign = np.where(neg[order], -1.0, 1.0)
+        rows = _ActiveRows(active[order] // 2, shape, models)
 
-        def jac(z, i=active):
-            J = np.asarray(gj(z)).reshape(-1, z.size)[i]
-            return np.concatenate([-J, J])
+        def fun(z, rows=rows, sign=sign):
+            return V_c - sign * rows.values(z, cj, N, n_max, periods)
+
+        def jac(z, rows=rows, sign=sign):
+            return -sign[:, None] * rows.jacobian(z, cj, N, n_max, periods)
 
         cons = [{"type": "ineq", "fun": fun, "jac": jac}]
         with warnings.catch_warnings():
@@ -300,14 +341,95 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         Kx = x.reshape(N * m, p) * c[None, :]
         feasible = feasible_at(Kx)
         val = float(f(x)[0])
-        if feasible and val < best_f:
+        # a held voltage of the first periods over V_c that the set left out: go again
+        # (the next round's set has the local maxima over the phase at this answer, the
+        # last round every row near the limit), so that the answer is the one the whole
+        # set near the limit gives
+        missed = np.setdiff1d(_near_limit(np.asarray(g(x)), V_c * (1 + 1e-9)), active)
+        if feasible and missed.size and (fallback is None or val < fallback[1]):
+            fallback = (x, val, f"SLSQP: {res.message}")
+        if feasible and not missed.size and val < best_f:
             best_x, best_f, status = x, val, f"SLSQP: {res.message}"
-        if feasible:
+        if feasible and not missed.size:
             break
+    if best_x is None and fallback is not None:
+        best_x, best_f, status = fallback
     if best_x is None:
         return K, {"polish": "no feasible point found", "polished": False}
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
                                                   "polished_quadratic": best_f}
+
+
+def _near_limit(u, level, *, screen: bool = False):
+    """Keys ``2 row + (u < 0)`` of the held voltages ``u`` (models, periods, phases, N, m)
+    with ``|u| >= level``; with ``screen`` only those at or next to a local maximum of
+    ``|u|`` over the arrival phase (same sign, axis 2)."""
+    u = np.asarray(u, dtype=float)
+    a = np.abs(u)
+    near = a >= level
+    if screen and u.shape[2] > 2:
+        v = np.where(u >= 0, u, -np.inf), np.where(u < 0, -u, -np.inf)
+        keep = np.zeros_like(near)
+        for w in v:                       # each side of the limit on its own
+            lo = np.concatenate([np.full_like(w[:, :, :1], -np.inf), w[:, :, :-1]], axis=2)
+            hi = np.concatenate([w[:, :, 1:], np.full_like(w[:, :, :1], -np.inf)], axis=2)
+            peak = (w >= lo) & (w >= hi) & np.isfinite(w)
+            nb = peak.copy()
+            nb[:, :, 1:] |= peak[:, :, :-1]
+            nb[:, :, :-1] |= peak[:, :, 1:]
+            keep |= nb & np.isfinite(w)
+        near &= keep
+    idx = np.flatnonzero(near.ravel())
+    return 2 * idx + (u.ravel()[idx] < 0)
+
+
+#: arrival phases per compiled call of the polish's active-constraint values and Jacobian
+POLISH_CHUNK = 16
+
+
+class _ActiveRows:
+    """The active constraint rows of the polish, by model and arrival phase.
+
+    ``active`` are flat indices into the (models, periods, phases, N, m) held voltages;
+    only the phases that hold an active row are computed (their start states, in chunks
+    of :data:`POLISH_CHUNK`, the last chunk padded with its first phase), and the rows
+    are returned in the order of ``active``.
+    """
+
+    def __init__(self, active, shape, models):
+        self.n = int(np.size(active))
+        mod, k, s, l, a = np.unravel_index(np.asarray(active), shape)
+        self.parts = []                  # (model, chunks of start states, row picks)
+        for i, (s_, y_, x_) in enumerate(models):
+            on = np.flatnonzero(mod == i)
+            if on.size == 0:
+                continue
+            ph = np.unique(s[on])
+            pad = (-ph.size) % POLISH_CHUNK
+            ph_p = np.concatenate([ph, np.full(pad, ph[0])])
+            chunks = [x_[jnp.asarray(ph_p[j:j + POLISH_CHUNK])]
+                      for j in range(0, ph_p.size, POLISH_CHUNK)]
+            pos = np.searchsorted(ph, s[on])
+            self.parts.append((s_, y_, chunks, on, (k[on], pos, l[on], a[on])))
+
+    def values(self, z, c, N, n_max, periods):
+        out = np.empty(self.n)
+        kt = jnp.asarray(z)
+        for s_, y_, chunks, on, pick in self.parts:
+            u = np.concatenate([np.asarray(_polish_volts_one(kt, s_, y_, x_, c, N, n_max,
+                                                             periods)) for x_ in chunks],
+                               axis=1)
+            out[on] = u[pick]
+        return out
+
+    def jacobian(self, z, c, N, n_max, periods):
+        out = np.empty((self.n, np.size(z)))
+        kt = jnp.asarray(z)
+        for s_, y_, chunks, on, pick in self.parts:
+            J = np.concatenate([np.asarray(_polish_volts_one_jacobian(
+                kt, s_, y_, x_, c, N, n_max, periods)) for x_ in chunks], axis=1)
+            out[on] = J[pick]
+        return out
 
 
 # --- the polish's compiled pieces: module level, so that every design with the same
@@ -340,5 +462,16 @@ def _held(kt, models, c, N: int, n_max: int, periods: int):
 
 _polish_quadratic = jax.jit(jax.value_and_grad(_quadratic), static_argnums=(7, 8))
 _polish_volts = jax.jit(_held, static_argnums=(3, 4, 5))
-#: 40-odd inputs, 1e4 outputs: forward mode
-_polish_volts_jacobian = jax.jit(jax.jacfwd(_held), static_argnums=(3, 4, 5))
+
+
+def _held_one(kt, s_, y_, x_, c, N: int, n_max: int, periods: int):
+    """(periods, phases, N, m) held voltages of one model's loop from the start states
+    ``x_`` (a chunk of the arrival phases)."""
+    K = _pad_scaled(kt, c, N, n_max)
+    M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
+    return held_voltages(s_, M, K, x_, periods)[:, :, :N]
+
+
+_polish_volts_one = jax.jit(_held_one, static_argnums=(5, 6, 7))
+#: 40-odd inputs, a few thousand outputs per chunk: forward mode
+_polish_volts_one_jacobian = jax.jit(jax.jacfwd(_held_one), static_argnums=(5, 6, 7))

@@ -187,10 +187,17 @@ def design_summary(res: dict) -> list[str]:
         + (f"; full order {n_full} states)" if n_full else ")"))
     add(f"tau, N           {res['tau'] * 1e3:.4g} ms, {res['N']}   (controllability index "
         f"nu = {res['nu']}; Delta = {res['tau'] / res['N'] * 1e3:.4g} ms)")
-    gain = cert.get("gain", "lmi")
-    add(f"gain K           {'LQ-refined' if gain == 'refined' else 'LMI'}, ||K|| = "
-        f"{res['norm_K']:.4g} V/V   (LMI {res['lmi_status']}, {res['lmi_solver']}, "
-        f"{res['lmi_seconds']:.3f} s)")
+    gain = cert.get("gain") or "lmi"
+    lmi = f"{res['lmi_status']}, {res['lmi_solver']}, {res['lmi_seconds']:.3f} s"
+    if gain.startswith("optimal"):
+        start = gain[gain.find("from ") + 5:].rstrip(")") if "from " in gain else ""
+        start = {"zero": "K = 0", "lmi": "the LMI gain",
+                 "given": "the optimizer's gain"}.get(start, start or "K = 0")
+        add(f"gain K           optimized on the design cost (from {start}), ||K|| = "
+            f"{res['norm_K']:.4g} V/V   (the LMI start: {lmi})")
+    else:
+        add(f"gain K           {'LQ-refined' if gain == 'refined' else 'LMI'}, ||K|| = "
+            f"{res['norm_K']:.4g} V/V   (LMI {lmi})")
     if cert.get("loss") is not None:
         extra = []
         if cert.get("surrogate_loss") is not None:
