@@ -124,7 +124,8 @@ def _loop_models(timing, seed):
 
 def _loss_before_hoist(ss, sy, K, w, centres, lp, N):
     """closed_loop_loss as written before the hoist (commit c9a0945), from the public
-    pieces: every K-independent term recomputed inside."""
+    pieces: every K-independent term recomputed inside, the held voltages by the chain
+    of states ``M^k x_0`` (held_voltages now chains the output rows ``C M^k``)."""
     from jbeam.design.objective import (
         arrival_cost,
         held_voltages,
@@ -141,7 +142,13 @@ def _loss_before_hoist(ss, sy, K, w, centres, lp, N):
     P_tip, P_u = lyapunov_sum(jnp.where(stable, M, 0.5 * M / rho),
                               jnp.stack([W_tip, W_u]))
     J_tip, J_u, starts = arrival_cost(ss, sy.tau, P_tip, P_u, w)
-    u = held_voltages(ss, M, K, starts, w.voltage_periods)
+    xs = [starts]                         # the held voltages by the chain of states
+    for _ in range(w.voltage_periods - 1):
+        xs.append(xs[-1] @ M.T)
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    KC = jnp.einsum("lmp,pn->lmn", K.reshape(-1, m, p), ss.C)
+    u = jnp.einsum("lmn,ksn->kslm", KC, jnp.stack(xs))
+    assert u.shape == held_voltages(ss, M, K, starts, w.voltage_periods).shape
     V = w.voltage_limit
     volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (w.voltage_margin * V) - 1.0) ** 2)
     s = w.rho_sharpness

@@ -506,13 +506,19 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
 
 def held_voltages(ss: StateSpace, M, K, starts, periods: int):
     """(periods, phases, cols, m) held voltages ``u_{k,l} = K_l C M^k x_0`` [V] of the
-    first ``periods`` periods from each start state (rows of ``starts``, (phases, n))."""
+    first ``periods`` periods from each start state (rows of ``starts``, (phases, n)).
+
+    The chain runs on the output rows ``C M^k`` ((p, n): p sensors, fewer than the
+    phases) rather than on the states ``M^k x_0`` of every phase: 2.4x less time in the
+    gain solver's value_and_grad of the cost, 4x in the forward (issue 18,
+    ``benchmarks/sweep_phase_averaged.py --sections 5``); the same values up to
+    round-off."""
     m, p = ss.B.shape[1], ss.C.shape[0]
-    xs = [starts]
+    rows = [ss.C]
     for _ in range(periods - 1):
-        xs.append(xs[-1] @ M.T)
-    KC = jnp.einsum("lmp,pn->lmn", K.reshape(-1, m, p), ss.C)
-    return jnp.einsum("lmn,ksn->kslm", KC, jnp.stack(xs))
+        rows.append(rows[-1] @ M)
+    y = jnp.einsum("kpn,sn->ksp", jnp.stack(rows), starts)          # (periods, phases, p)
+    return jnp.einsum("lmp,ksp->kslm", K.reshape(-1, m, p), y)
 
 
 def tap_starts(ss: StateSpace, tau, weights: LossWeights):
