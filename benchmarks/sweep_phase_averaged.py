@@ -24,10 +24,16 @@ implements). Sections, each printed as a table:
 3. value_and_grad / forward at one batch: the surrogate loss, and the loss at a held K
    (the optimizer's envelope gradient).
 4. growth with n_el (surrogate route), per design, against NumPy at a few sizes.
-5. the cost at a held K, stage by stage (the body of the L-BFGS loop).
+5. the cost at a held K, stage by stage (the body of the L-BFGS loop), with and
+   without its K-independent terms precomputed.
+6. (only when asked) the optimal route alone at ``--optimal-sizes``.
+7. (only when asked) the optimal route's gain solve before / after the hoist of the
+   cost's K-independent terms and the row chain of the held voltages (the old loss and
+   solver copied here), alternating in one process, batch ``--ab-batch``.
 
     python benchmarks/sweep_phase_averaged.py [--sizes 1 64 1024 16384] [--numpy-max 1024]
         [--deployed 64] [--grad-batch 1024] [--n-el 8 32 128 512] [--sections 0 1 2 3 4 5]
+        [--optimal-sizes 1 64 1024] [--ab-batch 64] [--ab-repeats 3]
 """
 
 import argparse
@@ -190,18 +196,28 @@ def section_deployed(args):
           f"{mem / n / 1024:.1f} KiB/design) vs NumPy cost loop {ok.sum() / t_np:.1f}/s "
           f"(ratio {r_cost / (ok.sum() / t_np):.1f}, max rel diff {diff:.2e}); whole "
           f"route {n / (t_lmi + n / r_cost):.2f} designs/s", flush=True)
-    block = min(n, 64)
-    c, t_c, mem = compiled(base, w, space, "optimal",
-                           jax.tree_util.tree_map(lambda a: a[:block], P))
-    ev = lambda: evaluate_designs(P, base, w, chunk_size=block, evaluator=c, space=space,
-                                  gain="optimal")
-    t0 = time.perf_counter()
-    out = ev()
-    r_opt = n / (time.perf_counter() - t0)
-    print(f"optimal: {r_opt:.2f} designs/s (compile {t_c:.1f} s, {mem / block / 1024:.1f} "
-          f"KiB/design); median quadratic cost {np.median(out['quadratic']):.3f} (K = 0: 1), "
-          f"{np.mean(out['peak_u'] <= float(base.voltage_limit)):.0%} within the limit",
-          flush=True)
+    section_optimal(args, sizes=[n])
+
+
+def section_optimal(args, sizes=None):
+    """The optimal route alone at each of ``sizes`` (default ``--optimal-sizes``): one
+    compile per block size (blocks of at most 64, as ``jbeam sweep`` runs it)."""
+    base, w, space = problem()
+    for n in sizes or args.optimal_sizes:
+        P = random_designs(base, n, seed=11, space=space)
+        block = min(n, 64)
+        c, t_c, mem = compiled(base, w, space, "optimal",
+                               jax.tree_util.tree_map(lambda a: a[:block], P))
+        ev = lambda: evaluate_designs(P, base, w, chunk_size=block, evaluator=c,
+                                      space=space, gain="optimal")
+        t0 = time.perf_counter()
+        out = ev()
+        r_opt = n / (time.perf_counter() - t0)
+        print(f"optimal, batch {n}: {r_opt:.2f} designs/s (compile {t_c:.1f} s, "
+              f"{mem / block / 1024:.1f} KiB/design); median quadratic cost "
+              f"{np.median(out['quadratic']):.3f} (K = 0: 1), "
+              f"{np.mean(out['peak_u'] <= float(base.voltage_limit)):.0%} within the limit; "
+              f"load {os.getloadavg()[0]:.1f}", flush=True)
 
 
 def section_grad(args):
@@ -334,6 +350,17 @@ def section_stages(args):
     stages = {
         "whole cost (closed_loop_loss)":
             lambda ss, sy, K: closed_loop_loss(ss, sy, K, w, None, None, N)[0],
+    }
+    try:                                 # the K-independent terms hoisted (issue 18)
+        from jbeam.design.objective import loss_precompute
+
+        pre = jax.jit(jax.vmap(lambda ss, sy: loss_precompute(ss, sy, w, None, None, N)))(
+            ss, sy)
+        stages["whole cost, terms precomputed"] = (
+            lambda ss, sy, K, pre: closed_loop_loss(ss, sy, K, w, None, None, N, pre=pre)[0])
+    except ImportError:
+        pre = None
+    stages |= {
         "  smooth spectral radius": lambda ss, sy, K: smooth_spectral_radius(loop(ss, sy, K)),
         "  period cost (W_tip, W_u)":
             lambda ss, sy, K: sum(jnp.sum(a) for a in period_cost(ss, sy, K, w, N)),
@@ -349,7 +376,9 @@ def section_stages(args):
             ss, sy.tau, _modal_lyapunov_lapack),
         "  Xbar + W_o, closed form (after)": lambda ss, sy, K: _arrival_terms(
             ss, sy.tau, modal_lyapunov),
-        "  held voltages, chain of 24": lambda ss, sy, K: jnp.sum(held_voltages(
+        "  held voltages, states chain": lambda ss, sy, K: jnp.sum(_held_voltages_before(
+            ss, loop(ss, sy, K), K, tap_starts(ss, sy.tau, w), w.voltage_periods) ** 2),
+        "  held voltages (library)": lambda ss, sy, K: jnp.sum(held_voltages(
             ss, loop(ss, sy, K), K, tap_starts(ss, sy.tau, w), w.voltage_periods) ** 2),
         "  held voltages, by doubling": lambda ss, sy, K: jnp.sum(volts_powers(
             ss, loop(ss, sy, K), K, tap_starts(ss, sy.tau, w), w.voltage_periods) ** 2),
@@ -358,10 +387,123 @@ def section_stages(args):
     print(f"{'stage':>34} {'forward':>9} {'value_and_grad':>15}")
     for name, f in stages.items():
         res = []
+        a = (ss, sy, K, pre) if "precomputed" in name else (ss, sy, K)
         for g in (jax.vmap(f), jax.vmap(jax.value_and_grad(f, argnums=2))):
-            c = jax.jit(g).lower(ss, sy, K).compile()
-            res.append(1e6 / rate(lambda: jax.block_until_ready(c(ss, sy, K)), B, 1.0))
+            c = jax.jit(g).lower(*a).compile()
+            res.append(1e6 / rate(lambda: jax.block_until_ready(c(*a)), B, 1.0))
         print(f"{name:>34} {res[0]:9.1f} {res[1]:15.1f}", flush=True)
+
+
+def _held_voltages_before(ss, M, K, starts, periods: int):
+    """jbeam.design.objective.held_voltages before issue 18's rewrite (the chain of the
+    states of every arrival phase, c9a0945)."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    xs = [starts]
+    for _ in range(periods - 1):
+        xs.append(xs[-1] @ M.T)
+    KC = jnp.einsum("lmp,pn->lmn", K.reshape(-1, m, p), ss.C)
+    return jnp.einsum("lmn,ksn->kslm", KC, jnp.stack(xs))
+
+
+def _loss_before(ss, sy, K, w, centres, lp, N):
+    """jbeam.design.objective.closed_loop_loss's value before the hoist (c9a0945): every
+    K-independent term (tap states, Xbar, W_o, tip quadrature, overlap) recomputed at
+    each call, the held voltages by the chain of states."""
+    from jbeam.design.objective import (
+        arrival_cost,
+        lyapunov_sum,
+        overlap_penalty,
+        period_cost,
+        smooth_spectral_radius,
+    )
+
+    M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
+    rho = smooth_spectral_radius(M)
+    W_tip, W_u = period_cost(ss, sy, K, w, N)
+    stable = rho < 1.0
+    P_tip, P_u = lyapunov_sum(jnp.where(stable, M, 0.5 * M / rho), jnp.stack([W_tip, W_u]))
+    J_tip, J_u, starts = arrival_cost(ss, sy.tau, P_tip, P_u, w)
+    u = _held_voltages_before(ss, M, K, starts, w.voltage_periods)
+    V = w.voltage_limit
+    volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (w.voltage_margin * V) - 1.0) ** 2)
+    s = w.rho_sharpness
+    barrier = w.rho_weight * jax.nn.softplus(s * (rho - w.rho_max)) / s
+    overlap = w.overlap_weight * overlap_penalty(centres, lp)
+    total = (J_tip / w.tip_reference + w.effort_weight * J_u / (V**2 * w.effort_time)
+             + w.voltage_weight * volt + overlap + barrier)
+    return jnp.where(stable, total, 1e3 + barrier + overlap)
+
+
+def _solve_before(ss, tau, N, weights, K0, centres, lp, n_max, stages, iterations):
+    """jbeam.design.gains.solve_gain_traced of c9a0945 (the loss above at every
+    L-BFGS evaluation); returns (K, loss)."""
+    from jbeam.design.gains import _lbfgs, _sampled, gain_scale
+
+    sy = _sampled(ss, tau, N, n_max)
+    c = gain_scale(ss, tau, weights)
+    m = ss.B.shape[1]
+    lim = (jnp.arange(n_max * m) < N * m)[:, None]
+
+    def f(Kt, stage):
+        w = dataclasses.replace(weights, voltage_weight=weights.voltage_weight * stage)
+        return _loss_before(ss, sy, jnp.where(lim, Kt, 0.0) * c[None, :], w, centres, lp, N)
+
+    Kt = jnp.where(lim, K0 / c[None, :], 0.0)
+    Kt = jax.lax.scan(lambda kt, s: (jax.lax.cond(
+        s > 0, lambda k: _lbfgs(lambda x: f(x, s), k, iterations)[0], lambda k: k, kt),
+        None), Kt, stages)[0]
+    K = jnp.where(lim, Kt, 0.0) * c[None, :]
+    return K, _loss_before(ss, sy, K, weights, centres, lp, N)
+
+
+def section_optimal_ab(args):
+    """The optimal route's gain solve before (c9a0945's loss and solver, copied above)
+    and after issue 18's hoist and row chain (the library's ``solve_gain_traced``), both
+    compiled in this process and run alternately on the same designs (the same load)."""
+    from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
+    from jbeam.model.statespace import build_state_space
+
+    base, w, space = problem()
+    n = args.ab_batch
+    P = random_designs(base, n, seed=11, space=space)
+    stages = jnp.asarray(PENALTY_STAGES, jnp.float64)
+    N = jnp.asarray(int(base.control.N))
+
+    def one(p, solver):
+        patches, tau, _, _ = decode(p, base, space)
+        cfg = dataclasses.replace(base, patches=patches,
+                                  control=dataclasses.replace(base.control, tau=tau))
+        ss = build_state_space(cfg)
+        m, q = ss.B.shape[1], ss.C.shape[0]
+        centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+        out = solver(ss, tau, N, w, jnp.zeros((space.n_max * m, q)), centres,
+                     patches.length, space.n_max, stages, LBFGS_ITERATIONS)
+        return out[0], out[1]
+
+    runs = {}
+    print(f"\n7. optimal route, gain solve before / after the hoist, batch {n} "
+          "(alternating in one process)")
+    for name, solver in (("before", _solve_before), ("after", solve_gain_traced)):
+        fn = jax.jit(jax.vmap(lambda p, solver=solver: one(p, solver)))
+        t0 = time.perf_counter()
+        c = fn.lower(P).compile()
+        print(f"{name}: compile {time.perf_counter() - t0:.1f} s", flush=True)
+        runs[name] = c
+    res = {k: jax.block_until_ready(c(P)) for k, c in runs.items()}
+    Kb, lb = (np.asarray(a) for a in res["before"])
+    Ka, la = (np.asarray(a) for a in res["after"])
+    print(f"loss after / before: max rel diff {rel(la, lb):.2e}; K max rel diff "
+          f"{np.max(np.abs(Ka - Kb)) / np.max(np.abs(Kb)):.2e}", flush=True)
+    rates = {k: [] for k in runs}
+    for _ in range(args.ab_repeats):
+        for k, c in runs.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(P))
+            rates[k].append(n / (time.perf_counter() - t0))
+            print(f"  {k}: {rates[k][-1]:.2f} designs/s (load {os.getloadavg()[0]:.1f})",
+                  flush=True)
+    mb, ma = np.median(rates["before"]), np.median(rates["after"])
+    print(f"median designs/s: before {mb:.2f}, after {ma:.2f} (x{ma / mb:.2f})", flush=True)
 
 
 def main(argv=None):
@@ -369,15 +511,20 @@ def main(argv=None):
     ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384])
     ap.add_argument("--numpy-max", type=int, default=1024)
     ap.add_argument("--deployed", type=int, default=64)
+    ap.add_argument("--optimal-sizes", type=int, nargs="+", default=[1, 64, 1024])
+    ap.add_argument("--ab-batch", type=int, default=64)
+    ap.add_argument("--ab-repeats", type=int, default=3)
     ap.add_argument("--grad-batch", type=int, default=1024)
     ap.add_argument("--n-el", type=int, nargs="+", default=[8, 32, 128, 512])
     ap.add_argument("--sections", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
+    # sections 6 (the optimal route alone at --optimal-sizes) and 7 (its gain solve
+    # before / after issue 18's hoist, alternating) are not in the default run
     args = ap.parse_args(argv)
     print(f"devices: {jax.devices()}; load average {os.getloadavg()}")
     for s in args.sections:
         {0: section_timing, 1: section_surrogate, 2: section_deployed, 3: section_grad, 4:
         section_growth,
-         5: section_stages}[s](args)
+         5: section_stages, 6: section_optimal, 7: section_optimal_ab}[s](args)
     print(f"\nload average at the end {os.getloadavg()}")
 
 
