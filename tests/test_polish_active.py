@@ -165,3 +165,21 @@ def test_near_limit_keys_and_the_phase_screen():
     got = gains._near_limit(u, level, screen=True)
     np.testing.assert_array_equal(got, np.asarray(ref))
     assert 0 < got.size < every.size
+
+
+def test_polish_returns_an_unstable_start_unpolished():
+    """A start the loop is unstable with (rho checked here with NumPy's eigenvalues) is
+    returned as it is, flagged not polished."""
+    cfg = default_config()
+    ss = build_state_space(cfg)
+    w = calibrated_weights(cfg)
+    tau, N = 0.004, 2
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    c = np.asarray(gains.gain_scale(ss, tau, w))
+    K = 50.0 * np.ones((N * 2, 2)) * c[None, :]
+    M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ np.asarray(ss.C)
+    assert np.max(np.abs(np.linalg.eigvals(M))) > 1
+    K_out, info = gains.polish_gain(ss, tau, N, w, K)
+    assert info["polished"] is False and "unstable" in info["polish"]
+    np.testing.assert_array_equal(K_out, K)

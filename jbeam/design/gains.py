@@ -237,7 +237,8 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     at its answer while any is over it. With ``full`` (the full-order model) the held
     voltages of the full-order loop are constrained too, so the limit holds on the beam
     as built, not only on the design model. Returns ``(K, info)``; K is returned
-    unchanged if SLSQP does not improve a feasible point.
+    unchanged if SLSQP does not improve a feasible point, and without a polish if the
+    start is unstable on the design model.
 
     Cost: the constraint values and their Jacobian are computed only for the arrival
     phases that hold an active constraint, :data:`POLISH_CHUNK` phases per compiled call
@@ -302,6 +303,14 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                 return False
         return True
 
+    Phi0, Gam0, C0, _ = hosts[0]
+    rho0 = spectral_radius(Phi0 + Gam0 @ K @ C0)
+    if not rho0 < 1:
+        # an unstable start (the gain solver could not stabilise the loop from it): its
+        # held voltages grow over the periods, nearly every row is near the limit, and
+        # the quadratic of an unstable loop is not the cost - nothing to polish
+        return K, {"polish": f"not run: the start is unstable on the design model "
+                             f"(rho = {rho0:.6g})", "polished": False}
     x = (K / c[None, :]).ravel()
     best_x = x if feasible_at(K) else None
     best_f = float(f(x)[0]) if best_x is not None else np.inf
