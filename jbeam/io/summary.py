@@ -203,9 +203,14 @@ def design_summary(res: dict) -> list[str]:
         if cert.get("surrogate_loss") is not None:
             extra.append(f"surrogate gain at this design {cert['surrogate_loss']:.4g}")
         given = cert.get("terms") or {}
-        terms = {k: given[k] for k in _TERMS if k in given}
+        terms = {k: given[k] for k in _TERMS if k in given and k != "voltage"}
         if terms:
             extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
+        if given.get("voltage") is not None:
+            # the certified loss gates the limit instead (certify_gain): the penalty the
+            # gradient path sees is not part of it
+            extra.append(f"the gradient path's voltage penalty {given['voltage']:.3g} is "
+                         "not in it: the limit is a constraint here")
         add(f"loss             {cert['loss']:.4g}   (open loop = 1"
             + ("; " + "; ".join(extra) if extra else "") + ")")
     cut = res.get("tip_energy_cut")
