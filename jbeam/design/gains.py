@@ -35,7 +35,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.control.discretise import SampledSystems, modal_sampled_systems
-from jbeam.design.objective import LossWeights, closed_loop_loss, held_voltages, tap_starts
+from jbeam.design.objective import (
+    LossWeights,
+    closed_loop_loss,
+    held_voltages,
+    loss_precompute,
+    tap_starts,
+)
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["gain_scale", "padded_stages", "solve_gains", "solve_gain", "solve_gain_traced",
@@ -148,11 +154,15 @@ def solve_gain_traced(ss, tau, N, weights, K0, centres, patch_length, n_max: int
     c = gain_scale(ss, tau, weights)
     m = ss.B.shape[1]
     lim = (jnp.arange(n_max * m) < N * m)[:, None]            # active blocks only
+    # the K-independent terms (tap states, Xbar, W_o, tip quadrature, overlap) once per
+    # design, not at each of the ~1 600 cost evaluations of the L-BFGS below (only the
+    # voltage weight changes between stages: the terms do not depend on it)
+    pre = loss_precompute(ss, sy, weights, centres, patch_length, N)
 
     def f(Kt, stage):
         w = dataclasses.replace(weights, voltage_weight=weights.voltage_weight * stage)
         K = jnp.where(lim, Kt, 0.0) * c[None, :]
-        return closed_loop_loss(ss, sy, K, w, centres, patch_length, N)[0]
+        return closed_loop_loss(ss, sy, K, w, centres, patch_length, N, pre=pre)[0]
 
     Kt = jnp.where(lim, K0 / c[None, :], 0.0)
 
@@ -164,7 +174,7 @@ def solve_gain_traced(ss, tau, N, weights, K0, centres, patch_length, n_max: int
 
     Kt = jax.lax.scan(stage, Kt, stages)[0]
     K = jnp.where(lim, Kt, 0.0) * c[None, :]
-    loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patch_length, N)
+    loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patch_length, N, pre=pre)
     return K, loss, aux
 
 
