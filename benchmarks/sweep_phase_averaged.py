@@ -318,7 +318,7 @@ def section_stages(args):
     from jbeam.model.statespace import build_state_space
 
     base, w, space = problem()
-    B = 256
+    B = 128                     # one vmap below the batched-LAPACK hang (PITFALLS 10)
     P = random_designs(base, B, seed=5, space=space)
     N = jnp.asarray(int(base.control.N))
 
@@ -348,6 +348,8 @@ def section_stages(args):
         return jnp.einsum("lmn,ksn->kslm", KC, X[:periods])
 
     stages = {
+        "whole cost, c9a0945 (before)":
+            lambda ss, sy, K: _loss_before(ss, sy, K, w, jnp.zeros(1), 1.0, N),
         "whole cost (closed_loop_loss)":
             lambda ss, sy, K: closed_loop_loss(ss, sy, K, w, None, None, N)[0],
     }
@@ -460,7 +462,9 @@ def section_optimal_ab(args):
     """The optimal route's gain solve before (c9a0945's loss and solver, copied above)
     and after issue 18's hoist and row chain (the library's ``solve_gain_traced``), both
     compiled in this process and run alternately on the same designs (the same load)."""
+    from jbeam.control.discretise import modal_sampled_systems
     from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
+    from jbeam.design.objective import closed_loop_loss
     from jbeam.model.statespace import build_state_space
 
     base, w, space = problem()
@@ -480,6 +484,18 @@ def section_optimal_ab(args):
                      patches.length, space.n_max, stages, LBFGS_ITERATIONS)
         return out[0], out[1]
 
+    def one_loss(p, K, which):
+        patches, tau, _, _ = decode(p, base, space)
+        cfg = dataclasses.replace(base, patches=patches,
+                                  control=dataclasses.replace(base.control, tau=tau))
+        ss = build_state_space(cfg)
+        r = ss.omega.shape[0]
+        sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=space.n_max)
+        centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+        if which == "before":
+            return _loss_before(ss, sy, K, w, centres, patches.length, N)
+        return closed_loop_loss(ss, sy, K, w, centres, patches.length, N)[0]
+
     runs = {}
     print(f"\n7. optimal route, gain solve before / after the hoist, batch {n} "
           "(alternating in one process)")
@@ -492,8 +508,18 @@ def section_optimal_ab(args):
     res = {k: jax.block_until_ready(c(P)) for k, c in runs.items()}
     Kb, lb = (np.asarray(a) for a in res["before"])
     Ka, la = (np.asarray(a) for a in res["after"])
-    print(f"loss after / before: max rel diff {rel(la, lb):.2e}; K max rel diff "
+    # the cost is the same function to round-off, but 180 L-BFGS iterations from K = 0
+    # are not converged: round-off moves the path, so the gains differ a little
+    d = (la - lb) / np.abs(lb)
+    print(f"optimized loss after vs before: relative change median {np.median(d):+.2e}, "
+          f"min {d.min():+.2e}, max {d.max():+.2e}, lower after in {np.mean(d < 0):.0%}; "
+          f"median loss {np.median(lb):.4f} -> {np.median(la):.4f}; K max rel diff "
           f"{np.max(np.abs(Ka - Kb)) / np.max(np.abs(Kb)):.2e}", flush=True)
+    ok = np.isfinite(lb)
+    fb = jax.jit(jax.vmap(lambda p, k: one_loss(p, k, "before")))
+    fa = jax.jit(jax.vmap(lambda p, k: one_loss(p, k, "after")))
+    print(f"the two costs at the same gains (before's K): max rel diff "
+          f"{rel(np.asarray(fa(P, Kb))[ok], np.asarray(fb(P, Kb))[ok]):.2e}", flush=True)
     rates = {k: [] for k in runs}
     for _ in range(args.ab_repeats):
         for k, c in runs.items():
