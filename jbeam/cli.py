@@ -21,6 +21,7 @@ non-finite value). A ``wrote ...`` line lists exactly the files written.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -197,14 +198,15 @@ def _print_design(res: dict) -> None:
 
 
 def _stage_printer(command: str):
-    """A progress callback: ``jbeam COMMAND: [i] text (elapsed)`` on stderr."""
+    """A progress callback: ``jbeam COMMAND: [i] text (at t s)`` on stderr, t the time
+    since the command started when the stage starts (not the stage's duration)."""
     import time
 
     t0, count = time.perf_counter(), [0]
 
     def say(text: str) -> None:
         count[0] += 1
-        print(f"jbeam {command}: [{count[0]}] {text} ({time.perf_counter() - t0:.1f} s)",
+        print(f"jbeam {command}: [{count[0]}] {text} (at {time.perf_counter() - t0:.1f} s)",
               file=sys.stderr, flush=True)
 
     return say
@@ -463,6 +465,8 @@ def _cmd_optimize(args) -> int:
 
     settings = OptimizeSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
                                 seed=args.seed, refine_steps=args.refine_steps)
+    if args.no_exhaustive:            # no brute force at all (the estimate counts none)
+        settings = dataclasses.replace(settings, exhaustive_max=0)
     out = _out_dir(args.out, "results/optimize")
     summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
                            exhaustive=not args.no_exhaustive, given=_given(args.config))
@@ -573,7 +577,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine-steps", type=_int_in(0, 100_000), default=0, metavar="R",
                    help="LQ-optimal refinement steps (the LMI gain route only; default 0)")
     p.add_argument("--no-exhaustive", action="store_true",
-                   help="skip the brute-force comparison on element-sized layouts")
+                   help="skip the brute force over element-sized layouts (it seeds the "
+                        "starts and is the comparison; without it the starts are the base "
+                        "layout and random ones)")
     p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",
                    help="largest N searched, from nu (default: [control].N)")
     p.set_defaults(func=_cmd_optimize)

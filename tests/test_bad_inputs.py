@@ -384,12 +384,14 @@ def test_optimize_that_certifies_nothing_exits_3_and_lists_only_real_files(
     out = tmp_path / "o"
     out.mkdir()
     (out / "best.toml").write_text("# an earlier run's\n")
-    monkeypatch.setattr(rep, "optimize", lambda base, **kw: _tiny_result(
+    seen = {}
+    monkeypatch.setattr(rep, "optimize", lambda base, **kw: seen.update(kw) or _tiny_result(
         base, np.array([[2.0, np.nan]])))
     status = main(["optimize", "--out", str(out), "--steps", "2", "--starts", "1",
                    "--no-exhaustive"])
     captured = capsys.readouterr()
     assert status == EXIT_NOT_CERTIFIED, captured
+    assert seen["settings"].exhaustive_max == 0     # --no-exhaustive: no brute force
     assert "jbeam optimize: not certified" in captured.err
     wrote = [line for line in captured.out.splitlines() if line.startswith("wrote ")]
     assert len(wrote) == 1, captured.out

@@ -117,6 +117,8 @@ def test_loss_gradient_against_finite_differences(base, weights):
                 (field, k, gi[k], fd)
 
 
+@pytest.mark.slow       # 43 s: a 5-mode pipeline compiled for this test alone; the
+# overdamped sampling itself is in test_closed_form_sampling_matches_expm (default run)
 def test_overdamped_kept_modes_give_finite_loss_and_gradient():
     """n_modes = 5 on the paper's beam has an overdamped mode: no NaN anywhere."""
     base5 = dataclasses.replace(paper_config(), n_modes=5, control=dataclasses.replace(

@@ -145,7 +145,8 @@ def lmi_gain():
     return 0.5 * np.asarray(design_pof(ss, 0.004, 10, [0.05, 0.05, 0.05]).K)
 
 
-@pytest.mark.parametrize("aggregate", ["mean", "worst"])
+@pytest.mark.parametrize("aggregate", [
+    "mean", pytest.param("worst", marks=pytest.mark.slow)])   # worst: a second compile
 def test_family_loss_is_the_members_losses_combined(family4, lmi_gain, aggregate):
     """Reference: gain_loss on each independently built member, combined in NumPy as
     agg(quadratic) + sum(voltage) + max(barrier) + overlap."""
@@ -264,6 +265,7 @@ def nominal_certified():
     return cfg, certify(cfg)
 
 
+@pytest.mark.slow       # 65 s: two full certifications; [robust] is off by default
 def test_a_design_certified_at_the_nominal_fails_on_a_face_modulus_member(
         nominal_certified):
     """The nominal certificate passes; on the -10 % face-modulus member the same gain

@@ -447,6 +447,7 @@ print(json.dumps({"n": int(out["loss"].shape[0]), "finite": int(np.isfinite(out[
 """
 
 
+@pytest.mark.slow       # ~37 s in a fresh process; the regression of PITFALLS 10, 14
 @pytest.mark.timeout(420)
 def test_whole_batch_of_1024_does_not_hang():
     """Regression (PITFALLS 10, 14): one compiled call over 1024 designs completes; in a

@@ -212,10 +212,11 @@ def test_precomputed_loss_gradient_matches_finite_differences():
     lim = (np.arange(n_max * m) < N * m)[:, None]
     Kt = rng.uniform(-0.5, 0.5, (n_max * m, p)) * lim
     pre = loss_precompute(ss, sy, w, centres, lp, jnp.asarray(N))
-    f = jax.jit(lambda kt: closed_loop_loss(ss, sy, kt * c, w, centres, lp,
-                                            jnp.asarray(N), pre=pre)[0])
+    vg = jax.jit(jax.value_and_grad(lambda kt: closed_loop_loss(
+        ss, sy, kt * c, w, centres, lp, jnp.asarray(N), pre=pre)[0]))   # one compilation
+    f = lambda kt: vg(kt)[0]
     assert np.isfinite(f(Kt)) and f(Kt) < 1e3
-    g = np.asarray(jax.grad(f)(Kt))
+    g = np.asarray(vg(Kt)[1])
     for _ in range(3):
         d = rng.standard_normal(Kt.shape) * lim
         h = 1e-6
@@ -233,7 +234,9 @@ def test_precomputed_loss_gradient_matches_finite_differences():
 
     # the barrier's curvature in tau is large (rho near rho_max): Richardson-extrapolated
     # central differences
+    vg_tau = jax.jit(jax.value_and_grad(of_tau))     # one compilation, not op by op
+    at = lambda t: vg_tau(jnp.asarray(t, jnp.float64))[0]
     tau, h = 0.004, 4e-9
-    d = [(of_tau(tau + a) - of_tau(tau - a)) / (2 * a) for a in (h, h / 2)]
+    d = [(at(tau + a) - at(tau - a)) / (2 * a) for a in (h, h / 2)]
     fd = (4 * d[1] - d[0]) / 3
-    np.testing.assert_allclose(jax.grad(of_tau)(tau), fd, rtol=1e-5)
+    np.testing.assert_allclose(vg_tau(jnp.asarray(tau, jnp.float64))[1], fd, rtol=1e-5)

@@ -35,7 +35,7 @@ PAPER_IMPULSE = 1.0
 
 
 def _progress(step: int, total: int, text: str, t0: float) -> None:
-    print(f"[{step}/{total}] {text} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr,
+    print(f"[{step}/{total}] {text} (at {time.perf_counter() - t0:.1f} s)", file=sys.stderr,
           flush=True)
 
 
