@@ -479,8 +479,12 @@ def _cmd_optimize(args) -> int:
                  else f"actuators at {lay['actuator_centres_m']} m, sensors at "
                       f"{lay['sensor_centres_m']} m")
         c = best["certificate"]
+        gain = str(best["gain"])          # certify's label, its start said in words
+        for start, words in (("given", "the optimizer's gain"), ("zero", "K = 0"),
+                             ("lmi", "the LMI gain")):
+            gain = gain.replace(f"(from {start})", f"(from {words})")
         print(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
-              f"N = {best['N']}, K {best['gain']}")
+              f"N = {best['N']}, K {gain}")
         fo = c.get("full_order") or {}
         print(f"  cost {c['loss']:.4g} (open loop = 1; tap at any instant: phase-averaged), "
               f"rho {c['rho_reduced']:.4f} (full order {c['rho_full_order']:.4f}), "

@@ -339,3 +339,58 @@ def test_voltage_limited_lqr_floor_fits_the_limit_and_sits_above_the_lqr_bound()
     M1 = Phi - Gam @ F1
     P1_lyap = sl.solve_discrete_lyapunov(M1.T, Q - S @ F1 - F1.T @ S.T + F1.T @ R @ F1)
     np.testing.assert_allclose(P1_lyap, P1, rtol=1e-7, atol=1e-9 * np.abs(P1).max())
+
+
+class _PlantedProblem:
+    """A stand-in for DesignProblem in the brute force: 20 layouts, a known loss per
+    layout, and a counter of the layouts solved (a planted interruption after ``stop``)."""
+
+    class base:                                             # noqa: N801 - as Config reads
+        class control:                                      # noqa: N801
+            tau = 0.004
+
+    def __init__(self, stop=None):
+        self.solved, self.stop = 0, stop
+        self._layouts = [((a,), (a + 1,)) for a in range(20)]
+
+    def layouts(self):
+        return self._layouts
+
+    def params(self):
+        return jnp.zeros(2)
+
+    def at_layout(self, p0, a, s):
+        return p0 + jnp.asarray([a[0], s[0]], dtype=float)
+
+    def solve(self, part, N, stages=None, block=8):
+        if self.stop is not None and self.solved >= self.stop:
+            raise KeyboardInterrupt
+        self.solved += len(N)
+        a = np.asarray(part)[:, 0]
+        return (a - 7.0) ** 2, np.stack([np.full((2, 2), x) for x in a])
+
+
+def test_an_interrupted_brute_force_continues_from_its_finished_chunks(tmp_path):
+    """Reference: the uninterrupted brute force of a planted problem. Interrupted after
+    its first chunk (16 layouts), the partial file holds those; the rerun solves only the
+    4 left and returns the same ranking, losses and gains; another run's key, or a
+    corrupt file, is not trusted (recomputed)."""
+    straight = opt.brute_force(_PlantedProblem(), 10, block=2)
+    path = tmp_path / opt.BRUTE_FORCE_FILE
+    with pytest.raises(KeyboardInterrupt):
+        opt.brute_force(_PlantedProblem(stop=16), 10, block=2, partial=path, key="run")
+    with np.load(path) as z:
+        assert int(z["done"]) == 16 and str(z["key"]) == "run"
+    again = _PlantedProblem()
+    res = opt.brute_force(again, 10, block=2, partial=path, key="run")
+    assert again.solved == 4
+    assert res["layouts"] == straight["layouts"] and res["layouts"][0] == ((7,), (8,))
+    np.testing.assert_array_equal(res["losses"], straight["losses"])
+    np.testing.assert_array_equal(res["K"], straight["K"])
+    other = _PlantedProblem()
+    opt.brute_force(other, 10, block=2, partial=path, key="another run")
+    assert other.solved == 20
+    path.write_bytes(b"not a zip")
+    spoilt = _PlantedProblem()
+    assert opt.brute_force(spoilt, 10, block=2, partial=path, key="run")["layouts"] == \
+        straight["layouts"] and spoilt.solved == 20

@@ -325,7 +325,10 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
     lmi = dataclasses.replace(lmi_r, rho_K=rho_K)
     kept = np.flatnonzero(moved & (zeta_t <= zeta_open) & (ratio == 1))
     if kept.size:
-        notes.append("modes " + ", ".join(str(i + 1) for i in kept) + " already have more "
-                     "damping than their target: their open-loop poles are kept")
+        one = kept.size == 1
+        notes.append(("mode " if one else "modes ") + ", ".join(str(i + 1) for i in kept)
+                     + (" already has" if one else " already have") + " more damping than "
+                     + ("its target: its open-loop poles are" if one else
+                        "their targets: their open-loop poles are") + " kept")
     return PofDesign(ss=ss, tau=float(tau), N=int(N), systems=full_sys, coupled=coupled,
                      nu=nu, poles=poles, G=G, rho_G=rho_G, lmi=lmi, notes=tuple(notes))

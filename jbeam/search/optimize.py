@@ -332,11 +332,51 @@ def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu:
     return act, sen, N, cur, evals
 
 
+#: the brute force's finished chunks in the output folder (continued by a rerun)
+BRUTE_FORCE_FILE = "brute_force.npz"
+
+
+def _read_partial(path: Path | None, key: str, N: int, n_layouts: int):
+    """The finished chunks ``(done, losses, K)`` of an earlier brute force of the same run
+    (``key``, ``N`` and layout count) saved at ``path``; ``(0, [], [])`` if there is none
+    or it belongs to another run or cannot be read (it is then recomputed)."""
+    if path is None or not Path(path).is_file():
+        return 0, [], []
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if (str(z["key"]) != key or int(z["N"]) != int(N)
+                    or int(z["n_layouts"]) != n_layouts):
+                return 0, [], []
+            done, bl, bK = int(z["done"]), np.asarray(z["losses"]), np.asarray(z["K"])
+    except Exception:                   # unreadable: a cache, recomputed, never trusted
+        return 0, [], []
+    if not (0 < done <= n_layouts and bl.shape[0] == done and bK.shape[0] == done):
+        return 0, [], []
+    return done, [bl], [bK]
+
+
+def _write_partial(path: Path, key: str, N: int, n_layouts: int, losses, Ks) -> None:
+    """Save the finished chunks atomically (a temporary file, then a rename)."""
+    bl, bK = np.concatenate(losses), np.concatenate(Ks)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, key=np.asarray(key), N=np.asarray(int(N)), n_layouts=np.asarray(n_layouts),
+                 done=np.asarray(bl.shape[0]), losses=bl, K=bK)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
 def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: bool = False,
-                stages=PENALTY_STAGES) -> dict:
+                stages=PENALTY_STAGES, partial: Path | None = None, key: str = "") -> dict:
     """Every discrete layout at the base tau and ``N``, each with its gain optimized from
     K = 0 (the open loop is stable) - the bar the optimizer must clear. Returns a dict:
-    ``layouts`` and ``losses`` sorted best first, their gains ``K``, ``seconds``."""
+    ``layouts`` and ``losses`` sorted best first, their gains ``K``, ``seconds``.
+
+    With ``partial`` (a file path) the finished chunks are saved there after every chunk,
+    under ``key`` (the run's hash), and a file of the same run is continued from, so an
+    interrupted brute force (an hour on a 12-element beam) loses at most one chunk."""
     t0 = time.perf_counter()
     layouts = problem.layouts()
     p0 = problem.params()
@@ -345,20 +385,25 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
               f"{1e3 * float(problem.base.control.tau):g} ms, N = {N}, each gain optimized "
               f"from K = 0, {block} per call (the first call compiles)", file=sys.stderr,
               flush=True)
-    losses, Ks = [], []
+    start, losses, Ks = _read_partial(partial, key, N, len(layouts))
+    if progress and start:
+        print(f"brute force: {start}/{len(layouts)} layouts already done in {partial}, "
+              "continuing", file=sys.stderr, flush=True)
     batch = stack([problem.at_layout(p0, a, s) for a, s in layouts])
     step = max(block, 8 * block)
-    for i in range(0, len(layouts), step):      # progress every few blocks
+    for i in range(start, len(layouts), step):      # progress every few blocks
         part = take(batch, slice(i, i + step))
         n = min(step, len(layouts) - i)
         bl, bK = problem.solve(part, np.full(n, N), stages=stages, block=block)
-        losses.append(bl)
-        Ks.append(bK)
+        losses.append(np.asarray(bl))
+        Ks.append(np.asarray(bK))
+        if partial is not None:
+            _write_partial(Path(partial), key, N, len(layouts), losses, Ks)
         if progress:
             done = i + n
             el = time.perf_counter() - t0
             print(f"\rbrute force: {done}/{len(layouts)} layouts ({el:.0f} s, ~"
-                  f"{el / done * (len(layouts) - done):.0f} s left)", end="",
+                  f"{el / max(done - start, 1) * (len(layouts) - done):.0f} s left)", end="",
                   file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
@@ -717,7 +762,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     brute = None
     layouts = problem.layouts() if problem.element_sized else []
     if layouts and len(layouts) <= settings.exhaustive_max:
-        brute = brute_force(problem, N0, block=settings.block, progress=progress)
+        brute = brute_force(problem, N0, block=settings.block, progress=progress,
+                            partial=None if out is None else out / BRUTE_FORCE_FILE, key=h)
         a, s_ = brute["layouts"][0]
         _say(progress, f"brute force: best layout actuators {list(a)} / sensors {list(s_)},"
              f" loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
