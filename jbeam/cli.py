@@ -506,7 +506,7 @@ def _cmd_optimize(args) -> int:
               f"{ex['best']['loss']:.4g}; best certified "
               + (f"{bc['loss']:.4g} (actuators {bc['actuators']}, sensors {bc['sensors']})"
                  if bc else "none of the top ones" if "certified_top" in ex
-                 else "not checked (--no-exhaustive: the brute force only seeds the starts)")
+                 else "not checked")
               + f"; the optimizer's certified cost {ours}")
     elif ex:
         print(f"brute force: {ex.get('note', 'not run')}")
