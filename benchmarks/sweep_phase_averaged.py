@@ -473,28 +473,28 @@ def section_optimal_ab(args):
     stages = jnp.asarray(PENALTY_STAGES, jnp.float64)
     N = jnp.asarray(int(base.control.N))
 
-    def one(p, solver):
+    def model(p):
+        """One design's state space, tau, patch centres and length."""
         patches, tau, _, _ = decode(p, base, space)
         cfg = dataclasses.replace(base, patches=patches,
                                   control=dataclasses.replace(base.control, tau=tau))
-        ss = build_state_space(cfg)
-        m, q = ss.B.shape[1], ss.C.shape[0]
         centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
-        out = solver(ss, tau, N, w, jnp.zeros((space.n_max * m, q)), centres,
-                     patches.length, space.n_max, stages, LBFGS_ITERATIONS)
+        return build_state_space(cfg), tau, centres, patches.length
+
+    def one(p, solver):
+        ss, tau, centres, lp = model(p)
+        m, q = ss.B.shape[1], ss.C.shape[0]
+        out = solver(ss, tau, N, w, jnp.zeros((space.n_max * m, q)), centres, lp,
+                     space.n_max, stages, LBFGS_ITERATIONS)
         return out[0], out[1]
 
     def one_loss(p, K, which):
-        patches, tau, _, _ = decode(p, base, space)
-        cfg = dataclasses.replace(base, patches=patches,
-                                  control=dataclasses.replace(base.control, tau=tau))
-        ss = build_state_space(cfg)
+        ss, tau, centres, lp = model(p)
         r = ss.omega.shape[0]
         sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=space.n_max)
-        centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
         if which == "before":
-            return _loss_before(ss, sy, K, w, centres, patches.length, N)
-        return closed_loop_loss(ss, sy, K, w, centres, patches.length, N)[0]
+            return _loss_before(ss, sy, K, w, centres, lp, N)
+        return closed_loop_loss(ss, sy, K, w, centres, lp, N)[0]
 
     runs = {}
     print(f"\n7. optimal route, gain solve before / after the hoist, batch {n} "
