@@ -460,7 +460,7 @@ def _cmd_sweep(args) -> int:
 
 def _cmd_optimize(args) -> int:
     from jbeam.design.certify import EXIT_NOT_CERTIFIED
-    from jbeam.io.optimize_report import run_optimize
+    from jbeam.io.optimize_report import closing_lines, run_optimize
     from jbeam.search.optimize import OptimizeSettings
 
     settings = OptimizeSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
@@ -471,46 +471,7 @@ def _cmd_optimize(args) -> int:
     summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
                            exhaustive=not args.no_exhaustive, given=_given(args.config))
     best = summary["best"]
-    if summary["stopped"]:
-        print(f"stopped early: {summary['stopped']}")
-    if best:
-        lay = best["layout"]
-        where = (f"actuators {lay['actuators']}, sensors {lay['sensors']}" if "actuators" in lay
-                 else f"actuators at {lay['actuator_centres_m']} m, sensors at "
-                      f"{lay['sensor_centres_m']} m")
-        c = best["certificate"]
-        gain = str(best["gain"])          # certify's label, its start said in words
-        for start, words in (("given", "the optimizer's gain"), ("zero", "K = 0"),
-                             ("lmi", "the LMI gain")):
-            gain = gain.replace(f"(from {start})", f"(from {words})")
-        print(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
-              f"N = {best['N']}, K {gain}")
-        fo = c.get("full_order") or {}
-        print(f"  cost {c['loss']:.4g} (open loop = 1; tap at any instant: phase-averaged), "
-              f"rho {c['rho_reduced']:.4f} (full order {c['rho_full_order']:.4f}), "
-              f"worst-phase peak voltage {max(c['peak_voltage_V']):.4g} V (full order "
-              f"{max(c['peak_voltage_full_order_V']):.4g} V) <= {c['voltage_limit_V']:g} V "
-              f"for a {c['impulse_Ns']:g} N s tip tap"
-              + (f"; full-order cost {fo['quadratic']:.4g}" if fo else ""))
-        if summary.get("provenance"):
-            print(f"  found by: {summary['provenance'][0]}")
-    else:
-        print("no candidate was certified (see optimize.json)")
-    ex = summary.get("exhaustive")
-    if ex and ex.get("kind") == "exhaustive":
-        bc = ex.get("best_certified")
-        ours = f"{best['certificate']['loss']:.4g}" if best else "none certified"
-        print(f"brute force ({ex['layouts']} layouts at tau = {1e3 * ex['tau_s']:g} ms, "
-              f"N = {ex['N']}, every gain optimized): best actuators "
-              f"{ex['best']['actuators']} / sensors {ex['best']['sensors']}, cost "
-              f"{ex['best']['loss']:.4g}; best certified "
-              + (f"{bc['loss']:.4g} (actuators {bc['actuators']}, sensors {bc['sensors']})"
-                 if bc else "none of the top ones" if "certified_top" in ex
-                 else "not checked")
-              + f"; the optimizer's certified cost {ours}")
-    elif ex:
-        print(f"brute force: {ex.get('note', 'not run')}")
-    print(f"done in {summary['seconds']:.0f} s")
+    print("\n".join(closing_lines(summary)))
     _wrote(summary.get("files", []))
     if not best:
         reasons = sorted({r for c in summary["candidates"] for r in c.get("reasons", [])})

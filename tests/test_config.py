@@ -346,7 +346,7 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
         control=dataclasses.replace(base.control, tau=0.00548, injection="parametric",
                                     refine_steps=300, N=9, tip_reference=1.5e-9))
     f = tmp_path / "best.toml"
-    f.write_text(best_toml(best, given))
+    f.write_text(best_toml(best, given, base))
     labels = _labels(f.read_text())
     assert set(labels.values()) <= {"optimized", "from the input config", "default"}
     for key in ("tau", "N", "injection", "refine_steps", "tip_reference", "target_damping"):

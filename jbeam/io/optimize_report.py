@@ -9,6 +9,7 @@ figures (history, layouts, the final design's response).
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import time
 from pathlib import Path
@@ -20,7 +21,7 @@ from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
 from jbeam.search.optimize import OptimizeSettings, optimize
 
-__all__ = ["run_optimize", "best_toml", "OPTIMIZED_KEYS"]
+__all__ = ["run_optimize", "best_toml", "closing_lines", "OPTIMIZED_KEYS"]
 
 
 def _best_dict(cd, res) -> dict:
@@ -55,9 +56,12 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     res = optimize(base, settings=settings, out=out, resume=resume, progress=progress)
+    search = dict(zip(map(id, res.candidates), res.search_losses))
     summary = {
-        "best": None if res.best is None else _best_dict(res.best, res),
-        "candidates": [dict(c.summary(), tau_s=float(c.config.control.tau),
+        "best": None if res.best is None else {**_best_dict(res.best, res),
+                                               "search_loss": search.get(id(res.best))},
+        "candidates": [dict(c.summary(), search_loss=search.get(id(c)),
+                            tau_s=float(c.config.control.tau),
                             N=int(c.config.control.N),
                             actuator_centres_m=np.atleast_1d(
                                 np.asarray(c.config.patches.actuator_centres)).tolist(),
@@ -69,6 +73,10 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
         "stopped": res.stopped, "settings": dataclasses.asdict(res.settings),
         "weights": {k: (v if isinstance(v, (int, str)) else float(v))
                     for k, v in dataclasses.asdict(res.weights).items()},
+        # what the losses are normalised by (1 = J_ref)
+        "tip_reference_source": ("[control].tip_reference of the input config"
+                                 if getattr(base.control, "tip_reference", None) is not None
+                                 else "the open-loop tip energy of the input config's design"),
         "design_space": {"tau_min_s": float(res.space.tau_min),
                          "tau_max_s": float(res.space.tau_max),
                          "ratio_max": float(res.space.ratio_max),
@@ -110,7 +118,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     if res.best is not None:
         best_cfg = dataclasses.replace(res.best.config, control=dataclasses.replace(
             res.best.config.control, tip_reference=float(res.weights.tip_reference)))
-        (out / "best.toml").write_text(best_toml(best_cfg, given))
+        (out / "best.toml").write_text(best_toml(best_cfg, given, base))
         files.append(out / "best.toml")
     files += _figures(base, res, summary, out, plot_layout, plot_time_response,
                       closed_loop_results)
@@ -118,37 +126,197 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     return summary
 
 
-#: keys ``jbeam optimize`` chooses: its design variables (patch centres and the cells
-#: they are, tau, N, the injection poles) and the route and reference of the design it
-#: certified (parametric injection, the LQ refinement, the tip-energy reference, the
-#: designed modes of its design space)
+def _loss_scale(summary: dict, cert: dict) -> str:
+    """What the certified cost's 1 is, and this design's own open loop on that scale."""
+    red = cert.get("reduced") or {}
+    own = red.get("open_loop")
+    src = summary.get("tip_reference_source", "the input config's open-loop tip energy")
+    J = (summary.get("weights") or {}).get("tip_reference")
+    text = f"1 = {src}" + (f", J_ref = {J:.4g} m^2 s" if J is not None else "")
+    if own is not None:
+        text += (f"; this design's own open loop = {own:.4g} on that scale (its patches "
+                 "sit elsewhere, so its open-loop tip energy is not the input's)"
+                 if abs(own - 1.0) > 5e-4 else f"; this design's own open loop = {own:.4g}")
+    return text
+
+
+def _search_vs_certified(summary: dict, best: dict) -> str | None:
+    """Why the search's loss of the winner differs from its certified cost (one line)."""
+    sl = best.get("search_loss")
+    c = best["certificate"]
+    if sl is None or c.get("loss") is None:
+        return None
+    w = summary.get("weights") or {}
+    margin, phases, periods = (w.get("voltage_margin"), w.get("phases"),
+                               w.get("voltage_periods"))
+    soft = ("the voltage limit as a penalty"
+            + (f" above {100 * margin:.3g} % of it" if margin is not None else "")
+            + (f" on {phases} arrival phases" if phases is not None else "")
+            + (f" and the first {periods} periods" if periods is not None else ""))
+    pen = (c.get("terms") or {}).get("voltage")
+    return (f"  the search ranked this design at loss {sl:.4g}: the gain solver's gain with "
+            f"{soft}, the penalty included; the certified cost {c['loss']:.4g} is of the "
+            f"gain polished to the exact limit on {c.get('phases', '?')} arrival phases over "
+            "the whole response (reduced and full-order models), the penalty left out"
+            + (f" (at the certified gain it would be {pen:.3g})" if pen else "")
+            + ("; the exact limit costs more than the penalty charged" if c["loss"] > sl
+               else "; leaving the penalty out saves more than the exact limit costs"))
+
+
+def closing_lines(summary: dict) -> list[str]:
+    """The lines ``jbeam optimize`` ends with (stdout), from its ``summary``
+    (:func:`run_optimize`): the certified design, its cost and what the cost's 1 is, why the
+    search's loss differs, the brute-force comparison and the time."""
+    lines = []
+    add = lines.append
+    best = summary["best"]
+    if summary.get("stopped"):
+        add(f"stopped early: {summary['stopped']}")
+    if best:
+        lay = best["layout"]
+        where = (f"actuators {lay['actuators']}, sensors {lay['sensors']}" if "actuators" in lay
+                 else f"actuators at {lay['actuator_centres_m']} m, sensors at "
+                      f"{lay['sensor_centres_m']} m")
+        c = best["certificate"]
+        gain = str(best["gain"])          # certify's label, its start said in words
+        for start, words in (("given", "the optimizer's gain"), ("zero", "K = 0"),
+                             ("lmi", "the LMI gain")):
+            gain = gain.replace(f"(from {start})", f"(from {words})")
+        add(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
+            f"N = {best['N']}, K {gain}")
+        fo = c.get("full_order") or {}
+        add(f"  cost {c['loss']:.4g} (tap at any instant: phase-averaged; "
+            f"{_loss_scale(summary, c)}), rho {c['rho_reduced']:.4f} (full order "
+            f"{c['rho_full_order']:.4f}), worst-phase peak voltage "
+            f"{max(c['peak_voltage_V']):.4g} V (full order "
+            f"{max(c['peak_voltage_full_order_V']):.4g} V) <= {c['voltage_limit_V']:g} V "
+            f"for a {c['impulse_Ns']:g} N s tip tap"
+            + (f"; full-order cost {fo['quadratic']:.4g}" if fo else ""))
+        why = _search_vs_certified(summary, best)
+        if why:
+            add(why)
+        if summary.get("provenance"):
+            add(f"  found by: {summary['provenance'][0]}")
+    else:
+        add("no candidate was certified (see optimize.json)")
+    ex = summary.get("exhaustive")
+    if ex and ex.get("kind") == "exhaustive":
+        bc = ex.get("best_certified")
+        ours = f"{best['certificate']['loss']:.4g}" if best else "none certified"
+        add(f"brute force ({ex['layouts']} layouts at tau = {1e3 * ex['tau_s']:g} ms, "
+            f"N = {ex['N']}, every gain optimized): best actuators "
+            f"{ex['best']['actuators']} / sensors {ex['best']['sensors']}, cost "
+            f"{ex['best']['loss']:.4g}; best certified "
+            + (f"{bc['loss']:.4g} (actuators {bc['actuators']}, sensors {bc['sensors']})"
+               if bc else "none of the top ones" if "certified_top" in ex
+               else "not checked")
+            + f"; the optimizer's certified cost {ours}")
+    elif ex:
+        add(f"brute force: {ex.get('note', 'not run')}")
+    add(f"done in {summary['seconds']:.0f} s")
+    return lines
+
+
+#: keys ``jbeam optimize`` sets: its search variables (the patch centres and the cells they
+#: are, tau, N) and what it builds the certified design with (the injection poles carried
+#: to the new layout, the designed modes of its design space, the optimal-gain route with
+#: no LQ refinement, the tip-energy reference of its loss). Any other key is labelled
+#: "(optimized)" only where its value differs from the input design's (``base``).
 OPTIMIZED_KEYS = frozenset({
     ("patches", "actuator_centres"), ("patches", "sensor_centres"),
-    ("patches", "actuators"), ("patches", "sensors"), ("patches", "layout_elements"),
+    ("patches", "actuators"), ("patches", "sensors"),
     ("control", "tau"), ("control", "N"), ("control", "target_damping"),
-    ("control", "frequency_ratio"), ("control", "injection"), ("control", "refine_steps"),
+    ("control", "frequency_ratio"), ("control", "gain"), ("control", "refine_steps"),
     ("control", "tip_reference"), ("control", "designed_modes")})
+
+#: what the layout grid ``[patches].layout_elements`` (= beam length / patch length) comes
+#: from: jbeam optimize moves patches between its cells, never changes the grid
+_GRID_KEYS = (("patches", "layout_elements"), ("beam", "length"), ("patches", "length"))
 
 #: the provenance labels of ``best.toml``
 OPTIMIZED, FROM_INPUT, DEFAULT = "optimized", "from the input config", "default"
 
 
-def best_toml(config: Config, given=frozenset()) -> str:
+def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> str:
     """``best.toml``: :func:`~jbeam.config.show_config` of the certified design, every
-    key labelled "(optimized)" (:data:`OPTIMIZED_KEYS`), "(from the input config)" (a key
-    ``given`` - ``(section, key)`` pairs of the input file - set) or "(default)"."""
+    key labelled "(optimized)" (:data:`OPTIMIZED_KEYS`, or a value that differs from the
+    input design ``base``'s), "(from the input config)" (a key ``given`` - ``(section,
+    key)`` pairs of the input file - set) or "(default)". ``layout_elements`` follows the
+    beam and patch lengths it is made of. Every float is written to the last bit (the file
+    rebuilds the design bit for bit); one whose shortest form is a short decimal plus
+    round-off (``0.08750000000000001``) gets its rounded value in the comment."""
+    from jbeam.config import config_to_dict
+
     given = set(given)
     if ("faces", "poisson") in given:        # shear_modulus is written from it
         given.add(("faces", "shear_modulus"))
+    now = config_to_dict(config)
+    was = config_to_dict(base) if base is not None else None
     sources = {}
-    for section, key in OPTIMIZED_KEYS | given:
-        sources[(section, key)] = OPTIMIZED if (section, key) in OPTIMIZED_KEYS else FROM_INPUT
+    for section, keys in now.items():
+        for key, value in keys.items():
+            k = (section, key)
+            if k == ("patches", "layout_elements"):
+                changed = False
+            else:
+                changed = k in OPTIMIZED_KEYS or (
+                    was is not None and was.get(section, {}).get(key, value) != value)
+            if changed:
+                sources[k] = OPTIMIZED
+            elif k in given or (k == _GRID_KEYS[0] and any(g in given for g in _GRID_KEYS)):
+                sources[k] = FROM_INPUT
+    for k in given:
+        sources.setdefault(k, FROM_INPUT)
     head = ("# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds "
-            "it.\n# (optimized) = chosen by jbeam optimize: a design variable, or the route "
-            "and\n# reference of the certified design (injection, refine_steps, tip_reference, "
-            "designed_modes);\n# (from the input config) = as your --config file gave it; "
-            "(default) = jbeam's default.\n")
-    return head + show_config(config, exact=True, sources=sources)
+            "it.\n# (optimized) = set by jbeam optimize: a searched variable (patch "
+            "centres and cells, tau, N)\n# or what the certified design is built with "
+            "(injection poles, designed modes, gain route,\n# refine_steps, tip_reference);"
+            " (from the input config) = as your --config file gave it;\n# (default) = "
+            "jbeam's default. Numbers are exact to the last bit; \"(= ...)\" is the rounded "
+            "value.\n")
+    text = show_config(config, exact=True, sources=sources)
+    return head + "\n".join(_readable(line) for line in text.split("\n"))
+
+
+_LINE = re.compile(r"^(?P<lead>(?:# )?(?P<key>\w+) = (?P<value>.*?)\s+# )"
+                   r"(?P<unit>\[[^]]*\] )?(?P<rest>.*)$")
+
+
+def _short(v: float) -> str | None:
+    """The rounded form of a float whose repr is a short decimal plus round-off
+    (``0.08750000000000001`` -> ``"0.0875"``), else None."""
+    if not isinstance(v, float) or not np.isfinite(v) or v == 0:
+        return None
+    r = f"{v:.12g}"
+    digits = r.split("e")[0].replace("-", "").replace(".", "").strip("0")
+    return r if float(r) != v and len(digits) <= 8 else None
+
+
+def _readable(line: str) -> str:
+    """``line`` of best.toml with ``(= 87.5 mm)`` after the unit where a number is ugly."""
+    import tomllib
+
+    m = _LINE.match(line)
+    if not m:
+        return line
+    try:
+        value = tomllib.loads(f"x = {m['value']}")["x"]
+    except (tomllib.TOMLDecodeError, ValueError):
+        return line
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                             for v in values):
+        return line
+    if not any(_short(float(v)) for v in values if isinstance(v, float)):
+        return line
+    unit = (m["unit"] or "").strip()[1:-1]
+    scale, shown = 1.0, unit
+    if unit in ("m", "s") and all(abs(v) < 0.1 for v in values):
+        scale, shown = 1e3, "m" + unit
+    parts = [f"{float(v) * scale:.10g}" for v in values]
+    rounded = (f"[{', '.join(parts)}]" if isinstance(value, list) else parts[0])
+    return (f"{m['lead']}{m['unit'] or ''}(= {rounded}{' ' + shown if shown else ''}) "
+            f"{m['rest']}")
 
 
 def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):

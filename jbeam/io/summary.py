@@ -116,6 +116,18 @@ def next_steps(reason: str, res: dict) -> list[str]:
     return ["see README, Certification"]
 
 
+def _open_loop_scale(cert: dict) -> str:
+    """The loss's scale in words: the open loop of this design on it. The loss is per
+    J_ref, the open-loop tip energy of the design ([control].tip_reference when set - as
+    ``jbeam optimize``'s best.toml sets it to the input design's - then this design's
+    own open loop is not 1)."""
+    own = (cert.get("reduced") or {}).get("open_loop")
+    if own is None or abs(own - 1.0) <= 5e-4:
+        return "open loop = 1: the scale is this design's own open-loop tip energy"
+    return (f"open loop = {own:.4g}: the scale is [control].tip_reference, not this "
+            "design's own open-loop tip energy")
+
+
 def _loops(cert: dict, limit: float) -> list[str]:
     """The certificate's per-model table: rho, the (phase-averaged) cost with its
     verified bound, the worst-phase peak voltage and the phase it occurs at."""
@@ -211,7 +223,7 @@ def design_summary(res: dict) -> list[str]:
             # gradient path sees is not part of it
             extra.append(f"the gradient path's voltage penalty {given['voltage']:.3g} is "
                          "not in it: the limit is a constraint here")
-        add(f"loss             {cert['loss']:.4g}   (open loop = 1"
+        add(f"loss             {cert['loss']:.4g}   ({_open_loop_scale(cert)}"
             + ("; " + "; ".join(extra) if extra else "") + ")")
     cut = res.get("tip_energy_cut")
     add("tip-energy cut   " + ("n/a (no tip output)" if cut is None else

@@ -62,6 +62,7 @@ from jbeam.design.problem import DesignProblem, stack, take
 from jbeam.design.references import optax_promotion
 from jbeam.errors import ConfigError, JBeamError
 from jbeam.model.statespace import build_state_space
+from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["OptimizeSettings", "OptimizeResult", "optimize", "snap_layout", "local_search",
            "brute_force", "solved_evaluator", "envelope_evaluator", "run_hash",
@@ -182,7 +183,7 @@ class _DeferredSignals:
         if _SIGNALS["signum"] is None:
             _SIGNALS["signum"] = signum
             if self.progress:
-                print("\nstopping after this step to write a consistent checkpoint (again "
+                print(("\n" if is_terminal(sys.stderr) else "") + "stopping after this step to write a consistent checkpoint (again "
                       "to stop now, keeping the previous checkpoint)", file=sys.stderr,
                       flush=True)
             return
@@ -215,6 +216,9 @@ class OptimizeResult:
             gain optimized) or why there was none.
         stopped: why the gradient phase stopped early (None if it did not).
         seconds: wall time [s].
+        search_losses: for each candidate, the loss the search ranked it by before
+            certification (:func:`solved_evaluator`'s: the solver's gain, the voltage limit
+            a penalty on the gradient path's arrival phases, that penalty included).
     """
 
     best: CertifiedDesign | None
@@ -232,6 +236,7 @@ class OptimizeResult:
     evaluate: object = dataclasses.field(default=None, repr=False, compare=False)
     provenance: list = dataclasses.field(default_factory=list)
     brute_force: dict | None = None
+    search_losses: list = dataclasses.field(default_factory=list)
     problem: DesignProblem | None = dataclasses.field(default=None, repr=False,
                                                       compare=False)
 
@@ -391,6 +396,7 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
               "continuing", file=sys.stderr, flush=True)
     batch = stack([problem.at_layout(p0, a, s) for a, s in layouts])
     step = max(block, 8 * block)
+    line = ProgressLine()
     for i in range(start, len(layouts), step):      # progress every few blocks
         part = take(batch, slice(i, i + step))
         n = min(step, len(layouts) - i)
@@ -402,11 +408,10 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
         if progress:
             done = i + n
             el = time.perf_counter() - t0
-            print(f"\rbrute force: {done}/{len(layouts)} layouts ({el:.0f} s, ~"
-                  f"{el / max(done - start, 1) * (len(layouts) - done):.0f} s left)", end="",
-                  file=sys.stderr, flush=True)
-    if progress:
-        print(file=sys.stderr)
+            line.update(f"brute force: {done}/{len(layouts)} layouts ({el:.0f} s, ~"
+                        f"{el / max(done - start, 1) * (len(layouts) - done):.0f} s left)",
+                        final=done == len(layouts))
+    line.close()
     bl = np.concatenate(losses)
     bK = np.concatenate(Ks)
     bl = np.where(np.isfinite(bl), bl, np.inf)
@@ -627,12 +632,23 @@ def _random_starts(problem: DesignProblem, n: int, nu: int, seed: int):
     return stack(starts), np.asarray(Ns)
 
 
-def _bar(step, steps, best, t0) -> None:
-    width = 30
+def _bar_line(history, step: int, steps: int, weight: float, seconds: float,
+              width: int = 30) -> str:
+    """The gradient phase's progress line after ``step`` of ``steps`` (1-based) from
+    ``history`` ((starts, steps) losses, NaN for a frozen start): the lowest loss over
+    the starts at this step and the lowest of any step so far (with its step); ``weight``
+    the voltage-penalty weight of this step as a fraction of its final value (the loss
+    carries that penalty, so it can rise as the weight grows)."""
+    seen = np.asarray(history, dtype=float)[:, :step]
+    per_step = np.array([np.nanmin(c) if np.any(np.isfinite(c)) else np.inf
+                         for c in seen.T])
+    now = float(per_step[-1])
+    k_low = int(np.argmin(per_step))
+    lowest = float(per_step[k_low])
     fill = int(width * step / steps)
-    print(f"\r[{'#' * fill}{'.' * (width - fill)}] step {step}/{steps} loss of the best "
-          f"start {best:.5g} ({time.perf_counter() - t0:.0f} s)", end="", file=sys.stderr,
-          flush=True)
+    return (f"[{'#' * fill}{'.' * (width - fill)}] step {step}/{steps}: loss {now:.5g} "
+            f"(lowest start, this step), lowest so far {lowest:.5g} (step {k_low + 1}); "
+            f"voltage-penalty weight x{weight:.2g} of final ({seconds:.0f} s)")
 
 
 def _say(progress: bool, text: str) -> None:
@@ -831,11 +847,14 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
 
     done_here = 0
     signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
+    bar = ProgressLine()
     if progress and step < settings.steps:
         print(f"gradient phase: {S} starts x {settings.steps} steps (Adam on tau"
               f"{'' if problem.element_sized else ' and the centres'}; each step's "
-              "gradient at the held deployed gain, then the gain re-optimized)",
-              file=sys.stderr, flush=True)
+              "gradient at the held deployed gain, then the gain re-optimized). The loss "
+              "carries the voltage penalty, its weight grown from "
+              f"{settings.voltage_continuation:g} of its final value to all of it over the "
+              "steps: it can rise from one step to the next", file=sys.stderr, flush=True)
     try:
         while step < settings.steps and stopped is None:
             frac = step / max(settings.steps - 1, 1)
@@ -882,7 +901,10 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                 K = jnp.asarray(np.choose(choice[:, None, None],
                                           [np.asarray(K)] + [t[1] for t in solved]))
             if progress:
-                _bar(step, settings.steps, float(np.nanmin(np.where(frozen, np.nan, loss))), t0)
+                bar.update(_bar_line(history, step, settings.steps,
+                                     settings.voltage_continuation ** (1 - frac),
+                                     time.perf_counter() - t0),
+                           final=step == settings.steps)
             if step % settings.checkpoint_every == 0:
                 checkpoint()
             if (_stop_after is not None and done_here >= _stop_after) or signals.pending:
@@ -890,8 +912,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                 raise KeyboardInterrupt
     except KeyboardInterrupt:
         checkpoint()
-        if progress:
-            print(file=sys.stderr)
+        bar.close()
         raise InterruptedRun(f"interrupted at step {step}/{settings.steps}; the checkpoint "
                              f"is in {out}; rerun the same command with --resume to continue"
                              if out is not None else
@@ -900,8 +921,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     finally:
         signals.restore()
     checkpoint()
-    if progress:
-        print(file=sys.stderr)
+    bar.close()
     # the losses of a continuation are not comparable across steps: a live start's answer
     # is where it ended; a frozen one keeps its last finite design
     live = ~frozen
@@ -920,4 +940,5 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                           evaluations=int(evaluations), stopped=stopped,
                           seconds=time.perf_counter() - t0, evaluate=solve,
                           provenance=[c[3] for c in ranked],
+                          search_losses=[float(c[2]) for c in ranked],
                           brute_force=_brute_summary(brute, base), problem=problem)
