@@ -13,6 +13,9 @@ proposed gain that differs (as a refinement does).
 
 import dataclasses
 import json
+import re
+import shutil
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -275,3 +278,110 @@ def test_bad_files_and_mismatches_are_clear_errors(plant, ctrl, files, tmp_path)
     np.savez(tmp_path / "p.npz", A=plant.ss.A)
     with pytest.raises(ValueError, match="missing"):
         load_plant(tmp_path / "p.npz")
+
+
+# --- the README's example and the tap a certificate names ----------------------------------
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _readme_example() -> str:
+    text = README.read_text()
+    section = text[text.index("## Interop with python-control"):]
+    section = section[:section.index("\n## ", 3)]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    assert len(blocks) == 1, "the interop section should hold one python example"
+    return blocks[0]
+
+
+def test_readme_interop_example_runs_as_written(files, ctrl, plant, monkeypatch, tmp_path,
+                                                capsys):
+    """The README's example, verbatim, on the files write_controller / write_plant wrote
+    (the layout of `jbeam design --out results/design`): it runs, its loop's spectral
+    radius is the certificate's, and its tip peaks are python-control's own (tau-rate
+    initial_response) and simulate_pof's (the fine grid)."""
+    out = tmp_path / "results" / "design"
+    out.mkdir(parents=True)
+    shutil.copy(files[0], out / "controller.json")
+    shutil.copy(files[1], out / "plant.npz")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(_readme_example(), str(README), "exec"), {"__name__": "readme"})
+    lines = capsys.readouterr().out.split("\n")
+    rho_poles, rho_cert = map(float, lines[0].split())
+    assert rho_cert == ctrl.certificate["rho_reduced"]
+    assert rho_poles == pytest.approx(rho_cert, rel=1e-9)
+    at_samples, between = map(float, lines[1].split())
+    cert = ctrl.certificate
+    assert cert["tap_duration_s"] == 0          # the paper's: an ideal impulse, X0 = E r0
+    n = int(0.3 / plant.tau)
+    traj = simulate_pof(plant.ss, jnp.asarray(ctrl.K), plant.tau, N=plant.N, n_periods=n,
+                        substeps=4, r0=cert["impulse_Ns"])
+    w = np.abs(np.asarray(traj.w_tip))
+    assert between == pytest.approx(w.max(), rel=1e-9)
+    assert at_samples == pytest.approx(w[::plant.N * 4].max(), rel=1e-9)
+    assert between >= at_samples
+
+
+def test_tap_state_is_the_state_the_half_sine_leaves(plant):
+    """PofPlant.tap_state against SciPy's solve_ivp of the continuous plant driven by the
+    half sine f = (pi r0 / 2T) sin(pi t / T) over [0, T]; an ideal impulse is E r0."""
+    from scipy.integrate import solve_ivp
+
+    r0, T = 1e-4, 5e-4
+    A, E = plant.ss.A, plant.E[:, 0]
+    f = lambda t: np.pi * r0 / (2 * T) * np.sin(np.pi * t / T)
+    sol = solve_ivp(lambda t, x: A @ x + E * f(t), (0.0, T), np.zeros(A.shape[0]),
+                    method="DOP853", rtol=1e-12, atol=1e-20)
+    ref = sol.y[:, -1]
+    assert rel_err(plant.tap_state(r0, T), ref) < 1e-8
+    np.testing.assert_array_equal(plant.tap_state(r0), E * r0)
+    with pytest.raises(ValueError, match="duration"):
+        plant.tap_state(r0, -1e-3)
+
+
+# --- what `jbeam design --out` writes, loaded (the paper's beam and a 0.30 m one) ----------
+
+LONG_BEAM = """[beam]
+length = 0.30
+n_elements = 12
+
+[patches]
+actuator_centres = [0.0125, 0.0375]
+sensor_centres = [0.0875, 0.1625]
+length = 0.025
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("beam", ["default", "0.30 m"])
+def test_design_out_files_load_as_the_certified_loop(beam, tmp_path):
+    """`jbeam design --out DIR` (in process): controller.json and plant.npz load into
+    python-control objects of the certified gain - K bit for bit as written, its
+    spectral norm design.json's norm_K, the lifted loop's spectral radius the
+    certificate's and design.json's rho_K - and the fine-grid response of design.json's
+    case (an ideal impulse on a sampling instant) peaks where simulate_pof's did."""
+    from jbeam.cli import main
+
+    args = ["design", "--out", str(tmp_path / "d")]
+    if beam != "default":
+        (tmp_path / "long.toml").write_text(LONG_BEAM)
+        args += ["--config", str(tmp_path / "long.toml")]
+    assert main(args) == 0
+    d = tmp_path / "d"
+    ctrl, plant = load_controller(d / "controller.json"), load_plant(d / "plant.npz")
+    res = json.loads((d / "design.json").read_text())
+    raw = json.loads((d / "controller.json").read_text())
+    np.testing.assert_array_equal(ctrl.K_blocks, np.asarray(raw["K_blocks_V_per_V"]))
+    assert ctrl.gain_kind.startswith("optimal") and ctrl.certificate["certified"]
+    assert np.linalg.norm(ctrl.K, 2) == pytest.approx(res["norm_K"], rel=1e-12)
+    assert isinstance(ctrl.gain, control.StateSpace) and ctrl.gain.dt == plant.tau
+    assert isinstance(plant.continuous, control.StateSpace)
+    loop = lifted_closed_loop(plant, ctrl)
+    assert np.abs(loop.poles()).max() == pytest.approx(ctrl.certificate["rho_reduced"],
+                                                       rel=1e-9)
+    assert ctrl.certificate["rho_reduced"] == pytest.approx(res["rho_K"], rel=1e-12)
+    n = int(np.ceil(res["horizon_s"] / plant.tau))
+    fine = intersample_response(plant, ctrl, n_periods=min(n, 100), r0=res["r0"],
+                                substeps=res["substeps"])
+    assert np.abs(fine.outputs[-1]).max() == pytest.approx(res["tip"]["K"]["peak_m"],
+                                                           rel=1e-6)

@@ -7,7 +7,9 @@ Conventions (SPEC §7, §8, §14): the modal state is ``x = (g, gdot)``; the pla
 the actuator voltages ``u`` [V] (m) and a transverse tip force ``f`` [N]; its outputs the
 sensor voltages ``y`` [V] (p) and the tip displacement ``w_tip`` [m]. A tip impulse
 ``r0`` [N s] is the initial state ``x(0+) = E r0`` (``X0`` of python-control's
-``initial_response``). The POF law holds ``u = K_l y(k tau) + v_l`` on sub-interval ``l``
+``initial_response``); a half-sine tap of duration T leaves :meth:`PofPlant.tap_state`
+instead (every certificate names its tap: ``impulse_Ns``, ``tap_duration_s``). The POF
+law holds ``u = K_l y(k tau) + v_l`` on sub-interval ``l``
 (``[k tau + l Delta, k tau + (l + 1) Delta)``, ``Delta = tau / N``) of period ``k``, with
 ``K = [K_0; ...; K_{N-1}]`` (N m x p, V/V) and ``v`` an external voltage (zero for the
 loop as designed).
@@ -182,6 +184,32 @@ class PofPlant:
     def continuous(self):
         """The continuous plant as python-control ``StateSpace`` (:func:`plant_statespace`)."""
         return plant_statespace(self.ss)
+
+    def tap_state(self, r0: float, duration: float = 0.0) -> np.ndarray:
+        """(n,) the state the tap leaves: ``X0`` of python-control's ``initial_response``
+        for the tap a design was certified for (``ctrl.certificate["impulse_Ns"]``,
+        ``["tap_duration_s"]``).
+
+        Args:
+            r0: tip impulse [N s].
+            duration: 0 for an ideal impulse (``E r0``), else the length [s] of a half
+                sine ``f(t) = (pi r0 / 2T) sin(pi t / T)`` of the same impulse; the state
+                is that at its end, ``(nu^2 / 2) (A^2 + nu^2 I)^-1 (I + e^{A T}) E r0``,
+                ``nu = pi / T`` (:mod:`jbeam.control.arrival`), from which the loop acts.
+        """
+        x = np.asarray(self.ss.E, float)[:, 0] * float(r0)
+        T = float(duration)
+        if not T > 0:
+            if T != 0 or not np.isfinite(T):
+                raise ValueError(f"duration = {duration!r}: must be a finite number >= 0 [s]")
+            return x
+        import scipy.linalg as sl
+
+        A = np.asarray(self.ss.A, float)
+        nu = np.pi / T
+        n = A.shape[0]
+        return 0.5 * nu**2 * np.linalg.solve(A @ A + nu**2 * np.eye(n),
+                                             (np.eye(n) + sl.expm(A * T)) @ x)
 
     @classmethod
     def from_statespace(cls, ss: StateSpace, tau: float, N: int) -> PofPlant:
