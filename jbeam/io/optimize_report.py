@@ -327,9 +327,9 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     for i, h in enumerate(res.history):
         ax.semilogy(h, color="C3" if i == res.winner else "0.7",
                     lw=1.8 if i == res.winner else 0.8,
-                    label="winning start (surrogate loss; won on certified loss, see below)"
+                    label="winning start (search loss; won on certified loss, see below)"
                     if i == res.winner else (
-                        "other starts (surrogate loss)" if i == (1 if res.winner == 0 else 0)
+                        "other starts (search loss)" if i == (1 if res.winner == 0 else 0)
                         else None))
     if summary["best"] is not None:
         ax.axhline(summary["best"]["certificate"]["loss"], color="C2", ls="--",
@@ -338,14 +338,14 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     if ex and ex.get("best"):
         ax.axhline(ex["best"]["loss"], color="k", ls=":", label="certified exhaustive optimum")
     ax.set_xlabel("Adam step")
-    ax.set_ylabel("design loss, surrogate gain [-]")
+    ax.set_ylabel("design loss at the deployed gain, with the voltage penalty [-]")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.text(0.01, 0.01, "Curves: each start's loss with the surrogate (least-norm) gain, "
-             "at its continuous layout. The winner is chosen by the certified loss of its "
-             "answer\n(layout snapped to cells and searched, K refined and certified), not "
-             "by the surrogate, so its curve need not end lowest.", fontsize=6.5,
-             va="bottom")
+    fig.text(0.01, 0.01, "Curves: each start's loss at its deployed gain (re-optimized every "
+             "step), the voltage penalty at the step's continuation weight, which grows to "
+             "its final value:\nthe curves can rise. The winner is chosen by the certified "
+             "loss of its answer (layout searched, K polished to the exact limit), so its "
+             "curve need not end lowest.", fontsize=6.5, va="bottom")
     fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(out / "optimize_history.png", dpi=130)
     plt.close(fig)

@@ -271,7 +271,10 @@ def design_summary(res: dict) -> list[str]:
             f"after the tap can act (tau = {res['tau'] * 1e3:.4g} ms): it is the same with "
             "and without control; the t >= tau peak, the energy and the settling rank the "
             "cases")
-    add(f"rows: the tap on a sampling instant, simulated for {horizon:.3g} s; t >= tau = the "
+    dur = cert.get("tap_duration_s") or 0.0
+    add(f"rows: an ideal {r0:g} N s impulse on a sampling instant"
+        + (f" (not the {dur * 1e3:g} ms half sine the certificate checks)" if dur else "")
+        + f", simulated for {horizon:.3g} s; t >= tau = the "
         "peak from the first sample after the tap; tip settling = when |w_tip| enters a 2 % "
         "band of its own peak and stays in it (through the last 5 % of the horizon); G = the "
         "ideal injection held over each tau (exact at k tau)")
