@@ -1,8 +1,9 @@
 """The fast paths of certification and of the exact-limit polish, against references
 written here in NumPy/SciPy:
 
-* the whole-response voltage scan (``phase_peaks``, periods taken a block at a time)
-  against a plain period-by-period loop;
+* the whole-response voltage scan (``phase_peaks``, periods taken a block at a time,
+  stopped by the Lyapunov gauge) against a plain period-by-period loop, and the gauge's
+  tail bound against the outputs of a long NumPy run;
 * the host discrete Lyapunov solve (Bartels-Stewart above 12 states) against a dense
   Kronecker solve;
 * the polish's active-row constraint values and Jacobian (only the arrival phases that
@@ -20,7 +21,7 @@ from jbeam.config import default_config
 from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.control.discretise import modal_sampled_systems
 from jbeam.design import gains
-from jbeam.design.certify import _dlyap, phase_peaks
+from jbeam.design.certify import _dlyap, _tail_gauge, phase_peaks
 from jbeam.design.objective import calibrated_weights, tap_starts
 from jbeam.model.statespace import build_state_space, full_order_state_space
 
@@ -60,6 +61,44 @@ def test_phase_peaks_in_blocks_equal_the_period_by_period_scan(n, rho, block, ma
     ours = phase_peaks(M, KC, starts, block=block, max_periods=max_periods)
     ref = _peaks_reference(M, KC, starts, max_periods)
     np.testing.assert_allclose(ours, ref, rtol=1e-11, atol=0)
+
+
+@pytest.mark.parametrize("n, rho, seed", [(6, 0.999, 1), (12, 0.9995, 2), (30, 0.995, 3)])
+def test_phase_peaks_stopped_by_the_gauge_equal_the_long_scan(n, rho, seed):
+    """Slowly decaying loops (the tol test alone scans ~10^4 - 10^5 periods): the peaks
+    equal the period-by-period loop run until every ||x|| < 1e-9 ||x_0||."""
+    rng = np.random.default_rng(seed)
+    M = _stable(n, rho, seed=seed)
+    KC = rng.standard_normal((4, 2, n))
+    starts = rng.standard_normal((7, n))
+    assert _tail_gauge(M, KC.reshape(-1, n)) is not None
+    ours = phase_peaks(M, KC, starts)
+    ref = _peaks_reference(M, KC, starts, 200_000)
+    np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("n, rho, seed", [(6, 0.99, 4), (20, 0.97, 5)])
+def test_tail_gauge_bounds_every_later_output(n, rho, seed):
+    """|kc_r M^j x| <= g_r sqrt(x^T P x) for every j of a long NumPy run and random x,
+    and x^T P x never increases."""
+    rng = np.random.default_rng(seed)
+    M = _stable(n, rho, seed=seed)
+    KC = rng.standard_normal((5, n))
+    P, g = _tail_gauge(M, KC)
+    np.testing.assert_allclose(P - M.T @ P @ M, np.eye(n), atol=1e-8 * np.abs(P).max())
+    for x in rng.standard_normal((20, n)):
+        e0 = np.sqrt(x @ P @ x)
+        prev = e0
+        for _ in range(3000):
+            assert np.all(np.abs(KC @ x) <= g * e0 * (1 + 1e-12))
+            x = M @ x
+            e = np.sqrt(x @ P @ x)
+            assert e <= prev * (1 + 1e-12)
+            prev = e
+
+
+def test_tail_gauge_refused_for_an_unstable_loop():
+    assert _tail_gauge(np.diag([1.01, 0.5]), np.ones((1, 2))) is None
 
 
 def test_phase_peaks_of_a_divergent_loop_stay_finite():

@@ -280,19 +280,55 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
     return None, exact, "the Lyapunov inequality fails the NumPy check at margin 1e-3"
 
 
+def _tail_gauge(M, KC):
+    """``(P, g)`` for the tail bound of :func:`phase_peaks`, or None.
+
+    ``P = dlyap(M, I)`` (``P = M^T P M + I``); where NumPy's eigenvalues confirm
+    ``P > 0`` and ``P - M^T P M > 0`` for the computed P, ``x^T P x`` does not increase
+    along ``x_{k+1} = M x_k``, so every later output ``|kc_r M^j x|`` is at most
+    ``g_r sqrt(x^T P x)`` with ``g_r = sqrt(kc_r P^-1 kc_r^T)`` (Cauchy-Schwarz in the
+    P-norm). None where the check fails (then only the tol test stops the scan)."""
+    n = M.shape[0]
+    if not np.all(np.isfinite(M)) or not spectral_radius(M) < 1:
+        return None
+    try:
+        P = _dlyap(M, np.eye(n))
+        lp = np.linalg.eigvalsh(P)
+        D = P - M.T @ P @ M
+        ld = np.linalg.eigvalsh(0.5 * (D + D.T))
+        # the check's own round-off is ~1e-15 ||P|| ||M||^2: demand a margin above it
+        if not (np.all(np.isfinite(lp)) and lp.min() > 0
+                and ld.min() > 1e-12 * lp.max() * max(1.0, np.linalg.norm(M, 2)) ** 2):
+            return None
+        L = np.linalg.cholesky(P)
+        g = np.sqrt(np.sum(sl.solve_triangular(L, KC.T, lower=True) ** 2, axis=0))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    return (P, g) if np.all(np.isfinite(g)) else None
+
+
 def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float = 1e-9,
                 block: int = PEAK_BLOCK):
     """(phases, m) peak |u| [V] of ``u_{k,l} = K_l C x_k``, ``x_{k+1} = M x_k``, from
-    each start state (rows of ``starts``, (phases, n)), over the whole response (iterated
-    until every ||x|| < tol ||x_start|| or ``max_periods``; host, exact for held
-    voltages). ``KC_blocks``: (N, m, n).
+    each start state (rows of ``starts``, (phases, n)), over the whole response (host,
+    exact for held voltages). ``KC_blocks``: (N, m, n).
+
+    The scan stops when nothing later can raise a peak: with the verified Lyapunov
+    gauge of :func:`_tail_gauge`, every later ``|u|`` of actuator ``a`` from state
+    ``x_k`` is at most ``max_l g_{l,a} sqrt(x_k^T P x_k)``; once that bound (times
+    ``1 + 1e-9``) is below the peak found so far for every phase and actuator, the peaks
+    are final - the maxima of the whole infinite response, not an approximation. Else
+    (no verified gauge, a zero peak) it stops when every ``||x|| < tol ||x_start||``,
+    or after ``max_periods``. (The gauge stop saves most of the scan of a slowly
+    decaying loop: with rho ~ 0.98 - 0.9999 the tol test alone took 1.8 s per call,
+    21 s of a 0.30 m beam's certification.)
 
     The periods are taken ``block`` at a time: ``u_{k+j} = (K C M^j) x_k`` for
     ``j < block`` from one product with the stacked ``K C M^j``, then
     ``x_{k+block} = M^block x_k`` (one Python step per ``block`` periods instead of per
-    period; the stop test runs once per block, so up to ``block - 1`` periods more are
-    scanned - each below ``tol`` of the start, they cannot raise the peak). Where a
-    power of M is not finite (a divergent loop) the periods are taken one at a time.
+    period; the stop tests run once per block, so up to ``block - 1`` periods more are
+    scanned - they cannot raise the peak). Where a power of M is not finite (a
+    divergent loop) the periods are taken one at a time.
     """
     X = np.atleast_2d(np.asarray(starts, dtype=float))
     M = np.asarray(M, dtype=float)            # host arithmetic: no JAX dispatch per period
@@ -309,6 +345,10 @@ def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float 
     if not (np.all(np.isfinite(Mb)) and all(np.all(np.isfinite(a)) for a in stack)):
         b, stack, Mb = 1, [KC], M
     KCs = np.concatenate(stack).T                                    # (n, b N m)
+    gauge = _tail_gauge(M, KC) if max_periods > b else None
+    if gauge is not None:
+        P_g, g = gauge
+        g_a = g.reshape(-1, m).max(axis=0)                           # (m,) over blocks l
     done = 0
     while done < max_periods:
         if max_periods - done < b:                     # the last, partial block
@@ -322,6 +362,10 @@ def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float 
         nx = np.linalg.norm(X, axis=1)
         if not np.all(np.isfinite(nx)) or np.all(nx < tol * n0) or np.any(nx > 1e12 * n0):
             break
+        if gauge is not None:
+            e = np.sqrt(np.clip(np.einsum("si,ij,sj->s", X, P_g, X), 0.0, None))
+            if np.all(e[:, None] * g_a[None, :] * (1.0 + 1e-9) <= peak):
+                break
     return peak
 
 

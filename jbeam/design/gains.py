@@ -251,9 +251,10 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     start is unstable on the design model.
 
     Cost: the constraint values and their Jacobian are computed only for the arrival
-    phases that hold an active constraint, :data:`POLISH_CHUNK` phases per compiled call
-    (the Jacobian of every held voltage - models x periods x 256 phases x N x m rows - is
-    what made a 72-state full-order model take more than 12 minutes), and SciPy's SLSQP
+    phases that hold an active constraint, from one compiled call per model that gives
+    the output rows ``C M^k`` and their Jacobian (:class:`_ActiveRows`; the Jacobian of
+    every held voltage - models x periods x 256 phases x N x m rows - is what made a
+    72-state full-order model take more than 12 minutes), and SciPy's SLSQP
     subproblem, whose time grows with the number of constraints, gets one row per held
     voltage (the side of the limit it is near) and, with ``screen``, only the phases at
     or next to a local maximum of ``|u|`` over the arrival phase (the neighbouring
@@ -327,6 +328,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     fallback = None                      # feasible, but a held voltage outside the set > V_c
     status = "kept the start"
     active = np.zeros(0, dtype=np.int64)
+    log = []                             # (constraint rows, SLSQP iterations) per round
     for r in range(rounds):
         u0 = np.asarray(g(x))
         # one constraint per held voltage near the limit, on the side it is near (key
@@ -365,6 +367,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         # last round every row near the limit), so that the answer is the one the whole
         # set near the limit gives
         missed = np.setdiff1d(_near_limit(np.asarray(g(x)), V_c * (1 + 1e-9)), active)
+        log.append((int(active.size), int(res.nit), bool(feasible), int(missed.size), val))
         if feasible and missed.size and (fallback is None or val < fallback[1]):
             fallback = (x, val, f"SLSQP: {res.message}")
         if feasible and not missed.size and val < best_f:
@@ -374,9 +377,11 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     if best_x is None and fallback is not None:
         best_x, best_f, status = fallback
     if best_x is None:
-        return K, {"polish": "no feasible point found", "polished": False}
+        return K, {"polish": "no feasible point found", "polished": False,
+                   "polish_rounds": log}
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
-                                                  "polished_quadratic": best_f}
+                                                  "polished_quadratic": best_f,
+                                                  "polish_rounds": log}
 
 
 def _near_limit(u, level, *, screen: bool = False):
@@ -402,52 +407,75 @@ def _near_limit(u, level, *, screen: bool = False):
     return 2 * idx + (u.ravel()[idx] < 0)
 
 
-#: arrival phases per compiled call of the polish's active-constraint values and Jacobian
-POLISH_CHUNK = 16
-
-
 class _ActiveRows:
     """The active constraint rows of the polish, by model and arrival phase.
 
-    ``active`` are flat indices into the (models, periods, phases, N, m) held voltages;
-    only the phases that hold an active row are computed (their start states, in chunks
-    of :data:`POLISH_CHUNK`, the last chunk padded with its first phase), and the rows
-    are returned in the order of ``active``.
+    ``active`` are flat indices into the (models, periods, phases, N, m) held voltages
+    ``u_{k,s,l} = K_l C M^k x_s``; the rows are returned in the order of ``active``.
+
+    One compiled call per model and gain gives the output rows ``R_k = C M^k`` of the
+    first periods and their forward-mode Jacobian in the scaled gain (a few
+    ``periods x p x n x N m p`` numbers: they do not depend on the arrival phase); the
+    values and the Jacobian of the active rows are then contracted on the host with the
+    start states of the phases that hold one. The Jacobian of the voltages themselves,
+    chunk by chunk of phases, took 37 s of a 113 s ``jbeam design`` on the paper's beam
+    (450 calls, load ~4); the rows and their Jacobian are the same for every phase, and
+    one call serves ``values`` and ``jacobian`` at the same gain (SLSQP asks for both).
     """
 
     def __init__(self, active, shape, models):
         self.n = int(np.size(active))
         mod, k, s, l, a = np.unravel_index(np.asarray(active), shape)
-        self.parts = []                  # (model, chunks of start states, row picks)
+        self.parts = []                  # (model, start states of the phases, row picks)
         for i, (s_, y_, x_) in enumerate(models):
             on = np.flatnonzero(mod == i)
             if on.size == 0:
                 continue
             ph = np.unique(s[on])
-            pad = (-ph.size) % POLISH_CHUNK
-            ph_p = np.concatenate([ph, np.full(pad, ph[0])])
-            chunks = [x_[jnp.asarray(ph_p[j:j + POLISH_CHUNK])]
-                      for j in range(0, ph_p.size, POLISH_CHUNK)]
+            X = np.asarray(x_)[ph]                                   # (phases, n)
             pos = np.searchsorted(ph, s[on])
-            self.parts.append((s_, y_, chunks, on, (k[on], pos, l[on], a[on])))
+            self.parts.append((s_, y_, X, on, (k[on], pos, l[on], a[on])))
+        self._memo = (None, None)
+
+    def _rows(self, z, c, N, n_max, periods):
+        """[(R (periods, p, n), dR (periods, p, n, d))] per part at the scaled gain z."""
+        key = (np.asarray(z, dtype=float).tobytes(), N, n_max, periods)
+        if self._memo[0] != key:
+            kt = jnp.asarray(z)
+            self._memo = (key, [tuple(np.asarray(v) for v in _polish_rows_jacobian(
+                kt, s_, y_, c, N, n_max, periods)) for s_, y_, *_ in self.parts])
+        return self._memo[1]
+
+    def _gain(self, z, c, N):
+        c = np.asarray(c, dtype=float)
+        p = c.shape[0]
+        m = np.size(z) // (N * p)
+        return (np.asarray(z, dtype=float).reshape(N * m, p) * c[None, :]).reshape(
+            N, m, p), c, m, p
 
     def values(self, z, c, N, n_max, periods):
         out = np.empty(self.n)
-        kt = jnp.asarray(z)
-        for s_, y_, chunks, on, pick in self.parts:
-            u = np.concatenate([np.asarray(_polish_volts_one(kt, s_, y_, x_, c, N, n_max,
-                                                             periods)) for x_ in chunks],
-                               axis=1)
-            out[on] = u[pick]
+        Kb, *_ = self._gain(z, c, N)
+        for (s_, y_, X, on, (k, pos, l, a)), (R, _) in zip(self.parts,
+                                                          self._rows(z, c, N, n_max,
+                                                                     periods)):
+            Y = R @ X.T                                              # (periods, p, S)
+            out[on] = np.einsum("rp,rp->r", Kb[l, a], Y[k, :, pos])
         return out
 
     def jacobian(self, z, c, N, n_max, periods):
         out = np.empty((self.n, np.size(z)))
-        kt = jnp.asarray(z)
-        for s_, y_, chunks, on, pick in self.parts:
-            J = np.concatenate([np.asarray(_polish_volts_one_jacobian(
-                kt, s_, y_, x_, c, N, n_max, periods)) for x_ in chunks], axis=1)
-            out[on] = J[pick]
+        Kb, c, m, p = self._gain(z, c, N)
+        for (s_, y_, X, on, (k, pos, l, a)), (R, dR) in zip(self.parts,
+                                                           self._rows(z, c, N, n_max,
+                                                                      periods)):
+            Y = R @ X.T                                              # (periods, p, S)
+            Z = np.swapaxes(dR, 2, 3) @ X.T                          # (periods, p, d, S)
+            J = np.einsum("rp,rpd->rd", Kb[l, a], Z[k, :, :, pos])
+            # the gain's own entries: u = sum_q K[l m + a, q] y_q, K = z c
+            cols = ((l * m + a) * p)[:, None] + np.arange(p)[None, :]
+            J[np.arange(on.size)[:, None], cols] += c[None, :] * Y[k, :, pos]
+            out[on] = J
         return out
 
 
@@ -483,14 +511,23 @@ _polish_quadratic = jax.jit(jax.value_and_grad(_quadratic), static_argnums=(7, 8
 _polish_volts = jax.jit(_held, static_argnums=(3, 4, 5))
 
 
-def _held_one(kt, s_, y_, x_, c, N: int, n_max: int, periods: int):
-    """(periods, phases, N, m) held voltages of one model's loop from the start states
-    ``x_`` (a chunk of the arrival phases)."""
+def _rows_one(kt, s_, y_, c, N: int, n_max: int, periods: int):
+    """(periods, p, n) output rows ``C M^k`` of one model's loop (the chain of
+    :func:`jbeam.design.objective.held_voltages`), twice: forward-mode Jacobian and aux."""
     K = _pad_scaled(kt, c, N, n_max)
     M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
-    return held_voltages(s_, M, K, x_, periods)[:, :, :N]
+    rows = [s_.C]
+    for _ in range(periods - 1):
+        rows.append(rows[-1] @ M)
+    R = jnp.stack(rows)
+    return R, R
 
 
-_polish_volts_one = jax.jit(_held_one, static_argnums=(5, 6, 7))
-#: 40-odd inputs, a few thousand outputs per chunk: forward mode
-_polish_volts_one_jacobian = jax.jit(jax.jacfwd(_held_one), static_argnums=(5, 6, 7))
+def _rows_jacobian(kt, s_, y_, c, N: int, n_max: int, periods: int):
+    """``(R, dR/dkt)``: rows (periods, p, n) and their Jacobian (periods, p, n, N m p)."""
+    dR, R = jax.jacfwd(_rows_one, has_aux=True)(kt, s_, y_, c, N, n_max, periods)
+    return R, dR
+
+
+#: a few dozen inputs, periods x p x n outputs: forward mode
+_polish_rows_jacobian = jax.jit(_rows_jacobian, static_argnums=(4, 5, 6))
