@@ -686,7 +686,8 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
                                               settings.local_rounds)
             evaluations += ev
             _say(progress, f"local search: {ev} designs in {time.perf_counter() - tl:.0f} s"
-                 f", best actuators {a2} / sensors {s2}, N = {N2}, loss {l2:.4g}")
+                 f", best actuators {a2} / sensors {s2}, N = {N2}, search loss {l2:.4g} "
+                 "(the voltage limit a penalty; certification enforces it exactly)")
             if (a2, s2, N2) != (act, sen, Ni) and l2 < sl:
                 act, sen, Ni, sl = a2, s2, N2, l2
                 stage += " -> local search"
@@ -719,7 +720,8 @@ def _certify_candidates(problem, chosen, settings, progress):
         cd = problem.certify(cfg, Ki, routes=("given",))
         certified.append((cd, i, sl, stage))
         _say(progress, f"  {'certified' if cd.certified else 'not certified'}, loss "
-             f"{cd.loss:.4g} ({time.perf_counter() - tc:.0f} s)")
+             f"{cd.loss:.4g} (search loss {sl:.4g}; the limit exact, the penalty left out) "
+             f"({time.perf_counter() - tc:.0f} s)")
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
     if ok:
         # the winner again with every start of the gain solver (K = 0, the LMI gain, the
