@@ -183,7 +183,8 @@ class _DeferredSignals:
         if _SIGNALS["signum"] is None:
             _SIGNALS["signum"] = signum
             if self.progress:
-                print(("\n" if is_terminal(sys.stderr) else "") + "stopping after this step to write a consistent checkpoint (again "
+                print(("\n" if is_terminal(sys.stderr) else "")      # end a drawn bar
+                      + "stopping after this step to write a consistent checkpoint (again "
                       "to stop now, keeping the previous checkpoint)", file=sys.stderr,
                       flush=True)
             return
