@@ -344,7 +344,8 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
         base, patches=Patches(np.array([0.0125, 0.0625]), np.array([0.1375, 0.1875]),
                               0.025),
         control=dataclasses.replace(base.control, tau=0.00548, injection="parametric",
-                                    refine_steps=300, N=9, tip_reference=1.5e-9))
+                                    refine_steps=300, N=9, tip_reference=1.5e-9,
+                                    target_damping=np.array([0.06, 0.12, 0.35])))
     f = tmp_path / "best.toml"
     f.write_text(best_toml(best, given, base))
     labels = _labels(f.read_text())

@@ -123,7 +123,8 @@ def long_best(tmp_path):
     best = dataclasses.replace(
         base, patches=Patches((act - 0.5) * l, (sen - 0.5) * l, base.patches.length),
         control=dataclasses.replace(base.control, tau=0.00548, N=7, gain="optimal",
-                                    refine_steps=0, tip_reference=2.5e-11))
+                                    refine_steps=0, tip_reference=2.5e-11,
+                                    target_damping=np.array([0.061, 0.12, 0.35])))
     f = tmp_path / "best.toml"
     f.write_text(best_toml(best, given, base))
     return base, best, f
@@ -136,7 +137,9 @@ def test_best_toml_labels_say_where_each_value_came_from(long_best):
     assert set(labels.values()) <= {"optimized", "from the input config", "default"}
     for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
         assert labels[("patches", key)] == "optimized", key
-    for key in ("tau", "N", "gain", "refine_steps", "tip_reference"):
+    # searched, or changed by the optimizer (the poles carried to the new layout, the
+    # reference of its loss)
+    for key in ("tau", "N", "tip_reference", "target_damping"):
         assert labels[("control", key)] == "optimized", key
     # the grid is the input's (0.30 m / 0.025 m = 12 cells), not searched
     assert "layout_elements = 12" in text
@@ -144,20 +147,21 @@ def test_best_toml_labels_say_where_each_value_came_from(long_best):
     for key in (("beam", "length"), ("beam", "n_elements"), ("patches", "length")):
         assert labels[key] == "from the input config", key
     # not searched, not changed, not given
-    for key in (("control", "injection"), ("beam", "width"), ("piezo", "d15"),
+    for key in (("control", "injection"), ("control", "gain"), ("control", "refine_steps"),
+                ("control", "frequency_ratio"), ("beam", "width"), ("piezo", "d15"),
                 ("disturbance", "impulse"), ("actuators", "voltage_limit")):
         assert labels[key] == "default", key
 
 
 def test_best_toml_a_key_the_optimizer_changed_is_labelled_so(tmp_path):
     """A key outside the searched set whose value differs from the input's (here the
-    injection route) is "(optimized)", one the input gave and kept "(from the input
-    config)"."""
-    base = config_from_dict({"control": {"injection": "robust"}, "beam": {"width": 0.03}})
-    best = dataclasses.replace(base, control=dataclasses.replace(
-        base.control, injection="parametric"))
-    labels = _labels(best_toml(best, {("control", "injection"), ("beam", "width")}, base))
-    assert labels[("control", "injection")] == "optimized"
+    gain route: the input asked for the LMI gain, optimize certifies the optimal one) is
+    "(optimized)", even where the input gave it; one the input gave and kept "(from the
+    input config)"."""
+    base = config_from_dict({"control": {"gain": "lmi"}, "beam": {"width": 0.03}})
+    best = dataclasses.replace(base, control=dataclasses.replace(base.control, gain="optimal"))
+    labels = _labels(best_toml(best, {("control", "gain"), ("beam", "width")}, base))
+    assert labels[("control", "gain")] == "optimized"
     assert labels[("beam", "width")] == "from the input config"
 
 

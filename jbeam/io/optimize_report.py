@@ -217,17 +217,21 @@ def closing_lines(summary: dict) -> list[str]:
     return lines
 
 
-#: keys ``jbeam optimize`` sets: its search variables (the patch centres and the cells they
-#: are, tau, N) and what it builds the certified design with (the injection poles carried
-#: to the new layout, the designed modes of its design space, the optimal-gain route with
-#: no LQ refinement, the tip-energy reference of its loss). Any other key is labelled
-#: "(optimized)" only where its value differs from the input design's (``base``).
+#: keys ``jbeam optimize`` searches: the patch centres and the cells they are, tau, N.
+#: Any other key is labelled "(optimized)" where jbeam optimize wrote a value that differs
+#: from the input design's (``base``): the injection poles carried to the new layout, the
+#: designed modes of its design space, the optimal-gain route with no LQ refinement, the
+#: tip-energy reference of its loss - and only then.
 OPTIMIZED_KEYS = frozenset({
     ("patches", "actuator_centres"), ("patches", "sensor_centres"),
     ("patches", "actuators"), ("patches", "sensors"),
-    ("control", "tau"), ("control", "N"), ("control", "target_damping"),
-    ("control", "frequency_ratio"), ("control", "gain"), ("control", "refine_steps"),
-    ("control", "tip_reference"), ("control", "designed_modes")})
+    ("control", "tau"), ("control", "N")})
+
+#: keys jbeam optimize always writes itself (labelled "(optimized)" when no ``base`` is
+#: given to compare with)
+_WRITTEN_KEYS = frozenset({
+    ("control", "target_damping"), ("control", "frequency_ratio"), ("control", "gain"),
+    ("control", "refine_steps"), ("control", "tip_reference"), ("control", "designed_modes")})
 
 #: what the layout grid ``[patches].layout_elements`` (= beam length / patch length) comes
 #: from: jbeam optimize moves patches between its cells, never changes the grid
@@ -239,9 +243,9 @@ OPTIMIZED, FROM_INPUT, DEFAULT = "optimized", "from the input config", "default"
 
 def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> str:
     """``best.toml``: :func:`~jbeam.config.show_config` of the certified design, every
-    key labelled "(optimized)" (:data:`OPTIMIZED_KEYS`, or a value that differs from the
-    input design ``base``'s), "(from the input config)" (a key ``given`` - ``(section,
-    key)`` pairs of the input file - set) or "(default)". ``layout_elements`` follows the
+    key labelled "(optimized)" (a searched key, :data:`OPTIMIZED_KEYS`, or a value that
+    differs from the input design ``base``'s), "(from the input config)" (a key ``given``
+    - ``(section, key)`` pairs of the input file - set) or "(default)". ``layout_elements`` follows the
     beam and patch lengths it is made of. Every float is written to the last bit (the file
     rebuilds the design bit for bit); one whose shortest form is a short decimal plus
     round-off (``0.08750000000000001``) gets its rounded value in the comment."""
@@ -260,7 +264,8 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
                 changed = False
             else:
                 changed = k in OPTIMIZED_KEYS or (
-                    was is not None and was.get(section, {}).get(key, value) != value)
+                    k in _WRITTEN_KEYS if was is None
+                    else was.get(section, {}).get(key, value) != value)
             if changed:
                 sources[k] = OPTIMIZED
             elif k in given or (k == _GRID_KEYS[0] and any(g in given for g in _GRID_KEYS)):
@@ -269,11 +274,11 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
         sources.setdefault(k, FROM_INPUT)
     head = ("# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds "
             "it.\n# (optimized) = set by jbeam optimize: a searched variable (patch "
-            "centres and cells, tau, N)\n# or what the certified design is built with "
-            "(injection poles, designed modes, gain route,\n# refine_steps, tip_reference);"
-            " (from the input config) = as your --config file gave it;\n# (default) = "
-            "jbeam's default. Numbers are exact to the last bit; \"(= ...)\" is the rounded "
-            "value.\n")
+            "centres and cells, tau, N),\n# or a value it changed to build the certified "
+            "design (injection poles, designed modes,\n# gain route, refine_steps, "
+            "tip_reference); (from the input config) = as your --config\n# file gave it; "
+            "(default) = jbeam's default. Numbers are exact to the last bit;\n# \"(= ...)\" "
+            "is the rounded value.\n")
     text = show_config(config, exact=True, sources=sources)
     return head + "\n".join(_readable(line) for line in text.split("\n"))
 
