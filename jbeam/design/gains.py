@@ -51,6 +51,13 @@ __all__ = ["gain_scale", "padded_stages", "solve_gains", "solve_gain", "solve_ga
 PENALTY_STAGES = (0.01, 1.0, 100.0)
 #: L-BFGS iterations per stage
 LBFGS_ITERATIONS = 60
+#: the polish constrains the held voltages of at least this fraction of the limit
+POLISH_LEVEL = 0.8
+POLISH_SCREENED_LEVEL = 0.8
+#: SLSQP in coordinates that whiten the cost's Hessian at each round's start
+POLISH_PRECONDITION = True
+#: ... at or within this many arrival phases of a local maximum over the phase
+POLISH_REACH = 1
 #: L-BFGS memory (curvature pairs)
 LBFGS_MEMORY = 8
 #: trial steps of the parallel backtracking line search
@@ -336,7 +343,9 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         # entry at 0.8 V); with ``screen``, only the arrival phases at or next to a local
         # maximum over the phase (the SLSQP subproblem's time grows with the rows; the
         # last round takes every row near the limit)
-        keys = _near_limit(u0, 0.8 * V, screen=screen and r < rounds - 1)
+        scr = screen and r < rounds - 1
+        keys = _near_limit(u0, (POLISH_SCREENED_LEVEL if scr else POLISH_LEVEL) * V,
+                           screen=scr, reach=POLISH_REACH)
         active = np.union1d(active, keys)
         if active.size == 0:
             i = int(np.argmax(np.abs(u0)))
@@ -352,13 +361,19 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         def jac(z, rows=rows, sign=sign):
             return -sign[:, None] * rows.jacobian(z, cj, N, n_max, periods)
 
-        cons = [{"type": "ineq", "fun": fun, "jac": jac}]
+        T = _preconditioner(f, x) if POLISH_PRECONDITION else np.eye(x.size)
+
+        def fy(y, T=T):
+            v, gr = f(T @ y)
+            return float(v), T.T @ np.asarray(gr, float)
+
+        cons = [{"type": "ineq", "fun": lambda y, T=T: fun(T @ y),
+                 "jac": lambda y, T=T: jac(T @ y) @ T}]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = minimize(lambda z: tuple(np.asarray(v, float) for v in f(z)), x, jac=True,
-                           method="SLSQP", constraints=cons,
-                           options={"maxiter": maxiter, "ftol": 1e-10})
-        x = res.x
+            res = minimize(fy, np.linalg.solve(T, x), jac=True, method="SLSQP",
+                           constraints=cons, options={"maxiter": maxiter, "ftol": 1e-10})
+        x = T @ res.x
         Kx = x.reshape(N * m, p) * c[None, :]
         feasible = feasible_at(Kx)
         val = float(f(x)[0])
@@ -384,10 +399,34 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                                                   "polish_rounds": log}
 
 
-def _near_limit(u, level, *, screen: bool = False):
+def _preconditioner(f, x, *, rel: float = 1e-5):
+    """T with ``T^T H T ~ I``, H the Hessian of ``f`` (value and gradient) at ``x`` by
+    forward differences of the gradient (no compilation; |eigenvalues|, clipped at
+    1e-10 of the largest): SLSQP's quasi-Newton matrix starts at the identity, so in
+    ``x = T y`` its first steps are Newton steps rather than gradient steps."""
+    x = np.asarray(x, dtype=float)
+    g0 = np.asarray(f(x)[1], dtype=float)
+    h = rel * (1.0 + np.abs(x))
+    H = np.empty((x.size, x.size))
+    for j in range(x.size):
+        e = np.zeros_like(x)
+        e[j] = h[j]
+        H[:, j] = (np.asarray(f(x + e)[1], dtype=float) - g0) / h[j]
+    H = 0.5 * (H + H.T)
+    if not np.all(np.isfinite(H)):
+        return np.eye(x.size)
+    lam, Q = np.linalg.eigh(H)
+    lam = np.abs(lam)
+    if not lam.max() > 0:
+        return np.eye(x.size)
+    lam = np.maximum(lam, 1e-10 * lam.max())
+    return Q / np.sqrt(lam)[None, :]
+
+
+def _near_limit(u, level, *, screen: bool = False, reach: int = 1):
     """Keys ``2 row + (u < 0)`` of the held voltages ``u`` (models, periods, phases, N, m)
-    with ``|u| >= level``; with ``screen`` only those at or next to a local maximum of
-    ``|u|`` over the arrival phase (same sign, axis 2)."""
+    with ``|u| >= level``; with ``screen`` only those at or within ``reach`` phases of a
+    local maximum of ``|u|`` over the arrival phase (same sign, axis 2)."""
     u = np.asarray(u, dtype=float)
     a = np.abs(u)
     near = a >= level
@@ -399,8 +438,9 @@ def _near_limit(u, level, *, screen: bool = False):
             hi = np.concatenate([w[:, :, 1:], np.full_like(w[:, :, :1], -np.inf)], axis=2)
             peak = (w >= lo) & (w >= hi) & np.isfinite(w)
             nb = peak.copy()
-            nb[:, :, 1:] |= peak[:, :, :-1]
-            nb[:, :, :-1] |= peak[:, :, 1:]
+            for d in range(1, int(reach) + 1):
+                nb[:, :, d:] |= peak[:, :, :-d]
+                nb[:, :, :-d] |= peak[:, :, d:]
             keep |= nb & np.isfinite(w)
         near &= keep
     idx = np.flatnonzero(near.ravel())
