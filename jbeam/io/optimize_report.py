@@ -256,6 +256,11 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
         given.add(("faces", "shear_modulus"))
     now = config_to_dict(config)
     was = config_to_dict(base) if base is not None else None
+    if was is not None:
+        # a derived default (None: "1 per mode") compares as the values it stands for
+        for cfg, d in ((config, now), (base, was)):
+            d["control"]["frequency_ratio"] = np.asarray(cfg.frequency_ratio,
+                                                         dtype=float).tolist()
     sources = {}
     for section, keys in now.items():
         for key, value in keys.items():

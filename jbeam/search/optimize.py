@@ -800,9 +800,11 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         K = jnp.asarray(K)
         origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
         if layouts:
-            brute = {"kind": "random", "note": f"{len(layouts)} layouts: more than "
-                     f"exhaustive_max = {settings.exhaustive_max}; the starts are random "
-                     "(random search with the optimizer's budget)"}
+            brute = {"kind": "random", "note": (
+                f"{len(layouts)} layouts: more than exhaustive_max = "
+                f"{settings.exhaustive_max}" if settings.exhaustive_max else
+                f"off (--no-exhaustive; {len(layouts)} layouts)")
+                + "; the starts are random (random search with the optimizer's budget)"}
     S = int(np.shape(N)[0])
     with optax_promotion():
         opt_state = opt.init(params)
