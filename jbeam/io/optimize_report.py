@@ -245,10 +245,11 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
     """``best.toml``: :func:`~jbeam.config.show_config` of the certified design, every
     key labelled "(optimized)" (a searched key, :data:`OPTIMIZED_KEYS`, or a value that
     differs from the input design ``base``'s), "(from the input config)" (a key ``given``
-    - ``(section, key)`` pairs of the input file - set) or "(default)". ``layout_elements`` follows the
-    beam and patch lengths it is made of. Every float is written to the last bit (the file
-    rebuilds the design bit for bit); one whose shortest form is a short decimal plus
-    round-off (``0.08750000000000001``) gets its rounded value in the comment."""
+    - ``(section, key)`` pairs of the input file - set) or "(default)";
+    ``layout_elements`` follows the beam and patch lengths it is made of. Every float is
+    written to the last bit (the file rebuilds the design bit for bit); one whose shortest
+    form is a short decimal plus round-off (``0.08750000000000001``) gets its rounded
+    value in the comment."""
     from jbeam.config import config_to_dict
 
     given = set(given)
