@@ -210,7 +210,7 @@ def _summary(search_loss, certified, own_open_loop):
 def test_closing_lines_explain_search_against_certified_loss():
     text = "\n".join(closing_lines(_summary(0.3194, 0.3391, 1.002)))
     assert "cost 0.3391" in text
-    assert "this design's own open loop = 1.002" in text
+    assert "this design's own open loop = 1.002 on that scale (its patches moved" in text
     assert "open loop = 1;" not in text and "open loop = 1)" not in text
     why = next(ln for ln in text.splitlines() if "the search ranked" in ln)
     assert "0.3194" in why and "0.3391" in why
@@ -220,7 +220,7 @@ def test_closing_lines_explain_search_against_certified_loss():
     # the other way round, the other reason
     text = "\n".join(closing_lines(_summary(0.36, 0.34, 1.0)))
     assert "leaving the penalty out saves more" in text
-    assert "own open loop = 1)" in text
+    assert "own open loop = 1 on that scale)" in text
 
 
 def test_design_loss_line_says_what_its_one_is():
@@ -228,3 +228,6 @@ def test_design_loss_line_says_what_its_one_is():
         "open loop = 1: the scale is this design's own")
     s = _open_loop_scale({"reduced": {"open_loop": 1.0021}})
     assert s.startswith("open loop = 1.002:") and "[control].tip_reference" in s
+    # close to 1 is not 1: the number is printed, with what it is measured against
+    s = _open_loop_scale({"reduced": {"open_loop": 0.9995}})
+    assert s.startswith("open loop = 0.9995:") and "[control].tip_reference" in s

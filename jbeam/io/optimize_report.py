@@ -134,9 +134,9 @@ def _loss_scale(summary: dict, cert: dict) -> str:
     J = (summary.get("weights") or {}).get("tip_reference")
     text = f"1 = {src}" + (f", J_ref = {J:.4g} m^2 s" if J is not None else "")
     if own is not None:
-        text += (f"; this design's own open loop = {own:.4g} on that scale (its patches "
-                 "sit elsewhere, so its open-loop tip energy is not the input's)"
-                 if abs(own - 1.0) > 5e-4 else f"; this design's own open loop = {own:.4g}")
+        text += f"; this design's own open loop = {own:.4g} on that scale"
+        if abs(own - 1.0) > 1e-9 and "tip_reference" not in src:
+            text += " (its patches moved, and with them its open-loop tip energy)"
     return text
 
 

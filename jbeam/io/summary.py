@@ -122,8 +122,10 @@ def _open_loop_scale(cert: dict) -> str:
     ``jbeam optimize``'s best.toml sets it to the input design's - then this design's
     own open loop is not 1)."""
     own = (cert.get("reduced") or {}).get("open_loop")
-    if own is None or abs(own - 1.0) <= 5e-4:
-        return "open loop = 1: the scale is this design's own open-loop tip energy"
+    if own is None:
+        return "open loop = 1"
+    if abs(own - 1.0) <= 1e-9:
+        return f"open loop = {own:.4g}: the scale is this design's own open-loop tip energy"
     return (f"open loop = {own:.4g}: the scale is [control].tip_reference, not this "
             "design's own open-loop tip energy")
 
