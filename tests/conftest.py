@@ -26,6 +26,14 @@ os.environ["JBEAM_CACHE_DIR"] = _CACHE_DIR                 # the CLI's own cache
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR       # plain subprocesses
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ.pop("JBEAM_NO_CACHE", None)
+# XLA's backend optimisation level 0 for the tests (and their subprocesses): the suite is
+# compile-bound (~30 whole-pipeline compilations), and level 0 cuts the CPU time of a
+# compile-heavy sample by 32 % (130 -> 88 s user; tests/test_optimize, test_arrival,
+# test_simulate, test_beam gradient and frequency checks). It changes how fast the
+# compiled code runs, not what it computes; benchmarks/ and the CLI keep XLA's default.
+_flags = os.environ.get("XLA_FLAGS", "")
+if "xla_backend_optimization_level" not in _flags:
+    os.environ["XLA_FLAGS"] = (_flags + " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 

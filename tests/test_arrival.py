@@ -179,8 +179,6 @@ def test_gradient_of_the_phase_averaged_cost_matches_finite_differences(model):
     tau on a 1e-8 s scale (the phase of their ratio turns 2^14 times faster), so a central
     difference of that step measures the wiggle, not the slope (here 0.9 % off; AD agrees
     with a 1e-9 s step). The cost terms, which this test is about, are smooth."""
-    from jax.test_util import check_grads
-
     from jbeam.control.discretise import modal_sampled_systems
     from jbeam.design.objective import closed_loop_loss
 
@@ -189,15 +187,25 @@ def test_gradient_of_the_phase_averaged_cost_matches_finite_differences(model):
     scale = jnp.asarray(np.abs(K).max())
     r = ss.omega.shape[0]
 
-    @jax.jit                          # one compilation, not op-by-op for every difference
-    def f(kt, tau):
-        sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    def f(kt, tau_ms):
+        sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau_ms * 1e-3, N)
         return closed_loop_loss(ss, sy, kt * scale, w)[0]
 
-    check_grads(lambda kt: f(kt, jnp.asarray(TAU)), (jnp.asarray(K) / scale,), order=1,
-                modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-5)
-    check_grads(lambda t: f(jnp.asarray(K) / scale, t * 1e-3), (jnp.asarray(TAU * 1e3),),
-                order=1, modes=("rev",), eps=1e-5, atol=1e-6, rtol=1e-5)
+    # one compilation serves the value, both gradients and every difference
+    vg = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
+    at = lambda kt, t: float(vg(kt, jnp.asarray(t, jnp.float64))[0])
+    kt0, t0 = jnp.asarray(K) / scale, TAU * 1e3
+    _, (g_k, g_t) = vg(kt0, jnp.asarray(t0, jnp.float64))
+    rng = np.random.default_rng(3)
+    for _ in range(3):                      # d/dK along random directions (scaled gain)
+        d = jnp.asarray(rng.standard_normal(kt0.shape))
+        h = 1e-6
+        fd = (at(kt0 + h * d, t0) - at(kt0 - h * d, t0)) / (2 * h)
+        np.testing.assert_allclose(float(jnp.sum(g_k * d)), fd, rtol=1e-5, atol=1e-6)
+    h = 1e-5                                # d/dtau [1/ms]
+    fd = (at(kt0, t0 + h) - at(kt0, t0 - h)) / (2 * h)
+    assert abs(fd) > 1e-3
+    np.testing.assert_allclose(float(g_t), fd, rtol=1e-5, atol=1e-6)
 
 
 def test_paper_config_keeps_the_papers_synchronised_setting():

@@ -11,7 +11,7 @@ from scipy.optimize import brentq
 
 from jbeam.config import Patches, paper_config
 from jbeam.errors import NearDegenerateModesError
-from jbeam.model.assembly import assemble, tip_dof
+from jbeam.model.assembly import assemble, dof_kinds, tip_dof
 from jbeam.model.element import shear_strain_operator
 from jbeam.model.laminate import sandwich_laminate
 from jbeam.model.modal import check_mode_separation, generalised_eigh, modal_model
@@ -96,8 +96,12 @@ def test_frequencies_against_exact_timoshenko(slenderness):
     errors = []
     for n_el in (4, 8, 16, 32):
         cfg = _config(uniform_beam(length=L, n_elements=n_el))
-        modal = modal_model(assemble(cfg), 3, method="dense")   # the element, not the solver
-        w = np.asarray(modal.omega)
+        asm = assemble(cfg)              # the element under test; SciPy's eigh, not jbeam's
+        K, M = np.asarray(asm.K), np.asarray(asm.M)
+        lam, Phi = sl.eigh(K, M)
+        is_u = dof_kinds(n_el) == "u"    # the three lowest bending (not axial) modes
+        bending = np.einsum("ik,ik->k", Phi[~is_u], (M @ Phi)[~is_u]) > 0.5
+        w = np.sqrt(lam[bending][:3])
         if n_el == 4:
             exact = _timoshenko_cantilever_frequencies(D, A55, rhoA, rhoI, L, 3, 1.3 * w[2])
         errors.append(np.abs(w - exact) / exact)

@@ -202,41 +202,40 @@ def test_precomputed_loss_equals_the_loss_before_the_hoist(timing):
 def test_precomputed_loss_gradient_matches_finite_differences():
     """The hoisted loss's gradient in K (the L-BFGS's) and in tau with the precomputed
     terms built inside the differentiated function (the design gradient flows through
-    them) match central differences along random directions."""
+    them) match central differences along random directions. The precomputed terms do
+    not depend on K, so the K-gradient is the L-BFGS's whether they are built inside or
+    passed in; one compiled function serves both gradients and every difference."""
     from jbeam.control.discretise import modal_sampled_systems
     from jbeam.design.objective import closed_loop_loss, loss_precompute
 
-    ss, sy, w, centres, lp, N, n_max, c = _loop_models("any", 5)
+    ss, _, w, centres, lp, N, n_max, c = _loop_models("any", 5)
     m, p = ss.B.shape[1], ss.C.shape[0]
     rng = np.random.default_rng(9)
     lim = (np.arange(n_max * m) < N * m)[:, None]
     Kt = rng.uniform(-0.5, 0.5, (n_max * m, p)) * lim
-    pre = loss_precompute(ss, sy, w, centres, lp, jnp.asarray(N))
-    vg = jax.jit(jax.value_and_grad(lambda kt: closed_loop_loss(
-        ss, sy, kt * c, w, centres, lp, jnp.asarray(N), pre=pre)[0]))   # one compilation
-    f = lambda kt: vg(kt)[0]
+    r = ss.omega.shape[0]
+
+    def loss(kt, tau):
+        s_ = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, jnp.asarray(N),
+                                   n_max=n_max)
+        pr = loss_precompute(ss, s_, w, centres, lp, jnp.asarray(N))
+        return closed_loop_loss(ss, s_, kt * c, w, centres, lp, jnp.asarray(N), pre=pr)[0]
+
+    vg = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))          # one compilation
+    tau = 0.004
+    f = lambda kt, t=tau: float(vg(jnp.asarray(kt), jnp.asarray(t, jnp.float64))[0])
     assert np.isfinite(f(Kt)) and f(Kt) < 1e3
-    g = np.asarray(vg(Kt)[1])
+    _, (g, g_tau) = vg(jnp.asarray(Kt), jnp.asarray(tau, jnp.float64))
+    g = np.asarray(g)
     for _ in range(3):
         d = rng.standard_normal(Kt.shape) * lim
         h = 1e-6
         fd = (f(Kt + h * d) - f(Kt - h * d)) / (2 * h)
         np.testing.assert_allclose(np.sum(g * d), fd, rtol=1e-5)
 
-    r = ss.omega.shape[0]
-    K = jnp.asarray(Kt * c)
-
-    def of_tau(tau):
-        s_ = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, jnp.asarray(N),
-                                   n_max=n_max)
-        pr = loss_precompute(ss, s_, w, centres, lp, jnp.asarray(N))
-        return closed_loop_loss(ss, s_, K, w, centres, lp, jnp.asarray(N), pre=pr)[0]
-
     # the barrier's curvature in tau is large (rho near rho_max): Richardson-extrapolated
     # central differences
-    vg_tau = jax.jit(jax.value_and_grad(of_tau))     # one compilation, not op by op
-    at = lambda t: vg_tau(jnp.asarray(t, jnp.float64))[0]
-    tau, h = 0.004, 4e-9
-    d = [(at(tau + a) - at(tau - a)) / (2 * a) for a in (h, h / 2)]
+    h = 4e-9
+    d = [(f(Kt, tau + a) - f(Kt, tau - a)) / (2 * a) for a in (h, h / 2)]
     fd = (4 * d[1] - d[0]) / 3
-    np.testing.assert_allclose(vg_tau(jnp.asarray(tau, jnp.float64))[1], fd, rtol=1e-5)
+    np.testing.assert_allclose(float(g_tau), fd, rtol=1e-5)
