@@ -77,15 +77,18 @@ def test_phase_peaks_stopped_by_the_gauge_equal_the_long_scan(n, rho, seed):
     np.testing.assert_allclose(ours, ref, rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("n, rho, seed", [(6, 0.99, 4), (20, 0.97, 5)])
-def test_tail_gauge_bounds_every_later_output(n, rho, seed):
+@pytest.mark.parametrize("n, rho, seed, spread", [(6, 0.99, 4, 0), (20, 0.97, 5, 0),
+                                                  (12, 0.98, 6, 5)])
+def test_tail_gauge_bounds_every_later_output(n, rho, seed, spread):
     """|kc_r M^j x| <= g_r sqrt(x^T P x) for every j of a long NumPy run and random x,
-    and x^T P x never increases."""
+    and x^T P x never increases - also for a loop whose states are scaled over
+    ``2 spread`` decades (||M|| ~ 1e10: a large gain's loop, balanced inside)."""
     rng = np.random.default_rng(seed)
-    M = _stable(n, rho, seed=seed)
+    d = np.logspace(-spread, spread, n)
+    M = d[:, None] * _stable(n, rho, seed=seed) / d[None, :]
     KC = rng.standard_normal((5, n))
     P, g = _tail_gauge(M, KC)
-    np.testing.assert_allclose(P - M.T @ P @ M, np.eye(n), atol=1e-8 * np.abs(P).max())
+    assert np.linalg.eigvalsh(P - M.T @ P @ M).min() > 0
     for x in rng.standard_normal((20, n)):
         e0 = np.sqrt(x @ P @ x)
         prev = e0
@@ -222,3 +225,20 @@ def test_polish_returns_an_unstable_start_unpolished():
     K_out, info = gains.polish_gain(ss, tau, N, w, K)
     assert info["polished"] is False and "unstable" in info["polish"]
     np.testing.assert_array_equal(K_out, K)
+
+
+def test_preconditioner_whitens_the_hessian_of_a_quadratic():
+    """T^T A T = I for f = x^T A x / 2 + b^T x (A SPD, condition 1e8, written here; the
+    forward differences' round-off, ~1e-7 of the largest eigenvalue, is 1e-4 of the
+    smallest), and an indefinite A is whitened by |eigenvalues|."""
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.standard_normal((12, 12)))
+    lam = np.logspace(-4, 4, 12)
+    A = (Q * lam) @ Q.T
+    b = rng.standard_normal(12)
+    f = lambda x: (0.5 * x @ A @ x + b @ x, A @ x + b)
+    T = gains._preconditioner(f, rng.standard_normal(12))
+    np.testing.assert_allclose(T.T @ A @ T, np.eye(12), atol=1e-4)
+    A2 = (Q * (lam * np.where(np.arange(12) % 2, -1.0, 1.0))) @ Q.T
+    T2 = gains._preconditioner(lambda x: (0.5 * x @ A2 @ x, A2 @ x), np.zeros(12))
+    np.testing.assert_allclose(T2.T @ ((Q * lam) @ Q.T) @ T2, np.eye(12), atol=1e-4)

@@ -30,7 +30,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from functools import partial
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
@@ -283,28 +285,38 @@ def lyapunov_certificate(M, W, X, *, pre: float = 0.0, margin: float = 1e-6
 def _tail_gauge(M, KC):
     """``(P, g)`` for the tail bound of :func:`phase_peaks`, or None.
 
-    ``P = dlyap(M, I)`` (``P = M^T P M + I``); where NumPy's eigenvalues confirm
-    ``P > 0`` and ``P - M^T P M > 0`` for the computed P, ``x^T P x`` does not increase
-    along ``x_{k+1} = M x_k``, so every later output ``|kc_r M^j x|`` is at most
-    ``g_r sqrt(x^T P x)`` with ``g_r = sqrt(kc_r P^-1 kc_r^T)`` (Cauchy-Schwarz in the
-    P-norm). None where the check fails (then only the tol test stops the scan)."""
+    In the coordinates that balance M (``x_s = s * x``, ``M_s = S M S^-1``, as
+    :func:`lyapunov_certificate`; a loop with a large gain has ``||M|| ~ 1e3 - 1e6``
+    unbalanced, and the check below failed there), ``P_s = dlyap(M_s, I)``
+    (``P_s = M_s^T P_s M_s + I``); where NumPy's eigenvalues confirm ``P_s > 0`` and
+    ``P_s - M_s^T P_s M_s > 0`` for the computed ``P_s``, ``x^T P x`` with
+    ``P = S P_s S`` does not increase along ``x_{k+1} = M x_k``, so every later output
+    ``|kc_r M^j x|`` is at most ``g_r sqrt(x^T P x)`` with ``g_r = sqrt(kc_r P^-1 kc_r^T)``
+    (Cauchy-Schwarz in the P-norm). None where the check fails (then only the tol test
+    stops the scan)."""
+    from jbeam.control.discretise import equilibrate
+
     n = M.shape[0]
     if not np.all(np.isfinite(M)) or not spectral_radius(M) < 1:
         return None
     try:
-        P = _dlyap(M, np.eye(n))
-        lp = np.linalg.eigvalsh(P)
-        D = P - M.T @ P @ M
+        s, Ms, _, _ = equilibrate(M)
+        s, Ms = np.asarray(s, dtype=float), np.asarray(Ms, dtype=float)
+        Ps = _dlyap(Ms, np.eye(n))
+        lp = np.linalg.eigvalsh(Ps)
+        D = Ps - Ms.T @ Ps @ Ms
         ld = np.linalg.eigvalsh(0.5 * (D + D.T))
-        # the check's own round-off is ~1e-15 ||P|| ||M||^2: demand a margin above it
+        # the check's own round-off is ~1e-15 ||P_s|| ||M_s||^2: demand a margin above it
         if not (np.all(np.isfinite(lp)) and lp.min() > 0
-                and ld.min() > 1e-12 * lp.max() * max(1.0, np.linalg.norm(M, 2)) ** 2):
+                and ld.min() > 1e-12 * lp.max() * max(1.0, np.linalg.norm(Ms, 2)) ** 2):
             return None
-        L = np.linalg.cholesky(P)
-        g = np.sqrt(np.sum(sl.solve_triangular(L, KC.T, lower=True) ** 2, axis=0))
+        L = np.linalg.cholesky(Ps)
+        g = np.sqrt(np.sum(sl.solve_triangular(L, (KC / s[None, :]).T, lower=True) ** 2,
+                           axis=0))
     except (np.linalg.LinAlgError, ValueError):
         return None
-    return (P, g) if np.all(np.isfinite(g)) else None
+    P = s[:, None] * Ps * s[None, :]
+    return (P, g) if np.all(np.isfinite(g)) and np.all(np.isfinite(P)) else None
 
 
 def phase_peaks(M, KC_blocks, starts, *, max_periods: int = 200_000, tol: float = 1e-9,
@@ -401,6 +413,28 @@ class LoopCheck:
     status: str
 
 
+@partial(jax.jit, static_argnames=("N", "phases"))
+def _loop_arrays(ss: StateSpace, tau, K, weights: LossWeights, *, N: int, phases: int):
+    """The JAX side of :func:`check_loop` in one compiled call per model size, N and
+    phases (op by op it was ~100 small compilations per model size, 6 - 8 s of a
+    0.30 m beam's certification at load ~7): the unpadded tau-rate systems, the tap
+    state, the open-loop tip Gramian (of ``C_tip / sqrt(J_ref)``), the arrival
+    covariance, the start states and phases of the voltage scan, and the per-period
+    cost matrices of gain ``K`` (N m, p)."""
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    x_d = tap_state(ss.omega, ss.zeta, ss.E, weights.r0, weights.tap_duration)
+    q = ss.C_tip[0] / jnp.sqrt(weights.tip_reference)
+    out = {"Phi_tau": sy.Phi_tau, "Gamma_N": sy.Gamma_N, "x_d": x_d,
+           "W_o": open_loop_gramian(ss.omega, ss.zeta, q)}
+    if weights.timing != "sample":
+        out["Xbar"] = arrival_covariance(ss.omega, ss.zeta, x_d, tau)
+        out["starts"] = tap_starts(ss, tau, dataclasses.replace(weights, phases=phases))
+        out["thetas"] = phase_grid(phases, tau)
+    out["W_tip"], out["W_u"] = period_cost(ss, sy, K, weights)
+    return out
+
+
 def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
                phases: int = PHASES_CERTIFY) -> LoopCheck:
     """Stability, cost (with its certificate) and worst-phase peak voltage of gain K on
@@ -413,28 +447,26 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
     K = np.asarray(K, dtype=float)
     r = ss.omega.shape[0]
     m, p = ss.B.shape[1], ss.C.shape[0]
-    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
-    M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ np.asarray(ss.C)
+    a = {k: np.asarray(v) for k, v in _loop_arrays(
+        ss, jnp.asarray(tau, jnp.float64), jnp.asarray(K), weights, N=int(N),
+        phases=int(phases)).items()}
+    M = a["Phi_tau"] + a["Gamma_N"] @ K @ np.asarray(ss.C)
     rho = spectral_radius(M)
     J = float(weights.tip_reference)
     V = float(weights.voltage_limit)
-    x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
-    q = np.asarray(ss.C_tip)[0] / np.sqrt(J)
-    W_o = np.asarray(open_loop_gramian(ss.omega, ss.zeta, jnp.asarray(q)))
-    x_np = np.asarray(x_d)
+    W_o, x_np = a["W_o"], a["x_d"]
     open_loop = float(x_np @ W_o @ x_np)
     if weights.timing == "sample":
         X, pre, starts, thetas = np.outer(x_np, x_np), 0.0, x_np[None, :], np.zeros(1)
     else:
-        X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, tau))
+        X = a["Xbar"]
         pre = open_loop - _psd_trace(W_o, X)      # both PSD: no cancellation
-        starts = np.asarray(tap_starts(ss, tau, dataclasses.replace(weights, phases=phases)))
-        thetas = np.asarray(phase_grid(phases, tau))
+        starts, thetas = a["starts"], a["thetas"]
     if not rho < 1:
         return LoopCheck(states=2 * r, rho=rho, quadratic=float("inf"), quadratic_bound=None,
                          open_loop=open_loop, peak_voltage=[float("inf")] * m,
                          worst_phase=0.0, status="unstable")
-    W_tip, W_u = (np.asarray(a) for a in period_cost(ss, sy, jnp.asarray(K), weights))
+    W_tip, W_u = a["W_tip"], a["W_u"]
     W = W_tip / J + float(weights.effort_weight) * W_u / (V**2 * float(weights.effort_time))
     bound, exact, status = lyapunov_certificate(M, W, X, pre=pre)
     peaks = phase_peaks(M, K.reshape(N, m, p) @ np.asarray(ss.C), starts)
@@ -447,8 +479,11 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
 def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
                  weights: LossWeights, *, centres=None, patch_length=None,
                  design: PofDesign | None = None, n_max: int | None = None,
-                 phases: int = PHASES_CERTIFY) -> Certificate:
-    """The :class:`Certificate` of gain ``K`` on ``ss`` and on the full-order ``full``."""
+                 phases: int = PHASES_CERTIFY, checks=None) -> Certificate:
+    """The :class:`Certificate` of gain ``K`` on ``ss`` and on the full-order ``full``.
+
+    ``checks``: optional ``(reduced, full_order)`` :class:`LoopCheck` of this very gain
+    by :func:`check_loop` at ``phases`` (either may be None: computed here)."""
     K = np.asarray(K, dtype=float)
     loss, aux = gain_loss(ss, K, tau, N, weights, centres, patch_length, n_max=n_max)
     terms = {k: float(v) for k, v in aux.items()}
@@ -480,11 +515,13 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
             reasons.append(f"Lyapunov bound {c.quadratic_bound:.6g} below the exact cost "
                            f"{c.quadratic:.6g} on the {model}")
 
-    red = check_loop(ss, tau, N, K, weights, phases=phases)
+    red, fo = checks if checks is not None else (None, None)
+    red = red if red is not None else check_loop(ss, tau, N, K, weights, phases=phases)
     gate(red, f"{red.states // 2}-mode model")
-    fo = None
-    if full is not None:
-        fo = check_loop(full, tau, N, K, weights, phases=phases)
+    if full is None:
+        fo = None
+    else:
+        fo = fo if fo is not None else check_loop(full, tau, N, K, weights, phases=phases)
         # full order: stability, worst-phase voltage and the exact cost (covariance
         # doubling) are gated; its Lyapunov bound is reported (on 48 states with
         # overdamped fast modes it is valid but loose: round-off forces a large eps)
@@ -549,6 +586,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     if designed is None and getattr(config.control, "designed_modes", None) is not None:
         designed = [i - 1 for i in config.control.designed_modes]
     refine_steps = config.control.refine_steps if refine_steps is None else refine_steps
+    checks = None
     centres = jnp.concatenate([jnp.atleast_1d(config.patches.actuator_centres),
                                jnp.atleast_1d(config.patches.sensor_centres)])
     lp = config.patches.length
@@ -584,6 +622,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             Kc, info = solve_gain(ss, tau, N, weights, K0, centres=centres, patch_length=lp,
                                   n_max=n_max, full=full)
             chk = check_loop(ss, tau, N, Kc, weights)
+            fchk = None
             feasible = chk.rho < 1 and max(chk.peak_voltage) <= float(weights.voltage_limit)
             if full is not None and feasible:
                 fchk = check_loop(full, tau, N, Kc, weights)
@@ -593,8 +632,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                             "peak_voltage_V": max(chk.peak_voltage), **info}
             rank = (not feasible, chk.quadratic)
             if best is None or rank < best[0]:
-                best = (rank, Kc, name)
+                best = (rank, Kc, name, (chk, fchk))
         K, gain = best[1], f"optimal (from {best[2]})"
+        checks = best[3]
     elif refine_steps > 0:
         from jbeam.design.references import lq_optimal_gain
 
@@ -619,8 +659,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             ref_loss = float(gain_loss(ss, K, tau, N, weights, centres, lp, n_max=n_max)[0])
             if not ref_loss < lmi_loss:
                 K, gain = design.K, "lmi"
+    # the winning start's checks (the same function, gain and phases) are not repeated
     cert = certify_gain(ss, full, tau, N, K, weights, centres=centres, patch_length=lp,
-                        design=design, n_max=n_max)
+                        design=design, n_max=n_max, checks=checks)
     cert = with_family(cert, config, K, weights, full_order=full is not None)
     if gain != "lmi" and not cert.certified:
         lmi_cert = certify_gain(ss, full, tau, N, design.K, weights, centres=centres,

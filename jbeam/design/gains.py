@@ -56,6 +56,12 @@ POLISH_LEVEL = 0.8
 POLISH_SCREENED_LEVEL = 0.8
 #: SLSQP in coordinates that whiten the cost's Hessian at each round's start
 POLISH_PRECONDITION = True
+#: ... where the round's start has no held voltage above this multiple of the limit; a
+#: start further over it is first scaled down to the limit. The paper's beam: the gain
+#: solver's starts reach 1.9 and 2.0 x the limit on the full-order model (whitened: 5 -
+#: 19 SLSQP iterations per round); the 0.30 m beam's LMI start 128 x (whitened without
+#: the scaling, minutes per round)
+POLISH_PRECONDITION_MAX = 10.0
 #: ... at or within this many arrival phases of a local maximum over the phase
 POLISH_REACH = 1
 #: L-BFGS memory (curvature pairs)
@@ -331,6 +337,24 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                              f"(rho = {rho0:.6g})", "polished": False}
     x = (K / c[None, :]).ravel()
     best_x = x if feasible_at(K) else None
+    scaled = None
+    u_max = float(np.max(np.abs(np.asarray(g(x)))))
+    if best_x is None and u_max > POLISH_PRECONDITION_MAX * V:
+        # a start far over the limit (the gain solver did not bring it down): SLSQP's
+        # subproblems from there have thousands of violated rows (63 s for 16 iterations
+        # on 10 400 rows, the 0.30 m beam's LMI start at 25.7 kV, then 128 more): start
+        # instead from the largest fraction of it (bisection) whose held voltages of the
+        # first periods are within the limit - feasible there, and the rounds below
+        # polish it on the same constraints as any other start
+        lo, hi = 0.0, 1.0
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if float(np.max(np.abs(np.asarray(g(mid * x))))) <= V_c:
+                lo = mid
+            else:
+                hi = mid
+        if lo > 0:
+            x, scaled = lo * x, lo
     best_f = float(f(x)[0]) if best_x is not None else np.inf
     fallback = None                      # feasible, but a held voltage outside the set > V_c
     status = "kept the start"
@@ -361,7 +385,11 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         def jac(z, rows=rows, sign=sign):
             return -sign[:, None] * rows.jacobian(z, cj, N, n_max, periods)
 
-        T = _preconditioner(f, x) if POLISH_PRECONDITION else np.eye(x.size)
+        # whitened only from a start near the limit: from a far infeasible one (the LMI
+        # start of the 0.30 m beam after L-BFGS, 25.7 kV against 200 V) the whitened
+        # SLSQP's subproblems on 11 000 rows ran for minutes
+        T = (_preconditioner(f, x) if POLISH_PRECONDITION
+             and np.max(np.abs(u0)) <= POLISH_PRECONDITION_MAX * V else np.eye(x.size))
 
         def fy(y, T=T):
             v, gr = f(T @ y)
@@ -394,6 +422,8 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     if best_x is None:
         return K, {"polish": "no feasible point found", "polished": False,
                    "polish_rounds": log}
+    if scaled is not None:
+        status += f" (from the start scaled by {scaled:.6g} to the limit)"
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
                                                   "polished_quadratic": best_f,
                                                   "polish_rounds": log}
