@@ -68,7 +68,12 @@ def fe_evaluator(base):
 def _run_two(mode):
     here = os.path.dirname(os.path.abspath(__file__))
     spec = f"127.0.0.1:{_free_port()},2"
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": ""}
+    # one CPU device per process (no forced host device count), and the XLA flags of
+    # this process otherwise (tests/conftest.py): the in-process reference is compiled
+    # with them, and a bitwise-close comparison needs the same code generation
+    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
+                     if "xla_force_host_platform_device_count" not in f)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}
     procs = [subprocess.Popen([sys.executable, "-c", WORKER, f"{spec},{i}", here, mode],
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True) for i in range(2)]

@@ -356,7 +356,8 @@ print(json.dumps({"devices": jax.device_count(), "n": int(a["loss"].shape[0]),
 
 
 def _run_sharded(script, *args):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +   # conftest's
+                                       " --xla_force_host_platform_device_count=4").strip()}
     proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True,
                           text=True, env=env, timeout=280)
     assert proc.returncode == 0, proc.stderr[-3000:]

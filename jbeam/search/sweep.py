@@ -70,6 +70,7 @@ from jbeam.design.objective import (
     encode,
 )
 from jbeam.design.problem import DesignProblem
+from jbeam.progress import ProgressLine
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
            "run_sweep", "centres_of", "design_terms", "feasibility_flags", "needs_blocks",
@@ -340,17 +341,20 @@ def _to_host(out: dict, k: int) -> dict:
 
 
 def _progress_bar(chunks_done: int, chunks: int, designs_done: int, n: int, t0: float,
-                  *, final: bool = False) -> None:
-    """One line on stderr, redrawn in place (as the optimizer's bar)."""
+                  *, final: bool = False, line: ProgressLine | None = None) -> None:
+    """One line on stderr (``line``: :class:`jbeam.progress.ProgressLine`), redrawn in
+    place on a terminal and one line per update in a log, as the optimizer's bar."""
     width = 30
     fill = int(width * chunks_done / chunks)
     dt = time.perf_counter() - t0
     rate = designs_done / dt if dt > 0 else float("nan")
     eta = (n - designs_done) / rate if rate > 0 else float("nan")
     tail = f"{dt:.0f} s" if final else f"ETA {eta:.0f} s"
-    print(f"\r[{'#' * fill}{'.' * (width - fill)}] chunk {chunks_done}/{chunks}, "
-          f"{designs_done}/{n} designs, {rate:.0f} designs/s, {tail}   ",
-          end="\n" if final else "", file=sys.stderr, flush=True)
+    line = line or ProgressLine()
+    line.update(f"[{'#' * fill}{'.' * (width - fill)}] chunk {chunks_done}/{chunks}, "
+                f"{designs_done}/{n} designs, {rate:.0f} designs/s, {tail}   ", final=final)
+    if final:
+        line.close()
 
 
 class _Progress:
@@ -361,6 +365,7 @@ class _Progress:
         self.stage, self.n, self.show, self.every = stage, n, show, every
         self.t0 = self.last = time.perf_counter()
         self.done = 0
+        self.line = ProgressLine()
 
     def step(self, k: int = 1) -> None:
         self.done += k
@@ -375,9 +380,11 @@ class _Progress:
         rate = self.done / dt if dt > 0 else float("nan")
         eta = (self.n - self.done) / rate if rate > 0 else float("nan")
         tail = f"{dt:.0f} s" if final else f"ETA {eta:.0f} s"
-        print(f"\r{self.stage}: [{'#' * fill}{'.' * (width - fill)}] {self.done}/{self.n} "
-              f"designs, {rate:.2f} designs/s, {tail}   ", end="\n" if final else "",
-              file=sys.stderr, flush=True)
+        self.line.update(f"{self.stage}: [{'#' * fill}{'.' * (width - fill)}] "
+                         f"{self.done}/{self.n} designs, {rate:.2f} designs/s, {tail}   ",
+                         final=final)
+        if final:
+            self.line.close()
 
 
 def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *,
@@ -432,13 +439,13 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
     size = _chunk_size(n if evaluator is None else chunk_size, chunk_size, mesh)
     chunks = -(-n // size)
     show = progress and jax.process_index() == 0
-    outputs, done, t0 = [], 0, time.perf_counter()
+    outputs, done, t0, line = [], 0, time.perf_counter(), ProgressLine()
     for c, start in enumerate(range(0, n, size)):
         chunk, k = _padded(params, start, size)
         outputs.append(_to_host(f(_to_devices(chunk, mesh)), k))   # blocks: host arrays
         done += k
         if show:
-            _progress_bar(c + 1, chunks, done, n, t0, final=c + 1 == chunks)
+            _progress_bar(c + 1, chunks, done, n, t0, final=c + 1 == chunks, line=line)
     return {key: np.concatenate([o[key] for o in outputs]) for key in outputs[0]}
 
 
