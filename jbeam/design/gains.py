@@ -359,7 +359,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     fallback = None                      # feasible, but a held voltage outside the set > V_c
     status = "kept the start"
     active = np.zeros(0, dtype=np.int64)
-    log = []                             # (constraint rows, SLSQP iterations) per round
+    log = []                    # (rows, SLSQP iterations, feasible, missed, cost) per round
     for r in range(rounds):
         u0 = np.asarray(g(x))
         # one constraint per held voltage near the limit, on the side it is near (key
@@ -421,12 +421,19 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         best_x, best_f, status = fallback
     if best_x is None:
         return K, {"polish": "no feasible point found", "polished": False,
-                   "polish_rounds": log}
+                   **_rounds_info(log)}
     if scaled is not None:
         status += f" (from the start scaled by {scaled:.6g} to the limit)"
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
                                                   "polished_quadratic": best_f,
-                                                  "polish_rounds": log}
+                                                  **_rounds_info(log)}
+
+
+def _rounds_info(log) -> dict:
+    """The polish's effort in two numbers (the per-round log stays out of the report)."""
+    return {"polish_rounds": len(log),
+            "polish_slsqp_iterations": int(sum(r[1] for r in log)),
+            "polish_max_rows": int(max((r[0] for r in log), default=0))}
 
 
 def _preconditioner(f, x, *, rel: float = 1e-5):
