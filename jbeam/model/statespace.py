@@ -10,8 +10,10 @@ actuator voltages [V], outputs sensor voltages [V], the disturbance a tip force 
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 
 from jbeam.config import Config
@@ -93,6 +95,12 @@ def state_space(assembly: Assembly, modal: ModalModel, alpha, beta, *,
 def build_model(config: Config, *, full_order: bool = False):
     """FE assembly, modal model and state space for ``config`` in one call.
 
+    One compiled function per configuration structure (mesh, patch counts, mode count,
+    sensor chain); the numbers are its arguments. Called op by op it took ~11 s the
+    first time in a process and ~0.2 s each time after; compiled, ~3 s once and ~2 ms
+    (the host-side callers - calibration, the design space, certification, the CLI -
+    call it many times per command). Inside a traced function it is inlined.
+
     Args:
         config: the design.
         full_order: keep every FE mode (for spillover checks) instead of the r lowest
@@ -102,6 +110,11 @@ def build_model(config: Config, *, full_order: bool = False):
         (assembly, modal, state_space).
     """
     require_x64()
+    return _build_model(config, full_order=full_order)
+
+
+@partial(jax.jit, static_argnames=("full_order",))
+def _build_model(config: Config, *, full_order: bool):
     assembly = assemble(config)
     modal = modal_model(assembly, None if full_order else config.n_modes)
     ss = state_space(assembly, modal, config.rayleigh_alpha, config.rayleigh_beta,
@@ -109,12 +122,18 @@ def build_model(config: Config, *, full_order: bool = False):
     return assembly, modal, ss
 
 
+@jax.jit
+def _full_order_from(config: Config, assembly: Assembly) -> StateSpace:
+    return state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
+                       config.rayleigh_beta, **sensor_chain(config))
+
+
 def full_order_state_space(config: Config, assembly: Assembly | None = None) -> StateSpace:
     """The state space of every FE mode of ``config`` (spillover checks), from
     ``assembly`` if given."""
-    assembly = assemble(config) if assembly is None else assembly
-    return state_space(assembly, modal_model(assembly, None), config.rayleigh_alpha,
-                       config.rayleigh_beta, **sensor_chain(config))
+    if assembly is None:
+        return build_model(config, full_order=True)[2]
+    return _full_order_from(config, assembly)
 
 
 def build_state_space(config: Config, *, full_order: bool = False) -> StateSpace:
