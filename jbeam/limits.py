@@ -16,7 +16,9 @@ and were fitted on a 2-core CI machine:
   beam - 890 s: brute force 85 s with its compilation, 30 steps of 4 starts 28 s after a
   69 s compilation, then local search and 7 certifications 708 s - and on a 16-start,
   6-step run on the same machine under 9x load, scaled by its brute force's speed; 4096
-  starts took ~45 min in issue 19's report): ``OPT_COMPILE`` s of compilation,
+  starts took ~45 min in issue 19's report; certification refitted after it became
+  2.3-2.8x faster: 7 certifications in ~45 s of a 205 s default run, and ~80 s for one
+  two-start certification of the 0.30 m, 12-element beam): ``OPT_COMPILE`` s of compilation,
   ``OPT_LAYOUT`` s per brute-force layout (every layout of element-sized patches, up to
   5000; 420 on the paper's beam), ``OPT_STEP + OPT_START_STEP starts`` s per Adam step
   (``--steps``; the gains of all ``--starts`` re-optimized in vmapped blocks of 8), the
@@ -92,7 +94,7 @@ OPT_COMPILE = 120.0
 OPT_LAYOUT = 0.085
 OPT_STEP = 0.75
 OPT_START_STEP = 0.022
-OPT_CERTIFY = 100.0
+OPT_CERTIFY = 20.0
 OPT_REFINE_STEP = 0.05
 #: the optimizer's defaults the CLI does not expose (jbeam.search.optimize.OptimizeSettings)
 OPT_CERTIFY_TOP = 3

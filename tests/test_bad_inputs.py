@@ -466,4 +466,4 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
         OPT_LAYOUT * 420 + OPT_CERTIFY_TOP * OPT_CERTIFY, rel=1e-3)
     big = estimate(paper, "optimize", starts=4096)
     assert big.seconds > 40 * 60 and "--starts 4096" in big.driver and big.knob == "--starts"
-    assert 10 * 60 < base.seconds < 40 * 60          # the measured default run: ~15 min
+    assert 2 * 60 < base.seconds < 10 * 60    # the measured default run: 205 s (3.4 min)
