@@ -65,15 +65,34 @@ def fe_evaluator(base):
     return jax.jit(jax.vmap(one))
 
 
-def _run_two(mode):
+SINGLE_SWEEP = r"""
+import json
+import jax
+jax.config.update("jax_enable_x64", True)
+from jbeam.config import paper_config
+from jbeam.search.sweep import run_sweep
+print("RESULT " + json.dumps(run_sweep(paper_config(), 10, 3, chunk_size=4, top=10)["top"]))
+"""
+
+
+def _env(xla_defaults: bool = False) -> dict:
+    """One CPU device per process (no forced host device count). ``xla_defaults``: XLA's
+    default code generation, not the cheap-compile flags of tests/conftest.py: under
+    those, the whole pipeline on one device and on two processes differs by 5e-11
+    relative on the barrier-dominated designs (loss ~1e6), which the 1e-12 comparison
+    below is too tight for; at XLA's defaults it holds, as it always did."""
+    flags = "" if xla_defaults else " ".join(
+        f for f in os.environ.get("XLA_FLAGS", "").split()
+        if "xla_force_host_platform_device_count" not in f)
+    return {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}
+
+
+def _run_two(mode, *, xla_defaults: bool = False):
     here = os.path.dirname(os.path.abspath(__file__))
     spec = f"127.0.0.1:{_free_port()},2"
-    # one CPU device per process (no forced host device count), and the XLA flags of
-    # this process otherwise (tests/conftest.py): the in-process reference is compiled
-    # with them, and a bitwise-close comparison needs the same code generation
-    flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split()
-                     if "xla_force_host_platform_device_count" not in f)
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": flags}
+    # the in-process reference of the "fe" mode is compiled with this process's XLA
+    # flags, and a bitwise-close comparison needs the same code generation
+    env = _env(xla_defaults)
     procs = [subprocess.Popen([sys.executable, "-c", WORKER, f"{spec},{i}", here, mode],
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True) for i in range(2)]
@@ -117,14 +136,13 @@ def test_two_process_evaluation_equals_single_process():
 def test_two_process_sweep_equals_single_process():
     """The whole-pipeline run_sweep (what ``jbeam sweep --distributed`` runs) on two
     processes: every design's loss, rho and ranking equal the single-process sweep."""
-    import jax
-
-    from jbeam.config import paper_config
-    from jbeam.search.sweep import run_sweep
-
-    results = _run_two("sweep")
-    with jax.numpy_dtype_promotion("standard"):       # as in the worker processes
-        single = run_sweep(paper_config(), 10, 3, chunk_size=4, top=10)["top"]
+    results = _run_two("sweep", xla_defaults=True)
+    # the reference in a fresh process too, at XLA's default code generation (_env)
+    proc = subprocess.run([sys.executable, "-c", SINGLE_SWEEP], capture_output=True,
+                          text=True, env=_env(xla_defaults=True), timeout=280)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    single = json.loads([ln for ln in proc.stdout.splitlines()
+                         if ln.startswith("RESULT ")][-1][len("RESULT "):])
     for res in results:
         assert [row["index"] for row in res] == [row["index"] for row in single]
         for row, ref in zip(res, single):

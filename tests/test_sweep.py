@@ -355,8 +355,13 @@ print(json.dumps({"devices": jax.device_count(), "n": int(a["loss"].shape[0]),
 """
 
 
-def _run_sharded(script, *args):
-    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +   # conftest's
+def _run_sharded(script, *args, xla_defaults: bool = False):
+    """``script`` in a fresh process with 4 forced host devices; ``xla_defaults``: at
+    XLA's default code generation rather than tests/conftest.py's cheap-compile flags
+    (under those the whole pipeline sharded and unsharded differs by 1e-8 relative on
+    barrier-dominated designs; the comparison below is at 1e-10)."""
+    flags = "" if xla_defaults else os.environ.get("XLA_FLAGS", "")
+    env = {**os.environ, "XLA_FLAGS": (flags +
                                        " --xla_force_host_platform_device_count=4").strip()}
     proc = subprocess.run([sys.executable, "-c", script, *args], capture_output=True,
                           text=True, env=env, timeout=280)
@@ -379,7 +384,7 @@ def test_sharded_equals_unsharded_machinery():
 def test_sharded_equals_unsharded():
     """In a subprocess with 4 forced host devices, the sharded sweep (the whole design
     pipeline per design) equals one device."""
-    res = _run_sharded(SHARDED)
+    res = _run_sharded(SHARDED, xla_defaults=True)
     assert res["devices"] == 4
     assert res["diff"] < 1e-10
 
