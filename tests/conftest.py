@@ -29,21 +29,22 @@ os.environ.pop("JBEAM_NO_CACHE", None)
 # XLA flags that make compilation cheap, for the tests and their subprocesses: the suite
 # is compile-bound (~30 whole-pipeline compilations). On the 2-core CI machine, one
 # pipeline gradient (design_loss value_and_grad) compiles in 34 s by default, 17 s at
-# backend optimisation level 0 and 6-8 s with the two CPU-backend flags below too; it
-# runs in 13-20 ms either way. Four compile-heavy tests (the test_optimize and
-# test_arrival gradients, test_simulate's vmap, test_beam's frequencies) took 130 s of
-# CPU by default, 93 s at level 0 and 61 s with all three (load 2-3); the default suite
-# took 880 s with level 0 alone (load ~4.5) and 612 s with all three (load ~3.6). The
-# flags change how the code is generated, not what it computes; benchmarks/ and the CLI
-# keep XLA's defaults. Unknown flags abort XLA, so the two CPU-backend flags are set
-# only on the jaxlib line they were measured on (0.10); elsewhere only the level.
+# backend optimisation level 0 and 7.6 s without the fusion emitters too; it runs in
+# 13-20 ms either way. Four compile-heavy tests (the test_optimize and test_arrival
+# gradients, test_simulate's vmap, test_beam's frequencies) took 130 s of CPU by
+# default and 93 s at level 0 (load 2-3). The flags change how the code is generated,
+# not what it computes; benchmarks/ and the CLI keep XLA's defaults. The legacy CPU
+# runtime (--xla_cpu_use_thunk_runtime=false) compiled another 15 % faster, but with it
+# the slow placement-study test hung inside XLA at 0 % CPU (PITFALLS 14), so it is not
+# used. Unknown flags abort XLA, so the fusion-emitter flag is set only on the jaxlib
+# line it was measured on (0.10); elsewhere only the optimisation level.
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_backend_optimization_level" not in _flags:
     from importlib.metadata import version as _version
 
     _fast = ["--xla_backend_optimization_level=0"]
     if _version("jaxlib").startswith("0.10."):
-        _fast += ["--xla_cpu_use_fusion_emitters=false", "--xla_cpu_use_thunk_runtime=false"]
+        _fast += ["--xla_cpu_use_fusion_emitters=false"]
     os.environ["XLA_FLAGS"] = " ".join([_flags, *_fast]).strip()
 
 import jax  # noqa: E402
