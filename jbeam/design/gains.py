@@ -533,7 +533,7 @@ class _ActiveRows:
     def values(self, z, c, N, n_max, periods):
         out = np.empty(self.n)
         Kb, *_ = self._gain(z, c, N)
-        for (s_, y_, X, on, (k, pos, l, a)), (R, _) in zip(self.parts,
+        for (_s, _y, X, on, (k, pos, l, a)), (R, _) in zip(self.parts,
                                                           self._rows(z, c, N, n_max,
                                                                      periods)):
             Y = R @ X.T                                              # (periods, p, S)
@@ -543,7 +543,7 @@ class _ActiveRows:
     def jacobian(self, z, c, N, n_max, periods):
         out = np.empty((self.n, np.size(z)))
         Kb, c, m, p = self._gain(z, c, N)
-        for (s_, y_, X, on, (k, pos, l, a)), (R, dR) in zip(self.parts,
+        for (_s, _y, X, on, (k, pos, l, a)), (R, dR) in zip(self.parts,
                                                            self._rows(z, c, N, n_max,
                                                                       periods)):
             Y = R @ X.T                                              # (periods, p, S)
