@@ -34,9 +34,10 @@ os.environ.pop("JBEAM_NO_CACHE", None)
 # gradients, test_simulate's vmap, test_beam's frequencies) took 130 s of CPU by
 # default and 93 s at level 0 (load 2-3). The flags change how the code is generated,
 # not what it computes; benchmarks/ and the CLI keep XLA's defaults. The legacy CPU
-# runtime (--xla_cpu_use_thunk_runtime=false) compiled another 15 % faster, but with it
-# the slow placement-study test hung inside XLA at 0 % CPU (PITFALLS 14), so it is not
-# used. Unknown flags abort XLA, so the fusion-emitter flag is set only on the jaxlib
+# runtime (--xla_cpu_use_thunk_runtime=false) compiled another 15 % faster and is not
+# used. KNOWN PROBLEM: with these flags (with or without that one) the slow
+# placement-study test hangs inside XLA at 0 % CPU in its 40-element vmapped
+# value_and_grad (PITFALLS 10/14); the default run has passed every time. Unknown flags abort XLA, so the fusion-emitter flag is set only on the jaxlib
 # line it was measured on (0.10); elsewhere only the optimisation level.
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_backend_optimization_level" not in _flags:
