@@ -37,8 +37,9 @@ os.environ.pop("JBEAM_NO_CACHE", None)
 # runtime (--xla_cpu_use_thunk_runtime=false) compiled another 15 % faster and is not
 # used. KNOWN PROBLEM: with these flags (with or without that one) the slow
 # placement-study test hangs inside XLA at 0 % CPU in its 40-element vmapped
-# value_and_grad (PITFALLS 10/14); the default run has passed every time. Unknown flags abort XLA, so the fusion-emitter flag is set only on the jaxlib
-# line it was measured on (0.10); elsewhere only the optimisation level.
+# value_and_grad (PITFALLS 10/14); the default run has passed every time. Unknown
+# flags abort XLA, so the fusion-emitter flag is set only on the jaxlib line it was
+# measured on (0.10); elsewhere only the optimisation level.
 _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_backend_optimization_level" not in _flags:
     from importlib.metadata import version as _version
@@ -120,3 +121,20 @@ def uniform_beam(length=0.2, n_elements=8, *, top_thickness=1e-3, top_modulus=19
 def rel(a, b):
     a, b = np.asarray(a), np.asarray(b)
     return np.max(np.abs(a - b)) / np.max(np.abs(b))
+
+
+def config_labels(text: str) -> dict:
+    """{(section, key): label} of every key line of a show_config / best.toml text (the
+    trailing "(...)" of each line: "optimized", "from the input config", "default")."""
+    import re
+
+    out, section = {}, None
+    for line in text.splitlines():
+        m = re.match(r"^\[(\w+)\]$", line)
+        if m:
+            section = m.group(1)
+            continue
+        m = re.match(r"^(?:# )?(\w+) = .*\(([^()]*)\)$", line)
+        if m and section:
+            out[(section, m.group(1))] = m.group(2)
+    return out

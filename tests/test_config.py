@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import config_labels
 
 from jbeam.config import (
     Beam,
@@ -315,22 +316,6 @@ def test_a_utf8_byte_order_mark_is_accepted(tmp_path):
     assert load_config(f).beam.n_elements == 16
 
 
-def _labels(text):
-    """{(section, key): label} of every key line of a show_config text."""
-    import re
-
-    out, section = {}, None
-    for line in text.splitlines():
-        m = re.match(r"^\[(\w+)\]$", line)
-        if m:
-            section = m.group(1)
-            continue
-        m = re.match(r"^(?:# )?(\w+) = .*\(([^()]*)\)$", line)
-        if m and section:
-            out[(section, m.group(1))] = m.group(2)
-    return out
-
-
 def test_best_toml_says_where_each_key_came_from(tmp_path):
     """best.toml written by jbeam optimize's writer and read back: optimized keys say
     "(optimized)" (even one the input also gave), the input's keys "(from the input
@@ -348,7 +333,7 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
                                     target_damping=np.array([0.06, 0.12, 0.35])))
     f = tmp_path / "best.toml"
     f.write_text(best_toml(best, given, base))
-    labels = _labels(f.read_text())
+    labels = config_labels(f.read_text())
     assert set(labels.values()) <= {"optimized", "from the input config", "default"}
     for key in ("tau", "N", "injection", "refine_steps", "tip_reference", "target_damping"):
         assert labels[("control", key)] == "optimized", key

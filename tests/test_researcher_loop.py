@@ -9,12 +9,12 @@ lines are printed from): no pipeline runs here, so the module takes seconds.
 
 import dataclasses
 import io
-import re
 import tomllib
 
 import jax
 import numpy as np
 import pytest
+from conftest import config_labels
 
 from jbeam.config import Patches, config_from_dict, load_config
 from jbeam.io.optimize_report import best_toml, closing_lines
@@ -98,19 +98,6 @@ LONG = {"beam": {"length": 0.30, "n_elements": 12},
                     "sensor_centres": [0.0875, 0.1625], "length": 0.025}}
 
 
-def _labels(text: str) -> dict:
-    out, section = {}, None
-    for line in text.splitlines():
-        m = re.match(r"^\[(\w+)\]$", line)
-        if m:
-            section = m.group(1)
-            continue
-        m = re.match(r"^(?:# )?(\w+) = .*\(([^()]*)\)$", line)
-        if m and section:
-            out[(section, m.group(1))] = m.group(2)
-    return out
-
-
 @pytest.fixture
 def long_best(tmp_path):
     """The 0.30 m beam's input and a certified design as jbeam optimize builds it: cells
@@ -133,7 +120,7 @@ def long_best(tmp_path):
 def test_best_toml_labels_say_where_each_value_came_from(long_best):
     base, best, f = long_best
     text = f.read_text()
-    labels = _labels(text)
+    labels = config_labels(text)
     assert set(labels.values()) <= {"optimized", "from the input config", "default"}
     for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
         assert labels[("patches", key)] == "optimized", key
@@ -160,7 +147,7 @@ def test_best_toml_a_key_the_optimizer_changed_is_labelled_so(tmp_path):
     input config)"."""
     base = config_from_dict({"control": {"gain": "lmi"}, "beam": {"width": 0.03}})
     best = dataclasses.replace(base, control=dataclasses.replace(base.control, gain="optimal"))
-    labels = _labels(best_toml(best, {("control", "gain"), ("beam", "width")}, base))
+    labels = config_labels(best_toml(best, {("control", "gain"), ("beam", "width")}, base))
     assert labels[("control", "gain")] == "optimized"
     assert labels[("beam", "width")] == "from the input config"
 
