@@ -50,11 +50,11 @@ class ProgressLine:
 
     def update(self, text: str, *, final: bool = False) -> None:
         """Show ``text``: redraw the terminal line, or write a line to a log (rate-limited
-        unless ``final``)."""
+        unless ``final``). ``final``: the last update, which also ends a terminal line."""
         out = self.stream
         if is_terminal(out):
-            print(f"\r{text}", end="", file=out, flush=True)
-            self._open = True
+            print(f"\r{text}", end="\n" if final else "", file=out, flush=True)
+            self._open = not final
             return
         now = self.clock()
         if final or self._last is None or now - self._last >= self.interval:

@@ -62,6 +62,12 @@ def test_progress_on_a_terminal_redraws_one_line():
         line.update(f"step {k}/3")
     line.close()
     assert out.getvalue() == "\rstep 1/3\rstep 2/3\rstep 3/3\n"
+    out = _Terminal()                          # the final update ends the line itself
+    line = ProgressLine(out, interval=10.0, clock=_Clock())
+    line.update("step 1/2")
+    line.update("step 2/2", final=True)
+    line.close()                               # nothing more to end
+    assert out.getvalue() == "\rstep 1/2\rstep 2/2\n"
 
 
 def test_progress_default_stream_is_stderr_at_call_time(capsys):

@@ -353,8 +353,6 @@ def _progress_bar(chunks_done: int, chunks: int, designs_done: int, n: int, t0: 
     line = line or ProgressLine()
     line.update(f"[{'#' * fill}{'.' * (width - fill)}] chunk {chunks_done}/{chunks}, "
                 f"{designs_done}/{n} designs, {rate:.0f} designs/s, {tail}   ", final=final)
-    if final:
-        line.close()
 
 
 class _Progress:
@@ -383,8 +381,6 @@ class _Progress:
         self.line.update(f"{self.stage}: [{'#' * fill}{'.' * (width - fill)}] "
                          f"{self.done}/{self.n} designs, {rate:.2f} designs/s, {tail}   ",
                          final=final)
-        if final:
-            self.line.close()
 
 
 def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *,
