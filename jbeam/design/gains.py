@@ -40,6 +40,7 @@ from jbeam.design.objective import (
     closed_loop_loss,
     held_voltages,
     loss_precompute,
+    output_rows,
     tap_starts,
 )
 from jbeam.model.statespace import StateSpace
@@ -589,14 +590,11 @@ _polish_volts = jax.jit(_held, static_argnums=(3, 4, 5))
 
 
 def _rows_one(kt, s_, y_, c, N: int, n_max: int, periods: int):
-    """(periods, p, n) output rows ``C M^k`` of one model's loop (the chain of
-    :func:`jbeam.design.objective.held_voltages`), twice: forward-mode Jacobian and aux."""
+    """(periods, p, n) output rows ``C M^k`` of one model's loop
+    (:func:`jbeam.design.objective.output_rows`, as ``held_voltages`` chains them),
+    twice: forward-mode Jacobian and aux."""
     K = _pad_scaled(kt, c, N, n_max)
-    M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
-    rows = [s_.C]
-    for _ in range(periods - 1):
-        rows.append(rows[-1] @ M)
-    R = jnp.stack(rows)
+    R = output_rows(s_.C, y_.Phi_tau + y_.Gamma_N @ K @ s_.C, periods)
     return R, R
 
 

@@ -84,7 +84,7 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "params_from_config", "config_from_params", "smooth_spectral_radius",
            "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
-           "held_voltages", "tap_starts", "default_space",
+           "held_voltages", "output_rows", "tap_starts", "default_space",
            "decode", "LossPrecomputed", "loss_precompute"]
 
 
@@ -514,11 +514,18 @@ def held_voltages(ss: StateSpace, M, K, starts, periods: int):
     ``benchmarks/sweep_phase_averaged.py --sections 5``); the same values up to
     round-off."""
     m, p = ss.B.shape[1], ss.C.shape[0]
-    rows = [ss.C]
+    y = jnp.einsum("kpn,sn->ksp", output_rows(ss.C, M, periods), starts)  # (periods, phases, p)
+    return jnp.einsum("lmp,ksp->kslm", K.reshape(-1, m, p), y)
+
+
+def output_rows(C, M, periods: int):
+    """(periods, p, n) output rows ``C M^k``, k = 0 .. periods - 1, of the loop
+    ``x_{k+1} = M x_k``: the sensor outputs of period k from any start are ``C M^k x_0``
+    (:func:`held_voltages`; the polish's active constraints)."""
+    rows = [C]
     for _ in range(periods - 1):
         rows.append(rows[-1] @ M)
-    y = jnp.einsum("kpn,sn->ksp", jnp.stack(rows), starts)          # (periods, phases, p)
-    return jnp.einsum("lmp,ksp->kslm", K.reshape(-1, m, p), y)
+    return jnp.stack(rows)
 
 
 def tap_starts(ss: StateSpace, tau, weights: LossWeights):
