@@ -19,6 +19,7 @@ import numpy as np
 from jbeam.config import Config, show_config
 from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
+from jbeam.io.summary import GAIN_STARTS
 from jbeam.search.optimize import OptimizeSettings, optimize
 
 __all__ = ["run_optimize", "best_toml", "closing_lines", "OPTIMIZED_KEYS"]
@@ -179,8 +180,7 @@ def closing_lines(summary: dict) -> list[str]:
                       f"{lay['sensor_centres_m']} m")
         c = best["certificate"]
         gain = str(best["gain"])          # certify's label, its start said in words
-        for start, words in (("given", "the optimizer's gain"), ("zero", "K = 0"),
-                             ("lmi", "the LMI gain")):
+        for start, words in GAIN_STARTS.items():
             gain = gain.replace(f"(from {start})", f"(from {words})")
         add(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
             f"N = {best['N']}, K {gain}")

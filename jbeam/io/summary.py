@@ -19,7 +19,10 @@ import math
 import re
 import textwrap
 
-__all__ = ["design_summary", "next_steps", "format_length", "format_voltage"]
+__all__ = ["design_summary", "next_steps", "format_length", "format_voltage", "GAIN_STARTS"]
+
+#: the gain solver's starts in certify's labels (``optimal (from zero)``) said in words
+GAIN_STARTS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimizer's gain"}
 
 #: certificate keys printed in their own lines (the others are listed generically)
 _KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate_loss",
@@ -205,8 +208,7 @@ def design_summary(res: dict) -> list[str]:
     lmi = f"{res['lmi_status']}, {res['lmi_solver']}, {res['lmi_seconds']:.3f} s"
     if gain.startswith("optimal"):
         start = gain[gain.find("from ") + 5:].rstrip(")") if "from " in gain else ""
-        start = {"zero": "K = 0", "lmi": "the LMI gain",
-                 "given": "the optimizer's gain"}.get(start, start or "K = 0")
+        start = GAIN_STARTS.get(start, start or "K = 0")
         add(f"gain K           optimized on the design cost (from {start}), ||K|| = "
             f"{res['norm_K']:.4g} V/V   (the LMI start: {lmi})")
     else:
