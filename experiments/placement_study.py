@@ -4,25 +4,32 @@ Everything on the default design problem (SPEC §16: the tap lands at any instan
 phase-averaged cost, the worst-phase voltage limit, the deployed gain optimized on the
 cost, certification of the loop as built).
 
-1. **Seeds.** The default ``jbeam optimize`` of the paper's beam from ``--seeds`` seeds:
-   the certified answer of each (cost, layout, tau, N, peak voltage, full-order cost,
-   the stages that produced it, wall time) and its quadratic part against the
-   full-state LQR floor of the same cost.
-2. **A plain SciPy brute force** - the bar an optimizer must clear: every one of the
-   420 layouts at tau = 4 ms, N = 10, K optimized from K = 0 by SciPy's L-BFGS-B on the
-   cost with the voltage penalty (in sensor-scaled variables, written here), then the
-   best ``--polish-top`` layouts with the voltage limit as an exact constraint by
-   SciPy's SLSQP on 256 arrival phases, and certified. The same at the answer's tau
-   and N. The cost and held voltages are jbeam's (tested against NumPy/SciPy
-   references in ``tests/``); the optimizers are SciPy's, not jbeam's.
-3. **Ablation** on one seed: the brute force's best layout certified as it is (no
-   gradient, no local search); + the gradient on tau and N (``local_rounds = 0``);
-   + the local search (the default). Each certified.
-4. **A problem brute force cannot do**: 40 elements, 4 actuators and 4 sensors. The
-   optimizer (random starts) against random search with the same number of gain
-   solves; best gain-solved cost against solves (figure) and each best certified.
+1. **Seeds** (``--parts seeds``). ``jbeam optimize`` of the paper's beam from
+   ``--seeds`` seeds: the certified answer of each (cost, layout, tau, N, peak voltage,
+   full-order cost, the stages that produced it, wall time and load) and its quadratic
+   part against the full-state LQR floor of the same cost, and the spread against the
+   best of them. ``--seed-starts brute`` (the default run): the starts are the brute
+   force's best layouts and the seed does not enter, so every seed gives the same answer
+   by construction; ``--seed-starts random``: the brute force off
+   (``exhaustive_max = 0``), the base design and random starts drawn from the seed -
+   the seed's real effect.
+2. **A plain SciPy brute force** (``--parts scipy``) - the bar an optimizer must clear:
+   every one of the 420 layouts at tau = 4 ms, N = 10, K optimized from K = 0 by SciPy's
+   L-BFGS-B on the cost with the voltage penalty (in sensor-scaled variables, written
+   here), then the best ``--polish-top`` layouts with the voltage limit as an exact
+   constraint by SciPy's SLSQP on 256 arrival phases, and certified. The same at the
+   answer's tau and N (seed 0's, or ``--answer optimize.json``'s). The cost and held
+   voltages are jbeam's (tested against NumPy/SciPy references in ``tests/``); the
+   optimizers are SciPy's, not jbeam's.
+3. **Ablation** (``--parts ablation``) on one seed, the optimizer's stages added in
+   turn (:data:`ABLATION`), each answer certified with its provenance string.
+4. **A problem brute force cannot do** (``--parts fine``): 40 elements, 4 actuators and
+   4 sensors. The optimizer (random starts) against random search with the same number
+   of gain solves; cost against gain solves (figure ``placement_study.png``) and each
+   best certified.
 
-    python experiments/placement_study.py [--out DIR] [--seeds 5] [--quick]
+    python experiments/placement_study.py [--out DIR] [--parts seeds,scipy,ablation,fine]
+        [--seeds 5] [--seed-starts brute,random] [--answer optimize.json] [--quick]
 
 Finished parts are written to ``placement_study.json`` as they finish.
 """
@@ -31,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 import warnings
@@ -58,6 +66,19 @@ def _log(text: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {text}", file=sys.stderr, flush=True)
 
 
+def _load() -> str:
+    """The 1-, 5- and 15-minute load averages (every wall time is reported beside them)."""
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def _result_provenance(r):
+    """The provenance string of an :class:`OptimizeResult`'s best (None if none)."""
+    for c, prov in zip(r.candidates, r.provenance, strict=False):
+        if c is r.best:
+            return prov
+    return None
+
+
 def _answer(cd, weights) -> dict:
     """The numbers of one certified design (or why it is not)."""
     if cd is None or cd.design is None or cd.certificate is None:
@@ -77,12 +98,32 @@ def _answer(cd, weights) -> dict:
 
 # --- 1. seeds --------------------------------------------------------------------------
 
+def _winner_provenance(summary: dict):
+    """The provenance string of ``summary["best"]`` (``optimize.json``'s candidates and
+    provenance are in the same order; the best is the lowest-cost certified one)."""
+    best = summary.get("best")
+    if best is None:
+        return None
+    for c, prov in zip(summary.get("candidates", []), summary.get("provenance", []),
+                       strict=False):
+        if c.get("certified") and c.get("loss") == best["certificate"]["loss"]:
+            return prov
+    return None
+
+
 def seed_runs(out: Path, seeds: int, settings: OptimizeSettings) -> list[dict]:
-    """The default ``jbeam optimize`` (``run_optimize``, as the CLI) from each seed."""
+    """``jbeam optimize`` (``run_optimize``, as the CLI) from each seed 0..seeds-1.
+
+    With the default settings on the paper's beam the starts are the brute force's best
+    layouts and the seed never enters the run (``OptimizeSettings.seed`` is read only by
+    the random starts, which run only where there is no brute force): every seed gives
+    the same answer by construction. ``settings.exhaustive_max = 0`` (``--seed-starts
+    random``) turns the brute force off, so that the starts are the base design and
+    ``starts - 1`` random ones drawn from the seed: the seed's real effect."""
     base = default_config()
     runs = []
     for seed in range(seeds):
-        _log(f"seed {seed}: jbeam optimize")
+        _log(f"seed {seed}: jbeam optimize (exhaustive_max = {settings.exhaustive_max})")
         t0 = time.perf_counter()
         summary = run_optimize(base, out / f"seed{seed}",
                                settings=dataclasses.replace(settings, seed=seed),
@@ -90,16 +131,30 @@ def seed_runs(out: Path, seeds: int, settings: OptimizeSettings) -> list[dict]:
         best = summary["best"]
         ex = summary.get("exhaustive") or {}
         runs.append({
-            "seed": seed, "seconds": time.perf_counter() - t0,
+            "seed": seed, "seconds": time.perf_counter() - t0, "load": _load(),
             "best": None if best is None else {
                 "loss": best["certificate"]["loss"], "gain": best["gain"],
                 "layout": best["layout"], "tau_s": best["tau_s"], "N": best["N"],
                 "peak_voltage_V": max(best["certificate"]["peak_voltage_V"]),
-                "quadratic_over_lqr": best["quadratic_over_lqr"]},
-            "provenance": summary.get("provenance", [None])[0],
+                "full_order": best["certificate"].get("full_order"),
+                "quadratic_over_lqr": best["quadratic_over_lqr"],
+                "quadratic_over_voltage_limited_lqr":
+                    best.get("quadratic_over_voltage_limited_lqr")},
+            "provenance": _winner_provenance(summary),
+            "evaluations": summary.get("evaluations"),
             "brute_force_best_certified": (ex.get("best_certified") or {}).get("loss")})
-        _log(f"seed {seed}: {runs[-1]['best']} ({runs[-1]['seconds']:.0f} s)")
+        _log(f"seed {seed}: {runs[-1]['best']} ({runs[-1]['seconds']:.0f} s, load "
+             f"{_load()})")
     return runs
+
+
+def seed_spread(runs: list[dict]) -> dict:
+    """Each seed's certified cost against the best of them: ``(loss / best - 1)``."""
+    losses = [r["best"]["loss"] if r["best"] is not None else np.inf for r in runs]
+    best = min(losses)
+    return {"best": best, "worst": max(losses),
+            "over_best": [v / best - 1 for v in losses],
+            "max_over_best": max(losses) / best - 1, "target": 0.02}
 
 
 # --- 2. the plain SciPy brute force ------------------------------------------------------
@@ -196,25 +251,55 @@ def scipy_brute_force(problem: DesignProblem, tau: float, N: int, polish_top: in
 
 # --- 3. ablation --------------------------------------------------------------------------
 
+#: the ablation's rows: name -> (what differs from the default settings, its stages)
+ABLATION = {
+    "brute force -> certified": None,
+    "brute force -> gradient (tau, N) -> certified": {"local_rounds": 0},
+    "brute force -> gradient (tau, N) -> local search -> certified": {},
+}
+
+
 def ablation(out: Path, settings: OptimizeSettings) -> dict:
-    """Brute force alone / + gradient / + local search, each certified (seed 0)."""
+    """Each stage of the optimizer added in turn on seed 0, each answer certified.
+
+    The optimizer's stages on the paper's beam: the brute force (every layout at the
+    base tau and N, gain from K = 0), the gradient on tau and N from its best layouts,
+    the local search (one-element moves, swaps, N +- 1) around the best start, then
+    certification (the exact voltage limit on every arrival phase, the full-order loop;
+    the winner's gain re-solved from K = 0 and the LMI gain too). The gradient cannot be
+    switched off (``steps >= 1``); the row without it certifies the brute force's best
+    layout directly, its gain solved from K = 0 and from the LMI gain as the winner's is.
+    Each row keeps the provenance string of its answer."""
     base = default_config()
     res = {}
-    for name, s in (("gradient", dataclasses.replace(settings, local_rounds=0)),
-                    ("gradient + local search", settings)):
+    for name, change in ABLATION.items():
+        if change is None:
+            continue
         _log(f"ablation: {name}")
-        r = optimize(base, settings=s, progress=False)
-        res[name] = {**_answer(r.best, r.weights), "provenance": r.provenance[:1],
-                     "seconds": r.seconds}
-        if "brute force alone" not in res and r.brute_force and r.brute_force.get("best"):
+        r = optimize(base, settings=dataclasses.replace(settings, **change), progress=False)
+        res[name] = {**_answer(r.best, r.weights),
+                     "provenance": _result_provenance(r),
+                     "seconds": r.seconds, "load": _load(),
+                     "settings_changed": change, "evaluations": r.evaluations}
+        _log(f"ablation: {name}: {res[name].get('loss')} ({r.seconds:.0f} s, load "
+             f"{_load()})")
+        first = next(iter(ABLATION))
+        if first not in res and r.brute_force and r.brute_force.get("best"):
             b = r.brute_force["best"]
             problem = r.problem
             cfg = problem.layout_config(problem.params(), b["actuators"], b["sensors"])
             cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control,
                                                                        gain="optimal"))
-            res["brute force alone"] = _answer(problem.certify(cfg, routes=("zero",)),
-                                               r.weights)
-    return res
+            t0 = time.perf_counter()
+            cd = problem.certify(cfg, routes=("zero", "lmi"))
+            res[first] = {**_answer(cd, r.weights),
+                          "provenance": f"brute force #1 (loss {b['loss']:.6g} at tau = "
+                                        f"{1e3 * float(base.control.tau):g} ms, N = "
+                                        f"{int(base.control.N)}) -> certified from K = 0 "
+                                        "and the LMI gain",
+                          "seconds": r.brute_force["seconds"] + time.perf_counter() - t0,
+                          "load": _load()}
+    return {k: res[k] for k in ABLATION if k in res}
 
 
 # --- 4. the 40-element problem -------------------------------------------------------------
@@ -259,15 +344,28 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> 
     cfg = problem.layout_config(p0, *best_layout)
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, gain="optimal"))
     rand_cd = problem.certify(cfg, routes=("zero",))
+    # where each gradient step's loss falls on the evaluation count (optimize's own
+    # accounting: S gains at the start, S losses + S re-solved gains a step, 3 S at
+    # each N move), then the local search up to res.evaluations
+    S, steps = res.history.shape
+    x, at = [], S
+    for k in range(1, steps + 1):
+        at += S
+        x.append(at)
+        at += S + (3 * S if k % settings.n_every == 0 and k < steps else 0)
     hist = np.where(np.isfinite(res.history), res.history, np.nan)
-    grad_curve = np.fmin.accumulate(np.nanmin(hist, axis=0))
-    return {"n_elements": n_el, "gain_solves": solves,
+    win = res.search_losses[res.candidates.index(res.best)] if res.best is not None \
+        else None
+    return {"n_elements": n_el, "gain_solves": solves, "load": _load(),
             "optimizer": {**_answer(res.best, res.weights), "seconds": grad_seconds,
-                          "curve": grad_curve.tolist(), "solves_per_step": 2 * len(hist),
-                          "provenance": res.provenance[:1]},
+                          "gradient_steps_at": x,
+                          "gradient_steps_loss": np.nanmin(hist, axis=0).tolist(),
+                          "gradient_phase_solves": at,
+                          "search_loss": win,
+                          "provenance": _result_provenance(res)},
             "random": {**_answer(rand_cd, res.weights), "seconds": random_seconds,
                        "layout": best_layout, "best_solved": best,
-                       "curve": curve[::max(1, len(curve) // 400)]}}
+                       "curve_at": list(range(1, len(curve) + 1)), "curve": curve}}
 
 
 def _figure(fm: dict, path: Path) -> None:
@@ -276,24 +374,36 @@ def _figure(fm: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.8))
-    g = np.asarray(fm["optimizer"]["curve"], dtype=float)
-    start = fm["gain_solves"] - g.size * fm["optimizer"]["solves_per_step"]
-    ax.plot(start + np.arange(1, g.size + 1) * fm["optimizer"]["solves_per_step"], g,
-            color="C3", label="optimizer: best start's cost (gain solved, with penalty)")
-    rc = np.asarray(fm["random"]["curve"], dtype=float)
-    ax.plot(np.linspace(1, fm["gain_solves"], rc.size), rc, color="0.4",
-            label="random search: best so far (gain solved)")
-    for key, colour, name in (("optimizer", "C3", "optimizer"), ("random", "0.4", "random")):
-        if fm[key].get("certified"):
-            ax.axhline(fm[key]["loss"], color=colour, ls="--",
-                       label=f"{name}: its best, certified")
-    ax.set_xlabel("gain solves (designs evaluated with their deployed gain)")
-    ax.set_ylabel("phase-averaged cost [open loop = 1]")
-    ax.set_title(f"{fm['n_elements']} elements, 4 actuators + 4 sensors", fontsize=10)
+    fig, ax = plt.subplots(figsize=(7.0, 4.6))
+    n = fm["gain_solves"]
+    o, r = fm["optimizer"], fm["random"]
+    ax.step(r["curve_at"], r["curve"], where="post", color="0.35",
+            label="random search: best cost so far (gain solved)")
+    ax.plot(o["gradient_steps_at"], o["gradient_steps_loss"], "o-", ms=2.5, lw=0.8,
+            color="C3", alpha=0.6,
+            label="optimizer, gradient phase: best start's cost at each step\n"
+                  "(its voltage-penalty weight grows to the final one over the steps)")
+    if o.get("search_loss") is not None:
+        ax.plot([n], [o["search_loss"]], "s", color="C3", ms=6,
+                label="optimizer after the local search (gain solved)")
+    for d, colour, name, mk in ((o, "C3", "optimizer", "*"), (r, "0.35", "random search",
+                                                            "*")):
+        if d.get("certified"):
+            ax.plot([n], [d["loss"]], mk, color=colour, ms=13, mec="k", mew=0.6,
+                    label=f"{name}'s best, certified: {d['loss']:.3f}")
+    ax.set_xlabel("gain solves")
+    ax.set_ylabel("phase-averaged cost  (open loop = 1)")
+    ax.set_xlim(0, n * 1.04)
+    ax.set_title(f"{fm['n_elements']} elements, 4 actuators + 4 sensors: optimizer vs "
+                 f"random search, {n} gain solves each", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
+    ax.legend(fontsize=7.5, loc="upper right")
+    fig.text(0.01, 0.01, "A gain solve is one design (layout, tau, N) evaluated with its "
+             "gain K optimized on the cost, the voltage limit a penalty\n(random search: "
+             "from K = 0; optimizer: the loss and gradient at the held gain, or the gain "
+             "re-optimized warm-started). Certified: the\nexact limit on every arrival "
+             "phase, the reduced and the full-order loop.", fontsize=7, va="bottom")
+    fig.tight_layout(rect=(0, 0.09, 1, 1))
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
@@ -306,12 +416,35 @@ def main(argv=None) -> Path:
                         help="SciPy brute force: layouts polished to the exact limit")
     parser.add_argument("--parts", default="seeds,scipy,ablation,fine",
                         help="comma-separated parts to run (seeds, scipy, ablation, fine)")
+    parser.add_argument("--seed-starts", default="brute",
+                        help="seeds part, comma-separated: 'brute' (the default run: "
+                             "the brute force's best layouts are the starts, the seed "
+                             "does not enter) and/or 'random' (the brute force off, "
+                             "exhaustive_max = 0: the base design and random starts "
+                             "drawn from the seed)")
+    parser.add_argument("--answer", default=None,
+                        help="scipy part: an optimize.json whose certified answer's tau "
+                             "and N the second SciPy brute force uses (default: seed 0's "
+                             "answer of this run's seeds part; none: that brute force is "
+                             "skipped)")
     parser.add_argument("--quick", action="store_true",
                         help="tiny budgets: a smoke test, not a measurement")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     parts = set(args.parts.split(","))
+    bad = parts - {"seeds", "scipy", "ablation", "fine"}
+    if bad:
+        parser.error(f"--parts {args.parts!r}: unknown {sorted(bad)}; allowed: seeds, "
+                     "scipy, ablation, fine")
+    bad = set(args.seed_starts.split(",")) - {"brute", "random"}
+    if bad:
+        parser.error(f"--seed-starts {args.seed_starts!r}: unknown {sorted(bad)}; "
+                     "allowed: brute, random")
+    if args.seeds < 1:
+        parser.error(f"--seeds {args.seeds}: must be an integer >= 1")
+    if args.polish_top < 1:
+        parser.error(f"--polish-top {args.polish_top}: must be an integer >= 1")
     s = OptimizeSettings()
     if args.quick:
         s = dataclasses.replace(s, starts=2, steps=2, certify_top=1, local_rounds=1)
@@ -320,14 +453,23 @@ def main(argv=None) -> Path:
     save = lambda: path.write_text(dumps(result, indent=1))
     problem = DesignProblem.from_config(default_config())
     if "seeds" in parts:
-        result["seeds"] = seed_runs(out, args.seeds, s)
-        save()
+        for mode in args.seed_starts.split(","):
+            key = "seeds" if mode == "brute" else "seeds_random_starts"
+            result[key] = seed_runs(out / key, args.seeds, s if mode == "brute" else
+                                    dataclasses.replace(s, exhaustive_max=0))
+            result[key + "_spread"] = seed_spread(result[key])
+            save()
     if "scipy" in parts:
         some = problem.layouts()[:: 40] if args.quick else None
         result["scipy_brute_force"] = [scipy_brute_force(problem, 4e-3, 10, args.polish_top,
                                                          layouts=some)]
         save()
         best = (result.get("seeds") or [{}])[0].get("best")
+        if args.answer is not None:
+            import json
+
+            ans = json.loads(Path(args.answer).read_text())["best"]
+            best = None if ans is None else {"tau_s": ans["tau_s"], "N": ans["N"]}
         if best is not None:
             result["scipy_brute_force"].append(scipy_brute_force(
                 problem, best["tau_s"], best["N"], args.polish_top, layouts=some))

@@ -168,8 +168,9 @@ def test_placement_study_quick(tmp_path):
     assert len(res["seeds"]) == 1 and res["seeds"][0]["best"] is not None
     sb = res["scipy_brute_force"][0]
     assert sb["layouts"] == 11 and sb["tau_s"] == 4e-3 and sb["N"] == 10
-    assert set(res["ablation"]) == {"brute force alone", "gradient",
-                                    "gradient + local search"}
+    assert list(res["ablation"]) == list(exp.ABLATION)
+    for row in res["ablation"].values():
+        assert row["provenance"] and row["seconds"] > 0
     fm = res["fine_mesh"]
     assert fm["gain_solves"] > 0 and len(fm["random"]["curve"]) > 0
     assert (tmp_path / "placement_study.png").stat().st_size > 20_000
