@@ -37,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import signal
 import sys
@@ -779,8 +780,14 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     N0 = int(base.control.N)
     # 1. the brute force where it is feasible: its best layouts are the starts
     brute = None
-    layouts = problem.layouts() if problem.element_sized else []
-    if layouts and len(layouts) <= settings.exhaustive_max:
+    # counted before they are listed: 4 + 4 patches on 40 elements are 5.4e9 layouts
+    pa = base.patches
+    n_el = base.beam.n_elements
+    n_layouts = (math.comb(n_el, pa.n_actuators) * math.comb(n_el - pa.n_actuators,
+                                                            pa.n_sensors)
+                 if problem.element_sized else 0)
+    layouts = problem.layouts() if 0 < n_layouts <= settings.exhaustive_max else []
+    if layouts:
         brute = brute_force(problem, N0, block=settings.block, progress=progress,
                             partial=None if out is None else out / BRUTE_FORCE_FILE, key=h)
         a, s_ = brute["layouts"][0]
@@ -799,11 +806,11 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         _, K = solve(params, N)
         K = jnp.asarray(K)
         origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
-        if layouts:
+        if n_layouts:
             brute = {"kind": "random", "note": (
-                f"{len(layouts)} layouts: more than exhaustive_max = "
+                f"{n_layouts} layouts: more than exhaustive_max = "
                 f"{settings.exhaustive_max}" if settings.exhaustive_max else
-                f"off (--no-exhaustive; {len(layouts)} layouts)")
+                f"off (--no-exhaustive; {n_layouts} layouts)")
                 + "; the starts are random (random search with the optimizer's budget)"}
     S = int(np.shape(N)[0])
     with optax_promotion():
