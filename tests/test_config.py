@@ -334,11 +334,15 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
     f = tmp_path / "best.toml"
     f.write_text(best_toml(best, given, base))
     labels = config_labels(f.read_text())
-    assert set(labels.values()) <= {"optimized", "from the input config", "default"}
+    assert set(labels.values()) <= {"optimized", "from the input config", "default",
+                                    "derived"}
     for key in ("tau", "N", "injection", "refine_steps", "tip_reference", "target_damping"):
         assert labels[("control", key)] == "optimized", key
-    for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
+    for key in ("actuator_centres", "actuators"):
         assert labels[("patches", key)] == "optimized", key
+    # searched but left where the input had them (the default sensors): not "optimized"
+    assert labels[("patches", "sensor_centres")] == "default"
+    assert labels[("patches", "sensors")] == "derived"
     assert labels[("beam", "width")] == "from the input config"
     assert labels[("faces", "poisson")] == "from the input config"
     assert labels[("faces", "shear_modulus")] == "from the input config"

@@ -9,6 +9,7 @@ lines are printed from): no pipeline runs here, so the module takes seconds.
 
 import dataclasses
 import io
+import re
 import tomllib
 
 import jax
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import config_labels
 
-from jbeam.config import Patches, config_from_dict, load_config
+from jbeam.config import Patches, config_from_dict, load_config, show_config
 from jbeam.io.optimize_report import best_toml, closing_lines
 from jbeam.io.summary import _open_loop_scale
 from jbeam.progress import ProgressLine
@@ -127,16 +128,21 @@ def test_best_toml_labels_say_where_each_value_came_from(long_best):
     base, best, f = long_best
     text = f.read_text()
     labels = config_labels(text)
-    assert set(labels.values()) <= {"optimized", "from the input config", "default"}
+    assert set(labels.values()) <= {"optimized", "from the input config", "default",
+                                    "derived"}
     for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
         assert labels[("patches", key)] == "optimized", key
     # searched, or changed by the optimizer (the poles carried to the new layout, the
     # reference of its loss)
     for key in ("tau", "N", "tip_reference", "target_damping"):
         assert labels[("control", key)] == "optimized", key
-    # the grid is the input's (0.30 m / 0.025 m = 12 cells), not searched
+    # the grid follows the input's lengths (0.30 m / 0.025 m = 12 cells), not searched,
+    # and not in the input: "derived", as `jbeam config --show` labels it
     assert "layout_elements = 12" in text
-    assert labels[("patches", "layout_elements")] == "from the input config"
+    assert labels[("patches", "layout_elements")] == "derived"
+    given = {(sec, k) for sec, t in LONG.items() for k in t}
+    assert config_labels(show_config(base, given))[("patches", "layout_elements")] == \
+        "derived"
     for key in (("beam", "length"), ("beam", "n_elements"), ("patches", "length")):
         assert labels[key] == "from the input config", key
     # not searched, not changed, not given
@@ -172,10 +178,11 @@ def test_best_toml_rebuilds_bit_for_bit_and_rounds_ugly_numbers_in_comments(long
         assert any(repr(c) != repr(round(c, 10)) for c in centres), "no round-off to show"
         line = next(ln for ln in lines if ln.startswith(f"{key} = "))
         rounded = np.round(centres, 10)
-        # millimetres where every value is below 0.1 m, else metres
-        shown = (", ".join(f"{1e3 * c:.10g}" for c in rounded) + "] mm"
-                 if max(rounded) < 0.1 else ", ".join(f"{c:.10g}" for c in rounded) + "] m")
+        # millimetres, one unit for every length in the file (the header says so)
+        shown = ", ".join(f"{1e3 * c:.10g}" for c in rounded) + "] mm"
         assert f"# [m] (= [{shown}) " in line, line
+    assert "lengths in mm" in f.read_text()
+    assert not any(re.search(r"\(= \[?[-0-9.e, ]+\]? m\)", ln) for ln in lines)
     # a number that is already short gets no annotation
     tau_line = next(ln for ln in lines if ln.startswith("tau = "))
     assert "(= " not in tau_line

@@ -14,6 +14,11 @@ from jbeam.config.schema import DEFAULTS, SCHEMA, _rule, _toml_value
 
 __all__ = ["config_to_dict", "show_config"]
 
+#: keys computed from other keys where the file does not set them: the layout grid
+#: (= [beam].length / [patches].length) and the cells the patch centres are on
+_DERIVED = frozenset({("patches", "layout_elements"), ("patches", "actuators"),
+                      ("patches", "sensors")})
+
 
 def _attr(config: Config, path: str):
     value = config
@@ -91,8 +96,11 @@ def show_config(config: Config, given: set[tuple[str, str]] = frozenset(), *,
                 comment, text = True, f"{key} = ({row.derived})"
             else:
                 text = f"{key} = {_toml_value(eff[section][key], exact)}"
+            # the layout grid and the cell shorthand are computed from the metres unless
+            # the file set them: "derived", as best.toml labels them too
             src = "from file" if (section, key) in given else (
-                "derived" if row.default is None else "default")
+                "derived" if row.default is None or (section, key) in _DERIVED else
+                "default")
             if sources is not None:
                 src = sources.get((section, key), "default")
             unit = f"[{row.unit}] " if row.unit else ""

@@ -174,13 +174,23 @@ class DesignProblem:
     def layout_config(self, params: DesignParams, actuators, sensors,
                       N: int | None = None) -> Config:
         """The configuration of a discrete layout at ``params``' tau (and poles): centres
-        exactly on the element mid-points (not through the squashing's round-off)."""
+        exactly on the element mid-points (not through the squashing's round-off), each
+        written as its shortest decimal where that is the mid-point to 1e-12 of an element
+        (``0.0125``, not ``(1 - 1/2) * 0.3 / 12 = 0.012499999999999999``): a patch left in
+        its cell keeps the input's value, and best.toml reads as typed."""
         cfg = self.config(self.at_layout(params, actuators, sensors), N=N)
         l = float(self.base.beam.length) / self.base.beam.n_elements
         p = self.base.patches
+
+        def mid(cells):
+            out = []
+            for c in (np.asarray(cells) - 0.5) * l:
+                short = float(f"{c:.12g}")
+                out.append(short if abs(short - c) <= 1e-12 * l else float(c))
+            return np.asarray(out)
+
         return dataclasses.replace(cfg, patches=Patches(
-            (np.asarray(actuators) - 0.5) * l, (np.asarray(sensors) - 0.5) * l,
-            p.length, p.smoothing))
+            mid(actuators), mid(sensors), p.length, p.smoothing))
 
     # --- batched evaluation (host wrappers of module-level jits) -------------------------
     def solve(self, params: DesignParams, N, K0=None, *, stages=PENALTY_STAGES,

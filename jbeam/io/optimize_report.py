@@ -218,38 +218,59 @@ def closing_lines(summary: dict) -> list[str]:
 
 
 #: keys ``jbeam optimize`` searches: the patch centres and the cells they are, tau, N.
-#: Any other key is labelled "(optimized)" where jbeam optimize wrote a value that differs
-#: from the input design's (``base``): the injection poles carried to the new layout, the
+#: With the input design ``base`` to compare with, any key - searched or not - is
+#: labelled "(optimized)" where jbeam optimize wrote a value that differs from the input
+#: design's (the searched keys, the injection poles carried to the new layout, the
 #: designed modes of its design space, the optimal-gain route with no LQ refinement, the
-#: tip-energy reference of its loss - and only then.
+#: tip-energy reference of its loss) - and only then: a patch left in its cell keeps the
+#: input's value (:meth:`jbeam.design.problem.DesignProblem.layout_config` writes it as
+#: the input's float) and is not "optimized".
 OPTIMIZED_KEYS = frozenset({
     ("patches", "actuator_centres"), ("patches", "sensor_centres"),
     ("patches", "actuators"), ("patches", "sensors"),
     ("control", "tau"), ("control", "N")})
 
-#: keys jbeam optimize always writes itself (labelled "(optimized)" when no ``base`` is
-#: given to compare with)
+#: keys jbeam optimize always writes itself (labelled "(optimized)", with the searched
+#: keys, when no ``base`` is given to compare with)
 _WRITTEN_KEYS = frozenset({
     ("control", "target_damping"), ("control", "frequency_ratio"), ("control", "gain"),
     ("control", "refine_steps"), ("control", "tip_reference"), ("control", "designed_modes")})
 
-#: what the layout grid ``[patches].layout_elements`` (= beam length / patch length) comes
-#: from: jbeam optimize moves patches between its cells, never changes the grid
-_GRID_KEYS = (("patches", "layout_elements"), ("beam", "length"), ("patches", "length"))
+#: keys computed from other keys where the input does not set them: the layout grid
+#: ``[patches].layout_elements`` (= [beam].length / [patches].length; jbeam optimize moves
+#: patches between its cells, never changes the grid) and the cells of unmoved patches -
+#: the label ``jbeam config --show`` gives them too
+_DERIVED_KEYS = frozenset({("patches", "layout_elements"), ("patches", "actuators"),
+                           ("patches", "sensors")})
 
-#: the provenance labels of ``best.toml``
-OPTIMIZED, FROM_INPUT, DEFAULT = "optimized", "from the input config", "default"
+#: the provenance labels of ``best.toml`` (``derived`` as ``jbeam config --show`` says it)
+OPTIMIZED, FROM_INPUT, DEFAULT, DERIVED = ("optimized", "from the input config", "default",
+                                           "derived")
+
+#: the header of best.toml: what its labels and its "(= ...)" comments mean
+BEST_TOML_HEAD = (
+    "# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds it.\n"
+    "# (optimized) = set by jbeam optimize to a value other than the input's: a searched\n"
+    "# variable (patch centres and cells, tau, N), or a value it changed to build the\n"
+    "# certified design (injection poles, designed modes, gain route, refine_steps,\n"
+    "# tip_reference); (from the input config) = as your --config file gave it;\n"
+    "# (default) = jbeam's default; (derived) = computed from other keys, as `jbeam\n"
+    "# config --show` says (layout_elements = [beam].length / [patches].length; the cells\n"
+    "# of patch centres the input gave). Numbers are exact to the last bit;\n"
+    "# \"(= ...)\" is the rounded value, lengths in mm, times in ms.\n")
+
 
 
 def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> str:
     """``best.toml``: :func:`~jbeam.config.show_config` of the certified design, every
-    key labelled "(optimized)" (a searched key, :data:`OPTIMIZED_KEYS`, or a value that
-    differs from the input design ``base``'s), "(from the input config)" (a key ``given``
-    - ``(section, key)`` pairs of the input file - set) or "(default)";
-    ``layout_elements`` follows the beam and patch lengths it is made of. Every float is
-    written to the last bit (the file rebuilds the design bit for bit); one whose shortest
-    form is a short decimal plus round-off (``0.08750000000000001``) gets its rounded
-    value in the comment."""
+    key labelled "(optimized)" (a value that differs from the input design ``base``'s; with
+    no ``base``, the searched keys :data:`OPTIMIZED_KEYS` and those optimize writes),
+    "(from the input config)" (a key ``given`` - ``(section, key)`` pairs of the input
+    file - set), "(derived)" (``layout_elements``, computed from the beam and patch
+    lengths unless given) or "(default)". Every float is written to the last bit (the
+    file rebuilds the design bit for bit); one whose shortest form is a short decimal
+    plus round-off (``0.08750000000000001``) gets its rounded value in the comment, in
+    mm for lengths and ms for times (:data:`BEST_TOML_HEAD`)."""
     from jbeam.config import config_to_dict
 
     given = set(given)
@@ -266,27 +287,22 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
     for section, keys in now.items():
         for key, value in keys.items():
             k = (section, key)
-            if k == ("patches", "layout_elements"):
+            if k == ("patches", "layout_elements"):      # the grid is never moved
                 changed = False
+            elif was is None:
+                changed = k in OPTIMIZED_KEYS or k in _WRITTEN_KEYS
             else:
-                changed = k in OPTIMIZED_KEYS or (
-                    k in _WRITTEN_KEYS if was is None
-                    else was.get(section, {}).get(key, value) != value)
+                changed = was.get(section, {}).get(key, None) != value
             if changed:
                 sources[k] = OPTIMIZED
-            elif k in given or (k == _GRID_KEYS[0] and any(g in given for g in _GRID_KEYS)):
+            elif k in given:
                 sources[k] = FROM_INPUT
+            elif k in _DERIVED_KEYS:
+                sources[k] = DERIVED
     for k in given:
         sources.setdefault(k, FROM_INPUT)
-    head = ("# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds "
-            "it.\n# (optimized) = set by jbeam optimize: a searched variable (patch "
-            "centres and cells, tau, N),\n# or a value it changed to build the certified "
-            "design (injection poles, designed modes,\n# gain route, refine_steps, "
-            "tip_reference); (from the input config) = as your --config\n# file gave it; "
-            "(default) = jbeam's default. Numbers are exact to the last bit;\n# \"(= ...)\" "
-            "is the rounded value.\n")
     text = show_config(config, exact=True, sources=sources)
-    return head + "\n".join(_readable(line) for line in text.split("\n"))
+    return BEST_TOML_HEAD + "\n".join(_readable(line) for line in text.split("\n"))
 
 
 _LINE = re.compile(r"^(?P<lead>(?:# )?(?P<key>\w+) = (?P<value>.*?)\s+# )"
@@ -322,7 +338,7 @@ def _readable(line: str) -> str:
         return line
     unit = (m["unit"] or "").strip()[1:-1]
     scale, shown = 1.0, unit
-    if unit in ("m", "s") and all(abs(v) < 0.1 for v in values):
+    if unit in ("m", "s"):                   # one unit per quantity in the file: mm, ms
         scale, shown = 1e3, "m" + unit
     parts = [f"{float(v) * scale:.10g}" for v in values]
     rounded = (f"[{', '.join(parts)}]" if isinstance(value, list) else parts[0])
