@@ -165,6 +165,9 @@ def test_design_on_the_paper_beam(plant):
     assert s["nu"] == 3 and s["lmi_status"] == "optimal"
     assert s["rho_K"] < 1 and s["rho_G"] < 1 and abs(s["rho_K"] - s["rho_G"]) < 0.01
     assert any("open-loop poles are kept" in n for n in s["notes"])
+    # the note is about G only: K's poles are its own (issue 19)
+    kept = next(n for n in s["notes"] if "open-loop poles are kept" in n)
+    assert "for the ideal injection G" in kept and "the gain K has poles of its own" in kept
 
 
 def test_printed_plant_uncoupled_mode_is_designed_around():

@@ -326,9 +326,14 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
     kept = np.flatnonzero(moved & (zeta_t <= zeta_open) & (ratio == 1))
     if kept.size:
         one = kept.size == 1
+        # about G only: the POF gain K (the LMI's fit of G, or the gain optimized on the
+        # cost) has poles of its own
         notes.append(("mode " if one else "modes ") + ", ".join(str(i + 1) for i in kept)
                      + (" already has" if one else " already have") + " more damping than "
-                     + ("its target: its open-loop poles are" if one else
-                        "their targets: their open-loop poles are") + " kept")
+                     + ("its target" if one else "their targets") + ": for the ideal "
+                     "injection G " + ("its" if one else "their") + " open-loop poles are "
+                     "kept (G leaves " + ("it" if one else "them") + " where "
+                     + ("it is" if one else "they are") + "); the gain K has poles of its "
+                     "own (rho K, the pole map)")
     return PofDesign(ss=ss, tau=float(tau), N=int(N), systems=full_sys, coupled=coupled,
                      nu=nu, poles=poles, G=G, rho_G=rho_G, lmi=lmi, notes=tuple(notes))
