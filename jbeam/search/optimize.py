@@ -634,6 +634,13 @@ def _random_starts(problem: DesignProblem, n: int, nu: int, seed: int):
     return stack(starts), np.asarray(Ns)
 
 
+def _starts_words(n: int) -> str:
+    """What :func:`_random_starts` gives for ``n`` starts, in words."""
+    k = n - 1
+    return "the base design" + (f" + {k} random start{'s' if k > 1 else ''}" if k else
+                                " only")
+
+
 def _bar_line(history, step: int, steps: int, weight: float, seconds: float,
               width: int = 30) -> str:
     """The gradient phase's progress line after ``step`` of ``steps`` (1-based) from
@@ -802,7 +809,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     else:
         params, N = _random_starts(problem, S, nu, settings.seed)
         N = np.clip(N, nu, n_max)
-        _say(progress, f"gains of {S} starts (the base design and random ones) ...")
+        said = _starts_words(S)
+        _say(progress, f"gains of {S} starts ({said}) ...")
         _, K = solve(params, N)
         K = jnp.asarray(K)
         origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
@@ -811,7 +819,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                 f"{n_layouts} layouts: more than exhaustive_max = "
                 f"{settings.exhaustive_max}" if settings.exhaustive_max else
                 f"off (--no-exhaustive; {n_layouts} layouts)")
-                + "; the starts are random (random search with the optimizer's budget)"}
+                + f"; the starts are {said} (seeded), on the optimizer's budget"}
     S = int(np.shape(N)[0])
     with optax_promotion():
         opt_state = opt.init(params)
