@@ -63,7 +63,7 @@ from jbeam.model.statespace import StateSpace, build_model, full_order_state_spa
 __all__ = ["Certificate", "CertifiedDesign", "LoopCheck", "certify", "certify_gain",
            "MemberCheck", "FamilyCertificate", "certify_family", "with_family",
            "check_loop", "covariance_sum", "lyapunov_certificate", "phase_peaks", "peak_voltages",
-           "EXIT_NOT_CERTIFIED"]
+           "EXIT_NOT_CERTIFIED", "GAIN_START_WORDS", "SUMMARY_GLOSSARY"]
 
 #: exit status of ``jbeam design`` when its design is not certified (2 = user mistake)
 EXIT_NOT_CERTIFIED = 3
@@ -71,6 +71,31 @@ EXIT_NOT_CERTIFIED = 3
 CANONICAL_WIDTH = 16
 #: periods of the whole-response voltage scan (:func:`phase_peaks`) per host step
 PEAK_BLOCK = 16
+
+
+#: the gain solver's starts (``gain_starts`` keys, ``optimal (from zero)``) in words
+GAIN_START_WORDS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimizer's gain"}
+
+#: what the keys of :meth:`CertifiedDesign.summary` that look alike are (written into
+#: design.json, controller.json and optimize.json as ``certification.glossary``)
+SUMMARY_GLOSSARY = {
+    "loss": "the design cost of the certified gain: terms.quadratic + terms.barrier + "
+            "terms.overlap (the voltage limit is a gate here, terms.voltage is not in it)",
+    "quadratic_exact": "the quadratic cost (tip + effort, phase-averaged) of the reduced "
+                       "loop by an exact covariance sum: reduced.quadratic; loss minus the "
+                       "barrier and overlap terms",
+    "quadratic_bound": "the verified Lyapunov bound of quadratic_exact (reduced model)",
+    "rho_reduced": "the spectral radius of the tau-rate loop Phi_tau + Gamma_N K C on the "
+                   "reduced (design) model (= reduced.rho)",
+    "rho_full_order": "the same on the full-order FE model (= full_order.rho)",
+    "terms.rho": "not a spectral radius: the loss's smooth upper bound "
+                 "||M^(2^j)||_F^(1/2^j) on it (the stability barrier's argument), "
+                 ">= rho_reduced",
+    "gain_starts": "each start of the gain solver: lbfgs_loss / lbfgs_peak_u after its "
+                   "L-BFGS with the limit as a penalty (lbfgs_loss = 1000 is the loss's cap "
+                   "where terms.rho >= 1, not a cost), then the polish to the exact limit; "
+                   "quadratic, peak_voltage_V, feasible: where the start ended",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,9 +197,11 @@ class CertifiedDesign:
             norm_K=float(np.linalg.norm(self.K, 2))))
 
     def summary(self) -> dict:
-        """JSON-ready numbers: certified, reasons, loss and terms, the gap, the checks."""
+        """JSON-ready numbers: certified, reasons, loss and terms, the gap, the checks, and
+        ``glossary`` (:data:`SUMMARY_GLOSSARY`: what the keys a reader could confuse are)."""
         out = {"certified": self.certified, "reasons": list(self.reasons),
-               "gain": self.gain, "seconds": self.seconds, "gain_starts": self.gain_starts}
+               "gain": self.gain, "seconds": self.seconds, "gain_starts": self.gain_starts,
+               "glossary": SUMMARY_GLOSSARY}
         if self.certificate is not None:
             c = self.certificate
             out.update({"loss": c.loss, "terms": c.terms, "surrogate_loss": self.surrogate_loss,

@@ -19,7 +19,7 @@ import numpy as np
 from jbeam.config import Config, show_config
 from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
-from jbeam.io.summary import GAIN_STARTS
+from jbeam.io.summary import GAIN_STARTS, failed_starts, format_voltage
 from jbeam.search.optimize import OptimizeSettings, optimize
 
 __all__ = ["run_optimize", "best_toml", "closing_lines", "OPTIMIZED_KEYS"]
@@ -164,6 +164,16 @@ def _search_vs_certified(summary: dict, best: dict) -> str | None:
                else "; leaving the penalty out saves more than the exact limit costs"))
 
 
+def _start_brief(name: str, start: dict) -> str:
+    """One start of the gain solver in a few words: its quadratic cost if feasible, else
+    that it found no gain within the limit and its peak."""
+    who = GAIN_STARTS.get(name, name)
+    if start.get("feasible"):
+        return f"{who} {start.get('quadratic', float('nan')):.4g} (feasible)"
+    peak = start.get("lbfgs_peak_u", start.get("peak_voltage_V"))
+    return f"{who} none within the limit ({format_voltage(peak)} after its L-BFGS)"
+
+
 def closing_lines(summary: dict) -> list[str]:
     """The lines ``jbeam optimize`` ends with (stdout), from its ``summary``
     (:func:`run_optimize`): the certified design, its cost and what the cost's 1 is, why the
@@ -197,6 +207,12 @@ def closing_lines(summary: dict) -> list[str]:
             add(why)
         if summary.get("provenance"):
             add(f"  found by: {summary['provenance'][0]}")
+        starts = c.get("gain_starts") or {}
+        if starts:
+            add("  gain solver's starts (the winner certified again from each): "
+                + "; ".join(_start_brief(n, st) for n, st in starts.items()))
+        for text in failed_starts(starts, c.get("voltage_limit_V")):
+            add(f"  note: {text}")
     else:
         add("no candidate was certified (see optimize.json)")
     ex = summary.get("exhaustive")

@@ -19,16 +19,30 @@ import math
 import re
 import textwrap
 
-__all__ = ["design_summary", "next_steps", "format_length", "format_voltage", "GAIN_STARTS"]
+from jbeam.design.certify import GAIN_START_WORDS
+
+__all__ = ["design_summary", "next_steps", "format_length", "format_voltage", "GAIN_STARTS",
+           "gain_start_words", "failed_starts", "bound_words"]
 
 #: the gain solver's starts in certify's labels (``optimal (from zero)``) said in words
-GAIN_STARTS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimizer's gain"}
+#: (certify's own map: its polish progress line names them the same way)
+GAIN_STARTS = GAIN_START_WORDS
 
 #: certificate keys printed in their own lines (the others are listed generically)
 _KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate_loss",
           "lmi_loss", "surrogate_gap", "quadratic_bound", "quadratic_exact", "rho_reduced",
           "rho_full_order", "peak_voltage_V", "peak_voltage_full_order_V", "voltage_limit_V",
-          "impulse_Ns", "timing", "tap_duration_s", "phases", "reduced", "full_order"}
+          "impulse_Ns", "timing", "tap_duration_s", "phases", "reduced", "full_order",
+          "gain_starts", "family", "glossary"}
+
+#: a verified Lyapunov bound more than this many times the exact cost (or above the open
+#: loop's) is printed as "not informative": it is valid, but says nothing the exact value
+#: does not (the full-order model's fast overdamped modes force a large eps into it)
+BOUND_INFORMATIVE = 10.0
+
+#: the loss of :func:`jbeam.design.objective.closed_loop_loss` where its smooth bound on
+#: rho reaches 1 (the loss's cap, not a cost)
+LOSS_CAP = 1e3
 
 
 #: the design loss's terms shown (jbeam.design.objective.gain_loss)
@@ -119,6 +133,83 @@ def next_steps(reason: str, res: dict) -> list[str]:
     return ["see README, Certification"]
 
 
+def gain_start_words(name: str, start: dict) -> str:
+    """One start of the gain solver (``certification.gain_starts[name]``) in words: what
+    its L-BFGS reached (the limit as a penalty) and at which peak voltage, what the polish
+    to the exact limit did, and where the start ended - its phase-averaged quadratic cost,
+    worst-phase peak voltage and whether it is feasible (stable, within the limit on the
+    reduced and the full-order model)."""
+    who = GAIN_STARTS.get(name, name)
+    lb, lbu = start.get("lbfgs_loss"), start.get("lbfgs_peak_u")
+    if lb is None:
+        first = ""
+    elif not lb < LOSS_CAP:
+        first = ("L-BFGS (the limit as a penalty) stayed where the loss's smooth bound on "
+                 f"rho is >= 1 (the loss there is its cap {LOSS_CAP:g}, not a cost)")
+    else:
+        first = f"L-BFGS (the limit as a penalty) reached loss {lb:.4g}"
+    if first and lbu is not None:
+        first += f" at peak {format_voltage(lbu)}"
+    status = str(start.get("polish") or "")
+    effort = []
+    if start.get("polish_rounds"):
+        effort.append(f"{start['polish_rounds']} SLSQP rounds, "
+                      f"{start.get('polish_slsqp_iterations', 0)} iterations")
+    if start.get("polish_max_rows"):
+        effort.append(f"up to {start['polish_max_rows']} constraint rows")
+    if start.get("polish_seconds") is not None:
+        effort.append(f"{start['polish_seconds']:.0f} s")
+    effort = f" ({', '.join(effort)})" if effort else ""
+    if start.get("polished"):
+        second = ("polished to the exact limit"
+                  + (" from the start scaled down to the limit" if "scaled" in status else "")
+                  + effort)
+    elif status.startswith("kept"):
+        second = "the polish kept the start" + effort
+    elif status:
+        second = f"polish: {status}{effort}"
+    else:
+        second = ""
+    feasible = start.get("feasible")
+    peak = start.get("peak_voltage_V")
+    q = start.get("quadratic")
+    end = ("feasible" if feasible else "not feasible") + (
+        f": quadratic cost {q:.4g}" if q is not None and math.isfinite(q) and feasible
+        else "") + (f", worst-phase peak {format_voltage(peak)}" if peak is not None else "")
+    return f"{who}: " + "; ".join(x for x in (first, second, end) if x)
+
+
+def failed_starts(starts: dict | None, limit: float | None = None) -> list[str]:
+    """One sentence per start of the gain solver that ended without a feasible gain
+    (``"the start from the LMI gain found no gain within the voltage limit (200 V):
+    22.3 kV after its L-BFGS"``); empty when every start is feasible."""
+    out = []
+    for name, s in (starts or {}).items():
+        if s.get("feasible"):
+            continue
+        who = GAIN_STARTS.get(name, name)
+        lbu = s.get("lbfgs_peak_u")
+        lim = f" ({limit:g} V)" if limit else ""
+        after = f": {format_voltage(lbu)} after its L-BFGS" if lbu is not None else ""
+        why = str(s.get("polish") or "")
+        if why.startswith("gave up"):
+            after += f"; the polish {why}"
+        out.append(f"the start from {who} found no gain within the voltage limit{lim}"
+                   f"{after}")
+    return out
+
+
+def bound_words(value: float | None, bound: float | None, open_loop: float | None) -> str:
+    """``" (bound 0.4023)"``, or ``" (bound 2.7e+04: not informative)"`` where the
+    verified bound is more than :data:`BOUND_INFORMATIVE` times the value or above the
+    open loop's cost (valid, but it certifies no more than the open loop does)."""
+    if bound is None:
+        return " (no certificate)"
+    loose = (value is not None and value > 0 and bound > BOUND_INFORMATIVE * value) or (
+        open_loop is not None and bound > open_loop)
+    return f" (bound {bound:.2g}: not informative)" if loose else f" (bound {bound:.4g})"
+
+
 def _open_loop_scale(cert: dict) -> str:
     """The loss's scale in words: the open loop of this design on it. The loss is per
     J_ref, the open-loop tip energy of the design ([control].tip_reference when set - as
@@ -162,11 +253,12 @@ def _loops(cert: dict, limit: float) -> list[str]:
     def cost(d):
         if unstable(d):
             return f"unbounded (rho {_value(d.get('rho'))})"
-        b = d.get("quadratic_bound")
-        return _value(d.get("quadratic")) + (f" (bound {b:.4g})" if b is not None else
-                                             " (no certificate)")
+        return _value(d.get("quadratic")) + bound_words(
+            d.get("quadratic"), d.get("quadratic_bound"), d.get("open_loop"))
 
-    lines.append(row("cost" + (", phase-avg" if timing == "any" else ""),
+    # the quadratic cost (tip + effort) of the exact Lyapunov / covariance sum: the loss
+    # line above adds the barrier and overlap terms to it
+    lines.append(row("quadratic" + (", phase-avg" if timing == "any" else ""),
                      [cost(d) for _, d in models]))
     lines.append(row("  open loop", [_value(d.get("open_loop")) for _, d in models]))
 
@@ -206,6 +298,7 @@ def design_summary(res: dict) -> list[str]:
         f"nu = {res['nu']}; Delta = {res['tau'] / res['N'] * 1e3:.4g} ms)")
     gain = cert.get("gain") or "lmi"
     lmi = f"{res['lmi_status']}, {res['lmi_solver']}, {res['lmi_seconds']:.3f} s"
+    start = ""
     if gain.startswith("optimal"):
         start = gain[gain.find("from ") + 5:].rstrip(")") if "from " in gain else ""
         start = GAIN_STARTS.get(start, start or "K = 0")
@@ -216,19 +309,28 @@ def design_summary(res: dict) -> list[str]:
             f"{res['norm_K']:.4g} V/V   (LMI {lmi})")
     if cert.get("loss") is not None:
         extra = []
+        given = cert.get("terms") or {}
+        if given.get("quadratic") is not None:
+            # the loss is the certificate's quadratic cost (the table below) plus the
+            # barrier and overlap terms: say so, so 0.4024 there and 0.4023 below agree
+            parts = [f"{k} {given[k]:.3g}" for k in ("tip", "effort") if k in given]
+            extra.append(f"= quadratic {given['quadratic']:.4g}"
+                         + (f" ({' + '.join(parts)})" if parts else "")
+                         + "".join(f" + {k} {given[k]:.3g}" for k in ("barrier", "overlap")
+                                   if k in given))
+        else:
+            terms = {k: given[k] for k in _TERMS if k in given and k != "voltage"}
+            if terms:
+                extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
+        extra.append(_open_loop_scale(cert))
         if cert.get("surrogate_loss") is not None:
             extra.append(f"surrogate gain at this design {cert['surrogate_loss']:.4g}")
-        given = cert.get("terms") or {}
-        terms = {k: given[k] for k in _TERMS if k in given and k != "voltage"}
-        if terms:
-            extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
         if given.get("voltage") is not None:
             # the certified loss gates the limit instead (certify_gain): the penalty the
             # gradient path sees is not part of it
             extra.append(f"the gradient path's voltage penalty {given['voltage']:.3g} is "
                          "not in it: the limit is a constraint here")
-        add(f"loss             {cert['loss']:.4g}   ({_open_loop_scale(cert)}"
-            + ("; " + "; ".join(extra) if extra else "") + ")")
+        add(f"loss             {cert['loss']:.4g}   (" + "; ".join(extra) + ")")
     cut = res.get("tip_energy_cut")
     add("tip-energy cut   " + ("n/a (no tip output)" if cut is None else
                                f"{100 * cut:.1f} % (K against the open loop)"))
@@ -251,6 +353,13 @@ def design_summary(res: dict) -> list[str]:
         add(f"peak voltage     {', '.join(format_voltage(v) for v in peak_v)}  {verdict}"
             + (f"   (full order: {', '.join(format_voltage(v) for v in full_v)})"
                if full_v else ""))
+    starts = cert.get("gain_starts") or {}
+    for i, (name, st) in enumerate(starts.items()):
+        # each start of the gain solver in words (a raw dict read "lbfgs_loss 1000" as a
+        # loss: it is the loss's cap where its stability bound reaches 1)
+        add(f"{'gain starts' if i == 0 else '':<16} {gain_start_words(name, st)}")
+    if cert.get("family"):
+        add(f"{'family':<16} {_value(cert['family'])}")
     other = {k: v for k, v in cert.items() if k not in _KNOWN}
     for k, v in other.items():                  # numbers the certificate gains later
         add(f"{k:<16} {_value(v)}")
@@ -285,7 +394,8 @@ def design_summary(res: dict) -> list[str]:
     add("")
     if res["certified"]:
         add("certified        yes: stable on the reduced and the full-order model, peak "
-            "voltage within the limit, Lyapunov certificate of the cost")
+            "voltage within the limit on both, a verified Lyapunov bound of the cost on the "
+            "reduced model, the full-order cost (exact) below the open loop's")
     else:
         add("certified        no:")
         said = set()
@@ -295,6 +405,9 @@ def design_summary(res: dict) -> list[str]:
                 if tip_ not in said:
                     said.add(tip_)
                     add(f"      try: {tip_}")
+    kept = GAIN_STARTS.get(start, start) if gain.startswith("optimal") else None
+    for text in failed_starts(starts, limit):
+        add(f"note: {text}" + (f"; the gain is the one from {kept}" if kept else ""))
     for note in res.get("notes", []):
         add(f"note: {note}")
     return _wrap(lines)
@@ -313,6 +426,8 @@ def _wrap(lines: list[str], width: int = 100) -> list[str]:
             more = lead + " " * (body.index(" ") + 1)
         elif body[15:17] == "  ":                        # a padded label
             more = lead + " " * 17                      # under the value column
+        elif len(lead) == 17:                           # a row under a label's first
+            more = lead
         else:
             more = lead + "  "
         out += textwrap.wrap(line, width, initial_indent="", subsequent_indent=more,
