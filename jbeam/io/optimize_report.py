@@ -362,36 +362,21 @@ def _readable(line: str) -> str:
             f"{m['rest']}")
 
 
-def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
-    from jbeam.io.plots import _plt
+#: optimize_response.png runs until the certified loop's tip stays within this fraction
+#: of its peak (x 1.2) ...
+RESPONSE_LEVEL = 0.02
+#: ... and at most this long [s]
+RESPONSE_SPAN_MAX = 5.0
 
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7.0, 4.6))
-    for i, h in enumerate(res.history):
-        ax.semilogy(h, color="C3" if i == res.winner else "0.7",
-                    lw=1.8 if i == res.winner else 0.8,
-                    label="winning start (search loss; won on certified loss, see below)"
-                    if i == res.winner else (
-                        "other starts (search loss)" if i == (1 if res.winner == 0 else 0)
-                        else None))
-    if summary["best"] is not None:
-        ax.axhline(summary["best"]["certificate"]["loss"], color="C2", ls="--",
-                   label="certified loss of the answer")
+
+def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
+    from jbeam.io.plots import plot_history
+
     ex = summary.get("exhaustive")
-    if ex and ex.get("best"):
-        ax.axhline(ex["best"]["loss"], color="k", ls=":", label="certified exhaustive optimum")
-    ax.set_xlabel("Adam step")
-    ax.set_ylabel("design loss at the deployed gain, with the voltage penalty [-]")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    fig.text(0.01, 0.01, "Curves: each start's loss at its deployed gain (re-optimized every "
-             "step), the voltage penalty at the step's continuation weight, which grows to "
-             "its final value:\nthe curves can rise. The winner is chosen by the certified "
-             "loss of its answer (layout searched, K polished to the exact limit), so its "
-             "curve need not end lowest.", fontsize=6.5, va="bottom")
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
-    fig.savefig(out / "optimize_history.png", dpi=130)
-    plt.close(fig)
+    plot_history(res.history, res.winner, out / "optimize_history.png",
+                 certified_loss=(None if summary["best"] is None
+                                 else summary["best"]["certificate"]["loss"]),
+                 exhaustive_loss=ex["best"]["loss"] if ex and ex.get("best") else None)
     written = [out / "optimize_history.png"]
     lp = float(base.patches.length)
     layouts = {"base": (np.atleast_1d(np.asarray(base.patches.actuator_centres)),
@@ -407,15 +392,31 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                 out / "optimize_layout.png", lp)
     written.append(out / "optimize_layout.png")
     if res.best is not None:
+        from jbeam.control.simulate import Trajectory
+        from jbeam.design.evaluate import default_periods
+        from jbeam.io.plots import decay_horizon
+
         d = res.best.proposed_design()
-        _, trajs = closed_loop_results(d, r0=float(res.weights.r0), n_periods=min(
-            2000, int(0.3 / d.tau)))
+        # the horizon jbeam design simulates (the open loop's 2 % settling, x 1.3), then
+        # the figure's span from the certified loop's own decay: until its tip stays
+        # within RESPONSE_LEVEL of its peak (x 1.2), at most RESPONSE_SPAN_MAX
+        _, trajs = closed_loop_results(d, r0=float(res.weights.r0),
+                                       n_periods=default_periods(d.ss, d.tau))
+        tK = np.asarray(trajs["K"].t)
+        span = decay_horizon(tK, [trajs["K"].w_tip], level=RESPONSE_LEVEL,
+                             cap=RESPONSE_SPAN_MAX)
+        n = int(np.searchsorted(tK, span, side="right"))
+        cut = lambda tr: Trajectory(*(np.asarray(a)[:n] for a in (tr.t, tr.x, tr.y, tr.u,
+                                                                  tr.w_tip)))
         m = d.ss.B.shape[1]
-        plot_time_response({"open loop": ("open", trajs["open"]), "K (certified)":
-                            ("K", trajs["K"])}, out / "optimize_response.png",
+        plot_time_response({"open loop": ("open", cut(trajs["open"])), "K (certified)":
+                            ("K", cut(trajs["K"]))}, out / "optimize_response.png",
                            signals=[("w_tip", None)] + [("u", j) for j in range(m)],
-                           t_split=0.03, voltage_limit=float(res.weights.voltage_limit),
+                           t_split=min(0.03, span / 3),
+                           voltage_limit=float(res.weights.voltage_limit),
                            title=f"optimized design, {float(res.weights.r0):g} N s tip "
-                           "impulse ([disturbance].impulse)")
+                           f"impulse ([disturbance].impulse); shown for {span:.3g} s, until "
+                           f"the certified loop's tip stays within "
+                           f"{100 * RESPONSE_LEVEL:g} % of its peak")
         written.append(out / "optimize_response.png")
     return written

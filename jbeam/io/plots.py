@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["plot_layout", "plot_time_response", "plot_frequency_response", "plot_pole_map",
-           "design_figures", "length_scale", "voltage_scale"]
+           "plot_history", "design_figures", "length_scale", "voltage_scale",
+           "decay_horizon"]
 
 #: one colour and line style per case, the same in every figure
 CASE_STYLE = {
@@ -81,6 +82,97 @@ def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
     ax.axvline(0.0, color="k", lw=2.5)                       # the clamp
     ax.legend(loc="upper left", fontsize=8, ncol=1, frameon=False)
     return _save(fig, path)
+
+
+#: the history figure's caption: what its curves are and why the winner's need not end
+#: lowest
+HISTORY_CAPTION = (
+    "Curves: each start's loss at its deployed gain (re-optimized every step), the voltage "
+    "penalty at the step's continuation weight, which grows to its final value: the curves "
+    "can rise. The winner is chosen by the certified loss of its answer (layout searched, "
+    "K polished to the exact limit), so its curve need not end lowest.")
+
+
+def plot_history(history, winner, path: Path, *, certified_loss: float | None = None,
+                 exhaustive_loss: float | None = None) -> Path:
+    """The gradient phase of ``jbeam optimize``: each start's loss against the Adam step.
+
+    Args:
+        history: (starts, steps) losses (NaN for a frozen start); step ``k`` (0-based)
+            is drawn at ``k + 1``, numbered as the progress bar counts them
+            ("step 1/4" .. "step 4/4"), with integer ticks only.
+        winner: the winning start's index (None: none certified).
+        certified_loss, exhaustive_loss: horizontal lines (None: not drawn).
+
+    The caption (:data:`HISTORY_CAPTION`) is wrapped to the figure's width.
+    """
+    fig = history_figure(history, winner, certified_loss=certified_loss,
+                         exhaustive_loss=exhaustive_loss)
+    fig.savefig(path, dpi=130)
+    _plt().close(fig)
+    return Path(path)
+
+
+def history_figure(history, winner, *, certified_loss: float | None = None,
+                   exhaustive_loss: float | None = None):
+    """The :func:`plot_history` figure, laid out and not saved (the caller closes it)."""
+    import textwrap
+
+    from matplotlib.ticker import MaxNLocator
+
+    plt = _plt()
+    h = np.atleast_2d(np.asarray(history, dtype=float))
+    width = 7.0
+    fig, ax = plt.subplots(figsize=(width, 4.8))
+    steps = np.arange(1, h.shape[1] + 1)
+    other = 1 if winner == 0 else 0
+    for i, row in enumerate(h):
+        ax.semilogy(steps, row, color="C3" if i == winner else "0.7",
+                    lw=1.8 if i == winner else 0.8, marker="o" if h.shape[1] < 12 else None,
+                    ms=3 if i == winner else 2,
+                    label="winning start (search loss; won on certified loss, see below)"
+                    if i == winner else ("other starts (search loss)" if i == other
+                                         else None))
+    if certified_loss is not None:
+        ax.axhline(certified_loss, color="C2", ls="--", label="certified loss of the answer")
+    if exhaustive_loss is not None:
+        ax.axhline(exhaustive_loss, color="k", ls=":", label="certified exhaustive optimum")
+    ax.set_xlabel(f"Adam step (1 to {h.shape[1]}, as the progress bar counts them)")
+    ax.set_ylabel("design loss at the deployed gain,\nwith the voltage penalty [-]")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+    ax.set_xlim(0.5, h.shape[1] + 0.5)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    # ~ 0.55 em per character at 6.5 pt: the caption wrapped to the figure's width
+    chars = int(width * 72 / (0.55 * 6.5)) - 4
+    caption = "\n".join(textwrap.wrap(HISTORY_CAPTION, chars))
+    lines = caption.count("\n") + 1
+    fig.text(0.01, 0.01, caption, fontsize=6.5, va="bottom", ha="left")
+    fig.tight_layout(rect=(0, 0.03 + 0.025 * lines, 1, 1))
+    return fig
+
+
+def decay_horizon(t, signals, *, level: float = 0.02, cap: float | None = None,
+                  margin: float = 1.2) -> float:
+    """The time [s] after which every signal in ``signals`` stays within ``level`` of its
+    own peak (the envelope has decayed), times ``margin``; at most ``cap`` and at most
+    the simulated ``t[-1]``.
+
+    Args:
+        t: (T,) times [s]; signals: iterable of (T,) arrays (e.g. the tip deflection of
+            the closed loop); a signal that never leaves the band gives ``t[0]``.
+    """
+    t = np.asarray(t, dtype=float)
+    end = t[0]
+    for v in signals:
+        a = np.abs(np.asarray(v, dtype=float))
+        peak = float(a.max()) if a.size else 0.0
+        if not peak > 0:
+            continue
+        out = np.flatnonzero(a > level * peak)
+        end = max(end, t[min(out[-1] + 1, t.size - 1)] if out.size else t[0])
+    end = min(end * margin, t[-1])
+    return float(min(end, cap) if cap is not None else end)
 
 
 def _raw(traj, signal):

@@ -1,0 +1,254 @@
+"""What the new user's screens on a 0.30 m beam said wrong (issue 19, second pass): the
+gain solver's starts in words and a failed start said so, a vacuous Lyapunov bound said
+to be one, the loss and the certificate's cost named apart, best.toml's labels and units,
+the history figure's steps and caption, the response figure's span.
+
+References are the inputs themselves (the results dict a summary is printed from, written
+here with the numbers of the recorded 0.30 m screens; the configuration best.toml is
+written from; a decaying sinusoid with a known envelope; matplotlib's own layout of the
+figure): no pipeline runs here, so the module takes seconds.
+"""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from conftest import config_labels
+
+from jbeam.config import config_from_dict, show_config
+from jbeam.io.optimize_report import best_toml, closing_lines
+from jbeam.io.plots import decay_horizon, history_figure
+from jbeam.io.summary import bound_words, design_summary, failed_starts, gain_start_words
+
+LONG = {"beam": {"length": 0.30, "n_elements": 12},
+        "patches": {"actuator_centres": [0.0125, 0.0375],
+                    "sensor_centres": [0.0875, 0.1625], "length": 0.025}}
+
+#: the two starts of `jbeam design --config best.toml` on the 0.30 m beam (screen c)
+STARTS = {
+    "zero": {"quadratic": 0.35772648627735304, "feasible": True,
+             "peak_voltage_V": 199.98, "lbfgs_loss": 0.3595, "lbfgs_peak_u": 193.98,
+             "polish": "SLSQP: Optimization terminated successfully", "polished": True,
+             "polished_quadratic": 0.3578, "polish_rounds": 3,
+             "polish_slsqp_iterations": 17, "polish_max_rows": 331},
+    "lmi": {"quadratic": 1032.0, "feasible": False, "peak_voltage_V": 22254.55,
+            "lbfgs_loss": 1000.0039946240654, "lbfgs_peak_u": 22254.55,
+            "polish": "no feasible point found", "polished": False, "polish_rounds": 4,
+            "polish_slsqp_iterations": 227, "polish_max_rows": 137813},
+}
+
+
+def _loop(states, quadratic, bound, open_loop, rho):
+    return {"states": states, "rho": rho, "quadratic": quadratic, "quadratic_bound": bound,
+            "open_loop": open_loop, "peak_voltage": [199.98, 199.98],
+            "worst_phase": 2.8e-4, "status": "verified"}
+
+
+def _results(starts=STARTS):
+    """The results dict of screen c (`jbeam design --config best.toml`), its numbers."""
+    terms = {"barrier": 5.378242928134726e-05, "effort": 0.039117000520979474,
+             "overlap": 7.703719777548943e-31, "quadratic": 0.3577264862744646,
+             "rho": 0.9763656834648222, "tip": 0.3186094857534851,
+             "voltage": 2.047647404198819}
+    loss = terms["quadratic"] + terms["barrier"] + terms["overlap"]
+    cert = {"certified": True, "reasons": [], "gain": "optimal (from zero)",
+            "loss": loss, "terms": terms, "surrogate_loss": 4.19e8,
+            "quadratic_bound": 0.3577268420893939, "quadratic_exact": 0.35772648627735304,
+            "rho_reduced": 0.9760533277444898, "rho_full_order": 0.9866967636680269,
+            "peak_voltage_V": [199.98, 199.98], "peak_voltage_full_order_V": [199.98, 199.98],
+            "voltage_limit_V": 200.0, "impulse_Ns": 1e-4, "timing": "any",
+            "tap_duration_s": 5e-4, "phases": 256,
+            "reduced": _loop(6, 0.35772648627735304, 0.3577268420893939, 0.99993, 0.97605),
+            "full_order": _loop(72, 0.5753239127279834, 42.511747105117955, 0.99993,
+                                0.98670),
+            "family": None, "gain_starts": starts}
+    case = lambda peak, settle, energy: {"peak_m": peak, "peak_time_s": 0.0068,
+                                         "peak_after_tau_m": peak, "settle_s": settle,
+                                         "energy_m2s": energy}
+    return {"freqs_hz": [31.28, 193.17, 522.95], "tau": 0.00378, "N": 6, "nu": 3,
+            "lmi_status": "optimal", "lmi_solver": "CLARABEL", "lmi_seconds": 0.067,
+            "norm_K": 1985.5, "tip_energy_cut": 0.666, "rho_K": 0.9760533277444898,
+            "rho_G": 0.9636, "peak_u_K": [178.06, 178.06], "horizon_s": 2.63,
+            "n_states_full_order": 72, "notes": [], "r0": 1e-4, "impulse_Ns": 1e-4,
+            "voltage_limit_V": 200.0, "certified": True, "reasons": [],
+            "certification": cert,
+            "tip": {"open": case(2.14e-5, 1.99, 5.32e-11), "G": case(2.06e-5, 0.394, 1.1e-11),
+                    "K": case(2.09e-5, 0.607, 1.77e-11)}}
+
+
+# --- the gain solver's starts in words, and a failed start said so ------------------------
+
+
+def test_gain_starts_print_as_words_not_a_dict():
+    text = "\n".join(design_summary(_results()))
+    for raw in ("lbfgs_loss", "lbfgs_peak_u", "polish_max_rows", "polished_quadratic",
+                "peak_voltage_V", "{", "family"):
+        assert raw not in text, raw
+    assert "gain starts      K = 0: " in text
+    # the capped L-BFGS loss is said to be the cap, not printed as a loss of 1000
+    lmi = gain_start_words("lmi", STARTS["lmi"])
+    assert lmi.startswith("the LMI gain: ")
+    assert "loss 1000" not in lmi and "cap 1000, not a cost" in lmi
+    assert "22.3 kV" in lmi and "not feasible" in lmi
+    zero = gain_start_words("zero", STARTS["zero"])
+    assert "reached loss 0.3595 at peak 194 V" in zero
+    assert "feasible: quadratic cost 0.3577, worst-phase peak 200 V" in zero
+
+
+def test_a_failed_start_is_said_on_the_design_screen_and_in_optimize_closing_lines():
+    said = failed_starts(STARTS, 200.0)
+    assert said == ["the start from the LMI gain found no gain within the voltage limit "
+                    "(200 V): 22.3 kV after its L-BFGS"]
+    assert failed_starts({"zero": STARTS["zero"]}, 200.0) == []
+    text = " ".join(design_summary(_results()))
+    assert "note: the start from the LMI gain found no gain within the voltage limit" in text
+    assert "the gain is the one from K = 0" in text
+    # every start feasible: no such note
+    ok = {"zero": STARTS["zero"], "lmi": {**STARTS["zero"], "quadratic": 0.36}}
+    assert "found no gain" not in " ".join(design_summary(_results(ok)))
+
+    res = _results()
+    best = {"layout": {"actuators": [1, 2], "sensors": [3, 8]},
+            "certificate": res["certification"], "gain": "optimal (from given)",
+            "tau_s": 0.00378, "N": 6, "search_loss": 0.3554}
+    summary = {"best": best, "provenance": ["the base design -> gradient (tau, N)"],
+               "seconds": 630.0, "weights": {}, "exhaustive": None}
+    lines = closing_lines(summary)
+    starts = next(ln for ln in lines if "gain solver's starts" in ln)
+    assert "K = 0 0.3577 (feasible)" in starts
+    assert "the LMI gain none within the limit (22.3 kV after its L-BFGS)" in starts
+    assert any(ln.startswith("  note: the start from the LMI gain found no gain") for ln in lines)
+
+
+# --- the certificate's numbers ----------------------------------------------------------
+
+
+def test_a_vacuous_lyapunov_bound_is_said_to_be_one():
+    # 2.7e4 on a cost of 0.41 (screen a), 42.5 on 0.575 (screen c): > 10 x the value
+    assert bound_words(0.4075, 2.714e4, 1.0) == " (bound 2.7e+04: not informative)"
+    assert bound_words(0.5753, 42.51, 0.9999) == " (bound 43: not informative)"
+    # above the open loop's cost, even within 10 x: it certifies nothing the open loop
+    # does not
+    assert "not informative" in bound_words(0.5, 1.2, 1.0)
+    assert bound_words(0.4023, 0.40231, 1.0) == " (bound 0.4023)"
+    assert bound_words(0.4, None, 1.0) == " (no certificate)"
+    text = "\n".join(design_summary(_results()))
+    row = next(ln for ln in text.splitlines() if ln.lstrip().startswith("quadratic, phase-avg"))
+    assert "0.3577 (bound 0.3577)" in row and "0.5753 (bound 43: not informative)" in row
+
+
+def test_the_loss_and_the_certificate_cost_are_named_apart():
+    """0.3578 (the loss) beside 0.3577 (the certificate's cost) on one screen: two
+    quantities - the loss adds the barrier (5.4e-5) to the quadratic cost - so the loss
+    line says it and the table calls its row "quadratic"."""
+    res = _results()
+    t = res["certification"]["terms"]
+    lines = design_summary(res)
+    text = " ".join(ln.strip() for ln in lines)
+    loss = f"{t['quadratic'] + t['barrier'] + t['overlap']:.4g}"
+    quad = f"{t['quadratic']:.4g}"
+    assert (loss, quad) == ("0.3578", "0.3577")
+    assert f"loss {loss} (= quadratic {quad} (tip 0.319 + effort 0.0391) + barrier 5.38e-05" \
+        in " ".join(text.split())
+    assert "cost, phase-avg" not in text and "quadratic, phase-avg 0.3577" in text
+
+
+def test_the_glossary_names_terms_rho_apart_from_rho_reduced():
+    from jbeam.design.certify import SUMMARY_GLOSSARY
+
+    assert "not a spectral radius" in SUMMARY_GLOSSARY["terms.rho"]
+    assert "spectral radius" in SUMMARY_GLOSSARY["rho_reduced"]
+    # the recorded numbers: the smooth bound is above the spectral radius it bounds
+    assert _results()["certification"]["terms"]["rho"] >= \
+        _results()["certification"]["rho_reduced"]
+
+
+# --- best.toml --------------------------------------------------------------------------
+
+
+def test_best_toml_an_unmoved_patch_is_the_input_float_and_not_optimized():
+    """The optimizer's layout_config writes the cell mid-points; a patch left in its cell
+    is written as the input's float (0.0125, not 0.012499999999999999) and labelled as the
+    input's, a moved one "(optimized)"; the layout grid reads "(derived)" as in
+    `jbeam config --show`; the rounded comments are in mm only."""
+    from jbeam.design.problem import DesignProblem
+
+    base = config_from_dict(LONG)
+    given = {(s, k) for s, t in LONG.items() for k in t}
+    problem = DesignProblem.from_config(base, n_max=6)
+    cfg = problem.layout_config(problem.params(), [1, 2], [3, 8], N=6)
+    assert np.asarray(cfg.patches.actuator_centres).tolist() == [0.0125, 0.0375]
+    assert np.asarray(cfg.patches.sensor_centres).tolist() == [0.0625, 0.1875]
+    # every cell's mid-point to 1e-12 of an element
+    l = 0.30 / 12
+    for c, k in zip(np.asarray(cfg.patches.sensor_centres), (3, 8), strict=True):
+        assert abs(c - (k - 0.5) * l) <= 1e-12 * l
+    text = best_toml(cfg, given, base)
+    labels = config_labels(text)
+    assert labels[("patches", "actuator_centres")] == "from the input config"
+    assert labels[("patches", "sensor_centres")] == "optimized"
+    assert labels[("patches", "sensors")] == "optimized"
+    assert labels[("patches", "actuators")] == "derived"
+    assert labels[("patches", "layout_elements")] == "derived"
+    shown = config_labels(show_config(base, given))
+    assert shown[("patches", "layout_elements")] == "derived"
+    assert "actuator_centres = [0.0125, 0.0375]" in text
+    # no "(= ... m)" next to "(= ... mm)": one unit per file
+    assert " m) " not in text.replace(" mm) ", "")
+
+
+# --- figures ----------------------------------------------------------------------------
+
+
+def test_history_figure_numbers_steps_as_the_screen_and_fits_its_caption():
+    h = np.array([[0.40526, 0.431, 0.412, 0.40268], [8.8, 8.8, 8.79, 8.79]])
+    fig = history_figure(h, 0, certified_loss=0.3578)
+    try:
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        lo, hi = ax.get_xlim()
+        ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
+        assert ticks == [1, 2, 3, 4]          # steps 1/4 .. 4/4, no half steps
+        xs = ax.get_lines()[0].get_xdata()
+        assert list(xs) == [1, 2, 3, 4]
+        box = fig.bbox
+        for text in fig.texts:                # the caption, wrapped inside the figure
+            ext = text.get_window_extent()
+            assert ext.x0 >= box.x0 and ext.x1 <= box.x1, text.get_text()[:40]
+            assert ext.y0 >= box.y0
+        assert ax.yaxis.label.get_window_extent().y1 <= box.y1
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+
+
+def test_response_span_follows_the_closed_loop_decay():
+    """A tip e^(-t/T) sin(w t): its envelope is below 2 % of the peak after T ln 50; the
+    span ends there (to one period), times the 1.2 margin, capped."""
+    T, w = 0.12, 2 * np.pi * 31.3
+    t = np.arange(0, 3.0, 1e-4)
+    v = np.exp(-t / T) * np.sin(w * t)
+    peak = np.abs(v).max()
+    # the last time |v| exceeds 2 % of its own peak lies within one period before the
+    # envelope's crossing e^(-t/T) = 0.02 peak
+    crossing = -T * math.log(0.02 * peak)
+    span = decay_horizon(t, [v], level=0.02)
+    assert crossing - 2 * np.pi / w <= span / 1.2 <= crossing + 1e-3
+    assert span > 0.3                          # longer than the old fixed 300 ms here
+    assert decay_horizon(t, [v], level=0.02, cap=0.2) == 0.2
+    assert decay_horizon(t, [v * 0]) == 0.0
+
+
+# --- what the starts were -----------------------------------------------------------------
+
+
+def test_the_starts_are_said_as_base_design_plus_random_ones():
+    """optimize's random starts are the base design and n - 1 seeded random ones
+    (_random_starts): the screen says so, not "the starts are random"."""
+    from jbeam.search.optimize import _starts_words
+
+    assert _starts_words(2) == "the base design + 1 random start"
+    assert _starts_words(4) == "the base design + 3 random starts"
+    assert _starts_words(1) == "the base design only"
