@@ -55,7 +55,10 @@ from jbeam.config import Patches, default_config  # noqa: E402
 from jbeam.control.arrival import PHASES_CERTIFY  # noqa: E402
 from jbeam.design.objective import gain_loss, held_voltages, tap_starts  # noqa: E402
 from jbeam.design.problem import DesignProblem, stack  # noqa: E402
-from jbeam.design.references import lqr_bound  # noqa: E402
+from jbeam.design.references import (  # noqa: E402
+    lqr_bound,
+    voltage_limited_lqr_bound,
+)
 from jbeam.io.controller import dumps  # noqa: E402
 from jbeam.io.optimize_report import run_optimize  # noqa: E402
 from jbeam.model.statespace import build_state_space  # noqa: E402
@@ -86,9 +89,11 @@ def _answer(cd, weights) -> dict:
     tau, N = float(cd.config.control.tau), int(cd.config.control.N)
     q = cd.certificate.terms["quadratic"]
     lqr = lqr_bound(cd.design.ss, tau, N, weights)
+    vl = voltage_limited_lqr_bound(cd.design.ss, tau, N, weights)["cost"]
     full = cd.certificate.full_order or {}
     return {"certified": cd.certified, "loss": cd.loss, "gain": cd.gain,
             "quadratic": q, "lqr_bound": lqr, "quadratic_over_lqr": q / lqr,
+            "voltage_limited_lqr": vl, "quadratic_over_voltage_limited_lqr": q / vl,
             "tau_s": tau, "N": N, "peak_voltage_V": max(cd.certificate.peak_voltage),
             "full_order": full,
             "actuator_centres_m": np.atleast_1d(cd.config.patches.actuator_centres).tolist(),
