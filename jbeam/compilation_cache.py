@@ -19,10 +19,65 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["cache_dir", "cache_disabled", "enable_compilation_cache", "cache_is_warm"]
+__all__ = ["cache_dir", "cache_disabled", "enable_compilation_cache", "cache_is_warm",
+           "QUICK_COMPILE", "quick_jit"]
 
 #: compilations faster than this [s] are not written (tiny ops cost more to store)
 MIN_COMPILE_SECONDS = 0.0
+
+
+def _quick_compile_options() -> dict:
+    """XLA options for kernels that a command runs a few times (the gradient phase's
+    envelope gradient, certification's gain solve, polish and loop checks, the FE chain):
+    their compilation is most of their cost. On the 2-core CI machine (jaxlib 0.10) one
+    pipeline gradient compiles in 34 s at XLA's defaults, 17 s at backend optimisation
+    level 0 and 7.6 s without the fusion emitters too, and runs in 13-20 ms either way;
+    the brute force's gain solver, run on hundreds of layouts, ran 1.5x slower with them
+    and keeps the defaults. Single-threaded Eigen is PITFALLS 14's cure for a CPU hang of
+    large vmapped gradients. The fusion-emitter option is set only on the jaxlib line it
+    was measured on (an unknown option is an error)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    options = {"xla_backend_optimization_level": 0, "xla_cpu_multi_thread_eigen": False}
+    try:
+        if version("jaxlib").startswith("0.10."):
+            options["xla_cpu_use_fusion_emitters"] = False
+    except PackageNotFoundError:
+        pass
+    return options
+
+
+#: ``jax.jit(..., compiler_options=QUICK_COMPILE)`` for few-call kernels (see above)
+QUICK_COMPILE = _quick_compile_options()
+
+
+def _in_trace() -> bool:
+    """True inside a ``jit``/``grad``/``vmap`` trace (JAX's own test where it has one)."""
+    try:
+        from jax._src.core import trace_state_clean
+    except ImportError:                                 # pragma: no cover - other JAX
+        return False
+    return not trace_state_clean()
+
+
+def quick_jit(fun, **jit_kwargs):
+    """``jax.jit(fun, **jit_kwargs)`` compiled with :data:`QUICK_COMPILE` when called
+    from the host. XLA takes compiler options only on an outermost ``jit``; called inside
+    a trace (a caller's ``jit``, ``grad`` or ``vmap``), the plain ``jit`` is used and
+    inlined into the caller's program, which compiles with the caller's options."""
+    import functools
+
+    import jax
+
+    quick = jax.jit(fun, compiler_options=QUICK_COMPILE, **jit_kwargs)
+    plain = jax.jit(fun, **jit_kwargs)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        return (plain if _in_trace() else quick)(*args, **kwargs)
+
+    call.quick, call.plain = quick, plain
+    return call
 
 
 def cache_disabled(flag: bool = False) -> bool:

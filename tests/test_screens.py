@@ -9,11 +9,9 @@ written from; a decaying sinusoid with a known envelope; matplotlib's own layout
 figure): no pipeline runs here, so the module takes seconds.
 """
 
-import dataclasses
 import math
 
 import numpy as np
-import pytest
 from conftest import config_labels
 
 from jbeam.config import config_from_dict, show_config
@@ -252,3 +250,49 @@ def test_the_starts_are_said_as_base_design_plus_random_ones():
     assert _starts_words(2) == "the base design + 1 random start"
     assert _starts_words(4) == "the base design + 3 random starts"
     assert _starts_words(1) == "the base design only"
+
+
+# --- the polish of a start far over the limit ---------------------------------------------
+
+
+def test_polish_gives_up_on_a_start_far_over_the_limit_and_says_so(capsys, monkeypatch):
+    """A stable start tens of times over the limit (checked here with NumPy's
+    eigenvalues and held voltages of the first period) whose scaled gain has more rows
+    near the limit than the cap: the polish stops before any SLSQP iteration, returns the
+    start, and says why - on the info and on its progress line."""
+    from jbeam.config import default_config
+    from jbeam.control.discretise import modal_sampled_systems
+    from jbeam.design import gains
+    from jbeam.design.objective import calibrated_weights, tap_starts
+    from jbeam.model.statespace import build_state_space
+
+    cfg = default_config()
+    ss = build_state_space(cfg)
+    w = calibrated_weights(cfg)
+    tau, N = 0.004, 2
+    r = ss.omega.shape[0]
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
+    c = np.asarray(gains.gain_scale(ss, tau, w))
+    X0 = np.asarray(tap_starts(ss, tau, w))
+    Phi, Gam, C = (np.asarray(a) for a in (sy.Phi_tau, sy.Gamma_N, ss.C))
+    V = float(w.voltage_limit)
+    # a stable start 15 x over the limit (found by a seeded random search of scaled gains)
+    Kt = np.array([[-1.64, 7.719], [14.212, 2.441], [-0.539, -0.74], [-6.312, -3.15]])
+    K = Kt * c[None, :]
+    over = np.abs(X0 @ C.T @ K.T).max() / V              # the first sample's voltages
+    assert np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K @ C))) < 1
+    assert over > gains.POLISH_PRECONDITION_MAX
+    monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
+    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_rows=5, label="a test start")
+    assert info["polished"] is False and info["polish_gave_up"] is True
+    assert info["polish"].startswith("gave up in round 1: after its L-BFGS the start")
+    assert "x the limit on the design model" in info["polish"]
+    assert "more than 5" in info["polish"]
+    assert info["polish_slsqp_iterations"] == 0 and info["polish_max_rows"] > 5
+    np.testing.assert_array_equal(K_out, K)
+    err = capsys.readouterr().err
+    assert "polishing the gain from a test start to the exact voltage limit: gave up in " \
+        "round 1" in err
+    # the words a reader gets for such a start
+    said = failed_starts({"lmi": {"feasible": False, "lbfgs_peak_u": over * V, **info}}, V)
+    assert "the polish gave up in round 1" in said[0]

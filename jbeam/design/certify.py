@@ -32,11 +32,11 @@ import dataclasses
 import time
 from functools import partial
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.config import Config
 from jbeam.control.arrival import (
     PHASES_CERTIFY,
@@ -440,7 +440,7 @@ class LoopCheck:
     status: str
 
 
-@partial(jax.jit, static_argnames=("N", "phases"))
+@partial(quick_jit, static_argnames=("N", "phases"))
 def _loop_arrays(ss: StateSpace, tau, K, weights: LossWeights, *, N: int, phases: int):
     """The JAX side of :func:`check_loop` in one compiled call per model size, N and
     phases (op by op it was ~100 small compilations per model size, 6 - 8 s of a
@@ -647,7 +647,8 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
         best = None
         for name, K0 in tried.items():
             Kc, info = solve_gain(ss, tau, N, weights, K0, centres=centres, patch_length=lp,
-                                  n_max=n_max, full=full)
+                                  n_max=n_max, full=full,
+                                  label=GAIN_START_WORDS.get(name, name))
             chk = check_loop(ss, tau, N, Kc, weights)
             fchk = None
             feasible = chk.rho < 1 and max(chk.peak_voltage) <= float(weights.voltage_limit)

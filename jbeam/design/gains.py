@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.control.discretise import SampledSystems, modal_sampled_systems
 from jbeam.design.objective import (
     LossWeights,
@@ -65,6 +66,26 @@ POLISH_PRECONDITION = True
 POLISH_PRECONDITION_MAX = 10.0
 #: ... at or within this many arrival phases of a local maximum over the phase
 POLISH_REACH = 1
+#: a start still more than :data:`POLISH_PRECONDITION_MAX` x the limit after its L-BFGS
+#: (scaled down to the limit before the polish) gives up - with the reason in its info -
+#: once the polish's set of held voltages near the limit outgrows this many rows.
+#: Measured (``polish_max_rows`` of every polish that found a feasible gain): the paper's
+#: beam 2 078 (K = 0) and 2 107 (LMI gain); the 0.30 m beam 5 019 and 331 (K = 0) and
+#: 6 131 (its LMI start at 25.7 kV, 128 x the limit, scaled down: feasible). The LMI start
+#: of the 0.30 m beam's optimized design (22.3 kV, 111 x) grew to 137 813 rows in 4 rounds
+#: and 227 SLSQP iterations (7 minutes at load ~4, 13 at load ~7, on 2 cores) and found no
+#: feasible point: nearly every arrival phase and period of the scaled gain sits at the
+#: limit. With this cap the same kind of start gave up in round 4 (146 109 and 218 447
+#: rows) after 59 s and 60 s (load ~3-4).
+POLISH_FAR_MAX_ROWS = 20_000
+#: ... and gives up after this many seconds of polishing in any case (a safety net under
+#: the row cap, which bounds the rows, not the SLSQP iterations on them). Measured: the
+#: one far start that polished to a feasible gain (the 0.30 m beam's LMI start, 25.7 kV)
+#: did so within the 42 s its whole certification took (load ~3); with the row cap the
+#: hopeless ones give up after ~60 s (load ~3-4): 180 s leaves a 3x slower machine room
+POLISH_FAR_SECONDS = 180.0
+#: a polish running longer than this [s] shows a progress line on stderr
+POLISH_PROGRESS_AFTER = 5.0
 #: L-BFGS memory (curvature pairs)
 LBFGS_MEMORY = 8
 #: trial steps of the parallel backtracking line search
@@ -192,7 +213,7 @@ def solve_gain_traced(ss, tau, N, weights, K0, centres, patch_length, n_max: int
     return K, loss, aux
 
 
-@partial(jax.jit, static_argnames=("n_max",))
+@partial(quick_jit, static_argnames=("n_max",))
 def _solve_batch(ss, tau, N, weights, K0, centres, patch_length, stages, *, n_max: int):
     return jax.vmap(lambda s, t, n, k, c: solve_gain_traced(
         s, t, n, weights, k, c, patch_length, n_max, stages, LBFGS_ITERATIONS))(
@@ -223,9 +244,11 @@ def solve_gains(ss: StateSpace, tau, N, weights: LossWeights, K0, centres, patch
 
 def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
                centres=None, patch_length=None, n_max: int | None = None,
-               polish: bool = True, full: StateSpace | None = None):
+               polish: bool = True, full: StateSpace | None = None,
+               label: str = "the start"):
     """Optimize K for one design (host wrapper of :func:`solve_gains`, then
-    :func:`polish_gain` unless ``polish=False``). Returns ``(K (N m, p), info)``."""
+    :func:`polish_gain` unless ``polish=False``; ``label`` names the start in the polish's
+    progress line). Returns ``(K (N m, p), info)``."""
     m, p = ss.B.shape[1], ss.C.shape[0]
     n_max = max(int(N), n_max or 0)
     K0 = np.zeros((N * m, p)) if K0 is None else np.asarray(K0, dtype=float)
@@ -240,7 +263,8 @@ def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None
     info = {"lbfgs_loss": float(loss[0]), "lbfgs_peak_u": float(aux["peak_u"][0])}
     if polish:
         K, pinfo = polish_gain(ss, tau, N, weights, K, centres=centres,
-                               patch_length=patch_length, n_max=n_max, full=full)
+                               patch_length=patch_length, n_max=n_max, full=full,
+                               label=label)
         info.update(pinfo)
     return K, info
 
@@ -248,7 +272,9 @@ def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None
 def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                 centres=None, patch_length=None, n_max: int | None = None,
                 rounds: int = 4, maxiter: int = 200, full: StateSpace | None = None,
-                screen: bool = True):
+                screen: bool = True, label: str = "the start",
+                max_far_rows: int = POLISH_FAR_MAX_ROWS,
+                max_far_seconds: float = POLISH_FAR_SECONDS):
     """SLSQP on the cost with the voltage limit as exact constraints (host).
 
     The constraints are ``|u_{k,l,theta}| <= V_lim`` for the held voltages of the first
@@ -276,12 +302,26 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     held voltage of the first periods outside the set over the limit adds it and goes
     again (the last round takes every row near the limit), so the answer satisfies the
     same constraints as with every row near the limit in the set.
+
+    A start more than :data:`POLISH_PRECONDITION_MAX` x the limit after its L-BFGS is
+    scaled down to the limit first; if its set of rows near the limit then grows past
+    ``max_far_rows`` (:data:`POLISH_FAR_MAX_ROWS`, from measurements), or its polish runs
+    past ``max_far_seconds`` (:data:`POLISH_FAR_SECONDS`), the polish gives up
+    (``info["polish"]`` says why, ``info["polish_gave_up"]`` is True) and keeps the best
+    feasible point met, if any. Neither cap touches a start within 10 x the limit (the
+    paper's beam: every start is at ~194 V after its L-BFGS). A polish that runs longer than
+    :data:`POLISH_PROGRESS_AFTER` seconds shows a progress line on stderr
+    (:class:`jbeam.progress.ProgressLine`) naming ``label``, the round, the rows and the
+    SLSQP iterations; ``info["polish_seconds"]`` is its wall time.
     """
+    import time
+
     from scipy.optimize import minimize
 
     from jbeam.control.arrival import PHASES_CERTIFY
     from jbeam.control.injection import spectral_radius
     from jbeam.design.certify import phase_peaks
+    from jbeam.progress import ProgressLine
 
     m, p = ss.B.shape[1], ss.C.shape[0]
     K = np.asarray(K, dtype=float)
@@ -336,10 +376,27 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         # the quadratic of an unstable loop is not the cost - nothing to polish
         return K, {"polish": f"not run: the start is unstable on the design model "
                              f"(rho = {rho0:.6g})", "polished": False}
+    t_start = time.perf_counter()
+    bar = ProgressLine()
+    shown = [False]
+
+    def show(text, final=False):
+        # only a polish that takes a while says so (most take a second or two)
+        if shown[0] or time.perf_counter() - t_start >= POLISH_PROGRESS_AFTER:
+            bar.update(f"polishing the gain from {label} to the exact voltage limit: {text} "
+                       f"({time.perf_counter() - t_start:.0f} s)", final=final)
+            shown[0] = not final
+
     x = (K / c[None, :]).ravel()
     best_x = x if feasible_at(K) else None
     scaled = None
-    u_max = float(np.max(np.abs(np.asarray(g(x)))))
+    u_all = np.abs(np.asarray(g(x)))
+    u_max = float(np.max(u_all))
+    # the start's multiple of the limit on each model (held voltages of the first periods)
+    over = [float(np.max(u)) / V for u in u_all]
+    far = best_x is None and max(over) > POLISH_PRECONDITION_MAX
+    over_words = " and ".join(f"{o:.3g} x the limit on the {name}" for o, name in zip(
+        over, ("design model", "full-order model"), strict=False))
     if best_x is None and u_max > POLISH_PRECONDITION_MAX * V:
         # a start far over the limit (the gain solver did not bring it down): SLSQP's
         # subproblems from there have thousands of violated rows (63 s for 16 iterations
@@ -359,6 +416,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     best_f = float(f(x)[0]) if best_x is not None else np.inf
     fallback = None                      # feasible, but a held voltage outside the set > V_c
     status = "kept the start"
+    gave_up = None
     active = np.zeros(0, dtype=np.int64)
     log = []                    # (rows, SLSQP iterations, feasible, missed, cost) per round
     for r in range(rounds):
@@ -375,6 +433,22 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         if active.size == 0:
             i = int(np.argmax(np.abs(u0)))
             active = np.asarray([2 * i + int(u0.ravel()[i] < 0)])
+        if far and time.perf_counter() - t_start > max_far_seconds:
+            gave_up = (f"gave up in round {r + 1}: after its L-BFGS the start's held "
+                       f"voltages were {over_words}, and {max_far_seconds:g} s of polishing "
+                       "found no feasible gain (the budget for a start this far over the "
+                       "limit)")
+            break
+        if far and active.size > max_far_rows:
+            # a start far over the limit whose scaled gain sits at the limit on more rows
+            # than any polish that succeeded needed (POLISH_FAR_MAX_ROWS): give up
+            gave_up = (f"gave up in round {r + 1}: after its L-BFGS the start's held "
+                       f"voltages were {over_words}, and scaled down to the limit "
+                       f"{active.size} of them sit near it (more than {max_far_rows}, the "
+                       "cap for a start this far over the limit)")
+            log.append((int(active.size), 0, False, 0, np.inf))
+            break
+        show(f"round {r + 1}/{rounds}, {active.size} constraint rows")
         neg = active % 2 == 1
         order = np.concatenate([np.flatnonzero(~neg), np.flatnonzero(neg)])
         sign = np.where(neg[order], -1.0, 1.0)
@@ -398,10 +472,19 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
 
         cons = [{"type": "ineq", "fun": lambda y, T=T: fun(T @ y),
                  "jac": lambda y, T=T: jac(T @ y) @ T}]
+        its = [0]
+
+        def step(_y, r=r, n=active.size, its=its):
+            its[0] += 1
+            show(f"round {r + 1}/{rounds}, {n} constraint rows, SLSQP iteration {its[0]}")
+            if far and time.perf_counter() - t_start > max_far_seconds:
+                raise StopIteration          # SciPy ends the run (checked below)
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = minimize(fy, np.linalg.solve(T, x), jac=True, method="SLSQP",
-                           constraints=cons, options={"maxiter": maxiter, "ftol": 1e-10})
+                           constraints=cons, callback=step,
+                           options={"maxiter": maxiter, "ftol": 1e-10})
         x = T @ res.x
         Kx = x.reshape(N * m, p) * c[None, :]
         feasible = feasible_at(Kx)
@@ -420,13 +503,25 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
             break
     if best_x is None and fallback is not None:
         best_x, best_f, status = fallback
+    seconds = time.perf_counter() - t_start
+    if far and gave_up is None and best_x is None and seconds > max_far_seconds:
+        gave_up = (f"gave up in round {len(log)}: after its L-BFGS the start's held voltages "
+                   f"were {over_words}, and {max_far_seconds:g} s of polishing found no "
+                   "feasible gain (the budget for a start this far over the limit)")
     if best_x is None:
-        return K, {"polish": "no feasible point found", "polished": False,
-                   **_rounds_info(log)}
+        why = gave_up or "no feasible point found"
+        show(f"{why.split(':')[0]}, no feasible point", final=True)
+        return K, {"polish": why, "polished": False, "polish_gave_up": gave_up is not None,
+                   "polish_seconds": seconds, **_rounds_info(log)}
     if scaled is not None:
         status += f" (from the start scaled by {scaled:.6g} to the limit)"
+    if gave_up is not None:
+        status += f"; then {gave_up}"
+    show("done", final=True)
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
                                                   "polished_quadratic": best_f,
+                                                  "polish_gave_up": gave_up is not None,
+                                                  "polish_seconds": seconds,
                                                   **_rounds_info(log)}
 
 
@@ -585,8 +680,8 @@ def _held(kt, models, c, N: int, n_max: int, periods: int):
     return jnp.stack(out)
 
 
-_polish_quadratic = jax.jit(jax.value_and_grad(_quadratic), static_argnums=(7, 8))
-_polish_volts = jax.jit(_held, static_argnums=(3, 4, 5))
+_polish_quadratic = quick_jit(jax.value_and_grad(_quadratic), static_argnums=(7, 8))
+_polish_volts = quick_jit(_held, static_argnums=(3, 4, 5))
 
 
 def _rows_one(kt, s_, y_, c, N: int, n_max: int, periods: int):
@@ -605,4 +700,4 @@ def _rows_jacobian(kt, s_, y_, c, N: int, n_max: int, periods: int):
 
 
 #: a few dozen inputs, periods x p x n outputs: forward mode
-_polish_rows_jacobian = jax.jit(_rows_jacobian, static_argnums=(4, 5, 6))
+_polish_rows_jacobian = quick_jit(_rows_jacobian, static_argnums=(4, 5, 6))

@@ -65,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg as sl
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.config import Config, Patches
 from jbeam.control.arrival import (
     PHASES_GRADIENT,
@@ -564,7 +565,7 @@ def pad_gain(K, N: int, n_max: int, m: int):
     return jnp.concatenate([K, jnp.zeros(((n_max - N) * m, K.shape[1]), K.dtype)])
 
 
-@jax.jit
+@quick_jit
 def _gain_loss(ss, K_padded, tau, N, weights, centres, patch_length):
     r = ss.omega.shape[0]
     n_max = K_padded.shape[0] // ss.B.shape[1]

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.config import Config, Patches
 from jbeam.design.gains import (
     LBFGS_ITERATIONS,
@@ -265,7 +266,7 @@ def _solved_one(problem: DesignProblem, params, N, K0, stages):
 
 
 _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
-_batched_envelope = jax.jit(jax.vmap(
+_batched_envelope = quick_jit(jax.vmap(
     jax.value_and_grad(lambda pr, p, n, k: pr.loss(p, n, k)[0], argnums=1),
     in_axes=(None, 0, 0, 0)))
 _batched_surrogate = jax.jit(jax.vmap(
