@@ -114,8 +114,8 @@ def test_a_failed_start_is_said_on_the_design_screen_and_in_optimize_closing_lin
                "seconds": 630.0, "weights": {}, "exhaustive": None}
     lines = closing_lines(summary)
     starts = next(ln for ln in lines if "gain solver's starts" in ln)
-    assert "K = 0 0.3577 (feasible)" in starts
-    assert "the LMI gain none within the limit (22.3 kV after its L-BFGS)" in starts
+    assert "K = 0: quadratic 0.3577, feasible" in starts
+    assert "the LMI gain: no gain within the limit (22.3 kV after its L-BFGS)" in starts
     assert any(ln.startswith("  note: the start from the LMI gain found no gain") for ln in lines)
 
 
@@ -288,11 +288,13 @@ def test_polish_gives_up_on_a_start_far_over_the_limit_and_says_so(capsys, monke
     assert info["polish"].startswith("gave up in round 1: after its L-BFGS the start")
     assert "x the limit on the design model" in info["polish"]
     assert "more than 5" in info["polish"]
-    assert info["polish_slsqp_iterations"] == 0 and info["polish_max_rows"] > 5
+    assert info["polish_slsqp_iterations"] == 0 and info["polish_rounds"] == 0
+    assert info["polish_max_rows"] > 5
     np.testing.assert_array_equal(K_out, K)
     err = capsys.readouterr().err
     assert "polishing the gain from a test start to the exact voltage limit: gave up in " \
         "round 1" in err
     # the words a reader gets for such a start
     said = failed_starts({"lmi": {"feasible": False, "lbfgs_peak_u": over * V, **info}}, V)
-    assert "the polish gave up in round 1" in said[0]
+    assert said[0].endswith("; its polish gave up in round 1 (the cap for a start this far "
+                            "over the limit)")

@@ -416,7 +416,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     best_f = float(f(x)[0]) if best_x is not None else np.inf
     fallback = None                      # feasible, but a held voltage outside the set > V_c
     status = "kept the start"
-    gave_up = None
+    gave_up, gave_up_rows = None, 0
     active = np.zeros(0, dtype=np.int64)
     log = []                    # (rows, SLSQP iterations, feasible, missed, cost) per round
     for r in range(rounds):
@@ -446,7 +446,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                        f"voltages were {over_words}, and scaled down to the limit "
                        f"{active.size} of them sit near it (more than {max_far_rows}, the "
                        "cap for a start this far over the limit)")
-            log.append((int(active.size), 0, False, 0, np.inf))
+            gave_up_rows = int(active.size)
             break
         show(f"round {r + 1}/{rounds}, {active.size} constraint rows")
         neg = active % 2 == 1
@@ -508,11 +508,13 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         gave_up = (f"gave up in round {len(log)}: after its L-BFGS the start's held voltages "
                    f"were {over_words}, and {max_far_seconds:g} s of polishing found no "
                    "feasible gain (the budget for a start this far over the limit)")
+    effort = _rounds_info(log)           # the rounds SLSQP ran; the rows that stopped it
+    effort["polish_max_rows"] = max(effort["polish_max_rows"], gave_up_rows)
     if best_x is None:
         why = gave_up or "no feasible point found"
         show(f"{why.split(':')[0]}, no feasible point", final=True)
         return K, {"polish": why, "polished": False, "polish_gave_up": gave_up is not None,
-                   "polish_seconds": seconds, **_rounds_info(log)}
+                   "polish_seconds": seconds, **effort}
     if scaled is not None:
         status += f" (from the start scaled by {scaled:.6g} to the limit)"
     if gave_up is not None:
@@ -521,8 +523,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     return best_x.reshape(N * m, p) * c[None, :], {"polish": status, "polished": True,
                                                   "polished_quadratic": best_f,
                                                   "polish_gave_up": gave_up is not None,
-                                                  "polish_seconds": seconds,
-                                                  **_rounds_info(log)}
+                                                  "polish_seconds": seconds, **effort}
 
 
 def _rounds_info(log) -> dict:

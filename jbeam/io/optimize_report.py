@@ -169,9 +169,9 @@ def _start_brief(name: str, start: dict) -> str:
     that it found no gain within the limit and its peak."""
     who = GAIN_STARTS.get(name, name)
     if start.get("feasible"):
-        return f"{who} {start.get('quadratic', float('nan')):.4g} (feasible)"
+        return f"{who}: quadratic {start.get('quadratic', float('nan')):.4g}, feasible"
     peak = start.get("lbfgs_peak_u", start.get("peak_voltage_V"))
-    return f"{who} none within the limit ({format_voltage(peak)} after its L-BFGS)"
+    return f"{who}: no gain within the limit ({format_voltage(peak)} after its L-BFGS)"
 
 
 def closing_lines(summary: dict) -> list[str]:
@@ -209,7 +209,8 @@ def closing_lines(summary: dict) -> list[str]:
             add(f"  found by: {summary['provenance'][0]}")
         starts = c.get("gain_starts") or {}
         if starts:
-            add("  gain solver's starts (the winner certified again from each): "
+            add("  gain solver's starts (the winner certified again from each; the "
+                "quadratic cost, the cost less its barrier and overlap terms): "
                 + "; ".join(_start_brief(n, st) for n, st in starts.items()))
         for text in failed_starts(starts, c.get("voltage_limit_V")):
             add(f"  note: {text}")
@@ -415,8 +416,8 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                            t_split=min(0.03, span / 3),
                            voltage_limit=float(res.weights.voltage_limit),
                            title=f"optimized design, {float(res.weights.r0):g} N s tip "
-                           f"impulse ([disturbance].impulse); shown for {span:.3g} s, until "
+                           f"impulse ([disturbance].impulse)\nshown for {span:.3g} s: until "
                            f"the certified loop's tip stays within "
-                           f"{100 * RESPONSE_LEVEL:g} % of its peak")
+                           f"{100 * RESPONSE_LEVEL:g} % of its peak (x 1.2)")
         written.append(out / "optimize_response.png")
     return written

@@ -193,7 +193,9 @@ def failed_starts(starts: dict | None, limit: float | None = None) -> list[str]:
         after = f": {format_voltage(lbu)} after its L-BFGS" if lbu is not None else ""
         why = str(s.get("polish") or "")
         if why.startswith("gave up"):
-            after += f"; the polish {why}"
+            # the whole reason is on the start's own row (gain starts): its gist here
+            after += (f"; its polish {why.split(':')[0]} (the cap for a start this far over "
+                      "the limit)")
         out.append(f"the start from {who} found no gain within the voltage limit{lim}"
                    f"{after}")
     return out
