@@ -319,9 +319,10 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> 
     sen = np.ceil(np.asarray([8, 16, 24, 36]) / 40 * n_el)
     base = dataclasses.replace(p, beam=beam, patches=Patches(
         (act - 0.5) * l, (sen - 0.5) * l, l, 0.0))
-    _log(f"{n_el} elements: optimizer")
+    _log(f"{n_el} elements: optimizer ({settings.starts} starts, {settings.steps} steps, "
+         f"certify_top = {settings.certify_top})")
     t0 = time.perf_counter()
-    res = optimize(base, settings=settings, progress=False)
+    res = optimize(base, settings=settings, progress=True)
     grad_seconds = time.perf_counter() - t0
     problem = res.problem
     solves = res.evaluations
@@ -388,6 +389,10 @@ def _figure(fm: dict, path: Path) -> None:
             color="C3", alpha=0.6,
             label="optimizer, gradient phase: best start's cost at each step\n"
                   "(its voltage-penalty weight grows to the final one over the steps)")
+    if o.get("gradient_phase_solves"):
+        ax.axvline(o["gradient_phase_solves"], color="C3", lw=0.6, ls=":")
+        ax.text(o["gradient_phase_solves"], 1.0, " local search ->", color="C3", fontsize=7,
+                transform=ax.get_xaxis_transform(), va="top")
     if o.get("search_loss") is not None:
         ax.plot([n], [o["search_loss"]], "s", color="C3", ms=6,
                 label="optimizer after the local search (gain solved)")
@@ -432,6 +437,11 @@ def main(argv=None) -> Path:
                              "and N the second SciPy brute force uses (default: seed 0's "
                              "answer of this run's seeds part; none: that brute force is "
                              "skipped)")
+    parser.add_argument("--fine-certify-top", type=int, default=1,
+                        help="fine part: candidates the optimizer certifies (each "
+                             "certification's exact-limit polish is slow on 4 + 4 "
+                             "patches: one round had 28 635 constraint rows x 160 gains "
+                             "and SLSQP's first iteration took > 10 min at load ~5)")
     parser.add_argument("--quick", action="store_true",
                         help="tiny budgets: a smoke test, not a measurement")
     args = parser.parse_args(argv)
@@ -448,6 +458,8 @@ def main(argv=None) -> Path:
                      "allowed: brute, random")
     if args.seeds < 1:
         parser.error(f"--seeds {args.seeds}: must be an integer >= 1")
+    if args.fine_certify_top < 1:
+        parser.error(f"--fine-certify-top {args.fine_certify_top}: must be an integer >= 1")
     if args.polish_top < 1:
         parser.error(f"--polish-top {args.polish_top}: must be an integer >= 1")
     s = OptimizeSettings()
@@ -483,7 +495,9 @@ def main(argv=None) -> Path:
         result["ablation"] = ablation(out, s)
         save()
     if "fine" in parts:
-        result["fine_mesh"] = fine_mesh(s, n_el=12 if args.quick else 40)
+        result["fine_mesh"] = fine_mesh(
+            dataclasses.replace(s, certify_top=min(s.certify_top, args.fine_certify_top)),
+            n_el=12 if args.quick else 40)
         save()
         _figure(result["fine_mesh"], out / "placement_study.png")
     return path
