@@ -578,7 +578,7 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
 def certify(config: Config, weights: LossWeights | None = None, *, designed=None,
             refine_steps: int | None = None, full_order: bool = True,
             models=None, n_max: int | None = None, gain_start=None,
-            gain_routes=("given", "zero", "lmi"), lbfgs=None) -> CertifiedDesign:
+            gain_routes=("given", "zero", "lmi")) -> CertifiedDesign:
     """Design and certify one configuration (see the module docstring).
 
     Args:
@@ -597,11 +597,6 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             optimizer's); implies the ``"optimal"`` gain route.
         gain_routes: the starts of the gain solver to try (``"given"``, ``"zero"``,
             ``"lmi"``); the best feasible is proposed.
-        lbfgs: the gain solver's L-BFGS stage for every start at once,
-            ``f({name: K0 (N m, p) or None}) -> {name: (K, loss, peak_u)}``
-            (:meth:`jbeam.design.problem.DesignProblem.certification_solver`: the
-            optimizer's compiled kernel); default :func:`jbeam.design.gains.solve_gains`
-            per start. The polish and every check run here either way.
     """
     t0 = time.perf_counter()
     weights = weights or calibrated_weights(config)
@@ -650,10 +645,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
         tried = {k: v for k, v in tried.items() if k in gain_routes} or tried
         starts = {}
         best = None
-        solved = lbfgs(tried) if lbfgs is not None else {}
         for name, K0 in tried.items():
             Kc, info = solve_gain(ss, tau, N, weights, K0, centres=centres, patch_length=lp,
-                                  n_max=n_max, full=full, solved=solved.get(name),
+                                  n_max=n_max, full=full,
                                   label=GAIN_START_WORDS.get(name, name))
             chk = check_loop(ss, tau, N, Kc, weights)
             fchk = None

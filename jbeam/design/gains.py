@@ -245,12 +245,10 @@ def solve_gains(ss: StateSpace, tau, N, weights: LossWeights, K0, centres, patch
 def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
                centres=None, patch_length=None, n_max: int | None = None,
                polish: bool = True, full: StateSpace | None = None,
-               label: str = "the start", solved=None):
+               label: str = "the start"):
     """Optimize K for one design (host wrapper of :func:`solve_gains`, then
     :func:`polish_gain` unless ``polish=False``; ``label`` names the start in the polish's
-    progress line). ``solved``: the L-BFGS stage's ``(K (N m, p), loss, peak_u)`` from
-    ``K0`` if already computed (by the optimizer's compiled kernel); then only the
-    polish runs here. Returns ``(K (N m, p), info)``."""
+    progress line). Returns ``(K (N m, p), info)``."""
     m, p = ss.B.shape[1], ss.C.shape[0]
     n_max = max(int(N), n_max or 0)
     K0 = np.zeros((N * m, p)) if K0 is None else np.asarray(K0, dtype=float)
@@ -258,13 +256,11 @@ def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None
     K0p[:N * m] = K0
     c = np.asarray([0.0]) if centres is None else np.asarray(centres, dtype=float)
     lp = 1.0 if patch_length is None else float(patch_length)
-    if solved is None:
-        batch = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], ss)
-        K, loss, aux = solve_gains(batch, [tau], [N], weights, K0p[None], c[None], lp,
-                                   n_max=n_max)
-        solved = (np.asarray(K[0])[:N * m], float(loss[0]), float(aux["peak_u"][0]))
-    K = np.asarray(solved[0], dtype=float)[:N * m]
-    info = {"lbfgs_loss": float(solved[1]), "lbfgs_peak_u": float(solved[2])}
+    batch = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], ss)
+    K, loss, aux = solve_gains(batch, [tau], [N], weights, K0p[None], c[None], lp,
+                               n_max=n_max)
+    K = np.asarray(K[0])[:N * m]
+    info = {"lbfgs_loss": float(loss[0]), "lbfgs_peak_u": float(aux["peak_u"][0])}
     if polish:
         K, pinfo = polish_gain(ss, tau, N, weights, K, centres=centres,
                                patch_length=patch_length, n_max=n_max, full=full,

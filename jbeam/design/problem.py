@@ -208,64 +208,13 @@ class DesignProblem:
             (loss (B,), K (B, n_max m, p)) as NumPy arrays: the loss the gain gives
             (before the exact-limit polish that certification adds).
         """
-        loss, K, _ = self._solve(params, N, K0, stages, block)
-        return loss, K
-
-    def _solve(self, params, N, K0, stages, block):
-        """:meth:`solve` with each gain's peak held voltage [V] (over the penalty's
-        arrival phases and periods) as a third output."""
         m, p = self.base.patches.n_actuators, self.base.patches.n_sensors
         n = int(np.shape(N)[0])
         K0 = jnp.zeros((n, self.space.n_max * m, p)) if K0 is None else jnp.asarray(K0)
         st = padded_stages(stages)
-        out = _in_blocks(lambda pb, nb, kb: _batched_solve(self, pb, nb, kb, st),
-                         block, params, N, K0)
-        return tuple(np.asarray(o) for o in out)
-
-    def certification_solver(self, config: Config):
-        """For :func:`jbeam.design.certify.certify` (its ``lbfgs``): the L-BFGS stage of
-        the gain solver for every start of ``config`` at once, on this problem's compiled
-        kernel (:meth:`solve`), so that certification does not trace and compile a second
-        copy of it. ``f({name: K0 (N m, p) or None}) -> {name: (K (N m, p), loss,
-        peak_u)}``. None where ``config`` is not one of this problem's designs (N above
-        the padded width, or anything but the patch centres, tau and N changed)."""
-        N = int(config.control.N)
-        base = self.base
-        try:
-            same = (N <= self.space.n_max
-                    and config.patches.n_actuators == base.patches.n_actuators
-                    and config.patches.n_sensors == base.patches.n_sensors
-                    and float(config.patches.length) == float(base.patches.length)
-                    and dataclasses.replace(config, patches=base.patches,
-                                            control=base.control) == base)
-        except (ValueError, TypeError):             # a field that does not compare
-            same = False
-        if not same:
-            return None
-        params = self.params(config)
-        patches, tau, _, _ = self.decode(params)
-        here = lambda a, b: np.allclose(np.asarray(a, float), np.asarray(b, float),
-                                        rtol=1e-9, atol=1e-12)
-        if not (here(tau, config.control.tau)            # tau and centres inside the
-                and here(patches.actuator_centres,        # design space: the encoder's
-                         config.patches.actuator_centres)  # round trip holds
-                and here(patches.sensor_centres, config.patches.sensor_centres)):
-            return None
-        m, p = base.patches.n_actuators, base.patches.n_sensors
-
-        def lbfgs(starts: dict) -> dict:
-            names = list(starts)
-            K0 = np.zeros((len(names), self.space.n_max * m, p))
-            for i, name in enumerate(names):
-                if starts[name] is not None:
-                    K0[i, :N * m] = np.asarray(starts[name])[:N * m]
-            loss, K, peak = self._solve(stack([params] * len(names)),
-                                        np.full(len(names), N), K0, PENALTY_STAGES,
-                                        DEFAULT_BLOCK)
-            return {name: (K[i, :N * m], float(loss[i]), float(peak[i]))
-                    for i, name in enumerate(names)}
-
-        return lbfgs
+        loss, K = _in_blocks(lambda pb, nb, kb: _batched_solve(self, pb, nb, kb, st),
+                             block, params, N, K0)
+        return np.asarray(loss), np.asarray(K)
 
     def value_and_grad(self, params: DesignParams, N, K, *, block: int = DEFAULT_BLOCK):
         """``(loss (B,), grad)`` at the held gains K (B, n_max m, p): the gradient of the
@@ -296,7 +245,6 @@ class DesignProblem:
             routes = ("given", "zero", "lmi")
         if isinstance(designed, str) and designed == "space":
             designed = list(self.space.designed)
-        kwargs.setdefault("lbfgs", self.certification_solver(config))
         return certify(config, self.weights, designed=designed, n_max=self.space.n_max,
                        gain_start=K, gain_routes=tuple(routes), **kwargs)
 
@@ -311,10 +259,10 @@ def _solved_one(problem: DesignProblem, params, N, K0, stages):
                                  control=dataclasses.replace(base.control, tau=tau))
     ss = build_state_space(config)
     centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
-    K, loss, aux = solve_gain_traced(ss, tau, N, problem.weights, K0, centres,
-                                      patches.length, problem.space.n_max, stages,
-                                      LBFGS_ITERATIONS)
-    return loss, K, aux["peak_u"]
+    K, loss, _ = solve_gain_traced(ss, tau, N, problem.weights, K0, centres,
+                                    patches.length, problem.space.n_max, stages,
+                                    LBFGS_ITERATIONS)
+    return loss, K
 
 
 _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
