@@ -806,6 +806,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         N = np.full(len(chosen), N0)
         K = jnp.asarray(brute["K"][:len(chosen)])
         origin = [f"brute force #{k + 1}" for k in range(len(chosen))]
+        start_solves = 0                  # counted in the brute force's own figures
     else:
         params, N = _random_starts(problem, S, nu, settings.seed)
         N = np.clip(N, nu, n_max)
@@ -813,6 +814,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         _say(progress, f"gains of {S} starts ({said}) ...")
         _, K = solve(params, N)
         K = jnp.asarray(K)
+        start_solves = S                  # the starts' gains: part of the budget
         origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
         if n_layouts:
             brute = {"kind": "random", "note": (
@@ -834,7 +836,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     train = DesignParams(actuator=not problem.element_sized,
                          sensor=not problem.element_sized,
                          damping=False, log_tau=True, frequency=False)
-    step, evaluations, stopped = 0, 0, None
+    step, evaluations, stopped = 0, start_solves, None
     if resume:
         if out is None:
             raise JBeamError("--resume needs an output directory with a checkpoint")
