@@ -28,12 +28,14 @@ MIN_COMPILE_SECONDS = 0.0
 
 def _quick_compile_options() -> dict:
     """XLA options for kernels that a command runs a few times (the gradient phase's
-    envelope gradient, certification's gain solve, polish and loop checks, the FE chain):
-    their compilation is most of their cost. On the 2-core CI machine (jaxlib 0.10) one
+    envelope gradient, certification's gain solve, polish and loop checks, the fixed-point
+    gain loss): their compilation is most of their cost. On the 2-core CI machine (jaxlib 0.10) one
     pipeline gradient compiles in 34 s at XLA's defaults, 17 s at backend optimisation
     level 0 and 7.6 s without the fusion emitters too, and runs in 13-20 ms either way;
     the brute force's gain solver, run on hundreds of layouts, ran 1.5x slower with them
-    and keeps the defaults. Single-threaded Eigen is PITFALLS 14's cure for a CPU hang of
+    and keeps the defaults, and so does the FE chain (its eigenvalues moved by 4e-12
+    relative under these options, which the brute force's unconverged L-BFGS turned into
+    1 % of its best loss). Single-threaded Eigen is PITFALLS 14's cure for a CPU hang of
     large vmapped gradients. The fusion-emitter option is set only on the jaxlib line it
     was measured on (an unknown option is an error)."""
     from importlib.metadata import PackageNotFoundError, version
@@ -52,19 +54,21 @@ QUICK_COMPILE = _quick_compile_options()
 
 
 def _in_trace() -> bool:
-    """True inside a ``jit``/``grad``/``vmap`` trace (JAX's own test where it has one)."""
+    """True inside a ``jit``/``grad``/``vmap`` trace (JAX's own test; where a JAX
+    version lacks it, True: the plain ``jit``, which is safe everywhere)."""
     try:
         from jax._src.core import trace_state_clean
     except ImportError:                                 # pragma: no cover - other JAX
-        return False
+        return True
     return not trace_state_clean()
 
 
 def quick_jit(fun, **jit_kwargs):
     """``jax.jit(fun, **jit_kwargs)`` compiled with :data:`QUICK_COMPILE` when called
     from the host. XLA takes compiler options only on an outermost ``jit``; called inside
-    a trace (a caller's ``jit``, ``grad`` or ``vmap``), the plain ``jit`` is used and
-    inlined into the caller's program, which compiles with the caller's options."""
+    a trace the plain ``jit`` is used: inside a caller's ``jit`` it is inlined into the
+    caller's program (compiled with the caller's options), under a top-level ``grad`` or
+    ``vmap`` it compiles on its own at XLA's defaults."""
     import functools
 
     import jax

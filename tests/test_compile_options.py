@@ -33,6 +33,7 @@ def test_quick_jit_from_host_and_inside_traces():
     f = quick_jit(_expm_trace)
     ref = np.trace(scipy.linalg.expm(A))
     np.testing.assert_allclose(float(f(A)), ref, rtol=1e-13)
+    assert f.quick._cache_size() == 1 and f.plain._cache_size() == 0   # the quick path
     np.testing.assert_allclose(float(jax.jit(lambda a: f(a) + 1.0)(A)), ref + 1.0, rtol=1e-13)
     g = jax.grad(f)(A)
     np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(_expm_trace)(A)),
