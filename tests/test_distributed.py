@@ -132,14 +132,16 @@ def test_two_process_evaluation_equals_single_process():
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+# three fresh processes, each compiling the whole pipeline at XLA's defaults: 300 s ran
+# out at load 5-6
+@pytest.mark.timeout(600)
 def test_two_process_sweep_equals_single_process():
     """The whole-pipeline run_sweep (what ``jbeam sweep --distributed`` runs) on two
     processes: every design's loss, rho and ranking equal the single-process sweep."""
     results = _run_two("sweep", xla_defaults=True)
     # the reference in a fresh process too, at XLA's default code generation (_env)
     proc = subprocess.run([sys.executable, "-c", SINGLE_SWEEP], capture_output=True,
-                          text=True, env=_env(xla_defaults=True), timeout=280)
+                          text=True, env=_env(xla_defaults=True), timeout=290)
     assert proc.returncode == 0, proc.stderr[-3000:]
     single = json.loads([ln for ln in proc.stdout.splitlines()
                          if ln.startswith("RESULT ")][-1][len("RESULT "):])
