@@ -9,6 +9,7 @@ written from; a decaying sinusoid with a known envelope; matplotlib's own layout
 figure): no pipeline runs here, so the module takes seconds.
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -115,9 +116,50 @@ def test_a_failed_start_is_said_on_the_design_screen_and_in_optimize_closing_lin
     lines = closing_lines(summary)
     starts = next(ln for ln in lines if "gain solver's starts" in ln)
     assert "K = 0: quadratic 0.3577, feasible" in starts
-    assert "the LMI gain: no gain within the limit (22.3 kV after its L-BFGS)" in starts
+    assert "the LMI gain: no gain within the voltage limit (22.3 kV after its L-BFGS)" \
+        in starts
     assert any(ln.startswith("  note: the start from the LMI gain found no gain") for ln in lines)
 
+
+
+def test_a_failed_start_is_blamed_on_what_failed_not_always_the_limit():
+    """An unstable start (the polish's "not run" status; rho >= 1 on the design or the
+    full-order model) is said to be unstable, not "no gain within the voltage limit"; a
+    start within the limit on both models but still not feasible is not blamed on it; a
+    start with no L-BFGS peak recorded gives its end peak, said to be after the polish."""
+    from jbeam.io.optimize_report import _start_brief
+
+    not_run = {"feasible": False, "lbfgs_peak_u": 5.1e4, "peak_voltage_V": 3.2e9,
+               "polish": "not run: the start is unstable on the design model "
+                         "(rho = 1.0213)", "polished": False}
+    full = {"feasible": False, "rho": 0.981, "rho_full_order": 1.0021,
+            "peak_voltage_V": 199.9, "lbfgs_peak_u": 205.0, "quadratic": 0.41,
+            "polish": "SLSQP: Optimization terminated successfully", "polished": True}
+    reduced = {**full, "rho": 1.0004, "rho_full_order": None, "peak_voltage_V": 4.0e5}
+    said = failed_starts({"lmi": not_run, "zero": full, "given": reduced}, 200.0)
+    assert said == [
+        "the start from the LMI gain ended unstable on the design model (rho 1.0213), so "
+        "it was not polished",
+        "the start from K = 0 ended unstable on the full-order model (rho 1.0021)",
+        "the start from the optimizer's gain ended unstable on the design model (rho 1.0004)"]
+    assert not any("voltage limit" in t for t in said)
+    row = gain_start_words("zero", full)
+    assert row.endswith("not feasible: unstable, rho 1.0021 on the full-order model")
+    # within the limit on both models, not feasible for another reason
+    odd = {"feasible": False, "rho": 0.99, "peak_voltage_V": 150.0,
+           "peak_voltage_full_order_V": 190.0, "polish": "no feasible point found"}
+    assert failed_starts({"zero": odd}, 200.0)[0].startswith(
+        "the start from K = 0 found no feasible gain")
+    # the optimize closing line's brief: unstable said so; the peak's source named
+    assert _start_brief("lmi", not_run, 200.0) == (
+        "the LMI gain: ended unstable on the design model (rho 1.0213), so it was not "
+        "polished")
+    over = {"feasible": False, "rho": 0.99, "peak_voltage_V": 2.2e4}
+    assert _start_brief("lmi", over, 200.0) == (
+        "the LMI gain: no gain within the voltage limit (worst-phase peak 22 kV after the "
+        "polish)")
+    assert _start_brief("lmi", {**over, "lbfgs_peak_u": 2.23e4}, 200.0) == (
+        "the LMI gain: no gain within the voltage limit (22.3 kV after its L-BFGS)")
 
 # --- the certificate's numbers ----------------------------------------------------------
 
@@ -255,11 +297,10 @@ def test_the_starts_are_said_as_base_design_plus_random_ones():
 # --- the polish of a start far over the limit ---------------------------------------------
 
 
-def test_polish_gives_up_on_a_start_far_over_the_limit_and_says_so(capsys, monkeypatch):
-    """A stable start tens of times over the limit (checked here with NumPy's
-    eigenvalues and held voltages of the first period) whose scaled gain has more rows
-    near the limit than the cap: the polish stops before any SLSQP iteration, returns the
-    start, and says why - on the info and on its progress line."""
+def _far_start():
+    """The default beam at tau = 4 ms, N = 2 and a stable start 17 x over the limit (found
+    by a seeded random search of scaled gains; stability and the multiple checked here
+    with NumPy's eigenvalues and the first sample's held voltages)."""
     from jbeam.config import default_config
     from jbeam.control.discretise import modal_sampled_systems
     from jbeam.design import gains
@@ -273,28 +314,121 @@ def test_polish_gives_up_on_a_start_far_over_the_limit_and_says_so(capsys, monke
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
     c = np.asarray(gains.gain_scale(ss, tau, w))
-    X0 = np.asarray(tap_starts(ss, tau, w))
-    Phi, Gam, C = (np.asarray(a) for a in (sy.Phi_tau, sy.Gamma_N, ss.C))
-    V = float(w.voltage_limit)
-    # a stable start 15 x over the limit (found by a seeded random search of scaled gains)
     Kt = np.array([[-1.64, 7.719], [14.212, 2.441], [-0.539, -0.74], [-6.312, -3.15]])
     K = Kt * c[None, :]
-    over = np.abs(X0 @ C.T @ K.T).max() / V              # the first sample's voltages
+    Phi, Gam, C = (np.asarray(a) for a in (sy.Phi_tau, sy.Gamma_N, ss.C))
+    X0 = np.asarray(tap_starts(ss, tau, w))
+    over = np.abs(X0 @ C.T @ K.T).max() / float(w.voltage_limit)
     assert np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K @ C))) < 1
     assert over > gains.POLISH_PRECONDITION_MAX
+    return ss, w, tau, N, K, over, (Phi, Gam, C)
+
+
+def _whole_response_peak(ss, w, tau, N, K, mats, periods=20_000):
+    """rho and the peak held voltage over the whole response at certification's arrival
+    phases, by a plain NumPy loop of periods (until every state is 1e-12 of its start)."""
+    from jbeam.control.arrival import PHASES_CERTIFY
+    from jbeam.design.objective import tap_starts
+
+    Phi, Gam, C = mats
+    M = Phi + Gam @ K @ C
+    X = np.asarray(tap_starts(ss, tau, dataclasses.replace(w, phases=PHASES_CERTIFY)))
+    n0 = np.linalg.norm(X, axis=1)
+    peak = 0.0
+    for _ in range(periods):
+        peak = max(peak, float(np.abs(X @ C.T @ K.T).max()))
+        X = X @ M.T
+        if np.all(np.linalg.norm(X, axis=1) < 1e-12 * n0):
+            break
+    return float(np.max(np.abs(np.linalg.eigvals(M)))), peak
+
+
+def test_polish_give_up_keeps_the_scaled_start_when_it_is_feasible(capsys, monkeypatch):
+    """A start 17 x over the limit is scaled down to the limit (a bisection on the first
+    periods' held voltages) before the polish; here that gain is also stable and within
+    the limit over the whole response (NumPy below), so a give-up at once (row cap 0)
+    returns it - not the start 17 x over - and says what happened, the rows that stopped
+    the polish apart from the rows SLSQP saw (none)."""
+    from jbeam.design import gains
+
+    ss, w, tau, N, K, over, mats = _far_start()
+    V = float(w.voltage_limit)
     monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
-    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_rows=5, label="a test start")
-    assert info["polished"] is False and info["polish_gave_up"] is True
-    assert info["polish"].startswith("gave up in round 1: after its L-BFGS the start")
+    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_rows=0, label="a test start")
+    assert info["polish_gave_up"] is True and info["polished"] is True
+    assert info["polish"].startswith("kept the start scaled by ")
+    assert "; then gave up in round 1: after its L-BFGS the start" in info["polish"]
     assert "x the limit on the design model" in info["polish"]
-    assert "more than 5" in info["polish"]
+    assert "more than 0" in info["polish"]
     assert info["polish_slsqp_iterations"] == 0 and info["polish_rounds"] == 0
-    assert info["polish_max_rows"] > 5
-    np.testing.assert_array_equal(K_out, K)
+    assert info["polish_max_rows"] == 0 and info["polish_stop_rows"] > 0
+    # the scaled start: one factor in (0, 1) on every entry, about 1 / over
+    ratio = K_out / K
+    assert np.allclose(ratio, ratio.flat[0], rtol=1e-12) and 0 < ratio.flat[0] < 1
+    assert abs(ratio.flat[0] * over - 1) < 0.05
+    rho, peak = _whole_response_peak(ss, w, tau, N, K_out, mats)
+    assert rho < 1 and peak <= V
     err = capsys.readouterr().err
-    assert "polishing the gain from a test start to the exact voltage limit: gave up in " \
-        "round 1" in err
-    # the words a reader gets for such a start
-    said = failed_starts({"lmi": {"feasible": False, "lbfgs_peak_u": over * V, **info}}, V)
-    assert said[0].endswith("; its polish gave up in round 1 (the cap for a start this far "
-                            "over the limit)")
+    assert "polishing the gain from a test start to the exact voltage limit: done" in err
+    # the words: no failed start; its row says it was kept scaled, then the give-up, and
+    # the rows that stopped it - not "up to N constraint rows", which SLSQP never saw
+    start = {"feasible": True, "lbfgs_peak_u": over * V, "quadratic": 1.03,
+             "peak_voltage_V": peak, **info}
+    assert failed_starts({"lmi": start}, V) == []
+    row = gain_start_words("lmi", start)
+    assert "the polish kept the start scaled down to the limit" in row
+    assert "then gave up in round 1" in row
+    assert f"stopped at {info['polish_stop_rows']} rows near the limit" in row
+    assert "constraint rows" not in row and "polished to" not in row
+
+
+def test_polish_time_cap_gives_up_and_says_so_once(capsys, monkeypatch):
+    """The wall-clock cap for a start far over the limit (``max_far_seconds=0``: spent
+    before the first round): the polish gives up in round 1 with the time cap's reason,
+    no SLSQP iteration run, and keeps the feasible scaled start."""
+    from jbeam.design import gains
+
+    ss, w, tau, N, K, over, mats = _far_start()
+    monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
+    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_seconds=0.0)
+    assert info["polish_gave_up"] is True
+    assert info["polish"].count("gave up") == 1
+    assert ("; then gave up in round 1: after its L-BFGS the start's held voltages were "
+            in info["polish"])
+    assert "and 0 s of polishing ended before SLSQP improved on the scaled start" \
+        in info["polish"]
+    assert info["polish_slsqp_iterations"] == 0 and "polish_stop_rows" not in info
+    ratio = K_out / K
+    assert np.allclose(ratio, ratio.flat[0], rtol=1e-12) and 0 < ratio.flat[0] < 1
+
+
+def test_polish_with_no_feasible_point_says_it_once(capsys, monkeypatch):
+    """A stable start 2 x over the limit (not far: no scaling, no cap) and no round to run:
+    no feasible point, the start returned unpolished, and the final progress line says so
+    once (it read "no feasible point found, no feasible point")."""
+    from jbeam.design import gains
+
+    ss, w, tau, N, K, over, mats = _far_start()
+    K2 = K * (2.0 / over)
+    Phi, Gam, C = mats
+    assert np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K2 @ C))) < 1
+    monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
+    K_out, info = gains.polish_gain(ss, tau, N, w, K2, rounds=0, label="a test start")
+    assert info["polished"] is False and info["polish_gave_up"] is False
+    assert info["polish"] == "no feasible point found"
+    np.testing.assert_array_equal(K_out, K2)
+    err = capsys.readouterr().err
+    assert "exact voltage limit: no feasible point found (" in err
+    assert "no feasible point found, no feasible point" not in err
+
+
+def test_a_gave_up_start_without_a_feasible_gain_gives_the_gist():
+    said = failed_starts({"lmi": {
+        "feasible": False, "lbfgs_peak_u": 3420.0, "peak_voltage_V": 3420.0, "rho": 0.99,
+        "polish": "gave up in round 1: after its L-BFGS the start's held voltages were "
+                  "17.1 x the limit on the design model, and scaled down to the limit 6 "
+                  "of them sit near it (more than 5, the cap for a start this far over "
+                  "the limit)", "polished": False, "polish_gave_up": True}}, 200.0)
+    assert said == ["the start from the LMI gain found no gain within the voltage limit "
+                    "(200 V): 3.42 kV after its L-BFGS; its polish gave up in round 1 (the "
+                    "cap for a start this far over the limit)"]

@@ -657,7 +657,11 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                 feasible = fchk.rho < 1 and max(fchk.peak_voltage) <= float(
                     weights.voltage_limit)
             starts[name] = {"quadratic": chk.quadratic, "feasible": bool(feasible),
-                            "peak_voltage_V": max(chk.peak_voltage), **info}
+                            "peak_voltage_V": max(chk.peak_voltage), "rho": chk.rho,
+                            **({} if fchk is None else {
+                                "rho_full_order": fchk.rho,
+                                "peak_voltage_full_order_V": max(fchk.peak_voltage)}),
+                            **info}
             rank = (not feasible, chk.quadratic)
             if best is None or rank < best[0]:
                 best = (rank, Kc, name, (chk, fchk))

@@ -308,9 +308,15 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     ``max_far_rows`` (:data:`POLISH_FAR_MAX_ROWS`, from measurements), or its polish runs
     past ``max_far_seconds`` (:data:`POLISH_FAR_SECONDS`), the polish gives up
     (``info["polish"]`` says why, ``info["polish_gave_up"]`` is True) and keeps the best
-    feasible point met, if any. Neither cap touches a start within 10 x the limit (the
-    paper's beam: every start is at ~194 V after its L-BFGS). A polish that runs longer than
-    :data:`POLISH_PROGRESS_AFTER` seconds shows a progress line on stderr
+    feasible point met, if any - the scaled start itself where it is stable and within the
+    limit over the whole response. ``info["polish_rounds"]``, ``["polish_slsqp_iterations"]``
+    and ``["polish_max_rows"]`` are the rounds SLSQP ran, its iterations and the most
+    constraint rows it saw; ``info["polish_stop_rows"]`` (only on a give-up at the row
+    cap) the rows near the limit that stopped it, never handed to SLSQP. The time cap is
+    wall-clock: for such a start (only one more than 10 x over the limit) the result
+    depends on the machine's speed and load. Neither cap touches a start within 10 x the
+    limit (the paper's beam: every start is at ~194 V after its L-BFGS). A polish that runs
+    longer than :data:`POLISH_PROGRESS_AFTER` seconds shows a progress line on stderr
     (:class:`jbeam.progress.ProgressLine`) naming ``label``, the round, the rows and the
     SLSQP iterations; ``info["polish_seconds"]`` is its wall time.
     """
@@ -397,6 +403,16 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     far = best_x is None and max(over) > POLISH_PRECONDITION_MAX
     over_words = " and ".join(f"{o:.3g} x the limit on the {name}" for o, name in zip(
         over, ("design model", "full-order model"), strict=False))
+
+    def out_of_time(round_):
+        # the time cap's give-up, in one place (checked before a round, after each SLSQP
+        # iteration and after the last round)
+        found = ("found no feasible gain" if best_x is None
+                 else "ended before SLSQP improved on the scaled start")
+        return (f"gave up in round {round_}: after its L-BFGS the start's held voltages "
+                f"were {over_words}, and {max_far_seconds:g} s of polishing {found} (the "
+                "budget for a start this far over the limit)")
+
     if best_x is None and u_max > POLISH_PRECONDITION_MAX * V:
         # a start far over the limit (the gain solver did not bring it down): SLSQP's
         # subproblems from there have thousands of violated rows (63 s for 16 iterations
@@ -413,10 +429,15 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                 hi = mid
         if lo > 0:
             x, scaled = lo * x, lo
+            # within the limit on the first periods; if also over the whole response
+            # (and stable), the best feasible point met so far: a give-up keeps it
+            if feasible_at(x.reshape(N * m, p) * c[None, :]):
+                best_x = x
     best_f = float(f(x)[0]) if best_x is not None else np.inf
     fallback = None                      # feasible, but a held voltage outside the set > V_c
-    status = "kept the start"
-    gave_up, gave_up_rows = None, 0
+    status = ("kept the start" if scaled is None
+              else f"kept the start scaled by {scaled:.6g} to the limit")
+    gave_up, stop_rows = None, None
     active = np.zeros(0, dtype=np.int64)
     log = []                    # (rows, SLSQP iterations, feasible, missed, cost) per round
     for r in range(rounds):
@@ -434,10 +455,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
             i = int(np.argmax(np.abs(u0)))
             active = np.asarray([2 * i + int(u0.ravel()[i] < 0)])
         if far and time.perf_counter() - t_start > max_far_seconds:
-            gave_up = (f"gave up in round {r + 1}: after its L-BFGS the start's held "
-                       f"voltages were {over_words}, and {max_far_seconds:g} s of polishing "
-                       "found no feasible gain (the budget for a start this far over the "
-                       "limit)")
+            gave_up = out_of_time(r + 1)
             break
         if far and active.size > max_far_rows:
             # a start far over the limit whose scaled gain sits at the limit on more rows
@@ -446,7 +464,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
                        f"voltages were {over_words}, and scaled down to the limit "
                        f"{active.size} of them sit near it (more than {max_far_rows}, the "
                        "cap for a start this far over the limit)")
-            gave_up_rows = int(active.size)
+            stop_rows = int(active.size)
             break
         show(f"round {r + 1}/{rounds}, {active.size} constraint rows")
         neg = active % 2 == 1
@@ -505,17 +523,19 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         best_x, best_f, status = fallback
     seconds = time.perf_counter() - t_start
     if far and gave_up is None and best_x is None and seconds > max_far_seconds:
-        gave_up = (f"gave up in round {len(log)}: after its L-BFGS the start's held voltages "
-                   f"were {over_words}, and {max_far_seconds:g} s of polishing found no "
-                   "feasible gain (the budget for a start this far over the limit)")
-    effort = _rounds_info(log)           # the rounds SLSQP ran; the rows that stopped it
-    effort["polish_max_rows"] = max(effort["polish_max_rows"], gave_up_rows)
+        gave_up = out_of_time(len(log))
+    effort = _rounds_info(log)           # the rounds SLSQP ran, the rows SLSQP saw
+    if stop_rows is not None:            # the rows near the limit that stopped it (never
+        effort["polish_stop_rows"] = stop_rows      # given to SLSQP)
     if best_x is None:
+        if gave_up is not None:
+            show(f"{gave_up.split(':')[0]}, no feasible point", final=True)
+        else:
+            show("no feasible point found", final=True)
         why = gave_up or "no feasible point found"
-        show(f"{why.split(':')[0]}, no feasible point", final=True)
         return K, {"polish": why, "polished": False, "polish_gave_up": gave_up is not None,
                    "polish_seconds": seconds, **effort}
-    if scaled is not None:
+    if scaled is not None and not status.startswith("kept"):
         status += f" (from the start scaled by {scaled:.6g} to the limit)"
     if gave_up is not None:
         status += f"; then {gave_up}"

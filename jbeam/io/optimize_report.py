@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from jbeam.config import Config, show_config
+from jbeam.design.certify import GAIN_START_WORDS
 from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
-from jbeam.io.summary import GAIN_STARTS, failed_starts, format_voltage
+from jbeam.io.summary import failed_starts, format_voltage, start_failure
 from jbeam.search.optimize import OptimizeSettings, optimize
 
 __all__ = ["run_optimize", "best_toml", "closing_lines", "OPTIMIZED_KEYS"]
@@ -164,14 +165,23 @@ def _search_vs_certified(summary: dict, best: dict) -> str | None:
                else "; leaving the penalty out saves more than the exact limit costs"))
 
 
-def _start_brief(name: str, start: dict) -> str:
+def _start_brief(name: str, start: dict, limit: float | None = None) -> str:
     """One start of the gain solver in a few words: its quadratic cost if feasible, else
-    that it found no gain within the limit and its peak."""
-    who = GAIN_STARTS.get(name, name)
+    why not (:func:`jbeam.io.summary.start_failure`: unstable, or over the limit) and its
+    peak - after its L-BFGS where recorded, else where the start ended (after the polish)."""
+    who = GAIN_START_WORDS.get(name, name)
     if start.get("feasible"):
         return f"{who}: quadratic {start.get('quadratic', float('nan')):.4g}, feasible"
-    peak = start.get("lbfgs_peak_u", start.get("peak_voltage_V"))
-    return f"{who}: no gain within the limit ({format_voltage(peak)} after its L-BFGS)"
+    why = start_failure(start, limit, say_limit=False).removeprefix("found ")
+    if why.startswith("ended unstable"):
+        return f"{who}: {why}"
+    if start.get("lbfgs_peak_u") is not None:
+        peak = f"{format_voltage(start['lbfgs_peak_u'])} after its L-BFGS"
+    elif start.get("peak_voltage_V") is not None:
+        peak = f"worst-phase peak {format_voltage(start['peak_voltage_V'])} after the polish"
+    else:
+        return f"{who}: {why}"
+    return f"{who}: {why} ({peak})"
 
 
 def closing_lines(summary: dict) -> list[str]:
@@ -190,7 +200,7 @@ def closing_lines(summary: dict) -> list[str]:
                       f"{lay['sensor_centres_m']} m")
         c = best["certificate"]
         gain = str(best["gain"])          # certify's label, its start said in words
-        for start, words in GAIN_STARTS.items():
+        for start, words in GAIN_START_WORDS.items():
             gain = gain.replace(f"(from {start})", f"(from {words})")
         add(f"best certified design: {where}, tau = {best['tau_s'] * 1e3:.3g} ms, "
             f"N = {best['N']}, K {gain}")
@@ -211,7 +221,8 @@ def closing_lines(summary: dict) -> list[str]:
         if starts:
             add("  gain solver's starts (the winner certified again from each; the "
                 "quadratic cost, the cost less its barrier and overlap terms): "
-                + "; ".join(_start_brief(n, st) for n, st in starts.items()))
+                + "; ".join(_start_brief(n, st, c.get("voltage_limit_V"))
+                            for n, st in starts.items()))
         for text in failed_starts(starts, c.get("voltage_limit_V")):
             add(f"  note: {text}")
     else:

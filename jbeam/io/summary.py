@@ -21,12 +21,8 @@ import textwrap
 
 from jbeam.design.certify import GAIN_START_WORDS
 
-__all__ = ["design_summary", "next_steps", "format_length", "format_voltage", "GAIN_STARTS",
-           "gain_start_words", "failed_starts", "bound_words"]
-
-#: the gain solver's starts in certify's labels (``optimal (from zero)``) said in words
-#: (certify's own map: its polish progress line names them the same way)
-GAIN_STARTS = GAIN_START_WORDS
+__all__ = ["design_summary", "next_steps", "format_length", "format_voltage",
+           "gain_start_words", "failed_starts", "start_failure", "bound_words"]
 
 #: certificate keys printed in their own lines (the others are listed generically)
 _KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate_loss",
@@ -139,7 +135,7 @@ def gain_start_words(name: str, start: dict) -> str:
     to the exact limit did, and where the start ended - its phase-averaged quadratic cost,
     worst-phase peak voltage and whether it is feasible (stable, within the limit on the
     reduced and the full-order model)."""
-    who = GAIN_STARTS.get(name, name)
+    who = GAIN_START_WORDS.get(name, name)
     lb, lbu = start.get("lbfgs_loss"), start.get("lbfgs_peak_u")
     if lb is None:
         first = ""
@@ -155,17 +151,23 @@ def gain_start_words(name: str, start: dict) -> str:
     if start.get("polish_rounds"):
         effort.append(f"{start['polish_rounds']} SLSQP rounds, "
                       f"{start.get('polish_slsqp_iterations', 0)} iterations")
-    if start.get("polish_max_rows"):
+    if start.get("polish_max_rows"):           # the rows SLSQP ran on
         effort.append(f"up to {start['polish_max_rows']} constraint rows")
+    if start.get("polish_stop_rows"):          # the rows that stopped it (SLSQP never saw)
+        effort.append(f"stopped at {start['polish_stop_rows']} rows near the limit")
     if start.get("polish_seconds") is not None:
         effort.append(f"{start['polish_seconds']:.0f} s")
     effort = f" ({', '.join(effort)})" if effort else ""
-    if start.get("polished"):
+    # the polish's status, then (after a give-up that kept a point) why it stopped
+    head, _, then = status.partition("; then ")
+    then = f", then {then}" if then else ""
+    if head.startswith("kept"):              # polished=True too: the start is returned
+        second = ("the polish kept the start"
+                  + (" scaled down to the limit" if "scaled" in head else "") + effort + then)
+    elif start.get("polished"):
         second = ("polished to the exact limit"
-                  + (" from the start scaled down to the limit" if "scaled" in status else "")
-                  + effort)
-    elif status.startswith("kept"):
-        second = "the polish kept the start" + effort
+                  + (" from the start scaled down to the limit" if "scaled" in head else "")
+                  + effort + then)
     elif status:
         second = f"polish: {status}{effort}"
     else:
@@ -173,31 +175,69 @@ def gain_start_words(name: str, start: dict) -> str:
     feasible = start.get("feasible")
     peak = start.get("peak_voltage_V")
     q = start.get("quadratic")
+    unstable = [f"rho {start[k]:.6g} on the {model} model" for k, model in (
+        ("rho", "design"), ("rho_full_order", "full-order"))
+        if start.get(k) is not None and not start[k] < 1]
     end = ("feasible" if feasible else "not feasible") + (
         f": quadratic cost {q:.4g}" if q is not None and math.isfinite(q) and feasible
-        else "") + (f", worst-phase peak {format_voltage(peak)}" if peak is not None else "")
+        else f": unstable, {' and '.join(unstable)}" if unstable and not feasible
+        else "") + (f", worst-phase peak {format_voltage(peak)}"
+                    if peak is not None and not unstable else "")
     return f"{who}: " + "; ".join(x for x in (first, second, end) if x)
+
+
+def _unstable(start: dict) -> str | None:
+    """Where a start of the gain solver ended unstable, in words (None if it did not, or
+    its record does not say): the polish's "not run: ... unstable" status, else its rho
+    on the design model, else on the full-order model."""
+    status = str(start.get("polish") or "")
+    if status.startswith("not run") and "unstable" in status:
+        found = re.search(r"rho = ([^)\s]+)", status)
+        return ("ended unstable on the design model"
+                + (f" (rho {found.group(1)})" if found else "") + ", so it was not polished")
+    for key, model in (("rho", "design"), ("rho_full_order", "full-order")):
+        rho = start.get(key)
+        if rho is not None and not rho < 1:
+            return f"ended unstable on the {model} model (rho {rho:.6g})"
+    return None
+
+
+def start_failure(start: dict, limit: float | None = None, *, say_limit: bool = True) -> str:
+    """Why a start of the gain solver (``certification.gain_starts[name]``) ended without
+    a feasible gain, as a verb phrase: unstable (the polish's status and rho of the
+    reduced and the full-order loop), else over the voltage limit (its worst-phase peak
+    on either model against ``limit``; the limit in the words with ``say_limit``), else
+    "found no feasible gain"."""
+    unstable = _unstable(start)
+    if unstable:
+        return unstable
+    peaks = [start.get(k) for k in ("peak_voltage_V", "peak_voltage_full_order_V")]
+    if limit and any(v is not None and not v <= limit for v in peaks):
+        return ("found no gain within the voltage limit"
+                + (f" ({limit:g} V)" if say_limit else ""))
+    return "found no feasible gain"
 
 
 def failed_starts(starts: dict | None, limit: float | None = None) -> list[str]:
     """One sentence per start of the gain solver that ended without a feasible gain
     (``"the start from the LMI gain found no gain within the voltage limit (200 V):
-    22.3 kV after its L-BFGS"``); empty when every start is feasible."""
+    22.3 kV after its L-BFGS"``, or that it ended unstable: :func:`start_failure`); empty
+    when every start is feasible."""
     out = []
     for name, s in (starts or {}).items():
         if s.get("feasible"):
             continue
-        who = GAIN_STARTS.get(name, name)
+        who = GAIN_START_WORDS.get(name, name)
+        why = start_failure(s, limit)
         lbu = s.get("lbfgs_peak_u")
-        lim = f" ({limit:g} V)" if limit else ""
-        after = f": {format_voltage(lbu)} after its L-BFGS" if lbu is not None else ""
-        why = str(s.get("polish") or "")
-        if why.startswith("gave up"):
+        after = (f": {format_voltage(lbu)} after its L-BFGS"
+                 if lbu is not None and not why.startswith("ended unstable") else "")
+        status = str(s.get("polish") or "")
+        if status.startswith("gave up"):
             # the whole reason is on the start's own row (gain starts): its gist here
-            after += (f"; its polish {why.split(':')[0]} (the cap for a start this far over "
-                      "the limit)")
-        out.append(f"the start from {who} found no gain within the voltage limit{lim}"
-                   f"{after}")
+            after += (f"; its polish {status.split(':')[0]} (the cap for a start this far "
+                      "over the limit)")
+        out.append(f"the start from {who} {why}{after}")
     return out
 
 
@@ -303,7 +343,7 @@ def design_summary(res: dict) -> list[str]:
     start = ""
     if gain.startswith("optimal"):
         start = gain[gain.find("from ") + 5:].rstrip(")") if "from " in gain else ""
-        start = GAIN_STARTS.get(start, start or "K = 0")
+        start = GAIN_START_WORDS.get(start, start or "K = 0")
         add(f"gain K           optimized on the design cost (from {start}), ||K|| = "
             f"{res['norm_K']:.4g} V/V   (the LMI start: {lmi})")
     else:
@@ -407,7 +447,7 @@ def design_summary(res: dict) -> list[str]:
                 if tip_ not in said:
                     said.add(tip_)
                     add(f"      try: {tip_}")
-    kept = GAIN_STARTS.get(start, start) if gain.startswith("optimal") else None
+    kept = GAIN_START_WORDS.get(start, start) if gain.startswith("optimal") else None
     for text in failed_starts(starts, limit):
         add(f"note: {text}" + (f"; the gain is the one from {kept}" if kept else ""))
     for note in res.get("notes", []):
