@@ -204,6 +204,21 @@ def test_the_glossary_names_terms_rho_apart_from_rho_reduced():
         _results()["certification"]["rho_reduced"]
 
 
+
+def test_the_loss_cap_is_one_constant():
+    """The loss's value where its stability bound reaches 1 is named once (objective) and
+    the screens and the glossary say that number."""
+    from jbeam.design import objective
+    from jbeam.design.certify import SUMMARY_GLOSSARY
+    from jbeam.io import summary
+
+    assert summary.LOSS_CAP is objective.LOSS_CAP
+    assert f"lbfgs_loss = {objective.LOSS_CAP:g} is the loss's cap" in \
+        SUMMARY_GLOSSARY["gain_starts"]
+    words = gain_start_words("lmi", {"lbfgs_loss": objective.LOSS_CAP + 0.004})
+    assert f"its cap {objective.LOSS_CAP:g}, not a cost" in words
+    assert "reached loss" in gain_start_words("lmi", {"lbfgs_loss": 0.999 * objective.LOSS_CAP})
+
 # --- best.toml --------------------------------------------------------------------------
 
 

@@ -50,6 +50,7 @@ from jbeam.control.injection import spectral_radius
 from jbeam.control.pof import pof_gain_surrogate
 from jbeam.control.pof_design import PofDesign, design_pof
 from jbeam.design.objective import (
+    LOSS_CAP,
     LossWeights,
     calibrated_weights,
     gain_loss,
@@ -92,9 +93,11 @@ SUMMARY_GLOSSARY = {
                  "||M^(2^j)||_F^(1/2^j) on it (the stability barrier's argument), "
                  ">= rho_reduced",
     "gain_starts": "each start of the gain solver: lbfgs_loss / lbfgs_peak_u after its "
-                   "L-BFGS with the limit as a penalty (lbfgs_loss = 1000 is the loss's cap "
-                   "where terms.rho >= 1, not a cost), then the polish to the exact limit; "
-                   "quadratic, peak_voltage_V, feasible: where the start ended",
+                   f"L-BFGS with the limit as a penalty (lbfgs_loss = {LOSS_CAP:g} is the "
+                   "loss's cap where terms.rho >= 1, not a cost), then the polish to the "
+                   "exact limit; quadratic, peak_voltage_V, rho, feasible (and "
+                   "rho_full_order, peak_voltage_full_order_V where the reduced loop "
+                   "passed): where the start ended",
 }
 
 

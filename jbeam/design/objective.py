@@ -42,8 +42,8 @@ periods (24 by default: with velocity sensors the voltage can peak several perio
 after the impulse); ``margin < 1`` keeps the certified peak,
 checked over the whole response, inside the limit. ``rho`` is a smooth upper bound of the
 spectral radius (:func:`smooth_spectral_radius`); where ``rho >= 1`` the integrals
-diverge and the loss is ``1e3`` plus the barrier. The quadratic part (tip + effort) is
-what :func:`jbeam.design.references.lqr_bound` bounds from below.
+diverge and the loss is :data:`LOSS_CAP` (``1e3``) plus the barrier. The quadratic part
+(tip + effort) is what :func:`jbeam.design.references.lqr_bound` bounds from below.
 
 Design variables (:class:`DesignParams`, unconstrained; bounds in :class:`DesignSpace`):
 patch centres squashed into the beam; for each *designed* mode (see
@@ -86,7 +86,11 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
            "held_voltages", "output_rows", "tap_starts", "default_space",
-           "decode", "LossPrecomputed", "loss_precompute"]
+           "decode", "LossPrecomputed", "loss_precompute", "LOSS_CAP"]
+
+#: the loss of :func:`closed_loop_loss` where its smooth bound on rho reaches 1 (plus the
+#: barrier and overlap terms): the loss's cap, not a cost
+LOSS_CAP = 1e3
 
 
 @pytree_dataclass
@@ -499,7 +503,7 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     }
     quadratic = terms["tip"] + terms["effort"]
     total = quadratic + terms["voltage"] + terms["overlap"] + terms["barrier"]
-    total = jnp.where(stable, total, 1e3 + terms["barrier"] + terms["overlap"])
+    total = jnp.where(stable, total, LOSS_CAP + terms["barrier"] + terms["overlap"])
     aux = {**terms, "quadratic": quadratic, "rho": rho, "J_tip": J_tip, "J_u": J_u,
            "peak_u": jnp.max(jnp.abs(u)), "loss": total}
     return total, aux

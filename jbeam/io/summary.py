@@ -20,6 +20,7 @@ import re
 import textwrap
 
 from jbeam.design.certify import GAIN_START_WORDS
+from jbeam.design.objective import LOSS_CAP
 
 __all__ = ["design_summary", "next_steps", "format_length", "format_voltage",
            "gain_start_words", "failed_starts", "start_failure", "bound_words"]
@@ -35,10 +36,6 @@ _KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate
 #: loop's) is printed as "not informative": it is valid, but says nothing the exact value
 #: does not (the full-order model's fast overdamped modes force a large eps into it)
 BOUND_INFORMATIVE = 10.0
-
-#: the loss of :func:`jbeam.design.objective.closed_loop_loss` where its smooth bound on
-#: rho reaches 1 (the loss's cap, not a cost)
-LOSS_CAP = 1e3
 
 
 #: the design loss's terms shown (jbeam.design.objective.gain_loss)
