@@ -309,9 +309,38 @@ def ablation(out: Path, settings: OptimizeSettings) -> dict:
 
 # --- 4. the 40-element problem -------------------------------------------------------------
 
+class _GivenRouteOnly:
+    """Within the ``with`` block, :meth:`DesignProblem.certify` called with no ``routes``
+    (the optimizer's re-certification of its winner from K = 0 and from the LMI gain)
+    is skipped: it returns an uncertified stand-in, so the winner keeps the
+    certification from its own gain. On 4 + 4 patches those two polishes are the slow
+    part: measured on 40 elements, the polish from K = 0 grew to 19 886 constraint rows
+    x 160 gains in its second round, and one SLSQP iteration took > 9 min at load ~2-4.
+    Every other certification (``routes`` given) runs unchanged."""
+
+    def __enter__(self):
+        import types
+
+        self._orig = orig = DesignProblem.certify
+
+        def certify(pr, config, K=None, *, routes=None, **kwargs):
+            if routes is None:
+                return types.SimpleNamespace(certified=False, gain_starts=None,
+                                             loss=np.inf)
+            return orig(pr, config, K, routes=routes, **kwargs)
+
+        DesignProblem.certify = certify
+        return self
+
+    def __exit__(self, *exc):
+        DesignProblem.certify = self._orig
+
+
 def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> dict:
-    """4 + 4 patches on ``n_el`` elements: the optimizer against random search with the
-    same number of gain solves."""
+    """4 + 4 patches on ``n_el`` elements: the optimizer against random search (layouts
+    only, at the base tau and N) with the same number of gain solves. Each search's best
+    is certified from its own gain (the winner's re-solve from K = 0 and the LMI gain is
+    skipped here: :class:`_GivenRouteOnly`)."""
     p = default_config()
     beam = dataclasses.replace(p.beam, n_elements=n_el)
     l = float(beam.length) / n_el
@@ -322,14 +351,15 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> 
     _log(f"{n_el} elements: optimizer ({settings.starts} starts, {settings.steps} steps, "
          f"certify_top = {settings.certify_top})")
     t0 = time.perf_counter()
-    res = optimize(base, settings=settings, progress=True)
+    with _GivenRouteOnly():
+        res = optimize(base, settings=settings, progress=True)
     grad_seconds = time.perf_counter() - t0
     problem = res.problem
     solves = res.evaluations
     rng = np.random.default_rng(seed)
     p0 = problem.params()
     N0 = int(base.control.N)
-    curve, best, best_layout = [], np.inf, None
+    curve, best, best_layout, best_K = [], np.inf, None, None
     _log(f"{n_el} elements: random search, {solves} gain solves")
     t0 = time.perf_counter()
     done = 0
@@ -339,17 +369,19 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> 
         for _ in range(k):
             els = rng.choice(np.arange(1, n_el + 1), size=8, replace=False)
             layouts.append((sorted(els[:4].tolist()), sorted(els[4:].tolist())))
-        losses, _ = problem.solve(stack([problem.at_layout(p0, a, s_) for a, s_ in layouts]),
-                                  np.full(k, N0), block=settings.block)
-        for lay, v in zip(layouts, losses, strict=True):
+        losses, Ks = problem.solve(stack([problem.at_layout(p0, a, s_) for a, s_ in layouts]),
+                                   np.full(k, N0), block=settings.block)
+        for lay, v, Kv in zip(layouts, losses, np.asarray(Ks), strict=True):
             done += 1
             if np.isfinite(v) and v < best:
-                best, best_layout = float(v), lay
+                best, best_layout, best_K = float(v), lay, Kv
             curve.append(best)
     random_seconds = time.perf_counter() - t0
     cfg = problem.layout_config(p0, *best_layout)
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, gain="optimal"))
-    rand_cd = problem.certify(cfg, routes=("zero",))
+    _log(f"{n_el} elements: random search done ({random_seconds:.0f} s), best "
+         f"{best_layout} at {best:.4g}; certifying it from its gain")
+    rand_cd = problem.certify(cfg, best_K, routes=("given",))
     # where each gradient step's loss falls on the evaluation count (optimize's own
     # accounting: S gains at the start, S losses + S re-solved gains a step, 3 S at
     # each N move), then the local search up to res.evaluations
