@@ -10,6 +10,7 @@ figure): no pipeline runs here, so the module takes seconds.
 """
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -218,6 +219,34 @@ def test_the_loss_cap_is_one_constant():
     words = gain_start_words("lmi", {"lbfgs_loss": objective.LOSS_CAP + 0.004})
     assert f"its cap {objective.LOSS_CAP:g}, not a cost" in words
     assert "reached loss" in gain_start_words("lmi", {"lbfgs_loss": 0.999 * objective.LOSS_CAP})
+
+
+def test_the_glossary_is_a_copy_and_written_once_per_optimize_json():
+    """summary() hands out a copy of the glossary (the module's is read-only), none with
+    ``glossary=False``; optimize.json carries it once, at its top level, not in every
+    candidate's and brute-force layout's row."""
+    from jbeam.design.certify import SUMMARY_GLOSSARY, CertifiedDesign
+    from jbeam.io.optimize_report import glossary_once
+
+    cd = CertifiedDesign(config=None, design=None, K=None, gain="lmi", certificate=None,
+                         surrogate_loss=None, lmi_loss=None, error="design failed: x",
+                         seconds=0.0)
+    a, b = cd.summary(), cd.summary()
+    assert a["glossary"] == dict(SUMMARY_GLOSSARY) and a["glossary"] is not b["glossary"]
+    a["glossary"]["loss"] = "edited"
+    assert SUMMARY_GLOSSARY["loss"] != "edited" and cd.summary()["glossary"]["loss"] != "edited"
+    try:
+        SUMMARY_GLOSSARY["loss"] = "edited"
+    except TypeError:
+        pass
+    assert SUMMARY_GLOSSARY["loss"] != "edited"
+    assert "glossary" not in cd.summary(glossary=False)
+    summary = {"best": {"certificate": cd.summary()},
+               "candidates": [cd.summary(), cd.summary()],
+               "exhaustive": {"certified_top": [dict(cd.summary(), actuators=[1])]}}
+    out = glossary_once(summary)
+    text = json.dumps(out)
+    assert text.count('"glossary"') == 1 and out["glossary"] == dict(SUMMARY_GLOSSARY)
 
 # --- best.toml --------------------------------------------------------------------------
 

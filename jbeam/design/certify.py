@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from functools import partial
+from types import MappingProxyType
 
 import jax.numpy as jnp
 import numpy as np
@@ -77,9 +78,10 @@ PEAK_BLOCK = 16
 #: the gain solver's starts (``gain_starts`` keys, ``optimal (from zero)``) in words
 GAIN_START_WORDS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimizer's gain"}
 
-#: what the keys of :meth:`CertifiedDesign.summary` that look alike are (written into
-#: design.json, controller.json and optimize.json as ``certification.glossary``)
-SUMMARY_GLOSSARY = {
+#: what the keys of :meth:`CertifiedDesign.summary` that look alike are (read-only; a copy
+#: is written once per file: design.json's ``certification.glossary``, controller.json's
+#: ``certificate.glossary``, optimize.json's top-level ``glossary``)
+SUMMARY_GLOSSARY = MappingProxyType({
     "loss": "the design cost of the certified gain: terms.quadratic + terms.barrier + "
             "terms.overlap (the voltage limit is a gate here, terms.voltage is not in it)",
     "quadratic_exact": "the quadratic cost (tip + effort, phase-averaged) of the reduced "
@@ -98,7 +100,7 @@ SUMMARY_GLOSSARY = {
                    "exact limit; quadratic, peak_voltage_V, rho, feasible (and "
                    "rho_full_order, peak_voltage_full_order_V where the reduced loop "
                    "passed): where the start ended",
-}
+})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,12 +201,14 @@ class CertifiedDesign:
             self.design.lmi, K=np.asarray(self.K), rho_K=self.certificate.rho,
             norm_K=float(np.linalg.norm(self.K, 2))))
 
-    def summary(self) -> dict:
+    def summary(self, *, glossary: bool = True) -> dict:
         """JSON-ready numbers: certified, reasons, loss and terms, the gap, the checks, and
-        ``glossary`` (:data:`SUMMARY_GLOSSARY`: what the keys a reader could confuse are)."""
+        with ``glossary`` a copy of :data:`SUMMARY_GLOSSARY` (what the keys a reader could
+        confuse are; ``glossary=False`` for a row of a file that writes it once)."""
         out = {"certified": self.certified, "reasons": list(self.reasons),
-               "gain": self.gain, "seconds": self.seconds, "gain_starts": self.gain_starts,
-               "glossary": SUMMARY_GLOSSARY}
+               "gain": self.gain, "seconds": self.seconds, "gain_starts": self.gain_starts}
+        if glossary:
+            out["glossary"] = dict(SUMMARY_GLOSSARY)
         if self.certificate is not None:
             c = self.certificate
             out.update({"loss": c.loss, "terms": c.terms, "surrogate_loss": self.surrogate_loss,

@@ -23,7 +23,8 @@ from jbeam.io.controller import controller_dict, dumps
 from jbeam.io.summary import failed_starts, format_voltage, start_failure
 from jbeam.search.optimize import OptimizeSettings, optimize
 
-__all__ = ["run_optimize", "best_toml", "closing_lines", "OPTIMIZED_KEYS"]
+__all__ = ["run_optimize", "best_toml", "closing_lines", "glossary_once",
+           "OPTIMIZED_KEYS"]
 
 
 def _best_dict(cd, res) -> dict:
@@ -62,7 +63,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     summary = {
         "best": None if res.best is None else {**_best_dict(res.best, res),
                                                "search_loss": search.get(id(res.best))},
-        "candidates": [dict(c.summary(), search_loss=search.get(id(c)),
+        "candidates": [dict(c.summary(glossary=False), search_loss=search.get(id(c)),
                             tau_s=float(c.config.control.tau),
                             N=int(c.config.control.N),
                             actuator_centres_m=np.atleast_1d(
@@ -102,7 +103,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
                 control=dataclasses.replace(base.control, gain="optimal", refine_steps=0))
             cd = res.problem.certify(cfg, routes=("zero",))
             certified.append({"actuators": top["actuators"], "sensors": top["sensors"],
-                              **cd.summary()})
+                              **cd.summary(glossary=False)})
             if cd.certified:        # the best-ranked layout that certifies is the bar
                 break
         ok = [c for c in certified if c["certified"]]
@@ -112,6 +113,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     elif bf is not None:
         summary["exhaustive"] = bf
     summary["seconds"] = time.perf_counter() - t0
+    glossary_once(summary)
     (out / "optimize.json").write_text(dumps(summary, indent=1))
     files = [out / "optimize.json"]
     if res.best is None:          # an earlier run's, which this one would seem to have written
@@ -125,6 +127,21 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     files += _figures(base, res, summary, out, plot_layout, plot_time_response,
                       closed_loop_results)
     summary["files"] = [f for f in files if f.is_file()]     # not in optimize.json
+    return summary
+
+
+def glossary_once(summary: dict) -> dict:
+    """``summary`` (optimize.json) with the certificate glossary once, at its top level
+    (``glossary``, a copy of :data:`jbeam.design.certify.SUMMARY_GLOSSARY`), not in the best
+    design's certificate and each candidate's and brute-force layout's row."""
+    from jbeam.design.certify import SUMMARY_GLOSSARY
+
+    best = summary.get("best") or {}
+    rows = [best.get("certificate") or {}, *(summary.get("candidates") or []),
+            *((summary.get("exhaustive") or {}).get("certified_top") or [])]
+    for row in rows:
+        row.pop("glossary", None)
+    summary["glossary"] = dict(SUMMARY_GLOSSARY)
     return summary
 
 
