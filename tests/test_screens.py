@@ -325,6 +325,42 @@ def test_response_span_follows_the_closed_loop_decay():
     assert decay_horizon(t, [v * 0]) == 0.0
 
 
+def test_response_title_says_when_the_span_was_capped():
+    """The span cut at the 5 s cap or at the end of the simulation, not by the 2 % decay,
+    is said so in optimize_response.png's title (it read "until the certified loop's tip
+    stays within 2 %" regardless); the longest title fits the figure's width."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jbeam.io.optimize_report import RESPONSE_SPAN_MAX, response_title
+    from jbeam.io.plots import decay_span
+
+    T, w = 0.12, 2 * np.pi * 31.3
+    t = np.arange(0, 3.0, 1e-4)
+    v = np.exp(-t / T) * np.sin(w * t)
+    span, cut = decay_span(t, [v], level=0.02)
+    assert cut is None and span == decay_horizon(t, [v], level=0.02)
+    assert decay_span(t, [v], level=0.02, cap=0.2) == (0.2, "cap")
+    slow = np.exp(-t / 10.0) * np.sin(w * t)          # still at 74 % at the end
+    assert decay_span(t, [slow], level=0.02) == (t[-1], "horizon")
+    assert decay_span(t, [slow], level=0.02, cap=1.0) == (1.0, "cap")
+    assert "capped" not in response_title(1e-4, span, cut)
+    assert f"shown for 5 s (capped at {RESPONSE_SPAN_MAX:g} s): " in response_title(
+        1e-4, 5.0, "cap")
+    title = response_title(1e-4, 3.0, "horizon")
+    assert "shown for 3 s (capped at the end of the simulation): until" in title
+    fig = plt.figure(figsize=(9, 4))           # plot_time_response's width and font size
+    try:
+        text = fig.suptitle(title, fontsize=10)
+        fig.canvas.draw()
+        ext, box = text.get_window_extent(), fig.bbox
+        assert ext.x0 >= box.x0 and ext.x1 <= box.x1
+    finally:
+        plt.close(fig)
+
+
 # --- what the starts were -----------------------------------------------------------------
 
 

@@ -398,6 +398,18 @@ RESPONSE_LEVEL = 0.02
 RESPONSE_SPAN_MAX = 5.0
 
 
+def response_title(r0: float, span: float, cut_by: str | None = None) -> str:
+    """optimize_response.png's title: the tap and the span shown - until the certified
+    loop's tip stays within :data:`RESPONSE_LEVEL` of its peak (x 1.2), or where
+    :func:`jbeam.io.plots.decay_span` cut it short of that (``cut_by``: ``"cap"``, at
+    :data:`RESPONSE_SPAN_MAX`; ``"horizon"``, at the end of the simulation)."""
+    capped = {"cap": f" (capped at {RESPONSE_SPAN_MAX:g} s)",
+              "horizon": " (capped at the end of the simulation)"}.get(cut_by, "")
+    return (f"optimized design, {r0:g} N s tip impulse ([disturbance].impulse)\nshown for "
+            f"{span:.3g} s{capped}: until the certified loop's tip stays within "
+            f"{100 * RESPONSE_LEVEL:g} % of its peak (x 1.2)")
+
+
 def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
     from jbeam.io.plots import plot_history
 
@@ -423,7 +435,7 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     if res.best is not None:
         from jbeam.control.simulate import Trajectory
         from jbeam.design.evaluate import default_periods
-        from jbeam.io.plots import decay_horizon
+        from jbeam.io.plots import decay_span
 
         d = res.best.proposed_design()
         # the horizon jbeam design simulates (the open loop's 2 % settling, x 1.3), then
@@ -432,8 +444,8 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
         _, trajs = closed_loop_results(d, r0=float(res.weights.r0),
                                        n_periods=default_periods(d.ss, d.tau))
         tK = np.asarray(trajs["K"].t)
-        span = decay_horizon(tK, [trajs["K"].w_tip], level=RESPONSE_LEVEL,
-                             cap=RESPONSE_SPAN_MAX)
+        span, cut_by = decay_span(tK, [trajs["K"].w_tip], level=RESPONSE_LEVEL,
+                                  cap=RESPONSE_SPAN_MAX)
         n = int(np.searchsorted(tK, span, side="right"))
         cut = lambda tr: Trajectory(*(np.asarray(a)[:n] for a in (tr.t, tr.x, tr.y, tr.u,
                                                                   tr.w_tip)))
@@ -443,9 +455,6 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                            signals=[("w_tip", None)] + [("u", j) for j in range(m)],
                            t_split=min(0.03, span / 3),
                            voltage_limit=float(res.weights.voltage_limit),
-                           title=f"optimized design, {float(res.weights.r0):g} N s tip "
-                           f"impulse ([disturbance].impulse)\nshown for {span:.3g} s: until "
-                           f"the certified loop's tip stays within "
-                           f"{100 * RESPONSE_LEVEL:g} % of its peak (x 1.2)")
+                           title=response_title(float(res.weights.r0), span, cut_by))
         written.append(out / "optimize_response.png")
     return written

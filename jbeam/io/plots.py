@@ -8,7 +8,7 @@ import numpy as np
 
 __all__ = ["plot_layout", "plot_time_response", "plot_frequency_response", "plot_pole_map",
            "plot_history", "design_figures", "length_scale", "voltage_scale",
-           "decay_horizon"]
+           "decay_horizon", "decay_span"]
 
 #: one colour and line style per case, the same in every figure
 CASE_STYLE = {
@@ -156,12 +156,20 @@ def decay_horizon(t, signals, *, level: float = 0.02, cap: float | None = None,
                   margin: float = 1.2) -> float:
     """The time [s] after which every signal in ``signals`` stays within ``level`` of its
     own peak (the envelope has decayed), times ``margin``; at most ``cap`` and at most
-    the simulated ``t[-1]``.
+    the simulated ``t[-1]`` (:func:`decay_span` also says which one cut it).
 
     Args:
         t: (T,) times [s]; signals: iterable of (T,) arrays (e.g. the tip deflection of
             the closed loop); a signal that never leaves the band gives ``t[0]``.
     """
+    return decay_span(t, signals, level=level, cap=cap, margin=margin)[0]
+
+
+def decay_span(t, signals, *, level: float = 0.02, cap: float | None = None,
+               margin: float = 1.2) -> tuple[float, str | None]:
+    """``(span, cut)``: :func:`decay_horizon`'s span and what ended it short of the
+    decay's own time x ``margin``: ``"cap"`` (``cap``), ``"horizon"`` (the simulated
+    ``t[-1]``) or None (the decay itself)."""
     t = np.asarray(t, dtype=float)
     end = t[0]
     for v in signals:
@@ -171,8 +179,13 @@ def decay_horizon(t, signals, *, level: float = 0.02, cap: float | None = None,
             continue
         out = np.flatnonzero(a > level * peak)
         end = max(end, t[min(out[-1] + 1, t.size - 1)] if out.size else t[0])
-    end = min(end * margin, t[-1])
-    return float(min(end, cap) if cap is not None else end)
+    want = end * margin
+    span, cut = want, None
+    if span > t[-1]:
+        span, cut = float(t[-1]), "horizon"
+    if cap is not None and span > cap:
+        span, cut = float(cap), "cap"
+    return float(span), cut
 
 
 def _raw(traj, signal):
