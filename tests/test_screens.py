@@ -277,6 +277,13 @@ def test_best_toml_an_unmoved_patch_is_the_input_float_and_not_optimized():
     assert labels[("patches", "layout_elements")] == "derived"
     shown = config_labels(show_config(base, given))
     assert shown[("patches", "layout_elements")] == "derived"
+    # one set of derived keys for config --show and best.toml
+    from jbeam.config import show as config_show
+    from jbeam.io import optimize_report
+
+    assert optimize_report.DERIVED_KEYS is config_show.DERIVED_KEYS
+    assert not hasattr(optimize_report, "_DERIVED_KEYS") and not hasattr(config_show,
+                                                                         "_DERIVED")
     assert "actuator_centres = [0.0125, 0.0375]" in text
     # no "(= ... m)" next to "(= ... mm)": one unit per file
     assert " m) " not in text.replace(" mm) ", "")

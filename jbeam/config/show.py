@@ -15,9 +15,10 @@ from jbeam.config.schema import DEFAULTS, SCHEMA, _rule, _toml_value
 __all__ = ["config_to_dict", "show_config"]
 
 #: keys computed from other keys where the file does not set them: the layout grid
-#: (= [beam].length / [patches].length) and the cells the patch centres are on
-_DERIVED = frozenset({("patches", "layout_elements"), ("patches", "actuators"),
-                      ("patches", "sensors")})
+#: (= [beam].length / [patches].length) and the cells the patch centres are on (labelled
+#: "derived" here and in jbeam optimize's best.toml)
+DERIVED_KEYS = frozenset({("patches", "layout_elements"), ("patches", "actuators"),
+                          ("patches", "sensors")})
 
 
 def _attr(config: Config, path: str):
@@ -99,7 +100,7 @@ def show_config(config: Config, given: set[tuple[str, str]] = frozenset(), *,
             # the layout grid and the cell shorthand are computed from the metres unless
             # the file set them: "derived", as best.toml labels them too
             src = "from file" if (section, key) in given else (
-                "derived" if row.default is None or (section, key) in _DERIVED else
+                "derived" if row.default is None or (section, key) in DERIVED_KEYS else
                 "default")
             if sources is not None:
                 src = sources.get((section, key), "default")

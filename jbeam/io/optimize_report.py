@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from jbeam.config import Config, show_config
+from jbeam.config.show import DERIVED_KEYS
 from jbeam.design.certify import GAIN_START_WORDS
 from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
@@ -281,12 +282,10 @@ _WRITTEN_KEYS = frozenset({
     ("control", "target_damping"), ("control", "frequency_ratio"), ("control", "gain"),
     ("control", "refine_steps"), ("control", "tip_reference"), ("control", "designed_modes")})
 
-#: keys computed from other keys where the input does not set them: the layout grid
-#: ``[patches].layout_elements`` (= [beam].length / [patches].length; jbeam optimize moves
-#: patches between its cells, never changes the grid) and the cells of unmoved patches -
-#: the label ``jbeam config --show`` gives them too
-_DERIVED_KEYS = frozenset({("patches", "layout_elements"), ("patches", "actuators"),
-                           ("patches", "sensors")})
+
+# keys computed from other keys where the input does not set them (the layout grid, which
+# jbeam optimize never changes, and the cells of unmoved patches) are labelled "(derived)",
+# as `jbeam config --show` labels them: jbeam.config.show.DERIVED_KEYS, one set for both
 
 #: the provenance labels of ``best.toml`` (``derived`` as ``jbeam config --show`` says it)
 OPTIMIZED, FROM_INPUT, DEFAULT, DERIVED = ("optimized", "from the input config", "default",
@@ -342,7 +341,7 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
                 sources[k] = OPTIMIZED
             elif k in given:
                 sources[k] = FROM_INPUT
-            elif k in _DERIVED_KEYS:
+            elif k in DERIVED_KEYS:
                 sources[k] = DERIVED
     for k in given:
         sources.setdefault(k, FROM_INPUT)
