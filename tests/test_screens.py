@@ -482,7 +482,7 @@ def test_polish_time_cap_gives_up_and_says_so_once(capsys, monkeypatch):
     assert info["polish"].count("gave up") == 1
     assert ("; then gave up in round 1: after its L-BFGS the start's held voltages were "
             in info["polish"])
-    assert "and 0 s of polishing ended before SLSQP improved on the scaled start" \
+    assert "and its polish stopped after 0 s (the budget for a start this far" \
         in info["polish"]
     assert info["polish_slsqp_iterations"] == 0 and "polish_stop_rows" not in info
     ratio = K_out / K

@@ -407,11 +407,11 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     def out_of_time(round_):
         # the time cap's give-up, in one place (checked before a round, after each SLSQP
         # iteration and after the last round)
-        found = ("found no feasible gain" if best_x is None
-                 else "ended before SLSQP improved on the scaled start")
+        found = (f"{max_far_seconds:g} s of polishing found no feasible gain"
+                 if best_x is None else f"its polish stopped after {max_far_seconds:g} s")
         return (f"gave up in round {round_}: after its L-BFGS the start's held voltages "
-                f"were {over_words}, and {max_far_seconds:g} s of polishing {found} (the "
-                "budget for a start this far over the limit)")
+                f"were {over_words}, and {found} (the budget for a start this far over the "
+                "limit)")
 
     if best_x is None and u_max > POLISH_PRECONDITION_MAX * V:
         # a start far over the limit (the gain solver did not bring it down): SLSQP's
@@ -438,6 +438,7 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     status = ("kept the start" if scaled is None
               else f"kept the start scaled by {scaled:.6g} to the limit")
     gave_up, stop_rows = None, None
+    timed_out = [False]                  # SLSQP stopped by the time cap
     active = np.zeros(0, dtype=np.int64)
     log = []                    # (rows, SLSQP iterations, feasible, missed, cost) per round
     for r in range(rounds):
@@ -454,8 +455,9 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
         if active.size == 0:
             i = int(np.argmax(np.abs(u0)))
             active = np.asarray([2 * i + int(u0.ravel()[i] < 0)])
-        if far and time.perf_counter() - t_start > max_far_seconds:
-            gave_up = out_of_time(r + 1)
+        if far and (timed_out[0] or time.perf_counter() - t_start > max_far_seconds):
+            # before this round, or SLSQP of the last one stopped by the cap (that round)
+            gave_up = out_of_time(r if timed_out[0] else r + 1)
             break
         if far and active.size > max_far_rows:
             # a start far over the limit whose scaled gain sits at the limit on more rows
@@ -496,7 +498,8 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
             its[0] += 1
             show(f"round {r + 1}/{rounds}, {n} constraint rows, SLSQP iteration {its[0]}")
             if far and time.perf_counter() - t_start > max_far_seconds:
-                raise StopIteration          # SciPy ends the run (checked below)
+                timed_out[0] = True
+                raise StopIteration          # SciPy ends the run (said below)
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -522,7 +525,8 @@ def polish_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K, *,
     if best_x is None and fallback is not None:
         best_x, best_f, status = fallback
     seconds = time.perf_counter() - t_start
-    if far and gave_up is None and best_x is None and seconds > max_far_seconds:
+    if far and gave_up is None and (timed_out[0] or (best_x is None
+                                                     and seconds > max_far_seconds)):
         gave_up = out_of_time(len(log))
     effort = _rounds_info(log)           # the rounds SLSQP ran, the rows SLSQP saw
     if stop_rows is not None:            # the rows near the limit that stopped it (never
