@@ -432,9 +432,12 @@ def _cmd_sweep(args) -> int:
         if jax.process_index() != 0:      # every process holds the gathered result
             return 0
     if args.json:
-        print(_dumps({k: res[k] for k in ("n_designs", "n_feasible", "tau_s",
-                                          "voltage_limit_V", "compile_s", "designs_per_s",
-                                          "best", "top")}))
+        from jbeam.design.certify import SUMMARY_GLOSSARY
+
+        print(_dumps({**{k: res[k] for k in ("n_designs", "n_feasible", "tau_s",
+                                             "voltage_limit_V", "compile_s",
+                                             "designs_per_s", "best", "top")},
+                      "glossary": dict(SUMMARY_GLOSSARY)}))
         return 0
     print(f"{res['n_designs']} designs at tau = {res['tau_s'] * 1e3:g} ms on "
           f"{res['n_devices']} device(s): compile {res['compile_s']:.1f} s, then "

@@ -595,7 +595,7 @@ def _certify_one(config: Config, target_damping=None, *, weights=None,
         out.update(res.design.summary())
     else:
         out["error"] = res.error
-    out.update(res.summary())
+    out.update(res.summary(glossary=False))       # the sweep's JSON carries it once
     return out
 
 
