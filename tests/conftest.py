@@ -26,25 +26,45 @@ os.environ["JBEAM_CACHE_DIR"] = _CACHE_DIR                 # the CLI's own cache
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE_DIR       # plain subprocesses
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ.pop("JBEAM_NO_CACHE", None)
-# XLA flags that make compilation cheap, for the tests and their subprocesses: the suite
-# is compile-bound (~30 whole-pipeline compilations). On the 2-core CI machine, one
+# XLA flags that make compilation cheap, for the default run and its subprocesses: the
+# suite is compile-bound (~30 whole-pipeline compilations). On the 2-core CI machine, one
 # pipeline gradient (design_loss value_and_grad) compiles in 34 s by default, 17 s at
 # backend optimisation level 0 and 7.6 s without the fusion emitters too; it runs in
-# 13-20 ms either way. Four compile-heavy tests (the test_optimize and test_arrival
-# gradients, test_simulate's vmap, test_beam's frequencies) took 130 s of CPU by
-# default and 93 s at level 0 (load 2-3). The flags change how the code is generated,
-# not what it computes; benchmarks/ and the CLI keep XLA's defaults. The legacy CPU
-# runtime (--xla_cpu_use_thunk_runtime=false) compiled another 15 % faster and is not
-# used. KNOWN PROBLEM: with these flags (with or without that one) the slow
-# placement-study test hangs inside XLA at 0 % CPU in its 40-element vmapped
-# value_and_grad (PITFALLS 10/14); the default run has passed every time. Unknown
-# flags abort XLA, so the fusion-emitter flag is set only on the jaxlib line it was
-# measured on (0.10); elsewhere only the optimisation level.
+# 13-20 ms either way. The flags change how the code is generated, not what it
+# computes. They are the options the CLI gives its few-call kernels
+# (jbeam.compilation_cache.QUICK_COMPILE); benchmarks/ and the CLI's runtime-bound
+# kernels keep XLA's defaults. The slow tier (-m slow) runs at XLA's defaults: under
+# these flags (with the legacy CPU runtime or without, and with single-threaded Eigen,
+# PITFALLS 14's cure, or without) the placement-study test hung inside XLA at 0 % CPU in
+# its 40-element vmapped value_and_grad, four times; at the defaults it passed in earlier
+# sessions. The controller decides and its pytest-xdist workers and subprocesses inherit
+# the decision (JBEAM_TEST_FAST_XLA). Unknown flags abort XLA, so the fusion-emitter
+# flag is set only on the jaxlib line it was measured on (0.10).
+
+
+def _selects_slow(argv) -> bool:
+    """True when the command line's ``-m`` expression selects the slow tests."""
+    for i, arg in enumerate(argv):
+        expr = None
+        if arg == "-m" and i + 1 < len(argv):
+            expr = argv[i + 1]
+        elif arg.startswith("-m") and arg[2:3] not in ("", "-"):
+            expr = arg[2:]
+        if expr is not None and "slow" in expr and "not slow" not in expr:
+            return True
+    return False
+
+
+if "JBEAM_TEST_FAST_XLA" not in os.environ:
+    import sys
+
+    os.environ["JBEAM_TEST_FAST_XLA"] = "0" if _selects_slow(sys.argv) else "1"
 _flags = os.environ.get("XLA_FLAGS", "")
-if "xla_backend_optimization_level" not in _flags:
+if (os.environ["JBEAM_TEST_FAST_XLA"] == "1"
+        and "xla_backend_optimization_level" not in _flags):
     from importlib.metadata import version as _version
 
-    _fast = ["--xla_backend_optimization_level=0"]
+    _fast = ["--xla_backend_optimization_level=0", "--xla_cpu_multi_thread_eigen=false"]
     if _version("jaxlib").startswith("0.10."):
         _fast += ["--xla_cpu_use_fusion_emitters=false"]
     os.environ["XLA_FLAGS"] = " ".join([_flags, *_fast]).strip()
