@@ -27,17 +27,17 @@ MIN_COMPILE_SECONDS = 0.0
 
 
 def _quick_compile_options() -> dict:
-    """XLA options for kernels that a command runs a few times (the gradient phase's
-    envelope gradient, certification's gain solve, polish and loop checks, the fixed-point
-    gain loss): their compilation is most of their cost. On the 2-core CI machine (jaxlib 0.10) one
-    pipeline gradient compiles in 34 s at XLA's defaults, 17 s at backend optimisation
-    level 0 and 7.6 s without the fusion emitters too, and runs in 13-20 ms either way;
-    the brute force's gain solver, run on hundreds of layouts, ran 1.5x slower with them
-    and keeps the defaults, and so does the FE chain (its eigenvalues moved by 4e-12
-    relative under these options, which the brute force's unconverged L-BFGS turned into
-    1 % of its best loss). Single-threaded Eigen is PITFALLS 14's cure for a CPU hang of
-    large vmapped gradients. The fusion-emitter option is set only on the jaxlib line it
-    was measured on (an unknown option is an error)."""
+    """XLA options for kernels that a command runs a few times (certification's gain
+    solve, polish and loop checks, the fixed-point gain loss): their compilation is most
+    of their cost. On the 2-core CI machine (jaxlib 0.10) one pipeline gradient compiles
+    in 34 s at XLA's defaults, 17 s at backend optimisation level 0 and 7.6 s without the
+    fusion emitters too, and runs in 13-20 ms either way. XLA's defaults are kept by
+    the brute force's gain solver (1.5x slower with these options, on hundreds of
+    layouts), the FE chain (its eigenvalues moved by 4e-12 relative, which the brute
+    force's unconverged L-BFGS turned into 1 % of its best loss) and the gradient phase's
+    vmapped envelope gradient (compiled with these options it wedged the XLA CPU runtime
+    in the slow placement-study test). The fusion-emitter option is set only on the
+    jaxlib line it was measured on (an unknown option is an error)."""
     from importlib.metadata import PackageNotFoundError, version
 
     options = {"xla_backend_optimization_level": 0, "xla_cpu_multi_thread_eigen": False}

@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.compilation_cache import quick_jit
 from jbeam.config import Config, Patches
 from jbeam.design.gains import (
     LBFGS_ITERATIONS,
@@ -266,7 +265,11 @@ def _solved_one(problem: DesignProblem, params, N, K0, stages):
 
 
 _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
-_batched_envelope = quick_jit(jax.vmap(
+# XLA's defaults, not quick_jit: compiled with the quick options this vmapped gradient
+# wedged the XLA CPU runtime (0 % CPU, waiting on its result) in the slow placement-study
+# test, five times (with the options set globally or on this kernel alone); at the
+# defaults it passed in earlier sessions (PITFALLS 10/14)
+_batched_envelope = jax.jit(jax.vmap(
     jax.value_and_grad(lambda pr, p, n, k: pr.loss(p, n, k)[0], argnums=1),
     in_axes=(None, 0, 0, 0)))
 _batched_surrogate = jax.jit(jax.vmap(
