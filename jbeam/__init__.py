@@ -11,6 +11,7 @@ call ``jax.config.update("jax_enable_x64", True)`` first (the CLI does).
 
 from importlib.metadata import PackageNotFoundError, version
 
+from jbeam.compilation_cache import warn_if_deadlocking_jaxlib
 from jbeam.config import (
     Beam,
     Config,
@@ -42,6 +43,8 @@ from jbeam.model.element import element_matrices, shear_strain_operator
 from jbeam.model.laminate import Laminate, laminate_coefficients, sandwich_laminate
 from jbeam.model.modal import ModalModel, generalised_eigh, modal_model
 from jbeam.model.statespace import StateSpace, build_model, build_state_space, state_space
+
+warn_if_deadlocking_jaxlib()
 
 try:
     __version__ = version("jbeam")

@@ -20,10 +20,45 @@ import os
 from pathlib import Path
 
 __all__ = ["cache_dir", "cache_disabled", "enable_compilation_cache", "cache_is_warm",
-           "QUICK_COMPILE", "quick_jit"]
+           "QUICK_COMPILE", "quick_jit", "deadlocking_jaxlib", "warn_if_deadlocking_jaxlib"]
 
 #: compilations faster than this [s] are not written (tiny ops cost more to store)
 MIN_COMPILE_SECONDS = 0.0
+
+
+def deadlocking_jaxlib(jaxlib_version: str | None = None) -> bool:
+    """True for a jaxlib whose CPU LAPACK kernels can deadlock: 0.10.x and 0.11.0 split a
+    batched factorisation or triangular solve over the XLA intra-op thread pool that the
+    kernel itself runs on, and block until the pieces finish; when every pool thread runs
+    such a kernel at once (two at a time fill a 2-core machine's pool), none is left to
+    run the pieces and the process waits forever at 0 % CPU (seen here in vmapped
+    value_and_grad graphs: a test, the optimizer's gradient phase, a benchmark). 0.9.2 has
+    no such split, and 0.11.1+ runs it inline in the open-source builds. ``None``: the
+    installed jaxlib."""
+    if jaxlib_version is None:
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            jaxlib_version = version("jaxlib")
+        except PackageNotFoundError:
+            return False
+    parts = jaxlib_version.split(".")
+    return parts[:2] == ["0", "10"] or (parts[:2] == ["0", "11"] and parts[2:3] == ["0"])
+
+
+def warn_if_deadlocking_jaxlib() -> None:
+    """A RuntimeWarning when the installed jaxlib is one :func:`deadlocking_jaxlib` names."""
+    if deadlocking_jaxlib():
+        import warnings
+        from importlib.metadata import version
+        warnings.warn(f"jaxlib {version('jaxlib')} can deadlock on CPU in batched linear "
+                      "algebra (a run then waits forever at 0 % CPU); jbeam needs jax and "
+                      "jaxlib 0.9.2 (Python 3.11) or >= 0.11.1: pip install -e . picks one",
+                      RuntimeWarning, stacklevel=2)
+
+
+#: jaxlib lines whose XLA has the ``xla_cpu_use_fusion_emitters`` option (checked by
+#: compiling with it; an unknown option is an error)
+FUSION_EMITTER_LINES = ("0.9.", "0.10.")
 
 
 def _quick_compile_options() -> dict:
@@ -37,12 +72,12 @@ def _quick_compile_options() -> dict:
     force's unconverged L-BFGS turned into 1 % of its best loss) and the gradient phase's
     vmapped envelope gradient (compiled with these options it wedged the XLA CPU runtime
     in the slow placement-study test). The fusion-emitter option is set only on the
-    jaxlib line it was measured on (an unknown option is an error)."""
+    jaxlib lines known to have it (:data:`FUSION_EMITTER_LINES`)."""
     from importlib.metadata import PackageNotFoundError, version
 
     options = {"xla_backend_optimization_level": 0, "xla_cpu_multi_thread_eigen": False}
     try:
-        if version("jaxlib").startswith("0.10."):
+        if version("jaxlib").startswith(FUSION_EMITTER_LINES):
             options["xla_cpu_use_fusion_emitters"] = False
     except PackageNotFoundError:
         pass

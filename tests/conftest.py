@@ -39,7 +39,8 @@ os.environ.pop("JBEAM_NO_CACHE", None)
 # its 40-element vmapped value_and_grad, four times; at the defaults it passed in earlier
 # sessions. The controller decides and its pytest-xdist workers and subprocesses inherit
 # the decision (JBEAM_TEST_FAST_XLA). Unknown flags abort XLA, so the fusion-emitter
-# flag is set only on the jaxlib line it was measured on (0.10).
+# flag is set only on the jaxlib lines known to have it (0.9, 0.10:
+# jbeam.compilation_cache.FUSION_EMITTER_LINES, not imported: it would import JAX first).
 
 
 def _selects_slow(argv) -> bool:
@@ -65,7 +66,7 @@ if (os.environ["JBEAM_TEST_FAST_XLA"] == "1"
     from importlib.metadata import version as _version
 
     _fast = ["--xla_backend_optimization_level=0", "--xla_cpu_multi_thread_eigen=false"]
-    if _version("jaxlib").startswith("0.10."):
+    if _version("jaxlib").startswith(("0.9.", "0.10.")):   # = FUSION_EMITTER_LINES
         _fast += ["--xla_cpu_use_fusion_emitters=false"]
     os.environ["XLA_FLAGS"] = " ".join([_flags, *_fast]).strip()
 

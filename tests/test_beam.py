@@ -177,7 +177,10 @@ def test_smoothed_coverage_tends_to_exact(paper):
     x = jnp.array([0.031, 0.1])
     exact = patch_coverage(x, 0.025, 0.2, 8)
     errs = [float(jnp.max(jnp.abs(patch_coverage(x, 0.025, 0.2, 8, s) - exact)))
-            for s in (1e-3, 1e-4, 1e-5)]
-    assert errs[2] < errs[1] < errs[0] < 0.05 and errs[2] < 1e-3
+            for s in (5e-3, 3e-3, 2e-3, 1e-3, 1e-4, 1e-5)]
+    # it falls with the width until round-off (~1e-15 by 1e-4 here), then stays there:
+    # below that the order of two round-off values is the erf's, not the smoothing's
+    assert errs[3] < errs[2] < errs[1] < errs[0] < 0.05
+    assert errs[3] < 1e-9 and errs[4] < 1e-13 and errs[5] < 1e-13
     total = patch_coverage(x, 0.025, 0.2, 8, 2e-3).sum(1) * 0.025
     assert np.allclose(total, 0.025, rtol=1e-6)

@@ -50,3 +50,21 @@ def test_quick_jit_keeps_static_arguments():
     f = quick_jit(lambda x, *, n: x ** n, static_argnames=("n",))
     assert float(f(2.0, n=3)) == 8.0
     assert float(jax.jit(lambda x: f(x, n=2))(3.0)) == 9.0
+
+
+def test_the_installed_jaxlib_is_not_a_deadlocking_line(monkeypatch):
+    """jaxlib 0.10.x and 0.11.0 split batched LAPACK kernels over the pool they run on and
+    can deadlock (README, Troubleshooting); pyproject.toml excludes them and the installed
+    one is not among them. The version rule against a table written here, and the
+    warning an import gives on such a jaxlib (faked)."""
+    import importlib.metadata as md
+
+    import jbeam.compilation_cache as cc
+
+    table = {"0.10.0": True, "0.10.2": True, "0.11.0": True, "0.11.1": False,
+             "0.11.2": False, "0.9.2": False, "0.4.30": False, "0.12.0.1": False}
+    assert {v: cc.deadlocking_jaxlib(v) for v in table} == table
+    assert not cc.deadlocking_jaxlib(), md.version("jaxlib")
+    monkeypatch.setattr(md, "version", lambda name: "0.10.2")
+    with pytest.warns(RuntimeWarning, match="deadlock"):
+        cc.warn_if_deadlocking_jaxlib()
