@@ -11,8 +11,8 @@ cost, certification of the loop as built).
    best of them. ``--seed-starts brute`` (the default run): the starts are the brute
    force's best layouts and the seed does not enter, so every seed gives the same answer
    by construction; ``--seed-starts random``: the brute force off
-   (``exhaustive_max = 0``), the base design and random starts drawn from the seed -
-   the seed's real effect.
+   (``exhaustive_max = 0``), the base design and the best of a screen of random
+   layouts drawn from the seed (``OptimizeSettings.screen``) - the seed's real effect.
 2. **A plain SciPy brute force** (``--parts scipy``) - the bar an optimizer must clear:
    every one of the 420 layouts at tau = 4 ms, N = 10, K optimized from K = 0 by SciPy's
    L-BFGS-B on the cost with the voltage penalty (in sensor-scaled variables, written
@@ -124,7 +124,8 @@ def seed_runs(out: Path, seeds: int, settings: OptimizeSettings) -> list[dict]:
     the random starts, which run only where there is no brute force): every seed gives
     the same answer by construction. ``settings.exhaustive_max = 0`` (``--seed-starts
     random``) turns the brute force off, so that the starts are the base design and
-    ``starts - 1`` random ones drawn from the seed: the seed's real effect."""
+    the best ``starts - 1`` of ``settings.screen`` random layouts drawn from the seed:
+    the seed's real effect."""
     base = default_config()
     runs = []
     for seed in range(seeds):
@@ -462,8 +463,8 @@ def main(argv=None) -> Path:
                         help="seeds part, comma-separated: 'brute' (the default run: "
                              "the brute force's best layouts are the starts, the seed "
                              "does not enter) and/or 'random' (the brute force off, "
-                             "exhaustive_max = 0: the base design and random starts "
-                             "drawn from the seed)")
+                             "exhaustive_max = 0: the base design and the best of a "
+                             "screen of random layouts drawn from the seed)")
     parser.add_argument("--answer", default=None,
                         help="scipy part: an optimize.json whose certified answer's tau "
                              "and N the second SciPy brute force uses (default: seed 0's "

@@ -149,6 +149,7 @@ def _int_in(low: int, high: int):
 
 _positive_int = _int_in(1, 10**9)
 _MAX_DESIGNS = 100_000_000  # = jbeam.limits.MAX_DESIGNS (not imported: keeps --help fast)
+_SCREEN = 64                # = jbeam.limits.OPT_SCREEN (the same)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -467,7 +468,8 @@ def _cmd_optimize(args) -> int:
     from jbeam.search.optimize import OptimizeSettings
 
     settings = OptimizeSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
-                                seed=args.seed, refine_steps=args.refine_steps)
+                                seed=args.seed, refine_steps=args.refine_steps,
+                                screen=args.screen)
     if args.no_exhaustive:            # no brute force at all (the estimate counts none)
         settings = dataclasses.replace(settings, exhaustive_max=0)
     out = _out_dir(args.out, "results/optimize")
@@ -541,13 +543,18 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="starts optimized in parallel: the brute force's best layouts, "
                         "else the base layout and random ones (default 4)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
-                   help="seed of the random starts (default 0)")
+                   help="seed of the screen's random layouts and the random starts "
+                        "(default 0; unused where the brute force runs)")
+    p.add_argument("--screen", type=_int_in(0, 100_000), default=_SCREEN, metavar="R",
+                   help="where the brute force does not run: R random layouts (or designs) "
+                        "have their gains optimized and the best join the base design as "
+                        f"the starts (default {_SCREEN}; 0: unscreened random starts)")
     p.add_argument("--refine-steps", type=_int_in(0, 100_000), default=0, metavar="R",
                    help="LQ-optimal refinement steps (the LMI gain route only; default 0)")
     p.add_argument("--no-exhaustive", action="store_true",
                    help="skip the brute force over element-sized layouts (it seeds the "
                         "starts and is the comparison; without it the starts are the base "
-                        "layout and random ones)")
+                        "layout and the best of a random screen, --screen)")
     p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",
                    help="largest N searched, from nu (default: [control].N)")
     p.set_defaults(func=_cmd_optimize)

@@ -100,6 +100,8 @@ OPT_REFINE_STEP = 0.05
 OPT_CERTIFY_TOP = 3
 OPT_LOCAL_ROUNDS = 2
 OPT_EXHAUSTIVE_MAX = 5000
+#: random layouts (or designs) screened for the starts where the brute force does not run
+OPT_SCREEN = 64
 
 
 def brute_force_layouts(config: Config) -> int:
@@ -128,6 +130,7 @@ def optimize_seconds(config: Config, *, starts: int = 4, steps: int = 30,
     refine = refine_steps if config.control.gain == "lmi" else 0
     return {"compile": OPT_COMPILE,
             "brute force": OPT_LAYOUT * f * layouts,
+            "screen": 0.0 if layouts else OPT_LAYOUT * f * (OPT_SCREEN + 1),
             "gradient steps": steps * f * (OPT_STEP + OPT_START_STEP * starts),
             "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS,
             "certification": certs * f * (OPT_CERTIFY + OPT_REFINE_STEP * refine)}
@@ -169,6 +172,7 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         sec = sum(phases.values()) + s_lmi * certs
         top = max(phases, key=phases.get)
         knob = {"brute force": "--no-exhaustive", "gradient steps": "--starts",
+                "screen": "--screen",
                 "certification": "--refine-steps" if refine else "[beam].n_elements",
                 "local search": "[beam].n_elements", "compile": "[beam].n_elements"}[top]
         what = f"{certs} certifications" if top == "certification" else top

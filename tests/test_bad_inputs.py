@@ -447,6 +447,7 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
         OPT_CERTIFY,
         OPT_CERTIFY_TOP,
         OPT_LAYOUT,
+        OPT_SCREEN,
         OPT_START_STEP,
         OPT_STEP,
         brute_force_layouts,
@@ -462,8 +463,8 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
     assert more.seconds - base.seconds == pytest.approx(
         OPT_STEP * 30 + OPT_START_STEP * (16 * 60 - 4 * 30))
     lean = estimate(paper, "optimize", exhaustive=False)
-    assert base.seconds - lean.seconds == pytest.approx(
-        OPT_LAYOUT * 420 + OPT_CERTIFY_TOP * OPT_CERTIFY, rel=1e-3)
+    assert base.seconds - lean.seconds == pytest.approx(   # lean: a screen, no brute force
+        OPT_LAYOUT * (420 - OPT_SCREEN - 1) + OPT_CERTIFY_TOP * OPT_CERTIFY, rel=1e-3)
     big = estimate(paper, "optimize", starts=4096)
     assert big.seconds > 40 * 60 and "--starts 4096" in big.driver and big.knob == "--starts"
     assert 2 * 60 < base.seconds < 10 * 60    # the measured default run: 205 s (3.4 min)

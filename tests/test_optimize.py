@@ -204,12 +204,74 @@ def test_local_search_finds_a_planted_optimum(base):
     assert loss < 1e-9
 
 
+def test_random_layouts_are_distinct_seeded_and_all_when_few():
+    """Reference: itertools' enumeration of the layouts (m actuators, then p sensors on
+    the remaining elements). Random layouts are distinct, valid, the same for a seed and
+    different for another; where there are no more than asked, every layout comes."""
+    import itertools
+
+    def every(n_el, m, p):
+        return {(a, s) for a in itertools.combinations(range(1, n_el + 1), m)
+                for s in itertools.combinations(sorted(set(range(1, n_el + 1)) - set(a)), p)}
+
+    full = every(8, 2, 2)
+    got = opt.random_layouts(8, 2, 2, 64, seed=3)
+    assert len(got) == len(set(got)) == 64 and set(got) <= full
+    assert got == opt.random_layouts(8, 2, 2, 64, seed=3)
+    assert got != opt.random_layouts(8, 2, 2, 64, seed=4)
+    assert set(opt.random_layouts(5, 1, 2, 64, seed=0)) == every(5, 1, 2)   # 30 <= 64
+    # the screen's default is one number, written where --help cannot import it
+    from jbeam import cli, limits
+    assert cli._SCREEN == limits.OPT_SCREEN == opt.OptimizeSettings().screen
+    assert cli._MAX_DESIGNS == limits.MAX_DESIGNS
+
+
+def test_the_screen_keeps_the_base_and_the_best_screened_layouts(base):
+    """With a fake gain solver whose loss is planted (the distance of each layout's
+    elements from actuators 1, 2 / sensors 3, 6, the base design's loss set apart), the
+    starts are the base design first, then the screen's best ``S - 1`` in order - the
+    ranking checked against a NumPy sort of the fake losses - each with its gain, and
+    the base's own layout is not screened twice."""
+    from jbeam.design.problem import DesignProblem
+
+    problem = DesignProblem.from_config(base)
+    l = float(base.beam.length) / base.beam.n_elements
+    lp = float(base.patches.length)
+    lo, hi = lp / 2, float(base.beam.length) - lp / 2
+    target = np.asarray([1, 2, 3, 6])
+
+    def cells(batch):
+        c = np.concatenate([np.asarray(batch.actuator), np.asarray(batch.sensor)], axis=1)
+        return np.rint((lo + (hi - lo) / (1 + np.exp(-c))) / l + 0.5).astype(int)
+
+    def fake(batch, N):
+        e = cells(batch)
+        loss = np.sum((e - target) ** 2, axis=1).astype(float)
+        K = np.repeat(loss[:, None, None], 3, axis=1)
+        return loss, K
+
+    s = opt.OptimizeSettings(starts=4, screen=20, seed=5, exhaustive_max=0)
+    params, N, K, origin, solves, summary = opt._screened_starts(problem, fake, 4, 3, 10, s)
+    got = cells(params)
+    base_cells = cells(jax.tree_util.tree_map(lambda a: a[None], problem.params()))[0]
+    np.testing.assert_array_equal(got[0], base_cells)
+    lays = [lay for lay in opt.random_layouts(8, 2, 2, 21, seed=5)
+            if np.any(np.concatenate(lay) != base_cells)][:20]
+    ref = sorted(float(np.sum((np.concatenate(lay) - target) ** 2)) for lay in lays)[:3]
+    np.testing.assert_allclose(np.sum((got[1:] - target) ** 2, axis=1), ref)
+    np.testing.assert_allclose(np.asarray(K)[:, 0, 0], np.sum((got - target) ** 2, axis=1))
+    assert list(N) == [int(base.control.N)] * 4 and solves == 21
+    assert origin[0] == "the base design" and "#1 of 20 in the screen" in origin[1]
+    assert summary["designs"] == 20 and summary["best_loss"] == ref[0]
+
+
 @pytest.fixture(scope="module")
 def straight_run(base):
-    """Small settings (2 starts, 5 steps, N +- 1 trials after step 4, no certification)
-    and their uninterrupted run: the reference of every resume test."""
+    """Small settings (2 starts from a screen of 4 layouts, 5 steps, N +- 1 trials after
+    step 4, no certification) and their uninterrupted run: the reference of every resume
+    test."""
     s = opt.OptimizeSettings(starts=2, steps=5, block=2, certify_top=0, local_rounds=0,
-                             checkpoint_every=2, n_every=4, exhaustive_max=0)
+                             checkpoint_every=2, n_every=4, exhaustive_max=0, screen=4)
     return s, opt.optimize(base, settings=s, progress=False)
 
 

@@ -60,8 +60,9 @@ from jbeam.design.objective import (
     LossWeights,
 )
 from jbeam.design.problem import DesignProblem, stack, take
-from jbeam.design.references import optax_promotion
+from jbeam.design.references import discrete_layouts, optax_promotion
 from jbeam.errors import ConfigError, JBeamError
+from jbeam.limits import OPT_SCREEN
 from jbeam.model.statespace import build_state_space
 from jbeam.progress import ProgressLine, is_terminal
 
@@ -94,9 +95,13 @@ class OptimizeSettings:
             and N, every neighbour's gain optimized (0 = none).
         exhaustive_max: the brute force runs where there are at most this many layouts
             (420 on the paper's beam).
-        seed: seed of the random starts (used only where there is no brute force: on
-            the paper's beam the starts are the brute force's best layouts and the run
-            does not depend on the seed).
+        seed: seed of the random starts and the screen (used only where there is no
+            brute force: on the paper's beam the starts are the brute force's best
+            layouts and the run does not depend on the seed).
+        screen: where the brute force does not run, this many random designs (distinct
+            random layouts for element-sized patches, else random centres, tau and N)
+            have their gains optimized at once, and the best ``starts - 1`` join the
+            base design as the starts (0: ``starts - 1`` random starts, unscreened).
         voltage_continuation: the voltage-penalty weight starts at this fraction of its
             final value and grows geometrically to it over the steps (exact-penalty
             continuation: performance first, then the limit; the certified loss and
@@ -117,6 +122,7 @@ class OptimizeSettings:
     exhaustive_max: int = 5000
     seed: int = 0
     voltage_continuation: float = 1e-3
+    screen: int = OPT_SCREEN
 
     def __post_init__(self):
         for name in ("starts", "steps", "block", "n_every", "checkpoint_every"):
@@ -124,7 +130,7 @@ class OptimizeSettings:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
         for name in ("refine_steps", "local_rounds", "seed", "certify_top",
-                     "exhaustive_max"):
+                     "exhaustive_max", "screen"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 0")
@@ -634,11 +640,82 @@ def _random_starts(problem: DesignProblem, n: int, nu: int, seed: int):
     return stack(starts), np.asarray(Ns)
 
 
-def _starts_words(n: int) -> str:
-    """What :func:`_random_starts` gives for ``n`` starts, in words."""
+def random_layouts(n_elements: int, n_actuators: int, n_sensors: int, n: int,
+                   seed: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+    """``n`` distinct random layouts (1-based elements, no element shared), seeded;
+    every layout, in :func:`~jbeam.design.problem.discrete_layouts` order, where there
+    are at most ``n``."""
+    m, p = n_actuators, n_sensors
+    total = math.comb(n_elements, m) * math.comb(n_elements - m, p)
+    if total <= n:
+        return [(tuple(a), tuple(s)) for a, s in discrete_layouts(n_elements, m, p)]
+    rng = np.random.default_rng(seed)
+    seen, out = set(), []
+    while len(out) < n:                 # total > n: a new layout turns up quickly
+        cells = rng.permutation(n_elements)[:m + p] + 1
+        lay = (tuple(sorted(cells[:m].tolist())), tuple(sorted(cells[m:].tolist())))
+        if lay not in seen:
+            seen.add(lay)
+            out.append(lay)
+    return out
+
+
+def _screened_starts(problem: DesignProblem, solve, S: int, nu: int, n_max: int,
+                     settings: OptimizeSettings):
+    """The starts where the brute force does not run: the base design and the best
+    ``S - 1`` of ``settings.screen`` random designs, each gain optimized from K = 0 in
+    one batched call (:attr:`OptimizeSettings.screen`). Returns (params, N, K, origin,
+    gain solves, screen summary or None)."""
+    base = problem.base
+    R = settings.screen
+    if R == 0 or S == 1:
+        params, N = _random_starts(problem, S, nu, settings.seed)
+        N = np.clip(N, nu, n_max)
+        _, K = solve(params, N)
+        origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
+        return params, N, jnp.asarray(K), origin, S, None
+    p0 = problem.params()
+    N0 = int(base.control.N)
+    if problem.element_sized:
+        pa = base.patches
+        m = pa.n_actuators
+        cells = snap_layout(np.concatenate([np.atleast_1d(pa.actuator_centres),
+                                            np.atleast_1d(pa.sensor_centres)]),
+                            base.beam.n_elements, float(base.beam.length))
+        base_lay = (tuple(sorted(cells[:m])), tuple(sorted(cells[m:])))
+        lays = [lay for lay in random_layouts(base.beam.n_elements, m, pa.n_sensors,
+                                              R + 1, settings.seed) if lay != base_lay][:R]
+        cand = stack([p0] + [problem.at_layout(p0, a, s_) for a, s_ in lays])
+        Ns = np.full(len(lays) + 1, N0)
+        names = [f"screened layout A{list(a)}/S{list(s_)}" for a, s_ in lays]
+    else:
+        cand, Ns = _random_starts(problem, R + 1, nu, settings.seed)
+        Ns = np.clip(Ns, nu, n_max)
+        names = [f"screened random design {k}" for k in range(1, R + 1)]
+    losses, Ks = solve(cand, Ns)
+    losses = np.where(np.isfinite(losses), losses, np.inf)
+    pick = 1 + np.argsort(losses[1:], kind="stable")[:S - 1]
+    keep = np.concatenate([[0], pick])
+    params = take(cand, jnp.asarray(keep))
+    origin = ["the base design"] + [
+        f"{names[k - 1]} (#{r + 1} of {len(names)} in the screen)" for r, k in enumerate(pick)]
+    summary = {"designs": int(len(names)), "kind": "layouts" if problem.element_sized
+               else "random designs", "best_loss": float(np.min(losses[1:])),
+               "base_loss": float(losses[0]), "seconds": None}
+    return (params, np.asarray(Ns)[keep], jnp.asarray(Ks[keep]), origin, len(names) + 1,
+            summary)
+
+
+def _starts_words(n: int, screen: int = 0, element_sized: bool = True) -> str:
+    """The starts :func:`_screened_starts` gives for ``n`` starts, in words."""
     k = n - 1
-    return "the base design" + (f" + {k} random start{'s' if k > 1 else ''}" if k else
-                                " only")
+    if not k:
+        return "the base design only"
+    if screen:
+        what = "random layouts" if element_sized else "random designs"
+        return (f"the base design + the best {k} of {screen} {what} (screened, each gain "
+                "optimized)")
+    return f"the base design + {k} random start{'s' if k > 1 else ''}"
 
 
 def _bar_line(history, step: int, steps: int, weight: float, seconds: float,
@@ -808,20 +885,23 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         origin = [f"brute force #{k + 1}" for k in range(len(chosen))]
         start_solves = 0                  # counted in the brute force's own figures
     else:
-        params, N = _random_starts(problem, S, nu, settings.seed)
-        N = np.clip(N, nu, n_max)
-        said = _starts_words(S)
-        _say(progress, f"gains of {S} starts ({said}) ...")
-        _, K = solve(params, N)
-        K = jnp.asarray(K)
-        start_solves = S                  # the starts' gains: part of the budget
-        origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
+        said = _starts_words(S, settings.screen, problem.element_sized)
+        _say(progress, f"gains of {said} ...")
+        ts = time.perf_counter()
+        params, N, K, origin, start_solves, screen = _screened_starts(
+            problem, solve, S, nu, n_max, settings)   # the starts' gains: in the budget
+        if screen is not None:
+            screen["seconds"] = time.perf_counter() - ts
+            _say(progress, f"screen: {screen['designs']} {screen['kind']} in "
+                 f"{screen['seconds']:.0f} s, best loss {screen['best_loss']:.4g} (the "
+                 f"base design's {screen['base_loss']:.4g})")
         if n_layouts:
             brute = {"kind": "random", "note": (
                 f"{n_layouts} layouts: more than exhaustive_max = "
                 f"{settings.exhaustive_max}" if settings.exhaustive_max else
                 f"off (--no-exhaustive; {n_layouts} layouts)")
-                + f"; the starts are {said} (seeded), on the optimizer's budget"}
+                + f"; the starts are {said} (seeded), on the optimizer's budget",
+                "screen": screen}
     S = int(np.shape(N)[0])
     with optax_promotion():
         opt_state = opt.init(params)
