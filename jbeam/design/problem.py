@@ -265,10 +265,10 @@ def _solved_one(problem: DesignProblem, params, N, K0, stages):
 
 
 _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
-# XLA's defaults, not quick_jit: compiled with the quick options this vmapped gradient
-# wedged the XLA CPU runtime (0 % CPU, waiting on its result) in the slow placement-study
-# test, five times (with the options set globally or on this kernel alone); at the
-# defaults it passed in earlier sessions (PITFALLS 10/14)
+# XLA's defaults, not quick_jit. This vmapped gradient is where the slow placement-study
+# test hung five times (0 % CPU, waiting on its result): that was jaxlib 0.10's LAPACK
+# deadlock (README, Troubleshooting; pyproject now excludes 0.10), not the quick options,
+# but with them it was not measured since
 _batched_envelope = jax.jit(jax.vmap(
     jax.value_and_grad(lambda pr, p, n, k: pr.loss(p, n, k)[0], argnums=1),
     in_axes=(None, 0, 0, 0)))

@@ -28,10 +28,13 @@
   threads, nobody is left to run the tasks. ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=
   false`` does *not* cure it (measured: same hang, same stacks), nor does any other
   flag of this jaxlib; the public jax sources compile this parallel path out from 0.11.
-  The cure is structural: keep every batched LAPACK call small. On an affected CPU
-  backend the batch runs as ``lax.map`` of vmapped blocks of :data:`VMAP_BLOCK`
-  designs (never hung, and as fast: the work per design is the same); elsewhere
-  (GPU/TPU, newer jaxlib) as one whole-batch vmap. :func:`needs_blocks` decides.
+  Small batched LAPACK calls make it rarer, not impossible: on a CPU backend with
+  jaxlib < 0.11 the batch runs as ``lax.map`` of vmapped blocks of :data:`VMAP_BLOCK`
+  designs (the sweeps never hung so, and it is as fast: the work per design is the
+  same), elsewhere as one whole-batch vmap (:func:`needs_blocks` decides) - but the
+  optimizer's vmapped blocks of 8 still hung in the same frames. The cure is the jaxlib:
+  ``pyproject.toml`` excludes 0.10.x and 0.11.0, and 0.9.2 has no such split
+  (:func:`jbeam.compilation_cache.deadlocking_jaxlib`; README, Troubleshooting).
 * :func:`random_designs` encodes its designs with :func:`jbeam.design.objective.encode`, the
   inverse of the :func:`jbeam.design.objective.decode` the loss uses, in the same
   :class:`~jbeam.design.objective.DesignSpace` (one encoder/decoder pair: every design runs at
