@@ -98,7 +98,8 @@ OPT_CERTIFY = 20.0
 OPT_REFINE_STEP = 0.05
 #: the optimizer's defaults the CLI does not expose (jbeam.search.optimize.OptimizeSettings)
 OPT_CERTIFY_TOP = 3
-OPT_LOCAL_ROUNDS = 2
+OPT_LOCAL_ROUNDS = 4
+OPT_LOCAL_REACH = 3
 OPT_EXHAUSTIVE_MAX = 5000
 #: random layouts (or designs) screened for the starts where the brute force does not run
 OPT_SCREEN = 64
@@ -124,8 +125,8 @@ def optimize_seconds(config: Config, *, starts: int = 4, steps: int = 30,
     """The time of each phase of ``jbeam optimize`` [s] (the module's cost model)."""
     f = max(1.0, config.beam.n_elements / 8.0)
     layouts = brute_force_layouts(config) if exhaustive else 0
-    moves = 2 * (config.patches.n_actuators + config.patches.n_sensors) + \
-        config.patches.n_actuators * config.patches.n_sensors
+    moves = 2 * OPT_LOCAL_REACH * (config.patches.n_actuators + config.patches.n_sensors) \
+        + config.patches.n_actuators * config.patches.n_sensors
     certs = 2 * OPT_CERTIFY_TOP + 1 if layouts else OPT_CERTIFY_TOP + 1
     refine = refine_steps if config.control.gain == "lmi" else 0
     return {"compile": OPT_COMPILE,

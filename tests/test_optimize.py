@@ -204,6 +204,33 @@ def test_local_search_finds_a_planted_optimum(base):
     assert loss < 1e-9
 
 
+def test_local_search_neighbours_against_an_enumeration():
+    """Reference: every layout of 2 actuators and 2 sensors on 8 elements (itertools),
+    kept where it is one move from actuators 2, 4 / sensors 5, 8: one patch moved to a
+    free element at most ``reach`` away, or one actuator exchanged with one sensor."""
+    import itertools
+
+    act, sen = [2, 4], [5, 8]
+    every = [(a, s) for a in itertools.combinations(range(1, 9), 2)
+             for s in itertools.combinations(sorted(set(range(1, 9)) - set(a)), 2)]
+
+    def one_move(a, s, reach):
+        old = [(e, "a") for e in act] + [(e, "s") for e in sen]
+        new = [(e, "a") for e in a] + [(e, "s") for e in s]
+        gone, came = set(old) - set(new), set(new) - set(old)
+        if len(gone) == 1 and len(came) == 1:
+            (e0, r0), (e1, r1) = next(iter(gone)), next(iter(came))
+            return r0 == r1 and abs(e1 - e0) <= reach
+        swapped = {(e, "s" if r == "a" else "a") for e, r in gone}
+        return len(gone) == 2 and came == swapped and {r for _, r in gone} == {"a", "s"}
+
+    for reach in (1, 3, 7):
+        got = {(tuple(a), tuple(s)) for a, s in opt._neighbours(act, sen, 8, reach)}
+        ref = {(a, s) for a, s in every if one_move(a, s, reach)}
+        assert got == ref, reach
+    assert len(opt._neighbours(act, sen, 8, 1)) < len(opt._neighbours(act, sen, 8, 3))
+
+
 def test_random_layouts_are_distinct_seeded_and_all_when_few():
     """Reference: itertools' enumeration of the layouts (m actuators, then p sensors on
     the remaining elements). Random layouts are distinct, valid, the same for a seed and

@@ -17,9 +17,10 @@ surrogate gain:
    ``settings.voltage_continuation`` of its weight to all of it) that certification
    turns into a constraint. Every ``settings.n_every`` steps each start tries N - 1 and
    N + 1 (gains re-optimized) and moves where the loss is lower.
-3. **Discrete answers.** The best start's layout gets ``settings.local_rounds`` rounds
-   of local search (one-element moves, swaps, N +- 1) at its tau, each neighbour's gain
-   optimized.
+3. **Discrete answers.** The best start's layout gets up to ``settings.local_rounds``
+   rounds of local search (a patch to any free element within ``settings.local_reach``
+   elements, an actuator and a sensor exchanged, N +- 1) at its tau, each neighbour's
+   gain optimized; it stops where no neighbour is better.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
    :func:`jbeam.design.certify.certify` with their gain as the solver's start (polished to the
    exact voltage limit over every arrival phase, the full-order check); the winner is
@@ -62,7 +63,7 @@ from jbeam.design.objective import (
 from jbeam.design.problem import DesignProblem, stack, take
 from jbeam.design.references import discrete_layouts, optax_promotion
 from jbeam.errors import ConfigError, JBeamError
-from jbeam.limits import OPT_SCREEN
+from jbeam.limits import OPT_LOCAL_REACH, OPT_LOCAL_ROUNDS, OPT_SCREEN
 from jbeam.model.statespace import build_state_space
 from jbeam.progress import ProgressLine, is_terminal
 
@@ -91,8 +92,11 @@ class OptimizeSettings:
             phase only).
         refine_steps: unused by the optimal gain route (kept for the LMI route's
             configurations; 0).
-        local_rounds: rounds of discrete local search around the best start at its tau
-            and N, every neighbour's gain optimized (0 = none).
+        local_rounds: at most this many rounds of discrete local search around the best
+            start at its tau and N, every neighbour's gain optimized (0 = none); a round
+            that finds nothing better ends it.
+        local_reach: a local-search move takes a patch to any free element at most this
+            many elements away (1: the adjacent ones only).
         exhaustive_max: the brute force runs where there are at most this many layouts
             (420 on the paper's beam).
         seed: seed of the random starts and the screen (used only where there is no
@@ -118,14 +122,16 @@ class OptimizeSettings:
     checkpoint_every: int = 10
     certify_top: int = 3
     refine_steps: int = 0
-    local_rounds: int = 2
+    local_rounds: int = OPT_LOCAL_ROUNDS
+    local_reach: int = OPT_LOCAL_REACH
     exhaustive_max: int = 5000
     seed: int = 0
     voltage_continuation: float = 1e-3
     screen: int = OPT_SCREEN
 
     def __post_init__(self):
-        for name in ("starts", "steps", "block", "n_every", "checkpoint_every"):
+        for name in ("starts", "steps", "block", "n_every", "checkpoint_every",
+                     "local_reach"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
@@ -300,13 +306,13 @@ def snap_layout(centres, n_elements: int, length: float) -> list[int]:
     return out.tolist()
 
 
-def _neighbours(act, sen, n_el):
-    """Layouts one move away: a patch to an adjacent free element, or an actuator and
-    a sensor exchanged."""
+def _neighbours(act, sen, n_el, reach: int = 1):
+    """Layouts one move away: a patch to a free element at most ``reach`` elements
+    away, or an actuator and a sensor exchanged."""
     out = []
-    both = act + sen
+    both = list(act) + list(sen)
     for k in range(len(both)):
-        for step in (-1, 1):
+        for step in [d for r in range(1, reach + 1) for d in (-r, r)]:
             e = both[k] + step
             if 1 <= e <= n_el and e not in both:
                 new = list(both)
@@ -321,7 +327,7 @@ def _neighbours(act, sen, n_el):
 
 
 def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu: int,
-                 n_max: int, rounds: int) -> tuple[list, list, int, float, int]:
+                 n_max: int, rounds: int, reach: int = 1) -> tuple[list, list, int, float, int]:
     """Discrete hill climbing from ``(act, sen, N)`` with the continuous variables of
     ``params`` fixed; each round evaluates every neighbour (layout moves x N +- 1) in one
     batched call of ``evaluate(params_batch, N_batch) -> (loss, ...)``. Returns
@@ -330,7 +336,7 @@ def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu:
     cur = float(evaluate(stack([problem.at_layout(params, act, sen)]), np.asarray([N]))[0][0])
     evals = 1
     for _ in range(rounds):
-        moves = _neighbours(act, sen, n_el)
+        moves = _neighbours(act, sen, n_el, reach)
         cands = [(a, s, N) for a, s in moves]
         cands += [(act, sen, n) for n in (N - 1, N + 1) if nu <= n <= n_max]
         cands += [(a, s, n) for a, s in moves for n in (N - 1, N + 1) if nu <= n <= n_max]
@@ -764,12 +770,13 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
         m = base.patches.n_actuators
         act, sen = sorted(both[:m]), sorted(both[m:])
         if rank == 0 and settings.local_rounds:
-            _say(progress, f"local search around the best start: {settings.local_rounds} "
-                 "rounds of one-element moves, swaps and N +- 1, every neighbour's gain "
+            _say(progress, f"local search around the best start: up to "
+                 f"{settings.local_rounds} rounds of moves (a patch to a free element "
+                 f"within {settings.local_reach}), swaps and N +- 1, every neighbour's gain "
                  "optimized ...")
             tl = time.perf_counter()
             a2, s2, N2, l2, ev = local_search(solve, problem, pi, act, sen, Ni, nu, n_max,
-                                              settings.local_rounds)
+                                              settings.local_rounds, settings.local_reach)
             evaluations += ev
             _say(progress, f"local search: {ev} designs in {time.perf_counter() - tl:.0f} s"
                  f", best actuators {a2} / sensors {s2}, N = {N2}, search loss {l2:.4g} "
