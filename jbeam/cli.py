@@ -117,6 +117,24 @@ def _enable_cache(args) -> None:
     _CACHE.update(dir=path, warm=cache_is_warm(path))
 
 
+def _quiet_native_log(args) -> None:
+    """Hide XLA's C++ INFO and WARNING lines (errors still show) unless ``--debug`` or
+    ``TF_CPP_MIN_LOG_LEVEL=0``: with the compilation cache on, jaxlib 0.9 logs
+    "Assume version compatibility. PjRt-IFRT does not track XLA executable versions."
+    for every executable it reads back - hundreds of lines on stderr in a warm run.
+    (jax itself sets ``TF_CPP_MIN_LOG_LEVEL=1`` on import, so only 0 is the user's.)"""
+    import os
+
+    if getattr(args, "debug", False) or os.environ.get("TF_CPP_MIN_LOG_LEVEL") == "0":
+        return
+    try:
+        from jax._src.lib import utils
+
+        utils.absl_set_min_log_level(2)
+    except (ImportError, AttributeError):   # another jaxlib: its own log level stays
+        pass
+
+
 def _announce_compilation(command: str) -> None:
     """Say on stderr that the first run compiles (and where it is cached), so a long
     first call is not a silent one."""
@@ -832,6 +850,7 @@ def _run(args, prog: str) -> int:
     """:func:`main` after parsing: the command and its one-line errors."""
     try:
         _enable_x64()
+        _quiet_native_log(args)
         _enable_cache(args)
         from jbeam.errors import JBeamError
     except KeyboardInterrupt as exc:

@@ -519,3 +519,28 @@ def test_a_gave_up_start_without_a_feasible_gain_gives_the_gist():
     assert said == ["the start from the LMI gain found no gain within the voltage limit "
                     "(200 V): 3.42 kV after its L-BFGS; its polish gave up in round 1 (the "
                     "cap for a start this far over the limit)"]
+
+
+# --- a warm compilation cache is not a screen of native log lines ------------------------
+
+
+def test_a_warm_cache_run_prints_no_native_log_lines(tmp_path):
+    """jaxlib 0.9's C++ logs "Assume version compatibility. PjRt-IFRT does not track XLA
+    executable versions." for every executable it reads from the persistent cache: a
+    second `jbeam modes` printed 146 such lines on stderr (and `jbeam design` hundreds).
+    Reference: the stderr of two real runs on one fresh cache folder."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAX_COMPILATION_CACHE_DIR", "TF_CPP_MIN_LOG_LEVEL", "JBEAM_NO_CACHE")}
+    env["JBEAM_CACHE_DIR"] = str(tmp_path / "cache")
+    runs = [subprocess.run([sys.executable, "-m", "jbeam", "modes"], env=env,
+                           capture_output=True, text=True, timeout=300) for _ in range(2)]
+    assert [r.returncode for r in runs] == [0, 0], runs[-1].stderr[-2000:]
+    assert any((tmp_path / "cache").iterdir())          # the second run read a warm cache
+    assert runs[0].stdout == runs[1].stdout
+    for r in runs:
+        assert "pjrt_executable" not in r.stderr and "PjRt-IFRT" not in r.stderr, \
+            r.stderr[:500]
