@@ -544,3 +544,30 @@ def test_a_warm_cache_run_prints_no_native_log_lines(tmp_path):
     for r in runs:
         assert "pjrt_executable" not in r.stderr and "PjRt-IFRT" not in r.stderr, \
             r.stderr[:500]
+
+
+# --- the README's command table names every command and option ---------------------------
+
+
+def test_the_readme_command_table_names_every_command_and_its_options():
+    """A new user reads the Commands table first: `jbeam config` was missing from it, and
+    `optimize --screen/--refine-steps`, `sweep --distributed/--distributed-timeout` too.
+    Reference: the argparse parser itself (every sub-command and option string)."""
+    import argparse
+    import re
+    from pathlib import Path
+
+    from jbeam.cli import _build_parser
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = text[text.index("## Commands"):text.index("## The data flow")]
+    rows = {m.group(1): m.group(0) for m in
+            re.finditer(r"^\| `jbeam (\w+)[^`]*` \|", table, flags=re.M)}
+    sub = next(a for a in _build_parser()._actions
+               if isinstance(a, argparse._SubParsersAction))
+    assert sorted(rows) == sorted(sub.choices)
+    for name, parser in sub.choices.items():
+        options = {o for a in parser._actions for o in a.option_strings
+                   if o.startswith("--") and o not in ("--help", "--debug", "--no-cache")}
+        missing = sorted(o for o in options if not re.search(re.escape(o) + r"\b", rows[name]))
+        assert not missing, f"README Commands row of jbeam {name} lacks {missing}"
