@@ -571,3 +571,23 @@ def test_the_readme_command_table_names_every_command_and_its_options():
                    if o.startswith("--") and o not in ("--help", "--debug", "--no-cache")}
         missing = sorted(o for o in options if not re.search(re.escape(o) + r"\b", rows[name]))
         assert not missing, f"README Commands row of jbeam {name} lacks {missing}"
+
+
+def test_the_peak_note_does_not_rank_by_a_t_after_tau_peak_that_is_the_same():
+    """`jbeam design` on the paper's beam and on a 10-element 0.2 m beam: the t >= tau
+    column read 11.6 um (11.8 um) for open loop, G and K alike - the tip at the sample
+    t = tau, before K acts - while the note said "the t >= tau peak, the energy and the
+    settling rank the cases". Reference: the recorded numbers of those screens."""
+    res = _results()
+    same = {"peak_m": 1.2417503904151558e-05, "peak_time_s": 0.0033,
+            "peak_after_tau_m": 1.1803474572990916e-05}
+    res["tau"], res["N"] = 0.004, 10
+    res["tip"] = {c: {**same, "settle_s": s, "energy_m2s": e} for c, s, e in (
+        ("open", 0.477, 4.764e-12), ("G", 0.1913, 2.196e-12), ("K", 0.1845, 2.147e-12))}
+    text = " ".join(" ".join(design_summary(res)).split())
+    assert "the peak tip comes at t = 3.3 ms" in text
+    assert "the t >= tau peak, the energy" not in text
+    assert "the energy and the settling rank the cases" in text
+    res["tip"]["K"]["peak_after_tau_m"] = 0.9e-05             # K acts after tau: it ranks
+    text = " ".join(" ".join(design_summary(res)).split())
+    assert "the t >= tau peak, the energy and the settling rank the cases" in text

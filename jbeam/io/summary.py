@@ -419,10 +419,14 @@ def design_summary(res: dict) -> list[str]:
     when = tip["open"].get("peak_time_s")
     if (None not in peaks and max(peaks) > 0 and (max(peaks) - min(peaks)) <= 1e-3 * max(peaks)
             and when is not None and when < res["tau"]):
+        late = [tip[c].get("peak_after_tau_m") for c in ("open", "G", "K")]
+        late_same = None not in late and (max(late) - min(late)) <= 1e-3 * max(late)
         add(f"note: the peak tip comes at t = {when * 1e3:.3g} ms, before the first sample "
             f"after the tap can act (tau = {res['tau'] * 1e3:.4g} ms): it is the same with "
-            "and without control; the t >= tau peak, the energy and the settling rank the "
-            "cases")
+            "and without control; "
+            + ("so is the t >= tau peak (the tip at that sample, before K acts); the energy "
+               "and the settling rank the cases" if late_same else
+               "the t >= tau peak, the energy and the settling rank the cases"))
     dur = cert.get("tap_duration_s") or 0.0
     add(f"rows: an ideal {r0:g} N s impulse on a sampling instant"
         + (f" (not the {dur * 1e3:g} ms half sine the certificate checks)" if dur else "")
