@@ -385,3 +385,17 @@ def test_design_out_files_load_as_the_certified_loop(beam, tmp_path):
                                 substeps=res["substeps"])
     assert np.abs(fine.outputs[-1]).max() == pytest.approx(res["tip"]["K"]["peak_m"],
                                                            rel=1e-6)
+
+
+def test_load_controller_reads_the_certified_answer_of_optimize_json(files, ctrl, tmp_path):
+    """The README says `jbeam optimize` writes its certified answer in optimize.json
+    "(controller format)": load_controller("o/optimize.json") said "not a jbeam
+    controller file". Its "best" entry is read, bit for bit; a run that certified
+    nothing ("best": null) says so. Reference: the controller file itself."""
+    run = {"best": json.loads(Path(files[0]).read_text()), "candidates": [], "winner": 0}
+    (tmp_path / "optimize.json").write_text(json.dumps(run))
+    got = load_controller(tmp_path / "optimize.json")
+    assert got.K.tobytes() == ctrl.K.tobytes() and got.tau == ctrl.tau and got.N == ctrl.N
+    (tmp_path / "none.json").write_text(json.dumps({**run, "best": None}))
+    with pytest.raises(ValueError, match="certified no design"):
+        load_controller(tmp_path / "none.json")

@@ -123,7 +123,9 @@ class PofController:
 
 
 def load_controller(path: str | Path) -> PofController:
-    """Read ``controller.json`` (written by :func:`jbeam.io.controller.write_controller`).
+    """Read ``controller.json`` (written by :func:`jbeam.io.controller.write_controller`),
+    or the certified answer (``"best"``, the same format) of ``jbeam optimize``'s
+    ``optimize.json``.
 
     Args:
         path: the file.
@@ -137,6 +139,11 @@ def load_controller(path: str | Path) -> PofController:
     """
     path = Path(path)
     data = json.loads(path.read_text())
+    if isinstance(data, dict) and "format" not in data and "best" in data:  # optimize.json
+        if data["best"] is None:
+            raise ValueError(f"{path}: this jbeam optimize run certified no design (its "
+                             "'best' is null): there is no controller to load")
+        data = data["best"]
     if not isinstance(data, dict) or data.get("format") != "jbeam-pof-controller":
         raise ValueError(f"{path}: not a jbeam controller file (no "
                          f"'format': 'jbeam-pof-controller')")
