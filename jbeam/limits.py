@@ -98,8 +98,11 @@ OPT_CERTIFY = 20.0
 OPT_REFINE_STEP = 0.05
 #: the optimizer's defaults the CLI does not expose (jbeam.search.optimize.OptimizeSettings)
 OPT_CERTIFY_TOP = 3
+#: local search: at most 4 rounds (a round that finds nothing ends it); moves of one
+#: element (reach 3 gave the same answers on the five seeds without a brute force, at
+#: ~3x the candidates per round)
 OPT_LOCAL_ROUNDS = 4
-OPT_LOCAL_REACH = 3
+OPT_LOCAL_REACH = 1
 OPT_EXHAUSTIVE_MAX = 5000
 #: random layouts (or designs) screened for the starts where the brute force does not run
 OPT_SCREEN = 64
