@@ -98,11 +98,10 @@ OPT_CERTIFY = 20.0
 OPT_REFINE_STEP = 0.05
 #: the optimizer's defaults the CLI does not expose (jbeam.search.optimize.OptimizeSettings)
 OPT_CERTIFY_TOP = 3
-#: local search: at most 4 rounds (a round that finds nothing ends it); moves of one
-#: element (reach 3 gave the same answers on the five seeds without a brute force, at
-#: ~3x the candidates per round)
+#: local search: at most 4 rounds (a round that finds nothing ends it); a patch moves
+#: up to 2 elements (A1,4/S3,6 -> A1,2/S3,6 in one move)
 OPT_LOCAL_ROUNDS = 4
-OPT_LOCAL_REACH = 1
+OPT_LOCAL_REACH = 2
 OPT_EXHAUSTIVE_MAX = 5000
 #: random layouts (or designs) screened for the starts where the brute force does not run
 OPT_SCREEN = 64
@@ -136,7 +135,8 @@ def optimize_seconds(config: Config, *, starts: int = 4, steps: int = 30,
             "brute force": OPT_LAYOUT * f * layouts,
             "screen": 0.0 if layouts else OPT_LAYOUT * f * (OPT_SCREEN + 1),
             "gradient steps": steps * f * (OPT_STEP + OPT_START_STEP * starts),
-            "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS,
+            "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS
+            * (1 if layouts else starts),      # every start's, without a brute force
             "certification": certs * f * (OPT_CERTIFY + OPT_REFINE_STEP * refine)}
 
 

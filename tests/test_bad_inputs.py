@@ -452,6 +452,7 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
         OPT_STEP,
         brute_force_layouts,
         estimate,
+        optimize_seconds,
     )
 
     paper = paper_config()
@@ -463,8 +464,18 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
     assert more.seconds - base.seconds == pytest.approx(
         OPT_STEP * 30 + OPT_START_STEP * (16 * 60 - 4 * 30))
     lean = estimate(paper, "optimize", exhaustive=False)
-    assert base.seconds - lean.seconds == pytest.approx(   # lean: a screen, no brute force
-        OPT_LAYOUT * (420 - OPT_SCREEN - 1) + OPT_CERTIFY_TOP * OPT_CERTIFY, rel=1e-3)
+    full_phases = optimize_seconds(paper)
+    lean_phases = optimize_seconds(paper, exhaustive=False)   # a screen, no brute force
+    assert full_phases["brute force"] == pytest.approx(OPT_LAYOUT * 420)
+    assert lean_phases["screen"] == pytest.approx(OPT_LAYOUT * (OPT_SCREEN + 1))
+    assert lean_phases["brute force"] == full_phases["screen"] == 0
+    # without a brute force every start (4) gets a local search, else the best one
+    assert lean_phases["local search"] == pytest.approx(4 * full_phases["local search"])
+    # the brute force's extra certifications (3 more: its best ones) on top of the phases
+    assert full_phases["certification"] - lean_phases["certification"] == pytest.approx(
+        OPT_CERTIFY_TOP * OPT_CERTIFY)
+    assert base.seconds - lean.seconds > (sum(full_phases.values())
+                                          - sum(lean_phases.values()))
     big = estimate(paper, "optimize", starts=4096)
     assert big.seconds > 40 * 60 and "--starts 4096" in big.driver and big.knob == "--starts"
     assert 2 * 60 < base.seconds < 10 * 60    # the measured default run: 205 s (3.4 min)

@@ -231,6 +231,45 @@ def test_local_search_neighbours_against_an_enumeration():
     assert len(opt._neighbours(act, sen, 8, 1)) < len(opt._neighbours(act, sen, 8, 3))
 
 
+def test_every_start_gets_a_local_search_where_asked(base):
+    """With a planted fake loss (minimum at actuators 3, 5 / sensors 1, 7, N = 6) and two
+    starts, ``local_starts = 2`` climbs from both (each candidate's stage says "local
+    search" and both reach the planted layout's loss, 0), ``local_starts = 1`` from the
+    better start only (the other keeps its snapped layout and its loss)."""
+    from jbeam.design.problem import DesignProblem, stack
+
+    problem = DesignProblem.from_config(base)
+    target = np.asarray([3, 5, 1, 7]) - 0.5
+    lo, hi, l = 0.0125, 0.1875, 0.025
+
+    def fake(batch, N, K0=None):
+        c = np.concatenate([np.asarray(batch.actuator), np.asarray(batch.sensor)], axis=1)
+        x = lo + (hi - lo) / (1 + np.exp(-c))
+        loss = np.sum((x / l - target) ** 2, axis=1) + (np.asarray(N) - 6) ** 2
+        return loss, np.zeros((len(loss), 3, 2))
+
+    p0 = problem.params()
+    starts = stack([problem.at_layout(p0, [2, 4], [6, 8]), problem.at_layout(p0, [4, 6], [2, 8])])
+    N = np.asarray([6, 6])
+    final = fake(starts, N)[0]
+    s = opt.OptimizeSettings(local_rounds=20, local_reach=1)
+    for k, climbed in ((2, [True, True]), (1, [True, False])):
+        chosen, evals = opt._discrete_candidates(
+            problem, fake, s, starts, N, np.zeros((2, 3, 2)), final, ["a", "b"], 3, 10,
+            False, local_starts=k)
+        by_start = {c[2]: c for c in chosen}
+        order = np.argsort(final)
+        for rank, up in enumerate(climbed):
+            c = by_start.get(int(order[rank]))
+            if up:      # both climbs end on the planted layout: one candidate, loss 0
+                assert any("local search" in d[5] and d[0] < 1e-9 for d in chosen)
+            else:
+                assert c is not None and "local search" not in c[5]
+                assert c[0] == pytest.approx(final[order[rank]])
+        # both climbed: one distinct design left; one climbed: two
+        assert len(chosen) == (1 if k == 2 else 2) and evals > 0
+
+
 def test_random_layouts_are_distinct_seeded_and_all_when_few():
     """Reference: itertools' enumeration of the layouts (m actuators, then p sensors on
     the remaining elements). Random layouts are distinct, valid, the same for a seed and

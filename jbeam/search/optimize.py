@@ -17,10 +17,11 @@ surrogate gain:
    ``settings.voltage_continuation`` of its weight to all of it) that certification
    turns into a constraint. Every ``settings.n_every`` steps each start tries N - 1 and
    N + 1 (gains re-optimized) and moves where the loss is lower.
-3. **Discrete answers.** The best start's layout gets up to ``settings.local_rounds``
-   rounds of local search (a patch to any free element within ``settings.local_reach``
-   elements, an actuator and a sensor exchanged, N +- 1) at its tau, each neighbour's
-   gain optimized; it stops where no neighbour is better.
+3. **Discrete answers.** The best start's layout (every start's, where no brute force
+   ran: ``settings.local_starts``) gets up to ``settings.local_rounds`` rounds of local
+   search (a patch to any free element within ``settings.local_reach`` elements, an
+   actuator and a sensor exchanged, N +- 1) at its tau, each neighbour's gain
+   optimized; it stops where no neighbour is better.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
    :func:`jbeam.design.certify.certify` with their gain as the solver's start (polished to the
    exact voltage limit over every arrival phase, the full-order check); the winner is
@@ -97,6 +98,8 @@ class OptimizeSettings:
             that finds nothing better ends it.
         local_reach: a local-search move takes a patch to any free element at most this
             many elements away (1: the adjacent ones only).
+        local_starts: the best this many starts get a local search (0: the best one
+            after a brute force, which has seen every layout; every start without one).
         exhaustive_max: the brute force runs where there are at most this many layouts
             (420 on the paper's beam).
         seed: seed of the random starts and the screen (used only where there is no
@@ -124,6 +127,7 @@ class OptimizeSettings:
     refine_steps: int = 0
     local_rounds: int = OPT_LOCAL_ROUNDS
     local_reach: int = OPT_LOCAL_REACH
+    local_starts: int = 0
     exhaustive_max: int = 5000
     seed: int = 0
     voltage_continuation: float = 1e-3
@@ -136,7 +140,7 @@ class OptimizeSettings:
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
         for name in ("refine_steps", "local_rounds", "seed", "certify_top",
-                     "exhaustive_max", "screen"):
+                     "exhaustive_max", "screen", "local_starts"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 0")
@@ -749,10 +753,10 @@ def _say(progress: bool, text: str) -> None:
 
 
 def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
-                         progress):
-    """Each live start's answer as a discrete candidate (snapped layout; the best start
-    gets a local search): a list of (loss, key, start, config, K, stage), best first,
-    one per distinct design, and the evaluations spent."""
+                         progress, local_starts: int = 1):
+    """Each live start's answer as a discrete candidate (snapped layout; the best
+    ``local_starts`` starts get a local search): a list of (loss, key, start, config, K,
+    stage), best first, one per distinct design, and the evaluations spent."""
     base = problem.base
     order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
     cands, evaluations = [], 0
@@ -769,8 +773,8 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
                            base.beam.n_elements, float(base.beam.length))
         m = base.patches.n_actuators
         act, sen = sorted(both[:m]), sorted(both[m:])
-        if rank == 0 and settings.local_rounds:
-            _say(progress, f"local search around the best start: up to "
+        if rank < local_starts and settings.local_rounds:
+            _say(progress, f"local search around start {rank + 1} (by loss): up to "
                  f"{settings.local_rounds} rounds of moves (a patch to a free element "
                  f"within {settings.local_reach}), swaps and N +- 1, every neighbour's gain "
                  "optimized ...")
@@ -1039,8 +1043,12 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         best_params, params)
     best_N = np.where(live, N, best_N)
     final = np.where(frozen, np.inf, history[:, max(step - 1, 0)])
+    # the local search explores layouts: around the best start where the brute force has
+    # seen every layout (at the base tau and N), around every start where it has not
+    local_starts = settings.local_starts or (1 if brute and brute.get("kind") ==
+                                             "exhaustive" else S)
     chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, K,
-                                      final, origin, nu, n_max, progress)
+                                      final, origin, nu, n_max, progress, local_starts)
     evaluations += ev
     ranked, win = _certify_candidates(problem, chosen, settings, progress)
     return OptimizeResult(best=win[0] if win else None, candidates=[c[0] for c in ranked],
