@@ -209,16 +209,21 @@ def test_near_limit_keys_and_the_phase_screen():
     assert 0 < got.size < every.size
 
 
-def test_polish_returns_an_unstable_start_unpolished():
-    """A start the loop is unstable with (rho checked here with NumPy's eigenvalues) is
-    returned as it is, flagged not polished."""
-    cfg = default_config()
-    ss = build_state_space(cfg)
-    w = calibrated_weights(cfg)
+@pytest.fixture(scope="module")
+def tau_N_systems(default_plant):
+    """The default beam at tau = 4 ms, N = 2: (ss, weights, tau, N, sampled systems, the
+    gain scale)."""
+    _, ss, w = default_plant
     tau, N = 0.004, 2
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
-    c = np.asarray(gains.gain_scale(ss, tau, w))
+    return ss, w, tau, N, sy, np.asarray(gains.gain_scale(ss, tau, w))
+
+
+def test_polish_returns_an_unstable_start_unpolished(tau_N_systems):
+    """A start the loop is unstable with (rho checked here with NumPy's eigenvalues) is
+    returned as it is, flagged not polished."""
+    ss, w, tau, N, sy, c = tau_N_systems
     K = 50.0 * np.ones((N * 2, 2)) * c[None, :]
     M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ np.asarray(ss.C)
     assert np.max(np.abs(np.linalg.eigvals(M))) > 1
@@ -242,3 +247,49 @@ def test_preconditioner_whitens_the_hessian_of_a_quadratic():
     A2 = (Q * (lam * np.where(np.arange(12) % 2, -1.0, 1.0))) @ Q.T
     T2 = gains._preconditioner(lambda x: (0.5 * x @ A2 @ x, A2 @ x), np.zeros(12))
     np.testing.assert_allclose(T2.T @ ((Q * lam) @ Q.T) @ T2, np.eye(12), atol=1e-4)
+
+
+def test_polish_time_cap_met_inside_slsqp_stops_it_and_gives_up(tau_N_systems, monkeypatch):
+    """The wall-clock cap reached during SLSQP (a clock faked to jump by 10^4 s once
+    SLSQP has started; the cap 60 s): the iteration callback stops SLSQP after its first
+    iteration, the polish gives up in round 1 with the time cap's reason, once, and
+    returns a gain that is stable and within the limit at the first sample's held
+    voltages (NumPy eigenvalues and X0 C^T K^T here) or the start scaled to the limit."""
+    import time as time_module
+
+    import scipy.optimize
+
+    ss, w, tau, N, sy, c = tau_N_systems
+    Kt = np.array([[-1.64, 7.719], [14.212, 2.441], [-0.539, -0.74], [-6.312, -3.15]])
+    K = Kt * c[None, :]             # stable, ~17 x over the limit (test_screens._far_start)
+    Phi, Gam, C = (np.asarray(a) for a in (sy.Phi_tau, sy.Gamma_N, ss.C))
+    X0 = np.asarray(tap_starts(ss, tau, w))
+    assert np.abs(X0 @ C.T @ K.T).max() > gains.POLISH_PRECONDITION_MAX * w.voltage_limit
+    real_clock, real_minimize = time_module.perf_counter, scipy.optimize.minimize
+    inside = {"slsqp": False, "iterations": 0}
+
+    def clock():
+        return real_clock() + (1e4 if inside["slsqp"] else 0.0)
+
+    def minimize(*args, callback=None, **kw):
+        def counted(y):
+            inside["iterations"] += 1
+            return callback(y)
+        inside["slsqp"] = True
+        try:
+            return real_minimize(*args, callback=counted, **kw)
+        finally:
+            inside["slsqp"] = False
+
+    monkeypatch.setattr(time_module, "perf_counter", clock)
+    monkeypatch.setattr(scipy.optimize, "minimize", minimize)
+    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_seconds=60.0)
+    assert inside["iterations"] == 1                  # stopped by its first callback
+    assert info["polish_gave_up"] is True and info["polish"].count("gave up") == 1
+    assert "gave up in round 1" in info["polish"]
+    assert "(the budget for a start this far over the limit)" in info["polish"]
+    assert info["polish_slsqp_iterations"] <= 1
+    M = Phi + Gam @ K_out @ C
+    assert np.max(np.abs(np.linalg.eigvals(M))) < 1
+    assert np.abs(X0 @ C.T @ K_out.T).max() <= w.voltage_limit * (1 + 1e-9)
+
