@@ -681,7 +681,8 @@ def _check_checkpoint_use(args) -> None:
 
 
 def _check_designable(config, command: str) -> None:
-    """Refuse a beam on which no retained mode can be designed (before any work), with
+    """Refuse an undamped beam (``[damping]`` alpha = beta = 0: the cost's open-loop scale
+    is infinite) and a beam on which no retained mode can be designed (before any work), with
     the reason (:func:`jbeam.control.pof_design.undesignable_reason`): none reached by an
     actuator, none seen by a sensor, all overdamped, or all dying out within tau -
     ``design`` at its tau; ``optimize`` and ``sweep`` at the shortest tau they search
@@ -694,6 +695,12 @@ def _check_designable(config, command: str) -> None:
     from jbeam.errors import ConfigError
     from jbeam.model.statespace import build_state_space
 
+    if float(config.rayleigh_alpha) == 0 and float(config.rayleigh_beta) == 0:
+        raise ConfigError(
+            "[damping].alpha=0 and [damping].beta=0: every mode is undamped, so the open-loop "
+            "tip energy after a tap (the scale of the design cost) is infinite and no cost "
+            "can be certified; give [damping].alpha or [damping].beta > 0 (the paper: "
+            "alpha = 0.001 1/s, beta = 1e-4 s)")
     if config.control.designed_modes is not None:
         return
     tau = float(config.control.tau)

@@ -591,3 +591,23 @@ def test_the_peak_note_does_not_rank_by_a_t_after_tau_peak_that_is_the_same():
     res["tip"]["K"]["peak_after_tau_m"] = 0.9e-05             # K acts after tau: it ranks
     text = " ".join(" ".join(design_summary(res)).split())
     assert "the t >= tau peak, the energy and the settling rank the cases" in text
+
+
+# --- bad input: an undamped beam ---------------------------------------------------------
+
+
+def test_an_undamped_beam_is_a_user_error_not_an_internal_one(tmp_path, capsys):
+    """`[damping] alpha = 0, beta = 0` (each allowed alone, ">= 0") made `jbeam design`
+    end in "internal error (LinAlgError: Eigenvalues did not converge); this is a bug in
+    jbeam", exit 70, after 50 s: the open-loop tip energy, the cost's scale, is infinite.
+    Reference: the definition of the cost (SPEC §16: J_ref = x0' W_o x0, W_o the open
+    loop's tip-energy Gramian, finite only for a damped beam)."""
+    from jbeam.cli import main
+
+    path = tmp_path / "undamped.toml"
+    path.write_text("[damping]\nalpha = 0.0\nbeta = 0.0\n")
+    for command in ("design", "sweep"):
+        assert main([command, "--config", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "[damping].alpha=0" in err[0] and "beta" in err[0], err
+        assert "internal error" not in err[0]
