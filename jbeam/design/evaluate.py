@@ -181,8 +181,10 @@ def design_config(config: Config, *, n_periods: int | None = None,
     assembly, modal, ss = build_model(config)
     check_mode_separation(modal)
     full = full_order_state_space(config, assembly)
-    say("POF design and certification (gain solver from K = 0 and the LMI gain, exact "
-        "voltage limit on every arrival phase, full-order check, Lyapunov certificate)")
+    route = ("gain solver from K = 0 and the LMI gain" if config.control.gain == "optimal"
+             else "the LMI gain")
+    say(f"POF design and certification ({route}, exact voltage limit on every arrival "
+        "phase, full-order check, Lyapunov certificate)")
     problem = DesignProblem.for_config(config, weights=weights, ss=ss)
     cd = problem.certify(config, models=(ss, full))
     if cd.design is None:
