@@ -802,12 +802,14 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
     return chosen, evaluations
 
 
-def _certify_candidates(problem, chosen, settings, progress):
-    """Certify the best ``settings.certify_top`` candidates with their gains as the
-    solver's start; the winner again from K = 0 and the LMI gain. Returns
-    (ranked [(CertifiedDesign, start, loss, stage)], winner tuple or None)."""
+def _certify_candidates(problem, chosen, settings, progress, extra=()):
+    """Certify the best ``settings.certify_top`` candidates (and ``extra`` ones not among
+    them) with their gains as the solver's start; the winner again from K = 0 and the
+    LMI gain. Returns (ranked [(CertifiedDesign, start, loss, stage)], winner tuple or
+    None)."""
     certified = []
     top = chosen[:settings.certify_top]
+    top += [c for c in extra if c[1] not in {t[1] for t in top}]
     for k, (sl, _, i, cfg, Ki, stage) in enumerate(top):
         tc = time.perf_counter()
         _say(progress, f"certifying candidate {k + 1}/{len(top)} ({stage}): exact voltage "
@@ -1050,7 +1052,16 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, K,
                                       final, origin, nu, n_max, progress, local_starts)
     evaluations += ev
-    ranked, win = _certify_candidates(problem, chosen, settings, progress)
+    # the brute force's best layout as it stands (base tau and N, its gain) competes too:
+    # the answer is never worse than the optimizer's own first stage
+    extra = []
+    if brute is not None and brute.get("kind") == "exhaustive" and settings.certify_top:
+        a, s_ = (list(map(int, x)) for x in brute["layouts"][0])
+        cfg0 = problem.layout_config(problem.params(), a, s_, N=N0)
+        extra.append((float(brute["losses"][0]),
+                      (tuple(a), tuple(s_), N0, round(float(cfg0.control.tau), 12)), 0, cfg0,
+                      np.asarray(brute["K"][0]), "brute force #1 (at the base tau and N)"))
+    ranked, win = _certify_candidates(problem, chosen, settings, progress, extra)
     return OptimizeResult(best=win[0] if win else None, candidates=[c[0] for c in ranked],
                           history=history, N_history=N_hist, winner=win[1] if win else None,
                           space=space, weights=weights, settings=settings, nu=int(nu),
