@@ -329,6 +329,10 @@ def test_the_screen_keeps_the_base_and_the_best_screened_layouts(base):
     assert list(N) == [int(base.control.N)] * 4 and solves == 21
     assert origin[0] == "the base design" and "#1 of 20 in the screen" in origin[1]
     assert summary["designs"] == 20 and summary["best_loss"] == ref[0]
+    # n_max below the base N (jbeam optimize --n-max 4 on N = 10): the screen runs at
+    # n_max, where the gains fit (it ran at 10 and broke the gain array's shape)
+    _, N4, *_ = opt._screened_starts(problem, fake, 4, 3, 4, s)
+    assert list(N4) == [4] * 4
 
 
 @pytest.fixture(scope="module")

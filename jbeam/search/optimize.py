@@ -685,7 +685,7 @@ def _screened_starts(problem: DesignProblem, solve, S: int, nu: int, n_max: int,
         origin = ["the base design"] + [f"random start {k}" for k in range(1, S)]
         return params, N, jnp.asarray(K), origin, S, None
     p0 = problem.params()
-    N0 = int(base.control.N)
+    N0 = int(np.clip(int(base.control.N), nu, n_max))      # the base N, within the search
     if problem.element_sized:
         pa = base.patches
         m = pa.n_actuators
