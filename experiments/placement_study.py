@@ -337,11 +337,14 @@ class _GivenRouteOnly:
         DesignProblem.certify = self._orig
 
 
-def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> dict:
+def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345, *,
+              certify_random: bool = True) -> dict:
     """4 + 4 patches on ``n_el`` elements: the optimizer against random search (layouts
     only, at the base tau and N) with the same number of gain solves. Each search's best
     is certified from its own gain (the winner's re-solve from K = 0 and the LMI gain is
-    skipped here: :class:`_GivenRouteOnly`)."""
+    skipped here: :class:`_GivenRouteOnly`); ``certify_random=False`` (``--quick``) skips
+    the random search's certification, whose exact-limit polish on 4 + 4 patches ran past
+    the slow test's 50-minute timeout (on 12 elements, jax 0.9.2)."""
     p = default_config()
     beam = dataclasses.replace(p.beam, n_elements=n_el)
     l = float(beam.length) / n_el
@@ -382,7 +385,7 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> 
     cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, gain="optimal"))
     _log(f"{n_el} elements: random search done ({random_seconds:.0f} s), best "
          f"{best_layout} at {best:.4g}; certifying it from its gain")
-    rand_cd = problem.certify(cfg, best_K, routes=("given",))
+    rand_cd = problem.certify(cfg, best_K, routes=("given",)) if certify_random else None
     # where each gradient step's loss falls on the evaluation count (optimize's own
     # accounting: S gains at the start, S losses + S re-solved gains a step, 3 S at
     # each N move), then the local search up to res.evaluations
@@ -403,6 +406,7 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345) -> 
                           "search_loss": win,
                           "provenance": _result_provenance(res)},
             "random": {**_answer(rand_cd, res.weights), "seconds": random_seconds,
+                       "certification": "done" if certify_random else "skipped (--quick)",
                        "layout": best_layout, "best_solved": best,
                        "curve_at": list(range(1, len(curve) + 1)), "curve": curve}}
 
@@ -530,7 +534,7 @@ def main(argv=None) -> Path:
     if "fine" in parts:
         result["fine_mesh"] = fine_mesh(
             dataclasses.replace(s, certify_top=min(s.certify_top, args.fine_certify_top)),
-            n_el=12 if args.quick else 40)
+            n_el=12 if args.quick else 40, certify_random=not args.quick)
         save()
         _figure(result["fine_mesh"], out / "placement_study.png")
     return path
