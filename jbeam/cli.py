@@ -692,15 +692,11 @@ def _check_designable(config, command: str) -> None:
         ConfigError: one line with the reason and the keys to change.
     """
     from jbeam.control.pof_design import FAST_DECAY, VANISHED_DECAY, undesignable_reason
+    from jbeam.design.objective import require_damped
     from jbeam.errors import ConfigError
     from jbeam.model.statespace import build_state_space
 
-    if float(config.rayleigh_alpha) == 0 and float(config.rayleigh_beta) == 0:
-        raise ConfigError(
-            "[damping].alpha=0 and [damping].beta=0: every mode is undamped, so the open-loop "
-            "tip energy after a tap (the scale of the design cost) is infinite and no cost "
-            "can be certified; give [damping].alpha or [damping].beta > 0 (the paper: "
-            "alpha = 0.001 1/s, beta = 1e-4 s)")
+    require_damped(config)
     if config.control.designed_modes is not None:
         return
     tau = float(config.control.tau)

@@ -83,6 +83,8 @@ def test_adjacent_patches_are_two_boxes_and_voltages_get_units(tmp_path, monkeyp
     boxes = sorted(seen["figs"][0].axes[0].patches, key=lambda r: r.get_x())
     assert len(boxes) == 3
     assert boxes[0].get_x() + boxes[0].get_width() < boxes[1].get_x()
+    ticks = seen["figs"][0].axes[0].get_xticks()       # the axis read -0.07 m left of the clamp
+    assert ticks.min() == 0.0 and ticks.max() == 0.2
     plot_time_response({"K": ("K", _traj(10.0))}, tmp_path / "r.png", t_split=0.05,
                        voltage_limit=200.0, signals=[("u", 0)])
     ax = seen["figs"][1].axes[0]

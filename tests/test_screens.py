@@ -64,7 +64,7 @@ def _results(starts=STARTS):
                                 0.98670),
             "family": None, "gain_starts": starts}
     case = lambda peak, settle, energy: {"peak_m": peak, "peak_time_s": 0.0068,
-                                         "peak_after_tau_m": peak, "settle_s": settle,
+                                         "peak_after_2tau_m": peak, "settle_s": settle,
                                          "energy_m2s": energy}
     return {"freqs_hz": [31.28, 193.17, 522.95], "tau": 0.00378, "N": 6, "nu": 3,
             "lmi_status": "optimal", "lmi_solver": "CLARABEL", "lmi_seconds": 0.067,
@@ -573,24 +573,26 @@ def test_the_readme_command_table_names_every_command_and_its_options():
         assert not missing, f"README Commands row of jbeam {name} lacks {missing}"
 
 
-def test_the_peak_note_does_not_rank_by_a_t_after_tau_peak_that_is_the_same():
+def test_the_peak_note_does_not_rank_by_a_late_peak_that_is_the_same():
     """`jbeam design` on the paper's beam and on a 10-element 0.2 m beam: the t >= tau
     column read 11.6 um (11.8 um) for open loop, G and K alike - the tip at the sample
     t = tau, before K acts - while the note said "the t >= tau peak, the energy and the
-    settling rank the cases". Reference: the recorded numbers of those screens."""
+    settling rank the cases". The column now starts at 2 tau (test_simulate checks the
+    three differ on a real design); where it still agrees the note must not rank by it.
+    Reference: the recorded numbers of those screens."""
     res = _results()
     same = {"peak_m": 1.2417503904151558e-05, "peak_time_s": 0.0033,
-            "peak_after_tau_m": 1.1803474572990916e-05}
+            "peak_after_2tau_m": 1.1803474572990916e-05}
     res["tau"], res["N"] = 0.004, 10
     res["tip"] = {c: {**same, "settle_s": s, "energy_m2s": e} for c, s, e in (
         ("open", 0.477, 4.764e-12), ("G", 0.1913, 2.196e-12), ("K", 0.1845, 2.147e-12))}
     text = " ".join(" ".join(design_summary(res)).split())
     assert "the peak tip comes at t = 3.3 ms" in text
-    assert "the t >= tau peak, the energy" not in text
+    assert "the t >= 2 tau peak, the energy" not in text
     assert "the energy and the settling rank the cases" in text
-    res["tip"]["K"]["peak_after_tau_m"] = 0.9e-05             # K acts after tau: it ranks
+    res["tip"]["K"]["peak_after_2tau_m"] = 0.9e-05             # K acts after tau: it ranks
     text = " ".join(" ".join(design_summary(res)).split())
-    assert "the t >= tau peak, the energy and the settling rank the cases" in text
+    assert "the t >= 2 tau peak, the energy and the settling rank the cases" in text
 
 
 # --- bad input: an undamped beam ---------------------------------------------------------
@@ -611,3 +613,23 @@ def test_an_undamped_beam_is_a_user_error_not_an_internal_one(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "[damping].alpha=0" in err[0] and "beta" in err[0], err
         assert "internal error" not in err[0]
+
+
+def test_an_undamped_beam_is_refused_by_the_python_api_too():
+    """`certify` and `DesignProblem` from Python on an undamped beam ended in a LinAlgError
+    deep in the cost's Gramian (only the CLI refused it); with weights given, certify would
+    have gone on to an infinite J_ref. Each now raises the CLI's one-line ConfigError."""
+    import pytest
+    from jbeam.config import paper_config
+    from jbeam.design.certify import certify
+    from jbeam.design.objective import LossWeights
+    from jbeam.design.problem import DesignProblem
+    from jbeam.errors import ConfigError
+
+    undamped = dataclasses.replace(paper_config(), rayleigh_alpha=0.0, rayleigh_beta=0.0)
+    for call in (lambda: certify(undamped), lambda: certify(undamped, LossWeights()),
+                 lambda: DesignProblem.from_config(undamped)):
+        with pytest.raises(ConfigError, match=r"\[damping\]\.alpha=0 and \[damping\]\.beta=0"):
+            call()
+    damped = dataclasses.replace(undamped, rayleigh_beta=1e-4)      # either one is enough
+    assert DesignProblem.from_config(damped).weights.tip_reference > 0

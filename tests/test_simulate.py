@@ -140,8 +140,8 @@ def test_design_summary_rows_differ_per_case(plant):
             if ln.startswith(("open loop ", "G (ideal", "K (POF)"))}
     assert len(rows) == 3
     cells = [r[20:].split() for r in rows.values()]              # the numbers of each row
-    assert len({tuple(c[:4]) for c in cells}) == 3               # peak tip, t >= tau differ
-    for key in ("peak_m", "peak_after_tau_m", "energy_m2s"):
+    assert len({tuple(c[:4]) for c in cells}) == 3               # peak tip, t >= 2 tau differ
+    for key in ("peak_m", "peak_after_2tau_m", "energy_m2s"):
         assert len({res["tip"][c][key] for c in ("open", "G", "K")}) == 3, key
     assert not any(" 0 s" in r for r in rows.values())
     text = " ".join(" ".join(lines).split())

@@ -56,6 +56,7 @@ from jbeam.design.objective import (
     calibrated_weights,
     gain_loss,
     period_cost,
+    require_damped,
     tap_starts,
 )
 from jbeam.errors import JBeamError
@@ -606,6 +607,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             ``"lmi"``); the best feasible is proposed.
     """
     t0 = time.perf_counter()
+    require_damped(config)                  # also where weights are given: J_ref is infinite
     weights = weights or calibrated_weights(config)
     tau, N = float(config.control.tau), int(config.control.N)
     # one canonical padded width: the same arithmetic (and one compilation) wherever the

@@ -86,10 +86,10 @@ def closed_loop_results(design: PofDesign, *, n_periods: int | None = None,
     (when the tip deflection enters and stays in 2 % of its own peak,
     :func:`jbeam.control.simulate.settling_time`; None = not settled within ``horizon_s``) and
     ``energy_m2s`` (int w_tip^2 dt), ``peak_time_s`` (when the peak occurs [s]) and
-    ``peak_after_tau_m`` (peak |w_tip| from the first sample after the tap, t >= tau: a
-    peak inside the first period comes before any sample can act and is the same in
-    every case when the sensors read zero at t = 0+) - with the G case realised on the
-    fine grid
+    ``peak_after_2tau_m`` (peak |w_tip| from t = 2 tau on, after the first full period in
+    which a gain can act: when the sensors read zero at t = 0+ no gain acts before the
+    sample at tau, so a peak up to and including t = tau - the tip at that sample - is the
+    same in every case) - with the G case realised on the fine grid
     (:func:`jbeam.control.simulate.simulate_injection_held`: the paper's G case exists only at
     the tau instants, whose samples miss the intersample peak); ``tip_energy_cut``
     (1 - K's tip energy / the open loop's). Tip entries are None for a plant without a
@@ -120,12 +120,12 @@ def closed_loop_results(design: PofDesign, *, n_periods: int | None = None,
     for case, key in (("open", "open"), ("G", "G_held"), ("K", "K")):
         m = response_metrics(trajs[key])
         t, w = np.asarray(trajs[key].t), np.abs(np.asarray(trajs[key].w_tip))
-        late = t >= tau * (1 - 1e-9)
+        late = t >= 2 * tau * (1 - 1e-9)
         tip[case] = ({"peak_m": float(m["peak_tip"]), "peak_time_s": float(t[np.argmax(w)]),
-                      "peak_after_tau_m": float(w[late].max()) if late.any() else None,
+                      "peak_after_2tau_m": float(w[late].max()) if late.any() else None,
                       "settle_s": finite_or_none(m["settle_tip_s"][0]),
                       "energy_m2s": float(m["tip_energy"])} if has_tip else
-                     dict.fromkeys(("peak_m", "peak_time_s", "peak_after_tau_m", "settle_s",
+                     dict.fromkeys(("peak_m", "peak_time_s", "peak_after_2tau_m", "settle_s",
                                     "energy_m2s")))
     out = {
         "settle_s": {c: [finite_or_none(v) for v in metrics[c]["settle_s"]] for c in metrics},

@@ -646,9 +646,33 @@ def open_loop_tip_energy(ss: StateSpace, r0: float, duration: float = 0.0) -> fl
     return float(x0 @ P @ x0)
 
 
+def require_damped(config: Config) -> None:
+    """Refuse an undamped beam (``[damping]`` alpha = beta = 0).
+
+    The cost's scale, the open-loop tip energy after a tap, is infinite without damping,
+    so no cost can be calibrated or certified (SPEC §16).
+
+    Raises:
+        ConfigError: one line naming both keys and what is allowed.
+    """
+    from jbeam.errors import ConfigError
+
+    if float(config.rayleigh_alpha) == 0 and float(config.rayleigh_beta) == 0:
+        raise ConfigError(
+            "[damping].alpha=0 and [damping].beta=0: every mode is undamped, so the open-loop "
+            "tip energy after a tap (the scale of the design cost) is infinite and no cost "
+            "can be certified; give [damping].alpha or [damping].beta > 0 (the paper: "
+            "alpha = 0.001 1/s, beta = 1e-4 s)")
+
+
 def calibrated_weights(base: Config, weights: LossWeights | None = None) -> LossWeights:
     """``weights`` with the disturbance and voltage limit of ``base`` and ``tip_reference``
-    = ``[control].tip_reference`` if set, else its open-loop tip energy (host)."""
+    = ``[control].tip_reference`` if set, else its open-loop tip energy (host).
+
+    Raises:
+        ConfigError: ``base`` is undamped (:func:`require_damped`).
+    """
+    require_damped(base)
     weights = weights or LossWeights()
     r0 = float(base.disturbance_impulse)
     given = getattr(base.control, "tip_reference", None)

@@ -75,7 +75,8 @@ def plot_layout(beam_length: float, n_elements: int, layouts: dict, path: Path,
         ax.text(-0.01 * beam_length, yb, name, ha="right", va="center", fontsize=8)
     for e in range(n_elements + 1):
         ax.axvline(e * beam_length / n_elements, color="0.85", lw=0.5, zorder=0)
-    ax.set_xlim(-0.35 * beam_length, 1.02 * beam_length)
+    ax.set_xlim(-0.35 * beam_length, 1.02 * beam_length)   # room on the left for the names
+    ax.set_xticks(np.linspace(0.0, beam_length, 5))        # ticks on the beam only: x >= 0
     ax.set_ylim(-len(layouts) + 0.4, 0.8)
     ax.set_yticks([])
     ax.set_xlabel("x from the clamp [m]")

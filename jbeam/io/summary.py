@@ -403,7 +403,7 @@ def design_summary(res: dict) -> list[str]:
     for k, v in other.items():                  # numbers the certificate gains later
         add(f"{k:<16} {_value(v)}")
     add("")
-    add(f"{'case':<20}{'peak tip':>10}{'t >= tau':>10}{'tip settling':>25}"
+    add(f"{'case':<20}{'peak tip':>10}{'t >= 2 tau':>12}{'tip settling':>25}"
         f"{'tip energy [m^2 s]':>20}{'peak |u|':>10}")
     rows = (("open loop", "open", None),
             ("G (ideal injection)", "G", None),
@@ -412,27 +412,27 @@ def design_summary(res: dict) -> list[str]:
         t = tip[case]
         energy = "n/a" if t["energy_m2s"] is None else f"{t['energy_m2s']:.4g}"
         add(f"{label:<20}{format_length(t['peak_m']):>10}"
-            f"{format_length(t.get('peak_after_tau_m')):>10}"
+            f"{format_length(t.get('peak_after_2tau_m')):>12}"
             f"{_seconds(t['settle_s'], horizon):>25}{energy:>20}"
             f"{(format_voltage(pu) if pu is not None else '-'):>10}")
     peaks = [tip[c]["peak_m"] for c in ("open", "G", "K")]
     when = tip["open"].get("peak_time_s")
     if (None not in peaks and max(peaks) > 0 and (max(peaks) - min(peaks)) <= 1e-3 * max(peaks)
             and when is not None and when < res["tau"]):
-        late = [tip[c].get("peak_after_tau_m") for c in ("open", "G", "K")]
+        late = [tip[c].get("peak_after_2tau_m") for c in ("open", "G", "K")]
         late_same = None not in late and (max(late) - min(late)) <= 1e-3 * max(late)
         add(f"note: the peak tip comes at t = {when * 1e3:.3g} ms, before the first sample "
             f"after the tap can act (tau = {res['tau'] * 1e3:.4g} ms): it is the same with "
             "and without control; "
-            + ("so is the t >= tau peak (the tip at that sample, before K acts); the energy "
-               "and the settling rank the cases" if late_same else
-               "the t >= tau peak, the energy and the settling rank the cases"))
+            + ("so is the t >= 2 tau peak; the energy and the settling rank the cases"
+               if late_same else
+               "the t >= 2 tau peak, the energy and the settling rank the cases"))
     dur = cert.get("tap_duration_s") or 0.0
     add(f"rows: an ideal {r0:g} N s impulse on a sampling instant"
         + (f" (not the {dur * 1e3:g} ms half sine the certificate checks)" if dur else "")
-        + f", simulated for {horizon:.3g} s; t >= tau = the "
-        "peak from the first sample after the tap; tip settling = when |w_tip| enters a 2 % "
-        "band of its own peak and stays in it (through the last 5 % of the horizon); G = the "
+        + f", simulated for {horizon:.3g} s; t >= 2 tau = the "
+        "peak after the first full period in which a gain can act (up to t = tau none may "
+        "have acted yet); tip settling = when |w_tip| enters a 2 % band of its own peak and stays in it (through the last 5 % of the horizon); G = the "
         "ideal injection held over each tau (exact at k tau)")
     add("")
     if res["certified"]:
