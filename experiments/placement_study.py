@@ -165,6 +165,32 @@ def seed_spread(runs: list[dict]) -> dict:
 
 # --- 2. the plain SciPy brute force ------------------------------------------------------
 
+@jax.jit
+def _scaled_loss(z, ss, tau, weights, scale, centres, lp):
+    """The cost + voltage penalty of ``K = z.reshape(N m, p) * scale`` (N from the shapes).
+
+    Every model enters as an argument, so one compilation serves all 420 layouts (a closure
+    over each layout's model recompiled per layout: ~10 s each, hours for the sweep)."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    N = z.shape[0] // (m * p)
+    return gain_loss(ss, z.reshape(N * m, p) * scale, tau, N, weights, centres, lp)[0]
+
+
+_scaled_loss_vg = jax.jit(jax.value_and_grad(_scaled_loss))
+
+
+def _scaled_volts(z, ss, sy, starts, scale, periods):
+    """Held voltages (flat) of ``K = z.reshape(N m, p) * scale`` from the tap ``starts``."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    K = z.reshape(z.shape[0] // (m * p) * m, p) * scale
+    M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
+    return held_voltages(ss, M, K, starts, periods).ravel()
+
+
+_scaled_volts_jit = jax.jit(_scaled_volts, static_argnums=5)
+_scaled_volts_jac = jax.jit(jax.jacfwd(_scaled_volts), static_argnums=5)
+
+
 def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: int = 300):
     """K for one layout by SciPy: L-BFGS-B on the cost + voltage penalty from K = 0
     (columns scaled by V_lim over each sensor's worst first-sample signal), then,
@@ -174,16 +200,18 @@ def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: i
 
     w = problem.weights
     ss = build_state_space(cfg)
-    tau = float(cfg.control.tau)
+    tau = jnp.asarray(float(cfg.control.tau))
     m, p = ss.B.shape[1], ss.C.shape[0]
-    centres = np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
-                              np.atleast_1d(cfg.patches.sensor_centres)])
-    lp = float(cfg.patches.length)
+    centres = jnp.asarray(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
+                                          np.atleast_1d(cfg.patches.sensor_centres)]))
+    lp = jnp.asarray(float(cfg.patches.length))
     y = np.abs(np.asarray(tap_starts(ss, tau, w)) @ np.asarray(ss.C).T).max(axis=0)
-    scale = float(w.voltage_limit) / np.maximum(y, 1e-300)
-    f = jax.jit(jax.value_and_grad(lambda kt, ww: gain_loss(
-        ss, kt.reshape(N * m, p) * scale, tau, N, ww, centres, lp)[0]))
-    fun = lambda z, ww=w: tuple(np.asarray(v, float) for v in f(jnp.asarray(z), ww))
+    scale = jnp.asarray(float(w.voltage_limit) / np.maximum(y, 1e-300))
+
+    def fun(z, ww=w):
+        v, g = _scaled_loss_vg(jnp.asarray(z), ss, tau, ww, scale, centres, lp)
+        return float(v), np.asarray(g, float)
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = minimize(fun, np.zeros(N * m * p), jac=True, method="L-BFGS-B",
@@ -197,24 +225,18 @@ def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: i
         starts = tap_starts(ss, tau, dataclasses.replace(w, phases=PHASES_CERTIFY))
         V = float(w.voltage_limit)
         w_q = dataclasses.replace(w, voltage_weight=0.0)
-
-        def volts(zz):
-            K = zz.reshape(N * m, p) * scale
-            M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
-            return held_voltages(ss, M, K, starts, w.voltage_periods).ravel()
-
-        g, gj = jax.jit(volts), jax.jit(jax.jacfwd(volts))
-        cons = [{"type": "ineq", "fun": lambda zz: np.concatenate(
-                    [V - np.asarray(g(jnp.asarray(zz))), V + np.asarray(g(jnp.asarray(zz)))]),
-                 "jac": lambda zz: np.concatenate(
-                    [-np.asarray(gj(jnp.asarray(zz))), np.asarray(gj(jnp.asarray(zz)))])}]
+        args = (ss, sy, starts, scale, int(w.voltage_periods))
+        g = lambda zz: np.asarray(_scaled_volts_jit(jnp.asarray(zz), *args))
+        gj = lambda zz: np.asarray(_scaled_volts_jac(jnp.asarray(zz), *args))
+        cons = [{"type": "ineq", "fun": lambda zz: np.concatenate([V - g(zz), V + g(zz)]),
+                 "jac": lambda zz: np.concatenate([-gj(zz), gj(zz)])}]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = minimize(lambda zz: fun(zz, w_q), z, jac=True, method="SLSQP",
                            constraints=cons, options={"maxiter": 200, "ftol": 1e-10})
         z = res.x
-    K = z.reshape(N * m, p) * scale
-    return K, float(gain_loss(ss, K, tau, N, w, centres, lp)[0])
+    K = np.asarray(z.reshape(N * m, p) * np.asarray(scale))
+    return K, float(gain_loss(ss, jnp.asarray(K), tau, N, w, centres, lp)[0])
 
 
 def scipy_brute_force(problem: DesignProblem, tau: float, N: int, polish_top: int,
