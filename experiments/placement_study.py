@@ -195,7 +195,8 @@ def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: i
     """K for one layout by SciPy: L-BFGS-B on the cost + voltage penalty from K = 0
     (columns scaled by V_lim over each sensor's worst first-sample signal), then,
     with ``polish``, SLSQP on the quadratic cost with ``|u| <= V_lim`` on every held
-    voltage of 256 arrival phases x ``voltage_periods`` periods. Returns (K, loss)."""
+    voltage of 256 arrival phases x ``voltage_periods`` periods. Returns (K, loss): the
+    penalised loss of L-BFGS-B, or with ``polish`` the quadratic cost."""
     from scipy.optimize import minimize
 
     w = problem.weights
@@ -236,7 +237,10 @@ def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: i
                            constraints=cons, options={"maxiter": 200, "ftol": 1e-10})
         z = res.x
     K = np.asarray(z.reshape(N * m, p) * np.asarray(scale))
-    return K, float(gain_loss(ss, jnp.asarray(K), tau, N, w, centres, lp)[0])
+    # polished: the quadratic cost (the limit is a constraint there; the penalty, which
+    # acts above 0.97 V_lim, would count a gain at the limit as infeasible)
+    return K, float(gain_loss(ss, jnp.asarray(K), tau, N, w_q if polish else w, centres,
+                              lp)[0])
 
 
 def scipy_brute_force(problem: DesignProblem, tau: float, N: int, polish_top: int,
@@ -546,7 +550,10 @@ def main(argv=None) -> Path:
 
             ans = json.loads(Path(args.answer).read_text())["best"]
             best = None if ans is None else {"tau_s": ans["tau_s"], "N": ans["N"]}
-        if best is not None:
+        if best is not None and (abs(best["tau_s"] - 4e-3) <= 1e-9 and best["N"] == 10):
+            result["scipy_brute_force_at_answer"] = ("the answer is at tau = 4 ms, N = 10: "
+                                                     "the brute force above")
+        elif best is not None:
             result["scipy_brute_force"].append(scipy_brute_force(
                 problem, best["tau_s"], best["N"], args.polish_top, layouts=some))
             save()
