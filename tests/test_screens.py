@@ -620,6 +620,7 @@ def test_an_undamped_beam_is_refused_by_the_python_api_too():
     deep in the cost's Gramian (only the CLI refused it); with weights given, certify would
     have gone on to an infinite J_ref. Each now raises the CLI's one-line ConfigError."""
     import pytest
+
     from jbeam.config import paper_config
     from jbeam.design.certify import certify
     from jbeam.design.objective import LossWeights

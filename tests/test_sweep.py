@@ -189,6 +189,11 @@ def test_lmi_sweep_ranks_by_the_certified_cost(capsys):
     err = capsys.readouterr().err
     assert "LMI gains:" in err and "6/6 designs" in err and "designs/s" in err
     assert "certification:" in err and "1/1 designs" in err
+    # captured stderr is not a terminal: the compile line ends before the compilation,
+    # so a reader of whole lines (a pipe, a log) sees it while it runs, not after
+    lines = err.splitlines()
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("compiling the pipeline"))
+    assert lines[at].endswith("...") and lines[at + 1].startswith("compiled in ")
     assert res["gain"] == "lmi" and res["timing"] == "any"
     best = res["best"]
     assert np.isfinite(best["cost"]) and best["rho"] < 1     # a real number to compare

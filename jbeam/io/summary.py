@@ -432,8 +432,9 @@ def design_summary(res: dict) -> list[str]:
         + (f" (not the {dur * 1e3:g} ms half sine the certificate checks)" if dur else "")
         + f", simulated for {horizon:.3g} s; t >= 2 tau = the "
         "peak after the first full period in which a gain can act (up to t = tau none may "
-        "have acted yet); tip settling = when |w_tip| enters a 2 % band of its own peak and stays in it (through the last 5 % of the horizon); G = the "
-        "ideal injection held over each tau (exact at k tau)")
+        "have acted yet); tip settling = when |w_tip| enters a 2 % band of its own peak "
+        "and stays in it (through the last 5 % of the horizon); G = the ideal injection "
+        "held over each tau (exact at k tau)")
     add("")
     if res["certified"]:
         add("certified        yes: stable on the reduced and the full-order model, peak "

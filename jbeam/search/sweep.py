@@ -73,7 +73,7 @@ from jbeam.design.objective import (
     encode,
 )
 from jbeam.design.problem import DesignProblem
-from jbeam.progress import ProgressLine
+from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
            "run_sweep", "centres_of", "design_terms", "feasibility_flags", "needs_blocks",
@@ -739,16 +739,21 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     batch = params if K is None else (params, jnp.asarray(K))
     compile_s = 0.0
     if evaluator is None:
+        # on a terminal the time completes the line; in a pipe or a log the line ends
+        # now, so a reader that waits for whole lines does not see a silent minute
+        tty = is_terminal(sys.stderr)
         if show:
-            print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs ...",
-                  end="", file=sys.stderr, flush=True)
+            print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs "
+                  "(one call; about a minute on 2 cores the first time) ...",
+                  end="" if tty else "\n", file=sys.stderr, flush=True)
         first = _to_devices(_padded(batch, 0, size)[0], mesh)
         t0 = time.perf_counter()
         evaluator = batch_evaluator(base, weights, space=space, gain=gain,
                                     full_order=full_order).lower(first).compile()
         compile_s = time.perf_counter() - t0
         if show:
-            print(f" {compile_s:.1f} s", file=sys.stderr, flush=True)
+            print(f" {compile_s:.1f} s" if tty else f"compiled in {compile_s:.1f} s",
+                  file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     out = evaluate_designs(params, base, weights, chunk_size=size, evaluator=evaluator,
                            space=space, progress=show, gain=gain, K=K)
