@@ -368,7 +368,8 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345, *,
     """4 + 4 patches on ``n_el`` elements: the optimizer against random search (layouts
     only, at the base tau and N) with the same number of gain solves. Each search's best
     is certified from its own gain (the winner's re-solve from K = 0 and the LMI gain is
-    skipped here: :class:`_GivenRouteOnly`); ``certify_random=False`` (``--quick``) skips
+    skipped here: :class:`_GivenRouteOnly`); ``certify_random=False`` (``--quick``,
+    ``--fine-skip-random-certification``) skips
     the random search's certification, whose exact-limit polish on 4 + 4 patches ran past
     the slow test's 50-minute timeout (on 12 elements, jax 0.9.2)."""
     p = default_config()
@@ -432,7 +433,7 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345, *,
                           "search_loss": win,
                           "provenance": _result_provenance(res)},
             "random": {**_answer(rand_cd, res.weights), "seconds": random_seconds,
-                       "certification": "done" if certify_random else "skipped (--quick)",
+                       "certification": "done" if certify_random else "skipped",
                        "layout": best_layout, "best_solved": best,
                        "curve_at": list(range(1, len(curve) + 1)), "curve": curve}}
 
@@ -505,6 +506,10 @@ def main(argv=None) -> Path:
                              "certification's exact-limit polish is slow on 4 + 4 "
                              "patches: one round had 28 635 constraint rows x 160 gains "
                              "and SLSQP's first iteration took > 10 min at load ~5)")
+    parser.add_argument("--fine-skip-random-certification", action="store_true",
+                        help="fine part: compare the random search's best by its search "
+                             "loss only (its certification's exact-limit polish on 4 + 4 "
+                             "patches can run for an hour)")
     parser.add_argument("--quick", action="store_true",
                         help="tiny budgets: a smoke test, not a measurement")
     args = parser.parse_args(argv)
@@ -563,7 +568,8 @@ def main(argv=None) -> Path:
     if "fine" in parts:
         result["fine_mesh"] = fine_mesh(
             dataclasses.replace(s, certify_top=min(s.certify_top, args.fine_certify_top)),
-            n_el=12 if args.quick else 40, certify_random=not args.quick)
+            n_el=12 if args.quick else 40,
+            certify_random=not (args.quick or args.fine_skip_random_certification))
         save()
         _figure(result["fine_mesh"], out / "placement_study.png")
     return path

@@ -190,3 +190,32 @@ def test_printed_plant_uncoupled_mode_is_designed_around():
     bad = dataclasses.replace(ss, A=jnp.asarray(A), zeta=ss.zeta.at[1].set(-0.001))
     with pytest.raises(SamplingError, match="mode 2 .* unstable and uncoupled"):
         design_pof(bad, 0.05, N, [0.05, 0.05, 0.05])
+
+
+def test_equilibrate_keeps_scipys_cast_warning_off_the_screen(monkeypatch):
+    """`jbeam optimize` on a 12-element beam printed SciPy's "RuntimeWarning: invalid
+    value encountered in cast" mid-certification: with permute=False, LAPACK's gebal
+    leaves matrix_balance's permutation output unset and SciPy casts it to int. Here
+    matrix_balance is made to emit that cast itself (the memory is not reliably garbage);
+    equilibrate must keep it off the screen and still return SciPy's balancing."""
+    import warnings
+
+    import scipy.linalg as sl
+
+    from jbeam.control import discretise
+
+    real = sl.matrix_balance
+
+    def noisy(A, **kw):
+        np.asarray([np.nan]).astype(int)            # the RuntimeWarning SciPy emits
+        return real(A, **kw)
+
+    monkeypatch.setattr(discretise.sl, "matrix_balance", noisy)
+    A = np.diag([1e-3, 1.0, 1e3]) @ np.arange(1.0, 10.0).reshape(3, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s, A_s, _, _ = discretise.equilibrate(A)
+    _, (scale, _) = real(A, permute=False, separate=True)
+    np.testing.assert_allclose(s, 1.0 / scale, rtol=0)
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(A_s)),
+                               np.sort_complex(np.linalg.eigvals(A)), rtol=1e-10)

@@ -119,7 +119,11 @@ def equilibrate(Phi, B=None, C=None):
     ``C_s = C S^-1``, ``S = diag(s)``; ranks and eigenvalues are unchanged.
     """
     Phi = np.asarray(Phi, dtype=float)
-    _, (scale, _) = sl.matrix_balance(Phi, permute=False, separate=True)
+    # with permute=False LAPACK's gebal leaves the permutation output unset, and SciPy
+    # casts it to int: "RuntimeWarning: invalid value encountered in cast" on the user's
+    # screen (seen in `jbeam optimize` on a 12-element beam) for a value not used here
+    with np.errstate(invalid="ignore"):
+        _, (scale, _) = sl.matrix_balance(Phi, permute=False, separate=True)
     s = 1.0 / scale                      # matrix_balance returns T with T^-1 Phi T
     Phi_s = (s[:, None] * Phi) / s[None, :]
     B_s = None if B is None else s[:, None] * np.asarray(B, dtype=float)
