@@ -30,6 +30,7 @@ cost, certification of the loop as built).
 
     python experiments/placement_study.py [--out DIR] [--parts seeds,scipy,ablation,fine]
         [--seeds 5] [--seed-starts brute,random] [--answer optimize.json] [--quick]
+        [--fine-certify-top 1] [--fine-skip-random-certification]
 
 Finished parts are written to ``placement_study.json`` as they finish.
 """
