@@ -166,24 +166,32 @@ def seed_spread(runs: list[dict]) -> dict:
 
 # --- 2. the plain SciPy brute force ------------------------------------------------------
 
-@jax.jit
+#: the SciPy brute force's (tau [s], N): the paper's
+SCIPY_TAU, SCIPY_N = 4e-3, 10
+
+
+def _gain(z, ss, scale):
+    """``K = z.reshape(N m, p) * scale`` [V/V] and N, from the flat scaled variables."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    N = z.shape[0] // (m * p)
+    return z.reshape(N * m, p) * scale, N
+
+
 def _scaled_loss(z, ss, tau, weights, scale, centres, lp):
-    """The cost + voltage penalty of ``K = z.reshape(N m, p) * scale`` (N from the shapes).
+    """The cost + voltage penalty of the gain :func:`_gain` makes of ``z``.
 
     Every model enters as an argument, so one compilation serves all 420 layouts (a closure
     over each layout's model recompiled per layout: ~10 s each, hours for the sweep)."""
-    m, p = ss.B.shape[1], ss.C.shape[0]
-    N = z.shape[0] // (m * p)
-    return gain_loss(ss, z.reshape(N * m, p) * scale, tau, N, weights, centres, lp)[0]
+    K, N = _gain(z, ss, scale)
+    return gain_loss(ss, K, tau, N, weights, centres, lp)[0]
 
 
 _scaled_loss_vg = jax.jit(jax.value_and_grad(_scaled_loss))
 
 
 def _scaled_volts(z, ss, sy, starts, scale, periods):
-    """Held voltages (flat) of ``K = z.reshape(N m, p) * scale`` from the tap ``starts``."""
-    m, p = ss.B.shape[1], ss.C.shape[0]
-    K = z.reshape(z.shape[0] // (m * p) * m, p) * scale
+    """Held voltages (flat) of the gain :func:`_gain` makes of ``z``, from ``starts``."""
+    K, _ = _gain(z, ss, scale)
     M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
     return held_voltages(ss, M, K, starts, periods).ravel()
 
@@ -237,7 +245,7 @@ def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: i
             res = minimize(lambda zz: fun(zz, w_q), z, jac=True, method="SLSQP",
                            constraints=cons, options={"maxiter": 200, "ftol": 1e-10})
         z = res.x
-    K = np.asarray(z.reshape(N * m, p) * np.asarray(scale))
+    K = np.asarray(_gain(jnp.asarray(z), ss, scale)[0])
     # polished: the quadratic cost (the limit is a constraint there; the penalty, which
     # acts above 0.97 V_lim, would count a gain at the limit as infeasible)
     return K, float(gain_loss(ss, jnp.asarray(K), tau, N, w_q if polish else w, centres,
@@ -547,7 +555,8 @@ def main(argv=None) -> Path:
             save()
     if "scipy" in parts:
         some = problem.layouts()[:: 40] if args.quick else None
-        result["scipy_brute_force"] = [scipy_brute_force(problem, 4e-3, 10, args.polish_top,
+        result["scipy_brute_force"] = [scipy_brute_force(problem, SCIPY_TAU, SCIPY_N,
+                                                         args.polish_top,
                                                          layouts=some)]
         save()
         best = (result.get("seeds") or [{}])[0].get("best")
@@ -556,7 +565,8 @@ def main(argv=None) -> Path:
 
             ans = json.loads(Path(args.answer).read_text())["best"]
             best = None if ans is None else {"tau_s": ans["tau_s"], "N": ans["N"]}
-        if best is not None and (abs(best["tau_s"] - 4e-3) <= 1e-9 and best["N"] == 10):
+        if best is not None and (abs(best["tau_s"] - SCIPY_TAU) <= 1e-9
+                                 and best["N"] == SCIPY_N):
             result["scipy_brute_force_at_answer"] = ("the answer is at tau = 4 ms, N = 10: "
                                                      "the brute force above")
         elif best is not None:
