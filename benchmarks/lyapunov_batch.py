@@ -4,8 +4,10 @@
 right-hand sides, W_tip and W_u, as in ``closed_loop_loss``), forward and
 ``value_and_grad`` of ``sum(P * X)``, against SciPy's ``solve_discrete_lyapunov``:
 
-* ``kron``: ``jnp.linalg.solve(I - kron(M^T, M^T), vec W)`` (today's
-  ``jbeam.design.objective.lyapunov_sum``; one LAPACK LU of n^2 x n^2 per design);
+* ``kron``: ``jnp.linalg.solve(I - kron(M^T, M^T), vec W)`` (``lyapunov_sum`` before
+  issue 18's last session; one LAPACK LU of n^2 x n^2 per design);
+* ``symmetric``: today's ``jbeam.design.objective.lyapunov_sum``, the same system on the
+  n (n + 1) / 2 unknowns of the symmetric P (one LU of 21 x 21 for n = 6);
 * ``doubling``: Smith's iteration ``P <- P + A^T P A, A <- A A`` for a fixed number of
   steps (``2^steps`` periods summed; every term PSD for PSD W), matmuls only.
 
@@ -39,6 +41,13 @@ def loops(batch: int, n: int, seed: int = 0):
     return M, W, X @ np.swapaxes(X, -1, -2)
 
 
+def kron_solve(M, W):
+    """The full Kronecker solve (the library's before issue 18's last session)."""
+    n = M.shape[0]
+    lhs = jnp.eye(n * n, dtype=M.dtype) - jnp.kron(M.T, M.T)
+    return jnp.linalg.solve(lhs, W.reshape(-1, n * n).T).T.reshape(W.shape)
+
+
 def timed(f, *args, reps=5):
     c = jax.jit(f).lower(*args).compile()
     jax.block_until_ready(c(*args))
@@ -59,7 +68,7 @@ def main(argv=None):
     M, W, X = loops(args.batch, args.n)
     ref = np.stack([[sl.solve_discrete_lyapunov(M[i].T, W[i, k]) for k in range(2)]
                     for i in range(args.batch)])
-    solvers = {"kron": lambda m, w: lyapunov_sum(m, w),
+    solvers = {"kron": kron_solve, "symmetric": lambda m, w: lyapunov_sum(m, w),
                "doubling": lambda m, w: discrete_lyapunov_doubling(m, w, steps=args.steps)}
     print(f"batch {args.batch}, n = {args.n}, doubling steps {args.steps}; us per design")
     print(f"{'solver':>9} {'forward':>9} {'value_and_grad':>15} {'max rel err vs SciPy':>21}")

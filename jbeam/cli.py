@@ -444,7 +444,7 @@ def _cmd_sweep(args) -> int:
     from jbeam.search.sweep import run_sweep
 
     res = run_sweep(_load(args.config), args.n_designs, args.seed,
-                    certify_top=args.certify)
+                    certify_top=args.certify, threads=args.threads)
     if res["n_processes"] > 1:
         import jax
 
@@ -459,7 +459,8 @@ def _cmd_sweep(args) -> int:
                       "glossary": dict(SUMMARY_GLOSSARY)}))
         return 0
     print(f"{res['n_designs']} designs at tau = {res['tau_s'] * 1e3:g} ms on "
-          f"{res['n_devices']} device(s): compile {res['compile_s']:.1f} s, then "
+          f"{res['n_devices']} device(s), {res['n_threads']} thread(s): compile "
+          f"{res['compile_s']:.1f} s, then "
           f"{res['designs_per_s']:.0f} designs/s; {res['n_feasible']} of "
           f"{res['n_designs']} feasible (ranked first)")
     print(f"{'rank':>4} {'cost':>10} {'rho':>8} {'peak u [V]':>11}  actuators [m]"
@@ -584,6 +585,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="random seed, 0..2^32-1")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument("--threads", type=_int_in(1, 1024), default=None, metavar="T",
+                   help="compiled batches evaluated at once, one host thread each "
+                        "(default: the CPU cores on a one-device CPU backend, else 1)")
     p.add_argument("--certify", type=_int_in(0, 1000), default=0, metavar="K",
                    help="certify the best K rows (full-order check, every arrival phase; "
                         "default 0)")

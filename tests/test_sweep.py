@@ -141,6 +141,38 @@ def test_chunking_equals_one_batch_and_progress(setup, capsys):
     assert chunks["loss"].shape == (20,)
 
 
+def test_threads_do_not_change_the_results(setup, capsys):
+    """Three chunks on three host threads at once equal the same chunks one after the
+    other, bit for bit, in order; the bar still counts every chunk. Reference: the
+    sequential evaluation (threads=1)."""
+    base, w, space, f = setup
+    P = random_designs(base, 20, seed=6, space=space)
+    one = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f, gain="surrogate",
+                           threads=1)
+    three = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f, gain="surrogate",
+                             threads=3, progress=True)
+    assert "chunk 3/3" in capsys.readouterr().err
+    assert np.all(np.isfinite(one["loss"]))
+    for key in one:
+        np.testing.assert_array_equal(three[key], one[key])
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match=r"threads=.*integer >= 1"):
+            evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f,
+                             gain="surrogate", threads=bad)
+
+
+def test_default_threads_are_the_cores_on_one_cpu_device():
+    """One host thread per usable core on the one-device CPU backend this suite runs
+    on (reference: os.sched_getaffinity), and the per-call split spreads a batch over
+    them."""
+    from jbeam.search.sweep import _per_call, default_threads
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert default_threads() == (cores if jax.device_count() == 1 else 1)
+    assert _per_call(1024, 1024, 2) == 512 and _per_call(5, 1024, 2) == 3
+    assert _per_call(1, 1024, 4) == 1 and _per_call(4096, 1024, 3) == 342
+
+
 def test_feasibility_flags_by_hand():
     """Hand-built designs with known faults: overlap (actuator/sensor, two actuators),
     peak voltage over the limit (200 V), rho >= 1, NaN, a meaningless -inf peak."""
@@ -314,13 +346,13 @@ def test_sweep_cli_table_shows_flags(monkeypatch, capsys):
            "target_damping": [0.1, 0.2, 0.4], "overlapping": ["actuator 2 / sensor 1"]}
     canned = {"n_designs": 10, "n_feasible": 0, "tau_s": 4e-3, "compile_s": 1.0,
               "designs_per_s": 100.0, "best": row, "top": [row], "n_devices": 1,
-              "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0,
+              "n_threads": 2, "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0,
               "gain": "optimal"}
     monkeypatch.setattr(jbeam.search.sweep, "run_sweep", lambda *a, **k: canned)
     assert main(["sweep", "--n-designs", "10"]) == 0
     out = capsys.readouterr().out
     assert "overlap,voltage" in out and "0 of 10" in out and "4 ms" in out
-    assert "0.41" in out and "optimal gain" in out
+    assert "0.41" in out and "optimal gain" in out and "2 thread(s)" in out
 
 
 SHARDED = r"""

@@ -28,6 +28,29 @@ def _stable_loops(batch, n, seed, rho_hi=0.999):
     return M, G @ np.swapaxes(G, -1, -2)
 
 
+@pytest.mark.parametrize("n", [1, 2, 6])
+def test_symmetric_lyapunov_solve_matches_scipy_in_a_batch(n):
+    """``lyapunov_sum`` (the solve on the n (n + 1) / 2 unknowns of the symmetric P) for
+    64 random stable loops (rho up to 0.999, a stack of two PSD right-hand sides, and
+    one (n, n) W) equals SciPy per matrix; its gradient in M and W equals central
+    differences."""
+    from jax.test_util import check_grads
+
+    from jbeam.design.objective import lyapunov_sum
+
+    M, W = _stable_loops(64, n, 1)
+    P = np.asarray(jax.jit(jax.vmap(lyapunov_sum))(M, W))
+    one = np.asarray(jax.jit(lyapunov_sum)(M[3], W[3, 0]))
+    np.testing.assert_allclose(one, P[3, 0], rtol=1e-12, atol=0)
+    for i in range(64):
+        for k in range(2):
+            ref = sl.solve_discrete_lyapunov(M[i].T, W[i, k])
+            np.testing.assert_allclose(P[i, k], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+    check_grads(lambda m, w: lyapunov_sum(m, 0.5 * (w + jnp.swapaxes(w, -1, -2))),
+                (jnp.asarray(M[5] * 0.9), jnp.asarray(W[5])), order=1, modes=("rev",),
+                eps=1e-6)
+
+
 def test_doubling_lyapunov_matches_scipy_in_a_batch():
     """P = M^T P M + W for 64 random stable 6 x 6 loops (rho up to 0.999, two PSD
     right-hand sides each) by 24 doublings, vmapped, equals SciPy per matrix."""

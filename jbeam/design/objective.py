@@ -322,14 +322,28 @@ def smooth_spectral_radius(M, squarings: int = 14):
 
 
 def lyapunov_sum(M, W):
-    """P with ``P = M^T P M + W`` (Kronecker solve; n is small). Needs rho(M) < 1.
+    """P with ``P = M^T P M + W`` for symmetric W (n small). Needs rho(M) < 1.
 
-    ``W`` may be (n, n) or a stack (k, n, n) solved with one factorisation.
+    ``W`` may be (n, n) or a stack (k, n, n) solved with one factorisation. P is
+    symmetric, so the solve runs on its ``n (n + 1) / 2`` upper-triangle unknowns (the
+    Kronecker system ``(I - M^T (x) M^T) vec P = vec W`` with the columns of ``P_ij`` and
+    ``P_ji`` summed and the lower rows dropped; formed entrywise from M): 21 x 21
+    instead of 36 x 36 for the 3-mode model: 2.9x faster forward (7.3 against 20.9 us per
+    design at batch 1 024) and as fast in value_and_grad (``benchmarks/lyapunov_batch.py``,
+    issue 18). Only the upper triangle of W is read.
     """
     n = M.shape[0]
-    lhs = jnp.eye(n * n, dtype=M.dtype) - jnp.kron(M.T, M.T)
-    rhs = W.reshape(-1, n * n).T
-    return jnp.linalg.solve(lhs, rhs).T.reshape(W.shape)
+    i, j = np.triu_indices(n)                       # unknown (and equation) q = P_ij
+    off = jnp.asarray(i != j, M.dtype)
+    # (E L D)[(i,j),(k,l)] = delta - M_ki M_lj - [k != l] M_li M_kj
+    Mi, Mj = M.T[i], M.T[j]                         # (q, n): columns i and j of M
+    A = (jnp.eye(i.size, dtype=M.dtype) - Mi[:, i] * Mj[:, j]
+         - Mi[:, j] * Mj[:, i] * off[None, :])
+    rhs = W.reshape(-1, n * n)[:, i * n + j].T      # (q, k)
+    dup = np.zeros((n * n, i.size))                 # vec P = dup @ p (both triangles)
+    dup[i * n + j, np.arange(i.size)] = dup[j * n + i, np.arange(i.size)] = 1.0
+    P = jnp.asarray(dup, M.dtype) @ jnp.linalg.solve(A, rhs)
+    return P.T.reshape(W.shape)
 
 
 def tip_quadrature(ss: StateSpace, Delta, nodes: int):

@@ -40,7 +40,8 @@ from jbeam.pytree import pytree_dataclass
 
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
            "check_mode_separation", "block_cholesky", "block_cholesky_solve",
-           "subspace_eigh", "SUBSPACE_MIN_DOFS"]
+           "subspace_eigh", "SUBSPACE_MIN_DOFS",
+           "DENSE_SUBSPACE_ITERATIONS"]
 
 
 @pytree_dataclass
@@ -191,11 +192,12 @@ def _lower_inverse_small(L):
     return jnp.stack(rows)
 
 
-def _m_orthonormalise(X, M: BlockTridiagonal):
+def _m_orthonormalise(X, M_matmul):
     """An M-orthonormal basis of span(X), in column order (Cholesky QR, twice: the
-    second pass restores orthogonality lost to cond(X)^2 in the first)."""
+    second pass restores orthogonality lost to cond(X)^2 in the first). ``M_matmul(X)``
+    is ``M @ X``."""
     for _ in range(2):
-        G = X.T @ M.matmul(X)
+        G = X.T @ M_matmul(X)
         X = X @ _lower_inverse_small(_cholesky_small(0.5 * (G + G.T))).T
     return X
 
@@ -205,12 +207,27 @@ def _start_basis(n: int, k: int, dtype):
     return jnp.asarray(np.random.default_rng(20261213).standard_normal((n, k)), dtype)
 
 
-def subspace_eigh(K: BlockTridiagonal, M: BlockTridiagonal, k: int, *, iterations: int = 6,
-                  start=None):
+def _operators(K, M):
+    """``(n, K_matmul, M_matmul, K_solve)`` for block-tridiagonal or dense (n, n) K, M.
+
+    Block-tridiagonal: the O(n_el) block Cholesky of K. Dense: one LAPACK Cholesky of K
+    and ``D = K^-1 M`` formed once, so that each step of the iteration is one product."""
+    if isinstance(K, BlockTridiagonal):
+        factor = block_cholesky(K)
+        return (3 * K.n_blocks, K.matmul, M.matmul,
+                lambda X: block_cholesky_solve(factor, M.matmul(X)))
+    D = jsl.cho_solve((jnp.linalg.cholesky(K), True), M)
+    return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X)
+
+
+def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
     """The k lowest eigenpairs of ``K phi = lambda M phi`` by inverse subspace iteration.
 
     Args:
-        K, M: SPD block-tridiagonal stiffness and mass (3 b DOFs).
+        K, M: SPD stiffness and mass, both :class:`BlockTridiagonal` (3 b DOFs; each
+            step O(b k)) or both dense (n, n) (``K^-1 M`` formed once by a Cholesky of
+            K; each step one (n, n) x (n, k) product - for the few dozen DOFs of a
+            coarse mesh, where it beats LAPACK's dense ``eigh``: module docstring).
         k: subspace size (static); the lowest pairs are accurate first.
         iterations: number of ``K^-1 M`` steps (static, at least 1).
         start: optional (n, j <= k) starting vectors (e.g. a base design's modes, a warm
@@ -220,23 +237,21 @@ def subspace_eigh(K: BlockTridiagonal, M: BlockTridiagonal, k: int, *, iteration
         lam (k,) ascending Ritz values [rad^2/s^2], Phi (n, k) with ``Phi^T M Phi = I``,
         and the relative residuals (k,) ``||K phi - lambda M phi|| / ||lambda M phi||``.
     """
-    n = 3 * K.n_blocks
-    dtype = K.diag.dtype
+    n, K_matmul, M_matmul, step = _operators(K, M)
+    dtype = jnp.result_type(K.diag if isinstance(K, BlockTridiagonal) else K)
     Q = _start_basis(n, k, dtype)
     if start is not None:
         j = start.shape[1]
         Q = jnp.concatenate([jnp.asarray(start, dtype), Q[:, j:]], axis=1)
-    factor = block_cholesky(K)
     # the start block need not be M-orthonormal: the first step normalises it
-    Q = jax.lax.fori_loop(
-        0, max(iterations, 1),
-        lambda _, Q: _m_orthonormalise(block_cholesky_solve(factor, M.matmul(Q)), M), Q)
-    KQ = K.matmul(Q)
+    Q = jax.lax.fori_loop(0, max(iterations, 1),
+                          lambda _, Q: _m_orthonormalise(step(Q), M_matmul), Q)
+    KQ = K_matmul(Q)
     reduced = Q.T @ KQ
     lam, V = jnp.linalg.eigh(0.5 * (reduced + reduced.T))
     Phi = Q @ V
-    R = KQ @ V - M.matmul(Phi) * lam[None, :]
-    MPhi = M.matmul(Phi)
+    MPhi = M_matmul(Phi)
+    R = KQ @ V - MPhi * lam[None, :]
     residual = jnp.linalg.norm(R, axis=0) / (jnp.abs(lam) * jnp.linalg.norm(MPhi, axis=0))
     return lam, Phi, residual
 
@@ -283,16 +298,22 @@ def _subspace_size(n_modes: int, n: int) -> int:
     return min(n, 2 * n_modes + 2)
 
 
-#: ``method="auto"`` uses the subspace solver from this many DOFs up. Measured on the
-#: 2-core CI CPU (FE + modes, one design, r = 3): n_el = 8 dense 0.49 ms / subspace
-#: 1.07 ms, n_el = 32 dense 8.0 ms / subspace 1.4 ms, n_el = 128 258 ms / 4.3 ms. Below
-#: it LAPACK's dense eigh of a few dozen DOFs beats the iteration's many small steps.
+#: ``method="auto"`` iterates on the banded matrices from this many DOFs up. Measured on
+#: the 2-core CI CPU (FE + modes, one design, r = 3): n_el = 8 dense 0.49 ms / banded
+#: subspace 1.07 ms, n_el = 32 dense 8.0 ms / banded 1.4 ms, n_el = 128 258 ms / 4.3 ms.
+#: Below it the iteration runs on the dense matrices (:func:`subspace_eigh`).
 SUBSPACE_MIN_DOFS = 60
+
+#: steps of the iteration on dense matrices (below :data:`SUBSPACE_MIN_DOFS`): on 1 024
+#: random layouts of the paper's beam (k = 8) the largest residual of the four lowest
+#: pairs is 6e-7 after 6 steps, 1e-9 after 8, 3e-12 after 10 (issue 18); each step is one
+#: 24 x 8 product, so the default path runs to round-off.
+DENSE_SUBSPACE_ITERATIONS = 10
 
 
 def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool = True,
-                method: str = "auto", subspace: int | None = None, iterations: int = 6,
-                start=None) -> ModalModel:
+                method: str = "auto", subspace: int | None = None,
+                iterations: int | None = None, start=None) -> ModalModel:
     """Keep the ``n_modes`` lowest bending modes (or all modes with ``n_modes=None``).
 
     Args:
@@ -300,12 +321,16 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
         n_modes: r (static) or ``None`` for the full-order model (every mode).
         bending_only: count only bending modes (SPEC §6); ignored for the full model.
         method: ``"subspace"`` (banded inverse subspace iteration, O(n_el)), ``"dense"``
-            (every mode, O(n^3)) or ``"auto"``: subspace from ``SUBSPACE_MIN_DOFS``
-            DOFs up, dense below (and always for ``n_modes=None``).
+            (LAPACK's ``eigh`` of every mode, O(n^3)) or ``"auto"``: the iteration for
+            ``n_modes`` modes - banded from ``SUBSPACE_MIN_DOFS`` DOFs up, on the dense
+            matrices below (one Cholesky, then products: 1.8x faster than ``eigh`` at
+            the paper's 24 DOFs, batch 1 024) - and ``"dense"`` for ``n_modes=None`` or
+            a subspace as large as the model.
         subspace: k, the subspace size of the iterative solver (default ``2 r + 2``);
             the kept bending modes and the first dropped mode must lie in its lowest
             ``k - 2`` Ritz pairs, else ``omega`` and ``relative_gap`` are NaN.
-        iterations: inverse-iteration steps of the subspace solver (static).
+        iterations: inverse-iteration steps of the subspace solver (static; default 6
+            banded, :data:`DENSE_SUBSPACE_ITERATIONS` on dense matrices).
         start: optional (n, j) warm-start vectors for the subspace solver.
     """
     n = assembly.K.shape[0]
@@ -315,22 +340,31 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
     k = None if n_modes is None else (subspace or _subspace_size(n_modes, n))
     if k is not None and not n_modes <= k <= n:
         raise ValueError(f"subspace={k}: must lie in [n_modes={n_modes}, n={n}]")
-    use_subspace = (n_modes is not None and assembly.K_bands is not None
-                    and (method == "subspace"
-                         or (method == "auto" and k < n and n >= SUBSPACE_MIN_DOFS)))
-    if method == "subspace" and not use_subspace:
+    banded = (n_modes is not None and assembly.K_bands is not None
+              and (method == "subspace"
+                   or (method == "auto" and k < n and n >= SUBSPACE_MIN_DOFS)))
+    if method == "subspace" and not banded:
         raise ValueError("method='subspace' needs n_modes and an assembly with K_bands")
+    use_subspace = banded or (method == "auto" and n_modes is not None and k < n)
     if not use_subspace:
         lam, Phi = generalised_eigh(assembly.K, assembly.M)
         Phi = _canonical_signs(Phi, n_el)
         axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
         residual = jnp.zeros((), lam.dtype)
         count, valid = n, True
-    else:
+    elif banded:
         lam, Phi, res = subspace_eigh(assembly.K_bands, assembly.M_bands, k,
-                                      iterations=iterations, start=start)
+                                      iterations=6 if iterations is None else iterations,
+                                      start=start)
         Phi = _canonical_signs(Phi, n_el)
         axial = _banded_axial_fraction(Phi, assembly.M_bands) > 0.5
+        count = k
+    else:
+        lam, Phi, res = subspace_eigh(
+            assembly.K, assembly.M, k, start=start,
+            iterations=DENSE_SUBSPACE_ITERATIONS if iterations is None else iterations)
+        Phi = _canonical_signs(Phi, n_el)
+        axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
         count = k
     if n_modes is None:
         idx = jnp.arange(n)

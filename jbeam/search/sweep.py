@@ -54,6 +54,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import multiprocessing
+import os
 import sys
 import time
 
@@ -77,7 +78,7 @@ from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
            "run_sweep", "centres_of", "design_terms", "feasibility_flags", "needs_blocks",
-           "VMAP_BLOCK", "initialize_distributed", "lmi_gains", "GAIN_ROUTES",
+           "VMAP_BLOCK", "initialize_distributed", "lmi_gains", "GAIN_ROUTES", "default_threads",
            "FULL_ORDER_MAX_ELEMENTS"]
 
 
@@ -303,6 +304,34 @@ def _chunk_size(n: int, chunk_size: int, mesh) -> int:
     return size
 
 
+def default_threads() -> int:
+    """Compiled calls :func:`evaluate_designs` runs at once by default: the CPU cores
+    this process may use on a single-device, single-process CPU backend, else 1.
+
+    One call of the compiled pipeline keeps about one core busy on XLA's CPU backend
+    (its ops are small; ``user`` time ~ wall time), so two calls from two host threads
+    on 2 cores ran 3 870 -> 6 490 designs/s on the phase-averaged surrogate route
+    (issue 18). Several devices or processes already run in parallel: 1 there."""
+    if jax.default_backend() != "cpu" or jax.device_count() > 1 or jax.process_count() > 1:
+        return 1
+    cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    return max(1, len(cores) if cores else (os.cpu_count() or 1))
+
+
+def _threads(threads: int | None) -> int:
+    if threads is None:
+        return default_threads()
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads={threads!r}: must be an integer >= 1 (or None: "
+                         f"default_threads())")
+    return threads
+
+
+def _per_call(n: int, chunk_size: int, threads: int) -> int:
+    """Designs per compiled call when ``threads`` calls share ``min(n, chunk_size)``."""
+    return max(1, -(-min(n, chunk_size) // threads))
+
+
 def _padded(params, start: int, size: int):
     """Rows ``start:start + size`` of params, padded with copies of the first design."""
     chunk = jax.tree_util.tree_map(lambda a: a[start:start + size], params)
@@ -390,7 +419,7 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
                      chunk_size: int = 1024, evaluator=None, shard: bool = True,
                      space: DesignSpace | None = None, progress: bool = False,
                      gain: str | None = None, K=None, full_order: bool | None = None,
-                     executor=None) -> dict:
+                     executor=None, threads: int | None = None) -> dict:
     """Evaluate a batch of designs; returns a dict of (n,) NumPy arrays (loss terms).
 
     Args:
@@ -414,6 +443,11 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
         K: (n, n_max m, p) LMI gains for ``gain="lmi"`` (default: :func:`lmi_gains`,
             through ``executor``).
         full_order: see :func:`batch_evaluator`.
+        threads: compiled calls in flight at once, each on its own host thread (default
+            :func:`default_threads`: the cores on a one-device CPU backend, else 1).
+            Without ``evaluator`` the batch is split so that every thread has a chunk
+            (``ceil(min(n, chunk_size) / threads)`` designs per call). The results do
+            not depend on it.
 
     Returns:
         The terms of :func:`design_terms` per design, on every process.
@@ -435,16 +469,25 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
     if mesh is None and jax.process_count() > 1:
         raise ValueError("shard=False under jax.distributed: every process would need "
                          "the whole batch on its own devices")
+    threads = _threads(threads)
     size = _chunk_size(n if evaluator is None else chunk_size, chunk_size, mesh)
+    if evaluator is None and threads > 1:
+        size = _chunk_size(n, _per_call(n, chunk_size, threads), mesh)
     chunks = -(-n // size)
     show = progress and jax.process_index() == 0
     outputs, done, t0, line = [], 0, time.perf_counter(), ProgressLine()
-    for c, start in enumerate(range(0, n, size)):
+
+    def run(start):
         chunk, k = _padded(params, start, size)
-        outputs.append(_to_host(f(_to_devices(chunk, mesh)), k))   # blocks: host arrays
-        done += k
-        if show:
-            _progress_bar(c + 1, chunks, done, n, t0, final=c + 1 == chunks, line=line)
+        return _to_host(f(_to_devices(chunk, mesh)), k), k        # blocks: host arrays
+
+    with concurrent.futures.ThreadPoolExecutor(min(threads, chunks)) as pool:
+        for c, (out, k) in enumerate(pool.map(run, range(0, n, size))):   # in order
+            outputs.append(out)
+            done += k
+            if show:
+                _progress_bar(c + 1, chunks, done, n, t0, final=c + 1 == chunks,
+                              line=line)
     return {key: np.concatenate([o[key] for o in outputs]) for key in outputs[0]}
 
 
@@ -688,7 +731,7 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
               chunk_size: int = 1024, top: int = 5, space: DesignSpace | None = None,
               progress: bool = True, evaluator=None, gain: str | None = None,
               full_order: bool | None = None, certify_top: int = 0,
-              executor=None) -> dict:
+              executor=None, threads: int | None = None) -> dict:
     """Random designs around ``base`` through the whole pipeline, timed, ranked.
 
     Every design is evaluated with the gain route ``gain`` (default the configuration's
@@ -710,10 +753,13 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
             :func:`jbeam.design.certify.certify` (:func:`certify_designs`, through
             ``executor``; default a 2-process pool): the rows gain ``certified``,
             ``certified_cost`` and ``certify_reasons``.
+        threads: compiled calls in flight at once (:func:`evaluate_designs`); without
+            ``evaluator`` the pipeline is compiled for
+            ``ceil(min(n_designs, chunk_size) / threads)`` designs per call.
 
     Returns ``{"n_designs", "n_feasible", "tau_s", "gain", "compile_s", "designs_per_s",
     "stage_s", "best", "top", "n_devices", "n_processes", "r0", "voltage_limit_V",
-    "timing"}``; ``designs_per_s`` is measured after compilation over the whole
+    "timing", "n_threads"}``; ``designs_per_s`` is measured after compilation over the whole
     pipeline per design (the LMIs included on that route). Under ``jax.distributed``
     every process runs this with the same arguments; the designs are split over all
     processes' devices (the LMIs are not: every process solves them all) and every
@@ -728,6 +774,9 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     mesh = _mesh()
     if gain == "optimal" and evaluator is None:
         chunk_size = min(chunk_size, OPTIMAL_CHUNK)        # the bar moves every chunk
+    threads = _threads(threads)
+    if evaluator is None:
+        chunk_size = _per_call(n_designs, chunk_size, threads)
     size = _chunk_size(n_designs, chunk_size, mesh)
     show = progress and jax.process_index() == 0
     stage_s = {}
@@ -743,8 +792,9 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
         # now, so a reader that waits for whole lines does not see a silent minute
         tty = is_terminal(sys.stderr)
         if show:
-            print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs "
-                  "(one call; about a minute on 2 cores the first time) ...",
+            at_once = f", {threads} at a time" if threads > 1 else ""
+            print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs"
+                  f"{at_once} (one call; about a minute on 2 cores the first time) ...",
                   end="" if tty else "\n", file=sys.stderr, flush=True)
         first = _to_devices(_padded(batch, 0, size)[0], mesh)
         t0 = time.perf_counter()
@@ -756,7 +806,7 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
                   file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     out = evaluate_designs(params, base, weights, chunk_size=size, evaluator=evaluator,
-                           space=space, progress=show, gain=gain, K=K)
+                           space=space, progress=show, gain=gain, K=K, threads=threads)
     stage_s["evaluation"] = time.perf_counter() - t0
     seconds = sum(stage_s.values())
     cost = np.where(np.isfinite(out["cost"]), out["cost"], np.inf)
@@ -797,6 +847,6 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     return {"n_designs": int(n_designs), "n_feasible": int(feasible.sum()),
             "tau_s": float(base.control.tau), "gain": gain, "compile_s": compile_s,
             "designs_per_s": n_designs / seconds, "stage_s": stage_s, "best": rows[0],
-            "top": rows, "n_devices": jax.device_count(),
+            "top": rows, "n_devices": jax.device_count(), "n_threads": threads,
             "n_processes": jax.process_count(), "r0": float(weights.r0),
             "voltage_limit_V": float(base.voltage_limit), "timing": weights.timing}
