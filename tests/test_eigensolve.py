@@ -106,6 +106,37 @@ def test_subspace_modes_against_scipy_eigh(case):
     assert float(sub.residual) < 1e-9
 
 
+def test_default_solve_of_a_coarse_mesh_iterates_on_dense_matrices():
+    """The default (``auto``) route at the paper's 24 DOFs is the subspace iteration on
+    the dense K, M (one Cholesky of K, then products). Reference: scipy.linalg.eigh(K, M)
+    per design on 32 random patch layouts, vmapped: eigenvalues to 1e-11 (the lowest one
+    more accurately than the Cholesky-reduced dense eigh, whose error there is ~eps
+    lambda_max / lambda_1), shapes, mass normalisation, selection and a residual at
+    round-off; the iteration's own residual is reported."""
+    from jbeam.design.objective import decode, default_space
+    from jbeam.search.sweep import random_designs
+
+    base = paper_config()
+    space = default_space(base)
+    P = random_designs(base, 32, seed=7, space=space)
+    asm = jax.jit(jax.vmap(lambda p: _assemble(dataclasses.replace(
+        base, patches=decode(p, base, space)[0]))))(P)
+    auto = jax.jit(jax.vmap(lambda a: _modal_model(a, 3)))(asm)
+    dense = jax.jit(jax.vmap(lambda a: _modal_model(a, 3, method="dense")))(asm)
+    assert float(jnp.max(auto.residual)) < 1e-10
+    np.testing.assert_array_equal(np.asarray(auto.indices), np.asarray(dense.indices))
+    for i in range(32):
+        K, M = np.asarray(asm.K[i]), np.asarray(asm.M[i])
+        lam_ref, Phi_ref = sl.eigh(K, M)
+        idx = np.asarray(auto.indices[i])
+        assert rel(np.asarray(auto.omega[i]) ** 2, lam_ref[idx]) < 1e-11
+        T = np.asarray(auto.T[i])
+        assert np.allclose(T.T @ M @ T, np.eye(3), atol=1e-11)
+        assert rel(_aligned(T, Phi_ref[:, idx], M), Phi_ref[:, idx]) < 1e-8
+        assert rel(T, np.asarray(dense.T[i])) < 1e-8            # same sign convention
+        assert abs(float(auto.relative_gap[i]) - float(dense.relative_gap[i])) < 1e-8
+
+
 def test_full_spectrum_still_available():
     """Reference: scipy.linalg.eigh(K, M) over every mode (spillover checks)."""
     asm = assemble(_relaxed(8))
@@ -134,7 +165,7 @@ def test_subspace_too_small_is_flagged():
     asm = assemble(_relaxed(8))
     bad = modal_model(asm, 3, method="subspace", subspace=4)
     assert np.isnan(float(bad.relative_gap)) and np.all(np.isnan(np.asarray(bad.omega)))
-    with pytest.raises(NearDegenerateModesError):
+    with pytest.raises(NearDegenerateModesError, match="larger subspace"):
         check_mode_separation(bad)
 
 

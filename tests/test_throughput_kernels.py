@@ -181,6 +181,39 @@ def _loss_before_hoist(ss, sy, K, w, centres, lp, N):
     return jnp.where(stable, total, jnp.nan)
 
 
+def test_period_cost_equals_the_chain_of_sub_intervals_in_numpy():
+    """The period cost as three products (:func:`period_quadrature`'s powers of Phi and
+    input responses) equals the sub-interval chain ``T <- Phi T + Gamma K_l C`` written
+    here in NumPy from the same sampled systems and Gauss nodes; padded (N = 3 of 5
+    blocks, traced N) and unpadded alike. Reference: the NumPy chain."""
+    from jbeam.control.discretise import modal_sampled_systems
+    from jbeam.design.objective import period_cost, tip_quadrature
+
+    ss, sy, w, _, _, N, n_max, c = _loop_models("any", 3)
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    K = np.random.default_rng(4).standard_normal((n_max * m, p)) * c
+    K[N * m:] = 0.0
+    Delta = float(sy.tau) / N
+    a, g, wq = (np.asarray(v) for v in tip_quadrature(ss, Delta, w.quadrature))
+    Phi, Gam, C = np.asarray(sy.Phi), np.asarray(sy.Gamma), np.asarray(ss.C)
+    T, W_tip, W_u = np.eye(Phi.shape[0]), 0.0, 0.0
+    for l in range(N):
+        KC = K[l * m:(l + 1) * m] @ C
+        H = a @ T + g @ KC
+        W_tip = W_tip + (H.T * wq) @ H
+        W_u = W_u + Delta * KC.T @ KC
+        T = Phi @ T + Gam @ KC
+    padded = jax.jit(period_cost, static_argnums=3)(ss, sy, jnp.asarray(K), w,
+                                                    jnp.asarray(N))
+    r = ss.omega.shape[0]
+    sy_n = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], sy.tau, N)
+    exact = period_cost(ss, sy_n, jnp.asarray(K[:N * m]), w)
+    for got in (padded, exact):
+        for x, ref in zip(got, (W_tip, W_u)):
+            np.testing.assert_allclose(np.asarray(x), ref, rtol=1e-10,
+                                       atol=1e-12 * np.abs(ref).max())
+
+
 @pytest.mark.parametrize("timing", ["any", "sample"])
 def test_precomputed_loss_equals_the_loss_before_the_hoist(timing):
     """closed_loop_loss with the K-independent terms built once (loss_precompute) and

@@ -20,8 +20,8 @@ Two routes:
   ``Phi_tau + Gamma_N K C`` is reported (it is a check, not the target).
 
 * :func:`pof_gain_surrogate` - JAX, differentiable: the regularised least-norm
-  ``K_mu = Gamma_N^T (Gamma_N Gamma_N^T + mu I)^-1 G`` computed as a QR least-squares
-  problem on row-equilibrated matrices. Gradients through it treat nothing as fixed.
+  ``K_mu = Gamma_N^T (Gamma_N Gamma_N^T + mu I)^-1 G`` on row-equilibrated matrices
+  (an unrolled Cholesky of the n x n Gram). Gradients through it treat nothing as fixed.
 """
 
 from __future__ import annotations
@@ -30,13 +30,13 @@ import dataclasses
 import time
 import warnings
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jbeam.control.discretise import equilibrate
 from jbeam.control.injection import spectral_radius
 from jbeam.errors import DesignInfeasibleError, check_finite
+from jbeam.model.modal import cholesky_unrolled, lower_inverse_unrolled
 
 __all__ = ["LmiResult", "pof_gain_lmi", "pof_gain_surrogate", "default_residual_bound"]
 
@@ -226,7 +226,13 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
 
     ``K_mu = argmin ||S (Gamma_N K - G)||^2 + mu ||S Gamma_N||^2 ||K||^2`` with S the
     row equilibration of Gamma_N; tends to the exact least-norm ``pinv(Gamma_N) G`` as
-    mu -> 0 when Gamma_N has full row rank. Solved by QR of ``[Gamma~; sqrt(mu) I]``.
+    mu -> 0 when Gamma_N has full row rank. Solved on the row side,
+    ``K~ = Gamma~^T (Gamma~ Gamma~^T + mu I)^-1 G~`` (an n x n Gram, n the states), by a
+    Cholesky written out entry by entry (no LAPACK call per design: in a vmapped batch
+    the designs are the vector axis; issue 18). The row-equilibrated Gamma_N is well
+    conditioned (cond 2-22 median, 1e4 at most over random layouts of the paper's beam
+    at N = 3..20), so the Gram's squared condition costs at most ~8 digits and
+    typically none.
     """
     s = 1.0 / jnp.linalg.norm(Gamma_N, axis=1)   # differentiated too: K_mu depends on S
     SG_N, SG = s[:, None] * Gamma_N, s[:, None] * G
@@ -234,9 +240,7 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
     g = jnp.linalg.norm(SG)
     g = jnp.where(g > 0, g, 1.0)                 # G = 0 gives K = 0
     Gt, Gg = SG_N / g_n, SG / g
-    Nm = Gt.shape[1]
-    A = jnp.concatenate([Gt, jnp.sqrt(mu) * jnp.eye(Nm, dtype=Gt.dtype)], axis=0)
-    b = jnp.concatenate([Gg, jnp.zeros((Nm, Gg.shape[1]), Gg.dtype)], axis=0)
-    Q, Rq = jnp.linalg.qr(A)
-    Kt = jax.scipy.linalg.solve_triangular(Rq, Q.T @ b, lower=False)
+    gram = Gt @ Gt.T + mu * jnp.eye(Gt.shape[0], dtype=Gt.dtype)
+    Linv = lower_inverse_unrolled(cholesky_unrolled(0.5 * (gram + gram.T)))
+    Kt = Gt.T @ (Linv.T @ (Linv @ Gg))
     return Kt * (g / g_n)

@@ -83,7 +83,8 @@ from jbeam.pytree import pytree_dataclass, static_field
 __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "design_loss",
            "gain_loss", "pad_gain",
            "params_from_config", "config_from_params", "smooth_spectral_radius",
-           "lyapunov_sum", "period_cost", "tip_quadrature", "overlap_penalty",
+           "lyapunov_sum", "period_cost", "period_quadrature", "PeriodQuadrature",
+           "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
            "held_voltages", "output_rows", "tap_starts", "default_space",
            "decode", "LossPrecomputed", "loss_precompute", "LOSS_CAP"]
@@ -369,34 +370,75 @@ def _sub_interval(ss: StateSpace, sy: SampledSystems, cols: int, N=None):
     return sy.tau / N_act
 
 
+@pytree_dataclass
+class PeriodQuadrature:
+    """The K-independent part of :func:`period_cost` (a frozen pytree; build it with
+    :func:`period_quadrature`). With ``cols`` sub-intervals, q nodes, n states, m inputs:
+
+    Attributes:
+        A: (cols, q, n) ``a Phi^l``: the tip at the nodes of sub-interval l from the state
+            at the sampling instant, open loop.
+        Psi: (cols, cols, q, m) ``Psi[l, j]``: the tip at the nodes of sub-interval l per
+            unit input held on sub-interval j (``a Phi^(l-1-j) Gamma`` for j < l, ``g``
+            for j = l, 0 after).
+        w: (q,) Gauss weights [s] summing to ``Delta``.
+        on: (cols,) 1 for the active sub-intervals (l < N), 0 for the padding.
+        Delta: the sub-interval [s].
+    """
+
+    A: Any
+    Psi: Any
+    w: Any
+    on: Any
+    Delta: Any
+
+
+def period_quadrature(ss: StateSpace, sy: SampledSystems, cols: int, nodes: int,
+                      N=None) -> PeriodQuadrature:
+    """:class:`PeriodQuadrature` of ``cols`` sub-intervals of ``Delta = tau / N`` (N =
+    ``cols`` when not given; traced N: the sub-intervals ``l >= N`` are padding).
+
+    The state at the start of sub-interval l is ``T_l x_k`` with
+    ``T_l = Phi^l + sum_(j<l) Phi^(l-1-j) Gamma K_j C``, so the tip at its nodes is
+    ``(A_l + sum_j Psi[l, j] K_j C) x_k``: linear in K, with every power of Phi here
+    (issue 18: the period cost becomes three products instead of a chain of ``cols``
+    steps)."""
+    Delta = _sub_interval(ss, sy, cols, N)
+    a, g, wq = tip_quadrature(ss, Delta, nodes)
+    powers = [jnp.eye(ss.A.shape[0], dtype=ss.A.dtype)]
+    for _ in range(cols - 1):
+        powers.append(sy.Phi @ powers[-1])
+    P = jnp.stack(powers)                                             # (cols, n, n)
+    A = jnp.einsum("qn,lnk->lqk", a, P)
+    psi = jnp.einsum("lqn,nm->lqm", A, sy.Gamma)                       # a Phi^k Gamma
+    l, j = np.meshgrid(np.arange(cols), np.arange(cols), indexing="ij")
+    Psi = jnp.where((j < l)[:, :, None, None], psi[np.maximum(l - 1 - j, 0)], 0.0)
+    Psi = jnp.where((j == l)[:, :, None, None], g[None, None], Psi)
+    on = (jnp.ones((cols,), ss.A.dtype) if N is None
+          else (jnp.arange(cols) < N).astype(ss.A.dtype))
+    return PeriodQuadrature(A=A, Psi=Psi, w=wq, on=on, Delta=Delta)
+
+
 def period_cost(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights, N=None, *,
-                quadrature=None):
+                quadrature: PeriodQuadrature | None = None):
     """Per-period cost matrices ``(W_tip [m^2 s], W_u [V^2 s])`` of the state x_k at a
     sampling instant: ``int_period w_tip^2 dt = x_k^T W_tip x_k`` (Gauss rule on each
     sub-interval) and ``int_period u^T u dt = x_k^T W_u x_k`` (exact).
 
     ``K`` is (n_cols m, p); with ``N`` given (traced), sub-intervals ``l >= N`` are padding.
-    ``quadrature``: the ``(a, g, w)`` of :func:`tip_quadrature` at ``Delta = tau / N``
-    if already computed (they do not depend on K).
+    ``quadrature``: :func:`period_quadrature` of the same ``ss``, ``sy``, ``N`` if already
+    computed (it does not depend on K).
     """
     m, p = ss.B.shape[1], ss.C.shape[0]
     cols = K.shape[0] // m
-    Delta = _sub_interval(ss, sy, cols, N)
-    a, g, wq = (tip_quadrature(ss, Delta, weights.quadrature) if quadrature is None
-                else quadrature)
-    n = ss.A.shape[0]
-    T = jnp.eye(n, dtype=ss.A.dtype)
-    W_tip = jnp.zeros((n, n), ss.A.dtype)
-    W_u = jnp.zeros((n, n), ss.A.dtype)
+    pq = (period_quadrature(ss, sy, cols, weights.quadrature, N) if quadrature is None
+          else quadrature)
     K_l = K.reshape(cols, m, p)
-    for l in range(cols):
-        KC = K_l[l] @ ss.C
-        on = 1.0 if N is None else (l < N).astype(ss.A.dtype)
-        H = a @ T + g @ KC                                            # (q, n)
-        W_tip = W_tip + on * (H.T * wq) @ H
-        W_u = W_u + on * Delta * KC.T @ KC
-        T_next = sy.Phi @ T + sy.Gamma @ KC
-        T = T_next if N is None else jnp.where(l < N, T_next, T)
+    E = jnp.einsum("ljqm,jmp->lqp", pq.Psi, K_l)                      # (cols, q, p)
+    H = pq.A + jnp.einsum("lqp,pn->lqn", E, ss.C)                     # tip rows at nodes
+    W_tip = jnp.einsum("lqi,lq,lqj->ij", H, pq.on[:, None] * pq.w[None, :], H)
+    KC = jnp.einsum("lmp,pn->lmn", K_l, ss.C)
+    W_u = pq.Delta * jnp.einsum("lmi,l,lmj->ij", KC, pq.on, KC)
     return W_tip, W_u
 
 
@@ -431,7 +473,7 @@ class LossPrecomputed:
             (``timing = "sample"``).
         W_o: (n, n) open-loop tip Gramian, or None (``timing = "sample"``).
         open_tip: ``x_d^T W_o x_d`` [m^2 s] (0 for ``timing = "sample"``).
-        tip_a, tip_g, tip_w: :func:`tip_quadrature` at ``Delta = tau / N``.
+        period: :func:`period_quadrature` of the period cost.
         overlap: the patch-overlap penalty (unweighted; 0 without centres).
     """
 
@@ -440,9 +482,7 @@ class LossPrecomputed:
     Xbar: Any
     W_o: Any
     open_tip: Any
-    tip_a: Any
-    tip_g: Any
-    tip_w: Any
+    period: PeriodQuadrature
     overlap: Any
 
 
@@ -462,11 +502,11 @@ def loss_precompute(ss: StateSpace, sy: SampledSystems, weights: LossWeights,
         Xbar = arrival_covariance(ss.omega, ss.zeta, x_d, sy.tau)
         W_o = open_loop_gramian(ss.omega, ss.zeta, ss.C_tip[0])
         open_tip = x_d @ W_o @ x_d
-    a, g, wq = tip_quadrature(ss, _sub_interval(ss, sy, cols, N), weights.quadrature)
+    period = period_quadrature(ss, sy, cols, weights.quadrature, N)
     overlap = (jnp.zeros((), ss.A.dtype) if centres is None
                else overlap_penalty(centres, patch_length))
     return LossPrecomputed(x_d=x_d, starts=starts, Xbar=Xbar, W_o=W_o, open_tip=open_tip,
-                           tip_a=a, tip_g=g, tip_w=wq, overlap=overlap)
+                           period=period, overlap=overlap)
 
 
 def _arrival_energies(pre: LossPrecomputed, P_tip, P_u, weights: LossWeights):
@@ -497,8 +537,7 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
         pre = loss_precompute(ss, sy, weights, centres, patch_length, N)
     M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
     rho = smooth_spectral_radius(M)
-    W_tip, W_u = period_cost(ss, sy, K, weights, N,
-                             quadrature=(pre.tip_a, pre.tip_g, pre.tip_w))
+    W_tip, W_u = period_cost(ss, sy, K, weights, N, quadrature=pre.period)
     stable = rho < 1.0
     M_safe = jnp.where(stable, M, 0.5 * M / rho)
     P_tip, P_u = lyapunov_sum(M_safe, jnp.stack([W_tip, W_u]))
