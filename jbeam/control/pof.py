@@ -36,7 +36,7 @@ import numpy as np
 from jbeam.control.discretise import equilibrate
 from jbeam.control.injection import spectral_radius
 from jbeam.errors import DesignInfeasibleError, check_finite
-from jbeam.model.modal import cholesky_unrolled, lower_inverse_unrolled
+from jbeam.linalg import cholesky_unrolled, lower_inverse_unrolled
 
 __all__ = ["LmiResult", "pof_gain_lmi", "pof_gain_surrogate", "default_residual_bound"]
 

@@ -77,6 +77,7 @@ from jbeam.control.arrival import (
 from jbeam.control.discretise import SampledSystems, modal_sampled_systems, modal_transition
 from jbeam.control.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
 from jbeam.control.pof import pof_gain_surrogate
+from jbeam.linalg import small_matmul
 from jbeam.model.statespace import StateSpace, build_state_space
 from jbeam.pytree import pytree_dataclass, static_field
 
@@ -318,7 +319,7 @@ def smooth_spectral_radius(M, squarings: int = 14):
         nrm = jnp.linalg.norm(A)
         A = A / nrm
         log_scale = 2.0 * (log_scale + jnp.log(nrm))
-        A = A @ A
+        A = small_matmul(A, A)
     return jnp.exp((log_scale + jnp.log(jnp.linalg.norm(A))) / 2.0**squarings)
 
 
@@ -407,7 +408,7 @@ def period_quadrature(ss: StateSpace, sy: SampledSystems, cols: int, nodes: int,
     a, g, wq = tip_quadrature(ss, Delta, nodes)
     powers = [jnp.eye(ss.A.shape[0], dtype=ss.A.dtype)]
     for _ in range(cols - 1):
-        powers.append(sy.Phi @ powers[-1])
+        powers.append(small_matmul(sy.Phi, powers[-1]))
     P = jnp.stack(powers)                                             # (cols, n, n)
     A = jnp.einsum("qn,lnk->lqk", a, P)
     psi = jnp.einsum("lqn,nm->lqm", A, sy.Gamma)                       # a Phi^k Gamma
@@ -535,7 +536,7 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     """
     if pre is None:
         pre = loss_precompute(ss, sy, weights, centres, patch_length, N)
-    M = sy.Phi_tau + sy.Gamma_N @ K @ ss.C
+    M = sy.Phi_tau + small_matmul(small_matmul(sy.Gamma_N, K), ss.C)
     rho = smooth_spectral_radius(M)
     W_tip, W_u = period_cost(ss, sy, K, weights, N, quadrature=pre.period)
     stable = rho < 1.0
@@ -582,7 +583,7 @@ def output_rows(C, M, periods: int):
     (:func:`held_voltages`; the polish's active constraints)."""
     rows = [C]
     for _ in range(periods - 1):
-        rows.append(rows[-1] @ M)
+        rows.append(small_matmul(rows[-1], M))
     return jnp.stack(rows)
 
 

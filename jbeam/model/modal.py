@@ -35,13 +35,14 @@ import jax.scipy.linalg as jsl
 import numpy as np
 
 from jbeam.errors import NearDegenerateModesError
+from jbeam.linalg import cholesky_unrolled, lower_inverse_unrolled
 from jbeam.model.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
            "check_mode_separation", "block_cholesky", "block_cholesky_solve",
            "subspace_eigh", "SUBSPACE_MIN_DOFS",
-           "DENSE_SUBSPACE_ITERATIONS", "cholesky_unrolled", "lower_inverse_unrolled"]
+           "DENSE_SUBSPACE_ITERATIONS"]
 
 
 @pytree_dataclass
@@ -163,43 +164,14 @@ def block_cholesky_solve(factor, B, *, unroll=8):
     return jnp.concatenate([x, x_last[None]]).reshape(B.shape)
 
 
-def cholesky_unrolled(G):
-    """Lower Cholesky factor of a small (k, k) SPD matrix, column by column in jnp (no
-    LAPACK call: a vmapped batch is the vector axis)."""
-    k = G.shape[-1]
-    cols = []
-    for j in range(k):
-        c = G[:, j]
-        if j:
-            Lp = jnp.stack(cols, axis=1)                       # (k, j)
-            c = c - Lp @ Lp[j]
-        d = jnp.sqrt(c[j])
-        c = jnp.where(jnp.arange(k) >= j, c / d, 0.0)
-        cols.append(c)
-    return jnp.stack(cols, axis=1)
-
-
-def lower_inverse_unrolled(L):
-    """Inverse of a small lower-triangular matrix by forward substitution in jnp."""
-    k = L.shape[-1]
-    eye = jnp.eye(k, dtype=L.dtype)
-    rows = []
-    for i in range(k):
-        r = eye[i]
-        if i:
-            r = r - L[i, :i] @ jnp.stack(rows)
-        rows.append(r / L[i, i])
-    return jnp.stack(rows)
-
-
-def _m_orthonormalise(X, M_matmul, passes: int = 2):
+def _m_orthonormalise(X, M_matmul, passes: int = 2, mm=jnp.matmul):
     """An M-orthonormal basis of span(X), in column order (Cholesky QR, twice: the
     second pass restores orthogonality lost to cond(X)^2 in the first). ``M_matmul(X)``
     is ``M @ X``. Inside the iteration one pass per step suffices (only the span is
     carried on); the last step takes both."""
     for _ in range(passes):
-        G = X.T @ M_matmul(X)
-        X = X @ lower_inverse_unrolled(cholesky_unrolled(0.5 * (G + G.T))).T
+        G = mm(X.T, M_matmul(X))
+        X = mm(X, lower_inverse_unrolled(cholesky_unrolled(0.5 * (G + G.T))).T)
     return X
 
 
@@ -209,16 +181,19 @@ def _start_basis(n: int, k: int, dtype):
 
 
 def _operators(K, M):
-    """``(n, K_matmul, M_matmul, K_solve)`` for block-tridiagonal or dense (n, n) K, M.
+    """``(n, K_matmul, M_matmul, K_solve, mm)`` for block-tridiagonal or dense (n, n)
+    K, M; ``mm`` multiplies the (n, k) blocks.
 
     Block-tridiagonal: the O(n_el) block Cholesky of K. Dense: one LAPACK Cholesky of K
-    and ``D = K^-1 M`` formed once, so that each step of the iteration is one product."""
+    and ``D = K^-1 M`` formed once, so that each step of the iteration is one product
+    (``@``: :func:`jbeam.linalg.small_matmul` measured 2x slower on these 24 x 24 x 8
+    products, whose broadcast temporaries XLA reduces along a strided axis)."""
     if isinstance(K, BlockTridiagonal):
         factor = block_cholesky(K)
         return (3 * K.n_blocks, K.matmul, M.matmul,
-                lambda X: block_cholesky_solve(factor, M.matmul(X)))
+                lambda X: block_cholesky_solve(factor, M.matmul(X)), jnp.matmul)
     D = jsl.cho_solve((jnp.linalg.cholesky(K), True), M)
-    return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X)
+    return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X), jnp.matmul
 
 
 def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
@@ -238,7 +213,7 @@ def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
         lam (k,) ascending Ritz values [rad^2/s^2], Phi (n, k) with ``Phi^T M Phi = I``,
         and the relative residuals (k,) ``||K phi - lambda M phi|| / ||lambda M phi||``.
     """
-    n, K_matmul, M_matmul, step = _operators(K, M)
+    n, K_matmul, M_matmul, step, mm = _operators(K, M)
     dtype = jnp.result_type(K.diag if isinstance(K, BlockTridiagonal) else K)
     Q = _start_basis(n, k, dtype)
     if start is not None:
@@ -248,14 +223,14 @@ def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
     # Cholesky-QR pass per step carries the span (1.3x faster at 24 DOFs, the same
     # residuals), two on the last one make the Rayleigh-Ritz basis M-orthonormal.
     Q = jax.lax.fori_loop(0, max(iterations, 1) - 1,
-                          lambda _, Q: _m_orthonormalise(step(Q), M_matmul, passes=1), Q)
-    Q = _m_orthonormalise(step(Q), M_matmul)
+                          lambda _, Q: _m_orthonormalise(step(Q), M_matmul, 1, mm), Q)
+    Q = _m_orthonormalise(step(Q), M_matmul, 2, mm)
     KQ = K_matmul(Q)
-    reduced = Q.T @ KQ
+    reduced = mm(Q.T, KQ)
     lam, V = jnp.linalg.eigh(0.5 * (reduced + reduced.T))
-    Phi = Q @ V
+    Phi = mm(Q, V)
     MPhi = M_matmul(Phi)
-    R = KQ @ V - MPhi * lam[None, :]
+    R = mm(KQ, V) - MPhi * lam[None, :]
     residual = jnp.linalg.norm(R, axis=0) / (jnp.abs(lam) * jnp.linalg.norm(MPhi, axis=0))
     return lam, Phi, residual
 
