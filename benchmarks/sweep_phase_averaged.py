@@ -33,7 +33,7 @@ implements). Sections, each printed as a table:
 
     python benchmarks/sweep_phase_averaged.py [--sizes 1 64 1024 16384] [--numpy-max 1024]
         [--deployed 64] [--grad-batch 1024] [--n-el 8 32 128 512] [--sections 0 1 2 3 4 5]
-        [--optimal-sizes 1 64 1024] [--ab-batch 64] [--ab-repeats 3]
+        [--optimal-sizes 1 64 1024] [--ab-batch 64] [--ab-repeats 3] [--threads T]
 """
 
 import argparse
@@ -63,6 +63,7 @@ from jbeam.design.objective import calibrated_weights, decode, default_space  # 
 from jbeam.search.sweep import (  # noqa: E402
     VMAP_BLOCK,
     batch_evaluator,
+    default_threads,
     evaluate_designs,
     lmi_gains,
     needs_blocks,
@@ -153,16 +154,19 @@ def section_timing(args):
 
 def section_surrogate(args):
     base, w, space = problem()
-    print("\n1. surrogate route, phase-averaged cost (paper's beam, n_el = 8)")
+    threads = args.threads or default_threads()
+    print("\n1. surrogate route, phase-averaged cost (paper's beam, n_el = 8), "
+          f"{threads} host thread(s) as jbeam sweep runs it (chunks of "
+          f"ceil(min(batch, 1024) / threads))")
     print(f"{'batch':>6} {'compile [s]':>11} {'jbeam [1/s]':>12} {'numpy [1/s]':>12} "
           f"{'ratio':>7} {'max rel diff':>13} {'KiB/design':>11}")
     for n in args.sizes:
         P = random_designs(base, n, seed=n, space=space)
-        chunk = min(n, 1024)
+        chunk = -(-min(n, 1024) // threads)
         c, t_c, mem = compiled(base, w, space, "surrogate",
                                jax.tree_util.tree_map(lambda a: a[:chunk], P))
         ev = lambda: evaluate_designs(P, base, w, chunk_size=chunk, evaluator=c,
-                                      space=space, gain="surrogate")
+                                      space=space, gain="surrogate", threads=threads)
         r_j = rate(ev, n)
         if n <= args.numpy_max:
             t_np, ref = numpy_loop(P, base, w, space)
@@ -543,6 +547,8 @@ def main(argv=None):
     ap.add_argument("--grad-batch", type=int, default=1024)
     ap.add_argument("--n-el", type=int, nargs="+", default=[8, 32, 128, 512])
     ap.add_argument("--sections", type=int, nargs="+", default=[0, 1, 2, 3, 4, 5])
+    ap.add_argument("--threads", type=int, default=None,
+                    help="host threads of section 1 (default: jbeam's default_threads())")
     # sections 6 (the optimal route alone at --optimal-sizes) and 7 (its gain solve
     # before / after issue 18's hoist, alternating) are not in the default run
     args = ap.parse_args(argv)

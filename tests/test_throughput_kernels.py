@@ -28,6 +28,29 @@ def _stable_loops(batch, n, seed, rho_hi=0.999):
     return M, G @ np.swapaxes(G, -1, -2)
 
 
+def test_small_kernels_match_numpy_in_a_batch():
+    """jbeam.linalg's batch kernels (broadcast matmul, fori_loop Cholesky and triangular
+    inverse) vmapped over 16 random SPD 8 x 8 matrices. Reference: numpy.linalg per
+    matrix; the Cholesky's gradient against central differences."""
+    from jax.test_util import check_grads
+
+    from jbeam.linalg import small_cholesky, small_lower_inverse, small_matmul
+
+    rng = np.random.default_rng(5)
+    X = rng.standard_normal((16, 8, 8))
+    S = X @ np.swapaxes(X, -1, -2) + 8 * np.eye(8)
+    Y = rng.standard_normal((16, 8, 3))
+    L = np.asarray(jax.jit(jax.vmap(small_cholesky))(S))
+    Li = np.asarray(jax.jit(jax.vmap(small_lower_inverse))(L))
+    XY = np.asarray(jax.jit(jax.vmap(small_matmul))(X, Y))
+    for i in range(16):
+        np.testing.assert_allclose(L[i], np.linalg.cholesky(S[i]), rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(Li[i], np.linalg.inv(L[i]), rtol=1e-12, atol=1e-13)
+        np.testing.assert_allclose(XY[i], X[i] @ Y[i], rtol=1e-12, atol=1e-13)
+    check_grads(lambda s: small_cholesky(0.5 * (s + s.T)), (jnp.asarray(S[0]),), order=1,
+                modes=("rev",), eps=1e-6)
+
+
 @pytest.mark.parametrize("n", [1, 2, 6])
 def test_symmetric_lyapunov_solve_matches_scipy_in_a_batch(n):
     """``lyapunov_sum`` (the solve on the n (n + 1) / 2 unknowns of the symmetric P) for

@@ -21,7 +21,8 @@ Two routes:
 
 * :func:`pof_gain_surrogate` - JAX, differentiable: the regularised least-norm
   ``K_mu = Gamma_N^T (Gamma_N Gamma_N^T + mu I)^-1 G`` on row-equilibrated matrices
-  (an unrolled Cholesky of the n x n Gram). Gradients through it treat nothing as fixed.
+  (a jnp Cholesky of the n x n Gram, :mod:`jbeam.linalg`). Gradients through it treat
+  nothing as fixed.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import numpy as np
 from jbeam.control.discretise import equilibrate
 from jbeam.control.injection import spectral_radius
 from jbeam.errors import DesignInfeasibleError, check_finite
-from jbeam.linalg import cholesky_unrolled, lower_inverse_unrolled
+from jbeam.linalg import small_cholesky, small_lower_inverse
 
 __all__ = ["LmiResult", "pof_gain_lmi", "pof_gain_surrogate", "default_residual_bound"]
 
@@ -228,8 +229,9 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
     row equilibration of Gamma_N; tends to the exact least-norm ``pinv(Gamma_N) G`` as
     mu -> 0 when Gamma_N has full row rank. Solved on the row side,
     ``K~ = Gamma~^T (Gamma~ Gamma~^T + mu I)^-1 G~`` (an n x n Gram, n the states), by a
-    Cholesky written out entry by entry (no LAPACK call per design: in a vmapped batch
-    the designs are the vector axis; issue 18). The row-equilibrated Gamma_N is well
+    Cholesky in jnp (:func:`jbeam.linalg.small_cholesky`; no LAPACK call per design: in
+    a vmapped batch the designs are the vector axis; issue 18). The row-equilibrated
+    Gamma_N is well
     conditioned (cond 2-22 median, 1e4 at most over random layouts of the paper's beam
     at N = 3..20), so the Gram's squared condition costs at most ~8 digits and
     typically none.
@@ -241,6 +243,6 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
     g = jnp.where(g > 0, g, 1.0)                 # G = 0 gives K = 0
     Gt, Gg = SG_N / g_n, SG / g
     gram = Gt @ Gt.T + mu * jnp.eye(Gt.shape[0], dtype=Gt.dtype)
-    Linv = lower_inverse_unrolled(cholesky_unrolled(0.5 * (gram + gram.T)))
+    Linv = small_lower_inverse(small_cholesky(0.5 * (gram + gram.T)))
     Kt = Gt.T @ (Linv.T @ (Linv @ Gg))
     return Kt * (g / g_n)

@@ -35,7 +35,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 
 from jbeam.errors import NearDegenerateModesError
-from jbeam.linalg import cholesky_unrolled, lower_inverse_unrolled
+from jbeam.linalg import small_cholesky, small_lower_inverse
 from jbeam.model.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
 from jbeam.pytree import pytree_dataclass
 
@@ -171,7 +171,7 @@ def _m_orthonormalise(X, M_matmul, passes: int = 2, mm=jnp.matmul):
     carried on); the last step takes both."""
     for _ in range(passes):
         G = mm(X.T, M_matmul(X))
-        X = mm(X, lower_inverse_unrolled(cholesky_unrolled(0.5 * (G + G.T))).T)
+        X = mm(X, small_lower_inverse(small_cholesky(0.5 * (G + G.T))).T)
     return X
 
 
