@@ -358,8 +358,11 @@ def modal_sampled_systems(omega, zeta, B_modal, tau, N, *, n_max: int | None = N
     phi_k, _ = modal_transition(omega, zeta, k * Delta)       # (width, r, 2, 2)
     blocks = jnp.einsum("lrij,rj->lri", phi_k, gam_d)         # (width, r, 2)
     blocks = jnp.where((l < N)[:, None, None], blocks, 0.0)
-    Gamma_N = jnp.concatenate([_modal_input(blocks[i], B_modal) for i in range(width)],
-                              axis=1)
+    # block l of the columns is _modal_input(blocks[l], B_modal), formed in one product
+    # (a concatenation of the width blocks was a slow copy fusion under vmap)
+    r, m = B_modal.shape
+    Gamma_N = (blocks.transpose(2, 1, 0)[:, :, :, None] * B_modal[None, :, None, :]
+               ).reshape(2 * r, width * m)
     return SampledSystems(Phi_tau=_modal_blocks_to_state(phi_tau),
                           Gamma_tau=_modal_input(gam_tau, B_modal),
                           Phi=_modal_blocks_to_state(phi_d),

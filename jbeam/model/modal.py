@@ -192,7 +192,8 @@ def _operators(K, M):
         factor = block_cholesky(K)
         return (3 * K.n_blocks, K.matmul, M.matmul,
                 lambda X: block_cholesky_solve(factor, M.matmul(X)), jnp.matmul)
-    D = jsl.cho_solve((jnp.linalg.cholesky(K), True), M)
+    # K is symmetric by construction: no symmetrising copy before LAPACK's Cholesky
+    D = jsl.cho_solve((jnp.linalg.cholesky(K, symmetrize_input=False), True), M)
     return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X), jnp.matmul
 
 
@@ -237,11 +238,13 @@ def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
 
 def axial_fraction(Phi, M, n_elements: int):
     """(k,) share of each mode's kinetic energy in the u DOFs (diagonal blocks of M)."""
-    is_u = jnp.asarray(dof_kinds(n_elements) == "u")
-    Mu = jnp.where(is_u[:, None] & is_u[None, :], M, 0.0)
-    Mb = jnp.where(~is_u[:, None] & ~is_u[None, :], M, 0.0)
-    eu = jnp.einsum("ik,ij,jk->k", Phi, Mu, Phi)
-    eb = jnp.einsum("ik,ij,jk->k", Phi, Mb, Phi)
+    is_u = np.asarray(dof_kinds(n_elements) == "u")
+    # the masks on the rows of Phi rather than on M: no masked copies of M (under vmap
+    # they were two (batch, n, n) select fusions)
+    Pu = Phi * jnp.asarray(is_u, Phi.dtype)[:, None]
+    Pb = Phi - Pu
+    eu = jnp.sum(Pu * (M @ Pu), axis=0)
+    eb = jnp.sum(Pb * (M @ Pb), axis=0)
     return eu / (eu + eb)
 
 
