@@ -481,13 +481,19 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
         chunk, k = _padded(params, start, size)
         return _to_host(f(_to_devices(chunk, mesh)), k), k        # blocks: host arrays
 
-    with concurrent.futures.ThreadPoolExecutor(min(threads, chunks)) as pool:
-        for c, (out, k) in enumerate(pool.map(run, range(0, n, size))):   # in order
-            outputs.append(out)
+    starts = range(0, n, size)
+    pool = (concurrent.futures.ThreadPoolExecutor(min(threads, chunks))
+            if threads > 1 and chunks > 1 else None)     # a pool costs ~0.1 ms to start
+    try:
+        for c, (out, k) in enumerate(pool.map(run, starts) if pool else map(run, starts)):
+            outputs.append(out)                          # in order, as chunks finish
             done += k
             if show:
                 _progress_bar(c + 1, chunks, done, n, t0, final=c + 1 == chunks,
                               line=line)
+    finally:
+        if pool:
+            pool.shutdown(cancel_futures=True)
     return {key: np.concatenate([o[key] for o in outputs]) for key in outputs[0]}
 
 
