@@ -137,6 +137,27 @@ def test_default_solve_of_a_coarse_mesh_iterates_on_dense_matrices():
         assert abs(float(auto.relative_gap[i]) - float(dense.relative_gap[i])) < 1e-8
 
 
+def test_coarse_mesh_iteration_differentiates_as_dense_eigh():
+    """The dense-matrix iteration's tangents (a custom JVP) are those of the dense eigh
+    it replaces. References: the same pipeline with ``method="dense"``, and central
+    differences of the iteration's own forward pass."""
+    from jax.test_util import check_grads
+
+    cfg = _relaxed(8)
+
+    def f(scale, method):
+        asm = _assemble(dataclasses.replace(cfg, beam=dataclasses.replace(
+            cfg.beam, core_thickness=cfg.beam.core_thickness * scale)))
+        mm = _modal_model(asm, 3, method=method)
+        return jnp.sum(jnp.log(mm.omega)) + jnp.sum(mm.T[-3:] * jnp.arange(1.0, 4.0))
+
+    one = jnp.asarray(1.0)
+    g_auto = jax.jit(jax.grad(lambda s: f(s, "auto")))(one)
+    g_dense = jax.jit(jax.grad(lambda s: f(s, "dense")))(one)
+    assert abs(float(g_auto) / float(g_dense) - 1) < 1e-8
+    check_grads(lambda s: f(s, "auto"), (one,), order=1, modes=("rev",), eps=1e-6)
+
+
 def test_full_spectrum_still_available():
     """Reference: scipy.linalg.eigh(K, M) over every mode (spillover checks)."""
     asm = assemble(_relaxed(8))

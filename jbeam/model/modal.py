@@ -27,6 +27,7 @@ Two solvers (``modal_model(..., method=...)``):
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import jax
@@ -236,6 +237,30 @@ def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
     return lam, Phi, residual
 
 
+@partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def _dense_subspace_eigh(K, M, k: int, iterations: int):
+    """:func:`subspace_eigh` on dense (n, n) K, M, differentiated as LAPACK's eigh is.
+
+    The forward pass is the iteration (1.8x faster than ``eigh`` at the paper's 24 DOFs
+    in a batch); reverse-differentiating its ``fori_loop``s made value_and_grad of the
+    whole pipeline 1.2-1.5x slower than through ``eigh``, whose derivative is a closed
+    form. So the tangents are those of the Cholesky-reduced dense ``eigh``
+    (:func:`generalised_eigh`) of the same K, M, restricted to the k lowest pairs and
+    aligned in sign with the iteration's vectors (equal values up to round-off: the
+    iteration's pairs are converged, ``tests/test_eigensolve.py``). The residuals get a
+    zero tangent (a diagnostic)."""
+    return subspace_eigh(K, M, k, iterations=iterations)
+
+
+@_dense_subspace_eigh.defjvp
+def _dense_subspace_eigh_jvp(k, iterations, primals, tangents):
+    K, M = primals
+    lam, Phi, res = _dense_subspace_eigh(K, M, k, iterations)
+    (_, Phi_ref), (dlam, dPhi) = jax.jvp(generalised_eigh, (K, M), tangents)
+    sign = jnp.sign(jnp.sum(Phi * (M @ Phi_ref[:, :k]), axis=0))
+    return (lam, Phi, res), (dlam[:k], dPhi[:, :k] * sign, jnp.zeros_like(res))
+
+
 def axial_fraction(Phi, M, n_elements: int):
     """(k,) share of each mode's kinetic energy in the u DOFs (diagonal blocks of M)."""
     is_u = np.asarray(dof_kinds(n_elements) == "u")
@@ -342,9 +367,11 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
         axial = _banded_axial_fraction(Phi, assembly.M_bands) > 0.5
         count = k
     else:
-        lam, Phi, res = subspace_eigh(
-            assembly.K, assembly.M, k, start=start,
-            iterations=DENSE_SUBSPACE_ITERATIONS if iterations is None else iterations)
+        its = DENSE_SUBSPACE_ITERATIONS if iterations is None else iterations
+        lam, Phi, res = (_dense_subspace_eigh(assembly.K, assembly.M, k, its)
+                         if start is None else
+                         subspace_eigh(assembly.K, assembly.M, k, start=start,
+                                       iterations=its))
         Phi = _canonical_signs(Phi, n_el)
         axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
         count = k
