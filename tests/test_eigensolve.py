@@ -158,6 +158,18 @@ def test_coarse_mesh_iteration_differentiates_as_dense_eigh():
     check_grads(lambda s: f(s, "auto"), (one,), order=1, modes=("rev",), eps=1e-6)
 
 
+def test_a_subspace_near_the_model_size_falls_back_to_dense_eigh():
+    """9 modes of the 24-DOF model ask for a subspace of 20: the dense iteration's
+    Cholesky QR broke down there (NaN), so ``auto`` uses LAPACK's eigh. Reference:
+    scipy.linalg.eigh(K, M)."""
+    asm = assemble(_relaxed(8))
+    lam_ref = sl.eigh(np.asarray(asm.K), np.asarray(asm.M), eigvals_only=True)
+    mm = modal_model(asm, 9)
+    idx = np.asarray(mm.indices)
+    assert np.all(np.isfinite(np.asarray(mm.omega))) and np.isfinite(float(mm.relative_gap))
+    assert rel(np.asarray(mm.omega) ** 2, lam_ref[idx]) < 1e-10
+
+
 def test_full_spectrum_still_available():
     """Reference: scipy.linalg.eigh(K, M) over every mode (spillover checks)."""
     asm = assemble(_relaxed(8))

@@ -159,6 +159,20 @@ def test_threads_do_not_change_the_results(setup, capsys):
         with pytest.raises(ValueError, match=r"threads=.*integer >= 1"):
             evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f,
                              gain="surrogate", threads=bad)
+    np.testing.assert_array_equal(
+        evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f, gain="surrogate",
+                         threads=np.int64(2))["loss"], one["loss"])
+
+
+def test_threads_are_refused_where_devices_already_run_in_parallel(monkeypatch):
+    """Several host threads would issue the sharding / gather collectives in a different
+    order on each process: more than one is refused with several devices (default 1)."""
+    from jbeam.search.sweep import _threads, default_threads
+
+    monkeypatch.setattr(jax, "device_count", lambda: 2)
+    assert default_threads() == 1 and _threads(None) == 1 and _threads(1) == 1
+    with pytest.raises(ValueError, match=r"threads=2: host threads are for a one-device"):
+        _threads(2)
 
 
 def test_default_threads_are_the_cores_on_one_cpu_device():

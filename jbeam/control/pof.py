@@ -234,7 +234,9 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
     Gamma_N is well
     conditioned (cond 2-22 median, 1e4 at most over random layouts of the paper's beam
     at N = 3..20), so the Gram's squared condition costs at most ~8 digits and
-    typically none.
+    typically none. Where Gamma_N lacks full row rank (N m < n, which cannot place
+    every pole anyway: PITFALLS 11) the error grows to ~eps / mu (1e-4), where the QR
+    route this replaces gave ~1e-10.
     """
     s = 1.0 / jnp.linalg.norm(Gamma_N, axis=1)   # differentiated too: K_mu depends on S
     SG_N, SG = s[:, None] * Gamma_N, s[:, None] * G

@@ -331,8 +331,8 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
             (LAPACK's ``eigh`` of every mode, O(n^3)) or ``"auto"``: the iteration for
             ``n_modes`` modes - banded from ``SUBSPACE_MIN_DOFS`` DOFs up, on the dense
             matrices below (one Cholesky, then products: 1.8x faster than ``eigh`` at
-            the paper's 24 DOFs, batch 1 024) - and ``"dense"`` for ``n_modes=None`` or
-            a subspace as large as the model.
+            the paper's 24 DOFs, batch 1 024) while the subspace is at most half the
+            DOFs - and ``"dense"`` otherwise (and for ``n_modes=None``).
         subspace: k, the subspace size of the iterative solver (default ``2 r + 2``);
             the kept bending modes and the first dropped mode must lie in its lowest
             ``k - 2`` Ritz pairs, else ``omega`` and ``relative_gap`` are NaN.
@@ -352,7 +352,10 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
                    or (method == "auto" and k < n and n >= SUBSPACE_MIN_DOFS)))
     if method == "subspace" and not banded:
         raise ValueError("method='subspace' needs n_modes and an assembly with K_bands")
-    use_subspace = banded or (method == "auto" and n_modes is not None and k < n)
+    # on dense matrices only for a subspace of at most half the DOFs: K^-1 M Q from the
+    # start block is too ill-conditioned for the Cholesky QR when k nears n (k = 20 of
+    # 24 gave NaN), and LAPACK's eigh is as cheap there
+    use_subspace = banded or (method == "auto" and n_modes is not None and 2 * k <= n)
     if not use_subspace:
         lam, Phi = generalised_eigh(assembly.K, assembly.M)
         Phi = _canonical_signs(Phi, n_el)

@@ -54,6 +54,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import multiprocessing
+import operator
 import os
 import sys
 import time
@@ -321,10 +322,21 @@ def default_threads() -> int:
 def _threads(threads: int | None) -> int:
     if threads is None:
         return default_threads()
-    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+    try:
+        t = operator.index(threads) if not isinstance(threads, bool) else None
+    except TypeError:
+        t = None
+    if t is None or t < 1:
         raise ValueError(f"threads={threads!r}: must be an integer >= 1 (or None: "
                          f"default_threads())")
-    return threads
+    if t > 1 and (jax.device_count() > 1 or jax.process_count() > 1):
+        # chunks on several host threads would issue the sharding and gather
+        # collectives in a different order on each process
+        raise ValueError(f"threads={t}: host threads are for a one-device, single-process "
+                         f"run; here {jax.device_count()} devices in "
+                         f"{jax.process_count()} process(es) already run in parallel - "
+                         "use threads=1 (or None)")
+    return t
 
 
 def _per_call(n: int, chunk_size: int, threads: int) -> int:
@@ -446,8 +458,11 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
         threads: compiled calls in flight at once, each on its own host thread (default
             :func:`default_threads`: the cores on a one-device CPU backend, else 1).
             Without ``evaluator`` the batch is split so that every thread has a chunk
-            (``ceil(min(n, chunk_size) / threads)`` designs per call). The results do
-            not depend on it.
+            (``ceil(min(n, chunk_size) / threads)`` designs per call, compiled once
+            before the threads start). For a given chunk size the results do not
+            depend on it (bit for bit); a different chunk size can change them at
+            round-off.
+            More than 1 is refused with several devices or processes.
 
     Returns:
         The terms of :func:`design_terms` per design, on every process.
@@ -473,6 +488,8 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
     size = _chunk_size(n if evaluator is None else chunk_size, chunk_size, mesh)
     if evaluator is None and threads > 1:
         size = _chunk_size(n, _per_call(n, chunk_size, threads), mesh)
+        # compiled once here: the threads' first calls would each trace and compile
+        f = f.lower(_to_devices(_padded(params, 0, size)[0], mesh)).compile()
     chunks = -(-n // size)
     show = progress and jax.process_index() == 0
     outputs, done, t0, line = [], 0, time.perf_counter(), ProgressLine()
@@ -483,7 +500,7 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
 
     starts = range(0, n, size)
     pool = (concurrent.futures.ThreadPoolExecutor(min(threads, chunks))
-            if threads > 1 and chunks > 1 else None)     # a pool costs ~0.1 ms to start
+            if threads > 1 and chunks > 1 else None)     # a pool costs ~0.7 ms to start
     try:
         for c, (out, k) in enumerate(pool.map(run, starts) if pool else map(run, starts)):
             outputs.append(out)                          # in order, as chunks finish
