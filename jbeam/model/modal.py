@@ -9,7 +9,7 @@ Sign convention: each mode's tip transverse component is positive; where that co
 is negligible (< 1e-8 of the mode's largest |w|), the largest-|w| component is positive.
 The sign factor is a stop-gradient, so gradients are smooth.
 
-Two solvers (``modal_model(..., method=...)``):
+Solvers (``modal_model(..., method=...)``):
 
 * ``"subspace"`` (default for the r lowest modes): K and M are block-tridiagonal (3 x 3
   blocks, one per free node), so K is factorised once by a block Cholesky in O(n_el)
@@ -22,7 +22,12 @@ Two solvers (``modal_model(..., method=...)``):
   and the span of the converged subspace are smooth functions of K and M, and their
   derivatives converge at the same rate as the values.
 * ``"dense"``: the Cholesky-reduced dense ``eigh`` of every mode (O(n^3)); used for the
-  full spectrum (``n_modes=None``, spillover checks) and for tiny models.
+  full spectrum (``n_modes=None``, spillover checks).
+* ``"auto"`` (the default): the banded iteration from ``SUBSPACE_MIN_DOFS`` DOFs up; below
+  it the same iteration on the dense K, M (one LAPACK Cholesky of K, then products;
+  LAPACK's ``eigh`` of the paper's 24 DOFs costs ~80 us per matrix on the CI CPU),
+  differentiated as ``eigh`` is (a custom JVP), while the subspace is at most half the
+  DOFs; ``eigh`` otherwise.
 """
 
 from __future__ import annotations
