@@ -231,10 +231,9 @@ def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):
     ``K~ = Gamma~^T (Gamma~ Gamma~^T + mu I)^-1 G~`` (an n x n Gram, n the states), by a
     Cholesky in jnp (:func:`jbeam.linalg.small_cholesky`; no LAPACK call per design: in
     a vmapped batch the designs are the vector axis; issue 18). The row-equilibrated
-    Gamma_N is well
-    conditioned (cond 2-22 median, 1e4 at most over random layouts of the paper's beam
-    at N = 3..20), so the Gram's squared condition costs at most ~8 digits and
-    typically none. Where Gamma_N lacks full row rank (N m < n, which cannot place
+    Gamma_N is well conditioned (cond 2-22 median, 1e4 at most over random layouts of
+    the paper's beam at N = 3..20), so the Gram's squared condition costs at most ~8
+    digits and typically none. Where Gamma_N lacks full row rank (N m < n, which cannot place
     every pole anyway: PITFALLS 11) the error grows to ~eps / mu (1e-4), where the QR
     route this replaces gave ~1e-10.
     """

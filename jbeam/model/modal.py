@@ -48,7 +48,7 @@ from jbeam.pytree import pytree_dataclass
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
            "check_mode_separation", "block_cholesky", "block_cholesky_solve",
            "subspace_eigh", "SUBSPACE_MIN_DOFS",
-           "DENSE_SUBSPACE_ITERATIONS"]
+           "DENSE_SUBSPACE_ITERATIONS", "SUBSPACE_ITERATIONS"]
 
 
 @pytree_dataclass
@@ -170,14 +170,14 @@ def block_cholesky_solve(factor, B, *, unroll=8):
     return jnp.concatenate([x, x_last[None]]).reshape(B.shape)
 
 
-def _m_orthonormalise(X, M_matmul, passes: int = 2, mm=jnp.matmul):
+def _m_orthonormalise(X, M_matmul, passes: int = 2):
     """An M-orthonormal basis of span(X), in column order (Cholesky QR, twice: the
     second pass restores orthogonality lost to cond(X)^2 in the first). ``M_matmul(X)``
     is ``M @ X``. Inside the iteration one pass per step suffices (only the span is
     carried on); the last step takes both."""
     for _ in range(passes):
-        G = mm(X.T, M_matmul(X))
-        X = mm(X, small_lower_inverse(small_cholesky(0.5 * (G + G.T))).T)
+        G = X.T @ M_matmul(X)
+        X = X @ small_lower_inverse(small_cholesky(0.5 * (G + G.T))).T
     return X
 
 
@@ -186,9 +186,12 @@ def _start_basis(n: int, k: int, dtype):
     return jnp.asarray(np.random.default_rng(20261213).standard_normal((n, k)), dtype)
 
 
+#: steps of the banded iteration (:func:`subspace_eigh`'s default)
+SUBSPACE_ITERATIONS = 6
+
+
 def _operators(K, M):
-    """``(n, K_matmul, M_matmul, K_solve, mm)`` for block-tridiagonal or dense (n, n)
-    K, M; ``mm`` multiplies the (n, k) blocks.
+    """``(n, K_matmul, M_matmul, K_solve)`` for block-tridiagonal or dense (n, n) K, M.
 
     Block-tridiagonal: the O(n_el) block Cholesky of K. Dense: one LAPACK Cholesky of K
     and ``D = K^-1 M`` formed once, so that each step of the iteration is one product
@@ -197,13 +200,13 @@ def _operators(K, M):
     if isinstance(K, BlockTridiagonal):
         factor = block_cholesky(K)
         return (3 * K.n_blocks, K.matmul, M.matmul,
-                lambda X: block_cholesky_solve(factor, M.matmul(X)), jnp.matmul)
+                lambda X: block_cholesky_solve(factor, M.matmul(X)))
     # K is symmetric by construction: no symmetrising copy before LAPACK's Cholesky
     D = jsl.cho_solve((jnp.linalg.cholesky(K, symmetrize_input=False), True), M)
-    return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X), jnp.matmul
+    return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X)
 
 
-def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
+def subspace_eigh(K, M, k: int, *, iterations: int = SUBSPACE_ITERATIONS, start=None):
     """The k lowest eigenpairs of ``K phi = lambda M phi`` by inverse subspace iteration.
 
     Args:
@@ -220,7 +223,7 @@ def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
         lam (k,) ascending Ritz values [rad^2/s^2], Phi (n, k) with ``Phi^T M Phi = I``,
         and the relative residuals (k,) ``||K phi - lambda M phi|| / ||lambda M phi||``.
     """
-    n, K_matmul, M_matmul, step, mm = _operators(K, M)
+    n, K_matmul, M_matmul, step = _operators(K, M)
     dtype = jnp.result_type(K.diag if isinstance(K, BlockTridiagonal) else K)
     Q = _start_basis(n, k, dtype)
     if start is not None:
@@ -230,14 +233,14 @@ def subspace_eigh(K, M, k: int, *, iterations: int = 6, start=None):
     # Cholesky-QR pass per step carries the span (1.3x faster at 24 DOFs, the same
     # residuals), two on the last one make the Rayleigh-Ritz basis M-orthonormal.
     Q = jax.lax.fori_loop(0, max(iterations, 1) - 1,
-                          lambda _, Q: _m_orthonormalise(step(Q), M_matmul, 1, mm), Q)
-    Q = _m_orthonormalise(step(Q), M_matmul, 2, mm)
+                          lambda _, Q: _m_orthonormalise(step(Q), M_matmul, passes=1), Q)
+    Q = _m_orthonormalise(step(Q), M_matmul)
     KQ = K_matmul(Q)
-    reduced = mm(Q.T, KQ)
+    reduced = Q.T @ KQ
     lam, V = jnp.linalg.eigh(0.5 * (reduced + reduced.T))
-    Phi = mm(Q, V)
+    Phi = Q @ V
     MPhi = M_matmul(Phi)
-    R = mm(KQ, V) - MPhi * lam[None, :]
+    R = KQ @ V - MPhi * lam[None, :]
     residual = jnp.linalg.norm(R, axis=0) / (jnp.abs(lam) * jnp.linalg.norm(MPhi, axis=0))
     return lam, Phi, residual
 
@@ -342,7 +345,8 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
             the kept bending modes and the first dropped mode must lie in its lowest
             ``k - 2`` Ritz pairs, else ``omega`` and ``relative_gap`` are NaN.
         iterations: inverse-iteration steps of the subspace solver (static; default 6
-            banded, :data:`DENSE_SUBSPACE_ITERATIONS` on dense matrices).
+            (:data:`SUBSPACE_ITERATIONS`) banded, :data:`DENSE_SUBSPACE_ITERATIONS` on
+            dense matrices).
         start: optional (n, j) warm-start vectors for the subspace solver.
     """
     n = assembly.K.shape[0]
@@ -363,26 +367,21 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
     use_subspace = banded or (method == "auto" and n_modes is not None and 2 * k <= n)
     if not use_subspace:
         lam, Phi = generalised_eigh(assembly.K, assembly.M)
-        Phi = _canonical_signs(Phi, n_el)
-        axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
-        residual = jnp.zeros((), lam.dtype)
-        count, valid = n, True
     elif banded:
-        lam, Phi, res = subspace_eigh(assembly.K_bands, assembly.M_bands, k,
-                                      iterations=6 if iterations is None else iterations,
-                                      start=start)
-        Phi = _canonical_signs(Phi, n_el)
-        axial = _banded_axial_fraction(Phi, assembly.M_bands) > 0.5
-        count = k
+        lam, Phi, res = subspace_eigh(
+            assembly.K_bands, assembly.M_bands, k, start=start,
+            iterations=SUBSPACE_ITERATIONS if iterations is None else iterations)
     else:
         its = DENSE_SUBSPACE_ITERATIONS if iterations is None else iterations
         lam, Phi, res = (_dense_subspace_eigh(assembly.K, assembly.M, k, its)
                          if start is None else
                          subspace_eigh(assembly.K, assembly.M, k, start=start,
                                        iterations=its))
-        Phi = _canonical_signs(Phi, n_el)
-        axial = axial_fraction(Phi, assembly.M, n_el) > 0.5
-        count = k
+    count = k if use_subspace else n
+    Phi = _canonical_signs(Phi, n_el)
+    axial = (_banded_axial_fraction(Phi, assembly.M_bands) if banded
+             else axial_fraction(Phi, assembly.M, n_el)) > 0.5
+    residual = jnp.zeros((), lam.dtype)
     if n_modes is None:
         idx = jnp.arange(n)
     else:

@@ -305,6 +305,11 @@ def _chunk_size(n: int, chunk_size: int, mesh) -> int:
     return size
 
 
+def _devices_in_parallel() -> bool:
+    """Several devices or processes (which already run chunks in parallel)."""
+    return jax.device_count() > 1 or jax.process_count() > 1
+
+
 def default_threads() -> int:
     """Compiled calls :func:`evaluate_designs` runs at once by default: the CPU cores
     this process may use on a single-device, single-process CPU backend, else 1.
@@ -313,7 +318,7 @@ def default_threads() -> int:
     (its ops are small; ``user`` time ~ wall time), so two calls from two host threads
     on 2 cores ran 3 870 -> 6 490 designs/s on the phase-averaged surrogate route
     (issue 18). Several devices or processes already run in parallel: 1 there."""
-    if jax.default_backend() != "cpu" or jax.device_count() > 1 or jax.process_count() > 1:
+    if jax.default_backend() != "cpu" or _devices_in_parallel():
         return 1
     cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     return max(1, len(cores) if cores else (os.cpu_count() or 1))
@@ -329,7 +334,7 @@ def _threads(threads: int | None) -> int:
     if t is None or t < 1:
         raise ValueError(f"threads={threads!r}: must be an integer >= 1 (or None: "
                          f"default_threads())")
-    if t > 1 and (jax.device_count() > 1 or jax.process_count() > 1):
+    if t > 1 and _devices_in_parallel():
         # chunks on several host threads would issue the sharding and gather
         # collectives in a different order on each process
         raise ValueError(f"threads={t}: host threads are for a one-device, single-process "
@@ -373,6 +378,11 @@ def _to_devices(chunk, mesh):
                                                       a.shape)
 
     return jax.tree_util.tree_map(local, chunk)
+
+
+def _compiled(f, batch, size: int, mesh):
+    """``f`` compiled ahead of time for chunks of ``size`` designs of ``batch``."""
+    return f.lower(_to_devices(_padded(batch, 0, size)[0], mesh)).compile()
 
 
 def _to_host(out: dict, k: int) -> dict:
@@ -489,7 +499,7 @@ def evaluate_designs(params: DesignParams, base: Config, weights: LossWeights, *
     if evaluator is None and threads > 1:
         size = _chunk_size(n, _per_call(n, chunk_size, threads), mesh)
         # compiled once here: the threads' first calls would each trace and compile
-        f = f.lower(_to_devices(_padded(params, 0, size)[0], mesh)).compile()
+        f = _compiled(f, params, size, mesh)
     chunks = -(-n // size)
     show = progress and jax.process_index() == 0
     outputs, done, t0, line = [], 0, time.perf_counter(), ProgressLine()
@@ -819,10 +829,9 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
             print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs"
                   f"{at_once} (one call; about a minute on 2 cores the first time) ...",
                   end="" if tty else "\n", file=sys.stderr, flush=True)
-        first = _to_devices(_padded(batch, 0, size)[0], mesh)
         t0 = time.perf_counter()
-        evaluator = batch_evaluator(base, weights, space=space, gain=gain,
-                                    full_order=full_order).lower(first).compile()
+        evaluator = _compiled(batch_evaluator(base, weights, space=space, gain=gain,
+                                              full_order=full_order), batch, size, mesh)
         compile_s = time.perf_counter() - t0
         if show:
             print(f" {compile_s:.1f} s" if tty else f"compiled in {compile_s:.1f} s",
