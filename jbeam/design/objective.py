@@ -571,10 +571,18 @@ def held_voltages(ss: StateSpace, M, K, starts, periods: int):
     phases) rather than on the states ``M^k x_0`` of every phase: 2.4x less time in the
     gain solver's value_and_grad of the cost, 4x in the forward (issue 18,
     ``benchmarks/sweep_phase_averaged.py --sections 5``); the same values up to
-    round-off."""
+    round-off.
+
+    The gain is applied as ``p`` broadcast products summed (p = 2 sensors), not as an
+    einsum: a dot contracting over 2 lowered to a batched GEMM whose (768, 20) output
+    the penalty then re-read three times; written elementwise XLA fuses it into the
+    penalty's reductions - 33 -> 18-21 us per design forward and 146 -> 50-61 us in
+    reverse at batch 512 (session micro-benchmark, issue 18)."""
     m, p = ss.B.shape[1], ss.C.shape[0]
     y = jnp.einsum("kpn,sn->ksp", output_rows(ss.C, M, periods), starts)  # (periods, phases, p)
-    return jnp.einsum("lmp,ksp->kslm", K.reshape(-1, m, p), y)
+    Kq = K.reshape(-1, p)                                                 # (cols m, p)
+    u = sum(y[..., q, None] * Kq[:, q] for q in range(p))                # (periods, phases, cols m)
+    return u.reshape(*u.shape[:2], -1, m)
 
 
 def output_rows(C, M, periods: int):

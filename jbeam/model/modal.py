@@ -201,8 +201,11 @@ def _operators(K, M):
         factor = block_cholesky(K)
         return (3 * K.n_blocks, K.matmul, M.matmul,
                 lambda X: block_cholesky_solve(factor, M.matmul(X)))
-    # K is symmetric by construction: no symmetrising copy before LAPACK's Cholesky
-    D = jsl.cho_solve((jnp.linalg.cholesky(K, symmetrize_input=False), True), M)
+    # K and M are symmetric by construction: no symmetrising copy before LAPACK's
+    # Cholesky, and LAPACK gets their transposes - the column-major layout it needs is
+    # then a bitcast of the row-major K, M the products use, not another copy each
+    Kt, Mt = jnp.swapaxes(K, -1, -2), jnp.swapaxes(M, -1, -2)
+    D = jsl.cho_solve((jnp.linalg.cholesky(Kt, symmetrize_input=False), True), Mt)
     return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X)
 
 
