@@ -87,7 +87,7 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "lyapunov_sum", "period_cost", "period_quadrature", "PeriodQuadrature",
            "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
-           "held_voltages", "output_rows", "tap_starts", "default_space",
+           "held_voltages", "held_outputs", "apply_gain", "voltage_penalty", "output_rows", "tap_starts", "default_space",
            "decode", "LossPrecomputed", "loss_precompute", "LOSS_CAP"]
 
 #: the loss of :func:`closed_loop_loss` where its smooth bound on rho reaches 1 (plus the
@@ -543,9 +543,9 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     M_safe = jnp.where(stable, M, 0.5 * M / rho)
     P_tip, P_u = lyapunov_sum(M_safe, jnp.stack([W_tip, W_u]))
     J_tip, J_u = _arrival_energies(pre, P_tip, P_u, weights)
-    u = held_voltages(ss, M, K, pre.starts, weights.voltage_periods)
+    y = held_outputs(ss, M, pre.starts, weights.voltage_periods)
     V = weights.voltage_limit
-    volt = jnp.sum(jax.nn.relu(jnp.abs(u) / (weights.voltage_margin * V) - 1.0) ** 2)
+    volt = voltage_penalty(K, y, weights.voltage_margin * V)
     s = weights.rho_sharpness
     barrier = jax.nn.softplus(s * (rho - weights.rho_max)) / s
     terms = {
@@ -559,30 +559,50 @@ def closed_loop_loss(ss: StateSpace, sy: SampledSystems, K, weights: LossWeights
     total = quadratic + terms["voltage"] + terms["overlap"] + terms["barrier"]
     total = jnp.where(stable, total, LOSS_CAP + terms["barrier"] + terms["overlap"])
     aux = {**terms, "quadratic": quadratic, "rho": rho, "J_tip": J_tip, "J_u": J_u,
-           "peak_u": jnp.max(jnp.abs(u)), "loss": total}
+           "peak_u": jnp.max(jnp.abs(apply_gain(K, y))), "loss": total}
     return total, aux
 
 
 def held_voltages(ss: StateSpace, M, K, starts, periods: int):
     """(periods, phases, cols, m) held voltages ``u_{k,l} = K_l C M^k x_0`` [V] of the
-    first ``periods`` periods from each start state (rows of ``starts``, (phases, n)).
+    first ``periods`` periods from each start state (rows of ``starts``, (phases, n)):
+    :func:`apply_gain` to :func:`held_outputs`."""
+    u = apply_gain(K, held_outputs(ss, M, starts, periods))
+    return u.reshape(*u.shape[:2], -1, ss.B.shape[1])
+
+
+def held_outputs(ss: StateSpace, M, starts, periods: int):
+    """(periods, phases, p) sensor outputs ``y_k = C M^k x_0`` at the first ``periods``
+    output samples from each start state (rows of ``starts``, (phases, n)).
 
     The chain runs on the output rows ``C M^k`` ((p, n): p sensors, fewer than the
     phases) rather than on the states ``M^k x_0`` of every phase: 2.4x less time in the
     gain solver's value_and_grad of the cost, 4x in the forward (issue 18,
     ``benchmarks/sweep_phase_averaged.py --sections 5``); the same values up to
-    round-off.
+    round-off."""
+    return jnp.einsum("kpn,sn->ksp", output_rows(ss.C, M, periods), starts)
 
-    The gain is applied as ``p`` broadcast products summed (p = 2 sensors), not as an
-    einsum: a dot contracting over 2 lowered to a batched GEMM whose (768, 20) output
-    the penalty then re-read three times; written elementwise XLA fuses it into the
-    penalty's reductions - 33 -> 18-21 us per design forward and 146 -> 50-61 us in
-    reverse at batch 512 (session micro-benchmark, issue 18)."""
-    m, p = ss.B.shape[1], ss.C.shape[0]
-    y = jnp.einsum("kpn,sn->ksp", output_rows(ss.C, M, periods), starts)  # (periods, phases, p)
-    Kq = K.reshape(-1, p)                                                 # (cols m, p)
-    u = sum(y[..., q, None] * Kq[:, q] for q in range(p))                # (periods, phases, cols m)
-    return u.reshape(*u.shape[:2], -1, m)
+
+def apply_gain(K, y):
+    """(..., cols m) held voltages ``K y`` of outputs y (..., p) for the (cols m, p) gain.
+
+    Written as ``p`` broadcast products summed (p = 2 sensors), not as an einsum: a dot
+    contracting over 2 lowered to a batched GEMM whose (768, 20) output the penalty then
+    re-read three times; elementwise, XLA fuses it into the penalty's reductions - 33 ->
+    18-21 us per design forward and 146 -> 50-61 us in reverse at batch 512 (session
+    micro-benchmark, issue 18)."""
+    p = y.shape[-1]
+    Kq = K.reshape(-1, p)
+    return sum(y[..., q, None] * Kq[:, q] for q in range(p))
+
+
+@jax.checkpoint
+def voltage_penalty(K, y, limit):
+    """``sum relu(|u| / limit - 1)^2`` over the held voltages ``u = K y``
+    (:func:`apply_gain`). Rematerialised: the reverse pass recomputes the 15 360
+    voltages of a design from y and K instead of storing them and their relu masks for
+    every vmapped block (which made that storage the largest cost of value_and_grad)."""
+    return jnp.sum(jax.nn.relu(jnp.abs(apply_gain(K, y)) / limit - 1.0) ** 2)
 
 
 def output_rows(C, M, periods: int):
