@@ -137,6 +137,64 @@ def test_default_solve_of_a_coarse_mesh_iterates_on_dense_matrices():
         assert abs(float(auto.relative_gap[i]) - float(dense.relative_gap[i])) < 1e-8
 
 
+def test_warm_started_coarse_mesh_iteration_reaches_round_off_in_fewer_steps():
+    """The sweep's warm start (``reference_start``: the lowest modes of the same beam
+    with a uniform foam core) and its 6 steps (``DENSE_WARM_ITERATIONS``) against the
+    cold start's 10. Reference: scipy.linalg.eigh(K, M) per design on 32 random layouts:
+    eigenvalues to 1e-11 and shapes to 1e-8 (the same tolerances as the cold default);
+    the warm start's residual after 6 steps is at round-off, and 6 cold steps stay
+    further from it (the test can fail); the gradient through the warm start is the
+    dense eigh's."""
+    from jbeam.design.objective import decode, default_space
+    from jbeam.model.assembly import uniform_core_matrices
+    from jbeam.model.modal import (
+        DENSE_SUBSPACE_ITERATIONS,
+        DENSE_WARM_ITERATIONS,
+        reference_start,
+    )
+    from jbeam.search.sweep import random_designs
+
+    base = paper_config()
+    start = reference_start(base)
+    assert start.shape == (24, 8) and DENSE_WARM_ITERATIONS < DENSE_SUBSPACE_ITERATIONS
+    Ku, Mu = (np.asarray(a) for a in uniform_core_matrices(base.beam, 0.0))
+    np.testing.assert_allclose(start.T @ Mu @ start, np.eye(8), atol=1e-10)
+    # no mesh where the auto route is not the dense iteration
+    big = dataclasses.replace(base, beam=dataclasses.replace(base.beam, n_elements=20))
+    assert reference_start(big) is None
+    space = default_space(base)
+    P = random_designs(base, 32, seed=11, space=space)
+    asm = jax.jit(jax.vmap(lambda p: _assemble(dataclasses.replace(
+        base, patches=decode(p, base, space)[0]))))(P)
+    solve = jax.jit(jax.vmap(lambda a, its, warm: _modal_model(
+        a, 3, iterations=its, start=start if warm else None), in_axes=(0, None, None)),
+        static_argnums=(1, 2))
+    warm = solve(asm, DENSE_WARM_ITERATIONS, True)
+    cold = solve(asm, DENSE_SUBSPACE_ITERATIONS, False)
+    cold_short = solve(asm, DENSE_WARM_ITERATIONS, False)
+    assert float(jnp.max(warm.residual)) < 1e-11 and float(jnp.max(cold.residual)) < 1e-11
+    assert float(jnp.max(cold_short.residual)) > 3 * float(jnp.max(warm.residual))
+    for i in range(32):
+        lam_ref, Phi_ref = sl.eigh(np.asarray(asm.K[i]), np.asarray(asm.M[i]))
+        idx = np.asarray(warm.indices[i])
+        np.testing.assert_array_equal(idx, np.asarray(cold.indices[i]))
+        assert rel(np.asarray(warm.omega[i]) ** 2, lam_ref[idx]) < 1e-11
+        T = np.asarray(warm.T[i])
+        assert rel(_aligned(T, Phi_ref[:, idx], np.asarray(asm.M[i])), Phi_ref[:, idx]) < 1e-8
+        assert rel(T, np.asarray(cold.T[i])) < 1e-8              # same sign convention
+    cfg = _relaxed(8)
+
+    def f(scale, warm):
+        asm = _assemble(dataclasses.replace(cfg, beam=dataclasses.replace(
+            cfg.beam, core_thickness=cfg.beam.core_thickness * scale)))
+        mm = _modal_model(asm, 3, start=start if warm else None)
+        return jnp.sum(jnp.log(mm.omega)) + jnp.sum(mm.T[-3:] * jnp.arange(1.0, 4.0))
+
+    one = jnp.asarray(1.0)
+    g_warm, g_cold = (float(jax.jit(jax.grad(lambda s, w=w: f(s, w)))(one)) for w in (1, 0))
+    assert abs(g_warm / g_cold - 1) < 1e-8
+
+
 def test_coarse_mesh_iteration_differentiates_as_dense_eigh():
     """The dense-matrix iteration's tangents (a custom JVP) are those of the dense eigh
     it replaces. References: the same pipeline with ``method="dense"``, and central

@@ -672,7 +672,7 @@ def gain_loss(ss: StateSpace, K, tau, N: int, weights: LossWeights, centres=None
 
 
 def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
-                space: DesignSpace | None = None, N=None, K=None):
+                space: DesignSpace | None = None, N=None, K=None, modal_start=None):
     """The whole differentiable pipeline: params (and N) -> (loss, terms).
 
     Args:
@@ -687,13 +687,16 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
             held (the envelope theorem), so the gradient is that of the optimized cost.
             None: the least-norm surrogate ``Gamma_N K = G`` of the injection gain G at
             the trained poles (the paper's route).
+        modal_start: optional warm start of the eigensolver
+            (:func:`jbeam.model.modal.reference_start` of ``base``: 8 steps instead of
+            10 on the paper's mesh, the same modes to round-off).
     """
     space = space or default_space(base)
     N = jnp.asarray(base.control.N if N is None else N)
     patches, tau, frac, ratio = decode(params, base, space)
     config = dataclasses.replace(base, patches=patches,
                                  control=dataclasses.replace(base.control, tau=tau))
-    ss = build_state_space(config)
+    ss = build_state_space(config, modal_start=modal_start)
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=space.n_max)
     centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])

@@ -25,7 +25,8 @@ from jbeam.model.element import element_matrices, shear_strain_operator
 from jbeam.model.laminate import sandwich_laminate
 from jbeam.pytree import pytree_dataclass
 
-__all__ = ["Assembly", "BlockTridiagonal", "assemble", "patch_coverage", "tip_dof", "dof_kinds"]
+__all__ = ["Assembly", "BlockTridiagonal", "assemble", "patch_coverage", "tip_dof", "dof_kinds",
+           "uniform_core_matrices"]
 
 
 @pytree_dataclass
@@ -169,6 +170,16 @@ def _node_vectors(per_patch):
     pad = jnp.zeros_like(per_patch[:, :1, :3])
     nodes = per_patch[:, :, 3:] + jnp.concatenate([per_patch[:, 1:, :3], pad], axis=1)
     return nodes.reshape(per_patch.shape[0], 3 * per_patch.shape[1])
+
+
+def uniform_core_matrices(beam, core_fraction):
+    """Dense clamped (K, M) of ``beam`` with the same core fraction in every element (no
+    patches; traceable): the reference beam of :func:`jbeam.model.modal.reference_start`."""
+    n_el = beam.n_elements
+    lam = sandwich_laminate(beam, jnp.asarray(core_fraction, dtype=jnp.float64))
+    K_e, M_e = element_matrices(lam, jnp.asarray(beam.length / n_el, dtype=jnp.float64))
+    K_e, M_e = (jnp.broadcast_to(a, (n_el, 6, 6)) for a in (K_e, M_e))
+    return _tridiagonal_blocks(K_e).dense(), _tridiagonal_blocks(M_e).dense()
 
 
 def assemble(config: Config) -> Assembly:

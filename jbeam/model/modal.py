@@ -48,7 +48,8 @@ from jbeam.pytree import pytree_dataclass
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
            "check_mode_separation", "block_cholesky", "block_cholesky_solve",
            "subspace_eigh", "SUBSPACE_MIN_DOFS",
-           "DENSE_SUBSPACE_ITERATIONS", "SUBSPACE_ITERATIONS"]
+           "DENSE_SUBSPACE_ITERATIONS", "DENSE_WARM_ITERATIONS", "SUBSPACE_ITERATIONS",
+           "reference_start"]
 
 
 @pytree_dataclass
@@ -248,9 +249,10 @@ def subspace_eigh(K, M, k: int, *, iterations: int = SUBSPACE_ITERATIONS, start=
     return lam, Phi, residual
 
 
-@partial(jax.custom_jvp, nondiff_argnums=(2, 3))
-def _dense_subspace_eigh(K, M, k: int, iterations: int):
-    """:func:`subspace_eigh` on dense (n, n) K, M, differentiated as LAPACK's eigh is.
+@partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _dense_subspace_eigh(K, M, start, k: int, iterations: int):
+    """:func:`subspace_eigh` on dense (n, n) K, M (from ``start`` if not None),
+    differentiated as LAPACK's eigh is.
 
     The forward pass is the iteration (1.8x faster than ``eigh`` at the paper's 24 DOFs
     in a batch); reverse-differentiating its ``fori_loop``s made value_and_grad of the
@@ -258,18 +260,40 @@ def _dense_subspace_eigh(K, M, k: int, iterations: int):
     form. So the tangents are those of the Cholesky-reduced dense ``eigh``
     (:func:`generalised_eigh`) of the same K, M, restricted to the k lowest pairs and
     aligned in sign with the iteration's vectors (equal values up to round-off: the
-    iteration's pairs are converged, ``tests/test_eigensolve.py``). The residuals get a
-    zero tangent (a diagnostic)."""
-    return subspace_eigh(K, M, k, iterations=iterations)
+    iteration's pairs are converged, ``tests/test_eigensolve.py``). The residuals and
+    the starting block get a zero tangent (a diagnostic; a guess)."""
+    return subspace_eigh(K, M, k, iterations=iterations, start=start)
 
 
 @_dense_subspace_eigh.defjvp
 def _dense_subspace_eigh_jvp(k, iterations, primals, tangents):
-    K, M = primals
-    lam, Phi, res = _dense_subspace_eigh(K, M, k, iterations)
-    (_, Phi_ref), (dlam, dPhi) = jax.jvp(generalised_eigh, (K, M), tangents)
+    K, M, start = primals
+    dK, dM, _ = tangents
+    lam, Phi, res = _dense_subspace_eigh(K, M, start, k, iterations)
+    (_, Phi_ref), (dlam, dPhi) = jax.jvp(generalised_eigh, (K, M), (dK, dM))
     sign = jnp.sign(jnp.sum(Phi * (M @ Phi_ref[:, :k]), axis=0))
     return (lam, Phi, res), (dlam[:k], dPhi[:, :k] * sign, jnp.zeros_like(res))
+
+
+def reference_start(config, k: int | None = None):
+    """(n, k) starting block for the dense-matrix iteration of ``config``'s designs: the
+    lowest modes of the same beam with a uniform foam core (no patches), on the host.
+
+    Patches move the modes of a design, not this far: on 1 024 random layouts of the
+    paper's beam the kept modes reach round-off in 5-6 steps from it against 7 from the
+    fixed random start (:data:`DENSE_WARM_ITERATIONS`; a base layout's own modes, or a
+    uniform core of another fraction, do no better; issue 18).
+    ``k`` defaults to the subspace size of ``config.n_modes``. None where
+    :func:`modal_model`'s ``auto`` route is not that iteration (a mesh of
+    :data:`SUBSPACE_MIN_DOFS` DOFs or more, a subspace over half the DOFs)."""
+    from jbeam.model.assembly import uniform_core_matrices
+
+    n = 3 * config.beam.n_elements
+    k = _subspace_size(config.n_modes, n) if k is None else k
+    if n >= SUBSPACE_MIN_DOFS or 2 * k > n:
+        return None
+    K, M = uniform_core_matrices(config.beam, 0.0)
+    return np.asarray(generalised_eigh(K, M)[1][:, :k])
 
 
 def axial_fraction(Phi, M, n_elements: int):
@@ -328,6 +352,13 @@ SUBSPACE_MIN_DOFS = 60
 #: 24 x 8 product, so the default path runs to round-off.
 DENSE_SUBSPACE_ITERATIONS = 10
 
+#: the same from a warm start (:func:`reference_start`, what the sweep passes). On the
+#: same 1 024 layouts the largest residual of the modes :func:`modal_model` keeps is
+#: 8e-12 after 5 warm steps and 2.6e-12 after 6 (cold: 4e-9 after 5, 5e-11 after 6,
+#: 2.4e-12 after 7; the shapes equal the dense eigh's to 9e-13 from there); 6 keeps a
+#: step in hand (issue 18)
+DENSE_WARM_ITERATIONS = 6
+
 
 def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool = True,
                 method: str = "auto", subspace: int | None = None,
@@ -348,9 +379,11 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
             the kept bending modes and the first dropped mode must lie in its lowest
             ``k - 2`` Ritz pairs, else ``omega`` and ``relative_gap`` are NaN.
         iterations: inverse-iteration steps of the subspace solver (static; default 6
-            (:data:`SUBSPACE_ITERATIONS`) banded, :data:`DENSE_SUBSPACE_ITERATIONS` on
-            dense matrices).
-        start: optional (n, j) warm-start vectors for the subspace solver.
+            (:data:`SUBSPACE_ITERATIONS`) banded; on dense matrices
+            :data:`DENSE_SUBSPACE_ITERATIONS`, or :data:`DENSE_WARM_ITERATIONS` from a
+            ``start``).
+        start: optional (n, j) warm-start vectors for the subspace solver (e.g.
+            :func:`reference_start`, which the sweep passes).
     """
     n = assembly.K.shape[0]
     n_el = n // 3
@@ -375,11 +408,10 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
             assembly.K_bands, assembly.M_bands, k, start=start,
             iterations=SUBSPACE_ITERATIONS if iterations is None else iterations)
     else:
-        its = DENSE_SUBSPACE_ITERATIONS if iterations is None else iterations
-        lam, Phi, res = (_dense_subspace_eigh(assembly.K, assembly.M, k, its)
-                         if start is None else
-                         subspace_eigh(assembly.K, assembly.M, k, start=start,
-                                       iterations=its))
+        its = iterations if iterations is not None else (
+            DENSE_SUBSPACE_ITERATIONS if start is None else DENSE_WARM_ITERATIONS)
+        lam, Phi, res = _dense_subspace_eigh(
+            assembly.K, assembly.M, None if start is None else jnp.asarray(start), k, its)
     count = k if use_subspace else n
     Phi = _canonical_signs(Phi, n_el)
     axial = (_banded_axial_fraction(Phi, assembly.M_bands) if banded

@@ -92,7 +92,7 @@ def state_space(assembly: Assembly, modal: ModalModel, alpha, beta, *,
                       zeta=c_star / (2 * omega))
 
 
-def build_model(config: Config, *, full_order: bool = False):
+def build_model(config: Config, *, full_order: bool = False, modal_start=None):
     """FE assembly, modal model and state space for ``config`` in one call.
 
     One compiled function per configuration structure (mesh, patch counts, mode count,
@@ -105,18 +105,20 @@ def build_model(config: Config, *, full_order: bool = False):
         config: the design.
         full_order: keep every FE mode (for spillover checks) instead of the r lowest
             bending modes.
+        modal_start: optional (n, k) warm start of the reduced model's eigensolver
+            (:func:`jbeam.model.modal.reference_start`; the sweep passes it).
 
     Returns:
         (assembly, modal, state_space).
     """
     require_x64()
-    return _build_model(config, full_order=full_order)
+    return _build_model(config, None if full_order else modal_start, full_order=full_order)
 
 
 @partial(jax.jit, static_argnames=("full_order",))
-def _build_model(config: Config, *, full_order: bool):
+def _build_model(config: Config, modal_start, *, full_order: bool):
     assembly = assemble(config)
-    modal = modal_model(assembly, None if full_order else config.n_modes)
+    modal = modal_model(assembly, None if full_order else config.n_modes, start=modal_start)
     ss = state_space(assembly, modal, config.rayleigh_alpha, config.rayleigh_beta,
                      **sensor_chain(config))
     return assembly, modal, ss
@@ -136,6 +138,7 @@ def full_order_state_space(config: Config, assembly: Assembly | None = None) -> 
     return _full_order_from(config, assembly)
 
 
-def build_state_space(config: Config, *, full_order: bool = False) -> StateSpace:
+def build_state_space(config: Config, *, full_order: bool = False,
+                      modal_start=None) -> StateSpace:
     """The state space of ``config`` (see :func:`build_model`)."""
-    return build_model(config, full_order=full_order)[2]
+    return build_model(config, full_order=full_order, modal_start=modal_start)[2]

@@ -75,6 +75,7 @@ from jbeam.design.objective import (
     encode,
 )
 from jbeam.design.problem import DesignProblem
+from jbeam.model.modal import reference_start
 from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
@@ -111,7 +112,7 @@ def _full_order_default(base: Config, full_order: bool | None) -> bool:
 
 def design_terms(params: DesignParams, base: Config, weights: LossWeights,
                  space: DesignSpace | None = None, *, gain: str = "surrogate", K=None,
-                 full_order: bool = False) -> dict:
+                 full_order: bool = False, modal_start=None) -> dict:
     """The loss terms of one design with the gain of route ``gain`` (traceable).
 
     Args:
@@ -126,6 +127,9 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
         K: (n_max m, p) gain [V/V] for ``gain="lmi"``.
         full_order: also close the loop around the full-order FE model (every mode, the
             configured amplifier) and return its smooth spectral-radius bound ``rho_full``.
+        modal_start: optional warm start of the eigensolver
+            (:func:`jbeam.model.modal.reference_start` of ``base``, which
+            :func:`batch_evaluator` passes).
 
     Returns:
         :func:`jbeam.design.objective.closed_loop_loss`'s terms, ``tau``, ``N``, ``cost``
@@ -143,16 +147,17 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
     config = dataclasses.replace(base, patches=patches,
                                  control=dataclasses.replace(base.control, tau=tau))
     if gain == "surrogate":
-        aux = design_loss(params, base, weights, space=space)[1]
+        aux = design_loss(params, base, weights, space=space, modal_start=modal_start)[1]
     elif gain == "lmi":
         if K is None:
             raise ValueError("gain='lmi' needs the LMI gain K (lmi_gains)")
-        aux = design_loss(params, base, weights, space=space, K=K)[1]
+        aux = design_loss(params, base, weights, space=space, K=K,
+                          modal_start=modal_start)[1]
     elif gain == "optimal":
         from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
         from jbeam.model.statespace import build_state_space
 
-        ss = build_state_space(config)
+        ss = build_state_space(config, modal_start=modal_start)
         m, p = ss.B.shape[1], ss.C.shape[0]
         centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
         K, _, aux = solve_gain_traced(ss, tau, N, weights,
@@ -282,12 +287,13 @@ def batch_evaluator(base: Config, weights: LossWeights, *, block: int | None = -
         block = VMAP_BLOCK if needs_blocks() else None
     gain = _route(base, gain)
     fo = _full_order_default(base, full_order)
+    start = reference_start(base)                      # computed once, on the host
     if gain == "lmi":
         single = lambda pk: design_terms(pk[0], base, weights, space, gain=gain, K=pk[1],
-                                         full_order=fo)
+                                         full_order=fo, modal_start=start)
     else:
         single = lambda prm: design_terms(prm, base, weights, space, gain=gain,
-                                          full_order=fo)
+                                          full_order=fo, modal_start=start)
     if block is None:
         return jax.jit(jax.vmap(single))
     return jax.jit(lambda batch: jax.lax.map(single, batch, batch_size=block))
