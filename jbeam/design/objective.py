@@ -87,7 +87,8 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "lyapunov_sum", "period_cost", "period_quadrature", "PeriodQuadrature",
            "tip_quadrature", "overlap_penalty",
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
-           "held_voltages", "held_outputs", "apply_gain", "voltage_penalty", "output_rows", "tap_starts", "default_space",
+           "held_voltages", "held_outputs", "apply_gain", "voltage_penalty", "output_rows",
+           "tap_starts", "default_space",
            "decode", "LossPrecomputed", "loss_precompute", "LOSS_CAP"]
 
 #: the loss of :func:`closed_loop_loss` where its smooth bound on rho reaches 1 (plus the
