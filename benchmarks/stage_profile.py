@@ -4,7 +4,10 @@
 
 The "+ subspace eigensolve" row replaces the dense eigh row (both are cut after the FE
 stage; its step is against the assembly row); the state-space row onwards uses what
-``modal_model``'s ``method="auto"`` picks (dense at the paper's 8 elements).
+``modal_model``'s ``method="auto"`` picks (at the paper's 8 elements the subspace
+iteration on the dense matrices, from the cold start: the sweep's warm start,
+``modal.reference_start``, is not passed here), and its step is against the dense eigh
+row.
 """
 
 import argparse
