@@ -195,6 +195,41 @@ def test_warm_started_coarse_mesh_iteration_reaches_round_off_in_fewer_steps():
     assert abs(g_warm / g_cold - 1) < 1e-8
 
 
+def test_the_warm_start_reaches_the_sweep_and_sets_the_step_count(monkeypatch):
+    """``modal_model`` with a whole starting block defaults to DENSE_WARM_ITERATIONS
+    steps (equal to them bit for bit; a partial block keeps the cold count);
+    ``build_state_space(modal_start=)`` hands it on (a zero block there gives NaN
+    frequencies); and ``batch_evaluator`` really passes
+    ``reference_start``'s block: a block of zeros put in its place (Cholesky QR of a zero
+    Gram matrix) turns every output NaN, the real one leaves them finite."""
+    import jbeam.search.sweep as sweep
+    from jbeam.design.objective import calibrated_weights, default_space
+    from jbeam.model.modal import DENSE_SUBSPACE_ITERATIONS, DENSE_WARM_ITERATIONS
+    from jbeam.model.modal import reference_start as real_start
+    from jbeam.model.statespace import build_state_space
+
+    cfg = _relaxed(8)
+    start = real_start(cfg)
+    asm = assemble(cfg)
+    same = lambda a, b: np.testing.assert_array_equal(np.asarray(a.T), np.asarray(b.T))
+    same(modal_model(asm, 3, start=start),
+         modal_model(asm, 3, start=start, iterations=DENSE_WARM_ITERATIONS))
+    same(modal_model(asm, 3, start=start[:, :4]),
+         modal_model(asm, 3, start=start[:, :4], iterations=DENSE_SUBSPACE_ITERATIONS))
+    warm = modal_model(asm, 3, start=start)
+    ss = build_state_space(cfg, modal_start=start)
+    np.testing.assert_allclose(np.asarray(ss.omega), np.asarray(warm.omega), rtol=1e-13)
+    assert np.all(np.isnan(np.asarray(build_state_space(cfg, modal_start=0 * start).omega)))
+    base = paper_config()
+    w, space = calibrated_weights(base), default_space(base)
+    P = sweep.random_designs(base, 2, seed=3, space=space)
+    ok = sweep.batch_evaluator(base, w, space=space, gain="surrogate")(P)
+    assert np.all(np.isfinite(np.asarray(ok["loss"])))
+    monkeypatch.setattr(sweep, "reference_start", lambda c: np.zeros_like(real_start(c)))
+    bad = sweep.batch_evaluator(base, w, space=space, gain="surrogate")(P)
+    assert np.all(np.isnan(np.asarray(bad["rho"])))
+
+
 def test_coarse_mesh_iteration_differentiates_as_dense_eigh():
     """The dense-matrix iteration's tangents (a custom JVP) are those of the dense eigh
     it replaces. References: the same pipeline with ``method="dense"``, and central

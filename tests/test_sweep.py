@@ -110,14 +110,18 @@ def test_random_designs_decode_to_the_configured_tau():
 
 def test_sweep_designs_run_at_the_configured_tau(setup):
     """What the compiled sweep evaluates (the loss's own decoded tau) is the configured
-    tau, and vmap equals a Python loop of the jitted single-design loss."""
+    tau, and vmap equals a Python loop of the jitted single-design loss from the same
+    eigensolver warm start (``reference_start``, which the evaluator passes)."""
     base, w, space, f = setup
     P = random_designs(base, 5, seed=3, space=space)
     batched = evaluate_designs(P, base, w, chunk_size=CHUNK, evaluator=f,   # padded
                                gain="surrogate")
     np.testing.assert_allclose(batched["tau"], float(base.control.tau), rtol=1e-12)
     assert np.all(np.isfinite(batched["loss"]))            # else the comparison is vacuous
-    single = jax.jit(lambda p: design_loss(p, base, w, space=space)[1])
+    from jbeam.model.modal import reference_start
+
+    start = reference_start(base)
+    single = jax.jit(lambda p: design_loss(p, base, w, space=space, modal_start=start)[1])
     for i in (0, 4):
         one = single(jax.tree_util.tree_map(lambda a: a[i], P))
         for key in ("loss", "tip", "effort", "rho", "peak_u"):

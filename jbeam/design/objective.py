@@ -689,8 +689,9 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
             None: the least-norm surrogate ``Gamma_N K = G`` of the injection gain G at
             the trained poles (the paper's route).
         modal_start: optional warm start of the eigensolver
-            (:func:`jbeam.model.modal.reference_start` of ``base``: 8 steps instead of
-            10 on the paper's mesh, the same modes to round-off).
+            (:func:`jbeam.model.modal.reference_start` of ``base``: 6 steps,
+            :data:`~jbeam.model.modal.DENSE_WARM_ITERATIONS`, instead of 10 on the
+            paper's mesh, the same modes to round-off).
     """
     space = space or default_space(base)
     N = jnp.asarray(base.control.N if N is None else N)

@@ -277,7 +277,8 @@ def _dense_subspace_eigh_jvp(k, iterations, primals, tangents):
 
 def reference_start(config, k: int | None = None):
     """(n, k) starting block for the dense-matrix iteration of ``config``'s designs: the
-    lowest modes of the same beam with a uniform foam core (no patches), on the host.
+    lowest modes of the same beam with a uniform foam core (no patches), computed
+    eagerly (outside any traced batch) and returned as a NumPy array.
 
     Patches move the modes of a design, not this far: on 1 024 random layouts of the
     paper's beam the kept modes reach round-off in 5-6 steps from it against 7 from the
@@ -346,14 +347,16 @@ def _subspace_size(n_modes: int, n: int) -> int:
 #: Below it the iteration runs on the dense matrices (:func:`subspace_eigh`).
 SUBSPACE_MIN_DOFS = 60
 
-#: steps of the iteration on dense matrices (below :data:`SUBSPACE_MIN_DOFS`): on 1 024
-#: random layouts of the paper's beam (k = 8) the largest residual of the four lowest
-#: pairs is 6e-7 after 6 steps, 1e-9 after 8, 3e-12 after 10 (issue 18); each step is one
-#: 24 x 8 product, so the default path runs to round-off.
+#: steps of the iteration on dense matrices (below :data:`SUBSPACE_MIN_DOFS`) from the
+#: fixed random start: on 1 024 random layouts of the paper's beam (k = 8) the largest
+#: residual of the four lowest Ritz pairs (the first dropped mode among them) is 6e-7
+#: after 6 steps, 1e-9 after 8, 3e-12 after 10 (issue 18); each step is one 24 x 8
+#: product, so the default path runs to round-off.
 DENSE_SUBSPACE_ITERATIONS = 10
 
 #: the same from a warm start (:func:`reference_start`, what the sweep passes). On the
-#: same 1 024 layouts the largest residual of the modes :func:`modal_model` keeps is
+#: same 1 024 layouts the largest residual of the modes :func:`modal_model` keeps (the
+#: three bending modes, which is what it reports; not the four lowest pairs above) is
 #: 8e-12 after 5 warm steps and 2.6e-12 after 6 (cold: 4e-9 after 5, 5e-11 after 6,
 #: 2.4e-12 after 7; the shapes equal the dense eigh's to 9e-13 from there); 6 keeps a
 #: step in hand (issue 18)
@@ -383,7 +386,8 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
             :data:`DENSE_SUBSPACE_ITERATIONS`, or :data:`DENSE_WARM_ITERATIONS` from a
             ``start``).
         start: optional (n, j) warm-start vectors for the subspace solver (e.g.
-            :func:`reference_start`, which the sweep passes).
+            :func:`reference_start`, which the sweep passes; with j = k the dense
+            iteration defaults to :data:`DENSE_WARM_ITERATIONS` steps).
     """
     n = assembly.K.shape[0]
     n_el = n // 3
@@ -408,8 +412,11 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
             assembly.K_bands, assembly.M_bands, k, start=start,
             iterations=SUBSPACE_ITERATIONS if iterations is None else iterations)
     else:
+        # the warm default only for a whole starting block (reference_start's): a
+        # partial one is filled with the cold start's columns
+        warm = start is not None and start.shape[1] == k
         its = iterations if iterations is not None else (
-            DENSE_SUBSPACE_ITERATIONS if start is None else DENSE_WARM_ITERATIONS)
+            DENSE_WARM_ITERATIONS if warm else DENSE_SUBSPACE_ITERATIONS)
         lam, Phi, res = _dense_subspace_eigh(
             assembly.K, assembly.M, None if start is None else jnp.asarray(start), k, its)
     count = k if use_subspace else n

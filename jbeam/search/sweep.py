@@ -287,7 +287,7 @@ def batch_evaluator(base: Config, weights: LossWeights, *, block: int | None = -
         block = VMAP_BLOCK if needs_blocks() else None
     gain = _route(base, gain)
     fo = _full_order_default(base, full_order)
-    start = reference_start(base)                      # computed once, on the host
+    start = reference_start(base)            # computed once, outside the traced batch
     if gain == "lmi":
         single = lambda pk: design_terms(pk[0], base, weights, space, gain=gain, K=pk[1],
                                          full_order=fo, modal_start=start)
