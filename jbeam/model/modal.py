@@ -27,7 +27,8 @@ Solvers (``modal_model(..., method=...)``):
   it the same iteration on the dense K, M (one LAPACK Cholesky of K, then products;
   LAPACK's ``eigh`` of the paper's 24 DOFs costs ~80 us per matrix on the CI CPU),
   differentiated as ``eigh`` is (a custom JVP), while the subspace is at most half the
-  DOFs; ``eigh`` otherwise.
+  DOFs; ``eigh`` otherwise. The sweep starts that iteration from the modes of the same
+  beam with a uniform core (:func:`reference_start`) and takes fewer steps.
 """
 
 from __future__ import annotations
@@ -42,7 +43,13 @@ import numpy as np
 
 from jbeam.errors import NearDegenerateModesError
 from jbeam.linalg import small_cholesky, small_lower_inverse
-from jbeam.model.assembly import Assembly, BlockTridiagonal, dof_kinds, tip_dof
+from jbeam.model.assembly import (
+    Assembly,
+    BlockTridiagonal,
+    dof_kinds,
+    tip_dof,
+    uniform_core_matrices,
+)
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["ModalModel", "generalised_eigh", "modal_model", "axial_fraction",
@@ -203,8 +210,9 @@ def _operators(K, M):
         return (3 * K.n_blocks, K.matmul, M.matmul,
                 lambda X: block_cholesky_solve(factor, M.matmul(X)))
     # K and M are symmetric by construction: no symmetrising copy before LAPACK's
-    # Cholesky, and LAPACK gets their transposes - the column-major layout it needs is
-    # then a bitcast of the row-major K, M the products use, not another copy each
+    # Cholesky, and LAPACK gets their transposes (the same values in the column-major
+    # layout it needs): in a trace the copies feeding it took 2.3-2.5 us per design
+    # instead of 3-4, though XLA still forms each matrix in both layouts
     Kt, Mt = jnp.swapaxes(K, -1, -2), jnp.swapaxes(M, -1, -2)
     D = jsl.cho_solve((jnp.linalg.cholesky(Kt, symmetrize_input=False), True), Mt)
     return K.shape[0], (lambda X: K @ X), (lambda X: M @ X), (lambda X: D @ X)
@@ -287,14 +295,17 @@ def reference_start(config, k: int | None = None):
     ``k`` defaults to the subspace size of ``config.n_modes``. None where
     :func:`modal_model`'s ``auto`` route is not that iteration (a mesh of
     :data:`SUBSPACE_MIN_DOFS` DOFs or more, a subspace over half the DOFs)."""
-    from jbeam.model.assembly import uniform_core_matrices
-
     n = 3 * config.beam.n_elements
     k = _subspace_size(config.n_modes, n) if k is None else k
     if n >= SUBSPACE_MIN_DOFS or 2 * k > n:
         return None
-    K, M = uniform_core_matrices(config.beam, 0.0)
-    return np.asarray(generalised_eigh(K, M)[1][:, :k])
+    return np.asarray(_uniform_core_modes(config.beam)[:, :k])
+
+
+@jax.jit
+def _uniform_core_modes(beam):
+    # compiled: op by op the first call took 2.4 s in a fresh process
+    return generalised_eigh(*uniform_core_matrices(beam, 0.0))[1]
 
 
 def axial_fraction(Phi, M, n_elements: int):
