@@ -297,7 +297,7 @@ def reference_start(config, k: int | None = None):
     :data:`SUBSPACE_MIN_DOFS` DOFs or more, a subspace over half the DOFs)."""
     n = 3 * config.beam.n_elements
     k = _subspace_size(config.n_modes, n) if k is None else k
-    if n >= SUBSPACE_MIN_DOFS or 2 * k > n:
+    if _auto_solver(n, k) != "dense iteration":
         return None
     return np.asarray(_uniform_core_modes(config.beam)[:, :k])
 
@@ -358,6 +358,18 @@ def _subspace_size(n_modes: int, n: int) -> int:
 #: Below it the iteration runs on the dense matrices (:func:`subspace_eigh`).
 SUBSPACE_MIN_DOFS = 60
 
+def _auto_solver(n: int, k: int, bands: bool = True) -> str:
+    """What ``method="auto"`` runs for a subspace of k of n DOFs: ``"banded"`` (from
+    :data:`SUBSPACE_MIN_DOFS` DOFs up, where the assembly has bands), ``"dense
+    iteration"`` or ``"eigh"``. The iteration runs on dense matrices only for a subspace
+    of at most half the DOFs: ``K^-1 M Q`` from the start block is too ill-conditioned
+    for the Cholesky QR when k nears n (k = 20 of 24 gave NaN), and LAPACK's eigh is as
+    cheap there."""
+    if bands and k < n and n >= SUBSPACE_MIN_DOFS:
+        return "banded"
+    return "dense iteration" if 2 * k <= n else "eigh"
+
+
 #: steps of the iteration on dense matrices (below :data:`SUBSPACE_MIN_DOFS`) from the
 #: fixed random start: on 1 024 random layouts of the paper's beam (k = 8) the largest
 #: residual of the four lowest Ritz pairs (the first dropped mode among them) is 6e-7
@@ -407,15 +419,12 @@ def modal_model(assembly: Assembly, n_modes: int | None, *, bending_only: bool =
     k = None if n_modes is None else (subspace or _subspace_size(n_modes, n))
     if k is not None and not n_modes <= k <= n:
         raise ValueError(f"subspace={k}: must lie in [n_modes={n_modes}, n={n}]")
-    banded = (n_modes is not None and assembly.K_bands is not None
-              and (method == "subspace"
-                   or (method == "auto" and k < n and n >= SUBSPACE_MIN_DOFS)))
-    if method == "subspace" and not banded:
+    if method == "subspace" and (n_modes is None or assembly.K_bands is None):
         raise ValueError("method='subspace' needs n_modes and an assembly with K_bands")
-    # on dense matrices only for a subspace of at most half the DOFs: K^-1 M Q from the
-    # start block is too ill-conditioned for the Cholesky QR when k nears n (k = 20 of
-    # 24 gave NaN), and LAPACK's eigh is as cheap there
-    use_subspace = banded or (method == "auto" and n_modes is not None and 2 * k <= n)
+    solver = ("eigh" if n_modes is None or method == "dense" else
+              "banded" if method == "subspace" else
+              _auto_solver(n, k, bands=assembly.K_bands is not None))
+    banded, use_subspace = solver == "banded", solver != "eigh"
     if not use_subspace:
         lam, Phi = generalised_eigh(assembly.K, assembly.M)
     elif banded:
