@@ -297,20 +297,32 @@ def _readme_example() -> str:
 def test_readme_interop_example_runs_as_written(files, ctrl, plant, monkeypatch, tmp_path,
                                                 capsys):
     """The README's example, verbatim, on the files write_controller / write_plant wrote
-    (the layout of `jbeam design --out results/design`): it runs, its loop's spectral
-    radius is the certificate's, and its tip peaks are python-control's own (tau-rate
-    initial_response) and simulate_pof's (the fine grid)."""
+    (the layout of `jbeam design --out results/design`): it runs, it prints the file's
+    sensor chain, its K wired by hand from the file (held_voltages) gives python-control's
+    held voltages, its loop's spectral radius is the certificate's, and its tip peaks are
+    python-control's own (tau-rate initial_response) and simulate_pof's (the fine grid)."""
     out = tmp_path / "results" / "design"
     out.mkdir(parents=True)
     shutil.copy(files[0], out / "controller.json")
     shutil.copy(files[1], out / "plant.npz")
     monkeypatch.chdir(tmp_path)
-    exec(compile(_readme_example(), str(README), "exec"), {"__name__": "readme"})
+    ns = {"__name__": "readme"}
+    exec(compile(_readme_example(), str(README), "exec"), ns)
     lines = capsys.readouterr().out.split("\n")
-    rho_poles, rho_cert = map(float, lines[0].split())
+    chain = ctrl.designed_for["sensor_chain"]         # the paper's: a current amplifier
+    assert lines[0] == f"{chain['label']} | {chain['y']}"
+    assert lines[0].startswith("current amplifier (Gc = 100 V s/C) | y_j = Gc dq_j/dt")
+    # the law wired from the file alone is the loop's: u of period k = K_blocks @ y(k tau)
+    p, Nm = ctrl.p, ctrl.N * ctrl.m
+    out = ns["samples"].outputs
+    for k in (0, 1, 7):
+        np.testing.assert_allclose(ns["held_voltages"](out[:p, k]).reshape(-1),
+                                   out[p:p + Nm, k], rtol=1e-12,
+                                   atol=1e-12 * np.abs(out[p:p + Nm]).max())
+    rho_poles, rho_cert = map(float, lines[1].split())
     assert rho_cert == ctrl.certificate["rho_reduced"]
     assert rho_poles == pytest.approx(rho_cert, rel=1e-9)
-    at_samples, between = map(float, lines[1].split())
+    at_samples, between = map(float, lines[2].split())
     cert = ctrl.certificate
     assert cert["tap_duration_s"] == 0          # the paper's: an ideal impulse, X0 = E r0
     n = int(0.3 / plant.tau)

@@ -160,15 +160,16 @@ def test_voltage_violation_is_never_certified(paper_cd):
 def test_controller_json_gives_the_reported_rho(paper_cd, tmp_path):
     """controller.json + plant.npz, loaded as plain arrays (any other tool's view):
     rho(Phi_tau + Gamma_N K C) equals the certificate's, K blocks are N x m x p."""
-    from jbeam.io.controller import load_controller, write_controller, write_plant
+    from jbeam.io.controller import write_controller, write_plant
 
     write_controller(paper_cd, tmp_path / "controller.json")
     write_plant(paper_cd, tmp_path / "plant.npz")
-    ctl = load_controller(tmp_path / "controller.json")
-    assert ctl["K_blocks_V_per_V"].shape == (10, 2, 2)
+    ctl = json.loads((tmp_path / "controller.json").read_text())
+    K_blocks = np.asarray(ctl["K_blocks_V_per_V"])
+    assert K_blocks.shape == (10, 2, 2)
     assert ctl["layout"]["actuators"] == [2, 4] and ctl["layout"]["sensors"] == [6, 8]
     plant = np.load(tmp_path / "plant.npz")
-    M = plant["Phi_tau"] + plant["Gamma_N"] @ ctl["K_blocks_V_per_V"].reshape(20, 2) @ plant["C"]
+    M = plant["Phi_tau"] + plant["Gamma_N"] @ K_blocks.reshape(20, 2) @ plant["C"]
     assert abs(np.max(np.abs(np.linalg.eigvals(M))) - paper_cd.certificate.rho) < 1e-12
 
 
@@ -409,7 +410,7 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
     and best.toml; jbeam design --config best.toml rebuilds the same K (the other tool's
     view: K loaded from controller.json gives the spectral radius jbeam reports)."""
     from jbeam.cli import main
-    from jbeam.io.controller import load_controller
+    from jbeam.io.interop import load_controller
 
     out = tmp_path / "opt"
     assert main(["optimize", "--out", str(out), "--steps", "4", "--starts", "2",
@@ -429,13 +430,12 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
     status = main(["design", "--config", str(out / "best.toml"), "--out", str(tmp_path / "d")])
     assert status == 0
     ctl = load_controller(tmp_path / "d" / "controller.json")
-    np.testing.assert_allclose(ctl["K_blocks_V_per_V"], np.asarray(best["K_blocks_V_per_V"]),
-                               rtol=1e-6, atol=1e-9 * np.abs(ctl["K_blocks_V_per_V"]).max())
+    np.testing.assert_allclose(ctl.K_blocks, np.asarray(best["K_blocks_V_per_V"]),
+                               rtol=1e-6, atol=1e-9 * np.abs(ctl.K_blocks).max())
     plant = np.load(tmp_path / "d" / "plant.npz")
-    K = ctl["K_blocks_V_per_V"].reshape(-1, ctl["p_sensors"])
-    M = plant["Phi_tau"] + plant["Gamma_N"] @ K @ plant["C"]
+    M = plant["Phi_tau"] + plant["Gamma_N"] @ ctl.K @ plant["C"]
     rho = np.max(np.abs(np.linalg.eigvals(M)))
-    assert abs(rho - ctl["certificate"]["rho_reduced"]) < 1e-9
+    assert abs(rho - ctl.certificate["rho_reduced"]) < 1e-9
 
 
 def test_voltage_limited_lqr_floor_fits_the_limit_and_sits_above_the_lqr_bound():

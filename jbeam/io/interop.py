@@ -34,9 +34,16 @@ apply directly. :func:`intersample_response` simulates the fine-grid model with
 python-control and unlifts it: a ``TimeResponseData`` on ``t = j tau / (N s)``, the grid of
 :func:`jbeam.control.simulate.simulate_pof`.
 
-Files: :func:`load_controller` reads ``controller.json`` (the certified gain exactly as
-written, :class:`PofController`), :func:`load_plant` reads ``plant.npz`` (the design model
-and its sampled matrices, :class:`PofPlant`); see :mod:`jbeam.io.controller`.
+Files: :func:`load_controller` (the one loader of ``controller.json``) reads the certified
+gain exactly as written (:class:`PofController`), :func:`load_plant` reads ``plant.npz``
+(the design model and its sampled matrices, :class:`PofPlant`); see
+:mod:`jbeam.io.controller`. Both carry ``designed_for``
+(:func:`jbeam.io.controller.design_description`: the sensor chain, i.e. what ``y`` is, the
+disturbance, the design model, the voltage limit). A controller and a plant built for
+different sensor chains are never paired: :func:`check_pair` (called by
+``load_plant(..., controller=)``, :func:`lifted_closed_loop` and
+:func:`intersample_response`) raises. Files written before ``designed_for`` existed
+(controller.json version 1) load with ``designed_for = None``, and the check is skipped.
 """
 
 from __future__ import annotations
@@ -47,9 +54,11 @@ from pathlib import Path
 
 import numpy as np
 
+from jbeam.io.controller import sensor_chain_label
 from jbeam.model.statespace import StateSpace
 
-__all__ = ["PofController", "PofPlant", "load_controller", "load_plant", "plant_statespace",
+__all__ = ["PofController", "PofPlant", "load_controller", "load_plant", "check_pair",
+           "plant_statespace",
            "lifted_plant", "lifted_closed_loop", "closed_loop_statespace",
            "design_closed_loop", "intersample_response"]
 
@@ -84,6 +93,10 @@ class PofController:
             ``peak_voltage_V``, ``impulse_Ns``, ...).
         gain_kind: ``"lmi"`` or ``"refined"`` - which gain the file holds.
         data: the whole file as read.
+        designed_for: :func:`jbeam.io.controller.design_description` of the design (the
+            sensor chain behind which K [V/V] acts: ``designed_for["sensor_chain"]["y"]``
+            says what y is); None for a file written before it existed.
+        source: the file it was read from ("" if built in memory).
     """
 
     K_blocks: np.ndarray
@@ -96,6 +109,8 @@ class PofController:
     certificate: dict
     gain_kind: str
     data: dict
+    designed_for: dict | None = None
+    source: str = ""
 
     @property
     def m(self) -> int:
@@ -122,22 +137,9 @@ class PofController:
                           outputs=[f"u[{i}]" for i in range(Nm)], name="jbeam_pof_gain")
 
 
-def load_controller(path: str | Path) -> PofController:
-    """Read ``controller.json`` (written by :func:`jbeam.io.controller.write_controller`),
-    or the certified answer (``"best"``, the same format) of ``jbeam optimize``'s
-    ``optimize.json``.
-
-    Args:
-        path: the file.
-
-    Returns:
-        :class:`PofController`; ``K_blocks`` holds the file's numbers bit for bit (JSON
-        floats are written with Python's round-trip ``repr``).
-
-    Raises:
-        ValueError: not a jbeam controller file, or its gain has the wrong shape.
-    """
-    path = Path(path)
+def _read_controller(path: Path) -> dict:
+    """The raw controller dict of ``controller.json``, or of ``optimize.json``'s ``"best"``
+    (the same format); ValueError if it is neither."""
     data = json.loads(path.read_text())
     if isinstance(data, dict) and "format" not in data and "best" in data:  # optimize.json
         if data["best"] is None:
@@ -147,6 +149,29 @@ def load_controller(path: str | Path) -> PofController:
     if not isinstance(data, dict) or data.get("format") != "jbeam-pof-controller":
         raise ValueError(f"{path}: not a jbeam controller file (no "
                          f"'format': 'jbeam-pof-controller')")
+    return data
+
+
+def load_controller(path: str | Path) -> PofController:
+    """Read ``controller.json`` (written by :func:`jbeam.io.controller.write_controller`),
+    or the certified answer (``"best"``, the same format) of ``jbeam optimize``'s
+    ``optimize.json``. jbeam's one controller loader.
+
+    Args:
+        path: the file.
+
+    Returns:
+        :class:`PofController`; ``K_blocks`` holds the file's numbers bit for bit (JSON
+        floats are written with Python's round-trip ``repr``); ``designed_for`` the
+        file's design description - None for a file written before it existed
+        (controller.json version 1): such a file loads, and :func:`check_pair` then
+        cannot check its sensor chain and skips the check.
+
+    Raises:
+        ValueError: not a jbeam controller file, or its gain has the wrong shape.
+    """
+    path = Path(path)
+    data = _read_controller(path)
     missing = [k for k in ("N", "tau_s", "K_blocks_V_per_V") if k not in data]
     if missing:
         raise ValueError(f"{path}: controller file without {', '.join(missing)}")
@@ -157,11 +182,14 @@ def load_controller(path: str | Path) -> PofController:
                          f"(N, m, p) with N = {N}")
     tau = float(data["tau_s"])
     poles = np.array([complex(re, im) for re, im in data.get("poles", [])])
+    described = data.get("designed_for")
     return PofController(K_blocks=K_blocks, tau=tau, Delta=float(data.get("Delta_s", tau / N)),
                          N=N, G=np.asarray(data.get("G", []), dtype=float), poles=poles,
                          layout=dict(data.get("layout", {})),
                          certificate=dict(data.get("certificate", {})),
-                         gain_kind=str(data.get("gain", "")), data=data)
+                         gain_kind=str(data.get("gain", "")), data=data,
+                         designed_for=dict(described) if described else None,
+                         source=str(path))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -174,6 +202,10 @@ class PofPlant:
         tau: output-sampling interval [s]; N: sub-intervals.
         Phi_tau: (n, n) transition over tau; Gamma_N: (n, N m) lifted input matrix - the
             matrices the design was certified with.
+        designed_for: :func:`jbeam.io.controller.design_description` of the design the
+            file was written for (its sensor chain is the one ``C`` models); None for a
+            file written before it existed or a plant built in memory.
+        source: the file it was read from ("" if built in memory).
     """
 
     ss: StateSpace
@@ -181,6 +213,8 @@ class PofPlant:
     N: int
     Phi_tau: np.ndarray
     Gamma_N: np.ndarray
+    designed_for: dict | None = None
+    source: str = ""
 
     @property
     def E(self) -> np.ndarray:
@@ -226,18 +260,23 @@ class PofPlant:
                    Gamma_N=Gamma_N)
 
 
-def load_plant(path: str | Path) -> PofPlant:
+def load_plant(path: str | Path, *, controller: PofController | None = None) -> PofPlant:
     """Read ``plant.npz`` (written by :func:`jbeam.io.controller.write_plant`).
 
     Args:
         path: the file.
+        controller: optional :class:`PofController` to be paired with this plant:
+            :func:`check_pair` is applied (skipped where either file predates
+            ``designed_for``).
 
     Returns:
         :class:`PofPlant` (its ``continuous`` is the python-control plant; the lifted
-        models are :func:`lifted_plant` and :func:`lifted_closed_loop`).
+        models are :func:`lifted_plant` and :func:`lifted_closed_loop`); ``designed_for``
+        None for a file written before it existed.
 
     Raises:
-        ValueError: a key is missing or the shapes do not fit together.
+        ValueError: a key is missing, the shapes do not fit together, or ``controller``
+            was designed for another sensor chain.
     """
     path = Path(path)
     with np.load(path, allow_pickle=False) as f:
@@ -245,6 +284,7 @@ def load_plant(path: str | Path) -> PofPlant:
         if missing:
             raise ValueError(f"{path}: not a jbeam plant file (missing {', '.join(missing)})")
         a = {k: np.asarray(f[k]) for k in f.files}
+    described = json.loads(str(a.pop("designed_for"))) if "designed_for" in a else None
     tau, N = float(a["tau"]), int(a["N"])
     ss = StateSpace(A=a["A"].astype(float), B=a["B"].astype(float), C=a["C"].astype(float),
                     D=a["D"].astype(float), E=a["E"].astype(float),
@@ -258,7 +298,48 @@ def load_plant(path: str | Path) -> PofPlant:
     if Phi_tau.shape != (n, n) or Gamma_N.shape != (n, N * m):
         raise ValueError(f"{path}: Phi_tau {Phi_tau.shape} / Gamma_N {Gamma_N.shape} do not "
                          f"fit n = {n}, N m = {N * m}")
-    return PofPlant(ss=ss, tau=tau, N=N, Phi_tau=Phi_tau, Gamma_N=Gamma_N)
+    plant = PofPlant(ss=ss, tau=tau, N=N, Phi_tau=Phi_tau, Gamma_N=Gamma_N,
+                     designed_for=described, source=str(path))
+    if controller is not None:
+        check_pair(controller, plant)
+    return plant
+
+
+def _chain_words(chain) -> str | None:
+    try:
+        return sensor_chain_label(chain)
+    except (KeyError, TypeError):
+        return None
+
+
+def check_pair(controller: PofController, plant: PofPlant) -> None:
+    """Refuse to pair a controller and a plant built for different sensor chains.
+
+    The gain K [V/V] multiplies the sensor voltage y of the chain it was designed behind
+    (``designed_for["sensor_chain"]``: amplifier kind and gain); the plant's ``C`` models
+    one chain. Two chains differ when their amplifier kind differs or their gain differs
+    by more than 1e-12 relative. Skipped (no error) when either side has no
+    ``designed_for`` (a file written before it existed, or a plant built in memory).
+
+    Raises:
+        ValueError: one line naming both chains, e.g. "controller.json was designed for a
+            charge amplifier (Gq = 1e9 V/C) but plant.npz models a current amplifier
+            (Gc = 100 V s/C)".
+    """
+    a = (controller.designed_for or {}).get("sensor_chain")
+    b = (plant.designed_for or {}).get("sensor_chain")
+    if not a or not b:
+        return
+    ga, gb = (c.get("gain") or {} for c in (a, b))
+    same = (a.get("amplifier") == b.get("amplifier") and ga.get("units") == gb.get("units")
+            and np.isclose(float(ga.get("value", np.nan)), float(gb.get("value", np.nan)),
+                           rtol=1e-12, atol=0))
+    if not same:
+        c_name = Path(controller.source).name or "the controller"
+        p_name = Path(plant.source).name or "the plant"
+        raise ValueError(f"{c_name} was designed for a {_chain_words(a) or a} but {p_name} "
+                         f"models a {_chain_words(b) or b}: K [V/V] acts on the y of its "
+                         "own sensor chain; pair files from the same design")
 
 
 # --------------------------------------------------------------------------- sampling
@@ -454,8 +535,14 @@ def lifted_closed_loop(plant: PofPlant, gain, *, substeps: int | None = None):
         plant: :class:`PofPlant`; gain: :class:`PofController` (tau and N must match the
             plant), ``CertifiedDesign`` or (N m, p) array [V/V]; substeps: as
             :func:`closed_loop_statespace`.
+
+    Raises:
+        ValueError: a PofController designed for another sensor chain than the plant's
+            (:func:`check_pair`), or for another tau / N.
     """
     m, p = plant.ss.B.shape[1], plant.ss.C.shape[0]
+    if isinstance(gain, PofController):
+        check_pair(gain, plant)
     K = _gain(gain, plant.N, m, p, plant.tau)
     return _lifted(plant.ss, K, plant.tau, plant.N, substeps, plant.Phi_tau, plant.Gamma_N,
                    closed=True, name="jbeam_pof_loop")
@@ -534,6 +621,8 @@ def intersample_response(plant: PofPlant, gain=None, *, n_periods: int, r0=None,
     n, m = ss.B.shape
     p = ss.C.shape[0]
     s = int(substeps)
+    if isinstance(gain, PofController):
+        check_pair(gain, plant)
     K = np.zeros((N * m, p)) if gain is None else _gain(gain, N, m, p, tau)
     sys = lifted_closed_loop(plant, K, substeps=s)
     if X0 is None:

@@ -4,6 +4,12 @@ Writes ``optimize.json`` (the certified controller in the ``controller.json`` fo
 every certified candidate, the histories, the LQR bound and the exhaustive check),
 ``best.toml`` (``jbeam design --config best.toml`` rebuilds the same design) and three
 figures (history, layouts, the final design's response).
+
+What the answer was designed for is in both: ``optimize.json["best"]["designed_for"]`` is
+:func:`jbeam.io.controller.design_description` of the certified design (sensor chain,
+disturbance, design model, voltage limit; from :func:`~jbeam.io.controller.controller_dict`),
+and ``best.toml`` writes every key of its configuration, ``[electronics]`` and
+``[disturbance]`` included (uncommented), so it rebuilds that chain and that tap.
 """
 
 from __future__ import annotations
