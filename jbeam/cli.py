@@ -328,66 +328,125 @@ def _rendezvous(host: str, port: int, n: int, pid: int, timeout: float, say) -> 
     Raises:
         ConfigError: one line when the others (or the coordinator) do not come in time.
     """
+    import time
+
+    deadline, t0 = time.monotonic() + timeout, time.monotonic()
+    if pid == 0:
+        _wait_for_peers(host, port, n, timeout, deadline, t0, say)
+    else:
+        _join_coordinator(host, port, n, pid, timeout, deadline, say)
+
+
+def _listen(host: str, port: int, n: int):
+    """Process 0's listening socket on ``port`` (IPv6 where ``host`` is), polled every
+    0.5 s.
+
+    Raises:
+        ConfigError: the port cannot be bound.
+    """
+    import socket
+
+    from jbeam.errors import ConfigError
+
+    srv = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+    srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        srv.bind(("", port))
+    except OSError as exc:
+        srv.close()
+        raise ConfigError(f"--distributed: process 0 cannot listen on port {port} "
+                          f"({exc.strerror or exc}); choose another port") from None
+    srv.listen(n)
+    srv.settimeout(0.5)
+    return srv
+
+
+def _peer_id(conn, n: int) -> int | None:
+    """The process id a new connection ``conn`` announces (``jbeam N ID``), or None
+    (``conn`` closed) when it is not one of ours.
+
+    Raises:
+        ConfigError: a peer started with another NUM_PROCESSES.
+    """
+    from jbeam.errors import ConfigError
+
+    conn.settimeout(5.0)
+    try:
+        words = conn.recv(64).decode("ascii", "replace").split()
+    except OSError:
+        conn.close()
+        return None
+    if len(words) != 3 or words[0] != "jbeam" or not words[2].isdigit():
+        conn.close()                  # not one of ours
+        return None
+    if int(words[1]) != n:
+        conn.close()
+        raise ConfigError(f"--distributed: process {words[2]} was started "
+                          f"with NUM_PROCESSES={words[1]}, this one with {n}")
+    return int(words[2])
+
+
+def _wait_for_peers(host: str, port: int, n: int, timeout: float, deadline: float,
+                    t0: float, say) -> None:
+    """Process 0's side of :func:`_rendezvous`: accept the ``n - 1`` others (a note
+    every 15 s), send each its go, and close every socket again.
+
+    Raises:
+        ConfigError: the port cannot be bound, a peer disagrees on NUM_PROCESSES, or
+            not all came by ``deadline`` (``time.monotonic``).
+    """
     import socket
     import time
 
     from jbeam.errors import ConfigError
 
-    deadline, t0 = time.monotonic() + timeout, time.monotonic()
-    if pid == 0:
-        srv = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
-        srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            srv.bind(("", port))
-        except OSError as exc:
-            srv.close()
-            raise ConfigError(f"--distributed: process 0 cannot listen on port {port} "
-                              f"({exc.strerror or exc}); choose another port") from None
-        srv.listen(n)
-        srv.settimeout(0.5)
-        peers: dict[int, socket.socket] = {}
-        say(f"process 0 of {n}: waiting for {n - 1} other process(es) to connect to "
-            f"{host}:{port} (timeout {timeout:g} s, --distributed-timeout)")
-        next_note = time.monotonic() + 15.0
-        try:
-            while len(peers) < n - 1:
-                now = time.monotonic()
-                if now > deadline:
-                    missing = [i for i in range(1, n) if i not in peers]
-                    raise ConfigError(
-                        f"--distributed: timed out after {timeout:g} s waiting for "
-                        f"process(es) {', '.join(map(str, missing))} of {n}: start them "
-                        f"with --distributed {host}:{port},{n},ID, or raise "
-                        "--distributed-timeout")
-                if now > next_note:
-                    say(f"still waiting for {n - 1 - len(peers)} process(es) "
-                        f"({now - t0:.0f} s of {timeout:g} s)")
-                    next_note = now + 15.0
-                try:
-                    conn, _ = srv.accept()
-                except (TimeoutError, BlockingIOError):
-                    continue
-                conn.settimeout(5.0)
-                try:
-                    words = conn.recv(64).decode("ascii", "replace").split()
-                except OSError:
-                    conn.close()
-                    continue
-                if len(words) != 3 or words[0] != "jbeam" or not words[2].isdigit():
-                    conn.close()                  # not one of ours
-                    continue
-                if int(words[1]) != n:
-                    conn.close()
-                    raise ConfigError(f"--distributed: process {words[2]} was started "
-                                      f"with NUM_PROCESSES={words[1]}, this one with {n}")
-                peers.setdefault(int(words[2]), conn)
-            for conn in peers.values():
-                conn.sendall(b"go\n")
-        finally:
-            for conn in peers.values():
-                conn.close()
-            srv.close()
-        return
+    srv = _listen(host, port, n)
+    peers: dict[int, socket.socket] = {}
+    say(f"process 0 of {n}: waiting for {n - 1} other process(es) to connect to "
+        f"{host}:{port} (timeout {timeout:g} s, --distributed-timeout)")
+    next_note = time.monotonic() + 15.0
+    try:
+        while len(peers) < n - 1:
+            now = time.monotonic()
+            if now > deadline:
+                missing = [i for i in range(1, n) if i not in peers]
+                raise ConfigError(
+                    f"--distributed: timed out after {timeout:g} s waiting for "
+                    f"process(es) {', '.join(map(str, missing))} of {n}: start them "
+                    f"with --distributed {host}:{port},{n},ID, or raise "
+                    "--distributed-timeout")
+            if now > next_note:
+                say(f"still waiting for {n - 1 - len(peers)} process(es) "
+                    f"({now - t0:.0f} s of {timeout:g} s)")
+                next_note = now + 15.0
+            try:
+                conn, _ = srv.accept()
+            except (TimeoutError, BlockingIOError):
+                continue
+            peer = _peer_id(conn, n)
+            if peer is not None:
+                peers.setdefault(peer, conn)
+        for conn in peers.values():
+            conn.sendall(b"go\n")
+    finally:
+        for conn in peers.values():
+            conn.close()
+        srv.close()
+
+
+def _join_coordinator(host: str, port: int, n: int, pid: int, timeout: float,
+                      deadline: float, say) -> None:
+    """Process ``pid``'s side of :func:`_rendezvous`: connect to process 0 (retrying
+    every 0.5 s), say who it is, and return on its go.
+
+    Raises:
+        ConfigError: process 0 did not answer by ``deadline`` (``time.monotonic``).
+    """
+    import socket
+    import time
+
+    from jbeam.errors import ConfigError
+
     say(f"process {pid} of {n}: connecting to process 0 at {host}:{port} (timeout "
         f"{timeout:g} s, --distributed-timeout)")
     while True:
@@ -507,6 +566,8 @@ def _cmd_optimize(args) -> int:
 
 
 def _build_parser() -> argparse.ArgumentParser:
+    """The ``jbeam`` parser: the global flags and one sub-parser per command, each with
+    ``--debug`` and ``--no-cache`` too."""
     parser = _Parser(
         prog="jbeam", description="Periodic-output-feedback vibration control of smart "
         "Timoshenko sandwich beams, differentiable in JAX.")
@@ -523,7 +584,22 @@ def _build_parser() -> argparse.ArgumentParser:
                         help="do not use the persistent JAX compilation cache "
                              "(~/.cache/jbeam/jax; also JBEAM_NO_CACHE=1)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_modes_parser(sub)
+    _add_design_parser(sub)
+    _add_reproduce_parser(sub)
+    _add_optimize_parser(sub)
+    _add_sweep_parser(sub)
+    _add_config_parser(sub)
+    for p in sub.choices.values():
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the traceback of any error (for bug reports)")
+        p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
+                       help="do not use the persistent JAX compilation cache")
+    return parser
 
+
+def _add_modes_parser(sub) -> None:
+    """``jbeam modes``: its arguments."""
     p = sub.add_parser("modes", help="natural frequencies of the clamped beam")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--n-modes", type=_positive_int, metavar="K",
@@ -531,6 +607,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_cmd_modes)
 
+
+def _add_design_parser(sub) -> None:
+    """``jbeam design``: its arguments."""
     p = sub.add_parser("design", help="state space, POF design and closed-loop metrics")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--out", metavar="DIR", help="also write DIR/design.json")
@@ -539,6 +618,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="also simulate K with the drive clipped at [actuators].voltage_limit")
     p.set_defaults(func=_cmd_design)
 
+
+def _add_reproduce_parser(sub) -> None:
+    """``jbeam reproduce``: its arguments."""
     p = sub.add_parser("reproduce", help="reproduce the paper: report.md, results.json, "
                        "figures")
     p.add_argument("--out", metavar="DIR", default="results/paper",
@@ -547,6 +629,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="cap on the simulated tau periods (quick runs)")
     p.set_defaults(func=_cmd_reproduce)
 
+
+def _add_optimize_parser(sub) -> None:
+    """``jbeam optimize``: its arguments."""
     p = sub.add_parser("optimize", help="gradient design of placement and poles")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--out", metavar="DIR", default="results/optimize",
@@ -578,6 +663,9 @@ def _build_parser() -> argparse.ArgumentParser:
                    help="largest N searched, from nu (default: [control].N)")
     p.set_defaults(func=_cmd_optimize)
 
+
+def _add_sweep_parser(sub) -> None:
+    """``jbeam sweep``: its arguments."""
     p = sub.add_parser("sweep", help="random designs through the batched pipeline")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--n-designs", type=_int_in(1, _MAX_DESIGNS), default=1024, metavar="K",
@@ -603,6 +691,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         f"{DISTRIBUTED_TIMEOUT:g})")
     p.set_defaults(func=_cmd_sweep)
 
+
+def _add_config_parser(sub) -> None:
+    """``jbeam config``: its arguments."""
     p = sub.add_parser("config", help="the effective configuration with units, or the keys")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--show", action="store_true",
@@ -610,12 +701,6 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keys", action="store_true",
                    help="print every key (type, unit, range, default) as a Markdown table")
     p.set_defaults(func=_cmd_config)
-    for p in sub.choices.values():
-        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                       help="show the traceback of any error (for bug reports)")
-        p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
-                       help="do not use the persistent JAX compilation cache")
-    return parser
 
 
 def _check_out(path: str) -> Path:

@@ -111,6 +111,97 @@ def _solve(problem, solver):
     return problem.status
 
 
+def _checked_arguments(Phi_tau, Gamma_N, G, C, mode, residual, residual_bound, gain_bound):
+    """Validate :func:`pof_gain_lmi`'s arguments; returns the four matrices as float
+    NumPy arrays and ``residual_bound`` with its default filled in (``min_norm``).
+
+    Raises:
+        ValueError: a bad mode, residual measure or bound, naming it.
+        NonFiniteError: a matrix with NaN or inf entries.
+    """
+    if mode not in ("min_norm", "min_residual"):
+        raise ValueError(f"mode={mode!r}: must be 'min_norm' or 'min_residual'")
+    if residual not in ("closed_loop", "paper"):
+        raise ValueError(f"residual={residual!r}: must be 'closed_loop' or 'paper'")
+    Phi_tau, Gamma_N, G, C = (np.asarray(a, dtype=float) for a in (Phi_tau, Gamma_N, G, C))
+    for name, a in (("Phi_tau", Phi_tau), ("Gamma_N", Gamma_N), ("G", G), ("C", C)):
+        check_finite(name, a)
+    rho_G = spectral_radius(Phi_tau + G @ C)
+    if residual_bound is None and mode == "min_norm":
+        residual_bound = default_residual_bound(rho_G) if residual == "closed_loop" else 1e-4
+    if mode == "min_residual" and (gain_bound is None or not gain_bound > 0):
+        raise ValueError(f"gain_bound={gain_bound!r}: mode='min_residual' needs a ||K|| "
+                         "limit > 0 [V/V]")
+    if residual_bound is not None and not residual_bound > 0:
+        raise ValueError(f"residual_bound={residual_bound!r}: must be > 0")
+    return Phi_tau, Gamma_N, G, C, residual_bound
+
+
+def _lmi_problem(Gt, Gg, W, kappa, mode, residual_bound, gain_bound):
+    """The scaled LMIs (117)-(119) as a cvxpy problem in ``dK = K~ - K0``.
+
+    Centred on the exact least-norm solution ``K0`` (``Gamma~ K0 = G~``): the residual is
+    then ``Gamma~ dK W``, free of the cancellation ``Gamma~ K~ - G~`` that defeats the
+    solvers. Returns ``(problem, dK, K0, rho1, rho2)``; of rho1 = ||K~||^2 and rho2 =
+    ||R||^2 one is the variable minimised, the other the constant bound (``mode``).
+    """
+    import cvxpy as cp
+
+    n, Nm = Gt.shape
+    p = Gg.shape[1]
+    K0 = np.linalg.pinv(Gt) @ Gg
+    dK = cp.Variable((Nm, p))
+    Kt = K0 + dK
+    R = Gt @ dK @ W + (Gt @ K0 - Gg) @ W
+    q = R.shape[1]
+    if mode == "min_norm":       # minimise rho1 for the fixed rho2
+        rho1, rho2 = cp.Variable(nonneg=True), cp.Constant(residual_bound**2)
+        objective = cp.Minimize(rho1)
+    else:                        # minimise rho2 for the fixed rho1 (voltage-limited)
+        rho1, rho2 = cp.Constant((gain_bound / kappa) ** 2), cp.Variable(nonneg=True)
+        objective = cp.Minimize(rho2)
+    lmi1 = cp.bmat([[rho1 * np.eye(p), Kt.T], [Kt, np.eye(Nm)]])
+    if mode == "min_norm":
+        # congruence by diag(I/sqrt(rho2), I): [[I, R/e], [R^T/e, I]] >= 0, e = sqrt(rho2),
+        # keeps a tight residual bound (rho2 ~ 1e-10) from wrecking the conditioning
+        Re = R / residual_bound
+        lmi2 = cp.bmat([[np.eye(n), Re], [Re.T, np.eye(q)]])
+    else:
+        lmi2 = cp.bmat([[rho2 * np.eye(n), R], [R.T, np.eye(q)]])
+    cons = [0.5 * (lmi1 + lmi1.T) >> 0, 0.5 * (lmi2 + lmi2.T) >> 0]
+    if mode == "min_residual" and residual_bound is not None:
+        cons.append(rho2 <= residual_bound**2)
+    return cp.Problem(objective, cons), dK, K0, rho1, rho2
+
+
+def _verify_in_numpy(K, kappa, Gt, Gg, W, rho1, rho2):
+    """Re-check both LMIs for the unscaled gain ``K`` [V/V] in NumPy.
+
+    Returns:
+        ``(norm_K, residual_norm, residual_bound, failure)``: ||K|| [V/V], ||R|| and
+        sqrt(rho2) (scaled), and None or the reason the solver's answer fails.
+    """
+    norm_K = float(np.linalg.norm(K, 2))
+    Rn = (Gt @ (K / kappa) - Gg) @ W
+    res = float(np.linalg.norm(Rn, 2))
+    bound_K = np.sqrt(max(float(rho1.value), 0.0)) * kappa
+    bound_R = np.sqrt(max(float(rho2.value), 0.0))
+    failure = None
+    if norm_K > bound_K * (1 + 1e-5) + 1e-12 or res > bound_R * (1 + 1e-5) + 1e-12:
+        failure = (f"returned optimal but the LMIs fail in NumPy (||K|| {norm_K:.4g} vs "
+                   f"{bound_K:.4g}, residual {res:.3g} vs {bound_R:.3g})")
+    return norm_K, res, bound_R, failure
+
+
+def _relax_hint(failures, mode: str) -> str:
+    """Which bound to relax, given every solver's failure."""
+    if any("unstable" in f for f in failures):
+        return "lower residual_bound (tighter realisation of G)"
+    if mode == "min_residual":
+        return "raise gain_bound (the ||K|| limit) or relax residual_bound"
+    return "relax residual_bound"
+
+
 def pof_gain_lmi(Phi_tau, Gamma_N, G, C, *, mode: str = "min_norm",
                  residual: str = "closed_loop", residual_bound: float | None = None,
                  gain_bound: float | None = None, solvers=("CLARABEL", "SCS"),
@@ -138,53 +229,11 @@ def pof_gain_lmi(Phi_tau, Gamma_N, G, C, *, mode: str = "min_norm",
         DesignInfeasibleError: infeasible, inaccurate, failed verification, or unstable;
             the message says which bound to relax.
     """
-    import cvxpy as cp
-
-    if mode not in ("min_norm", "min_residual"):
-        raise ValueError(f"mode={mode!r}: must be 'min_norm' or 'min_residual'")
-    if residual not in ("closed_loop", "paper"):
-        raise ValueError(f"residual={residual!r}: must be 'closed_loop' or 'paper'")
-    Phi_tau, Gamma_N, G, C = (np.asarray(a, dtype=float) for a in (Phi_tau, Gamma_N, G, C))
-    for name, a in (("Phi_tau", Phi_tau), ("Gamma_N", Gamma_N), ("G", G), ("C", C)):
-        check_finite(name, a)
-    rho_G = spectral_radius(Phi_tau + G @ C)
-    if residual_bound is None and mode == "min_norm":
-        residual_bound = default_residual_bound(rho_G) if residual == "closed_loop" else 1e-4
-    if mode == "min_residual" and (gain_bound is None or not gain_bound > 0):
-        raise ValueError(f"gain_bound={gain_bound!r}: mode='min_residual' needs a ||K|| "
-                         "limit > 0 [V/V]")
-    if residual_bound is not None and not residual_bound > 0:
-        raise ValueError(f"residual_bound={residual_bound!r}: must be > 0")
-
+    Phi_tau, Gamma_N, G, C, residual_bound = _checked_arguments(
+        Phi_tau, Gamma_N, G, C, mode, residual, residual_bound, gain_bound)
     Gt, Gg, W, kappa = _scaled_problem(Phi_tau, Gamma_N, G, C, residual)
-    n, Nm = Gt.shape
-    p = G.shape[1]
-    # centred on the exact least-norm solution K0 (Gamma~ K0 = G~): the residual is then
-    # Gamma~ dK W, free of the cancellation Gamma~ K~ - G~ that defeats the solvers
-    K0 = np.linalg.pinv(Gt) @ Gg
-    dK = cp.Variable((Nm, p))
-    Kt = K0 + dK
-    R = Gt @ dK @ W + (Gt @ K0 - Gg) @ W
-    q = R.shape[1]
-    if mode == "min_norm":       # minimise rho1 for the fixed rho2
-        rho1, rho2 = cp.Variable(nonneg=True), cp.Constant(residual_bound**2)
-        objective = cp.Minimize(rho1)
-    else:                        # minimise rho2 for the fixed rho1 (voltage-limited)
-        rho1, rho2 = cp.Constant((gain_bound / kappa) ** 2), cp.Variable(nonneg=True)
-        objective = cp.Minimize(rho2)
-    lmi1 = cp.bmat([[rho1 * np.eye(p), Kt.T], [Kt, np.eye(Nm)]])
-    if mode == "min_norm":
-        # congruence by diag(I/sqrt(rho2), I): [[I, R/e], [R^T/e, I]] >= 0, e = sqrt(rho2),
-        # keeps a tight residual bound (rho2 ~ 1e-10) from wrecking the conditioning
-        Re = R / residual_bound
-        lmi2 = cp.bmat([[np.eye(n), Re], [Re.T, np.eye(q)]])
-    else:
-        lmi2 = cp.bmat([[rho2 * np.eye(n), R], [R.T, np.eye(q)]])
-    cons = [0.5 * (lmi1 + lmi1.T) >> 0, 0.5 * (lmi2 + lmi2.T) >> 0]
-    if mode == "min_residual" and residual_bound is not None:
-        cons.append(rho2 <= residual_bound**2)
-    problem = cp.Problem(objective, cons)
-
+    problem, dK, K0, rho1, rho2 = _lmi_problem(Gt, Gg, W, kappa, mode, residual_bound,
+                                               gain_bound)
     failures = []
     for solver in solvers:
         t0 = time.perf_counter()
@@ -196,16 +245,9 @@ def pof_gain_lmi(Phi_tau, Gamma_N, G, C, *, mode: str = "min_norm",
                 break
             continue
         K = kappa * (K0 + np.asarray(dK.value))
-        # re-verify in NumPy, in the original units
-        norm_K = float(np.linalg.norm(K, 2))
-        Rn = (Gt @ (K / kappa) - Gg) @ W
-        res = float(np.linalg.norm(Rn, 2))
-        bound_K = np.sqrt(max(float(rho1.value), 0.0)) * kappa
-        bound_R = np.sqrt(max(float(rho2.value), 0.0))
-        if norm_K > bound_K * (1 + 1e-5) + 1e-12 or res > bound_R * (1 + 1e-5) + 1e-12:
-            failures.append(f"{solver}: returned optimal but the LMIs fail in NumPy "
-                            f"(||K|| {norm_K:.4g} vs {bound_K:.4g}, residual {res:.3g} vs "
-                            f"{bound_R:.3g})")
+        norm_K, res, bound_R, failure = _verify_in_numpy(K, kappa, Gt, Gg, W, rho1, rho2)
+        if failure is not None:
+            failures.append(f"{solver}: {failure}")
             continue
         rho_K = spectral_radius(Phi_tau + Gamma_N @ K @ C)
         if require_stable and not rho_K < 1:
@@ -215,11 +257,8 @@ def pof_gain_lmi(Phi_tau, Gamma_N, G, C, *, mode: str = "min_norm",
         return LmiResult(K=K, status=status, solver=solver, seconds=seconds, norm_K=norm_K,
                          residual_norm=res, residual_bound=bound_R, rho_K=rho_K, mode=mode,
                          residual=residual, kappa=kappa)
-    hint = ("lower residual_bound (tighter realisation of G)" if any("unstable" in f
-            for f in failures) else
-            "raise gain_bound (the ||K|| limit) or relax residual_bound"
-            if mode == "min_residual" else "relax residual_bound")
-    raise DesignInfeasibleError(f"POF LMI failed ({'; '.join(failures)}); {hint}")
+    raise DesignInfeasibleError(f"POF LMI failed ({'; '.join(failures)}); "
+                                f"{_relax_hint(failures, mode)}")
 
 
 def pof_gain_surrogate(Gamma_N, G, mu: float = 1e-12):

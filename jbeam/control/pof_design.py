@@ -201,6 +201,161 @@ def restrict_modes(ss: StateSpace, keep) -> StateSpace:
                       zeta=jnp.asarray(ss.zeta)[idx])
 
 
+def _mode_states(modes, r: int) -> np.ndarray:
+    """The state indices ``(g, gdot)`` of the modes ``modes`` ((r,) bool)."""
+    return np.concatenate([np.flatnonzero(modes), r + np.flatnonzero(modes)])
+
+
+def _checked_targets(ss: StateSpace, tau, N, target_damping, gain, frequency_ratio):
+    """Validate :func:`design_pof`'s arguments; returns the (r,) damping targets and
+    frequency ratios as float arrays (the ratios default to 1).
+
+    Raises:
+        SamplingError: a bad tau or N. ValueError: a bad gain, targets or ratios.
+        NonFiniteError: A, B or C with NaN or inf entries.
+    """
+    if not (isinstance(tau, (int, float)) and tau > 0 and np.isfinite(tau)):
+        raise SamplingError(f"tau={tau!r}: must be a finite number of seconds > 0")
+    if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 1:
+        raise SamplingError(f"N={N!r}: must be an integer >= 1")
+    if gain not in ("robust", "parametric"):
+        raise ValueError(f"gain={gain!r}: must be 'robust' or 'parametric'")
+    for name in ("A", "B", "C"):
+        check_finite(name, getattr(ss, name))
+    zeta_t = np.asarray(target_damping, dtype=float)
+    r = ss.A.shape[0] // 2
+    if zeta_t.shape != (r,) or np.any(zeta_t <= 0) or np.any(zeta_t >= 1):
+        raise ValueError(f"target_damping={zeta_t.tolist()}: needs {r} entries in (0, 1)")
+    ratio = np.ones(r) if frequency_ratio is None else np.asarray(frequency_ratio, float)
+    if ratio.shape != (r,) or not np.all(ratio > 0):
+        raise ValueError(f"frequency_ratio={ratio.tolist()}: needs {r} entries > 0")
+    return zeta_t, ratio
+
+
+def _moved_modes(ss: StateSpace, tau: float, designed, coupled) -> np.ndarray:
+    """(r,) bool: the modes whose poles the design moves - ``designed`` (flags or
+    0-based indices) or, without it, :func:`designed_modes`.
+
+    Raises:
+        ValueError: ``designed`` of the wrong length.
+        SamplingError: a designed mode that is not placeable (``coupled``).
+    """
+    if designed is None:
+        return designed_modes(ss, tau)
+    r = ss.A.shape[0] // 2
+    designed = np.asarray(designed)
+    moved = designed if designed.dtype == bool else np.isin(np.arange(r), designed)
+    if moved.shape != (r,):
+        raise ValueError(f"designed={designed.tolist()}: needs {r} flags or indices")
+    bad = np.flatnonzero(moved & ~coupled)
+    if bad.size:
+        hz = np.asarray(ss.omega) / (2 * np.pi)
+        raise SamplingError(f"designed mode {bad[0] + 1} ({hz[bad[0]]:.4g} Hz) cannot be "
+                            "placed: it must be reached by an actuator, seen by a sensor, "
+                            "underdamped and not vanish within tau")
+    return moved
+
+
+def _open_loop_notes(ss: StateSpace, tau: float, coupled, moved) -> list[str]:
+    """One note per mode that keeps its open-loop pole, saying why: placeable but not
+    moved, uncoupled (stable), or overdamped / gone within tau.
+
+    Raises:
+        SamplingError: an uncoupled mode that is unstable.
+    """
+    reached, seen = coupled_modes(ss)
+    zeta_open, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
+    hz = omega / (2 * np.pi)
+    notes = []
+    for i in np.flatnonzero(coupled & ~moved):
+        decay = np.exp(-zeta_open[i] * omega[i] * tau)
+        notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz, zeta = {zeta_open[i]:.3g}) keeps its "
+                     f"open-loop pole" + (f": a fast stable mode, it decays by a factor "
+                                          f"{decay:.2g} within tau = {tau:g} s"
+                                          if decay < FAST_DECAY else ""))
+    for i in np.flatnonzero(~coupled):
+        if not (reached[i] and seen[i]):
+            why = ("no actuator reaches it" if not reached[i] else "") + \
+                  (" and " if not reached[i] and not seen[i] else "") + \
+                  ("no sensor sees it" if not seen[i] else "")
+            if not zeta_open[i] > 0:
+                raise SamplingError(f"mode {i + 1} ({hz[i]:.4g} Hz) is unstable and "
+                                    f"uncoupled ({why}): no output feedback can stabilise it")
+            notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz) is uncoupled ({why}); it is stable "
+                         f"(zeta = {zeta_open[i]:.3g}), so the design is done on the other "
+                         "modes and it stays open loop")
+        else:
+            decay = np.exp(-zeta_open[i] * omega[i] * tau)
+            kind = "overdamped" if zeta_open[i] >= 1 else f"gone (decays by {decay:.2g})"
+            notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz, zeta = {zeta_open[i]:.3g}) is a fast "
+                         f"stable mode, {kind} within tau = {tau:g} s: it is left out of the "
+                         "placement (zero rows of G) and keeps its open-loop pole")
+    return notes
+
+
+def _checked_sampled_systems(ss: StateSpace, sub: StateSpace, tau: float, N: int,
+                             coupled, reached):
+    """The sampled systems of all modes, of the placed (``coupled``) and of the
+    ``reached`` modes, and nu, after the ``N >= nu`` and observability tests.
+
+    Modal A is block diagonal, so a set of modes' sampled systems is a restriction:
+    "coupled" (placeable) modes get poles; every *reached* mode enters Gamma_N K = G (an
+    overdamped or vanished mode is reached: K must not drive it, so its zero rows of G
+    are realised too).
+
+    Returns:
+        ``(full_sys, sys_c, sys_r, nu)``.
+
+    Raises:
+        SamplingError: N < nu, or ``(Phi_tau, C)`` of the placed modes not observable.
+    """
+    r = ss.A.shape[0] // 2
+    full_sys = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, int(N))
+    sys_c = _restrict_systems(full_sys, _mode_states(coupled, r), tau)
+    sys_r = _restrict_systems(full_sys, _mode_states(reached, r), tau)
+    nu = controllability_index(np.asarray(sys_r.Phi), np.asarray(sys_r.Gamma))
+    if N < nu:
+        raise SamplingError(f"N={N} is below the controllability index nu={nu} of the delta "
+                            f"system: Gamma_N K = G is not solvable for every G; use N >= {nu}")
+    check_observable(np.asarray(sys_c.Phi_tau), np.asarray(sub.C), np.asarray(sub.omega),
+                     tau)
+    return full_sys, sys_c, sys_r, nu
+
+
+def _placed_gain(gain: str, sys_c: SampledSystems, sub: StateSpace, tau: float, zeta_t,
+                 ratio):
+    """The injection poles of the placed modes ``sub`` and their gain G_c (robust or
+    parametric); ``zeta_t`` and ``ratio`` are those modes' targets. Returns
+    ``(poles, G_c)``."""
+    upper = np.asarray(injection_poles(sub.omega, sub.zeta, zeta_t, tau, ratio))
+    poles = full_pole_set(upper)
+    if gain == "robust":
+        return poles, robust_injection_gain(np.asarray(sys_c.Phi_tau), np.asarray(sub.C),
+                                            poles)
+    r_c = sub.omega.shape[0]
+    # a kept open-loop pole: its left eigenvector, f_i = 0 (G leaves it alone)
+    kept_c = (zeta_t <= np.asarray(sub.zeta)) & (ratio == 1)
+    G_c = np.asarray(eigenstructure_gain(
+        sys_c.Phi_tau, sub.C, jnp.asarray(upper), default_free_vectors(sub.C, r_c),
+        keep=kept_c,
+        kept_vectors=open_loop_left_vectors(sub.omega, sub.zeta)))
+    return poles, G_c
+
+
+def _kept_note(kept) -> str:
+    """The note for the moved modes ``kept`` (0-based) whose targets G meets by keeping
+    their open-loop poles - about G only: the POF gain K (the LMI's fit of G, or the gain
+    optimized on the cost) has poles of its own."""
+    one = kept.size == 1
+    return (("mode " if one else "modes ") + ", ".join(str(i + 1) for i in kept)
+            + (" already has" if one else " already have") + " more damping than "
+            + ("its target" if one else "their targets") + ": for the ideal "
+            "injection G " + ("its" if one else "their") + " open-loop poles are "
+            "kept (G leaves " + ("it" if one else "them") + " where "
+            + ("it is" if one else "they are") + "); the gain K has poles of its "
+            "own (rho K, the pole map)")
+
+
 def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
                gain: str = "robust", frequency_ratio=None, designed=None,
                **lmi_options) -> PofDesign:
@@ -222,118 +377,33 @@ def design_pof(ss: StateSpace, tau: float, N: int, target_damping, *,
         SamplingError: N < nu, an unobservable tau, or an uncoupled *unstable* mode.
         PoleError, DesignInfeasibleError: from the G and K steps.
     """
-    if not (isinstance(tau, (int, float)) and tau > 0 and np.isfinite(tau)):
-        raise SamplingError(f"tau={tau!r}: must be a finite number of seconds > 0")
-    if isinstance(N, bool) or not isinstance(N, (int, np.integer)) or N < 1:
-        raise SamplingError(f"N={N!r}: must be an integer >= 1")
-    if gain not in ("robust", "parametric"):
-        raise ValueError(f"gain={gain!r}: must be 'robust' or 'parametric'")
-    for name in ("A", "B", "C"):
-        check_finite(name, getattr(ss, name))
-    zeta_t = np.asarray(target_damping, dtype=float)
+    zeta_t, ratio = _checked_targets(ss, tau, N, target_damping, gain, frequency_ratio)
     r = ss.A.shape[0] // 2
-    if zeta_t.shape != (r,) or np.any(zeta_t <= 0) or np.any(zeta_t >= 1):
-        raise ValueError(f"target_damping={zeta_t.tolist()}: needs {r} entries in (0, 1)")
-
-    notes = []
-    ratio = np.ones(r) if frequency_ratio is None else np.asarray(frequency_ratio, float)
-    if ratio.shape != (r,) or not np.all(ratio > 0):
-        raise ValueError(f"frequency_ratio={ratio.tolist()}: needs {r} entries > 0")
     reached, seen = coupled_modes(ss)
-    zeta_open, omega = np.asarray(ss.zeta), np.asarray(ss.omega)
-    hz = omega / (2 * np.pi)
+    zeta_open = np.asarray(ss.zeta)
     coupled = placeable_modes(ss, tau)
-    if designed is None:
-        moved = designed_modes(ss, tau)
-    else:
-        designed = np.asarray(designed)
-        moved = designed if designed.dtype == bool else np.isin(np.arange(r), designed)
-        if moved.shape != (r,):
-            raise ValueError(f"designed={designed.tolist()}: needs {r} flags or indices")
-        bad = np.flatnonzero(moved & ~coupled)
-        if bad.size:
-            raise SamplingError(f"designed mode {bad[0] + 1} ({hz[bad[0]]:.4g} Hz) cannot be "
-                                "placed: it must be reached by an actuator, seen by a sensor, "
-                                "underdamped and not vanish within tau")
-    for i in np.flatnonzero(coupled & ~moved):
-        decay = np.exp(-zeta_open[i] * omega[i] * tau)
-        notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz, zeta = {zeta_open[i]:.3g}) keeps its "
-                     f"open-loop pole" + (f": a fast stable mode, it decays by a factor "
-                                          f"{decay:.2g} within tau = {tau:g} s"
-                                          if decay < FAST_DECAY else ""))
+    moved = _moved_modes(ss, tau, designed, coupled)
     # a mode that is not moved keeps its open-loop pole: target = open loop, ratio 1
     zeta_t = np.where(moved, zeta_t, 0.0)
     ratio = np.where(moved, ratio, 1.0)
-    for i in np.flatnonzero(~coupled):
-        if not (reached[i] and seen[i]):
-            why = ("no actuator reaches it" if not reached[i] else "") + \
-                  (" and " if not reached[i] and not seen[i] else "") + \
-                  ("no sensor sees it" if not seen[i] else "")
-            if not zeta_open[i] > 0:
-                raise SamplingError(f"mode {i + 1} ({hz[i]:.4g} Hz) is unstable and "
-                                    f"uncoupled ({why}): no output feedback can stabilise it")
-            notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz) is uncoupled ({why}); it is stable "
-                         f"(zeta = {zeta_open[i]:.3g}), so the design is done on the other "
-                         "modes and it stays open loop")
-        else:
-            decay = np.exp(-zeta_open[i] * omega[i] * tau)
-            kind = "overdamped" if zeta_open[i] >= 1 else f"gone (decays by {decay:.2g})"
-            notes.append(f"mode {i + 1} ({hz[i]:.4g} Hz, zeta = {zeta_open[i]:.3g}) is a fast "
-                         f"stable mode, {kind} within tau = {tau:g} s: it is left out of the "
-                         "placement (zero rows of G) and keeps its open-loop pole")
+    notes = _open_loop_notes(ss, tau, coupled, moved)
     if not np.any(coupled):
-        raise SamplingError(_why_nothing_placeable(reached, seen, zeta_open, omega, tau))
+        raise SamplingError(_why_nothing_placeable(reached, seen, zeta_open,
+                                                   np.asarray(ss.omega), tau))
     sub = restrict_modes(ss, coupled)
-    full_sys = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, int(N))
-    # modal A is block diagonal, so a set of modes' sampled systems is a restriction:
-    # "coupled" (placeable) modes get poles; every *reached* mode enters Gamma_N K = G
-    # (an overdamped or vanished mode is reached: K must not drive it, so its zero rows
-    # of G are realised too)
-    restrict = lambda modes: _restrict_systems(full_sys, np.concatenate(
-        [np.flatnonzero(modes), r + np.flatnonzero(modes)]), tau)
-    states = np.concatenate([np.flatnonzero(coupled), r + np.flatnonzero(coupled)])
-    sys_c = restrict(coupled)
-    sys_r = restrict(reached)
-    states_r = np.concatenate([np.flatnonzero(reached), r + np.flatnonzero(reached)])
-    nu = controllability_index(np.asarray(sys_r.Phi), np.asarray(sys_r.Gamma))
-    if N < nu:
-        raise SamplingError(f"N={N} is below the controllability index nu={nu} of the delta "
-                            f"system: Gamma_N K = G is not solvable for every G; use N >= {nu}")
-    check_observable(np.asarray(sys_c.Phi_tau), np.asarray(sub.C), np.asarray(sub.omega),
-                     tau)
-
-    upper = np.asarray(injection_poles(sub.omega, sub.zeta, zeta_t[coupled], tau,
-                                       ratio[coupled]))
-    poles = full_pole_set(upper)
-    if gain == "robust":
-        G_c = robust_injection_gain(np.asarray(sys_c.Phi_tau), np.asarray(sub.C), poles)
-    else:
-        r_c = int(coupled.sum())
-        # a kept open-loop pole: its left eigenvector, f_i = 0 (G leaves it alone)
-        kept_c = (zeta_t[coupled] <= zeta_open[coupled]) & (ratio[coupled] == 1)
-        G_c = np.asarray(eigenstructure_gain(
-            sys_c.Phi_tau, sub.C, jnp.asarray(upper), default_free_vectors(sub.C, r_c),
-            keep=kept_c,
-            kept_vectors=open_loop_left_vectors(sub.omega, sub.zeta)))
+    full_sys, sys_c, sys_r, nu = _checked_sampled_systems(ss, sub, tau, N, coupled, reached)
+    poles, G_c = _placed_gain(gain, sys_c, sub, tau, zeta_t[coupled], ratio[coupled])
     G = np.zeros((2 * r, ss.C.shape[0]))
-    G[states] = G_c
+    G[_mode_states(coupled, r)] = G_c
     Phi_tau, Gamma_N, C = (np.asarray(a) for a in (full_sys.Phi_tau, full_sys.Gamma_N, ss.C))
     rho_G = spectral_radius(Phi_tau + G @ C)
+    states_r = _mode_states(reached, r)
     lmi_r = pof_gain_lmi(np.asarray(sys_r.Phi_tau), np.asarray(sys_r.Gamma_N), G[states_r],
                          np.asarray(ss.C)[:, states_r], **lmi_options)
     rho_K = spectral_radius(Phi_tau + Gamma_N @ lmi_r.K @ C)
     lmi = dataclasses.replace(lmi_r, rho_K=rho_K)
     kept = np.flatnonzero(moved & (zeta_t <= zeta_open) & (ratio == 1))
     if kept.size:
-        one = kept.size == 1
-        # about G only: the POF gain K (the LMI's fit of G, or the gain optimized on the
-        # cost) has poles of its own
-        notes.append(("mode " if one else "modes ") + ", ".join(str(i + 1) for i in kept)
-                     + (" already has" if one else " already have") + " more damping than "
-                     + ("its target" if one else "their targets") + ": for the ideal "
-                     "injection G " + ("its" if one else "their") + " open-loop poles are "
-                     "kept (G leaves " + ("it" if one else "them") + " where "
-                     + ("it is" if one else "they are") + "); the gain K has poles of its "
-                     "own (rho K, the pole map)")
+        notes.append(_kept_note(kept))
     return PofDesign(ss=ss, tau=float(tau), N=int(N), systems=full_sys, coupled=coupled,
                      nu=nu, poles=poles, G=G, rho_G=rho_G, lmi=lmi, notes=tuple(notes))
