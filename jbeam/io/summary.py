@@ -324,137 +324,206 @@ def design_summary(res: dict) -> list[str]:
     r0 = res.get("impulse_Ns", res["r0"])
     limit = res.get("voltage_limit_V", cert.get("voltage_limit_V"))
     horizon = float(res["horizon_s"])
-    tip = res["tip"]
-    lines = []
-    add = lines.append
-    add(f"disturbance      {r0:g} N s tip impulse ([disturbance].impulse); drive limit "
-        f"+-{limit:g} V")
-    n_full = res.get("n_states_full_order")
-    add(f"modes [Hz]       {', '.join(f'{f:.2f}' for f in res['freqs_hz'])}   "
-        f"({len(res['freqs_hz'])}-mode design model"
-        + (f"; full order {n_full} states)" if n_full else ")"))
-    add(f"tau, N           {res['tau'] * 1e3:.4g} ms, {res['N']}   (controllability index "
-        f"nu = {res['nu']}; Delta = {res['tau'] / res['N'] * 1e3:.4g} ms)")
     gain = cert.get("gain") or "lmi"
-    lmi = f"{res['lmi_status']}, {res['lmi_solver']}, {res['lmi_seconds']:.3f} s"
-    start = ""
-    if gain.startswith("optimal"):
-        start = gain[gain.find("from ") + 5:].rstrip(")") if "from " in gain else ""
-        start = GAIN_START_WORDS.get(start, start or "K = 0")
-        add(f"gain K           optimized on the design cost (from {start}), ||K|| = "
-            f"{res['norm_K']:.4g} V/V   (the LMI start: {lmi})")
-    else:
-        add(f"gain K           {'LQ-refined' if gain == 'refined' else 'LMI'}, ||K|| = "
-            f"{res['norm_K']:.4g} V/V   (LMI {lmi})")
+    start = _gain_start(gain)
+    lines = _plant_lines(res, r0, limit)
+    lines.append(_gain_line(res, gain, start))
     if cert.get("loss") is not None:
-        extra = []
-        given = cert.get("terms") or {}
-        if given.get("quadratic") is not None:
-            # the loss is the certificate's quadratic cost (the table below) plus the
-            # barrier and overlap terms: say so, so 0.4024 there and 0.4023 below agree
-            parts = [f"{k} {given[k]:.3g}" for k in ("tip", "effort") if k in given]
-            extra.append(f"= quadratic {given['quadratic']:.4g}"
-                         + (f" ({' + '.join(parts)})" if parts else "")
-                         + "".join(f" + {k} {given[k]:.3g}" for k in ("barrier", "overlap")
-                                   if k in given))
-        else:
-            terms = {k: given[k] for k in _TERMS if k in given and k != "voltage"}
-            if terms:
-                extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
-        extra.append(_open_loop_scale(cert))
-        if cert.get("surrogate_loss") is not None:
-            extra.append(f"surrogate gain at this design {cert['surrogate_loss']:.4g}")
-        if given.get("voltage") is not None:
-            # the certified loss gates the limit instead (certify_gain): the penalty the
-            # gradient path sees is not part of it
-            extra.append(f"the gradient path's voltage penalty {given['voltage']:.3g} is "
-                         "not in it: the limit is a constraint here")
-        add(f"loss             {cert['loss']:.4g}   (" + "; ".join(extra) + ")")
-    cut = res.get("tip_energy_cut")
-    add("tip-energy cut   " + ("n/a (no tip output)" if cut is None else
-                               f"{100 * cut:.1f} % (K against the open loop)"))
-    pk = tip["K"]["peak_m"]
-    add(f"peak tip         {format_length(pk)} with K, {format_length(tip['open']['peak_m'])} "
-        "open loop")
-    rho_full = cert.get("rho_full_order", res.get("rho_full_order"))
-    add(f"rho              K {res['rho_K']:.6f} reduced, "
-        + (f"{rho_full:.6f} full order" if rho_full is not None else "full order n/a")
-        + f";  G {res['rho_G']:.6f} (ideal injection)")
-    loops = _loops(cert, limit)
-    if loops:
-        lines += loops
+        lines.append(_loss_line(cert))
+    lines += _performance_lines(res, cert)
+    lines += _loops(cert, limit) or [_peak_voltage_line(res, cert, limit)]
+    lines += _certificate_extra_lines(cert)
+    lines.append("")
+    lines += _case_table(res, horizon)
+    peak_note = _peak_note(res)
+    if peak_note:
+        lines.append(peak_note)
+    lines.append(_rows_note(cert, r0, horizon))
+    lines.append("")
+    lines += _verdict_lines(res)
+    kept = GAIN_START_WORDS.get(start, start) if gain.startswith("optimal") else None
+    for text in failed_starts(cert.get("gain_starts") or {}, limit):
+        lines.append(f"note: {text}" + (f"; the gain is the one from {kept}" if kept else ""))
+    lines += [f"note: {note}" for note in res.get("notes", [])]
+    return _wrap(lines)
+
+
+def _gain_start(gain: str) -> str:
+    """The start an optimized gain (``certification.gain``, ``"optimal (from zero)"``)
+    came from, in words (:data:`GAIN_START_WORDS`); "" for a gain that was not optimized."""
+    if not gain.startswith("optimal"):
+        return ""
+    start = gain[gain.find("from ") + 5:].rstrip(")") if "from " in gain else ""
+    return GAIN_START_WORDS.get(start, start or "K = 0")
+
+
+def _plant_lines(res: dict, r0: float, limit: float) -> list[str]:
+    """The summary's first lines: the disturbance ``r0`` [N s] and the drive limit
+    ``limit`` [V], the modes of the design model, tau and N."""
+    n_full = res.get("n_states_full_order")
+    return [
+        f"disturbance      {r0:g} N s tip impulse ([disturbance].impulse); drive limit "
+        f"+-{limit:g} V",
+        f"modes [Hz]       {', '.join(f'{f:.2f}' for f in res['freqs_hz'])}   "
+        f"({len(res['freqs_hz'])}-mode design model"
+        + (f"; full order {n_full} states)" if n_full else ")"),
+        f"tau, N           {res['tau'] * 1e3:.4g} ms, {res['N']}   (controllability index "
+        f"nu = {res['nu']}; Delta = {res['tau'] / res['N'] * 1e3:.4g} ms)"]
+
+
+def _gain_line(res: dict, gain: str, start: str) -> str:
+    """The gain K's line: how it was found (optimized from ``start``, LQ-refined or the
+    LMI's), its norm [V/V] and the LMI's status, solver and time."""
+    lmi = f"{res['lmi_status']}, {res['lmi_solver']}, {res['lmi_seconds']:.3f} s"
+    if gain.startswith("optimal"):
+        return (f"gain K           optimized on the design cost (from {start}), ||K|| = "
+                f"{res['norm_K']:.4g} V/V   (the LMI start: {lmi})")
+    return (f"gain K           {'LQ-refined' if gain == 'refined' else 'LMI'}, ||K|| = "
+            f"{res['norm_K']:.4g} V/V   (LMI {lmi})")
+
+
+def _loss_line(cert: dict) -> str:
+    """The certified design loss's line: its terms, its scale, the surrogate gain's loss
+    and the voltage penalty it leaves out."""
+    extra = []
+    given = cert.get("terms") or {}
+    if given.get("quadratic") is not None:
+        # the loss is the certificate's quadratic cost (the table below) plus the
+        # barrier and overlap terms: say so, so 0.4024 there and 0.4023 below agree
+        parts = [f"{k} {given[k]:.3g}" for k in ("tip", "effort") if k in given]
+        extra.append(f"= quadratic {given['quadratic']:.4g}"
+                     + (f" ({' + '.join(parts)})" if parts else "")
+                     + "".join(f" + {k} {given[k]:.3g}" for k in ("barrier", "overlap")
+                               if k in given))
     else:
-        peak_v = cert.get("peak_voltage_V") or res["peak_u_K"]
-        worst = max(peak_v)
-        verdict = (f"> limit {limit:g} V ({worst / limit:.3g} x)" if worst > limit
-                   else f"<= limit {limit:g} V")
-        full_v = cert.get("peak_voltage_full_order_V")
-        add(f"peak voltage     {', '.join(format_voltage(v) for v in peak_v)}  {verdict}"
+        terms = {k: given[k] for k in _TERMS if k in given and k != "voltage"}
+        if terms:
+            extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
+    extra.append(_open_loop_scale(cert))
+    if cert.get("surrogate_loss") is not None:
+        extra.append(f"surrogate gain at this design {cert['surrogate_loss']:.4g}")
+    if given.get("voltage") is not None:
+        # the certified loss gates the limit instead (certify_gain): the penalty the
+        # gradient path sees is not part of it
+        extra.append(f"the gradient path's voltage penalty {given['voltage']:.3g} is "
+                     "not in it: the limit is a constraint here")
+    return f"loss             {cert['loss']:.4g}   (" + "; ".join(extra) + ")"
+
+
+def _performance_lines(res: dict, cert: dict) -> list[str]:
+    """The tip-energy cut, the peak tip deflection with K and open loop, and rho of K
+    (reduced and full order) and of the ideal injection G."""
+    tip = res["tip"]
+    cut = res.get("tip_energy_cut")
+    rho_full = cert.get("rho_full_order", res.get("rho_full_order"))
+    return [
+        "tip-energy cut   " + ("n/a (no tip output)" if cut is None else
+                               f"{100 * cut:.1f} % (K against the open loop)"),
+        f"peak tip         {format_length(tip['K']['peak_m'])} with K, "
+        f"{format_length(tip['open']['peak_m'])} open loop",
+        f"rho              K {res['rho_K']:.6f} reduced, "
+        + (f"{rho_full:.6f} full order" if rho_full is not None else "full order n/a")
+        + f";  G {res['rho_G']:.6f} (ideal injection)"]
+
+
+def _peak_voltage_line(res: dict, cert: dict, limit: float) -> str:
+    """The peak voltage line against ``limit`` [V], for a certificate without its
+    per-model table (:func:`_loops`)."""
+    peak_v = cert.get("peak_voltage_V") or res["peak_u_K"]
+    worst = max(peak_v)
+    verdict = (f"> limit {limit:g} V ({worst / limit:.3g} x)" if worst > limit
+               else f"<= limit {limit:g} V")
+    full_v = cert.get("peak_voltage_full_order_V")
+    return (f"peak voltage     {', '.join(format_voltage(v) for v in peak_v)}  {verdict}"
             + (f"   (full order: {', '.join(format_voltage(v) for v in full_v)})"
                if full_v else ""))
+
+
+def _certificate_extra_lines(cert: dict) -> list[str]:
+    """The gain solver's starts in words, the design family, and any certificate key not
+    printed elsewhere (:data:`_KNOWN`)."""
+    lines = []
     starts = cert.get("gain_starts") or {}
     for i, (name, st) in enumerate(starts.items()):
         # each start of the gain solver in words (a raw dict read "lbfgs_loss 1000" as a
         # loss: it is the loss's cap where its stability bound reaches 1)
-        add(f"{'gain starts' if i == 0 else '':<16} {gain_start_words(name, st)}")
+        lines.append(f"{'gain starts' if i == 0 else '':<16} {gain_start_words(name, st)}")
     if cert.get("family"):
-        add(f"{'family':<16} {_value(cert['family'])}")
+        lines.append(f"{'family':<16} {_value(cert['family'])}")
     other = {k: v for k, v in cert.items() if k not in _KNOWN}
     for k, v in other.items():                  # numbers the certificate gains later
-        add(f"{k:<16} {_value(v)}")
-    add("")
-    add(f"{'case':<20}{'peak tip':>10}{'t >= 2 tau':>12}{'tip settling':>25}"
-        f"{'tip energy [m^2 s]':>20}{'peak |u|':>10}")
+        lines.append(f"{k:<16} {_value(v)}")
+    return lines
+
+
+def _case_table(res: dict, horizon: float) -> list[str]:
+    """One row per case (open loop, G, K) of tip numbers: peak, peak after 2 tau,
+    settling time within ``horizon`` [s], energy, and K's peak voltage."""
+    tip = res["tip"]
+    lines = [f"{'case':<20}{'peak tip':>10}{'t >= 2 tau':>12}{'tip settling':>25}"
+             f"{'tip energy [m^2 s]':>20}{'peak |u|':>10}"]
     rows = (("open loop", "open", None),
             ("G (ideal injection)", "G", None),
             ("K (POF)", "K", max(res["peak_u_K"])))
     for label, case, pu in rows:
         t = tip[case]
         energy = "n/a" if t["energy_m2s"] is None else f"{t['energy_m2s']:.4g}"
-        add(f"{label:<20}{format_length(t['peak_m']):>10}"
-            f"{format_length(t.get('peak_after_2tau_m')):>12}"
-            f"{_seconds(t['settle_s'], horizon):>25}{energy:>20}"
-            f"{(format_voltage(pu) if pu is not None else '-'):>10}")
+        lines.append(f"{label:<20}{format_length(t['peak_m']):>10}"
+                     f"{format_length(t.get('peak_after_2tau_m')):>12}"
+                     f"{_seconds(t['settle_s'], horizon):>25}{energy:>20}"
+                     f"{(format_voltage(pu) if pu is not None else '-'):>10}")
+    return lines
+
+
+def _peak_note(res: dict) -> str | None:
+    """A note when the peak tip is the same in every case because it comes before the
+    first sample can act (and whether the t >= 2 tau peak ranks them); else None."""
+    tip = res["tip"]
     peaks = [tip[c]["peak_m"] for c in ("open", "G", "K")]
     when = tip["open"].get("peak_time_s")
-    if (None not in peaks and max(peaks) > 0 and (max(peaks) - min(peaks)) <= 1e-3 * max(peaks)
+    if not (None not in peaks and max(peaks) > 0
+            and (max(peaks) - min(peaks)) <= 1e-3 * max(peaks)
             and when is not None and when < res["tau"]):
-        late = [tip[c].get("peak_after_2tau_m") for c in ("open", "G", "K")]
-        late_same = None not in late and (max(late) - min(late)) <= 1e-3 * max(late)
-        add(f"note: the peak tip comes at t = {when * 1e3:.3g} ms, before the first sample "
+        return None
+    late = [tip[c].get("peak_after_2tau_m") for c in ("open", "G", "K")]
+    late_same = None not in late and (max(late) - min(late)) <= 1e-3 * max(late)
+    return (f"note: the peak tip comes at t = {when * 1e3:.3g} ms, before the first sample "
             f"after the tap can act (tau = {res['tau'] * 1e3:.4g} ms): it is the same with "
             "and without control; "
             + ("so is the t >= 2 tau peak; the energy and the settling rank the cases"
                if late_same else
                "the t >= 2 tau peak, the energy and the settling rank the cases"))
+
+
+def _rows_note(cert: dict, r0: float, horizon: float) -> str:
+    """What the case table's rows are: the impulse ``r0`` [N s], the horizon [s], and
+    its columns in words."""
     dur = cert.get("tap_duration_s") or 0.0
-    add(f"rows: an ideal {r0:g} N s impulse on a sampling instant"
-        + (f" (not the {dur * 1e3:g} ms half sine the certificate checks)" if dur else "")
-        + f", simulated for {horizon:.3g} s; t >= 2 tau = the "
-        "peak after the first full period in which a gain can act (up to t = tau none may "
-        "have acted yet); tip settling = when |w_tip| enters a 2 % band of its own peak "
-        "and stays in it (through the last 5 % of the horizon); G = the ideal injection "
-        "held over each tau (exact at k tau)")
-    add("")
+    return (f"rows: an ideal {r0:g} N s impulse on a sampling instant"
+            + (f" (not the {dur * 1e3:g} ms half sine the certificate checks)" if dur else "")
+            + f", simulated for {horizon:.3g} s; t >= 2 tau = the "
+            "peak after the first full period in which a gain can act (up to t = tau none "
+            "may have acted yet); tip settling = when |w_tip| enters a 2 % band of its own "
+            "peak and stays in it (through the last 5 % of the horizon); G = the ideal "
+            "injection held over each tau (exact at k tau)")
+
+
+def _verdict_lines(res: dict) -> list[str]:
+    """The verdict: certified, or each failed check with what to try next (each tip
+    once)."""
     if res["certified"]:
-        add("certified        yes: stable on the reduced and the full-order model, peak "
-            "voltage within the limit on both, a verified Lyapunov bound of the cost on the "
-            "reduced model, the full-order cost (exact) below the open loop's")
-    else:
-        add("certified        no:")
-        said = set()
-        for reason in res["reasons"]:
-            add(f"  - {reason}")
-            for tip_ in next_steps(reason, res):
-                if tip_ not in said:
-                    said.add(tip_)
-                    add(f"      try: {tip_}")
-    kept = GAIN_START_WORDS.get(start, start) if gain.startswith("optimal") else None
-    for text in failed_starts(starts, limit):
-        add(f"note: {text}" + (f"; the gain is the one from {kept}" if kept else ""))
-    for note in res.get("notes", []):
-        add(f"note: {note}")
-    return _wrap(lines)
+        return ["certified        yes: stable on the reduced and the full-order model, peak "
+                "voltage within the limit on both, a verified Lyapunov bound of the cost on "
+                "the reduced model, the full-order cost (exact) below the open loop's"]
+    lines = ["certified        no:"]
+    said = set()
+    for reason in res["reasons"]:
+        lines.append(f"  - {reason}")
+        for tip_ in next_steps(reason, res):
+            if tip_ not in said:
+                said.add(tip_)
+                lines.append(f"      try: {tip_}")
+    return lines
 
 
 def _wrap(lines: list[str], width: int = 100) -> list[str]:
