@@ -443,7 +443,9 @@ def _loss_before(ss, sy, K, w, centres, lp, N):
 def _solve_before(ss, tau, N, weights, K0, centres, lp, n_max, stages, iterations):
     """jbeam.design.gains.solve_gain_traced of c9a0945 (the loss above at every
     L-BFGS evaluation); returns (K, loss)."""
-    from jbeam.design.gains import _lbfgs, _sampled, gain_scale
+    from jbeam.design.gains import gain_scale
+    from jbeam.design.gains import lbfgs as _lbfgs
+    from jbeam.design.gains import padded_sampled as _sampled
 
     sy = _sampled(ss, tau, N, n_max)
     c = gain_scale(ss, tau, weights)

@@ -278,9 +278,7 @@ def scipy_brute_force(problem: DesignProblem, tau: float, N: int, polish_top: in
     for r in rows[:polish_top]:
         cfg = cfg_of(r["actuators"], r["sensors"])
         K, loss = _scipy_gain(problem, cfg, N, polish=True)
-        cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control,
-                                                                   gain="optimal"))
-        cd = problem.certify(cfg, K, routes=("given",))
+        cd = problem.certify(problem.deployed(cfg), K, routes=("given",))
         r.update({"slsqp_loss": loss, "certified": cd.certified,
                   "certified_loss": cd.loss if cd.certified else None,
                   "reasons": list(cd.reasons)})
@@ -345,40 +343,13 @@ def ablation(out: Path, settings: OptimizeSettings) -> dict:
 
 # --- 4. the 40-element problem -------------------------------------------------------------
 
-class _GivenRouteOnly:
-    """Within the ``with`` block, :meth:`DesignProblem.certify` called with no ``routes``
-    (the optimizer's re-certification of its winner from K = 0 and from the LMI gain)
-    is skipped: it returns an uncertified stand-in, so the winner keeps the
-    certification from its own gain. On 4 + 4 patches those two polishes are the slow
-    part: measured on 40 elements, the polish from K = 0 grew to 19 886 constraint rows
-    x 160 gains in its second round, and one SLSQP iteration took > 9 min at load ~2-4.
-    Every other certification (``routes`` given) runs unchanged."""
-
-    def __enter__(self):
-        import types
-
-        self._orig = orig = DesignProblem.certify
-
-        def certify(pr, config, K=None, *, routes=None, **kwargs):
-            if routes is None:
-                return types.SimpleNamespace(certified=False, gain_starts=None,
-                                             loss=np.inf)
-            return orig(pr, config, K, routes=routes, **kwargs)
-
-        DesignProblem.certify = certify
-        return self
-
-    def __exit__(self, *exc):
-        DesignProblem.certify = self._orig
-
-
 def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345, *,
               certify_random: bool = True) -> dict:
     """4 + 4 patches on ``n_el`` elements: the optimizer against random search (layouts
     only, at the base tau and N) with the same number of gain solves. Each search's best
     is certified from its own gain (the winner's re-solve from K = 0 and the LMI gain is
-    skipped here: :class:`_GivenRouteOnly`); ``certify_random=False`` (``--quick``,
-    ``--fine-skip-random-certification``) skips
+    skipped here: ``OptimizeSettings.recertify_winner = False``); ``certify_random=False``
+    (``--quick``, ``--fine-skip-random-certification``) skips
     the random search's certification, whose exact-limit polish on 4 + 4 patches ran past
     the slow test's 50-minute timeout (on 12 elements, jax 0.9.2)."""
     p = default_config()
@@ -391,8 +362,8 @@ def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345, *,
     _log(f"{n_el} elements: optimizer ({settings.starts} starts, {settings.steps} steps, "
          f"certify_top = {settings.certify_top})")
     t0 = time.perf_counter()
-    with _GivenRouteOnly():
-        res = optimize(base, settings=settings, progress=True)
+    res = optimize(base, settings=dataclasses.replace(settings, recertify_winner=False),
+                   progress=True)
     grad_seconds = time.perf_counter() - t0
     problem = res.problem
     solves = res.evaluations

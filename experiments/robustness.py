@@ -16,7 +16,7 @@ open loop of the *same* model (1 = no control).
    held fixed and closed around the perturbed beam: face modulus (E and G of both faces)
    +-10 %, face thickness (both faces) +-5 %, Rayleigh beta x 0.5 and x 2. For each
    plant, on the reduced (3-mode) and on the full-order FE model
-   (:func:`jbeam.design.certify.check_loop`, 256 arrival phases, theta = 0 included,
+   (:func:`jbeam.design.loop.check_loop`, 256 arrival phases, theta = 0 included,
    peak over the whole response): the phase-averaged tip energy left and cost
    (tip + effort), both over that model's open loop, the worst-phase peak voltage and rho.
 2. **Full-order peak voltage against the arrival phase** for design (a): as designed
@@ -76,7 +76,7 @@ from jbeam.config import Config, Patches, default_config  # noqa: E402
 from jbeam.control.arrival import PHASES_CERTIFY, PHASES_GRADIENT, tap_state  # noqa: E402
 from jbeam.control.discretise import modal_sampled_systems, modal_transition  # noqa: E402
 from jbeam.design.certify import certify, check_loop, phase_peaks  # noqa: E402
-from jbeam.design.gains import solve_gain  # noqa: E402
+from jbeam.design.limit import solve_gain  # noqa: E402
 from jbeam.design.objective import (  # noqa: E402
     LossWeights,
     calibrated_weights,

@@ -234,10 +234,11 @@ def _stage_printer(command: str):
 def _cmd_design(args) -> int:
     from jbeam.design.certify import EXIT_NOT_CERTIFIED
     from jbeam.design.evaluate import design_config
-    from jbeam.io.controller import write_controller, write_plant
+    from jbeam.io.controller import design_description, write_controller, write_plant
 
     _announce_compilation("design")
-    res, _, trajs, cd = design_config(_load(args.config),
+    config = _load(args.config)
+    res, _, trajs, cd = design_config(config,
                                       saturate=getattr(args, "saturate", False),
                                       with_certificate=True,
                                       progress=_stage_printer("design"))
@@ -245,7 +246,8 @@ def _cmd_design(args) -> int:
     written = []
     if args.out:
         out = _out_dir(args.out, "results/design")
-        (out / "design.json").write_text(_dumps(res, indent=1))
+        described = design_description(cd if cd is not None else config)
+        (out / "design.json").write_text(_dumps({**res, "designed_for": described}, indent=1))
         written.append(out / "design.json")
         if cd is not None and cd.K is not None:
             written += [write_controller(cd, out / "controller.json"),
@@ -546,8 +548,7 @@ def _cmd_optimize(args) -> int:
     from jbeam.search.optimize import OptimizeSettings
 
     settings = OptimizeSettings(steps=args.steps, n_max=args.n_max, starts=args.starts,
-                                seed=args.seed, refine_steps=args.refine_steps,
-                                screen=args.screen)
+                                seed=args.seed, screen=args.screen)
     if args.no_exhaustive:            # no brute force at all (the estimate counts none)
         settings = dataclasses.replace(settings, exhaustive_max=0)
     out = _out_dir(args.out, "results/optimize")
@@ -612,7 +613,8 @@ def _add_design_parser(sub) -> None:
     """``jbeam design``: its arguments."""
     p = sub.add_parser("design", help="state space, POF design and closed-loop metrics")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
-    p.add_argument("--out", metavar="DIR", help="also write DIR/design.json")
+    p.add_argument("--out", metavar="DIR", help="also write DIR/design.json, "
+                   "DIR/controller.json, DIR/plant.npz and the figures")
     p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
     p.add_argument("--saturate", action="store_true",
                    help="also simulate K with the drive clipped at [actuators].voltage_limit")
@@ -653,8 +655,6 @@ def _add_optimize_parser(sub) -> None:
                    help="where the brute force does not run: R random layouts (or designs) "
                         "have their gains optimized and the best join the base design as "
                         f"the starts (default {_SCREEN}; 0: unscreened random starts)")
-    p.add_argument("--refine-steps", type=_int_in(0, 100_000), default=0, metavar="R",
-                   help="LQ-optimal refinement steps (the LMI gain route only; default 0)")
     p.add_argument("--no-exhaustive", action="store_true",
                    help="skip the brute force over element-sized layouts (it seeds the "
                         "starts and is the comparison; without it the starts are the base "
@@ -858,7 +858,7 @@ def _validate(args) -> None:
                     f"--n-max={n_max}: below the controllability index nu >= ceil(2 "
                     f"n_modes / actuators) = {nu_min}; the search runs N = nu..n_max")
             kw = {"n_max": n_max, "steps": args.steps, "starts": args.starts,
-                  "exhaustive": not args.no_exhaustive, "refine_steps": args.refine_steps}
+                  "exhaustive": not args.no_exhaustive}
             _check_checkpoint_use(args)
         if command == "sweep":
             kw = {"n_designs": args.n_designs}

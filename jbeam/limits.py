@@ -177,7 +177,8 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         top = max(phases, key=phases.get)
         knob = {"brute force": "--no-exhaustive", "gradient steps": "--starts",
                 "screen": "--screen",
-                "certification": "--refine-steps" if refine else "[beam].n_elements",
+                "certification": ("[control] refine_steps" if refine
+                                  else "[beam].n_elements"),
                 "local search": "[beam].n_elements", "compile": "[beam].n_elements"}[top]
         what = f"{certs} certifications" if top == "certification" else top
         driver = (f"{what} ~{_duration(phases[top])} of it; --starts {starts} x --steps "

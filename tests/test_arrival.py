@@ -12,7 +12,7 @@ import scipy.linalg as sl
 
 from jbeam.config import config_from_dict, default_config, paper_config
 from jbeam.control import arrival
-from jbeam.design.certify import check_loop, covariance_sum, lyapunov_certificate
+from jbeam.design.loop import check_loop, covariance_sum, lyapunov_certificate
 from jbeam.design.objective import calibrated_weights, gain_loss
 from jbeam.model.statespace import build_state_space, full_order_state_space
 

@@ -289,7 +289,7 @@ def test_undecodable_and_directory_files(tmp_path):
      r"implausible"),
 ])
 def test_unit_slips_are_refused_with_the_likely_value(data, match):
-    """Reference: the plausibility table of jbeam.plausibility (every real material);
+    """Reference: the plausibility table of jbeam.config.plausibility (every real material);
     the suggested value is the given one times a power of 1000."""
     with pytest.raises(ConfigError, match=match):
         config_from_dict(data)
@@ -299,7 +299,7 @@ def test_plausible_values_pass():
     """The paper's values, zero foam and a non-piezoelectric core (d15 = 0) are
     plausible: the table never refuses a deliberate choice."""
     from jbeam.config import DEFAULTS
-    from jbeam.plausibility import PLAUSIBLE, check_plausible
+    from jbeam.config.plausibility import PLAUSIBLE, check_plausible
 
     check_plausible(DEFAULTS)
     for (section, key), (lo, hi, _, _) in PLAUSIBLE.items():

@@ -11,8 +11,9 @@ from scipy.optimize import minimize
 
 from jbeam.config import default_config
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.design.certify import check_loop
-from jbeam.design.gains import gain_scale, solve_gain
+from jbeam.design.gains import gain_scale
+from jbeam.design.limit import solve_gain
+from jbeam.design.loop import check_loop
 from jbeam.design.objective import calibrated_weights, closed_loop_loss
 from jbeam.model.statespace import build_state_space
 

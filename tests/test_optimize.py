@@ -19,7 +19,8 @@ import jbeam.search.optimize as opt
 from jbeam.config import paper_config
 from jbeam.control.discretise import modal_sampled_systems
 from jbeam.control.simulate import simulate_pof
-from jbeam.design.certify import certify, lyapunov_certificate
+from jbeam.design.certify import certify
+from jbeam.design.loop import lyapunov_certificate, phase_peaks
 from jbeam.design.objective import (
     calibrated_weights,
     closed_loop_loss,
@@ -414,7 +415,7 @@ def test_optimize_cli_exports_a_controller_that_design_rebuilds(tmp_path):
 
     out = tmp_path / "opt"
     assert main(["optimize", "--out", str(out), "--steps", "4", "--starts", "2",
-                 "--n-max", "4", "--no-exhaustive", "--refine-steps", "40"]) == 0
+                 "--n-max", "4", "--no-exhaustive"]) == 0
     res = json.loads((out / "optimize.json").read_text())
     best = res["best"]
     for key in ("layout", "tau_s", "Delta_s", "N", "K_blocks_V_per_V", "G", "poles",
@@ -444,7 +445,6 @@ def test_voltage_limited_lqr_floor_fits_the_limit_and_sits_above_the_lqr_bound()
     lies above the unconstrained Riccati optimum, and at weight 1 its Lyapunov-evaluated
     cost equals that optimum (SciPy's DARE against SciPy's Lyapunov solve)."""
     from jbeam.config import Patches, default_config
-    from jbeam.design.certify import phase_peaks
     from jbeam.design.references import _lqr_weights, voltage_limited_lqr_bound
 
     cfg = default_config()

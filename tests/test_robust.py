@@ -271,7 +271,8 @@ def test_a_design_certified_at_the_nominal_fails_on_a_face_modulus_member(
     """The nominal certificate passes; on the -10 % face-modulus member the same gain
     peaks above 580 V (reference: an expm simulation of that member's loop), and the
     family gate rejects the design with a reason naming that member."""
-    from jbeam.design.certify import certify_family, with_family
+    from jbeam.design.certify import with_family
+    from jbeam.design.robust import certify_family
 
     cfg, cd = nominal_certified
     assert cd.certified, cd.reasons

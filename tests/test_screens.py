@@ -381,134 +381,6 @@ def test_the_starts_are_said_as_base_design_plus_random_ones():
     assert _starts_words(1) == "the base design only"
 
 
-# --- the polish of a start far over the limit ---------------------------------------------
-
-
-def _far_start():
-    """The default beam at tau = 4 ms, N = 2 and a stable start 17 x over the limit (found
-    by a seeded random search of scaled gains; stability and the multiple checked here
-    with NumPy's eigenvalues and the first sample's held voltages)."""
-    from jbeam.config import default_config
-    from jbeam.control.discretise import modal_sampled_systems
-    from jbeam.design import gains
-    from jbeam.design.objective import calibrated_weights, tap_starts
-    from jbeam.model.statespace import build_state_space
-
-    cfg = default_config()
-    ss = build_state_space(cfg)
-    w = calibrated_weights(cfg)
-    tau, N = 0.004, 2
-    r = ss.omega.shape[0]
-    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N)
-    c = np.asarray(gains.gain_scale(ss, tau, w))
-    Kt = np.array([[-1.64, 7.719], [14.212, 2.441], [-0.539, -0.74], [-6.312, -3.15]])
-    K = Kt * c[None, :]
-    Phi, Gam, C = (np.asarray(a) for a in (sy.Phi_tau, sy.Gamma_N, ss.C))
-    X0 = np.asarray(tap_starts(ss, tau, w))
-    over = np.abs(X0 @ C.T @ K.T).max() / float(w.voltage_limit)
-    assert np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K @ C))) < 1
-    assert over > gains.POLISH_PRECONDITION_MAX
-    return ss, w, tau, N, K, over, (Phi, Gam, C)
-
-
-def _whole_response_peak(ss, w, tau, N, K, mats, periods=20_000):
-    """rho and the peak held voltage over the whole response at certification's arrival
-    phases, by a plain NumPy loop of periods (until every state is 1e-12 of its start)."""
-    from jbeam.control.arrival import PHASES_CERTIFY
-    from jbeam.design.objective import tap_starts
-
-    Phi, Gam, C = mats
-    M = Phi + Gam @ K @ C
-    X = np.asarray(tap_starts(ss, tau, dataclasses.replace(w, phases=PHASES_CERTIFY)))
-    n0 = np.linalg.norm(X, axis=1)
-    peak = 0.0
-    for _ in range(periods):
-        peak = max(peak, float(np.abs(X @ C.T @ K.T).max()))
-        X = X @ M.T
-        if np.all(np.linalg.norm(X, axis=1) < 1e-12 * n0):
-            break
-    return float(np.max(np.abs(np.linalg.eigvals(M)))), peak
-
-
-def test_polish_give_up_keeps_the_scaled_start_when_it_is_feasible(capsys, monkeypatch):
-    """A start 17 x over the limit is scaled down to the limit (a bisection on the first
-    periods' held voltages) before the polish; here that gain is also stable and within
-    the limit over the whole response (NumPy below), so a give-up at once (row cap 0)
-    returns it - not the start 17 x over - and says what happened, the rows that stopped
-    the polish apart from the rows SLSQP saw (none)."""
-    from jbeam.design import gains
-
-    ss, w, tau, N, K, over, mats = _far_start()
-    V = float(w.voltage_limit)
-    monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
-    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_rows=0, label="a test start")
-    assert info["polish_gave_up"] is True and info["polished"] is True
-    assert info["polish"].startswith("kept the start scaled by ")
-    assert "; then gave up in round 1: after its L-BFGS the start" in info["polish"]
-    assert "x the limit on the design model" in info["polish"]
-    assert "more than 0" in info["polish"]
-    assert info["polish_slsqp_iterations"] == 0 and info["polish_rounds"] == 0
-    assert info["polish_max_rows"] == 0 and info["polish_stop_rows"] > 0
-    # the scaled start: one factor in (0, 1) on every entry, about 1 / over
-    ratio = K_out / K
-    assert np.allclose(ratio, ratio.flat[0], rtol=1e-12) and 0 < ratio.flat[0] < 1
-    assert abs(ratio.flat[0] * over - 1) < 0.05
-    rho, peak = _whole_response_peak(ss, w, tau, N, K_out, mats)
-    assert rho < 1 and peak <= V
-    err = capsys.readouterr().err
-    assert "polishing the gain from a test start to the exact voltage limit: done" in err
-    # the words: no failed start; its row says it was kept scaled, then the give-up, and
-    # the rows that stopped it - not "up to N constraint rows", which SLSQP never saw
-    start = {"feasible": True, "lbfgs_peak_u": over * V, "quadratic": 1.03,
-             "peak_voltage_V": peak, **info}
-    assert failed_starts({"lmi": start}, V) == []
-    row = gain_start_words("lmi", start)
-    assert "the polish kept the start scaled down to the limit" in row
-    assert "then gave up in round 1" in row
-    assert f"stopped at {info['polish_stop_rows']} rows near the limit" in row
-    assert "constraint rows" not in row and "polished to" not in row
-
-
-def test_polish_time_cap_gives_up_and_says_so_once(capsys, monkeypatch):
-    """The wall-clock cap for a start far over the limit (``max_far_seconds=0``: spent
-    before the first round): the polish gives up in round 1 with the time cap's reason,
-    no SLSQP iteration run, and keeps the feasible scaled start."""
-    from jbeam.design import gains
-
-    ss, w, tau, N, K, over, mats = _far_start()
-    monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
-    K_out, info = gains.polish_gain(ss, tau, N, w, K, max_far_seconds=0.0)
-    assert info["polish_gave_up"] is True
-    assert info["polish"].count("gave up") == 1
-    assert ("; then gave up in round 1: after its L-BFGS the start's held voltages were "
-            in info["polish"])
-    assert "and its polish stopped after 0 s (the budget for a start this far" \
-        in info["polish"]
-    assert info["polish_slsqp_iterations"] == 0 and "polish_stop_rows" not in info
-    ratio = K_out / K
-    assert np.allclose(ratio, ratio.flat[0], rtol=1e-12) and 0 < ratio.flat[0] < 1
-
-
-def test_polish_with_no_feasible_point_says_it_once(capsys, monkeypatch):
-    """A stable start 2 x over the limit (not far: no scaling, no cap) and no round to run:
-    no feasible point, the start returned unpolished, and the final progress line says so
-    once (it read "no feasible point found, no feasible point")."""
-    from jbeam.design import gains
-
-    ss, w, tau, N, K, over, mats = _far_start()
-    K2 = K * (2.0 / over)
-    Phi, Gam, C = mats
-    assert np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K2 @ C))) < 1
-    monkeypatch.setattr(gains, "POLISH_PROGRESS_AFTER", 0.0)
-    K_out, info = gains.polish_gain(ss, tau, N, w, K2, rounds=0, label="a test start")
-    assert info["polished"] is False and info["polish_gave_up"] is False
-    assert info["polish"] == "no feasible point found"
-    np.testing.assert_array_equal(K_out, K2)
-    err = capsys.readouterr().err
-    assert "exact voltage limit: no feasible point found (" in err
-    assert "no feasible point found, no feasible point" not in err
-
-
 def test_a_gave_up_start_without_a_feasible_gain_gives_the_gist():
     said = failed_starts({"lmi": {
         "feasible": False, "lbfgs_peak_u": 3420.0, "peak_voltage_V": 3420.0, "rho": 0.99,
@@ -551,7 +423,7 @@ def test_a_warm_cache_run_prints_no_native_log_lines(tmp_path):
 
 def test_the_readme_command_table_names_every_command_and_its_options():
     """A new user reads the Commands table first: `jbeam config` was missing from it, and
-    `optimize --screen/--refine-steps`, `sweep --distributed/--distributed-timeout` too.
+    `optimize --screen`, `sweep --distributed/--distributed-timeout` too.
     Reference: the argparse parser itself (every sub-command and option string)."""
     import argparse
     import re

@@ -31,8 +31,8 @@ import scipy.linalg as sl
 from scipy.optimize import minimize
 
 from jbeam.config import config_from_dict, default_config
-from jbeam.design.certify import check_loop
 from jbeam.design.gains import solve_gains
+from jbeam.design.loop import check_loop
 from jbeam.design.objective import calibrated_weights, gain_loss
 from jbeam.model.statespace import build_state_space, full_order_state_space
 

@@ -23,7 +23,7 @@ geometry of a layout (overlaps, overhangs, the clamp) is checked in one place,
 Units are SI throughout: m, Pa, kg/m^3, m/V, s.
 
 The package, one concern per module (each imports only those above it in this list and
-the base modules :mod:`jbeam.errors`, :mod:`jbeam.pytree`, :mod:`jbeam.plausibility`):
+the base modules :mod:`jbeam.errors`, :mod:`jbeam.pytree`, :mod:`jbeam.config.plausibility`):
 
 * :mod:`jbeam.config.schema` - the key table (:data:`SCHEMA`, :data:`DEFAULTS`,
   :class:`Key`, :func:`schema_markdown`);

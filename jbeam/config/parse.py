@@ -1,6 +1,6 @@
 """TOML to :class:`~jbeam.config.build.Config`: reading the file (every file-system and
 decoding problem one line naming it), checking each key against its schema row, keys that
-contradict each other, unit slips (:mod:`jbeam.plausibility`) and the patch layout, and
+contradict each other, unit slips (:mod:`jbeam.config.plausibility`) and the patch layout, and
 building the dataclasses (SPEC §13, §14).
 """
 
@@ -26,9 +26,9 @@ from jbeam.config.build import (
     element_centres,
 )
 from jbeam.config.geometry import check_patch_layout
+from jbeam.config.plausibility import check_plausible
 from jbeam.config.schema import DEFAULTS, SCHEMA, _rule
 from jbeam.errors import ConfigError
-from jbeam.plausibility import check_plausible
 
 __all__ = ["config_from_dict", "read_config_file", "load_config"]
 
@@ -80,7 +80,7 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
     overhang or reach past the clamp raise :class:`ConfigError` naming ``[section].key``.
     """
     merged, given = _parse(data)
-    check_plausible(merged)                # unit slips (jbeam.plausibility)
+    check_plausible(merged)                # unit slips (jbeam.config.plausibility)
     b, f, pz, fo = merged["beam"], merged["faces"], merged["piezo"], merged["foam"]
     face = (Material(f["youngs_modulus"], f["shear_modulus"], f["density"])
             if f["shear_modulus"] is not None

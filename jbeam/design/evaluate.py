@@ -26,6 +26,7 @@ from jbeam.control.simulate import (
     simulate_injection_held,
     simulate_pof,
 )
+from jbeam.design.problem import DesignProblem
 from jbeam.errors import DesignFailedError, check_finite
 from jbeam.model.modal import check_mode_separation
 from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
@@ -174,8 +175,6 @@ def design_config(config: Config, *, n_periods: int | None = None,
     Raises:
         JBeamError: the design step itself failed (no G or no K).
     """
-    from jbeam.design.problem import DesignProblem
-
     say = progress or (lambda text: None)
     say("FE model and modes (reduced and full order)")
     assembly, modal, ss = build_model(config)

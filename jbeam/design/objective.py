@@ -77,6 +77,8 @@ from jbeam.control.arrival import (
 from jbeam.control.discretise import SampledSystems, modal_sampled_systems, modal_transition
 from jbeam.control.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
 from jbeam.control.pof import pof_gain_surrogate
+from jbeam.control.pof_design import designed_modes, placeable_modes
+from jbeam.errors import ConfigError
 from jbeam.linalg import small_matmul
 from jbeam.model.statespace import StateSpace, build_state_space
 from jbeam.pytree import pytree_dataclass, static_field
@@ -89,7 +91,8 @@ __all__ = ["LossWeights", "DesignParams", "DesignSpace", "closed_loop_loss", "de
            "calibrated_weights", "open_loop_tip_energy", "arrival_cost",
            "held_voltages", "held_outputs", "apply_gain", "voltage_penalty", "output_rows",
            "tap_starts", "default_space",
-           "decode", "LossPrecomputed", "loss_precompute", "LOSS_CAP"]
+           "decode", "candidate_config", "surrogate_gain", "LossPrecomputed", "loss_precompute",
+           "LOSS_CAP"]
 
 #: the loss of :func:`closed_loop_loss` where its smooth bound on rho reaches 1 (plus the
 #: barrier and overlap terms): the loss's cap, not a cost
@@ -184,8 +187,6 @@ def default_space(base: Config, *, tau_bounds=None, n_max: int | None = None,
     """The design space around ``base`` (host): tau in ``tau_bounds`` (default
     ``[tau / 4, 2 tau]``), N up to ``n_max`` (default ``base.control.N``), designed modes
     by :func:`jbeam.control.pof_design.designed_modes` at ``tau_min`` unless given (0-based)."""
-    from jbeam.control.pof_design import designed_modes, placeable_modes
-
     tau = float(base.control.tau)
     lo, hi = tau_bounds if tau_bounds is not None else (tau / 4, 2 * tau)
     if not 0 < lo <= tau <= hi:
@@ -254,6 +255,38 @@ def decode(params: DesignParams, base: Config, space: DesignSpace):
     return patches, tau, jax.nn.sigmoid(params.damping), ratio
 
 
+def candidate_config(params: DesignParams, base: Config, space: DesignSpace):
+    """The one path from parameters to a candidate (traceable): ``(config, centres,
+    damping fraction, frequency ratio)`` - ``base`` with the decoded patches and tau,
+    every patch centre [m] (actuators then sensors), and the decoded pole parameters.
+    Every search, loss, sweep and family builds its designs' models from this."""
+    patches, tau, frac, ratio = decode(params, base, space)
+    config = dataclasses.replace(base, patches=patches,
+                                 control=dataclasses.replace(base.control, tau=tau))
+    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
+    return config, centres, frac, ratio
+
+
+def surrogate_gain(ss: StateSpace, sy: SampledSystems, space: DesignSpace, frac, ratio,
+                   tau, weights: LossWeights):
+    """The paper's route at the trained poles (traceable): the injection gain G placing
+    the designed modes' poles (damping fraction ``frac``, frequency ratio ``ratio``)
+    and the least-norm ``Gamma_N K = G`` (:func:`jbeam.control.pof.pof_gain_surrogate`);
+    returns K (n_max m, p) [V/V]."""
+    r = ss.omega.shape[0]
+    d = np.asarray(space.placed)
+    moved = np.isin(d, space.designed)
+    states = np.concatenate([d, r + d])
+    zo, w = ss.zeta[d], ss.omega[d]
+    zeta = jnp.where(moved, zo + (1.0 - zo) * frac[d], zo)
+    poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
+    G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], ss.C[:, states], poles,
+                              ss.C[:, d] + ss.C[:, r + d], keep=~moved,
+                              kept_vectors=open_loop_left_vectors(w, zo))
+    G = jnp.zeros((2 * r, ss.C.shape[0]), G_d.dtype).at[states].set(G_d)
+    return pof_gain_surrogate(sy.Gamma_N, G, weights.mu)
+
+
 def encode(actuator_centres, sensor_centres, tau, damping, base: Config, space: DesignSpace,
            frequency_ratio=None) -> DesignParams:
     """The inverse of :func:`decode`: unconstrained params of physical variables (traceable).
@@ -294,9 +327,7 @@ def config_from_params(params: DesignParams, base: Config, space: DesignSpace | 
     modes get ``zeta = zeta_open + (1 - zeta_open) sigmoid(raw)`` of the decoded design.
     """
     space = space or default_space(base)
-    patches, tau, frac, ratio = decode(params, base, space)
-    cfg = dataclasses.replace(base, patches=patches, control=dataclasses.replace(
-        base.control, tau=tau))
+    cfg, _, frac, ratio = candidate_config(params, base, space)
     zeta_open = build_state_space(cfg).zeta
     d = np.asarray(space.designed, dtype=int)
     kept = np.asarray([i for i in space.placed if i not in space.designed], dtype=int)
@@ -695,30 +726,16 @@ def design_loss(params: DesignParams, base: Config, weights: LossWeights, *,
     """
     space = space or default_space(base)
     N = jnp.asarray(base.control.N if N is None else N)
-    patches, tau, frac, ratio = decode(params, base, space)
-    config = dataclasses.replace(base, patches=patches,
-                                 control=dataclasses.replace(base.control, tau=tau))
+    config, centres, frac, ratio = candidate_config(params, base, space)
+    tau = config.control.tau
     ss = build_state_space(config, modal_start=modal_start)
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], tau, N, n_max=space.n_max)
-    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
     if K is not None:
         K = jax.lax.stop_gradient(jnp.asarray(K))
-        loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patches.length, N)
-        return loss, {**aux, "tau": tau, "N": N}
-    d = np.asarray(space.placed)
-    moved = np.isin(d, space.designed)
-    states = np.concatenate([d, r + d])
-    zo, w = ss.zeta[d], ss.omega[d]
-    zeta = jnp.where(moved, zo + (1.0 - zo) * frac[d], zo)
-    poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
-    G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], ss.C[:, states], poles,
-                              ss.C[:, d] + ss.C[:, r + d], keep=~moved,
-                              kept_vectors=open_loop_left_vectors(w, zo))
-    G = jnp.zeros((2 * r, ss.C.shape[0]), G_d.dtype).at[states].set(G_d)
-    K = pof_gain_surrogate(sy.Gamma_N, G, weights.mu)
-    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
-    loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patches.length, N)
+    else:
+        K = surrogate_gain(ss, sy, space, frac, ratio, tau, weights)
+    loss, aux = closed_loop_loss(ss, sy, K, weights, centres, config.patches.length, N)
     return loss, {**aux, "tau": tau, "N": N}
 
 
@@ -742,8 +759,6 @@ def require_damped(config: Config) -> None:
     Raises:
         ConfigError: one line naming both keys and what is allowed.
     """
-    from jbeam.errors import ConfigError
-
     if float(config.rayleigh_alpha) == 0 and float(config.rayleigh_beta) == 0:
         raise ConfigError(
             "[damping].alpha=0 and [damping].beta=0: every mode is undamped, so the open-loop "

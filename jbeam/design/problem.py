@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config import Config, Patches
+from jbeam.control.pof_design import designed_modes
+from jbeam.design.certify import certify
 from jbeam.design.gains import (
     LBFGS_ITERATIONS,
     PENALTY_STAGES,
@@ -43,6 +45,7 @@ from jbeam.design.objective import (
     DesignSpace,
     LossWeights,
     calibrated_weights,
+    candidate_config,
     config_from_params,
     decode,
     default_space,
@@ -104,8 +107,6 @@ class DesignProblem:
         """The problem of designing ``config`` as it is (``jbeam design``): N up to its
         own, tau fixed at its own, the designed modes those POF design moves at that tau
         (``[control] designed_modes`` if set). ``ss``: its reduced model if built."""
-        from jbeam.control.pof_design import designed_modes
-
         tau = float(config.control.tau)
         dm = getattr(config.control, "designed_modes", None)
         if dm is not None:
@@ -118,6 +119,24 @@ class DesignProblem:
                                     "coupled, underdamped and slow enough to control)")
         return cls.from_config(config, weights=weights, tau_bounds=(tau, tau),
                                designed=designed)
+
+    @staticmethod
+    def deployed(config: Config) -> Config:
+        """``config`` on the deployed gain route - K optimized directly on the cost
+        (``gain = "optimal"``, no LQ refinement of an LMI gain): the one gain policy of
+        every search's candidates and of the brute force."""
+        return dataclasses.replace(config, control=dataclasses.replace(
+            config.control, gain="optimal", refine_steps=0))
+
+    def layout(self, actuators, sensors, config: Config | None = None) -> Config:
+        """``config`` (default the base) with element-sized patches on the given 1-based
+        elements, at their mid-points (:meth:`layout_config` keeps a search's tau and
+        poles; this keeps ``config``'s)."""
+        config = config if config is not None else self.base
+        l = float(self.base.beam.length) / self.base.beam.n_elements
+        return dataclasses.replace(config, patches=dataclasses.replace(
+            config.patches, actuator_centres=(np.asarray(actuators) - 0.5) * l,
+            sensor_centres=(np.asarray(sensors) - 0.5) * l))
 
     def with_weights(self, **changes) -> DesignProblem:
         """The same problem with some weights changed (e.g. a voltage-penalty
@@ -148,6 +167,15 @@ class DesignProblem:
     def decode(self, params: DesignParams):
         """(patches, tau [s], damping fraction, frequency ratio) of ``params``."""
         return decode(params, self.base, self.space)
+
+    def build(self, params: DesignParams, modal_start=None):
+        """The one path from ``params`` to a candidate's model (traceable):
+        ``(config, reduced StateSpace, centres [m])`` - the decoded patches and tau on the
+        base (:func:`~jbeam.design.objective.candidate_config`), the model built with the
+        eigensolver's warm start ``modal_start``
+        (:func:`jbeam.model.modal.reference_start`, None: the cold start)."""
+        config, centres, _, _ = candidate_config(params, self.base, self.space)
+        return config, build_state_space(config, modal_start=modal_start), centres
 
     @property
     def element_sized(self) -> bool:
@@ -238,8 +266,6 @@ class DesignProblem:
         moves: ``"space"`` (the problem's), None (``config``'s own at its tau, as a sweep
         of many tau evaluates them) or 0-based indices. Other keywords go to ``certify``.
         """
-        from jbeam.design.certify import certify
-
         if routes is None:
             routes = ("given", "zero", "lmi")
         if isinstance(designed, str) and designed == "space":
@@ -252,14 +278,9 @@ class DesignProblem:
 #     structure; the problem's numbers are traced arguments) --------------------------------
 
 def _solved_one(problem: DesignProblem, params, N, K0, stages):
-    patches, tau, _, _ = problem.decode(params)
-    base = problem.base
-    config = dataclasses.replace(base, patches=patches,
-                                 control=dataclasses.replace(base.control, tau=tau))
-    ss = build_state_space(config)
-    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
-    K, loss, _ = solve_gain_traced(ss, tau, N, problem.weights, K0, centres,
-                                    patches.length, problem.space.n_max, stages,
+    config, ss, centres = problem.build(params)
+    K, loss, _ = solve_gain_traced(ss, config.control.tau, N, problem.weights, K0, centres,
+                                    config.patches.length, problem.space.n_max, stages,
                                     LBFGS_ITERATIONS)
     return loss, K
 

@@ -21,8 +21,9 @@ import numpy as np
 import optax
 import scipy.linalg as sl
 
-from jbeam.control.arrival import arrival_covariance, open_loop_gramian, tap_state
+from jbeam.control.arrival import arrival_covariance, arrival_states, open_loop_gramian, tap_state
 from jbeam.control.discretise import modal_sampled_systems
+from jbeam.design.loop import phase_peaks
 from jbeam.design.objective import LossWeights, closed_loop_loss, pad_gain, tip_quadrature
 from jbeam.model.statespace import StateSpace
 
@@ -89,7 +90,7 @@ def voltage_limited_lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossW
 
     The LQR of :func:`lqr_bound` with ``R`` scaled by ``c >= 1`` (bisection on
     ``log c``) gives a gain F_c; its peak ``|u|`` over ``phases`` arrival phases within a
-    Delta step and the whole response (:func:`jbeam.design.certify.phase_peaks`) falls
+    Delta step and the whole response (:func:`jbeam.design.loop.phase_peaks`) falls
     as c grows. The cost of F_c is evaluated with the *loss's* weights (``c = 1``), by
     a discrete Lyapunov equation. Not a strict bound for every voltage-limited
     controller (a saturating one could do better), but the floor SPEC §16 asks
@@ -98,9 +99,6 @@ def voltage_limited_lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossW
     Returns a dict: ``cost`` (phase-averaged quadratic cost of F_c), ``scale`` (c),
     ``peak_voltage_V``, ``unlimited`` (the :func:`lqr_bound` value).
     """
-    from jbeam.control.arrival import arrival_states
-    from jbeam.design.certify import phase_peaks
-
     Phi, Gam, Q, S, R = _lqr_weights(ss, tau, N, weights)
     V = float(weights.voltage_limit)
     x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))

@@ -42,26 +42,36 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.optimize import minimize
 
 from jbeam.config import ROBUST_SPREADS, Config, Robust
+from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.control.injection import eigenstructure_gain, injection_poles, open_loop_left_vectors
-from jbeam.control.pof import pof_gain_surrogate
+from jbeam.design.gains import PENALTY_STAGES, gain_scale
+from jbeam.design.loop import LoopCheck, check_loop, loop_reasons
 from jbeam.design.objective import (
     DesignParams,
     DesignSpace,
     LossWeights,
+    calibrated_weights,
+    candidate_config,
     closed_loop_loss,
-    decode,
     default_space,
     pad_gain,
+    surrogate_gain,
 )
 from jbeam.errors import ConfigError
-from jbeam.model.statespace import StateSpace, build_state_space, full_order_state_space
+from jbeam.model.statespace import (
+    StateSpace,
+    build_model,
+    build_state_space,
+    full_order_state_space,
+)
 
 __all__ = ["Family", "family_offsets", "model_family", "member_config",
-           "family_state_space", "family_full_order", "family_loss", "family_gain_loss",
-           "family_design_loss", "family_gain_scale", "solve_family_gain", "take_member",
+           "family_state_space", "family_loss", "family_gain_loss",
+           "family_design_loss", "family_gain_scale", "solve_family_gain",
+           "MemberCheck", "FamilyCertificate", "certify_family",
            "AGGREGATES", "MAXIMIN_CANDIDATES"]
 
 #: how the members' costs are combined
@@ -215,13 +225,6 @@ def family_state_space(config: Config, family: Family) -> StateSpace:
     return jax.vmap(lambda f: build_state_space(member_config(config, f)))(factors)
 
 
-def family_full_order(config: Config, family: Family) -> list[StateSpace]:
-    """The full-order model (every FE mode) of every member, as a list (host: the
-    certification's model)."""
-    return [full_order_state_space(member_config(config, jnp.asarray(f)))
-            for f in family.factors()]
-
-
 def _aggregate(values, aggregate: str):
     if aggregate == "mean":
         return jnp.mean(values)
@@ -314,44 +317,25 @@ def family_design_loss(params: DesignParams, base: Config, weights: LossWeights,
     """
     space = space or default_space(base)
     N = jnp.asarray(base.control.N if N is None else N)
-    patches, tau, frac, ratio = decode(params, base, space)
-    config = dataclasses.replace(base, patches=patches,
-                                 control=dataclasses.replace(base.control, tau=tau))
+    config, centres, frac, ratio = candidate_config(params, base, space)
+    tau, patches = config.control.tau, config.patches
     ss = family_state_space(config, family)
-    centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
     if K is not None:
         K = jax.lax.stop_gradient(jnp.asarray(K))
     else:
         s0 = jax.tree_util.tree_map(lambda a: a[0], ss)
-        r = s0.omega.shape[0]
-        sy = modal_sampled_systems(s0.omega, s0.zeta, s0.B[r:], tau, N, n_max=space.n_max)
-        d = np.asarray(space.placed)
-        moved = np.isin(d, space.designed)
-        states = np.concatenate([d, r + d])
-        zo, w = s0.zeta[d], s0.omega[d]
-        zeta = jnp.where(moved, zo + (1.0 - zo) * frac[d], zo)
-        poles = injection_poles(w * jnp.where(moved, ratio[d], 1.0), zeta, zeta, tau)
-        G_d = eigenstructure_gain(sy.Phi_tau[np.ix_(states, states)], s0.C[:, states],
-                                  poles, s0.C[:, d] + s0.C[:, r + d], keep=~moved,
-                                  kept_vectors=open_loop_left_vectors(w, zo))
-        G = jnp.zeros((2 * r, s0.C.shape[0]), G_d.dtype).at[states].set(G_d)
-        K = pof_gain_surrogate(sy.Gamma_N, G, weights.mu)
+        sy = modal_sampled_systems(s0.omega, s0.zeta, s0.B[s0.omega.shape[0]:], tau, N,
+                                   n_max=space.n_max)
+        K = surrogate_gain(s0, sy, space, frac, ratio, tau, weights)
     loss, aux = family_loss(ss, K, tau, N, weights, centres, patches.length,
                             aggregate=family.aggregate, n_max=space.n_max)
     return loss, {**aux, "tau": tau, "N": N}
-
-
-def take_member(ss: StateSpace, i: int) -> StateSpace:
-    """Member ``i`` of a stacked family model."""
-    return jax.tree_util.tree_map(lambda a: a[i], ss)
 
 
 def family_gain_scale(ss: StateSpace, tau, weights: LossWeights):
     """(p,) column scales of K for the family: the smallest over the members of
     :func:`jbeam.design.gains.gain_scale` (a unit of the scaled gain puts the limit on an
     actuator at the worst sample of the loudest member). Traceable."""
-    from jbeam.design.gains import gain_scale
-
     return jnp.min(jax.vmap(lambda s: gain_scale(s, tau, weights))(ss), axis=0)
 
 
@@ -377,7 +361,7 @@ def solve_family_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, 
     0, the open loop: stable on every member whose open loop is).
 
     The limit is a penalty here (on the gradient path's phases and periods, at
-    ``weights.voltage_margin``); :func:`jbeam.design.certify.certify_family` checks it
+    ``weights.voltage_margin``); :func:`certify_family` checks it
     exactly on every member.
 
     Args:
@@ -392,10 +376,6 @@ def solve_family_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, 
     Returns:
         (K (N m, p) [V/V], info dict: the family loss and terms at K, per stage loss).
     """
-    from scipy.optimize import minimize
-
-    from jbeam.design.gains import PENALTY_STAGES
-
     stages = PENALTY_STAGES if stages is None else stages
     m, p = ss.B.shape[-1], ss.C.shape[-2]
     n_max = N if n_max is None else max(int(n_max), N)
@@ -425,3 +405,122 @@ def solve_family_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, 
     info = {"loss": float(loss), "stages": history,
             **{k: float(v) for k, v in aux.items() if k != "members"}}
     return K, info
+
+
+# --- the beam as built: every member of a [robust] model family ------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class MemberCheck:
+    """One member's checks of a gain (host side).
+
+    Attributes:
+        member: its index (0 = the nominal beam).
+        label: the member and its perturbation (``"member 2 (face_modulus +10 %)"``).
+        reduced: :class:`LoopCheck` on the member's reduced (design) model.
+        full_order: :class:`LoopCheck` on its full-order model (None if not checked).
+        reasons: the failed gates, each naming the member (empty when it passes).
+    """
+
+    member: int
+    label: str
+    reduced: LoopCheck
+    full_order: LoopCheck | None
+    reasons: tuple[str, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class FamilyCertificate:
+    """One gain on every member of a model family (host side).
+
+    Attributes:
+        certified: every member passed every gate.
+        reasons: the failed gates, one line each, naming the member and its perturbation.
+        members: :class:`MemberCheck` of every member.
+        aggregate: ``"mean"`` or ``"worst"``: how ``quadratic`` combines the members.
+        quadratic: the members' phase-averaged costs (reduced model), aggregated
+            (inf if a member is unstable).
+        quadratic_full: the same on the full-order models (None if not checked).
+        worst_peak_voltage: the largest worst-phase peak |u| [V] of any member and model.
+        worst_member: the index of that member.
+    """
+
+    certified: bool
+    reasons: tuple[str, ...]
+    members: tuple[MemberCheck, ...]
+    aggregate: str
+    quadratic: float
+    quadratic_full: float | None
+    worst_peak_voltage: float
+    worst_member: int
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def certify_family(config: Config, K, weights: LossWeights | None = None, *, family=None,
+                   full_order: bool = True, phases: int = PHASES_CERTIFY,
+                   models=None) -> FamilyCertificate:
+    """Gate one gain on every member of a model family (SPEC §16, the beam as built).
+
+    Every member (:mod:`jbeam.design.robust`) must pass, on its reduced model and (with
+    ``full_order``) on its full-order FE model: Schur stability of the loop, the
+    worst-phase peak voltage over ``phases`` arrival phases (``theta = 0`` included) and
+    the whole response within ``weights.voltage_limit``, and the phase-averaged cost
+    below that member's open loop; on the reduced model also a verified Lyapunov bound
+    of the cost (:func:`jbeam.design.loop.loop_reasons`), as certification gates the
+    nominal. Each reason names the member and its perturbation.
+
+    Args:
+        config: the nominal design (layout, tau, N; ``config.robust`` the family unless
+            ``family`` is given).
+        K: (N m, p) the gain [V/V] - one controller for every member.
+        weights: loss weights (default :func:`calibrated_weights` of ``config``: the
+            nominal's ``J_ref`` for every member).
+        family: a :class:`jbeam.design.robust.Family` (default ``model_family(config.robust)``).
+        full_order: also check every member's full-order model.
+        phases: arrival phases of the voltage check.
+        models: optional precomputed ``[(reduced, full or None), ...]`` per member.
+
+    Raises:
+        ConfigError: no family (every ``[robust]`` spread is 0 and none given).
+    """
+    family = family if family is not None else model_family(config.robust)
+    if family is None:
+        raise ConfigError("no model family: every [robust] spread is 0 (set one, e.g. "
+                          "[robust].face_modulus = 0.1)")
+    weights = weights or calibrated_weights(config)
+    tau, N = float(config.control.tau), int(config.control.N)
+    K = np.asarray(K, dtype=float)
+    checks, reasons = [], []
+    for i, f in enumerate(family.factors()):
+        label = family.describe(i)
+        if models is not None:
+            ss, full = models[i]
+        else:
+            cfg = member_config(config, jnp.asarray(f))
+            assembly, _, ss = build_model(cfg)
+            full = full_order_state_space(cfg, assembly) if full_order else None
+        red = check_loop(ss, tau, N, K, weights, phases=phases)
+        why = loop_reasons(red, f"{red.states // 2}-mode model", weights, certificate=True,
+                           below_open_loop=True, label=label)
+        fo = None
+        if full is not None:
+            fo = check_loop(full, tau, N, K, weights, phases=phases)
+            why += loop_reasons(fo, f"full-order model ({fo.states} states)", weights,
+                                certificate=False, below_open_loop=True, label=label)
+        checks.append(MemberCheck(member=i, label=label, reduced=red, full_order=fo,
+                                  reasons=tuple(why)))
+        reasons += why
+    agg = np.mean if family.aggregate == "mean" else np.max
+    q = agg([c.reduced.quadratic for c in checks])
+    q_full = (None if any(c.full_order is None for c in checks)
+              else float(agg([c.full_order.quadratic for c in checks])))
+    peaks = [max([max(c.reduced.peak_voltage)]
+                 + ([max(c.full_order.peak_voltage)] if c.full_order is not None else []))
+             for c in checks]
+    worst = int(np.argmax(peaks))
+    return FamilyCertificate(certified=not reasons, reasons=tuple(reasons),
+                             members=tuple(checks), aggregate=family.aggregate,
+                             quadratic=float(q), quadratic_full=q_full,
+                             worst_peak_voltage=float(peaks[worst]), worst_member=worst)

@@ -54,6 +54,9 @@ from pathlib import Path
 
 import numpy as np
 
+from jbeam.control.discretise import modal_sampled_systems
+from jbeam.control.pof_design import PofDesign
+from jbeam.design.certify import CertifiedDesign
 from jbeam.io.controller import sensor_chain_label
 from jbeam.model.statespace import StateSpace
 
@@ -368,7 +371,6 @@ def _zoh(ss: StateSpace, h: float):
     modal model (what the design certifies with), else ``scipy.linalg.expm``."""
     A, B = np.asarray(ss.A, float), np.asarray(ss.B, float)
     if _is_modal(ss):
-        from jbeam.control.discretise import modal_sampled_systems
 
         r = ss.omega.shape[0]
         sy = modal_sampled_systems(np.asarray(ss.omega, float), np.asarray(ss.zeta, float),
@@ -394,8 +396,6 @@ def _sampled(ss: StateSpace, tau: float, N: int):
 def _gain(gain, N: int, m: int, p: int, tau: float) -> np.ndarray:
     """The (N m, p) gain of a PofController, a CertifiedDesign (its proposed gain) or an
     array; never silently the LMI gain of a bare PofDesign."""
-    from jbeam.control.pof_design import PofDesign
-    from jbeam.design.certify import CertifiedDesign
 
     if isinstance(gain, PofController):
         if gain.N != N or not np.isclose(gain.tau, tau, rtol=1e-12, atol=0):
@@ -574,7 +574,6 @@ def design_closed_loop(design, gain=None, *, substeps: int | None = None):
     Raises:
         TypeError: a PofDesign without ``gain``.
     """
-    from jbeam.design.certify import CertifiedDesign
 
     if isinstance(design, CertifiedDesign):
         if design.design is None:

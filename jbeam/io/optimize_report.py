@@ -22,11 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from jbeam.config import Config, show_config
+from jbeam.config import Config, config_to_dict, show_config
 from jbeam.config.show import DERIVED_KEYS
-from jbeam.design.certify import GAIN_START_WORDS
+from jbeam.control.simulate import Trajectory
+from jbeam.design.certify import GAIN_START_WORDS, SUMMARY_GLOSSARY
+from jbeam.design.evaluate import closed_loop_results, default_periods
 from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
+from jbeam.io.plots import decay_span, plot_history, plot_layout, plot_time_response
 from jbeam.io.summary import failed_starts, format_voltage, start_failure
 from jbeam.search.optimize import OptimizeSettings, optimize
 
@@ -59,8 +62,6 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     exists). ``given``: the ``(section, key)`` pairs the input file set (the provenance
     labels of ``best.toml``)."""
     settings = settings or OptimizeSettings()
-    from jbeam.design.evaluate import closed_loop_results
-    from jbeam.io.plots import plot_layout, plot_time_response
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -97,17 +98,12 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     summary["provenance"] = res.provenance
     bf = res.brute_force
     if exhaustive and bf is not None and bf.get("kind") == "exhaustive":
-        l = float(base.beam.length) / base.beam.n_elements
         certified = []
         for k, top in enumerate(bf["top"][:settings.certify_top]):
             if progress:
                 print(f"certifying brute-force layout {k + 1}/{settings.certify_top} ...",
                       file=sys.stderr, flush=True)
-            cfg = dataclasses.replace(
-                base, patches=dataclasses.replace(
-                    base.patches, actuator_centres=(np.asarray(top["actuators"]) - 0.5) * l,
-                    sensor_centres=(np.asarray(top["sensors"]) - 0.5) * l),
-                control=dataclasses.replace(base.control, gain="optimal", refine_steps=0))
+            cfg = res.problem.deployed(res.problem.layout(top["actuators"], top["sensors"]))
             cd = res.problem.certify(cfg, routes=("zero",))
             certified.append({"actuators": top["actuators"], "sensors": top["sensors"],
                               **cd.summary(glossary=False)})
@@ -141,7 +137,6 @@ def glossary_once(summary: dict) -> dict:
     """``summary`` (optimize.json) with the certificate glossary once, at its top level
     (``glossary``, a copy of :data:`jbeam.design.certify.SUMMARY_GLOSSARY`), not in the best
     design's certificate and each candidate's and brute-force layout's row."""
-    from jbeam.design.certify import SUMMARY_GLOSSARY
 
     best = summary.get("best") or {}
     rows = [best.get("certificate") or {}, *(summary.get("candidates") or []),
@@ -321,7 +316,6 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
     file rebuilds the design bit for bit); one whose shortest form is a short decimal
     plus round-off (``0.08750000000000001``) gets its rounded value in the comment, in
     mm for lengths and ms for times (:data:`BEST_TOML_HEAD`)."""
-    from jbeam.config import config_to_dict
 
     given = set(given)
     if ("faces", "poisson") in given:        # shear_modulus is written from it
@@ -416,7 +410,6 @@ def response_title(r0: float, span: float, cut_by: str | None = None) -> str:
 
 
 def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_loop_results):
-    from jbeam.io.plots import plot_history
 
     ex = summary.get("exhaustive")
     plot_history(res.history, res.winner, out / "optimize_history.png",
@@ -438,9 +431,6 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
                 out / "optimize_layout.png", lp)
     written.append(out / "optimize_layout.png")
     if res.best is not None:
-        from jbeam.control.simulate import Trajectory
-        from jbeam.design.evaluate import default_periods
-        from jbeam.io.plots import decay_span
 
         d = res.best.proposed_design()
         # the horizon jbeam design simulates (the open loop's 2 % settling, x 1.3), then

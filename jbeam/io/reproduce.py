@@ -22,8 +22,8 @@ import scipy.linalg as sl
 from jbeam.config import paper_config
 from jbeam.control.pof_design import design_pof
 from jbeam.control.simulate import saturation_summary, tip_frequency_response
-from jbeam.design.certify import check_loop
 from jbeam.design.evaluate import closed_loop_results, design_config
+from jbeam.design.loop import check_loop
 from jbeam.design.objective import calibrated_weights
 from jbeam.io.controller import dumps
 from jbeam.io.plots import plot_frequency_response, plot_layout, plot_time_response

@@ -91,8 +91,9 @@ class OptimizeSettings:
         checkpoint_every: steps between checkpoints.
         certify_top: distinct candidates certified at the end (0: none, the gradient
             phase only).
-        refine_steps: unused by the optimal gain route (kept for the LMI route's
-            configurations; 0).
+        recertify_winner: certify the best certified candidate again from K = 0 and
+            from the LMI gain (the gain solver's other starts) and keep the better; False
+            certifies each candidate from its own gain only (a placement study's budget).
         local_rounds: at most this many rounds of discrete local search around the best
             start at its tau and N, every neighbour's gain optimized (0 = none); a round
             that finds nothing better ends it.
@@ -124,7 +125,7 @@ class OptimizeSettings:
     n_every: int = 20
     checkpoint_every: int = 10
     certify_top: int = 3
-    refine_steps: int = 0
+    recertify_winner: bool = True
     local_rounds: int = OPT_LOCAL_ROUNDS
     local_reach: int = OPT_LOCAL_REACH
     local_starts: int = 0
@@ -139,7 +140,7 @@ class OptimizeSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
-        for name in ("refine_steps", "local_rounds", "seed", "certify_top",
+        for name in ("local_rounds", "seed", "certify_top",
                      "exhaustive_max", "screen", "local_starts"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -814,15 +815,13 @@ def _certify_candidates(problem, chosen, settings, progress, extra=()):
         tc = time.perf_counter()
         _say(progress, f"certifying candidate {k + 1}/{len(top)} ({stage}): exact voltage "
              "limit on every arrival phase, reduced and full-order loops ...")
-        cfg = dataclasses.replace(cfg, control=dataclasses.replace(
-            cfg.control, gain="optimal", refine_steps=0))
-        cd = problem.certify(cfg, Ki, routes=("given",))
+        cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
         certified.append((cd, i, sl, stage))
         _say(progress, f"  {'certified' if cd.certified else 'not certified'}, loss "
              f"{cd.loss:.4g} (search loss {sl:.4g}; the limit exact, the penalty left out) "
              f"({time.perf_counter() - tc:.0f} s)")
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
-    if ok:
+    if ok and settings.recertify_winner:
         # the winner again with every start of the gain solver (K = 0, the LMI gain, the
         # optimizer's): the better is kept and each is reported
         cd0, i0, sl0, st0 = ok[0]

@@ -65,17 +65,28 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jbeam.config import Config
+from jbeam.control.discretise import modal_sampled_systems
+from jbeam.control.pof_design import design_pof
+from jbeam.design.certify import certify
+from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
 from jbeam.design.objective import (
     DesignParams,
     DesignSpace,
     LossWeights,
+    calibrated_weights,
+    candidate_config,
     config_from_params,
     decode,
     default_space,
+    design_loss,
     encode,
+    pad_gain,
+    smooth_spectral_radius,
 )
 from jbeam.design.problem import DesignProblem
-from jbeam.model.modal import reference_start
+from jbeam.errors import JBeamError
+from jbeam.model.modal import check_mode_separation, reference_start
+from jbeam.model.statespace import build_model, build_state_space, full_order_state_space
 from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
@@ -139,13 +150,11 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
         loss), ``rho_full`` (NaN when not checked) and, except on the surrogate route,
         ``K``.
     """
-    from jbeam.design.objective import design_loss, smooth_spectral_radius
 
     space = space or default_space(base)
     N = jnp.asarray(base.control.N)
-    patches, tau, _, _ = decode(params, base, space)
-    config = dataclasses.replace(base, patches=patches,
-                                 control=dataclasses.replace(base.control, tau=tau))
+    config, centres, _, _ = candidate_config(params, base, space)
+    tau, patches = config.control.tau, config.patches
     if gain == "surrogate":
         aux = design_loss(params, base, weights, space=space, modal_start=modal_start)[1]
     elif gain == "lmi":
@@ -154,12 +163,9 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
         aux = design_loss(params, base, weights, space=space, K=K,
                           modal_start=modal_start)[1]
     elif gain == "optimal":
-        from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
-        from jbeam.model.statespace import build_state_space
 
         ss = build_state_space(config, modal_start=modal_start)
         m, p = ss.B.shape[1], ss.C.shape[0]
-        centres = jnp.concatenate([patches.actuator_centres, patches.sensor_centres])
         K, _, aux = solve_gain_traced(ss, tau, N, weights,
                                       jnp.zeros((space.n_max * m, p), ss.A.dtype), centres,
                                       patches.length, space.n_max,
@@ -175,8 +181,6 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
     if K is not None:
         out["K"] = K
         if full_order:
-            from jbeam.control.discretise import modal_sampled_systems
-            from jbeam.model.statespace import full_order_state_space
 
             full = full_order_state_space(config)
             r = full.omega.shape[0]
@@ -591,11 +595,6 @@ def _lmi_one(config: Config, n_max: int) -> tuple[np.ndarray | None, str | None]
     the same :func:`jbeam.control.pof_design.design_pof` call as
     :func:`jbeam.design.certify.certify` makes. Returns ``(K, None)`` or ``(None, why)``."""
     jax.config.update("jax_enable_x64", True)
-    from jbeam.control.pof_design import design_pof
-    from jbeam.design.objective import pad_gain
-    from jbeam.errors import JBeamError
-    from jbeam.model.modal import check_mode_separation
-    from jbeam.model.statespace import build_model
 
     dm = getattr(config.control, "designed_modes", None)
     designed = None if dm is None else [i - 1 for i in dm]
@@ -660,8 +659,6 @@ def _certify_one(config: Config, target_damping=None, *, weights=None,
     voltage, cost-certificate and full-order numbers), or ``error``.
     """
     jax.config.update("jax_enable_x64", True)
-    from jbeam.design.certify import certify
-    from jbeam.errors import JBeamError
 
     if target_damping is not None:
         config = dataclasses.replace(config, control=dataclasses.replace(
@@ -719,7 +716,6 @@ def certify_designs(params: DesignParams, base: Config, *, weights: LossWeights 
         One dict per design (see :func:`_certify_one`): ``certified`` and ``reasons``
         (the failed checks), ``ok`` (the design step ran), the numbers.
     """
-    from jbeam.design.objective import calibrated_weights
 
     if weights is None:
         weights = calibrated_weights(base)
@@ -804,7 +800,6 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     processes' devices (the LMIs are not: every process solves them all) and every
     process returns the same (gathered) result.
     """
-    from jbeam.design.objective import calibrated_weights
 
     weights = calibrated_weights(base, weights)
     space = space or default_space(base)

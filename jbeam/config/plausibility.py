@@ -19,6 +19,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+from jbeam.config.schema import DEFAULTS
 from jbeam.errors import ConfigError
 
 __all__ = ["PLAUSIBLE", "MIN_SLENDERNESS", "check_plausible", "plausible_range"]
@@ -91,8 +92,6 @@ def check_plausible(values: Mapping[str, Mapping[str, Any]]) -> None:
         ConfigError: one line naming ``[section].key``, the value, the plausible range
         and, when a power of 1000 brings it into range, the likely intended value.
     """
-    from jbeam.config.schema import DEFAULTS  # here: jbeam.config.parse imports this module
-
     for (section, key), (lo, hi, unit, what) in PLAUSIBLE.items():
         value = values.get(section, {}).get(key)
         if value is None or isinstance(value, (bool, str)):

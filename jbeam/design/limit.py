@@ -1,0 +1,433 @@
+"""The exact voltage limit: a gain that is always feasible, and the deployed gain.
+
+The gain solver (:mod:`jbeam.design.gains`) treats the limit as a penalty on the
+gradient path's 32 arrival phases; certification demands ``|u| <= V_lim`` for every
+held voltage of every arrival phase of :data:`jbeam.control.arrival.PHASES_CERTIFY`,
+over the whole response, on the design model and on the full-order model (the beam as
+built). This module closes that gap with an iterate that never leaves the feasible set
+(SPEC §17, "an always-feasible gain"):
+
+1. **A feasible start by scaling.** ``K = 0`` is feasible (the open loop is stable and
+   drives 0 V). The largest ``alpha`` in ``[0, 1]`` (bisection) with the smooth peak of
+   ``alpha K`` below the limit is a strictly feasible start: no start can fail.
+2. **A log barrier on a smooth upper bound of the worst held voltage.** With ``u`` every
+   held voltage of the first ``weights.voltage_periods`` periods at every certification
+   phase on every model, ``s_t(K) = max|u| + (V/t) log sum exp(t (+-u - max|u|) / V)``
+   is a smooth bound ``s_t >= max |u|`` (tighter as ``t`` grows), and L-BFGS minimises
+   ``quadratic(K) - mu log(1 - s_t(K) / V_c)`` in the sensor-scaled gain through the
+   stages of :data:`BARRIER_SCHEDULE` (``mu`` falling, ``t`` rising: each stage's answer
+   is strictly feasible for the next, since ``s_t`` falls with ``t``). A step that would
+   leave the feasible set has an infinite value and is never taken. Everything is
+   ``jax.numpy`` in one compiled call, vmapped over the starts of a design.
+3. **The whole response.** The barrier sees the first periods; the exact check
+   (:func:`jbeam.design.loop.check_loop`: rho and :func:`~jbeam.design.loop.phase_peaks`
+   over the whole response, both models) runs on the answer, and where a later period
+   exceeds the limit the gain is scaled down (bisection on the exact check) until it
+   does not - the feasibility-restoring step; ``alpha = 0`` always passes.
+
+:func:`deployed_gain` runs the gain solver from each start (K = 0, the LMI gain, a given
+gain) in one batch, then this step, and keeps the best feasible answer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import logsumexp
+
+from jbeam.compilation_cache import quick_jit
+from jbeam.control.arrival import PHASES_CERTIFY
+from jbeam.design.gains import PENALTY_STAGES, gain_scale, lbfgs, padded_sampled, solve_gains
+from jbeam.design.loop import LoopCheck, check_loop, feasible
+from jbeam.design.objective import (
+    LossWeights,
+    apply_gain,
+    closed_loop_loss,
+    held_outputs,
+    loss_precompute,
+    output_rows,
+    tap_starts,
+)
+from jbeam.model.statespace import StateSpace
+
+__all__ = ["enforce_limit", "solve_gain", "deployed_gain", "GainStart", "BARRIER_SCHEDULE",
+           "GAIN_START_WORDS"]
+
+#: (mu, t) of the barrier's stages: the barrier weight (the cost's units: the open loop
+#: is 1) and the smooth peak's sharpness (1/V_lim units)
+BARRIER_SCHEDULE = ((1e-2, 1e2), (1e-3, 3e2), (1e-4, 1e3), (1e-5, 3e3), (1e-6, 1e4),
+                    (1e-7, 3e4))
+#: Newton (or L-BFGS) iterations per barrier stage at most
+BARRIER_ITERATIONS = 30
+#: Newton's method up to this many scaled gain entries (its Hessian: one forward-over-
+#: reverse pass per entry), L-BFGS past it
+NEWTON_MAX_VARIABLES = 256
+#: trial steps of Newton's parallel backtracking line search
+LINE_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 1e-3, 1e-4)
+#: (period, phase) pairs with a held voltage at or above this fraction of the limit
+#: enter the barrier (the smooth peak's weight of one at 0.8 x the limit is at most e^-20)
+ACTIVE_LEVEL = 0.8
+#: active pairs are padded to a multiple of this (one compilation per multiple)
+ACTIVE_BUCKET = 256
+#: active-set rounds at most (a round adds the pairs that rose over the limit)
+ACTIVE_ROUNDS = 3
+#: the barrier's limit, a hair inside the gate's (round-off of the exact re-check)
+LIMIT_MARGIN = 1e-4
+#: bisection steps of the scalings (start, restore): 2^-40 of the gain
+BISECTION_STEPS = 40
+
+#: the gain solver's starts (``gain_starts`` keys, ``optimal (from zero)``) in words
+GAIN_START_WORDS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimizer's gain"}
+
+
+def _models(ss: StateSpace, full: StateSpace | None, tau, N, n_max: int,
+            weights: LossWeights):
+    """[(model, padded sampled systems, certification start states)] per model."""
+    w_c = dataclasses.replace(weights, phases=PHASES_CERTIFY)
+    out = []
+    for s_ in (ss,) if full is None else (ss, full):
+        out.append((s_, padded_sampled(s_, tau, N, n_max), tap_starts(s_, tau, w_c)))
+    return out
+
+
+def _pad(kt, c, N, n_max: int):
+    """Scaled gain (n_max m, p), its blocks past N zero -> the padded gain [V/V]."""
+    m = kt.shape[0] // n_max
+    active = (jnp.arange(n_max * m) < N * m)[:, None]
+    return jnp.where(active, kt, 0.0) * c[None, :]
+
+
+@partial(quick_jit, static_argnames=("n_max", "periods"))
+def _all_held(kt, models, c, N, *, n_max: int, periods: int):
+    """[(periods, phases, n_max m)] held voltages [V] of every model at the scaled gain."""
+    K = _pad(kt, c, N, n_max)
+    out = []
+    for s_, y_, x_ in models:
+        M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
+        out.append(apply_gain(K, held_outputs(s_, M, x_, periods)))
+    return out
+
+
+def smooth_peak(kt, active, c, N, n_max: int, periods: int, t, limit):
+    """``s_t >= max |u|`` [V] over the held voltages of the active (period, phase) pairs
+    of every model (module docstring). ``active``: per model ``(model, sampled systems,
+    start states of the pairs (A, n), their periods (A,), weights (A,) of 1 or 0)``."""
+    K = _pad(kt, c, N, n_max)
+    m = K.shape[0] // n_max
+    cols = (jnp.arange(n_max * m) < N * m)[None, :]
+    a, b = [], []
+    for s_, y_, X, k, on in active:
+        M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
+        R = output_rows(s_.C, M, periods)                          # (periods, p, n)
+        u = apply_gain(K, jnp.einsum("apn,an->ap", R[k], X))       # (A, n_max m)
+        w = jnp.where(cols, on[:, None], 0.0).ravel()
+        a += [u.ravel(), -u.ravel()]
+        b += [w, w]
+    a, b = jnp.concatenate(a), jnp.concatenate(b)
+    top = jax.lax.stop_gradient(jnp.max(jnp.where(b > 0, a, -jnp.inf)))
+    return top + limit / t * logsumexp(t * (a - top) / limit, b=b)
+
+
+def _newton(phi, x, iterations: int):
+    """Damped Newton on ``phi`` (value inf outside its domain) from ``x`` (flat): the
+    Hessian's eigenvalues taken in absolute value and floored (a descent direction where
+    the cost is not convex), a parallel backtracking line search that never leaves the
+    domain; stops when a step no longer lowers the value."""
+    vg = jax.value_and_grad(phi)
+    hess = jax.hessian(phi)
+    steps = jnp.asarray(LINE_STEPS)
+
+    def body(carry):
+        x, v, i, _ = carry
+        _, g = vg(x)
+        H = hess(x)
+        lam, Q = jnp.linalg.eigh(0.5 * (H + H.T))
+        lam = jnp.abs(lam)
+        lam = jnp.maximum(lam, 1e-12 * jnp.max(lam) + 1e-300)
+        d = -Q @ ((Q.T @ g) / lam)
+        trial = jax.vmap(lambda a: phi(x + a * d))(steps)
+        armijo = jnp.isfinite(trial) & (trial <= v + 1e-4 * steps * (d @ g))
+        pick = jnp.argmax(armijo)
+        moved = jnp.any(armijo) & (trial[pick] < v)
+        x_new = jnp.where(moved, x + steps[pick] * d, x)
+        v_new = jnp.where(moved, trial[pick], v)
+        return x_new, v_new, i + 1, moved & (v - v_new > 1e-14 * jnp.abs(v))
+
+    carry = (x, phi(x), jnp.zeros((), jnp.int32), jnp.asarray(True))
+    x, v, i, _ = jax.lax.while_loop(lambda c: (c[2] < iterations) & c[3], body, carry)
+    return x, i
+
+
+@partial(quick_jit, static_argnames=("N", "n_max", "periods", "iterations", "newton"))
+def _barrier_path(kt, active, c, weights, pre, schedule, *, N: int, n_max: int, periods: int,
+                  iterations: int, newton: bool):
+    """One design's barrier stages from the scaled gain ``kt`` (n_max m, p) on the active
+    pairs: the feasible start by bisection on ``alpha``, then Newton (or L-BFGS) per
+    stage on the N m p free entries. Returns (kt, alpha of the start, smooth peak at the
+    answer [V], iterations)."""
+    ss, sy = active[0][0], active[0][1]
+    V_c = weights.voltage_limit * (1.0 - LIMIT_MARGIN)
+    rows, p = N * (kt.shape[0] // n_max), kt.shape[1]
+    N_j = jnp.asarray(N)
+    full = lambda z: jnp.zeros_like(kt).at[:rows].set(z.reshape(rows, p))
+    peak = lambda z, t: smooth_peak(full(z), active, c, N_j, n_max, periods, t,
+                                    weights.voltage_limit)
+    t0 = schedule[0, 1]
+    x = kt[:rows].ravel()
+
+    def bisect(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        ok = peak(mid * x, t0) < V_c
+        return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    alpha = jnp.where(peak(x, t0) < V_c, 1.0,
+                      jax.lax.fori_loop(0, BISECTION_STEPS, bisect, (0.0, 1.0))[0])
+    x = alpha * x
+
+    def quadratic(z):
+        _, aux = closed_loop_loss(ss, sy, _pad(full(z), c, N_j, n_max), weights, N=N_j,
+                                  pre=pre)
+        return aux["quadratic"] + aux["barrier"]
+
+    def stage(carry, mu_t):
+        x, n = carry
+        mu, t = mu_t
+
+        def phi(z):
+            slack = 1.0 - peak(z, t) / V_c
+            safe = jnp.where(slack > 0, slack, 1.0)
+            return jnp.where(slack > 0, quadratic(z) - mu * jnp.log(safe), jnp.inf)
+
+        if newton:
+            x, i = _newton(phi, x, iterations)
+        else:
+            x, i = lbfgs(phi, x, iterations)[0], iterations
+        return (x, n + i), None
+
+    (x, n), _ = jax.lax.scan(stage, (x, jnp.zeros((), jnp.int32)), schedule)
+    return full(x), alpha, peak(x, schedule[-1, 1]), n
+
+
+def _active_pairs(held, level: float, previous=None):
+    """Per model the (period, phase) pairs with some held voltage at or above ``level``
+    [V] (union with ``previous``), as boolean masks (periods, phases)."""
+    out = []
+    for i, u in enumerate(held):
+        on = np.abs(np.asarray(u)).max(axis=2) >= level
+        if previous is not None:
+            on |= previous[i]
+        if not on.any():
+            on.flat[int(np.argmax(np.abs(np.asarray(u)).max(axis=2)))] = True
+        out.append(on)
+    return out
+
+
+def _active_arrays(models, masks):
+    """The pairs of ``masks`` as the arrays :func:`smooth_peak` takes, padded (weight 0)
+    to a multiple of :data:`ACTIVE_BUCKET` pairs per model: few distinct compilations."""
+    out = []
+    for (s_, y_, x_), on in zip(models, masks):
+        k, ph = np.nonzero(on)
+        size = max(ACTIVE_BUCKET, -(-k.size // ACTIVE_BUCKET) * ACTIVE_BUCKET)
+        w = np.zeros(size)
+        w[:k.size] = 1.0
+        kk, pp = np.zeros(size, dtype=np.int32), np.zeros(size, dtype=np.int32)
+        kk[:k.size], pp[:k.size] = k, ph
+        out.append((s_, y_, jnp.asarray(np.asarray(x_)[pp]), jnp.asarray(kk), jnp.asarray(w)))
+    return out
+
+
+def _restore(ss, full, tau, N, K, weights) -> tuple[np.ndarray, float, tuple]:
+    """``alpha K`` with the largest ``alpha`` in [0, 1] (bisection) feasible on the exact
+    check of every model (rho < 1, whole-response worst-phase peak within the limit);
+    ``(K, alpha, (reduced check, full check or None))``."""
+    def checks(Kx):
+        red = check_loop(ss, tau, N, Kx, weights)
+        if not feasible(red, weights) or full is None:
+            return red, None
+        return red, check_loop(full, tau, N, Kx, weights)
+
+    def ok(ch):
+        return feasible(ch[0], weights) and (ch[1] is None or feasible(ch[1], weights))
+
+    ch = checks(K)
+    if ok(ch):
+        return K, 1.0, ch
+    lo, hi, best = 0.0, 1.0, checks(0.0 * K)
+    for _ in range(BISECTION_STEPS // 2):
+        mid = 0.5 * (lo + hi)
+        cm = checks(mid * K)
+        if ok(cm):
+            lo, best = mid, cm
+        else:
+            hi = mid
+    return lo * K, lo, best
+
+
+def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
+                  weights: LossWeights, K_starts, *, centres=None, patch_length=None,
+                  n_max: int | None = None, schedule=BARRIER_SCHEDULE,
+                  iterations: int = BARRIER_ITERATIONS, rounds: int = ACTIVE_ROUNDS):
+    """The exact-limit step from each start (module docstring), host wrapper.
+
+    The barrier sees the (period, phase) pairs whose held voltages come within
+    :data:`ACTIVE_LEVEL` of the limit (the others are far below it; a smooth peak over
+    all 500 000 held voltages of the paper's beam took 7 ms an evaluation); after each
+    round every held voltage of the first periods is recomputed, and pairs that rose
+    over the limit join the set for another round.
+
+    Args:
+        ss, full: the design model and the full-order model (None: the design model
+            alone).
+        tau [s], N: the sampling; weights: the cost's weights (the limit, the tap).
+        K_starts: (S, N m, p) starts [V/V] (the gain solver's answers).
+        centres, patch_length: for the overlap term; n_max: padded width.
+        schedule: (mu, t) per barrier stage; iterations: Newton (L-BFGS past
+            :data:`NEWTON_MAX_VARIABLES` gain entries) iterations per stage at most;
+            rounds: active-set rounds at most.
+
+    Returns:
+        list of S ``(K (N m, p), info, (reduced LoopCheck, full LoopCheck or None))``:
+        every K is feasible on the exact check (stable, within the limit over the whole
+        response on every model); ``info`` says how it got there.
+    """
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    n_max = max(int(N), n_max or 0)
+    tau_j, N_j = jnp.asarray(tau, jnp.float64), jnp.asarray(int(N))
+    c = gain_scale(ss, tau_j, weights)
+    cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres, jnp.float64)
+    lp = jnp.asarray(1.0 if patch_length is None else patch_length, jnp.float64)
+    models = _models(ss, full, tau_j, N_j, n_max, weights)
+    w_q = dataclasses.replace(weights, voltage_weight=0.0)
+    pre = loss_precompute(ss, models[0][1], w_q, cen, lp, N_j)
+    periods, V = int(weights.voltage_periods), float(weights.voltage_limit)
+    newton = N * m * p <= NEWTON_MAX_VARIABLES
+    out = []
+    for K0 in np.asarray(K_starts, dtype=float).reshape(-1, N * m, p):
+        t0 = time.perf_counter()
+        kt = np.zeros((n_max * m, p))
+        kt[:N * m] = K0 / np.asarray(c)[None, :]
+        kt = jnp.asarray(kt)
+        masks, alpha0, n_it = None, None, 0
+        for r in range(rounds):  # noqa: B007 - r is read after the loop
+            held = _all_held(kt, models, c, N_j, n_max=n_max, periods=periods)
+            masks = _active_pairs(held, ACTIVE_LEVEL * V, masks)
+            kt, alpha, s_end, n = _barrier_path(
+                kt, _active_arrays(models, masks), c, w_q, pre,
+                jnp.asarray(schedule, jnp.float64), N=int(N), n_max=n_max, periods=periods,
+                iterations=int(iterations), newton=newton)
+            alpha0 = float(alpha) if alpha0 is None else alpha0
+            n_it += int(n)
+            held = _all_held(kt, models, c, N_j, n_max=n_max, periods=periods)
+            if max(float(np.abs(np.asarray(u)).max()) for u in held) <= V:
+                break
+        K = np.asarray(kt)[:N * m] * np.asarray(c)[None, :]
+        K, restored, checks = _restore(ss, full, tau, N, K, weights)
+        info = {"polish": _limit_words(alpha0, restored), "polished": True,
+                "start_scaled_by": alpha0, "restored_by": restored,
+                "smooth_peak_V": float(s_end), "polished_quadratic": checks[0].quadratic,
+                "polish_rounds": r + 1, "polish_iterations": n_it,
+                "polish_max_pairs": int(sum(int(k.sum()) for k in masks)),
+                "polish_seconds": time.perf_counter() - t0}
+        out.append((K, info, checks))
+    return out
+
+
+def _limit_words(alpha: float, restored: float) -> str:
+    """How the exact-limit step got its answer, in words (a certificate's ``polish``)."""
+    words = "log barrier on the smooth worst-phase peak"
+    if alpha < 1:
+        words += f", from the start scaled by {alpha:.4g} to within the limit"
+    if restored < 1:
+        words += (f", then scaled by {restored:.6g} to hold the limit over the whole "
+                  "response")
+    return words
+
+
+@dataclasses.dataclass(frozen=True)
+class GainStart:
+    """One start of the gain solver and where it ended (host side).
+
+    Attributes:
+        name: ``"zero"``, ``"lmi"`` or ``"given"``.
+        K: (N m, p) the feasible gain it ended at [V/V].
+        reduced, full_order: :class:`~jbeam.design.loop.LoopCheck` of K on each model.
+        feasible: stable and within the limit over the whole response on both.
+        info: the L-BFGS loss and peak, and the limit step's scalings.
+    """
+
+    name: str
+    K: np.ndarray
+    reduced: LoopCheck
+    full_order: LoopCheck | None
+    feasible: bool
+    info: dict
+
+    def summary(self) -> dict:
+        """The ``gain_starts`` entry of a certificate."""
+        out = {"quadratic": self.reduced.quadratic, "feasible": self.feasible,
+               "peak_voltage_V": max(self.reduced.peak_voltage), "rho": self.reduced.rho}
+        if self.full_order is not None:
+            out.update(rho_full_order=self.full_order.rho,
+                       peak_voltage_full_order_V=max(self.full_order.peak_voltage))
+        return {**out, **self.info}
+
+
+def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
+               centres=None, patch_length=None, n_max: int | None = None,
+               full: StateSpace | None = None, stages=PENALTY_STAGES):
+    """K optimized on the cost for one design, then held to the exact limit on ``ss``
+    (and ``full``): :func:`solve_starts` with one start. Returns ``(K (N m, p), info)``."""
+    start = solve_starts(ss, full, tau, N, weights, {"start": K0}, centres=centres,
+                         patch_length=patch_length, n_max=n_max, stages=stages)[0]
+    return start.K, start.info
+
+
+def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
+                 weights: LossWeights, starts: dict, *, centres=None, patch_length=None,
+                 n_max: int | None = None, stages=PENALTY_STAGES) -> list[GainStart]:
+    """The gain solver from every start at once (one batch of L-BFGS, one batch of the
+    exact-limit step). ``starts``: ``{name: K0 (N m, p) or None (zeros)}``."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    n_max = max(int(N), n_max or 0)
+    names = list(starts)
+    K0 = np.zeros((len(names), n_max * m, p))
+    for i, name in enumerate(names):
+        if starts[name] is not None:
+            K0[i, :N * m] = np.asarray(starts[name], dtype=float)[:N * m]
+    c = np.asarray([0.0]) if centres is None else np.asarray(centres, dtype=float)
+    lp = 1.0 if patch_length is None else float(patch_length)
+    S = len(names)
+    batch = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.asarray(a)[None], S, 0), ss)
+    K, loss, aux = solve_gains(batch, [tau] * S, [N] * S, weights, K0,
+                               np.repeat(c[None], S, 0), lp, n_max=n_max, stages=stages)
+    K = np.asarray(K)[:, :N * m]
+    limited = enforce_limit(ss, full, tau, N, weights, K, centres=centres,
+                            patch_length=patch_length, n_max=n_max)
+    out = []
+    for i, (name, (Kf, info, (red, fo))) in enumerate(zip(names, limited)):
+        info = {"lbfgs_loss": float(loss[i]), "lbfgs_peak_u": float(aux["peak_u"][i]), **info}
+        ok = feasible(red, weights) and (fo is None or feasible(fo, weights))
+        out.append(GainStart(name=name, K=Kf, reduced=red, full_order=fo, feasible=ok,
+                             info=info))
+    return out
+
+
+def deployed_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
+                  weights: LossWeights, starts: dict, **kwargs):
+    """The deployed gain: every start solved (:func:`solve_starts`), the best feasible
+    one kept (lowest exact quadratic cost on the design model).
+
+    Returns:
+        ``(best GainStart, {name: GainStart.summary()})``.
+    """
+    solved = solve_starts(ss, full, tau, N, weights, starts, **kwargs)
+    rank = lambda g: (not g.feasible, g.reduced.quadratic)
+    best = min(solved, key=rank)
+    return best, {g.name: g.summary() for g in solved}

@@ -1,0 +1,98 @@
+"""The exact-limit step (jbeam.design.limit): always feasible, against references written
+here in NumPy - held voltages by a plain loop of periods and NumPy's eigenvalues."""
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jbeam.config import default_config
+from jbeam.control.arrival import PHASES_CERTIFY
+from jbeam.control.discretise import modal_sampled_systems
+from jbeam.design import limit
+from jbeam.design.gains import gain_scale
+from jbeam.design.objective import calibrated_weights, tap_starts
+from jbeam.model.statespace import build_state_space
+
+TAU, N = 0.004, 2
+
+
+@pytest.fixture(scope="module")
+def far_start():
+    """The default beam at tau = 4 ms, N = 2 and a stable start 17 x over the limit (a
+    seeded random search of scaled gains once found it; stability and the multiple are
+    checked here with NumPy's eigenvalues and the first sample's held voltages)."""
+    cfg = default_config()
+    ss = build_state_space(cfg)
+    w = calibrated_weights(cfg)
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[ss.omega.shape[0]:], TAU, N)
+    c = np.asarray(gain_scale(ss, TAU, w))
+    Kt = np.array([[-1.64, 7.719], [14.212, 2.441], [-0.539, -0.74], [-6.312, -3.15]])
+    K = Kt * c[None, :]
+    mats = tuple(np.asarray(a) for a in (sy.Phi_tau, sy.Gamma_N, ss.C))
+    Phi, Gam, C = mats
+    X0 = np.asarray(tap_starts(ss, TAU, w))
+    over = np.abs(X0 @ C.T @ K.T).max() / float(w.voltage_limit)
+    assert np.max(np.abs(np.linalg.eigvals(Phi + Gam @ K @ C))) < 1 and over > 10
+    return ss, w, K, mats
+
+
+def _whole_response(ss, w, K, mats, periods=20_000):
+    """rho and the peak held voltage over the whole response at certification's phases,
+    by a plain NumPy loop of periods (until every state is 1e-12 of its start)."""
+    Phi, Gam, C = mats
+    M = Phi + Gam @ K @ C
+    X = np.asarray(tap_starts(ss, TAU, dataclasses.replace(w, phases=PHASES_CERTIFY)))
+    n0 = np.linalg.norm(X, axis=1)
+    peak = 0.0
+    for _ in range(periods):
+        peak = max(peak, float(np.abs(X @ C.T @ K.T).max()))
+        X = X @ M.T
+        if np.all(np.linalg.norm(X, axis=1) < 1e-12 * n0):
+            break
+    return float(np.max(np.abs(np.linalg.eigvals(M)))), peak
+
+
+def test_a_start_far_over_the_limit_ends_feasible(far_start):
+    """A stable start 17 x over the limit and K = 0: both answers are stable and within
+    the limit over the whole response (NumPy loop), the far one better than the open
+    loop, and its info says the start was scaled to the limit first."""
+    ss, w, K, mats = far_start
+    out = limit.enforce_limit(ss, None, TAU, N, w, np.stack([K, 0 * K]))
+    V = float(w.voltage_limit)
+    for Kx, _info, (red, fo) in out:
+        rho, peak = _whole_response(ss, w, Kx, mats)
+        assert rho < 1 and peak <= V * (1 + 1e-9) and fo is None
+        assert red.rho == pytest.approx(rho, rel=1e-9)
+        assert max(red.peak_voltage) == pytest.approx(peak, rel=1e-6)
+    (K_far, info, (red, _)), (K_zero, info0, (red0, _)) = out
+    assert 0 < info["start_scaled_by"] < 1 / 10 and "scaled by" in info["polish"]
+    assert red.quadratic < red.open_loop and red0.quadratic < red0.open_loop
+    assert not np.allclose(K_far, 0) and not np.allclose(K_zero, 0)
+
+
+def test_the_smooth_peak_bounds_the_largest_held_voltage(far_start):
+    """``smooth_peak`` over every (period, phase) pair is at least the largest |u| of a
+    NumPy loop over the same periods and phases, and at most (V/t) log(2 n) above it."""
+    ss, w, K, mats = far_start
+    Phi, Gam, C = mats
+    periods, V = 6, float(w.voltage_limit)
+    X = np.asarray(tap_starts(ss, TAU, dataclasses.replace(w, phases=PHASES_CERTIFY)))
+    M = Phi + Gam @ K @ C
+    top, Xk = 0.0, X.copy()
+    for _ in range(periods):
+        top = max(top, float(np.abs(Xk @ C.T @ K.T).max()))
+        Xk = Xk @ M.T
+    n_max = 3
+    models = limit._models(ss, None, jnp.asarray(TAU), jnp.asarray(N), n_max, w)
+    c = gain_scale(ss, jnp.asarray(TAU), w)
+    kt = np.zeros((n_max * 2, 2))
+    kt[:N * 2] = K / np.asarray(c)[None, :]
+    on = [np.ones((periods, X.shape[0]), dtype=bool)]
+    active = limit._active_arrays(models, on)
+    n = 2 * periods * X.shape[0] * N * 2
+    for t in (1e2, 1e4):
+        s = float(limit.smooth_peak(jnp.asarray(kt), active, c, jnp.asarray(N), n_max,
+                                    periods, t, V))
+        assert top * (1 - 1e-12) <= s <= top + V / t * np.log(n) * (1 + 1e-9)
