@@ -75,7 +75,8 @@ from jbeam.compilation_cache import enable_compilation_cache  # noqa: E402
 from jbeam.config import Config, Patches, default_config  # noqa: E402
 from jbeam.control.arrival import PHASES_CERTIFY, PHASES_GRADIENT, tap_state  # noqa: E402
 from jbeam.control.discretise import modal_sampled_systems, modal_transition  # noqa: E402
-from jbeam.design.certify import certify, check_loop, phase_peaks  # noqa: E402
+from jbeam.design.certify import certify  # noqa: E402
+from jbeam.design.loop import check_loop, phase_peaks  # noqa: E402
 from jbeam.design.limit import solve_gain  # noqa: E402
 from jbeam.design.objective import (  # noqa: E402
     LossWeights,

@@ -840,11 +840,262 @@ def _certify_candidates(problem, chosen, settings, progress, extra=()):
     return ranked, (ok[0] if ok else None)
 
 
+@dataclasses.dataclass
+class _Run:
+    """The gradient phase's state (host side, mutated step by step; checkpointed)."""
+
+    params: DesignParams
+    opt_state: object
+    N: np.ndarray
+    K: jnp.ndarray
+    history: np.ndarray
+    N_hist: np.ndarray
+    best_loss: np.ndarray
+    best_params: DesignParams
+    best_N: np.ndarray
+    frozen: np.ndarray
+    step: int = 0
+    evaluations: int = 0
+    stopped: str | None = None
+
+    @property
+    def starts(self) -> int:
+        return int(np.shape(self.N)[0])
+
+
+def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, nu: int,
+                    n_max: int, out, h: str, progress: bool):
+    """Stage 1: the starts - the brute force's best layouts where it is feasible, else the
+    base design and the best of a random screen. Returns ``(params, N, K, origin,
+    solves counted in the budget, brute-force record or None)``."""
+    base, S, N0 = problem.base, settings.starts, int(problem.base.control.N)
+    pa, n_el = base.patches, base.beam.n_elements
+    # counted before they are listed: 4 + 4 patches on 40 elements are 5.4e9 layouts
+    n_layouts = (math.comb(n_el, pa.n_actuators) * math.comb(n_el - pa.n_actuators,
+                                                            pa.n_sensors)
+                 if problem.element_sized else 0)
+    layouts = problem.layouts() if 0 < n_layouts <= settings.exhaustive_max else []
+    if layouts:
+        brute = brute_force(problem, N0, block=settings.block, progress=progress,
+                            partial=None if out is None else out / BRUTE_FORCE_FILE, key=h)
+        a, s_ = brute["layouts"][0]
+        _say(progress, f"brute force: best layout actuators {list(a)} / sensors {list(s_)},"
+             f" loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
+        p0 = problem.params()
+        chosen = brute["layouts"][:S]
+        params = stack([problem.at_layout(p0, a, s_) for a, s_ in chosen])
+        origin = [f"brute force #{k + 1}" for k in range(len(chosen))]
+        # the starts' solves are counted in the brute force's own figures
+        return (params, np.full(len(chosen), N0), jnp.asarray(brute["K"][:len(chosen)]),
+                origin, 0, brute)
+    said = _starts_words(S, settings.screen, problem.element_sized)
+    _say(progress, f"gains of {said} ...")
+    ts = time.perf_counter()
+    params, N, K, origin, start_solves, screen = _screened_starts(
+        problem, solve, S, nu, n_max, settings)       # the starts' gains: in the budget
+    if screen is not None:
+        screen["seconds"] = time.perf_counter() - ts
+        _say(progress, f"screen: {screen['designs']} {screen['kind']} in "
+             f"{screen['seconds']:.0f} s, best loss {screen['best_loss']:.4g} (the "
+             f"base design's {screen['base_loss']:.4g})")
+    brute = None
+    if n_layouts:
+        brute = {"kind": "random", "note": (
+            f"{n_layouts} layouts: more than exhaustive_max = "
+            f"{settings.exhaustive_max}" if settings.exhaustive_max else
+            f"off (--no-exhaustive; {n_layouts} layouts)")
+            + f"; the starts are {said} (seeded), on the optimizer's budget",
+            "screen": screen}
+    return params, N, K, origin, start_solves, brute
+
+
+def _new_run(params, N, K, opt, settings: OptimizeSettings, evaluations: int) -> _Run:
+    """The gradient phase's state before its first step."""
+    S = int(np.shape(N)[0])
+    with optax_promotion():
+        opt_state = opt.init(params)
+    return _Run(params=params, opt_state=opt_state, N=N, K=K,
+                history=np.full((S, settings.steps), np.nan),
+                N_hist=np.zeros((S, settings.steps), dtype=int),
+                best_loss=np.full(S, np.inf), best_params=params, best_N=N.copy(),
+                frozen=np.zeros(S, dtype=bool), evaluations=evaluations)
+
+
+def _resume_run(run: _Run, out, h: str, settings: OptimizeSettings) -> None:
+    """``run`` continued from the checkpoint in ``out`` (same run hash)."""
+    if out is None:
+        raise JBeamError("--resume needs an output directory with a checkpoint")
+    meta, arrays = _load_checkpoint(out, h, like={"p": run.params, "bp": run.params,
+                                                  "o": run.opt_state}, starts=run.starts,
+                                    steps=settings.steps)
+    unflat = lambda tree, prefix: jax.tree_util.tree_unflatten(
+        jax.tree_util.tree_structure(tree),
+        [jnp.asarray(arrays[f"{prefix}{i}"])
+         for i in range(len(jax.tree_util.tree_leaves(tree)))])
+    run.params, run.best_params = unflat(run.params, "p"), unflat(run.params, "bp")
+    run.opt_state = unflat(run.opt_state, "o")
+    run.N, run.best_N = arrays["N"], arrays["best_N"]
+    run.history, run.N_hist = arrays["history"], arrays["N_hist"]
+    run.best_loss, run.frozen = arrays["best_loss"], arrays["frozen"]
+    if "K" in arrays and np.shape(arrays["K"]) == np.shape(run.K):
+        run.K = jnp.asarray(arrays["K"])
+    run.step, run.evaluations, run.stopped = meta["step"], meta["evaluations"], meta["stopped"]
+
+
+def _checkpoint(run: _Run, out, h: str) -> None:
+    """Write ``run`` to ``out``'s checkpoint (nothing without ``out``)."""
+    if out is None:
+        return
+    arrays = {"N": run.N, "best_N": run.best_N, "history": run.history,
+              "N_hist": run.N_hist, "best_loss": run.best_loss, "frozen": run.frozen,
+              "K": np.asarray(run.K)}
+    for prefix, tree in (("p", run.params), ("bp", run.best_params), ("o", run.opt_state)):
+        for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
+            arrays[f"{prefix}{i}"] = np.asarray(leaf)
+    _save_checkpoint(out, {"hash": h, "step": run.step, "evaluations": run.evaluations,
+                           "stopped": run.stopped}, arrays)
+
+
+def _rows(mask, like):
+    """A (S,) mask broadcast against a batched leaf ``like``."""
+    return mask.reshape((-1,) + (1,) * (like.ndim - 1))
+
+
+def _gradient_step(run: _Run, pr_step: DesignProblem, opt, train: DesignParams, solve,
+                   envelope) -> bool:
+    """One Adam step of every live start at its held deployed gain, then the gain
+    re-optimized at the new design; False when every start has gone non-finite."""
+    S = run.starts
+    loss, grad = envelope(run.params, run.N, run.K, pr_step)
+    run.evaluations += S
+    finite = np.isfinite(loss) & np.all(np.stack([
+        np.all(np.isfinite(np.asarray(g).reshape(S, -1)), axis=1)
+        for g in jax.tree_util.tree_leaves(grad)]), axis=0)
+    run.frozen |= ~finite
+    if run.frozen.all():
+        run.stopped = f"every start gave a non-finite loss or gradient by step {run.step}"
+        return False
+    run.history[:, run.step] = np.where(run.frozen, np.nan, loss)
+    run.N_hist[:, run.step] = run.N
+    better = ~run.frozen & (loss < run.best_loss)
+    run.best_loss = np.where(better, loss, run.best_loss)
+    run.best_N = np.where(better, run.N, run.best_N)
+    run.best_params = jax.tree_util.tree_map(
+        lambda b, p: jnp.where(_rows(better, p), p, b), run.best_params, run.params)
+    grad = jax.tree_util.tree_map(
+        lambda g, on: jnp.where(_rows(run.frozen, g) | (not on), 0.0, g), grad, train)
+    with optax_promotion():
+        updates, run.opt_state = opt.update(grad, run.opt_state, run.params)
+        run.params = optax.apply_updates(run.params, updates)
+    # the deployed gain follows the design: re-optimized, warm-started
+    run.K = jnp.asarray(solve(run.params, run.N, run.K, pr_step, stages=(1.0,))[1])
+    run.evaluations += S
+    run.step += 1
+    return True
+
+
+def _move_N(run: _Run, pr_step: DesignProblem, solve, envelope, nu: int, n_max: int) -> None:
+    """Each start's N moved by -1, 0 or +1, whichever gives the lowest loss."""
+    trial = [np.clip(run.N + d, nu, n_max) for d in (-1, 1)]
+    solved = [solve(run.params, t, run.K, pr_step, stages=(1.0,)) for t in trial]
+    cur = envelope(run.params, run.N, run.K, pr_step)[0]
+    run.evaluations += 3 * run.starts
+    losses = np.stack([cur] + [np.where(np.isfinite(t[0]), t[0], np.inf) for t in solved])
+    choice = np.argmin(losses, axis=0)
+    run.N = np.choose(choice, [run.N] + trial)
+    run.K = jnp.asarray(np.choose(choice[:, None, None],
+                                  [np.asarray(run.K)] + [t[1] for t in solved]))
+
+
+def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSettings, opt,
+                    solve, envelope, nu: int, n_max: int, out, h: str, progress: bool,
+                    t0: float, _stop_after: int | None) -> None:
+    """Stage 2: the gradient steps, checkpointed; Ctrl-C / SIGTERM take effect at a
+    step's end, after a checkpoint (:class:`InterruptedRun`)."""
+    # what the gradient trains: tau always; the centres unless the layout is discrete
+    # (element-sized patches: the layouts are searched exhaustively or locally); the
+    # poles do not enter the deployed gain's cost and are not trained
+    train = DesignParams(actuator=not problem.element_sized,
+                         sensor=not problem.element_sized,
+                         damping=False, log_tau=True, frequency=False)
+    done_here = 0
+    signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
+    bar = ProgressLine()
+    if progress and run.step < settings.steps:
+        print(f"gradient phase: {run.starts} starts x {settings.steps} steps (Adam on tau"
+              f"{'' if problem.element_sized else ' and the centres'}; each step's "
+              "gradient at the held deployed gain, then the gain re-optimized). The loss "
+              "carries the voltage penalty, its weight grown from "
+              f"{settings.voltage_continuation:g} of its final value to all of it over the "
+              "steps: it can rise from one step to the next", file=sys.stderr, flush=True)
+    try:
+        while run.step < settings.steps and run.stopped is None:
+            frac = run.step / max(settings.steps - 1, 1)
+            pr_step = problem.with_weights(
+                voltage_weight=float(problem.weights.voltage_weight)
+                * settings.voltage_continuation ** (1 - frac))
+            if not _gradient_step(run, pr_step, opt, train, solve, envelope):
+                break
+            done_here += 1
+            if run.step % settings.n_every == 0 and run.step < settings.steps:
+                _move_N(run, pr_step, solve, envelope, nu, n_max)
+            if progress:
+                bar.update(_bar_line(run.history, run.step, settings.steps,
+                                     settings.voltage_continuation ** (1 - frac),
+                                     time.perf_counter() - t0),
+                           final=run.step == settings.steps)
+            if run.step % settings.checkpoint_every == 0:
+                _checkpoint(run, out, h)
+            if (_stop_after is not None and done_here >= _stop_after) or signals.pending:
+                _checkpoint(run, out, h)
+                raise KeyboardInterrupt
+    except KeyboardInterrupt:
+        _checkpoint(run, out, h)
+        bar.close()
+        raise InterruptedRun(
+            f"interrupted at step {run.step}/{settings.steps}; the checkpoint is in {out}; "
+            "rerun the same command with --resume to continue" if out is not None else
+            f"interrupted at step {run.step}/{settings.steps} (no --out: nothing saved)"
+        ) from None
+    finally:
+        signals.restore()
+    _checkpoint(run, out, h)
+    bar.close()
+
+
+def _final_designs(run: _Run):
+    """``(params, N, loss)`` each start ends with: the losses of a continuation are not
+    comparable across steps, so a live start's answer is where it ended; a frozen one
+    keeps its last finite design."""
+    live = ~run.frozen
+    params = jax.tree_util.tree_map(lambda b, p: jnp.where(_rows(live, p), p, b),
+                                    run.best_params, run.params)
+    final = np.where(run.frozen, np.inf, run.history[:, max(run.step - 1, 0)])
+    return params, np.where(live, run.N, run.best_N), final
+
+
+def _brute_force_candidate(problem: DesignProblem, brute, settings: OptimizeSettings):
+    """The brute force's best layout as it stands (base tau and N, its gain), a candidate
+    too: the answer is never worse than the optimizer's own first stage."""
+    if brute is None or brute.get("kind") != "exhaustive" or not settings.certify_top:
+        return []
+    N0 = int(problem.base.control.N)
+    a, s_ = (list(map(int, x)) for x in brute["layouts"][0])
+    cfg0 = problem.layout_config(problem.params(), a, s_, N=N0)
+    return [(float(brute["losses"][0]),
+             (tuple(a), tuple(s_), N0, round(float(cfg0.control.tau), 12)), 0, cfg0,
+             np.asarray(brute["K"][0]), "brute force #1 (at the base tau and N)")]
+
+
 def optimize(base: Config, *, weights: LossWeights | None = None,
              settings: OptimizeSettings = OptimizeSettings(), out: str | Path | None = None,
              resume: bool = False, progress: bool = True,
              _stop_after: int | None = None) -> OptimizeResult:
     """Optimize placement, tau and N from many starts; certify the best (module doc).
+
+    The stages, in order: the starts (:func:`_initial_starts`: brute force or screen),
+    the gradient phase (:func:`_gradient_phase`), the discrete local search
+    (:func:`_discrete_candidates`) and certification (:func:`_certify_candidates`).
 
     Args:
         base: the reference design (its layout is the first start; its open-loop tip
@@ -862,209 +1113,37 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     n_max = settings.n_max if settings.n_max is not None else int(base.control.N)
     problem = DesignProblem.from_config(base, weights=weights,
                                         tau_bounds=settings.tau_bounds, n_max=n_max)
-    weights, space = problem.weights, problem.space
     nu = delta_controllability_index(build_state_space(base), float(base.control.tau),
                                      int(base.control.N))
     if n_max < nu:
         raise ValueError(f"n_max={n_max}: must be >= the controllability index nu={nu}")
-    h = run_hash(base, weights, space, settings)
+    h = run_hash(base, problem.weights, problem.space, settings)
     out = Path(out) if out is not None else None
     opt = optax.adam(settings.learning_rate)
     solve = solved_evaluator(problem, settings.block)
     envelope = envelope_evaluator(problem, settings.block)
-    S = settings.starts
-    N0 = int(base.control.N)
-    # 1. the brute force where it is feasible: its best layouts are the starts
-    brute = None
-    # counted before they are listed: 4 + 4 patches on 40 elements are 5.4e9 layouts
-    pa = base.patches
-    n_el = base.beam.n_elements
-    n_layouts = (math.comb(n_el, pa.n_actuators) * math.comb(n_el - pa.n_actuators,
-                                                            pa.n_sensors)
-                 if problem.element_sized else 0)
-    layouts = problem.layouts() if 0 < n_layouts <= settings.exhaustive_max else []
-    if layouts:
-        brute = brute_force(problem, N0, block=settings.block, progress=progress,
-                            partial=None if out is None else out / BRUTE_FORCE_FILE, key=h)
-        a, s_ = brute["layouts"][0]
-        _say(progress, f"brute force: best layout actuators {list(a)} / sensors {list(s_)},"
-             f" loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
-        p0 = problem.params()
-        chosen = brute["layouts"][:S]
-        params = stack([problem.at_layout(p0, a, s_) for a, s_ in chosen])
-        N = np.full(len(chosen), N0)
-        K = jnp.asarray(brute["K"][:len(chosen)])
-        origin = [f"brute force #{k + 1}" for k in range(len(chosen))]
-        start_solves = 0                  # counted in the brute force's own figures
-    else:
-        said = _starts_words(S, settings.screen, problem.element_sized)
-        _say(progress, f"gains of {said} ...")
-        ts = time.perf_counter()
-        params, N, K, origin, start_solves, screen = _screened_starts(
-            problem, solve, S, nu, n_max, settings)   # the starts' gains: in the budget
-        if screen is not None:
-            screen["seconds"] = time.perf_counter() - ts
-            _say(progress, f"screen: {screen['designs']} {screen['kind']} in "
-                 f"{screen['seconds']:.0f} s, best loss {screen['best_loss']:.4g} (the "
-                 f"base design's {screen['base_loss']:.4g})")
-        if n_layouts:
-            brute = {"kind": "random", "note": (
-                f"{n_layouts} layouts: more than exhaustive_max = "
-                f"{settings.exhaustive_max}" if settings.exhaustive_max else
-                f"off (--no-exhaustive; {n_layouts} layouts)")
-                + f"; the starts are {said} (seeded), on the optimizer's budget",
-                "screen": screen}
-    S = int(np.shape(N)[0])
-    with optax_promotion():
-        opt_state = opt.init(params)
-    history = np.full((S, settings.steps), np.nan)
-    N_hist = np.zeros((S, settings.steps), dtype=int)
-    best_loss = np.full(S, np.inf)
-    best_params, best_N = params, N.copy()
-    frozen = np.zeros(S, dtype=bool)
-    # what the gradient trains: tau always; the centres unless the layout is discrete
-    # (element-sized patches: the layouts are searched exhaustively or locally); the
-    # poles do not enter the deployed gain's cost and are not trained
-    train = DesignParams(actuator=not problem.element_sized,
-                         sensor=not problem.element_sized,
-                         damping=False, log_tau=True, frequency=False)
-    step, evaluations, stopped = 0, start_solves, None
+    params, N, K, origin, start_solves, brute = _initial_starts(
+        problem, settings, solve, nu, n_max, out, h, progress)
+    run = _new_run(params, N, K, opt, settings, start_solves)
     if resume:
-        if out is None:
-            raise JBeamError("--resume needs an output directory with a checkpoint")
-        meta, arrays = _load_checkpoint(out, h, like={"p": params, "bp": params,
-                                                      "o": opt_state}, starts=S,
-                                        steps=settings.steps)
-        unflat = lambda tree, prefix: jax.tree_util.tree_unflatten(
-            jax.tree_util.tree_structure(tree),
-            [jnp.asarray(arrays[f"{prefix}{i}"])
-             for i in range(len(jax.tree_util.tree_leaves(tree)))])
-        params, best_params = unflat(params, "p"), unflat(params, "bp")
-        opt_state = unflat(opt_state, "o")
-        N, best_N = arrays["N"], arrays["best_N"]
-        history, N_hist, best_loss = arrays["history"], arrays["N_hist"], arrays["best_loss"]
-        frozen = arrays["frozen"]
-        if "K" in arrays and np.shape(arrays["K"]) == np.shape(K):
-            K = jnp.asarray(arrays["K"])
-        step, evaluations, stopped = meta["step"], meta["evaluations"], meta["stopped"]
-
-    def checkpoint():
-        if out is None:
-            return
-        arrays = {"N": N, "best_N": best_N, "history": history, "N_hist": N_hist,
-                  "best_loss": best_loss, "frozen": frozen, "K": np.asarray(K)}
-        for prefix, tree in (("p", params), ("bp", best_params), ("o", opt_state)):
-            for i, leaf in enumerate(jax.tree_util.tree_leaves(tree)):
-                arrays[f"{prefix}{i}"] = np.asarray(leaf)
-        _save_checkpoint(out, {"hash": h, "step": step, "evaluations": evaluations,
-                               "stopped": stopped}, arrays)
-
-    done_here = 0
-    signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
-    bar = ProgressLine()
-    if progress and step < settings.steps:
-        print(f"gradient phase: {S} starts x {settings.steps} steps (Adam on tau"
-              f"{'' if problem.element_sized else ' and the centres'}; each step's "
-              "gradient at the held deployed gain, then the gain re-optimized). The loss "
-              "carries the voltage penalty, its weight grown from "
-              f"{settings.voltage_continuation:g} of its final value to all of it over the "
-              "steps: it can rise from one step to the next", file=sys.stderr, flush=True)
-    try:
-        while step < settings.steps and stopped is None:
-            frac = step / max(settings.steps - 1, 1)
-            pr_step = problem.with_weights(voltage_weight=float(weights.voltage_weight)
-                                           * settings.voltage_continuation ** (1 - frac))
-            loss, grad = envelope(params, N, K, pr_step)
-            evaluations += S
-            finite = np.isfinite(loss) & np.all(np.stack([
-                np.all(np.isfinite(np.asarray(g).reshape(S, -1)), axis=1)
-                for g in jax.tree_util.tree_leaves(grad)]), axis=0)
-            frozen |= ~finite
-            if frozen.all():
-                stopped = f"every start gave a non-finite loss or gradient by step {step}"
-                break
-            history[:, step] = np.where(frozen, np.nan, loss)
-            N_hist[:, step] = N
-            better = ~frozen & (loss < best_loss)
-            best_loss = np.where(better, loss, best_loss)
-            best_N = np.where(better, N, best_N)
-            best_params = jax.tree_util.tree_map(
-                lambda b, p: jnp.where(better.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
-                best_params, params)
-            grad = jax.tree_util.tree_map(
-                lambda g, on: jnp.where(frozen.reshape((-1,) + (1,) * (g.ndim - 1)) | (not on),
-                                        0.0, g), grad, train)
-            with optax_promotion():
-                updates, opt_state = opt.update(grad, opt_state, params)
-                params = optax.apply_updates(params, updates)
-            # the deployed gain follows the design: re-optimized, warm-started
-            _, K = solve(params, N, K, pr_step, stages=(1.0,))
-            K = jnp.asarray(K)
-            evaluations += S
-            step += 1
-            done_here += 1
-            if step % settings.n_every == 0 and step < settings.steps:
-                trial = [np.clip(N + d, nu, n_max) for d in (-1, 1)]
-                solved = [solve(params, t, K, pr_step, stages=(1.0,)) for t in trial]
-                cur = envelope(params, N, K, pr_step)[0]
-                evaluations += 3 * S
-                stack_ = np.stack([cur] + [np.where(np.isfinite(t[0]), t[0], np.inf)
-                                           for t in solved])
-                choice = np.argmin(stack_, axis=0)
-                N = np.choose(choice, [N] + trial)
-                K = jnp.asarray(np.choose(choice[:, None, None],
-                                          [np.asarray(K)] + [t[1] for t in solved]))
-            if progress:
-                bar.update(_bar_line(history, step, settings.steps,
-                                     settings.voltage_continuation ** (1 - frac),
-                                     time.perf_counter() - t0),
-                           final=step == settings.steps)
-            if step % settings.checkpoint_every == 0:
-                checkpoint()
-            if (_stop_after is not None and done_here >= _stop_after) or signals.pending:
-                checkpoint()
-                raise KeyboardInterrupt
-    except KeyboardInterrupt:
-        checkpoint()
-        bar.close()
-        raise InterruptedRun(f"interrupted at step {step}/{settings.steps}; the checkpoint "
-                             f"is in {out}; rerun the same command with --resume to continue"
-                             if out is not None else
-                             f"interrupted at step {step}/{settings.steps} (no --out: "
-                             "nothing saved)") from None
-    finally:
-        signals.restore()
-    checkpoint()
-    bar.close()
-    # the losses of a continuation are not comparable across steps: a live start's answer
-    # is where it ended; a frozen one keeps its last finite design
-    live = ~frozen
-    best_params = jax.tree_util.tree_map(
-        lambda b, p: jnp.where(live.reshape((-1,) + (1,) * (p.ndim - 1)), p, b),
-        best_params, params)
-    best_N = np.where(live, N, best_N)
-    final = np.where(frozen, np.inf, history[:, max(step - 1, 0)])
+        _resume_run(run, out, h, settings)
+    _gradient_phase(run, problem, settings, opt, solve, envelope, nu, n_max, out, h,
+                    progress, t0, _stop_after)
+    best_params, best_N, final = _final_designs(run)
     # the local search explores layouts: around the best start where the brute force has
     # seen every layout (at the base tau and N), around every start where it has not
     local_starts = settings.local_starts or (1 if brute and brute.get("kind") ==
-                                             "exhaustive" else S)
-    chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, K,
+                                             "exhaustive" else run.starts)
+    chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, run.K,
                                       final, origin, nu, n_max, progress, local_starts)
-    evaluations += ev
-    # the brute force's best layout as it stands (base tau and N, its gain) competes too:
-    # the answer is never worse than the optimizer's own first stage
-    extra = []
-    if brute is not None and brute.get("kind") == "exhaustive" and settings.certify_top:
-        a, s_ = (list(map(int, x)) for x in brute["layouts"][0])
-        cfg0 = problem.layout_config(problem.params(), a, s_, N=N0)
-        extra.append((float(brute["losses"][0]),
-                      (tuple(a), tuple(s_), N0, round(float(cfg0.control.tau), 12)), 0, cfg0,
-                      np.asarray(brute["K"][0]), "brute force #1 (at the base tau and N)"))
-    ranked, win = _certify_candidates(problem, chosen, settings, progress, extra)
+    run.evaluations += ev
+    ranked, win = _certify_candidates(problem, chosen, settings, progress,
+                                      _brute_force_candidate(problem, brute, settings))
     return OptimizeResult(best=win[0] if win else None, candidates=[c[0] for c in ranked],
-                          history=history, N_history=N_hist, winner=win[1] if win else None,
-                          space=space, weights=weights, settings=settings, nu=int(nu),
-                          evaluations=int(evaluations), stopped=stopped,
+                          history=run.history, N_history=run.N_hist,
+                          winner=win[1] if win else None, space=problem.space,
+                          weights=problem.weights, settings=settings, nu=int(nu),
+                          evaluations=int(run.evaluations), stopped=run.stopped,
                           seconds=time.perf_counter() - t0, evaluate=solve,
                           provenance=[c[3] for c in ranked],
                           search_losses=[float(c[2]) for c in ranked],

@@ -762,6 +762,48 @@ def centres_of(params: DesignParams, base: Config, space: DesignSpace | None = N
     return {k: np.stack([np.asarray(r[k]) for r in rows]) for k in rows[0]}
 
 
+def _announced_compile(base, weights, space, gain, full_order, batch, size, mesh,
+                       threads: int, show: bool):
+    """The sweep's pipeline compiled ahead of time, announced on stderr: ``(evaluator,
+    seconds)``. On a terminal the time completes the line; in a pipe or a log the line
+    ends first, so a reader that waits for whole lines does not see a silent minute."""
+    tty = is_terminal(sys.stderr)
+    if show:
+        at_once = f", {threads} at a time" if threads > 1 else ""
+        print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs"
+              f"{at_once} (one call; about a minute on 2 cores the first time) ...",
+              end="" if tty else "\n", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    evaluator = _compiled(batch_evaluator(base, weights, space=space, gain=gain,
+                                          full_order=full_order), batch, size, mesh)
+    compile_s = time.perf_counter() - t0
+    if show:
+        print(f" {compile_s:.1f} s" if tty else f"compiled in {compile_s:.1f} s",
+              file=sys.stderr, flush=True)
+    return evaluator, compile_s
+
+
+def _top_rows(order, params, base, space, out, cost, feasible, flags, gain, why) -> list:
+    """The sweep's table rows of the designs ``order`` (ranked), JSON-ready."""
+    phys = centres_of(jax.tree_util.tree_map(lambda a: a[order], params), base, space)
+    lp = float(base.patches.length)
+    num = lambda v: float(v) if np.isfinite(v) else None
+    return [{"rank": k + 1, "index": int(i), "feasible": bool(feasible[i]),
+             "flags": flags[i], "gain": gain, "cost": float(cost[i]),
+             "loss": float(out["loss"][i]), "quadratic": float(out["quadratic"][i]),
+             "rho": float(out["rho"][i]), "rho_full": num(out["rho_full"][i]),
+             "peak_u_V": float(out["peak_u"][i]),
+             "tip": float(out["tip"][i]), "tau_s": float(out["tau"][i]),
+             "actuator_centres_m": phys["actuator_centres"][k].tolist(),
+             "sensor_centres_m": phys["sensor_centres"][k].tolist(),
+             "target_damping": phys["target_damping"][k].tolist(),
+             "overlapping": _overlapping(phys["actuator_centres"][k],
+                                         phys["sensor_centres"][k], lp),
+             **({"K": np.asarray(out["K"][i]).tolist()} if "K" in out else {}),
+             **({"error": why[i]} if why[i] is not None else {})}
+            for k, i in enumerate(order)]
+
+
 def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
               chunk_size: int = 1024, top: int = 5, space: DesignSpace | None = None,
               progress: bool = True, evaluator=None, gain: str | None = None,
@@ -822,21 +864,8 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     batch = params if K is None else (params, jnp.asarray(K))
     compile_s = 0.0
     if evaluator is None:
-        # on a terminal the time completes the line; in a pipe or a log the line ends
-        # now, so a reader that waits for whole lines does not see a silent minute
-        tty = is_terminal(sys.stderr)
-        if show:
-            at_once = f", {threads} at a time" if threads > 1 else ""
-            print(f"compiling the pipeline ({gain} gain) for chunks of {size} designs"
-                  f"{at_once} (one call; about a minute on 2 cores the first time) ...",
-                  end="" if tty else "\n", file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        evaluator = _compiled(batch_evaluator(base, weights, space=space, gain=gain,
-                                              full_order=full_order), batch, size, mesh)
-        compile_s = time.perf_counter() - t0
-        if show:
-            print(f" {compile_s:.1f} s" if tty else f"compiled in {compile_s:.1f} s",
-                  file=sys.stderr, flush=True)
+        evaluator, compile_s = _announced_compile(base, weights, space, gain, full_order,
+                                                  batch, size, mesh, threads, show)
     t0 = time.perf_counter()
     out = evaluate_designs(params, base, weights, chunk_size=size, evaluator=evaluator,
                            space=space, progress=show, gain=gain, K=K, threads=threads)
@@ -849,23 +878,7 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
     flags = feasibility_flags(out, centres, base)
     feasible = np.asarray([not f for f in flags])
     order = np.lexsort((cost, ~feasible))[:top]            # feasible first, then by cost
-    phys = centres_of(jax.tree_util.tree_map(lambda a: a[order], params), base, space)
-    lp = float(base.patches.length)
-    num = lambda v: float(v) if np.isfinite(v) else None
-    rows = [{"rank": k + 1, "index": int(i), "feasible": bool(feasible[i]),
-             "flags": flags[i], "gain": gain, "cost": float(cost[i]),
-             "loss": float(out["loss"][i]), "quadratic": float(out["quadratic"][i]),
-             "rho": float(out["rho"][i]), "rho_full": num(out["rho_full"][i]),
-             "peak_u_V": float(out["peak_u"][i]),
-             "tip": float(out["tip"][i]), "tau_s": float(out["tau"][i]),
-             "actuator_centres_m": phys["actuator_centres"][k].tolist(),
-             "sensor_centres_m": phys["sensor_centres"][k].tolist(),
-             "target_damping": phys["target_damping"][k].tolist(),
-             "overlapping": _overlapping(phys["actuator_centres"][k],
-                                         phys["sensor_centres"][k], lp),
-             **({"K": np.asarray(out["K"][i]).tolist()} if "K" in out else {}),
-             **({"error": why[i]} if why[i] is not None else {})}
-            for k, i in enumerate(order)]
+    rows = _top_rows(order, params, base, space, out, cost, feasible, flags, gain, why)
     if certify_top > 0:
         sel = order[:certify_top]
         t0 = time.perf_counter()
