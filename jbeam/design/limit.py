@@ -13,12 +13,16 @@ built). This module closes that gap with an iterate that never leaves the feasib
 2. **A log barrier on a smooth upper bound of the worst held voltage.** With ``u`` every
    held voltage of the first ``weights.voltage_periods`` periods at every certification
    phase on every model, ``s_t(K) = max|u| + (V/t) log sum exp(t (+-u - max|u|) / V)``
-   is a smooth bound ``s_t >= max |u|`` (tighter as ``t`` grows), and L-BFGS minimises
+   is a smooth bound ``s_t >= max |u|`` (tighter as ``t`` grows), and damped Newton
+   (L-BFGS past :data:`NEWTON_MAX_VARIABLES` entries) minimises
    ``quadratic(K) - mu log(1 - s_t(K) / V_c)`` in the sensor-scaled gain through the
    stages of :data:`BARRIER_SCHEDULE` (``mu`` falling, ``t`` rising: each stage's answer
-   is strictly feasible for the next, since ``s_t`` falls with ``t``). A step that would
-   leave the feasible set has an infinite value and is never taken. Everything is
-   ``jax.numpy`` in one compiled call, vmapped over the starts of a design.
+   is strictly feasible for the next, since ``s_t`` falls with ``t``), from a start
+   :data:`START_SLACK` inside the limit. A step that would leave the feasible set has
+   an infinite value and is never taken. Newton's Hessian is the quadratic cost's exact
+   one and a Gauss-Newton one of the barrier term (from the Jacobian of the active held
+   voltages, :func:`_barrier_path`). Everything is ``jax.numpy`` in one compiled call
+   per start.
 3. **The whole response.** The barrier sees the first periods; the exact check
    (:func:`jbeam.design.loop.check_loop`: rho and :func:`~jbeam.design.loop.phase_peaks`
    over the whole response, both models) runs on the answer, and where a later period
@@ -63,12 +67,16 @@ __all__ = ["enforce_limit", "solve_gain", "deployed_gain", "GainStart", "BARRIER
 BARRIER_SCHEDULE = ((1e-2, 1e2), (1e-3, 3e2), (1e-4, 1e3), (1e-5, 3e3), (1e-6, 1e4),
                     (1e-7, 3e4))
 #: Newton (or L-BFGS) iterations per barrier stage at most
-BARRIER_ITERATIONS = 30
+BARRIER_ITERATIONS = 60
 #: Newton's method up to this many scaled gain entries (its Hessian: one forward-over-
 #: reverse pass per entry), L-BFGS past it
 NEWTON_MAX_VARIABLES = 256
-#: trial steps of Newton's parallel backtracking line search
+#: trial steps of Newton's backtracking line search, tried in turn (the full step passed
+#: in 88 of 153 iterations on the paper's beam: one evaluation instead of eight)
 LINE_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 1e-3, 1e-4)
+#: a Newton stage stops when half the squared Newton decrement (the predicted decrease
+#: of the stage's cost, whose units are the cost's: the open loop is 1) is below this
+NEWTON_TOLERANCE = 1e-10
 #: (period, phase) pairs with a held voltage at or above this fraction of the limit
 #: enter the barrier (the smooth peak's weight of one at 0.8 x the limit is at most e^-20)
 ACTIVE_LEVEL = 0.8
@@ -78,6 +86,9 @@ ACTIVE_BUCKET = 256
 ACTIVE_ROUNDS = 3
 #: the barrier's limit, a hair inside the gate's (round-off of the exact re-check)
 LIMIT_MARGIN = 1e-4
+#: the barrier starts this fraction of the limit inside it (a start on the limit's edge
+#: costs a Newton step per halving of its slack)
+START_SLACK = 1e-2
 #: bisection steps of the scalings (start, restore): 2^-40 of the gain
 BISECTION_STEPS = 40
 
@@ -113,80 +124,123 @@ def _all_held(kt, models, c, N, *, n_max: int, periods: int):
     return out
 
 
-def smooth_peak(kt, active, c, N, n_max: int, periods: int, t, limit):
-    """``s_t >= max |u|`` [V] over the held voltages of the active (period, phase) pairs
-    of every model (module docstring). ``active``: per model ``(model, sampled systems,
-    start states of the pairs (A, n), their periods (A,), weights (A,) of 1 or 0)``."""
+def _held(kt, active, c, N, n_max: int, periods: int, cols: int | None = None):
+    """``(u, w)``: the held voltages [V] of the active (period, phase) pairs of every
+    model, flat, and their weights (1, or 0 for a padded pair or gain block). ``cols``
+    (static): keep the first ``cols`` held voltages of each pair (the N m of the
+    unpadded gain), else all n_max m with the blocks past N weighted 0."""
     K = _pad(kt, c, N, n_max)
     m = K.shape[0] // n_max
-    cols = (jnp.arange(n_max * m) < N * m)[None, :]
-    a, b = [], []
+    u_all, w_all = [], []
     for s_, y_, X, k, on in active:
         M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
         R = output_rows(s_.C, M, periods)                          # (periods, p, n)
         u = apply_gain(K, jnp.einsum("apn,an->ap", R[k], X))       # (A, n_max m)
-        w = jnp.where(cols, on[:, None], 0.0).ravel()
-        a += [u.ravel(), -u.ravel()]
-        b += [w, w]
-    a, b = jnp.concatenate(a), jnp.concatenate(b)
+        if cols is None:
+            w = on[:, None] * (jnp.arange(n_max * m) < N * m)[None, :]
+        else:
+            u = u[:, :cols]
+            w = jnp.broadcast_to(on[:, None], u.shape)
+        u_all.append(u.ravel())
+        w_all.append(w.ravel().astype(u.dtype))
+    return jnp.concatenate(u_all), jnp.concatenate(w_all)
+
+
+def _smooth(u, w, t, limit):
+    """``(s_t, weights of +u, weights of -u)``: the smooth peak [V] of the held voltages
+    ``u`` with weights ``w`` (:func:`_held`) and its gradient's weights (the softmax of
+    ``+-t u / V``: ``ds_t = sum (w_plus - w_minus) du``)."""
+    a, b = jnp.concatenate([u, -u]), jnp.concatenate([w, w])
     top = jax.lax.stop_gradient(jnp.max(jnp.where(b > 0, a, -jnp.inf)))
-    return top + limit / t * logsumexp(t * (a - top) / limit, b=b)
+    lse = logsumexp(t * (a - top) / limit, b=b)
+    soft = b * jnp.exp(t * (a - top) / limit - lse)
+    return top + limit / t * lse, soft[:u.size], soft[u.size:]
 
 
-def _newton(phi, x, iterations: int):
-    """Damped Newton on ``phi`` (value inf outside its domain) from ``x`` (flat): the
-    Hessian's eigenvalues taken in absolute value and floored (a descent direction where
-    the cost is not convex), a parallel backtracking line search that never leaves the
-    domain; stops when a step no longer lowers the value."""
-    vg = jax.value_and_grad(phi)
-    hess = jax.hessian(phi)
+def smooth_peak(kt, active, c, N, n_max: int, periods: int, t, limit):
+    """``s_t >= max |u|`` [V] over the held voltages of the active (period, phase) pairs
+    of every model (module docstring). ``active``: per model ``(model, sampled systems,
+    start states of the pairs (A, n), their periods (A,), weights (A,) of 1 or 0)``."""
+    return _smooth(*_held(kt, active, c, N, n_max, periods), t, limit)[0]
+
+
+def _newton(phi, derivatives, x, iterations: int):
+    """Damped Newton on ``phi`` (value inf outside its domain) from ``x`` (flat), with
+    ``derivatives(x) -> (gradient, Hessian)``: the Hessian's eigenvalues taken in
+    absolute value and floored (a descent direction where the cost is not convex), a
+    backtracking line search on :data:`LINE_STEPS` that never leaves the domain (the
+    steps tried one after another, the first Armijo step taken: most iterations take
+    the full step, one evaluation; where the cost is not convex, a short one); stops
+    when half the squared Newton decrement ``g^T |H|^-1 g / 2`` is below
+    :data:`NEWTON_TOLERANCE` or a step no longer lowers the value."""
     steps = jnp.asarray(LINE_STEPS)
+    last = len(LINE_STEPS) - 1
 
     def body(carry):
         x, v, i, _ = carry
-        _, g = vg(x)
-        H = hess(x)
+        g, H = derivatives(x)
         lam, Q = jnp.linalg.eigh(0.5 * (H + H.T))
         lam = jnp.abs(lam)
         lam = jnp.maximum(lam, 1e-12 * jnp.max(lam) + 1e-300)
         d = -Q @ ((Q.T @ g) / lam)
-        trial = jax.vmap(lambda a: phi(x + a * d))(steps)
-        armijo = jnp.isfinite(trial) & (trial <= v + 1e-4 * steps * (d @ g))
-        pick = jnp.argmax(armijo)
-        moved = jnp.any(armijo) & (trial[pick] < v)
-        x_new = jnp.where(moved, x + steps[pick] * d, x)
-        v_new = jnp.where(moved, trial[pick], v)
-        return x_new, v_new, i + 1, moved & (v - v_new > 1e-14 * jnp.abs(v))
+        decrement = -(d @ g)                        # g^T |H|^-1 g >= 0
+
+        def accepted(j, f):
+            return jnp.isfinite(f) & (f <= v - 1e-4 * steps[j] * decrement)
+
+        j, f = jax.lax.while_loop(
+            lambda jf: (jf[0] < last) & ~accepted(*jf),
+            lambda jf: (jf[0] + 1, phi(x + steps[jf[0] + 1] * d)),
+            (jnp.zeros((), jnp.int32), phi(x + steps[0] * d)))
+        moved = accepted(j, f) & (f < v)
+        x_new = jnp.where(moved, x + steps[j] * d, x)
+        v_new = jnp.where(moved, f, v)
+        go = (moved & (v - v_new > 1e-14 * jnp.abs(v))
+              & (0.5 * decrement > NEWTON_TOLERANCE))
+        return x_new, v_new, i + 1, go
 
     carry = (x, phi(x), jnp.zeros((), jnp.int32), jnp.asarray(True))
     x, v, i, _ = jax.lax.while_loop(lambda c: (c[2] < iterations) & c[3], body, carry)
     return x, i
 
 
-@partial(quick_jit, static_argnames=("N", "n_max", "periods", "iterations", "newton"))
+@partial(jax.jit, static_argnames=("N", "n_max", "periods", "iterations", "newton"))
 def _barrier_path(kt, active, c, weights, pre, schedule, *, N: int, n_max: int, periods: int,
                   iterations: int, newton: bool):
     """One design's barrier stages from the scaled gain ``kt`` (n_max m, p) on the active
     pairs: the feasible start by bisection on ``alpha``, then Newton (or L-BFGS) per
-    stage on the N m p free entries. Returns (kt, alpha of the start, smooth peak at the
-    answer [V], iterations)."""
+    stage on the N m p free entries. Newton's Hessian: the quadratic cost's exactly (one
+    Hessian-vector product per entry), the barrier term's from the Jacobian ``J`` of the
+    active held voltages (forward mode, one tangent per entry):
+    ``mu / (V_c - s)^2 g g^T + mu / (V_c - s) (t / V) (J^T diag(w) J - g g^T)`` with
+    ``g = ds_t`` and ``w`` the smooth peak's softmax weights - the held voltages' own
+    curvature dropped (a Gauss-Newton term, PSD; it is ``t u / V`` times smaller than
+    the kept one). Returns (kt, alpha of the start, smooth peak at the answer [V],
+    iterations).
+
+    Compiled at XLA's default options, not :data:`~jbeam.compilation_cache.QUICK_COMPILE`:
+    it runs ~100 Newton iterations per start, and at the quick options each took 4x as
+    long (31 against 7.7 ms on the paper's beam, 2-core CPU) for no faster compilation
+    (17 s either way)."""
     ss, sy = active[0][0], active[0][1]
-    V_c = weights.voltage_limit * (1.0 - LIMIT_MARGIN)
+    V = weights.voltage_limit
+    V_c = V * (1.0 - LIMIT_MARGIN)
+    V_s = V_c * (1.0 - START_SLACK)
     rows, p = N * (kt.shape[0] // n_max), kt.shape[1]
     N_j = jnp.asarray(N)
     full = lambda z: jnp.zeros_like(kt).at[:rows].set(z.reshape(rows, p))
-    peak = lambda z, t: smooth_peak(full(z), active, c, N_j, n_max, periods, t,
-                                    weights.voltage_limit)
+    held = lambda z: _held(full(z), active, c, N_j, n_max, periods, cols=rows)
+    peak = lambda z, t: _smooth(*held(z), t, V)[0]
     t0 = schedule[0, 1]
     x = kt[:rows].ravel()
 
     def bisect(_, lohi):
         lo, hi = lohi
         mid = 0.5 * (lo + hi)
-        ok = peak(mid * x, t0) < V_c
+        ok = peak(mid * x, t0) < V_s
         return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
 
-    alpha = jnp.where(peak(x, t0) < V_c, 1.0,
+    alpha = jnp.where(peak(x, t0) < V_s, 1.0,
                       jax.lax.fori_loop(0, BISECTION_STEPS, bisect, (0.0, 1.0))[0])
     x = alpha * x
 
@@ -194,6 +248,9 @@ def _barrier_path(kt, active, c, weights, pre, schedule, *, N: int, n_max: int, 
         _, aux = closed_loop_loss(ss, sy, _pad(full(z), c, N_j, n_max), weights, N=N_j,
                                   pre=pre)
         return aux["quadratic"] + aux["barrier"]
+
+    grad_q = jax.grad(quadratic)
+    eye = jnp.eye(x.size, dtype=x.dtype)
 
     def stage(carry, mu_t):
         x, n = carry
@@ -204,8 +261,20 @@ def _barrier_path(kt, active, c, weights, pre, schedule, *, N: int, n_max: int, 
             safe = jnp.where(slack > 0, slack, 1.0)
             return jnp.where(slack > 0, quadratic(z) - mu * jnp.log(safe), jnp.inf)
 
+        def derivatives(z):
+            g_q = grad_q(z)
+            H_q = jax.lax.map(lambda e: jax.jvp(grad_q, (z,), (e,))[1], eye)
+            J, (u, w) = jax.jacfwd(lambda y: (lambda uw: (uw[0], uw))(held(y)),
+                                   has_aux=True)(z)
+            s, w_plus, w_minus = _smooth(u, w, t, V)
+            g_s = J.T @ (w_plus - w_minus)
+            H_s = t / V * (J.T @ ((w_plus + w_minus)[:, None] * J) - jnp.outer(g_s, g_s))
+            r = 1.0 / (V_c - s)
+            return (g_q + mu * r * g_s,
+                    H_q + mu * (r**2 * jnp.outer(g_s, g_s) + r * H_s))
+
         if newton:
-            x, i = _newton(phi, x, iterations)
+            x, i = _newton(phi, derivatives, x, iterations)
         else:
             x, i = lbfgs(phi, x, iterations)[0], iterations
         return (x, n + i), None
