@@ -137,7 +137,7 @@ def _held(kt, active, c, N, n_max: int, periods: int, cols: int | None = None):
         R = output_rows(s_.C, M, periods)                          # (periods, p, n)
         u = apply_gain(K, jnp.einsum("apn,an->ap", R[k], X))       # (A, n_max m)
         if cols is None:
-            w = on[:, None] * (jnp.arange(n_max * m) < N * m)[None, :]
+            w = jnp.where((jnp.arange(n_max * m) < N * m)[None, :], on[:, None], 0.0)
         else:
             u = u[:, :cols]
             w = jnp.broadcast_to(on[:, None], u.shape)
