@@ -634,7 +634,8 @@ def _add_reproduce_parser(sub) -> None:
 
 def _add_optimize_parser(sub) -> None:
     """``jbeam optimize``: its arguments."""
-    p = sub.add_parser("optimize", help="gradient design of placement and poles")
+    p = sub.add_parser("optimize", help="placement by brute force or screen, then "
+                       "gradient design of tau (and off-grid patch centres) and N")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--out", metavar="DIR", default="results/optimize",
                    help="output directory (default: results/optimize)")
