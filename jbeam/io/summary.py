@@ -145,7 +145,11 @@ def gain_start_words(name: str, start: dict) -> str:
         first += f" at peak {format_voltage(lbu)}"
     status = str(start.get("polish") or "")
     effort = []
-    if start.get("polish_rounds"):
+    if start.get("polish_rounds") and "polish_iterations" in start:     # the barrier
+        effort.append(f"{start['polish_rounds']} active-set rounds, "
+                      f"{start['polish_iterations']} Newton iterations on up to "
+                      f"{start.get('polish_max_pairs', 0)} (period, phase) pairs")
+    elif start.get("polish_rounds"):              # a file written by the SLSQP polish
         effort.append(f"{start['polish_rounds']} SLSQP rounds, "
                       f"{start.get('polish_slsqp_iterations', 0)} iterations")
     if start.get("polish_max_rows"):           # the rows SLSQP ran on
