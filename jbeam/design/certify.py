@@ -37,7 +37,7 @@ import numpy as np
 
 from jbeam.config import Config
 from jbeam.control.arrival import PHASES_CERTIFY
-from jbeam.control.discretise import modal_sampled_systems
+from jbeam.control.discretise import SampledSystems, modal_sampled_systems
 from jbeam.control.injection import spectral_radius
 from jbeam.control.pof import pof_gain_surrogate
 from jbeam.control.pof_design import PofDesign, design_pof
@@ -255,8 +255,9 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
 
 @dataclasses.dataclass(frozen=True)
 class _Setting:
-    """What every stage of :func:`certify` shares: the configuration's models, sampling,
-    weights, patch geometry and padded width."""
+    """What every stage of :func:`certify` shares: the configuration's models, sampling
+    (``sy``: the unpadded tau-rate systems of ``ss``), weights, patch geometry and padded
+    width."""
 
     config: Config
     weights: LossWeights
@@ -264,6 +265,7 @@ class _Setting:
     full: StateSpace | None
     tau: float
     N: int
+    sy: SampledSystems
     n_max: int
     centres: jnp.ndarray
     patch_length: float
@@ -293,18 +295,18 @@ def _setting(config: Config, weights, *, full_order: bool, models, n_max) -> _Se
                                jnp.atleast_1d(config.patches.sensor_centres)])
     # one canonical padded width: the same arithmetic (and one compilation) wherever the
     # same configuration is certified - jbeam optimize and jbeam design --config best.toml
-    return _Setting(config=config, weights=weights, ss=ss, full=full, tau=tau, N=N,
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[ss.omega.shape[0]:], tau, N)
+    return _Setting(config=config, weights=weights, ss=ss, full=full, tau=tau, N=N, sy=sy,
                     n_max=max(N, n_max or 0, CANONICAL_WIDTH), centres=centres,
                     patch_length=config.patches.length)
 
 
-def _refined_gain(st: _Setting, design: PofDesign, steps: int):
+def _refined_gain(st: _Setting, design: PofDesign, steps: int, lmi_loss: float):
     """The LMI gain refined on the cost (``[control] refine_steps``, the paper's route):
     an exact-penalty continuation - while the refined gain's whole-response peak is over
     the limit, refine again from it with a 10x voltage weight. ``(K, "refined")`` where
-    that lowers the loss, else the LMI gain."""
-    sy = modal_sampled_systems(st.ss.omega, st.ss.zeta, st.ss.B[st.ss.omega.shape[0]:],
-                               st.tau, st.N)
+    that lowers the loss below ``lmi_loss`` (the LMI gain's), else the LMI gain."""
+    sy = st.sy
     w_ref, K_start, K, gain = st.weights, design.K, design.K, "lmi"
     for _ in range(3):
         K_ref, hist = lq_optimal_gain(st.ss, st.tau, st.N, w_ref, K_start, steps=steps,
@@ -322,7 +324,7 @@ def _refined_gain(st: _Setting, design: PofDesign, steps: int):
             break
         w_ref = dataclasses.replace(w_ref, voltage_weight=10 * float(w_ref.voltage_weight))
         K_start = K_ref
-    if gain == "refined" and not st.loss(K) < st.loss(design.K):
+    if gain == "refined" and not st.loss(K) < lmi_loss:
         return design.K, "lmi"
     return K, gain
 
@@ -380,16 +382,15 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                                certificate=None, surrogate_loss=None, lmi_loss=None,
                                error=f"design failed: {type(exc).__name__}: {exc}",
                                seconds=time.perf_counter() - t0)
-    sy = modal_sampled_systems(st.ss.omega, st.ss.zeta, st.ss.B[st.ss.omega.shape[0]:],
-                               st.tau, st.N)
-    surrogate = st.loss(pof_gain_surrogate(sy.Gamma_N, jnp.asarray(design.G),
+    surrogate = st.loss(pof_gain_surrogate(st.sy.Gamma_N, jnp.asarray(design.G),
                                            st.weights.mu))
+    lmi_loss = st.loss(design.K)
     K, gain, starts, checks = design.K, "lmi", None, None
     refine_steps = config.control.refine_steps if refine_steps is None else refine_steps
     if config.control.gain == "optimal" or gain_start is not None:
         K, gain, starts, checks = _optimal_gain(st, design, gain_start, gain_routes)
     elif refine_steps > 0:
-        K, gain = _refined_gain(st, design, refine_steps)
+        K, gain = _refined_gain(st, design, refine_steps, lmi_loss)
     # the winning start's checks (the same function, gain and phases) are not repeated
     cert = st.certificate(K, design, checks)
     if gain != "lmi" and not cert.certified:
@@ -398,7 +399,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             K, gain, cert = design.K, "lmi", lmi_cert
     return CertifiedDesign(config=config, design=design, K=np.asarray(K), gain=gain,
                            certificate=cert, surrogate_loss=surrogate,
-                           lmi_loss=st.loss(design.K), error=None,
+                           lmi_loss=lmi_loss, error=None,
                            seconds=time.perf_counter() - t0, gain_starts=starts)
 
 

@@ -384,8 +384,8 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
         kt[:N * m] = K0 / np.asarray(c)[None, :]
         kt = jnp.asarray(kt)
         masks, alpha0, n_it = None, None, 0
+        held = _all_held(kt, models, c, N_j, n_max=n_max, periods=periods)
         for r in range(rounds):  # noqa: B007 - r is read after the loop
-            held = _all_held(kt, models, c, N_j, n_max=n_max, periods=periods)
             masks = _active_pairs(held, ACTIVE_LEVEL * V, masks)
             kt, alpha, s_end, n = _barrier_path(
                 kt, _active_arrays(models, masks), c, w_q, pre,
