@@ -260,12 +260,9 @@ def scipy_brute_force(problem: DesignProblem, tau: float, N: int, polish_top: in
     base = dataclasses.replace(problem.base, control=dataclasses.replace(
         problem.base.control, tau=tau, N=N))
     layouts = layouts if layouts is not None else problem.layouts()
-    l = float(base.beam.length) / base.beam.n_elements
 
     def cfg_of(a, s_):
-        return dataclasses.replace(base, patches=Patches(
-            (np.asarray(a) - 0.5) * l, (np.asarray(s_) - 0.5) * l, base.patches.length,
-            base.patches.smoothing))
+        return problem.layout(a, s_, base)
 
     rows = []
     for k, (a, s_) in enumerate(layouts):

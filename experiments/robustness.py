@@ -22,14 +22,13 @@ open loop of the *same* model (1 = no control).
 2. **Full-order peak voltage against the arrival phase** for design (a): as designed
    (charge amplifier, 0.5 ms tap); the same gain with an ideal impulse; and without the
    measurement chain - current amplifier (strain rate) and an ideal impulse, the gain
-   re-optimised for that problem on the 3-mode model (``solve_gain`` from K = 0, its
-   exact-penalty L-BFGS stages; a charge-amplifier gain in V/V means nothing on
-   strain-rate signals). 256 uniform phases plus theta / tau = 1e-6 .. 1e-2.
+   re-optimised for that problem on the 3-mode model (:meth:`DesignProblem.gain` from
+   K = 0: its penalty L-BFGS stages, then the exact limit on that model; a
+   charge-amplifier gain in V/V means nothing on strain-rate signals). 256 uniform phases plus theta / tau = 1e-6 .. 1e-2.
 3. **Design modes.** Design (a)'s layout, tau and N with ``n_modes`` = 3..6: the gain
-   re-optimised on each design model alone (``solve_gain`` from K = 0, its exact-penalty
-   L-BFGS stages, without the SLSQP polish - which takes minutes per model here - and
-   without any full-order constraint, so the comparison is the design model's own
-   prediction), then its phase-averaged cost and worst-phase peak on that model against
+   re-optimised on each design model alone (:meth:`DesignProblem.gain` from K = 0, the
+   exact limit held on that model only - no full-order constraint, so the comparison is
+   the design model's own prediction), then its phase-averaged cost and worst-phase peak on that model against
    the full-order model; agreement within 10 % on both is the criterion.
 4. **Time per loss-and-gradient evaluation** (``jax.value_and_grad``, compiled, median
    of repeats) of the design loss at design (a) with its gain held (the optimizer's
@@ -75,9 +74,7 @@ from jbeam.compilation_cache import enable_compilation_cache  # noqa: E402
 from jbeam.config import Config, Patches, default_config  # noqa: E402
 from jbeam.control.arrival import PHASES_CERTIFY, PHASES_GRADIENT, tap_state  # noqa: E402
 from jbeam.control.discretise import modal_sampled_systems, modal_transition  # noqa: E402
-from jbeam.design.certify import certify  # noqa: E402
 from jbeam.design.loop import check_loop, phase_peaks  # noqa: E402
-from jbeam.design.limit import solve_gain  # noqa: E402
 from jbeam.design.objective import (  # noqa: E402
     LossWeights,
     calibrated_weights,
@@ -87,7 +84,7 @@ from jbeam.design.objective import (  # noqa: E402
     pad_gain,
     params_from_config,
 )
-from jbeam.model.statespace import build_model, full_order_state_space  # noqa: E402
+from jbeam.design.problem import DesignProblem  # noqa: E402
 
 #: tau of the default ``jbeam optimize`` answer [s] (its optimize.json: 4.215346725921193e-3)
 TAU_DEFAULT_ANSWER = 4.215346725921193e-3
@@ -149,9 +146,8 @@ def perturbed(config: Config, *, face_modulus: float = 1.0, face_thickness: floa
 
 
 def models(config: Config):
-    """(reduced, full-order) state spaces of ``config``."""
-    assembly, _, ss = build_model(config)
-    return ss, full_order_state_space(config, assembly)
+    """(reduced, full-order) state spaces of ``config`` (:meth:`DesignProblem.models`)."""
+    return DesignProblem.models(config)
 
 
 def loop_numbers(ss, tau: float, N: int, K, weights: LossWeights, phases: int) -> dict:
@@ -295,7 +291,8 @@ def load_answer(path: Path, base: Config) -> tuple[Config, np.ndarray, dict]:
 
 def part_designs(base: Config, designs, perturbations, phases: int, log, *,
                  answer: Path | None = None, save=None) -> tuple[dict, dict]:
-    """Part 1: each design certified at nominal (:func:`certify`; the optimal-gain route
+    """Part 1: each design certified at nominal (:meth:`DesignProblem.certify`; the
+    optimal-gain route
     from K = 0), its gain then closed around every perturbed beam (reduced and full
     order). With ``answer`` (an optimize.json) also the optimizer's own gain of design
     (a). Returns (rows by design, the designed pieces)."""
@@ -304,10 +301,11 @@ def part_designs(base: Config, designs, perturbations, phases: int, log, *,
     # of the base configuration (the paper's layout); each row is then divided by the
     # open loop of its own model
     weights = calibrated_weights(base)
+    problem = DesignProblem.from_config(base, weights=weights)
     for key, label, act, sen, tau, N, gain in designs:
         cfg = design_config(base, act, sen, tau, N, gain)
         t0 = time.perf_counter()
-        cd = certify(cfg, weights, gain_routes=("zero",))
+        cd = problem.certify(cfg, routes=("zero",), designed=None)
         if cd.K is None:
             out[key] = {"label": label, "error": cd.error}
             log(f"[{key}] {label}: design failed: {cd.error}")
@@ -381,12 +379,12 @@ def part_phase(piece: dict, uniform: int, log, *, extra: dict | None = None) -> 
                                         thetas).tolist()}
     # without the chain: strain-rate sensors, ideal impulse; the gain re-optimised there
     bare = dataclasses.replace(cfg, sensor_amplifier="current", disturbance_duration=0.0)
-    wb = calibrated_weights(dataclasses.replace(piece["base"], sensor_amplifier="current",
-                                                disturbance_duration=0.0))
+    bare_problem = DesignProblem.from_config(dataclasses.replace(
+        piece["base"], sensor_amplifier="current", disturbance_duration=0.0))
     sb, fb = models(bare)
     t0 = time.perf_counter()
-    Kb, info = solve_gain(sb, tau, N, wb, None, centres=_centres(bare),
-                          patch_length=float(bare.patches.length), polish=False)
+    Kb, info = bare_problem.gain(bare, models=(sb, None))
+    wb = bare_problem.weights
     cases["no_chain"] = {
         "label": "current amplifier, ideal impulse (gain re-optimised on the 3-mode model)",
         "gain": "optimal on that problem, from K = 0", "solve": info,
@@ -413,6 +411,7 @@ def part_modes(piece: dict, n_modes, phases: int, log) -> dict:
     cfg, weights = piece["config"], piece["weights"]
     tau, N = float(cfg.control.tau), int(cfg.control.N)
     full = models(cfg)[1]
+    problem = DesignProblem.from_config(piece["base"], weights=weights)
     rows = []
     for n in n_modes:
         cn = dataclasses.replace(cfg, n_modes=int(n), control=dataclasses.replace(
@@ -420,8 +419,7 @@ def part_modes(piece: dict, n_modes, phases: int, log) -> dict:
             designed_modes=None))
         ss = models(cn)[0]
         t0 = time.perf_counter()
-        K, info = solve_gain(ss, tau, N, weights, None, centres=_centres(cn),
-                             patch_length=float(cn.patches.length), polish=False)
+        K, info = problem.gain(cn, models=(ss, None))
         red = loop_numbers(ss, tau, N, K, weights, phases)
         fo = loop_numbers(full, tau, N, K, weights, phases)
         d_cost = abs(red["cost_rel"] - fo["cost_rel"]) / fo["cost_rel"]

@@ -352,3 +352,28 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
     assert again.control.injection == "parametric" and again.control.refine_steps == 300
     for a, b in zip(jax.tree_util.tree_leaves(best), jax.tree_util.tree_leaves(again)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_the_dataclass_defaults_are_the_schemas():
+    """Every dataclass field a schema row names (its ``attr``) defaults to that row's
+    default - code that builds a Config by hand gets what an empty file gives (the
+    amplifier was "current" in the dataclass, "charge" in the schema)."""
+    import typing
+
+    from jbeam.config import SCHEMA, Config
+
+    checked = 0
+    for row in SCHEMA.values():
+        if row.default is None or not row.attr:
+            continue
+        *owners, name = row.attr.split(".")
+        cls = Config
+        for owner in owners:
+            cls = typing.get_type_hints(cls)[owner]
+        field = {f.name: f for f in dataclasses.fields(cls)}[name]
+        if field.default is dataclasses.MISSING:
+            continue
+        np.testing.assert_array_equal(np.asarray(field.default), np.asarray(row.default),
+                                      err_msg=row.name)
+        checked += 1
+    assert checked >= 20

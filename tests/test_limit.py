@@ -12,7 +12,9 @@ from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.control.discretise import modal_sampled_systems
 from jbeam.design import limit
 from jbeam.design.gains import gain_scale
+from jbeam.design.loop import check_loop
 from jbeam.design.objective import calibrated_weights, tap_starts
+from jbeam.design.problem import DesignProblem
 from jbeam.model.statespace import build_state_space
 
 TAU, N = 0.004, 2
@@ -96,3 +98,18 @@ def test_the_smooth_peak_bounds_the_largest_held_voltage(far_start):
         s = float(limit.smooth_peak(jnp.asarray(kt), active, c, jnp.asarray(N), n_max,
                                     periods, t, V))
         assert top * (1 - 1e-12) <= s <= top + V / t * np.log(n) * (1 + 1e-9)
+
+
+def test_the_problems_gain_is_feasible_and_beats_the_open_loop(far_start):
+    """``DesignProblem.gain`` (the experiments' deployed gain of one configuration): from
+    K = 0 it ends stable, within the limit over the whole response (the NumPy loop) and
+    below the open loop's cost (``check_loop``, whose quadratic is held against NumPy in
+    test_loop_checks)."""
+    ss, w, _, mats = far_start
+    cfg = default_config()
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, tau=TAU, N=N))
+    K, info = DesignProblem.from_config(cfg, weights=w).gain(cfg)
+    rho, peak = _whole_response(ss, w, K, mats)
+    assert rho < 1 and peak <= float(w.voltage_limit) * (1 + 1e-9)
+    chk = check_loop(ss, TAU, N, K, w, phases=PHASES_CERTIFY)
+    assert chk.quadratic < 0.9 * chk.open_loop and "lbfgs_loss" in info

@@ -139,7 +139,9 @@ def element_centres(beam: Beam, elements: Sequence[int], *,
                     n_cells: int | None = None) -> np.ndarray:
     """Mid-points [m] of 1-based cells ``elements`` of ``n_cells`` equal cells of the beam.
 
-    ``n_cells`` defaults to the beam's FE mesh (``beam.n_elements``).
+    ``n_cells`` defaults to the beam's FE mesh (``beam.n_elements``). Each is written
+    as its shortest decimal where that is the mid-point to 1e-12 of a cell (``0.0125``,
+    not ``(1 - 1/2) * 0.3 / 12 = 0.012499999999999999``), so a layout reads as typed.
     """
     n = beam.n_elements if n_cells is None else n_cells
     elements = list(elements)
@@ -148,7 +150,10 @@ def element_centres(beam: Beam, elements: Sequence[int], *,
             raise ConfigError(
                 f"patch element {e!r}: must be an integer in 1..{n} (cells of a {n}-cell "
                 "grid, numbered from the clamp)")
-    return (np.asarray(elements, dtype=float) - 0.5) * (float(beam.length) / n)
+    l = float(beam.length) / n
+    mids = (np.asarray(elements, dtype=float) - 0.5) * l
+    short = np.asarray([float(f"{c:.12g}") for c in mids])
+    return np.where(np.abs(short - mids) <= 1e-12 * l, short, mids)
 
 
 @pytree_dataclass
@@ -327,8 +332,8 @@ class Config:
             the output period (SPEC §16: the phase-averaged cost, the voltage limit for the
             worst arrival phase) - or ``"sample"``, exactly on a sampling instant (static).
         disturbance_duration: half-sine tap duration [s] >= 0; 0 = ideal impulse (static).
-        sensor_amplifier: ``"current"`` (y = Gc dq/dt, the paper's) or ``"charge"``
-            (y = Gq q) (static).
+        sensor_amplifier: ``"charge"`` (y = Gq q, the default) or ``"current"``
+            (y = Gc dq/dt, the paper's) (static).
         charge_gain: Gq [V/C] of the charge amplifier (static).
         robust: the ``[robust]`` model family settings (static; off by default).
     """
@@ -344,7 +349,7 @@ class Config:
     n_modes: int = static_field(default=3)
     disturbance_timing: str = static_field(default="any")
     disturbance_duration: float = static_field(default=5.0e-4)
-    sensor_amplifier: str = static_field(default="current")
+    sensor_amplifier: str = static_field(default="charge")
     charge_gain: float = static_field(default=1.0e9)
     robust: Robust = static_field(default=Robust())
 

@@ -53,10 +53,9 @@ from jbeam.design.objective import (
 from jbeam.design.references import lq_optimal_gain
 from jbeam.design.robust import certify_family
 from jbeam.errors import JBeamError
-from jbeam.model.modal import check_mode_separation
-from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
+from jbeam.model.statespace import StateSpace, design_models
 
-__all__ = ["Certificate", "CertifiedDesign", "certify", "certify_gain", "with_family",
+__all__ = ["Certificate", "CertifiedDesign", "certify", "certify_gain", "lmi_design", "with_family",
            "EXIT_NOT_CERTIFIED", "GAIN_START_WORDS", "SUMMARY_GLOSSARY"]
 
 #: exit status of ``jbeam design`` when its design is not certified (2 = user mistake)
@@ -285,12 +284,7 @@ class _Setting:
 def _setting(config: Config, weights, *, full_order: bool, models, n_max) -> _Setting:
     """The shared part of :func:`certify` (models built here unless given)."""
     tau, N = float(config.control.tau), int(config.control.N)
-    if models is None:
-        assembly, modal, ss = build_model(config)
-        check_mode_separation(modal)
-        full = full_order_state_space(config, assembly) if full_order else None
-    else:
-        ss, full = models
+    ss, full = design_models(config, full_order=full_order) if models is None else models
     centres = jnp.concatenate([jnp.atleast_1d(config.patches.actuator_centres),
                                jnp.atleast_1d(config.patches.sensor_centres)])
     # one canonical padded width: the same arithmetic (and one compilation) wherever the
@@ -343,6 +337,19 @@ def _optimal_gain(st: _Setting, design: PofDesign, gain_start, gain_routes):
     return best.K, f"optimal (from {best.name})", starts, (best.reduced, best.full_order)
 
 
+def lmi_design(config: Config, ss: StateSpace, designed=None) -> PofDesign:
+    """The paper's POF design of ``config`` on its reduced model ``ss``: G at the
+    configuration's poles, then the LMI gain (:func:`jbeam.control.pof_design.design_pof`).
+    ``designed``: 0-based modes whose poles move (default ``[control] designed_modes``,
+    else those the POF design can move at tau). Raises where the design step fails."""
+    if designed is None and getattr(config.control, "designed_modes", None) is not None:
+        designed = [i - 1 for i in config.control.designed_modes]
+    return design_pof(ss, float(config.control.tau), int(config.control.N),
+                      np.asarray(config.control.target_damping),
+                      gain=config.control.injection,
+                      frequency_ratio=np.asarray(config.frequency_ratio), designed=designed)
+
+
 def certify(config: Config, weights: LossWeights | None = None, *, designed=None,
             refine_steps: int | None = None, full_order: bool = True,
             models=None, n_max: int | None = None, gain_start=None,
@@ -370,13 +377,8 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     require_damped(config)                  # also where weights are given: J_ref is infinite
     st = _setting(config, weights or calibrated_weights(config), full_order=full_order,
                   models=models, n_max=n_max)
-    if designed is None and getattr(config.control, "designed_modes", None) is not None:
-        designed = [i - 1 for i in config.control.designed_modes]
     try:
-        design = design_pof(st.ss, st.tau, st.N, np.asarray(config.control.target_damping),
-                            gain=config.control.injection,
-                            frequency_ratio=np.asarray(config.frequency_ratio),
-                            designed=designed)
+        design = lmi_design(config, st.ss, designed)
     except (JBeamError, np.linalg.LinAlgError) as exc:
         return CertifiedDesign(config=config, design=None, K=None, gain="lmi",
                                certificate=None, surrogate_loss=None, lmi_loss=None,

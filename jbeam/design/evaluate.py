@@ -28,8 +28,7 @@ from jbeam.control.simulate import (
 )
 from jbeam.design.problem import DesignProblem
 from jbeam.errors import DesignFailedError, check_finite
-from jbeam.model.modal import check_mode_separation
-from jbeam.model.statespace import StateSpace, build_model, full_order_state_space
+from jbeam.model.statespace import StateSpace
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
            "full_order_spectral_radius", "closed_loop_poles"]
@@ -177,9 +176,7 @@ def design_config(config: Config, *, n_periods: int | None = None,
     """
     say = progress or (lambda text: None)
     say("FE model and modes (reduced and full order)")
-    assembly, modal, ss = build_model(config)
-    check_mode_separation(modal)
-    full = full_order_state_space(config, assembly)
+    ss, full = DesignProblem.models(config)
     route = ("gain solver from K = 0 and the LMI gain" if config.control.gain == "optimal"
              else "the LMI gain")
     say(f"POF design and certification ({route}, exact voltage limit on every arrival "

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.config import Config, Patches
+from jbeam.config import Config, element_centres
 from jbeam.control.pof_design import designed_modes
 from jbeam.design.certify import certify
 from jbeam.design.gains import (
@@ -52,9 +52,10 @@ from jbeam.design.objective import (
     design_loss,
     params_from_config,
 )
+from jbeam.design.limit import solve_gain
 from jbeam.design.references import discrete_layouts
 from jbeam.errors import DesignFailedError
-from jbeam.model.statespace import build_state_space
+from jbeam.model.statespace import build_state_space, design_models
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["DesignProblem", "stack", "take"]
@@ -128,15 +129,34 @@ class DesignProblem:
         return dataclasses.replace(config, control=dataclasses.replace(
             config.control, gain="optimal", refine_steps=0))
 
+    @staticmethod
+    def models(config: Config, *, full_order: bool = True):
+        """The ``(reduced, full-order or None)`` state spaces ``config`` is solved and
+        certified on (:func:`jbeam.model.statespace.design_models`)."""
+        return design_models(config, full_order=full_order)
+
+    def gain(self, config: Config, K0=None, *, models=None):
+        """The deployed gain of ``config`` alone, on this problem's weights: optimized on
+        the cost from ``K0`` (default K = 0), then held to the exact limit on the models
+        (default ``config``'s reduced model only; pass ``(ss, full)`` to hold both).
+        No certificate (that is :meth:`certify`). Returns ``(K (N m, p) [V/V], info)``."""
+        ss, full = models if models is not None else self.models(config, full_order=False)
+        centres = np.concatenate([np.atleast_1d(config.patches.actuator_centres),
+                                  np.atleast_1d(config.patches.sensor_centres)])
+        return solve_gain(ss, float(config.control.tau), int(config.control.N),
+                          self.weights, K0, centres=centres,
+                          patch_length=float(config.patches.length),
+                          n_max=self.space.n_max, full=full)
+
     def layout(self, actuators, sensors, config: Config | None = None) -> Config:
         """``config`` (default the base) with element-sized patches on the given 1-based
         elements, at their mid-points (:meth:`layout_config` keeps a search's tau and
         poles; this keeps ``config``'s)."""
         config = config if config is not None else self.base
-        l = float(self.base.beam.length) / self.base.beam.n_elements
+        beam = self.base.beam
         return dataclasses.replace(config, patches=dataclasses.replace(
-            config.patches, actuator_centres=(np.asarray(actuators) - 0.5) * l,
-            sensor_centres=(np.asarray(sensors) - 0.5) * l))
+            config.patches, actuator_centres=element_centres(beam, actuators),
+            sensor_centres=element_centres(beam, sensors)))
 
     def with_weights(self, **changes) -> DesignProblem:
         """The same problem with some weights changed (e.g. a voltage-penalty
@@ -180,7 +200,7 @@ class DesignProblem:
     @property
     def element_sized(self) -> bool:
         """Patches exactly one element long: a discrete layout is meaningful."""
-        l = float(self.base.beam.length) / self.base.beam.n_elements
+        l = float(self.base.beam.element_length)
         return abs(float(self.base.patches.length) - l) <= 1e-9 * l
 
     def layouts(self) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
@@ -192,7 +212,7 @@ class DesignProblem:
     def at_layout(self, params: DesignParams, actuators, sensors) -> DesignParams:
         """``params`` with the centres moved to element mid-points (1-based elements)."""
         base = self.base
-        l = float(base.beam.length) / base.beam.n_elements
+        l = float(base.beam.element_length)
         lp = float(base.patches.length)
         lo, hi = lp / 2, float(base.beam.length) - lp / 2
         raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
@@ -202,23 +222,11 @@ class DesignProblem:
     def layout_config(self, params: DesignParams, actuators, sensors,
                       N: int | None = None) -> Config:
         """The configuration of a discrete layout at ``params``' tau (and poles): centres
-        exactly on the element mid-points (not through the squashing's round-off), each
-        written as its shortest decimal where that is the mid-point to 1e-12 of an element
-        (``0.0125``, not ``(1 - 1/2) * 0.3 / 12 = 0.012499999999999999``): a patch left in
-        its cell keeps the input's value, and best.toml reads as typed."""
+        exactly on the element mid-points (:func:`~jbeam.config.element_centres`, not
+        through the squashing's round-off): a patch left in its cell keeps the input's
+        value, and best.toml reads as typed."""
         cfg = self.config(self.at_layout(params, actuators, sensors), N=N)
-        l = float(self.base.beam.length) / self.base.beam.n_elements
-        p = self.base.patches
-
-        def mid(cells):
-            out = []
-            for c in (np.asarray(cells) - 0.5) * l:
-                short = float(f"{c:.12g}")
-                out.append(short if abs(short - c) <= 1e-12 * l else float(c))
-            return np.asarray(out)
-
-        return dataclasses.replace(cfg, patches=Patches(
-            mid(actuators), mid(sensors), p.length, p.smoothing))
+        return self.layout(actuators, sensors, cfg)
 
     # --- batched evaluation (host wrappers of module-level jits) -------------------------
     def solve(self, params: DesignParams, N, K0=None, *, stages=PENALTY_STAGES,

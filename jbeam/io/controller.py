@@ -192,7 +192,7 @@ def controller_dict(cd: CertifiedDesign) -> dict:
     N, tau = int(cfg.control.N), float(cfg.control.tau)
     act = np.atleast_1d(np.asarray(cfg.patches.actuator_centres, dtype=float))
     sen = np.atleast_1d(np.asarray(cfg.patches.sensor_centres, dtype=float))
-    l = float(cfg.beam.length) / cfg.beam.n_elements
+    l = float(cfg.beam.element_length)
     layout = {"actuator_centres_m": act.tolist(), "sensor_centres_m": sen.tolist(),
               "patch_length_m": float(cfg.patches.length),
               "beam_length_m": float(cfg.beam.length), "n_elements": cfg.beam.n_elements}

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jbeam.config import Config, config_to_dict, show_config
+from jbeam.config import Config, config_to_dict, element_centres, show_config
 from jbeam.config.show import DERIVED_KEYS
 from jbeam.control.simulate import Trajectory
 from jbeam.design.certify import GAIN_START_WORDS, SUMMARY_GLOSSARY
@@ -424,9 +424,8 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
         layouts["optimized"] = (np.atleast_1d(np.asarray(res.best.config.patches.actuator_centres)),
                                 np.atleast_1d(np.asarray(res.best.config.patches.sensor_centres)))
     if ex and ex.get("best"):
-        l = float(base.beam.length) / base.beam.n_elements
-        layouts["exhaustive best"] = ((np.asarray(ex["best"]["actuators"]) - 0.5) * l,
-                                      (np.asarray(ex["best"]["sensors"]) - 0.5) * l)
+        layouts["exhaustive best"] = (element_centres(base.beam, ex["best"]["actuators"]),
+                                      element_centres(base.beam, ex["best"]["sensors"]))
     plot_layout(float(base.beam.length), base.beam.n_elements, layouts,
                 out / "optimize_layout.png", lp)
     written.append(out / "optimize_layout.png")

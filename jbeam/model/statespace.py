@@ -19,11 +19,11 @@ import jax.numpy as jnp
 from jbeam.config import Config
 from jbeam.errors import require_x64
 from jbeam.model.assembly import Assembly, assemble, tip_dof
-from jbeam.model.modal import ModalModel, modal_model
+from jbeam.model.modal import ModalModel, check_mode_separation, modal_model
 from jbeam.pytree import pytree_dataclass
 
 __all__ = ["StateSpace", "state_space", "sensor_chain", "full_order_state_space",
-           "build_state_space", "build_model"]
+           "build_state_space", "build_model", "design_models"]
 
 
 @pytree_dataclass
@@ -136,6 +136,15 @@ def full_order_state_space(config: Config, assembly: Assembly | None = None) -> 
     if assembly is None:
         return build_model(config, full_order=True)[2]
     return _full_order_from(config, assembly)
+
+
+def design_models(config: Config, *, full_order: bool = True):
+    """The models a design of ``config`` is solved and certified on: ``(reduced,
+    full-order or None)`` state spaces, the kept modes' separation checked
+    (:func:`jbeam.model.modal.check_mode_separation`; raises where it fails)."""
+    assembly, modal, ss = build_model(config)
+    check_mode_separation(modal)
+    return ss, (full_order_state_space(config, assembly) if full_order else None)
 
 
 def build_state_space(config: Config, *, full_order: bool = False,

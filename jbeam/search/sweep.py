@@ -66,8 +66,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jbeam.config import Config
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.control.pof_design import design_pof
-from jbeam.design.certify import certify
+from jbeam.design.certify import lmi_design
 from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, solve_gain_traced
 from jbeam.design.objective import (
     DesignParams,
@@ -85,8 +84,8 @@ from jbeam.design.objective import (
 )
 from jbeam.design.problem import DesignProblem
 from jbeam.errors import JBeamError
-from jbeam.model.modal import check_mode_separation, reference_start
-from jbeam.model.statespace import build_model, build_state_space, full_order_state_space
+from jbeam.model.modal import reference_start
+from jbeam.model.statespace import build_state_space, design_models, full_order_state_space
 from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
@@ -592,20 +591,13 @@ def _overlapping(act, sen, lp: float) -> list[str]:
 
 def _lmi_one(config: Config, n_max: int) -> tuple[np.ndarray | None, str | None]:
     """The POF LMI gain of one fixed point, padded to ``n_max`` blocks (a worker's job):
-    the same :func:`jbeam.control.pof_design.design_pof` call as
-    :func:`jbeam.design.certify.certify` makes. Returns ``(K, None)`` or ``(None, why)``."""
+    :func:`jbeam.design.certify.lmi_design`, as :func:`jbeam.design.certify.certify`
+    makes it. Returns ``(K, None)`` or ``(None, why)``."""
     jax.config.update("jax_enable_x64", True)
 
-    dm = getattr(config.control, "designed_modes", None)
-    designed = None if dm is None else [i - 1 for i in dm]
     try:
-        _, modal, ss = build_model(config)
-        check_mode_separation(modal)
-        design = design_pof(ss, float(config.control.tau), int(config.control.N),
-                            np.asarray(config.control.target_damping),
-                            gain=config.control.injection,
-                            frequency_ratio=np.asarray(config.frequency_ratio),
-                            designed=designed)
+        ss, _ = design_models(config, full_order=False)
+        design = lmi_design(config, ss)
     except (JBeamError, np.linalg.LinAlgError) as exc:
         return None, f"design failed: {type(exc).__name__}: {exc}"
     return np.asarray(pad_gain(design.K, int(config.control.N), n_max,
@@ -617,7 +609,7 @@ def lmi_gains(params: DesignParams, base: Config, space: DesignSpace | None = No
     """The POF LMI gain of every design of a batch (host; ``[control] gain = "lmi"``).
 
     Each design's fixed point (:func:`_host_config`: centres, tau, poles) goes through
-    :func:`jbeam.control.pof_design.design_pof`, as in certification; the LMI is a small
+    :func:`jbeam.design.certify.lmi_design`, as in certification; the LMI is a small
     conic program per design (~0.2 s on this CPU), so a sweep on this route is bounded
     by it. ``executor``: any ``concurrent.futures.Executor`` (default: this process,
     one design after another - a process pool pays a JAX start per worker).
@@ -650,7 +642,7 @@ def lmi_gains(params: DesignParams, base: Config, space: DesignSpace | None = No
 
 def _certify_one(config: Config, target_damping=None, *, weights=None,
                  refine_steps: int | None = None, problem=None) -> dict:
-    """One fixed point through :func:`jbeam.design.certify.certify` (runs in a worker process).
+    """One fixed point through :meth:`DesignProblem.certify` (runs in a worker process).
 
     ``target_damping`` (optional) replaces ``config.control.target_damping``. Returns a
     plain dict: ``ok`` (the LMI design step succeeded), the :meth:`PofDesign.summary`
@@ -666,9 +658,9 @@ def _certify_one(config: Config, target_damping=None, *, weights=None,
     try:
         # through the sweep's DesignProblem where given (its weights and padded width:
         # the scale the sweep ranked on); each design's own designed modes at its tau
-        res = (problem.certify(config, refine_steps=refine_steps, designed=None)
-               if problem is not None
-               else certify(config, weights, refine_steps=refine_steps))
+        # (alone: the problem of designing this configuration as it is)
+        problem = problem or DesignProblem.for_config(config, weights=weights)
+        res = problem.certify(config, refine_steps=refine_steps, designed=None)
     except JBeamError as exc:              # e.g. mode separation: nothing to certify
         reason = f"{type(exc).__name__}: {exc}"
         return {"ok": False, "certified": False, "reasons": [reason], "error": reason}
