@@ -514,8 +514,8 @@ def _cmd_sweep(args) -> int:
     if args.json:
         from jbeam.design.certify import SUMMARY_GLOSSARY
 
-        print(_dumps({**{k: res[k] for k in ("n_designs", "n_feasible", "tau_s",
-                                             "voltage_limit_V", "compile_s",
+        print(_dumps({**{k: res[k] for k in ("n_designs", "n_feasible", "drawn",
+                                             "tau_s", "voltage_limit_V", "compile_s",
                                              "designs_per_s", "best", "top")},
                       "glossary": dict(SUMMARY_GLOSSARY)}))
         return 0
@@ -524,6 +524,8 @@ def _cmd_sweep(args) -> int:
           f"{res['compile_s']:.1f} s, then "
           f"{res['designs_per_s']:.0f} designs/s; {res['n_feasible']} of "
           f"{res['n_designs']} feasible (ranked first)")
+    if res.get("drawn"):
+        print(f"designs: {res['drawn']}")
     print(f"{'rank':>4} {'cost':>10} {'rho':>8} {'peak u [V]':>11}  actuators [m]"
           f"        sensors [m]          damping targets        flags")
     for r in res["top"]:
@@ -667,7 +669,8 @@ def _add_optimize_parser(sub) -> None:
 
 def _add_sweep_parser(sub) -> None:
     """``jbeam sweep``: its arguments."""
-    p = sub.add_parser("sweep", help="random designs through the batched pipeline")
+    p = sub.add_parser("sweep", help="random buildable designs (layouts drawn without "
+                       "overlap) through the batched pipeline")
     p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
     p.add_argument("--n-designs", type=_int_in(1, _MAX_DESIGNS), default=1024, metavar="K",
                    help="number of random designs (default 1024)")

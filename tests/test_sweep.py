@@ -108,6 +108,54 @@ def test_random_designs_decode_to_the_configured_tau():
         random_designs(base, 2, damping_range=(0.0, 0.5))
 
 
+def test_random_designs_are_buildable_reproducible_and_refuse_what_cannot_fit():
+    """Every drawn layout of a batch of 256 fits on the beam without overlap by the
+    library's own geometry check (jbeam.config.check_patch_layout, touching allowed) and
+    by the sweep's own flag; a seed gives the same draw, another seed another; patches
+    that cannot fit on the beam (4 x 60 mm, or 4 x 50 mm exactly filling the 0.2 m
+    beam, which the encoding's 1e-6 clip cannot hold) raise a ConfigError naming
+    [patches].length; just below the limit the draw works."""
+    from jbeam.config import check_patch_layout
+    from jbeam.errors import ConfigError
+    from jbeam.search.sweep import how_drawn
+
+    base = paper_config()                        # 2 + 2 patches of 25 mm on 0.2 m
+    space = default_space(base)
+    P = random_designs(base, 256, seed=8, space=space)
+    patches = decode(P, base, space)[0]
+    act, sen = np.asarray(patches.actuator_centres), np.asarray(patches.sensor_centres)
+    assert act.shape == (256, 2) and sen.shape == (256, 2)
+    for a, s in zip(act, sen):
+        check_patch_layout(base.beam.length, a, s, base.patches.length)   # raises
+    ones = {k: np.ones(256) for k in ("peak_u", "rho", "loss")}
+    flags = feasibility_flags({**ones, "rho": np.full(256, 0.5)},
+                              {"actuator_centres": act, "sensor_centres": sen}, base)
+    assert not any("overlap" in f for f in flags)
+    c = np.sort(np.concatenate([act, sen], axis=1), axis=1)
+    assert np.min(np.diff(c, axis=1)) >= float(base.patches.length)
+    assert len({tuple(np.argsort(r)) for r in np.concatenate([act, sen], axis=1)}) == 24
+    again = random_designs(base, 256, seed=8, space=space)
+    other = random_designs(base, 256, seed=9, space=space)
+    for x, y in zip(jax.tree_util.tree_leaves(P), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for key in ("actuator", "sensor", "damping"):          # tau is the configured one
+        assert not np.allclose(getattr(P, key), getattr(other, key))
+    assert "without overlap" in how_drawn(base) and "25 mm" in how_drawn(base)
+
+    def sized(length):
+        return dataclasses.replace(base, patches=dataclasses.replace(
+            base.patches, length=length, actuator_centres=np.array([0.04, 0.08]),
+            sensor_centres=np.array([0.12, 0.16])))
+
+    for length in (0.06, 0.05):
+        with pytest.raises(ConfigError, match=r"\[patches\]\.length = 0\.0[56] m.*at most"):
+            random_designs(sized(length), 4, seed=0, space=space)
+    tight = sized(0.0499)
+    patches = decode(random_designs(tight, 16, seed=0, space=space), tight, space)[0]
+    for a, s in zip(np.asarray(patches.actuator_centres), np.asarray(patches.sensor_centres)):
+        check_patch_layout(tight.beam.length, a, s, tight.patches.length)
+
+
 def test_sweep_designs_run_at_the_configured_tau(setup):
     """What the compiled sweep evaluates (the loss's own decoded tau) is the configured
     tau, and vmap equals a Python loop of the jitted single-design loss from the same
@@ -346,6 +394,7 @@ def test_sweep_cli_json(setup, monkeypatch, capsys):
     assert {"n_designs", "n_feasible", "tau_s", "compile_s", "designs_per_s", "best",
             "top"} <= set(res)
     assert res["n_designs"] == 12 and res["designs_per_s"] > 0
+    assert "without overlap" in res["drawn"]               # how the designs were drawn
     assert res["tau_s"] == tau == 4e-3                      # the configured 4 ms
     for r in res["top"]:
         assert r["tau_s"] == pytest.approx(tau, rel=1e-12)
@@ -365,12 +414,13 @@ def test_sweep_cli_table_shows_flags(monkeypatch, capsys):
     canned = {"n_designs": 10, "n_feasible": 0, "tau_s": 4e-3, "compile_s": 1.0,
               "designs_per_s": 100.0, "best": row, "top": [row], "n_devices": 1,
               "n_threads": 2, "n_processes": 1, "r0": 1e-4, "voltage_limit_V": 200.0,
-              "gain": "optimal"}
+              "gain": "optimal", "drawn": "layouts drawn without overlap (test)"}
     monkeypatch.setattr(jbeam.search.sweep, "run_sweep", lambda *a, **k: canned)
     assert main(["sweep", "--n-designs", "10"]) == 0
     out = capsys.readouterr().out
     assert "overlap,voltage" in out and "0 of 10" in out and "4 ms" in out
     assert "0.41" in out and "optimal gain" in out and "2 thread(s)" in out
+    assert "designs: layouts drawn without overlap (test)" in out
 
 
 SHARDED = r"""

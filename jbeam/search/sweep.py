@@ -35,10 +35,14 @@
   optimizer's vmapped blocks of 8 still hung in the same frames. The cure is the jaxlib:
   ``pyproject.toml`` excludes 0.10.x and 0.11.0, and 0.9.2 has no such split
   (:func:`jbeam.compilation_cache.deadlocking_jaxlib`; README, Troubleshooting).
-* :func:`random_designs` encodes its designs with :func:`jbeam.design.objective.encode`, the
-  inverse of the :func:`jbeam.design.objective.decode` the loss uses, in the same
+* :func:`random_designs` draws buildable layouts only (:func:`random_layouts`: a direct
+  construction, uniform over the layouts whose patches fit on the beam without overlap
+  in the sense of :func:`jbeam.config.check_patch_layout` - touching is allowed), so a
+  sweep's ``n_feasible`` counts designs that fail on physics, not on sampling; it
+  encodes them with :func:`jbeam.design.objective.encode`, the inverse of the
+  :func:`jbeam.design.objective.decode` the loss uses, in the same
   :class:`~jbeam.design.objective.DesignSpace` (one encoder/decoder pair: every design runs at
-  the configured tau).
+  the configured tau). :func:`how_drawn` says so in words (the sweep's table and JSON).
 * :func:`feasibility_flags` marks what cannot be built - overlapping patches, a
   worst-phase peak voltage over the limit, a loop unstable on the design model or on the
   full-order FE model - and :func:`run_sweep` ranks the feasible designs first, and can
@@ -83,12 +87,13 @@ from jbeam.design.objective import (
     smooth_spectral_radius,
 )
 from jbeam.design.problem import DesignProblem
-from jbeam.errors import JBeamError
+from jbeam.errors import ConfigError, JBeamError
 from jbeam.model.modal import reference_start
 from jbeam.model.statespace import build_state_space, design_models, full_order_state_space
 from jbeam.progress import ProgressLine, is_terminal
 
-__all__ = ["random_designs", "evaluate_designs", "certify_designs", "batch_evaluator",
+__all__ = ["random_designs", "random_layouts", "how_drawn", "LAYOUT_CLEARANCE",
+           "DAMPING_RANGE", "evaluate_designs", "certify_designs", "batch_evaluator",
            "run_sweep", "centres_of", "design_terms", "feasibility_flags", "needs_blocks",
            "VMAP_BLOCK", "initialize_distributed", "lmi_gains", "GAIN_ROUTES", "default_threads",
            "FULL_ORDER_MAX_ELEMENTS"]
@@ -219,20 +224,95 @@ def initialize_distributed(spec: str) -> str:
     return spec
 
 
-def random_designs(base: Config, n: int, seed: int = 0, *, damping_range=(0.02, 0.3),
-                   space: DesignSpace | None = None) -> DesignParams:
-    """``n`` random designs around ``base``, at ``base``'s tau (deterministic in ``seed``).
+#: the damping fractions :func:`random_designs` draws by default (uniform in this range)
+DAMPING_RANGE = (0.02, 0.3)
 
-    Centres are uniform over the middle 96 % of their range ``[l_p/2, L - l_p/2]`` [m];
-    each mode's damping is ``zeta_open + (1 - zeta_open) u`` with ``u`` uniform in
-    ``damping_range`` (the fraction :func:`jbeam.design.objective.decode` returns; only the
-    designed modes use it); tau is ``base.control.tau`` [s]. Encoded with
+#: clearance of the drawn layouts, relative to the centre range ``L - l_p``: between
+#: neighbouring patches and from the ends of ``[l_p/2, L - l_p/2]``.
+#: :func:`jbeam.design.objective.encode` clips centres to 1e-6 of that range inside it,
+#: so with 2e-6 a drawn layout survives the encode -> decode round trip (float32 too)
+#: still without overlap (0.4 um on the paper's beam: nothing physical)
+LAYOUT_CLEARANCE = 2e-6
+
+
+def random_layouts(base: Config, n: int, rng: np.random.Generator):
+    """``n`` patch layouts of ``base``'s patch count and length that fit on the beam
+    without overlap (host, NumPy; deterministic in the state of ``rng``).
+
+    A direct construction, no rejection: the ``k = m + p`` patches of length ``l_p``
+    sorted along the beam have centres ``x_i = a + y_(i) + (i - 1) (l_p + c)`` with
+    ``y_(1) <= ... <= y_(k)`` the sorted values of ``k`` uniform draws in ``[0, S]``,
+    ``S = (b - a) - (k - 1)(l_p + c)`` the free length, ``[a, b]`` the centre range
+    ``[l_p/2, L - l_p/2]`` less ``c`` at each end and ``c`` = :data:`LAYOUT_CLEARANCE`
+    ``(L - l_p)``; a random permutation then says which of the k places hold the
+    actuators and which the sensors. The result is uniform over the non-overlapping
+    layouts (what rejection sampling of uniform centres would give, without its
+    rejections): every neighbour pair is at least ``l_p + c`` apart centre to centre, so
+    no two patches overlap by :func:`jbeam.config.check_patch_layout`'s definition
+    (touching edges allowed; :func:`feasibility_flags`' ``"overlap"``).
+
+    Returns:
+        ``(actuator_centres (n, m), sensor_centres (n, p))`` [m].
+
+    Raises:
+        ConfigError: the patches cannot fit (``k l_p`` plus the clearances exceeds
+            ``[beam].length``), naming ``[patches].length`` and the counts.
+    """
+    m, p = base.patches.n_actuators, base.patches.n_sensors
+    k = m + p
+    L, lp = float(base.beam.length), float(base.patches.length)
+    lo, hi = lp / 2, L - lp / 2
+    c = LAYOUT_CLEARANCE * (hi - lo)
+    slack = (hi - lo - 2 * c) - (k - 1) * (lp + c)
+    if not slack >= 0:
+        r = LAYOUT_CLEARANCE
+        lp_max = L * (1 - (k + 1) * r) / (k - (k + 1) * r)
+        raise ConfigError(
+            f"random designs: {m} actuator(s) + {p} sensor(s) of [patches].length = "
+            f"{lp:.6g} m need {k * lp:.6g} m side by side, more than the "
+            f"[beam].length = {L:.6g} m beam holds without overlap (with a clearance of "
+            f"{LAYOUT_CLEARANCE:g} of the centre range): shorten [patches].length to at "
+            f"most {lp_max:.6g} m or use fewer patches ([patches].n_actuators, "
+            f"[patches].n_sensors)")
+    y = np.sort(rng.uniform(0.0, slack, size=(n, k)), axis=1)
+    x = lo + c + y + np.arange(k) * (lp + c)               # sorted, >= lp + c apart
+    places = rng.permuted(np.broadcast_to(np.arange(k), (n, k)), axis=1)
+    x = np.take_along_axis(x, places, axis=1)              # place of each patch
+    return x[:, :m], x[:, m:]
+
+
+def how_drawn(base: Config, damping_range=DAMPING_RANGE) -> str:
+    """How :func:`random_designs` draws its designs, in words (the sweep's table and JSON)."""
+    m, p = base.patches.n_actuators, base.patches.n_sensors
+    lo_u, hi_u = damping_range
+    return (f"layouts drawn without overlap (direct construction: {m} actuator(s) + {p} "
+            f"sensor(s) of {float(base.patches.length) * 1e3:g} mm, uniform over the "
+            f"layouts that fit on the {float(base.beam.length):g} m beam, touching "
+            f"allowed), tau = {float(base.control.tau) * 1e3:g} ms (the configured), "
+            f"damping fractions uniform in [{lo_u:g}, {hi_u:g}]")
+
+
+def random_designs(base: Config, n: int, seed: int = 0, *, damping_range=DAMPING_RANGE,
+                   space: DesignSpace | None = None) -> DesignParams:
+    """``n`` random buildable designs around ``base``, at ``base``'s tau (deterministic
+    in ``seed``).
+
+    Layouts are :func:`random_layouts`: uniform over those whose ``m + p`` patches fit
+    on the beam without overlap (a direct construction; every centre in
+    ``[l_p/2, L - l_p/2]`` [m]); each mode's damping is ``zeta_open + (1 - zeta_open) u``
+    with ``u`` uniform in ``damping_range`` (the fraction
+    :func:`jbeam.design.objective.decode` returns; only the designed modes use it); tau
+    is ``base.control.tau`` [s] (:func:`how_drawn` says this in words). Encoded with
     :func:`jbeam.design.objective.encode` in ``space`` (default
     :func:`~jbeam.design.objective.default_space` of ``base``): pass the same ``space`` to
     :func:`batch_evaluator` / :func:`evaluate_designs`.
 
     Returns:
         Batched :class:`DesignParams` (leading axis n).
+
+    Raises:
+        ConfigError: the patches cannot fit on the beam without overlap
+            (:func:`random_layouts`).
     """
     if n < 1:
         raise ValueError(f"n_designs={n}: must be >= 1")
@@ -240,18 +320,15 @@ def random_designs(base: Config, n: int, seed: int = 0, *, damping_range=(0.02, 
     if not 0 < lo_u <= hi_u < 1:
         raise ValueError(f"damping_range={damping_range!r}: need 0 < lo <= hi < 1 "
                          "(fractions of the way from the open-loop damping to 1)")
+    random_layouts(base, 1, np.random.default_rng(0))     # cannot fit: say so first
     space = space or default_space(base)
     tau = float(base.control.tau)
     if not float(space.tau_min) <= tau <= float(space.tau_max):
         raise ValueError(f"tau={tau} s lies outside the design space's "
                          f"[{float(space.tau_min)}, {float(space.tau_max)}] s")
     rng = np.random.default_rng(seed)
-    m, p = base.patches.n_actuators, base.patches.n_sensors
-    lp = float(base.patches.length)
-    lo, hi = lp / 2, float(base.beam.length) - lp / 2
-    frac = rng.uniform(lo_u, hi_u, size=(n, base.n_modes))     # draw order kept: frac,
-    act = lo + (hi - lo) * rng.uniform(0.02, 0.98, (n, m))       # actuators, sensors
-    sen = lo + (hi - lo) * rng.uniform(0.02, 0.98, (n, p))
+    frac = rng.uniform(lo_u, hi_u, size=(n, base.n_modes))     # draw order: frac, layouts
+    act, sen = random_layouts(base, n, rng)
     return encode(act, sen, np.full(n, tau), frac, base, space)
 
 
@@ -801,7 +878,9 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
               progress: bool = True, evaluator=None, gain: str | None = None,
               full_order: bool | None = None, certify_top: int = 0,
               executor=None, threads: int | None = None) -> dict:
-    """Random designs around ``base`` through the whole pipeline, timed, ranked.
+    """Random buildable designs around ``base`` (:func:`random_designs`: layouts drawn
+    without overlap, so ``n_feasible`` counts designs that fail on physics) through the
+    whole pipeline, timed, ranked.
 
     Every design is evaluated with the gain route ``gain`` (default the configuration's
     ``[control] gain``: ``"optimal"`` - K optimized on the cost, batched over the
@@ -826,9 +905,9 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
             ``evaluator`` the pipeline is compiled for
             ``ceil(min(n_designs, chunk_size) / threads)`` designs per call.
 
-    Returns ``{"n_designs", "n_feasible", "tau_s", "gain", "compile_s", "designs_per_s",
-    "stage_s", "best", "top", "n_devices", "n_processes", "r0", "voltage_limit_V",
-    "timing", "n_threads"}``; ``designs_per_s`` is measured after compilation over the whole
+    Returns ``{"n_designs", "n_feasible", "drawn", "tau_s", "gain", "compile_s",
+    "designs_per_s", "stage_s", "best", "top", "n_devices", "n_processes", "r0",
+    "voltage_limit_V", "timing", "n_threads"}`` (``drawn``: :func:`how_drawn`); ``designs_per_s`` is measured after compilation over the whole
     pipeline per design (the LMIs included on that route). Under ``jax.distributed``
     every process runs this with the same arguments; the designs are split over all
     processes' devices (the LMIs are not: every process solves them all) and every
@@ -883,7 +962,7 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
                         "certified_cost": c.get("loss"),
                         "certify_reasons": list(c["reasons"])})
     return {"n_designs": int(n_designs), "n_feasible": int(feasible.sum()),
-            "tau_s": float(base.control.tau), "gain": gain, "compile_s": compile_s,
+            "drawn": how_drawn(base), "tau_s": float(base.control.tau), "gain": gain, "compile_s": compile_s,
             "designs_per_s": n_designs / seconds, "stage_s": stage_s, "best": rows[0],
             "top": rows, "n_devices": jax.device_count(), "n_threads": threads,
             "n_processes": jax.process_count(), "r0": float(weights.r0),
