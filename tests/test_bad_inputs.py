@@ -290,6 +290,10 @@ def results(tmp_path_factory):
 @pytest.mark.parametrize("name, argv, toml, status, pattern", CASES,
                          ids=[c[0] for c in CASES])
 def test_bad_input(results, name, argv, toml, status, pattern):
+    """Each row of CASES through the real CLI in one subprocess, against the table itself:
+    the exit status, one stderr line starting "jbeam" that matches the row's pattern, no
+    traceback, nothing half-printed under --json, a spoiled checkpoint left unchanged;
+    the good case prints to stdout only, the --debug internal error raises."""
     import re
 
     got = results[name]
@@ -311,6 +315,9 @@ def test_bad_input(results, name, argv, toml, status, pattern):
 
 
 def test_config_show_is_the_effective_configuration(results):
+    """`jbeam config --show --config` prints the effective configuration: the file's
+    n_elements = 16 labelled "(from file)" and the default actuator centres with their
+    unit - against the TOML the case wrote and default_config()."""
     out = results["config show"]["stdout"]
     assert "n_elements = 16" in out and "(from file)" in out
     assert "actuator_centres = [0.0375, 0.0875]" in out and "[m]" in out

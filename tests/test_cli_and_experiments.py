@@ -22,6 +22,8 @@ def load_experiment(name):
 
 
 def test_modes_json(capsys):
+    """`jbeam modes --json --n-modes 8`: the default 8-element mesh's 24 free DOF (9 nodes
+    x 3, one clamped), 8 strictly ascending frequencies, bending and axial kinds."""
     assert main(["modes", "--json", "--n-modes", "8"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["n_dof"] == 24 and len(data["freqs_hz"]) == 8
@@ -30,6 +32,7 @@ def test_modes_json(capsys):
 
 
 def test_modes_table(capsys):
+    """`jbeam modes` prints a table with its frequency column header and a bending row."""
     assert main(["modes"]) == 0
     out = capsys.readouterr().out
     assert "bending" in out and "f [Hz]" in out
@@ -48,6 +51,8 @@ def test_user_error_from_a_fresh_process_is_one_line(tmp_path):
 
 
 def test_config_command(capsys):
+    """`jbeam config --keys` lists the documented keys; `jbeam config` shows the default
+    tau = 0.004 with its unit [s] (default_config's value)."""
     assert main(["config", "--keys"]) == 0
     keys = capsys.readouterr().out
     assert "`[patches].actuator_centres`" in keys and "`[control].N`" in keys
@@ -71,6 +76,9 @@ def test_mesh_convergence_experiment(tmp_path):
 
 
 def test_timoshenko_vs_euler_bernoulli_experiment(tmp_path):
+    """The experiment's main() on 3 slendernesses: against the analytic Euler-Bernoulli
+    frequencies, EB over-estimates every mode, more for higher modes and thicker beams,
+    < 0.1 % at L/h = 100 and > 5 % for mode 1 at L/h = 3 (shear deformation theory)."""
     exp = load_experiment("timoshenko_vs_euler_bernoulli")
     png = exp.main(["--out", str(tmp_path), "--points", "3", "--n-elements", "8"])
     assert png.exists() and png.stat().st_size > 10_000
@@ -123,14 +131,21 @@ def test_design_json_and_the_certification_gate(capsys, tmp_path):
 @pytest.mark.timeout(1800)
 def test_design_json_on_the_default_configuration(capsys):
     """jbeam design --json without --config (default_config: any tap timing, charge
-    amplifier, K optimized on the cost): the keys, and the exit status agrees with the
-    verdict (0 and no reasons when certified, 3 and the reasons when not)."""
+    amplifier, K optimized on the cost): the keys, and the default design certifies -
+    exit 0, "certified": true, no reasons, and the certificate's worst-phase peak
+    voltages on both models within the limit it names (the README's default design;
+    its numbers are pinned elsewhere)."""
     status = main(["design", "--json"])
     res = json.loads(capsys.readouterr().out)
     for key in DESIGN_KEYS:
         assert key in res
-    assert status == (0 if res["certified"] else 3)
-    assert bool(res["reasons"]) is (not res["certified"])
+    assert res["certified"] is True and res["reasons"] == [], res["reasons"]
+    assert status == 0
+    cert = res["certification"]
+    limit = cert["voltage_limit_V"]
+    assert limit == 200.0
+    assert max(cert["peak_voltage_V"]) <= limit
+    assert max(cert["peak_voltage_full_order_V"]) <= limit
 
 
 KEYS = ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K", "lmi_status",

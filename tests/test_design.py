@@ -89,6 +89,8 @@ def test_parametric_gain_gradient_against_finite_differences(plant):
     (np.array([0.5, 0.5]), "coincide"),
 ])
 def test_bad_poles(poles, match):
+    """validate_poles refuses a pole outside the unit disc, a complex pole without its
+    conjugate and coinciding poles, each with the message the table names."""
     with pytest.raises(PoleError, match=match):
         validate_poles(poles)
 
@@ -122,6 +124,9 @@ def test_lmi_satisfies_both_inequalities_and_stabilises(plant):
 
 
 def test_voltage_limited_mode_and_infeasible_bound(plant):
+    """Reference: the unconstrained LMI gain. The min-residual LMI at half its norm keeps
+    the bound and trades residual for it; a gain bound of 1 with the free gain's
+    residual is infeasible and DesignInfeasibleError names gain_bound."""
     ss, sy = plant
     poles = full_pole_set(injection_poles(ss.omega, ss.zeta, ZETA, TAU))
     G = robust_injection_gain(sy.Phi_tau, ss.C, poles)
@@ -147,6 +152,8 @@ def test_surrogate_tends_to_least_norm(plant):
 
 
 def test_design_errors(plant):
+    """design_pof refuses N below the controllability index (nu = 3), the pathological
+    tau = pi / omega_d of mode 1 (numpy eigenvalues of A) and a negative tau."""
     ss, _ = plant
     with pytest.raises(SamplingError, match=r"N=2 is below the controllability index nu=3"):
         design_pof(ss, TAU, 2, ZETA)
@@ -159,6 +166,9 @@ def test_design_errors(plant):
 
 
 def test_design_on_the_paper_beam(plant):
+    """design_pof on the paper's beam at 5 % targets: nu = 3, the LMI solves, K and G
+    stabilise with spectral radii within 0.01 of each other, and the kept-poles note is
+    about G only (issue 19)."""
     ss, _ = plant
     d = design_pof(ss, TAU, N, [0.05, 0.05, 0.05])
     s = d.summary()
@@ -171,6 +181,9 @@ def test_design_on_the_paper_beam(plant):
 
 
 def test_printed_plant_uncoupled_mode_is_designed_around():
+    """The paper's printed plant: mode 2 is uncoupled, so G leaves its rows zero and K
+    still stabilises; |Phi_tau| at 0.05 s against the paper's printed eq. (121) (first
+    three rows, to 2e-3); an unstable uncoupled mode is a SamplingError."""
     ss = printed_plant_state_space()
     d = design_pof(ss, 0.05, N, [0.05, 0.05, 0.05])
     assert list(np.flatnonzero(d.coupled)) == [0, 2]

@@ -67,6 +67,8 @@ def test_controllability_index_against_explicit_rank(ss):
 
 
 def test_uncontrollable_pair_raises(ss):
+    """Zeroing mode 3's rows of Gamma (hand-made unreachable mode) makes
+    controllability_index raise "not controllable"."""
     sy = sampled_systems(ss.A, ss.B, 0.004, 10)
     Gam = np.asarray(sy.Gamma).copy()
     Gam[[2, 5]] = 0.0                    # mode 3 unreachable
@@ -96,6 +98,8 @@ def test_zoh_is_differentiable_in_tau(ss):
 
 
 def test_lifted_input_matrix_order():
+    """Reference: [Phi^2 Gamma, Phi Gamma, Gamma] of a diagonal Phi, worked out by hand
+    (the block order of Gamma_N: sub-interval 1 first)."""
     Phi = jnp.array([[0.5, 0.0], [0.0, 2.0]])
     Gamma = jnp.array([[1.0], [1.0]])
     G3 = lifted_input_matrix(Phi, Gamma, 3)

@@ -59,6 +59,8 @@ def test_a_peer_that_never_comes_times_out_with_one_line(pid):
     ("h:1,two,0", "NUM_PROCESSES 'two' and PROCESS_ID '0' must be integers"),
 ])
 def test_a_malformed_spec_is_one_line_naming_the_option(spec, pattern):
+    """A malformed --distributed spec exits 2 with one line that says what is wrong with
+    it and no internal function name - against the table's expected words."""
     status, err = _main(["sweep", "--distributed", spec])
     assert status == 2 and len(err.strip().splitlines()) == 1, err
     assert pattern in err and "_start_distributed" not in err, err

@@ -71,6 +71,9 @@ def _loop(s):
 
 
 def test_perturbed_scales_only_what_it_names(rob, setup):
+    """perturbed() scales the face moduli (E and G), the face thickness and beta by the
+    given factors and leaves density, alpha, the core and the patches alone - against
+    the unperturbed configuration's values; a negative factor is refused."""
     cfg = setup["cfg"]
     pc = rob.perturbed(cfg, face_modulus=1.1, face_thickness=0.95, beta=2.0)
     for side in ("bottom_face", "top_face"):

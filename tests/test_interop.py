@@ -256,6 +256,8 @@ def test_extra_voltage_against_a_python_control_loop(plant, ctrl):
 
 
 def test_substeps_one_is_the_delta_grid(plant, ctrl, r0):
+    """intersample_response with substeps=1 lies on the Delta grid (time[1] = Delta) and
+    equals every S-th point of the S-substep response (python-control both times)."""
     coarse = intersample_response(plant, ctrl, n_periods=8, r0=r0, substeps=1)
     fine = intersample_response(plant, ctrl, n_periods=8, r0=r0, substeps=S)
     assert coarse.time[1] == pytest.approx(ctrl.Delta, rel=1e-14)
@@ -263,6 +265,9 @@ def test_substeps_one_is_the_delta_grid(plant, ctrl, r0):
 
 
 def test_bad_files_and_mismatches_are_clear_errors(plant, ctrl, files, tmp_path):
+    """A controller sampled at another N, a gain of the wrong shape, substeps=0, a file
+    that is not a controller and a plant file missing arrays are each a ValueError
+    that says so."""
     other = dataclasses.replace(ctrl, N=ctrl.N // 2,
                                 K_blocks=ctrl.K_blocks[: ctrl.N // 2].copy())
     with pytest.raises(ValueError, match="plant is sampled at"):
@@ -296,11 +301,13 @@ def _readme_example() -> str:
 
 def test_readme_interop_example_runs_as_written(files, ctrl, plant, monkeypatch, tmp_path,
                                                 capsys):
-    """The README's example, verbatim, on the files write_controller / write_plant wrote
-    (the layout of `jbeam design --out results/design`): it runs, it prints the file's
-    sensor chain, its K wired by hand from the file (held_voltages) gives python-control's
-    held voltages, its loop's spectral radius is the certificate's, and its tip peaks are
-    python-control's own (tau-rate initial_response) and simulate_pof's (the fine grid)."""
+    """The README's example, verbatim, on the paper's design (the README says "any
+    --config"; the default beam it prints numbers for is the slow test below), written
+    by write_controller / write_plant in the layout of `jbeam design --out
+    results/design`: it runs, it prints the file's sensor chain, its K wired by hand from
+    the file (held_voltages) gives python-control's held voltages, its loop's spectral
+    radius is the certificate's, and its tip peaks are python-control's own (tau-rate
+    initial_response) and simulate_pof's (the fine grid)."""
     out = tmp_path / "results" / "design"
     out.mkdir(parents=True)
     shutil.copy(files[0], out / "controller.json")
@@ -332,6 +339,68 @@ def test_readme_interop_example_runs_as_written(files, ctrl, plant, monkeypatch,
     assert between == pytest.approx(w.max(), rel=1e-9)
     assert at_samples == pytest.approx(w[::plant.N * 4].max(), rel=1e-9)
     assert between >= at_samples
+
+
+@pytest.fixture(scope="module")
+def default_design_out(tmp_path_factory):
+    """`jbeam design --out results/design` without --config (in process), as the README's
+    interop section runs it: the folder holding results/design/ (controller.json,
+    plant.npz, design.json) of the default beam's certified design."""
+    from jbeam.cli import main
+
+    root = tmp_path_factory.mktemp("readme")
+    assert main(["design", "--out", str(root / "results" / "design")]) == 0
+    return root
+
+
+def _readme_comment(code: str, statement: str) -> str:
+    """The comment the README writes after ``statement`` in its example (what it says
+    the line prints)."""
+    line = next(ln for ln in code.splitlines() if ln.startswith(statement))
+    return line.split("#", 1)[1].strip()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_readme_interop_example_on_the_default_design_it_documents(default_design_out,
+                                                                   monkeypatch, capsys):
+    """The README's example, verbatim, on the files it names: `jbeam design --out
+    results/design` on the default beam, read from the working directory. It prints the
+    sensor chain the README's comment says (a charge amplifier), the tap it names (1e-4
+    N s, a 0.5 ms half sine); the law wired from the file is the loop's; the loop's
+    spectral radius is the certificate's; and its tip peaks are simulate_pof's (the JAX
+    simulator, not python-control) from the half sine's end state, at the samples and on
+    the fine grid."""
+    code = _readme_example()
+    monkeypatch.chdir(default_design_out)
+    capsys.readouterr()                                  # what the fixture's design printed
+    ns = {"__name__": "readme"}
+    exec(compile(code, str(README), "exec"), ns)
+    lines = capsys.readouterr().out.split("\n")
+    ctrl, plant = ns["ctrl"], ns["plant"]
+    assert lines[0] == _readme_comment(code, 'print(chain["label"]')
+    assert lines[0].startswith("charge amplifier")
+    p, Nm = ctrl.p, ctrl.N * ctrl.m
+    out = ns["samples"].outputs
+    for k in (0, 1, 7):
+        np.testing.assert_allclose(ns["held_voltages"](out[:p, k]).reshape(-1),
+                                   out[p:p + Nm, k], rtol=1e-12,
+                                   atol=1e-12 * np.abs(out[p:p + Nm]).max())
+    rho_poles, rho_cert = map(float, lines[1].split())
+    assert ctrl.certificate["certified"] and rho_cert == ctrl.certificate["rho_reduced"]
+    assert rho_poles == pytest.approx(rho_cert, rel=1e-9)
+    cert = ctrl.certificate
+    assert (cert["impulse_Ns"], cert["tap_duration_s"]) == (1e-4, 5e-4)
+    X0 = plant.tap_state(cert["impulse_Ns"], cert["tap_duration_s"])
+    from_tap = dataclasses.replace(plant.ss, E=jnp.asarray(X0)[:, None])   # x(0+) = X0
+    n = int(0.3 / plant.tau)
+    traj = simulate_pof(from_tap, jnp.asarray(ctrl.K), plant.tau, N=plant.N, n_periods=n,
+                        substeps=4, r0=1.0)
+    w = np.abs(np.asarray(traj.w_tip))
+    at_samples, between = map(float, lines[2].split())
+    assert between == pytest.approx(w.max(), rel=1e-9)
+    assert at_samples == pytest.approx(w[::plant.N * 4].max(), rel=1e-9)
+    assert between > at_samples                 # the peak the tau-rate model cannot show
 
 
 def test_tap_state_is_the_state_the_half_sine_leaves(plant):
@@ -366,7 +435,7 @@ length = 0.025
 
 @pytest.mark.slow
 @pytest.mark.parametrize("beam", ["default", "0.30 m"])
-def test_design_out_files_load_as_the_certified_loop(beam, tmp_path):
+def test_design_out_files_load_as_the_certified_loop(beam, tmp_path, request):
     """`jbeam design --out DIR` (in process): controller.json and plant.npz load into
     python-control objects of the certified gain - K bit for bit as written, its
     spectral norm design.json's norm_K, the lifted loop's spectral radius the
@@ -374,12 +443,12 @@ def test_design_out_files_load_as_the_certified_loop(beam, tmp_path):
     case (an ideal impulse on a sampling instant) peaks where simulate_pof's did."""
     from jbeam.cli import main
 
-    args = ["design", "--out", str(tmp_path / "d")]
-    if beam != "default":
+    if beam == "default":                       # the README test's run, made once
+        d = request.getfixturevalue("default_design_out") / "results" / "design"
+    else:
         (tmp_path / "long.toml").write_text(LONG_BEAM)
-        args += ["--config", str(tmp_path / "long.toml")]
-    assert main(args) == 0
-    d = tmp_path / "d"
+        d = tmp_path / "d"
+        assert main(["design", "--out", str(d), "--config", str(tmp_path / "long.toml")]) == 0
     ctrl, plant = load_controller(d / "controller.json"), load_plant(d / "plant.npz")
     res = json.loads((d / "design.json").read_text())
     raw = json.loads((d / "controller.json").read_text())

@@ -56,6 +56,9 @@ def _interrupt(tmp_path, marker, delay, signum):
 @pytest.mark.parametrize("marker, delay, signum", POINTS,
                          ids=[f"{s.name}-{m[:3]}+{d:g}s" for m, d, s in POINTS])
 def test_a_signal_during_design_exits_cleanly(tmp_path, marker, delay, signum):
+    """Reference: the operating system. A real `jbeam design` process sent SIGINT or
+    SIGTERM at each point exits 128 + signum (not a crash), no traceback, and its last
+    line is "jbeam design: interrupted" / "terminated"."""
     status, finished, err = _interrupt(tmp_path, marker, delay, signum)
     if finished:
         pytest.skip("the design finished before the signal")

@@ -13,6 +13,8 @@ def _traj(scale):
 
 
 def test_time_response_and_layout_and_frf_write_pngs(tmp_path):
+    """The time-response, frequency-response (a one-mode FRF written here) and layout
+    figures are written as PNGs of a plausible size."""
     cases = {"open loop": ("open", _traj(1.0)), "with K": ("K", _traj(0.5))}
     p = plot_time_response(cases, tmp_path / "r.png", t_split=0.05, voltage_limit=200.0,
                            signals=[("w_tip", None), ("y", 0), ("u", 1)])
@@ -26,6 +28,8 @@ def test_time_response_and_layout_and_frf_write_pngs(tmp_path):
 
 
 def test_layout_legend_has_one_entry_per_kind(tmp_path, monkeypatch):
+    """Two layouts drawn in one figure: the legend, read back from matplotlib at savefig,
+    names each patch kind once."""
     import matplotlib.figure
 
     seen = {}

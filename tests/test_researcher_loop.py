@@ -57,6 +57,8 @@ def test_progress_on_a_log_is_one_line_per_update_rate_limited():
 
 
 def test_progress_on_a_terminal_redraws_one_line():
+    """On a TTY, ProgressLine redraws one line with carriage returns and ends it once,
+    also when the final update ends it - against the exact text expected."""
     out = _Terminal()
     line = ProgressLine(out, interval=10.0, clock=_Clock())
     for k in range(1, 4):
@@ -72,6 +74,8 @@ def test_progress_on_a_terminal_redraws_one_line():
 
 
 def test_progress_default_stream_is_stderr_at_call_time(capsys):
+    """With no stream given, ProgressLine writes to sys.stderr as it is at call time
+    (pytest's capture, not a TTY: one line per update)."""
     line = ProgressLine(interval=0.0)
     line.update("first")
     line.update("second")
@@ -125,6 +129,9 @@ def long_best(tmp_path):
 
 
 def test_best_toml_labels_say_where_each_value_came_from(long_best):
+    """best.toml's labels against how the fixture built the design: moved patches, tau, N,
+    reference and targets "optimized", the grid "derived" (as `config --show` says),
+    the input's lengths "from the input config", the rest "default"."""
     base, best, f = long_best
     text = f.read_text()
     labels = config_labels(text)
@@ -165,6 +172,9 @@ def test_best_toml_a_key_the_optimizer_changed_is_labelled_so(tmp_path):
 
 
 def test_best_toml_rebuilds_bit_for_bit_and_rounds_ugly_numbers_in_comments(long_best):
+    """best.toml read back by load_config gives the written configuration bit for bit;
+    its centres are the exact (k - 1/2) l (tomllib), with a rounded mm value only in
+    the comment, and a short number gets no annotation."""
     base, best, f = long_best
     again = load_config(f)
     for a, b in zip(jax.tree_util.tree_leaves(best), jax.tree_util.tree_leaves(again),
@@ -208,6 +218,9 @@ def _summary(search_loss, certified, own_open_loop):
 
 
 def test_closing_lines_explain_search_against_certified_loss():
+    """The optimize closing lines, against the summary dict written here: the certified
+    cost, the design's own open-loop scale, and why the search's loss differs from the
+    certified one (each of the two directions gets its own reason)."""
     text = "\n".join(closing_lines(_summary(0.3194, 0.3391, 1.002)))
     assert "cost 0.3391" in text
     assert "this design's own open loop = 1.002 on that scale (its patches moved" in text
@@ -224,6 +237,8 @@ def test_closing_lines_explain_search_against_certified_loss():
 
 
 def test_design_loss_line_says_what_its_one_is():
+    """The loss-scale line says "open loop = 1" only when the open loop is 1 to round-off,
+    else prints the number and names [control].tip_reference (1.0021 and 0.9995)."""
     assert _open_loop_scale({"reduced": {"open_loop": 1.0000000000000002}}).startswith(
         "open loop = 1: the scale is this design's own")
     s = _open_loop_scale({"reduced": {"open_loop": 1.0021}})

@@ -41,6 +41,8 @@ E_FACE, RHO_P, D15, BETA, T_FACE = 193.06e9, 7900.0, 741e-12, 1e-4, 1e-3
 
 
 def test_robust_is_off_by_default_and_parses():
+    """[robust] is off for an empty config; given spreads, members, seed and aggregate
+    parse to those values, the nonzero spreads the active ones."""
     assert not config_from_dict({}).robust.enabled
     cfg = config_from_dict({"robust": {"face_modulus": 0.1, "beta": 0.5, "members": 8,
                                        "seed": 3, "aggregate": "worst"}})
@@ -65,11 +67,15 @@ def test_robust_is_off_by_default_and_parses():
      r"face_modulus"),
 ])
 def test_bad_robust_values_are_one_line_errors(data, match):
+    """Each bad [robust] value is a ConfigError whose whole message is the table's line
+    (key, value and the allowed range or choices)."""
     with pytest.raises(ConfigError, match=match):
         config_from_dict({"robust": data})
 
 
 def test_robust_settings_round_trip_through_show_config(tmp_path):
+    """show_config -> load_config gives back the same [robust] settings; the defaults'
+    file leaves the family off."""
     cfg = config_from_dict({"robust": {"d15": 0.05, "members": 5, "aggregate": "worst"}})
     f = tmp_path / "c.toml"
     f.write_text(show_config(cfg))
@@ -122,6 +128,9 @@ def _independent_member(fam, i):
 
 
 def test_member_models_match_independently_built_configs(family4):
+    """Reference: each member's state space built from its own TOML-route config (the
+    perturbed values written out, _independent_member) to 1e-8; the members' first
+    frequencies spread by > 5 %, so the comparison is not of copies of the nominal."""
     cfg, fam, ss = family4
     assert ss.A.shape == (fam.size, 6, 6)
     for i in range(fam.size):

@@ -81,6 +81,9 @@ def _results(starts=STARTS):
 
 
 def test_gain_starts_print_as_words_not_a_dict():
+    """The design screen prints the gain solver's starts in words, no raw keys or dicts:
+    the LMI start's capped loss is said to be the cap, not a cost of 1000 - against the
+    recorded screen-c starts (STARTS)."""
     text = "\n".join(design_summary(_results()))
     for raw in ("lbfgs_loss", "lbfgs_peak_u", "polish_max_rows", "polished_quadratic",
                 "peak_voltage_V", "{", "family"):
@@ -97,6 +100,8 @@ def test_gain_starts_print_as_words_not_a_dict():
 
 
 def test_a_failed_start_is_said_on_the_design_screen_and_in_optimize_closing_lines():
+    """A start that found no gain within the limit is one note on the design screen and in
+    optimize's closing lines, and none when every start is feasible - against STARTS."""
     said = failed_starts(STARTS, 200.0)
     assert said == ["the start from the LMI gain found no gain within the voltage limit "
                     "(200 V): 22.3 kV after its L-BFGS"]
@@ -167,6 +172,10 @@ def test_a_failed_start_is_blamed_on_what_failed_not_always_the_limit():
 
 def test_a_vacuous_lyapunov_bound_is_said_to_be_one():
     # 2.7e4 on a cost of 0.41 (screen a), 42.5 on 0.575 (screen c): > 10 x the value
+    """bound_words calls a bound more than 10x the value, or above the open loop's cost,
+    "not informative", prints a tight one as is and a missing one as "no certificate" -
+    against the recorded screens' numbers - and the design screen's quadratic row
+    uses those words."""
     assert bound_words(0.4075, 2.714e4, 1.0) == " (bound 2.7e+04: not informative)"
     assert bound_words(0.5753, 42.51, 0.9999) == " (bound 43: not informative)"
     # above the open loop's cost, even within 10 x: it certifies nothing the open loop
@@ -196,13 +205,27 @@ def test_the_loss_and_the_certificate_cost_are_named_apart():
 
 
 def test_the_glossary_names_terms_rho_apart_from_rho_reduced():
+    """The glossary says terms.rho is not a spectral radius but the loss's smooth upper
+    bound on it (>= rho_reduced), and rho_reduced is one; the claim is checked on the
+    loss's own smooth_spectral_radius against numpy's eigenvalues of stable matrices
+    written here (random, rotation and a Jordan block, where the Frobenius norm is
+    loosest): at or above the spectral radius, and within 1 % of it."""
+    import jax.numpy as jnp
+
+    from jbeam.design import objective
     from jbeam.design.certify import SUMMARY_GLOSSARY
 
     assert "not a spectral radius" in SUMMARY_GLOSSARY["terms.rho"]
+    assert ">= rho_reduced" in SUMMARY_GLOSSARY["terms.rho"]
     assert "spectral radius" in SUMMARY_GLOSSARY["rho_reduced"]
-    # the recorded numbers: the smooth bound is above the spectral radius it bounds
-    assert _results()["certification"]["terms"]["rho"] >= \
-        _results()["certification"]["rho_reduced"]
+    rng = np.random.default_rng(4)
+    X = rng.standard_normal((6, 6))
+    c, s = math.cos(0.3), math.sin(0.3)
+    for M in (0.97 * X / np.abs(np.linalg.eigvals(X)).max(),
+              0.9 * np.array([[c, -s], [s, c]]), np.array([[0.97, 1.0], [0.0, 0.97]])):
+        rho = np.abs(np.linalg.eigvals(M)).max()
+        bound = float(objective.smooth_spectral_radius(jnp.asarray(M)))
+        assert rho * (1 - 1e-12) <= bound <= 1.01 * rho, (rho, bound)
 
 
 
@@ -293,6 +316,8 @@ def test_best_toml_an_unmoved_patch_is_the_input_float_and_not_optimized():
 
 
 def test_history_figure_numbers_steps_as_the_screen_and_fits_its_caption():
+    """The history figure's x ticks are the steps 1..4 as the screen numbers them (no half
+    steps) and its caption and y label lie inside the figure - matplotlib's own layout."""
     h = np.array([[0.40526, 0.431, 0.412, 0.40268], [8.8, 8.8, 8.79, 8.79]])
     fig = history_figure(h, 0, certified_loss=0.3578)
     try:
@@ -382,6 +407,8 @@ def test_the_starts_are_said_as_base_design_plus_random_ones():
 
 
 def test_a_gave_up_start_without_a_feasible_gain_gives_the_gist():
+    """A start whose polish gave up is said in one sentence: the peak after its L-BFGS and
+    the gist of why it gave up, not the whole reason - against the text expected."""
     said = failed_starts({"lmi": {
         "feasible": False, "lbfgs_peak_u": 3420.0, "peak_voltage_V": 3420.0, "rho": 0.99,
         "polish": "gave up in round 1: after its L-BFGS the start's held voltages were "

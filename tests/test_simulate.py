@@ -67,6 +67,8 @@ def test_pof_loop_at_sampling_instants_is_the_lifted_recursion(plant):
 
 
 def test_injection_case_is_the_G_recursion(plant):
+    """Reference: numpy matrix_power (Phi_tau + G C)^4 E, the ideal-injection loop at
+    t = 4 tau."""
     ss, d = plant
     traj = simulate_injection(ss, jnp.asarray(d.G), TAU, n_periods=PERIODS)
     M = np.asarray(d.systems.Phi_tau) + d.G @ np.asarray(ss.C)
@@ -192,6 +194,8 @@ def test_grad_wrt_damping_target_through_G_and_surrogate(plant):
 
 
 def test_vmap_equals_loop(plant):
+    """jax.vmap of simulate_pof + response_metrics over three gains equals a Python loop of
+    the same function, to 1e-12."""
     ss, d = plant
     Ks = jnp.stack([jnp.asarray(d.K) * a for a in (0.0, 0.5, 1.0)])
     f = lambda K: response_metrics(simulate_pof(ss, K, TAU, N=N, n_periods=PERIODS, substeps=S))

@@ -507,8 +507,10 @@ def _same_certification(a: dict, b: dict):
 
 @pytest.mark.timeout(300)
 def test_certify_designs_goes_through_certify(setup):
-    """certify_designs (an executor) = the serial certify of the same configuration: the
-    cost certificate, the voltage and the full-order checks are all there."""
+    """certify_designs (an executor, the sweep's DesignProblem and _certify_one) against
+    certify itself, called here on the design decoded here by config_from_params: the
+    verdict, the reasons, the cost, the LMI gain's norm, the cost certificate, the
+    full-order spectral radius and the peak voltages."""
     from jbeam.design.certify import certify
 
     base, w, space, _ = setup
@@ -516,15 +518,21 @@ def test_certify_designs_goes_through_certify(setup):
     with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
         res = certify_designs(P, base, weights=w, space=space, executor=pool)
     assert len(res) == 1
-    cfg = _host_config(P, 0, base, space)
+    got = res[0]
+    cfg = config_from_params(jax.tree_util.tree_map(lambda a: a[0], P), base, space)
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(
+        cfg.control, tau=float(np.asarray(cfg.control.tau))))
     direct = certify(cfg, w)
-    assert res[0]["certified"] == direct.certified
-    assert res[0]["reasons"] == list(direct.reasons)
-    assert direct.certificate is not None                  # the numbers exist to compare
-    assert res[0]["loss"] == pytest.approx(direct.loss, rel=1e-9)
-    for key in ("quadratic_bound", "rho_full_order", "peak_voltage_V"):
-        assert key in res[0]
-    _same_certification(res[0], _certify_one(cfg, weights=w))
+    cert = direct.certificate
+    assert direct.design is not None and cert is not None   # the numbers exist to compare
+    assert got["ok"] and got["certified"] == direct.certified
+    assert got["reasons"] == list(direct.reasons)
+    assert got["loss"] == pytest.approx(direct.loss, rel=1e-9)
+    assert got["norm_K"] == pytest.approx(float(direct.design.lmi.norm_K), rel=1e-6)
+    assert cert.quadratic_bound is not None
+    assert got["quadratic_bound"] == pytest.approx(cert.quadratic_bound, rel=1e-6)
+    assert got["rho_full_order"] == pytest.approx(cert.rho_full, rel=1e-9)
+    np.testing.assert_allclose(got["peak_voltage_V"], cert.peak_voltage, rtol=1e-6)
 
 
 @pytest.mark.slow

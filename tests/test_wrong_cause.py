@@ -106,11 +106,15 @@ def test_undesignable_reasons():
     ({"piezo": {"thickness": 0.5}}, r"\[piezo\]\.thickness=0\.5 m is implausible"),
 ])
 def test_geometry_that_cannot_be_a_beam(data, match):
+    """Geometry that cannot be a beam (a patch longer than it, patches that do not fit,
+    faces or piezo metres thick) is a ConfigError naming that cause and the numbers."""
     with pytest.raises(ConfigError, match=match):
         config_from_dict(data)
 
 
 def test_a_utf16_file_is_named_as_such(tmp_path):
+    """A UTF-16 TOML file is a ConfigError naming UTF-16 (little-endian), its FF FE mark
+    and the fix; a UTF-8 file with a byte-order mark loads."""
     from jbeam.config import load_config
 
     f = tmp_path / "c.toml"
