@@ -169,6 +169,54 @@ _positive_int = _int_in(1, 10**9)
 _MAX_DESIGNS = 100_000_000  # = jbeam.limits.MAX_DESIGNS (not imported: keeps --help fast)
 _SCREEN = 64                # = jbeam.limits.OPT_SCREEN (the same)
 
+#: ``--config``: without one every command uses default_config(), not paper_config()
+_CONFIG_HELP = ("TOML configuration file (default: jbeam's default problem - the paper's "
+                "beam and layout with a 0.5 ms tap landing at any instant, a charge "
+                "amplifier and the optimal gain; `jbeam config` prints every value)")
+
+#: what each command does and writes (``jbeam COMMAND --help``)
+_DESCRIPTIONS = {
+    "modes": "Natural frequencies of the clamped FE beam of the configuration, lowest "
+             "first, each with its kind (bending or axial). Writes nothing.",
+    "design": "Design and certify a POF controller for the configured beam: the FE model "
+              "and its modes, the state space, the output-injection gain G at the target "
+              "poles, the LMI gain K and - with [control] gain = \"optimal\" (the "
+              "default) - K optimized on the design cost and polished to the exact voltage "
+              "limit; then the certificate (stability, worst-phase peak voltage and cost "
+              "on the design model and the full-order FE model) and simulations of the "
+              "open loop, G and K. Prints a summary (--json: the results as JSON); writes "
+              "files only with --out. Exit status 3 when the design is not certified, with "
+              "the reasons on stderr.",
+    "reproduce": "Reproduce Manjunath & Bandyopadhyay on two tracks - jbeam's FE model of "
+                 "the paper's beam, and the paper's printed plant (at the printed tau = 4 "
+                 "ms and at 50 ms) - in the paper's own setting (paper_config: an ideal "
+                 "tap on a sampling instant, a current amplifier, the LMI gain), not "
+                 "jbeam's defaults. Writes DIR/report.md (the paper against jbeam, number "
+                 "by number, with the reason for each difference), DIR/results.json and "
+                 "six figures DIR/fig_*.png.",
+    "optimize": "Search the patch layout, tau and N for the lowest certified design cost. "
+                "Starts: a brute force over element-sized layouts (at most 5000, each gain "
+                "optimized; else the base design and the best of a random screen, "
+                "--screen). Then Adam on tau (and on the patch centres where patches are "
+                "not element-sized) at the held deployed gain, N moved by +-1 where that "
+                "lowers the loss, a local search over layouts, and certification of the "
+                "best candidates (the injection poles are not trained). Writes "
+                "DIR/optimize.json (the certified answer in controller format, under "
+                "\"best\"), DIR/best.toml (loadable with --config), "
+                "DIR/optimize_history.png, DIR/optimize_layout.png, "
+                "DIR/optimize_response.png (when certified), DIR/checkpoint.json + "
+                "checkpoint.npz and, where the brute force ran, DIR/brute_force.npz. "
+                "Exit status 3 when nothing is certified.",
+    "sweep": "Random designs around the configuration (patch centres and injection-pole "
+             "damping targets, at the configured tau) through the batched differentiable "
+             "pipeline, each with the deployed gain of [control] gain, timed; prints the "
+             "throughput and the best rows, feasible first (--json: as JSON); --certify K "
+             "certifies the best K. Writes nothing.",
+    "config": "The effective configuration as TOML, each value with its unit and where "
+              "it came from (file, default, derived), loadable with --config; --keys: "
+              "every key as a Markdown table (the README's). Writes nothing.",
+}
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with one-line errors (exit status 2)."""
@@ -593,7 +641,8 @@ def _build_parser() -> argparse.ArgumentParser:
     _add_optimize_parser(sub)
     _add_sweep_parser(sub)
     _add_config_parser(sub)
-    for p in sub.choices.values():
+    for name, p in sub.choices.items():
+        p.description = _DESCRIPTIONS[name]
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show the traceback of any error (for bug reports)")
         p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
@@ -604,19 +653,25 @@ def _build_parser() -> argparse.ArgumentParser:
 def _add_modes_parser(sub) -> None:
     """``jbeam modes``: its arguments."""
     p = sub.add_parser("modes", help="natural frequencies of the clamped beam")
-    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--config", metavar="F", help=_CONFIG_HELP)
     p.add_argument("--n-modes", type=_positive_int, metavar="K",
-                   help="number of modes to list (default: [model].n_modes)")
+                   help="number of modes to list, lowest first, bending and axial "
+                        "(default: [model].n_modes)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_cmd_modes)
 
 
 def _add_design_parser(sub) -> None:
     """``jbeam design``: its arguments."""
-    p = sub.add_parser("design", help="state space, POF design and closed-loop metrics")
-    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
-    p.add_argument("--out", metavar="DIR", help="also write DIR/design.json, "
-                   "DIR/controller.json, DIR/plant.npz and the figures")
+    p = sub.add_parser("design", help="POF design, certification and closed-loop "
+                       "metrics of the configured beam")
+    p.add_argument("--config", metavar="F", help=_CONFIG_HELP)
+    p.add_argument("--out", metavar="DIR",
+                   help="also write DIR/design.json (the results and what the design was "
+                        "built for), DIR/controller.json and DIR/plant.npz (the gain and "
+                        "the design model, whenever a gain was designed - certified or "
+                        "not: controller.json's certificate says which), "
+                        "DIR/design_poles.png and DIR/design_response.png")
     p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
     p.add_argument("--saturate", action="store_true",
                    help="also simulate K with the drive clipped at [actuators].voltage_limit")
@@ -630,27 +685,33 @@ def _add_reproduce_parser(sub) -> None:
     p.add_argument("--out", metavar="DIR", default="results/paper",
                    help="output directory (default: results/paper)")
     p.add_argument("--max-periods", type=_int_in(1, 1_000_000), metavar="P",
-                   help="cap on the simulated tau periods (quick runs)")
+                   help="cap on the simulated tau periods (quick runs; default: until "
+                        "the slowest open-loop mode has decayed to 2 %%, x 1.3, at most "
+                        "20000)")
     p.set_defaults(func=_cmd_reproduce)
 
 
 def _add_optimize_parser(sub) -> None:
     """``jbeam optimize``: its arguments."""
-    p = sub.add_parser("optimize", help="placement by brute force or screen, then "
-                       "gradient design of tau (and off-grid patch centres) and N")
-    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p = sub.add_parser("optimize", help="layouts by brute force or a screen, then Adam "
+                       "on tau (and off-grid patch centres) with N moved by +-1, a local "
+                       "search and certification")
+    p.add_argument("--config", metavar="F", help=_CONFIG_HELP)
     p.add_argument("--out", metavar="DIR", default="results/optimize",
                    help="output directory (default: results/optimize)")
     p.add_argument("--resume", action="store_true",
-                   help="continue from DIR/checkpoint.json + checkpoint.npz")
+                   help="continue an interrupted run from DIR/checkpoint.json + "
+                        "checkpoint.npz (written from the gradient phase on; a brute force "
+                        "interrupted before it is continued from DIR/brute_force.npz by "
+                        "the same command without --resume)")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh, replacing a checkpoint already in DIR")
     p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
-                   help="gradient steps on tau (and centres), each at the re-optimized "
-                        "deployed gain (default 30)")
+                   help="Adam steps on tau (and centres), each with the gradient at the "
+                        "held deployed gain, then the gain re-optimized (default 30)")
     p.add_argument("--starts", type=_int_in(1, 4096), default=4, metavar="B",
                    help="starts optimized in parallel: the brute force's best layouts, "
-                        "else the base layout and random ones (default 4)")
+                        "else the base design and the best of the --screen (default 4)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="seed of the screen's random layouts and the random starts "
                         "(default 0; unused where the brute force runs)")
@@ -671,11 +732,11 @@ def _add_sweep_parser(sub) -> None:
     """``jbeam sweep``: its arguments."""
     p = sub.add_parser("sweep", help="random buildable designs (layouts drawn without "
                        "overlap) through the batched pipeline")
-    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--config", metavar="F", help=_CONFIG_HELP)
     p.add_argument("--n-designs", type=_int_in(1, _MAX_DESIGNS), default=1024, metavar="K",
                    help="number of random designs (default 1024)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
-                   help="random seed, 0..2^32-1")
+                   help="random seed, 0..2^32-1 (default 0)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--threads", type=_int_in(1, 1024), default=None, metavar="T",
                    help="compiled batches evaluated at once, one host thread each "
@@ -699,7 +760,7 @@ def _add_sweep_parser(sub) -> None:
 def _add_config_parser(sub) -> None:
     """``jbeam config``: its arguments."""
     p = sub.add_parser("config", help="the effective configuration with units, or the keys")
-    p.add_argument("--config", metavar="F", help="TOML configuration (default: the paper)")
+    p.add_argument("--config", metavar="F", help=_CONFIG_HELP)
     p.add_argument("--show", action="store_true",
                    help="print the effective configuration as TOML with units (default)")
     p.add_argument("--keys", action="store_true",

@@ -158,7 +158,13 @@ def test_reproduce_writes_every_file(tmp_path, capsys):
     out = tmp_path / "paper"
     assert main(["reproduce", "--out", str(out), "--max-periods", "60"]) == 0
     cap = capsys.readouterr()
-    assert cap.out.strip().splitlines()[-1] == f"report: {out / 'report.md'}"
+    # the `wrote` line of every command: the report, the JSON and each figure, each there
+    last = cap.out.strip().splitlines()[-1]
+    assert last.startswith("wrote "), last
+    wrote = last[len("wrote "):].split(", ")
+    assert wrote[:2] == [str(out / "report.md"), str(out / "results.json")]
+    assert sorted(wrote[2:]) == sorted(str(p) for p in out.glob("*.png"))
+    assert all(Path(p).is_file() for p in wrote)
     assert "[1/5]" in cap.err
     res = json.loads((out / "results.json").read_text())
     for track in ("physical", "printed_plant"):

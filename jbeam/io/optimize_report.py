@@ -31,7 +31,7 @@ from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
 from jbeam.io.plots import decay_span, plot_history, plot_layout, plot_time_response
 from jbeam.io.summary import failed_starts, format_voltage, start_failure
-from jbeam.search.optimize import OptimizeSettings, optimize
+from jbeam.search.optimize import BRUTE_FORCE_FILE, OptimizeSettings, optimize
 
 __all__ = ["run_optimize", "best_toml", "closing_lines", "glossary_once",
            "OPTIMIZED_KEYS"]
@@ -63,7 +63,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     labels of ``best.toml``)."""
     settings = settings or OptimizeSettings()
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     res = optimize(base, settings=settings, out=out, resume=resume, progress=progress)
@@ -129,6 +129,11 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
         files.append(out / "best.toml")
     files += _figures(base, res, summary, out, plot_layout, plot_time_response,
                       closed_loop_results)
+    # what the search itself wrote in this run: its checkpoint and the brute force's
+    # finished chunks (a file left from an earlier run and only read is not listed)
+    files += [f for f in (out / "checkpoint.json", out / "checkpoint.npz",
+                          out / BRUTE_FORCE_FILE)
+              if f.is_file() and f.stat().st_mtime >= started]
     summary["files"] = [f for f in files if f.is_file()]     # not in optimize.json
     return summary
 

@@ -136,7 +136,8 @@ def reproduce(out: str | Path = "results/paper", *, max_periods: int | None = No
                      paper["printed"], phys, prn, prn5, d_prn, d_prn5, figs, config, d_phys)
     path = out / "report.md"
     path.write_text(report)
-    print(f"report: {path}", flush=True)
+    written = [path, out / "results.json", *(Path(f) for f, _ in figs)]
+    print("wrote " + ", ".join(str(p) for p in written), flush=True)
     return path
 
 
