@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from jbeam.config import default_config
-from jbeam.control.arrival import PHASES_CERTIFY
+from jbeam.control import tap_loop
+from jbeam.control.arrival import PHASES_CERTIFY, open_loop_gramian, phase_grid
 from jbeam.control.discretise import modal_sampled_systems
 from jbeam.design import limit
 from jbeam.design.gains import gain_scale
-from jbeam.design.loop import check_loop
+from jbeam.design.loop import check_loop, voltage_starts
 from jbeam.design.objective import calibrated_weights, tap_starts
 from jbeam.design.problem import DesignProblem
 from jbeam.model.statespace import build_state_space
@@ -113,3 +114,37 @@ def test_the_problems_gain_is_feasible_and_beats_the_open_loop(far_start):
     assert rho < 1 and peak <= float(w.voltage_limit) * (1 + 1e-9)
     chk = check_loop(ss, TAU, N, K, w, phases=PHASES_CERTIFY)
     assert chk.quadratic < 0.9 * chk.open_loop and "lbfgs_loss" in info
+
+
+def test_delayed_starts_give_the_voltages_held_while_the_tap_pushes(far_start):
+    """The exact-limit step's held voltages from the delayed starts (superposition:
+    ``u_k = K C sum_d M^(k-d) X_d``) equal those of the tap followed piece by piece
+    through the loop (``tap_loop.straddle_response``, held against an expm reference in
+    test_upper_references) for the phases with a sample inside a 0.5 ms and a 10 ms
+    tap - the first period's voltages and the state the tap leaves."""
+    ss, w, K, mats = far_start
+    Phi, Gam, C = mats
+    M = Phi + Gam @ K @ C
+    q = ss.C_tip[0] / jnp.sqrt(w.tip_reference)
+    for T in (5e-4, 1e-2):
+        wt = dataclasses.replace(w, tap_duration=T)
+        X = voltage_starts(ss, TAU, N, wt, phases=64)
+        th = np.asarray(phase_grid(64, TAU))
+        inside = tap_loop.inside_samples(th, T, TAU) >= 1
+        pc = tap_loop.tap_pieces(ss, q, open_loop_gramian(ss.omega, ss.zeta, q),
+                                 float(w.r0), T)
+        x0, _, peak, samples = tap_loop.straddle_response(pc, TAU, N, K, th[inside],
+                                                          effort_scale=0.0)
+        n_in = tap_loop.inside_samples(th[inside], T, TAU)
+        Xi = X[inside]
+        # by superposition: the voltages of every period whose sample reads the tap,
+        # then the state at the first sample after it
+        xs, top = Xi[:, 0], np.zeros_like(peak)
+        for k in range(Xi.shape[1] - 1):
+            live = (n_in > k)[:, None]
+            u = np.abs(xs @ C.T @ K.T).reshape(-1, N, 2).max(axis=1)
+            top = np.where(live, np.maximum(top, u), top)
+            xs = np.where(live, xs @ M.T + Xi[:, k + 1], xs)
+        np.testing.assert_allclose(top, peak, rtol=1e-9)
+        np.testing.assert_allclose(xs, x0, rtol=1e-9, atol=1e-12 * np.abs(x0).max())
+        assert peak.max() > 0

@@ -252,12 +252,19 @@ def test_phase_averaged_cost_and_certificate_against_the_reference(deployed):
     q = ref.quadratic(K, w)
     assert float(aux["quadratic"]) == pytest.approx(q, rel=1e-7)
     assert 0.0 < q < 10.0 and abs(q - 1.0) > 1e-3          # not the open loop's 1
-    chk = check_loop(ss, TAU, N, K, w)
+    # certification follows a tap of finite duration through the loop (SPEC §17, held
+    # against its own reference below); for an ideal tap no sample falls inside it and
+    # its exact value and bound are §16's, this reference's
+    w0 = dataclasses.replace(w, tap_duration=0.0)
+    ref0 = Reference(ss, TAU, N, float(w.r0), 0.0)
+    ref0.J_ref = float(w.tip_reference)
+    q0 = ref0.quadratic(K, w0)
+    chk = check_loop(ss, TAU, N, K, w0)
     assert chk.rho == pytest.approx(rho, rel=1e-10)
-    assert chk.quadratic == pytest.approx(q, rel=1e-7)
-    assert chk.open_loop == pytest.approx(1.0, rel=1e-9)
+    assert chk.quadratic == pytest.approx(q0, rel=1e-7)
+    assert chk.open_loop == pytest.approx(ref0.J_open / ref0.J_ref, rel=1e-9)
     assert chk.quadratic_bound is not None
-    assert q * (1 - 1e-7) <= chk.quadratic_bound <= q * (1 + 1e-4)
+    assert q0 * (1 - 1e-7) <= chk.quadratic_bound <= q0 * (1 + 1e-4)
     # the synchronised tap (the paper's timing) is the theta = 0 value
     ws = dataclasses.replace(w, timing="sample")
     M, W_tip, W_u = ref.loop(K)
@@ -267,14 +274,20 @@ def test_phase_averaged_cost_and_certificate_against_the_reference(deployed):
 
 
 def test_full_order_certificate_exact_cost_against_the_reference(deployed):
-    """The same gain closed around the full-order FE model (every mode, 48 states):
+    """The same gain closed around the full-order FE model (every mode, 48 states, the
+    tap synchronised with a sample):
     certification's exact cost (covariance doubling) against the reference summed
     forward period by period (no Lyapunov solver, every term >= 0), and its open loop
     against SciPy's continuous Gramian. This is the number that read -1.2 for 0.353 when
     the cost was taken through an eigendecomposition (issue 17's history)."""
     cfg, ss, w, _, K = deployed
     full = full_order_state_space(cfg)
+    # the tap synchronised with a sample (no sample inside it; an ideal impulse would
+    # excite the FE modes above the Gauss rule's reach): the tap at any instant is the
+    # next test's, on the design model
+    w = dataclasses.replace(w, timing="sample")
     ref = Reference(full, TAU, N, float(w.r0), float(w.tap_duration))
+    ref.Xbar, ref.pre = np.outer(ref.x_d, ref.x_d), 0.0
     J_ref = float(w.tip_reference)          # jbeam normalises by the design model's
     Jt, Ju, rho = ref.cost(K, iterate=True)
     V = float(w.voltage_limit)
@@ -283,9 +296,107 @@ def test_full_order_certificate_exact_cost_against_the_reference(deployed):
     assert chk.rho == pytest.approx(rho, rel=1e-9) and rho < 1
     assert chk.open_loop == pytest.approx(ref.J_open / J_ref, rel=1e-7)
     assert chk.quadratic == pytest.approx(q, rel=1e-6)
-    # a random gain of this size does worse than no control on the beam as built (1.45
-    # against the open loop's 1.0000053): the full-order check is not a formality
+    # a random gain of this size does worse than no control on the beam as built: the
+    # full-order check is not a formality
     assert chk.quadratic > chk.open_loop > 0
+
+
+# --- (a2) the tap while the loop acts (SPEC §17) ------------------------------------------
+
+def through_the_tap(ref: Reference, ss, K, weights, theta):
+    """The loop followed through a half-sine tap that ends ``theta`` before a sample,
+    by ``scipy.linalg.expm`` of the beam, the pulse (an undamped oscillator, as
+    ``_half_sine_state``) and the held input together, one exponential per piece
+    between events (sub-interval boundaries, samples, the tap's end), the tip energy of
+    each piece by Van Loan's exponential (reduced models).
+
+    Returns ``(x at the first sample after the tap, cost from the tap's start to it
+    (tip / J_ref + weighted effort), held voltages before it (k, m))``."""
+    A, B, C, c = ref.A, ref.B, ref.C, ref.c
+    n, m = B.shape
+    T, r0 = float(weights.tap_duration), float(weights.r0)
+    nu = np.pi / T
+    k = n + 2 + m
+    F = np.zeros((k, k))
+    F[:n, :n], F[:n, n], F[:n, n + 2:] = A, np.asarray(ss.E, float)[:, 0], B
+    F[n, n + 1], F[n + 1, n] = 1.0, -nu**2
+    ct = np.concatenate([c, np.zeros(2 + m)])
+    big = np.block([[-F.T, np.outer(ct, ct)], [np.zeros((k, k)), F]])
+    tau, D = ref.tau, ref.tau / ref.N
+    J = float(weights.tip_reference)
+    ew = float(weights.effort_weight) / (float(weights.voltage_limit) ** 2
+                                          * float(weights.effort_time))
+    start, end = -theta - T, -theta
+    n_in = sum(1 for j in range(1, 64) if j * tau < theta + T)      # samples inside
+    events = [(end, "end", None), (0.0, "final", None)]
+    events += [(-j * tau + l * D, "hold", (l, l == 0)) for j in range(n_in, 0, -1)
+               for l in range(ref.N)]
+    wv = np.zeros(k)
+    wv[n + 1] = nu**2 * r0 / 2                # f(0) = 0, f'(0): f = (pi r0 / 2T) sin
+    t, cost, held, y = start, 0.0, [], None
+    Kl = np.asarray(K, float).reshape(ref.N, m, -1)
+    for b, kind, arg in sorted(events, key=lambda e: e[0]):
+        if b > t:
+            E_ = sl.expm(big * (b - t))
+            cost += float(wv @ (E_[k:, k:].T @ E_[:k, k:]) @ wv) / J
+            cost += ew * (b - t) * float(wv[n + 2:] @ wv[n + 2:])
+            wv = E_[k:, k:] @ wv
+            t = b
+        if kind == "end":
+            wv[n:n + 2] = 0.0                  # the pulse stops
+        elif kind == "hold":
+            l, sample = arg
+            if sample:
+                y = C @ wv[:n]
+            wv[n + 2:] = Kl[l] @ y
+            held.append(wv[n + 2:].copy())
+    return wv[:n], cost, np.array(held).reshape(-1, m)
+
+
+def _theta_rule(T, tau, panels=6):
+    """Composite 8-node Gauss rule over theta in [0, tau), split where the number of
+    samples inside the tap changes (the integrand has a kink there)."""
+    cuts = sorted({0.0, tau} | {j * tau - T for j in range(1, 64) if 0 < j * tau - T < tau})
+    xi, wq = np.polynomial.legendre.leggauss(8)
+    th, wt = [], []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        for p in range(panels):
+            lo, hi = a + (b - a) * p / panels, a + (b - a) * (p + 1) / panels
+            th.append(lo + (hi - lo) * (xi + 1) / 2)
+            wt.append((hi - lo) * wq / 2)
+    return np.concatenate(th), np.concatenate(wt)
+
+
+@pytest.mark.parametrize("duration", [5e-4, 1e-2])
+def test_the_tap_while_the_loop_acts_against_the_reference(deployed, duration):
+    """SPEC §17: certification's exact cost, its bound and worst-phase peak for a tap
+    shorter (0.5 ms, 1 in 8 samples falls inside it) and longer (10 ms, 2 or 3 samples
+    inside) than tau, against the tap followed through the loop by ``expm`` (above),
+    averaged over theta by a composite Gauss rule, and the loop's cost from the first
+    sample after the tap by SciPy's discrete Lyapunov solver; the voltages held while
+    the tap pushes, on certification's own phase grid, against the same reference."""
+    cfg, ss, w, ref, K = deployed
+    w = dataclasses.replace(w, tap_duration=duration)
+    J, V = float(w.tip_reference), float(w.voltage_limit)
+    M, W_tip, W_u = ref.loop(K)
+    P = _dlyap(M, W_tip / J + float(w.effort_weight) * W_u / (V**2 * float(w.effort_time)))
+    th, wt = _theta_rule(duration, TAU)
+    total = 0.0
+    for t, wq in zip(th, wt):
+        x, pre, _ = through_the_tap(ref, ss, K, w, t)
+        total += wq / TAU * (pre + x @ P @ x)
+    chk = check_loop(ss, TAU, N, K, w)
+    assert chk.quadratic == pytest.approx(total, rel=1e-7)
+    assert total * (1 - 1e-7) <= chk.quadratic_bound <= total * (1 + 1e-4)
+    # the voltages before the first sample after the tap (the certificate's peak is
+    # over these and the whole response after it)
+    grid = TAU * np.arange(0, 256, 7) / 256
+    pre_peak = max(float(np.abs(through_the_tap(ref, ss, K, w, t)[2]).max(initial=0.0))
+                   for t in grid)
+    assert pre_peak > 0 and max(chk.peak_voltage) >= pre_peak * (1 - 1e-9)
+    # K = 0: the cost is the open loop's, counted from the tap's start
+    chk0 = check_loop(ss, TAU, N, 0 * K, w)
+    assert chk0.quadratic == pytest.approx(chk0.open_loop, rel=1e-9)
 
 
 # --- (b) the brute force on a small mesh against an exhaustive SciPy loop ----------------

@@ -27,7 +27,9 @@ The tap of duration ``T > 0`` is ``f(t) = (pi r0 / 2T) sin(pi t / T)`` on ``[0, 
 
 (-> ``E r0`` as ``T -> 0``). The model takes the loop to act from the first sample
 *after* the tap ends, which is exact when no sample falls inside the tap (probability
-``1 - T/tau``).
+``1 - T/tau``). It is the gradient path's model; certification
+(:func:`jbeam.design.loop.check_loop`) and the exact-limit step follow the tap through
+the loop where a sample falls inside it (SPEC §17, :mod:`jbeam.control.tap_loop`).
 """
 
 from __future__ import annotations

@@ -236,9 +236,12 @@ def certify_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int, K,
         # overdamped fast modes it is valid but loose: round-off forces a large eps)
         reasons += loop_reasons(fo, f"full-order model ({fo.states} states)", weights,
                                 certificate=False, below_open_loop=True)
-    # the design cost of a certified gain: the voltage limit is a constraint here (gated
-    # above), so its penalty term is not part of the value designs are ranked by
-    value = terms["quadratic"] + terms["overlap"] + terms["barrier"]
+    # the design cost of a certified gain: the exact cost of the loop as built on the
+    # design model (check_loop: the tap followed through the loop where samples fall
+    # inside it, SPEC §17) - the gradient path's quadratic is §16's model of it; the
+    # voltage limit is a constraint here (gated above), so its penalty term is not part
+    # of the value designs are ranked by
+    value = red.quadratic + terms["overlap"] + terms["barrier"]
     return Certificate(certified=not reasons, reasons=tuple(reasons), loss=value,
                        terms=terms, quadratic_bound=red.quadratic_bound,
                        quadratic_exact=red.quadratic, rho=red.rho,

@@ -45,17 +45,14 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from jbeam.compilation_cache import quick_jit
-from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.design.gains import PENALTY_STAGES, gain_scale, lbfgs, padded_sampled, solve_gains
-from jbeam.design.loop import LoopCheck, check_loop, feasible
+from jbeam.design.loop import LoopCheck, check_loop, feasible, voltage_starts
 from jbeam.design.objective import (
     LossWeights,
     apply_gain,
     closed_loop_loss,
-    held_outputs,
     loss_precompute,
     output_rows,
-    tap_starts,
 )
 from jbeam.model.statespace import StateSpace
 
@@ -98,12 +95,27 @@ GAIN_START_WORDS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimi
 
 def _models(ss: StateSpace, full: StateSpace | None, tau, N, n_max: int,
             weights: LossWeights):
-    """[(model, padded sampled systems, certification start states)] per model."""
-    w_c = dataclasses.replace(weights, phases=PHASES_CERTIFY)
+    """[(model, padded sampled systems, certification start states (phases, D, n))] per
+    model (:func:`jbeam.design.loop.voltage_starts`: delayed starts where samples fall
+    inside the tap)."""
     out = []
     for s_ in (ss,) if full is None else (ss, full):
-        out.append((s_, padded_sampled(s_, tau, N, n_max), tap_starts(s_, tau, w_c)))
+        out.append((s_, padded_sampled(s_, tau, N, n_max),
+                    jnp.asarray(voltage_starts(s_, float(tau), int(N), weights))))
     return out
+
+
+def _delayed(R, X, k=None):
+    """Outputs ``y_k = sum_d R[k - d] X[:, d]`` (terms with ``d > k`` zero) from output
+    rows R (periods, p, n) and delayed starts X (phases, D, n): (periods, phases, p);
+    with ``k`` (A,) and X (A, D, n), one pair each: (A, p)."""
+    D = X.shape[1]
+    Rp = jnp.concatenate([jnp.zeros((D - 1,) + R.shape[1:], R.dtype), R]) if D > 1 else R
+    if k is None:
+        periods = R.shape[0]
+        return sum(jnp.einsum("kpn,sn->ksp", Rp[D - 1 - d:D - 1 - d + periods], X[:, d])
+                   for d in range(D))
+    return sum(jnp.einsum("apn,an->ap", Rp[k + D - 1 - d], X[:, d]) for d in range(D))
 
 
 def _pad(kt, c, N, n_max: int):
@@ -120,7 +132,7 @@ def _all_held(kt, models, c, N, *, n_max: int, periods: int):
     out = []
     for s_, y_, x_ in models:
         M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
-        out.append(apply_gain(K, held_outputs(s_, M, x_, periods)))
+        out.append(apply_gain(K, _delayed(output_rows(s_.C, M, periods), x_)))
     return out
 
 
@@ -135,7 +147,7 @@ def _held(kt, active, c, N, n_max: int, periods: int, cols: int | None = None):
     for s_, y_, X, k, on in active:
         M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
         R = output_rows(s_.C, M, periods)                          # (periods, p, n)
-        u = apply_gain(K, jnp.einsum("apn,an->ap", R[k], X))       # (A, n_max m)
+        u = apply_gain(K, _delayed(R, X, k))                       # (A, n_max m)
         if cols is None:
             w = jnp.where((jnp.arange(n_max * m) < N * m)[None, :], on[:, None], 0.0)
         else:

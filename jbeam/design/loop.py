@@ -28,11 +28,19 @@ from jbeam.control.arrival import (
 )
 from jbeam.control.discretise import equilibrate, modal_sampled_systems
 from jbeam.control.injection import spectral_radius
+from jbeam.control.tap_loop import (
+    delayed_starts,
+    inside_samples,
+    straddle_nodes,
+    straddle_response,
+    tap_energy,
+    tap_pieces,
+)
 from jbeam.design.objective import LossWeights, period_cost, tap_starts
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["LoopCheck", "check_loop", "covariance_sum", "loop_reasons", "lyapunov_certificate",
-           "phase_peaks", "PEAK_BLOCK"]
+           "phase_peaks", "voltage_starts", "PEAK_BLOCK"]
 
 #: periods of the whole-response voltage scan (:func:`phase_peaks`) per host step
 PEAK_BLOCK = 16
@@ -266,10 +274,74 @@ def _loop_arrays(ss: StateSpace, tau, K, weights: LossWeights, *, N: int, phases
            "W_o": open_loop_gramian(ss.omega, ss.zeta, q)}
     if weights.timing != "sample":
         out["Xbar"] = arrival_covariance(ss.omega, ss.zeta, x_d, tau)
+        T = float(weights.tap_duration)
+        if T > 0:             # the phases no sample of the tap falls in: theta <= tau - T
+            lo = jnp.maximum(tau - T, 0.0)
+            out["Xbar_clear"] = (lo / tau) * arrival_covariance(
+                ss.omega, ss.zeta, x_d, jnp.maximum(lo, 1e-9 * tau))
         out["starts"] = tap_starts(ss, tau, dataclasses.replace(weights, phases=phases))
         out["thetas"] = phase_grid(phases, tau)
     out["W_tip"], out["W_u"] = period_cost(ss, sy, K, weights)
     return out
+
+
+def _tap_model(ss: StateSpace, weights: LossWeights, a: dict):
+    """``(TapPieces, open-loop cost)`` of a tap of duration ``T > 0``, the cost counted
+    from the tap's start (its tip energy during the tap, then ``x_d^T W_o x_d``)."""
+    q = np.asarray(ss.C_tip[0]) / np.sqrt(float(weights.tip_reference))
+    pieces = tap_pieces(ss, q, a["W_o"], float(weights.r0), float(weights.tap_duration))
+    c_tap, _ = tap_energy(pieces)
+    return pieces, c_tap + float(a["x_d"] @ a["W_o"] @ a["x_d"])
+
+
+def _through_the_tap(pc, open_loop: float, tau: float, N: int, K, weights: LossWeights,
+                     a: dict, effort: float):
+    """The cost and voltage pieces of a tap of duration ``T > 0`` with the loop acting
+    while it pushes (SPEC §17, :mod:`jbeam.control.tap_loop`), the cost counted from the
+    tap's start: ``(X, pre, start states, pre-arrival peaks)`` for
+    :func:`lyapunov_certificate` and :func:`phase_peaks`.
+
+    Phases with no sample inside the tap (``theta <= tau - T``) are §16's closed form
+    over that range (``Xbar_clear``); the others are the loop followed through the tap -
+    Gauss-Legendre over theta for the expectation (:func:`straddle_nodes`), and on the
+    certification grid for the peaks (the voltages held while the tap pushes, then the
+    whole response from the first sample after it)."""
+    T = float(weights.tap_duration)
+    W_o = a["W_o"]
+    X = np.array(a["Xbar_clear"])
+    pre = (max(tau - T, 0.0) / tau) * open_loop - _psd_trace(W_o, X)
+    thetas, starts = np.asarray(a["thetas"]), np.array(a["starts"])
+    inside = inside_samples(thetas, T, tau) >= 1
+    th_q, w_q = straddle_nodes(T, tau)
+    x0, pre_x, peak_x, _ = straddle_response(pc, tau, N, K,
+                                             np.concatenate([th_q, thetas[inside]]),
+                                             effort_scale=effort)
+    nq = th_q.size
+    X = X + np.einsum("s,si,sj->ij", w_q / tau, x0[:nq], x0[:nq])
+    pre = pre + float(np.sum(w_q / tau * pre_x[:nq]))
+    starts[inside] = x0[nq:]
+    pre_peak = np.zeros((thetas.size, peak_x.shape[1]))
+    pre_peak[inside] = peak_x[nq:]
+    return X, pre, starts, pre_peak
+
+
+def voltage_starts(ss: StateSpace, tau: float, N: int, weights: LossWeights, *,
+                   phases: int = PHASES_CERTIFY) -> np.ndarray:
+    """(phases, D, n) delayed start states of the held voltages at the certification
+    phases (:func:`jbeam.control.tap_loop.delayed_starts`): ``u_k = K C sum_d M^(k-d)
+    X[:, d]``. ``D = 1`` (the arrival states of §16) for an ideal or synchronised tap;
+    a tap of duration T > 0 at any instant adds the force's push over the periods whose
+    first sample falls inside it (SPEC §17)."""
+    w = dataclasses.replace(weights, phases=int(phases))
+    clear = np.asarray(tap_starts(ss, jnp.asarray(tau, jnp.float64), w))
+    if weights.timing == "sample" or not weights.tap_duration > 0:
+        return clear[:, None, :]
+    q = ss.C_tip[0] / jnp.sqrt(weights.tip_reference)
+    pc = tap_pieces(ss, q, open_loop_gramian(ss.omega, ss.zeta, q), float(weights.r0),
+                    float(weights.tap_duration))
+    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[ss.omega.shape[0]:], tau, N)
+    return delayed_starts(pc, float(tau), int(N), np.asarray(phase_grid(phases, tau)),
+                          clear, np.asarray(sy.Phi_tau))
 
 
 def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
@@ -277,9 +349,14 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
     """Stability, cost (with its certificate) and worst-phase peak voltage of gain K on
     the model ``ss`` (reduced or full order), for the tap and timing of ``weights``.
 
-    The arrival phases are ``theta_j = j tau / phases`` (``theta = 0``, the tap just
-    before a sample, included) for ``timing = "any"``; ``theta = 0`` alone for
-    ``"sample"``. Host side; NumPy/SciPy except the closed-form sampling and Gramians.
+    The arrival phases are ``theta_j = j tau / phases`` (``theta`` the time from the
+    tap's end to the next sample; ``theta = 0`` included) for ``timing = "any"``;
+    ``theta = 0`` alone for ``"sample"``. A tap of duration T > 0 at any instant is
+    followed through the loop where samples fall inside it (SPEC §17,
+    :func:`_through_the_tap`): the cost is counted from the tap's start (the open loop's
+    too), its expectation over theta is exact, and the peak covers the voltages held
+    while the tap still pushes. Host side; NumPy/SciPy except the closed-form sampling
+    and Gramians.
     """
     K = np.asarray(K, dtype=float)
     r = ss.omega.shape[0]
@@ -293,8 +370,17 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
     V = float(weights.voltage_limit)
     W_o, x_np = a["W_o"], a["x_d"]
     open_loop = float(x_np @ W_o @ x_np)
+    pre_peak = None
+    W_tip, W_u = a["W_tip"], a["W_u"]
+    effort = float(weights.effort_weight) / (V**2 * float(weights.effort_time))
     if weights.timing == "sample":
         X, pre, starts, thetas = np.outer(x_np, x_np), 0.0, x_np[None, :], np.zeros(1)
+    elif weights.tap_duration > 0:
+        pieces, open_loop = _tap_model(ss, weights, a)
+        thetas = a["thetas"]
+        if rho < 1:
+            X, pre, starts, pre_peak = _through_the_tap(pieces, open_loop, tau, N, K,
+                                                        weights, a, effort)
     else:
         X = a["Xbar"]
         pre = open_loop - _psd_trace(W_o, X)      # both PSD: no cancellation
@@ -303,10 +389,11 @@ def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
         return LoopCheck(states=2 * r, rho=rho, quadratic=float("inf"), quadratic_bound=None,
                          open_loop=open_loop, peak_voltage=[float("inf")] * m,
                          worst_phase=0.0, status="unstable")
-    W_tip, W_u = a["W_tip"], a["W_u"]
-    W = W_tip / J + float(weights.effort_weight) * W_u / (V**2 * float(weights.effort_time))
+    W = W_tip / J + effort * W_u
     bound, exact, status = lyapunov_certificate(M, W, X, pre=pre)
     peaks = phase_peaks(M, K.reshape(N, m, p) @ np.asarray(ss.C), starts)
+    if pre_peak is not None:
+        peaks = np.maximum(peaks, pre_peak)
     j = int(np.argmax(peaks.max(axis=1)))
     return LoopCheck(states=2 * r, rho=rho, quadratic=exact, quadratic_bound=bound,
                      open_loop=open_loop, peak_voltage=peaks[j].tolist(),
