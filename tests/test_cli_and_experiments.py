@@ -133,8 +133,11 @@ def test_design_json_on_the_default_configuration(capsys):
     """jbeam design --json without --config (default_config: any tap timing, charge
     amplifier, K optimized on the cost): the keys, and the default design certifies -
     exit 0, "certified": true, no reasons, and the certificate's worst-phase peak
-    voltages on both models within the limit it names (the README's default design;
-    its numbers are pinned elsewhere)."""
+    voltages on both models within the limit it names; and its numbers pinned (the
+    README's default design, measured at eef15a9 with the tap followed through the
+    loop, SPEC §17): the exact cost 0.45877 on the 3-mode model (rel 1e-3: a changed
+    cost model, tap or limit step moves it by more), rho 0.920 and 0.949 (full order),
+    the limit active on the full-order model (within 0.5 V of 200 V)."""
     status = main(["design", "--json"])
     res = json.loads(capsys.readouterr().out)
     for key in DESIGN_KEYS:
@@ -146,6 +149,10 @@ def test_design_json_on_the_default_configuration(capsys):
     assert limit == 200.0
     assert max(cert["peak_voltage_V"]) <= limit
     assert max(cert["peak_voltage_full_order_V"]) <= limit
+    assert cert["loss"] == pytest.approx(0.458766, rel=1e-3)
+    assert cert["rho_reduced"] == pytest.approx(0.91989, abs=2e-3)
+    assert cert["rho_full_order"] == pytest.approx(0.94917, abs=2e-3)
+    assert max(cert["peak_voltage_full_order_V"]) >= limit - 0.5
 
 
 KEYS = ("freqs_hz", "eig_A", "nu", "tau", "N", "rho_G", "rho_K", "norm_K", "lmi_status",

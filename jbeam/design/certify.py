@@ -67,11 +67,16 @@ CANONICAL_WIDTH = 16
 #: is written once per file: design.json's ``certification.glossary``, controller.json's
 #: ``certificate.glossary``, optimize.json's top-level ``glossary``)
 SUMMARY_GLOSSARY = MappingProxyType({
-    "loss": "the design cost of the certified gain: terms.quadratic + terms.barrier + "
+    "loss": "the design cost of the certified gain: quadratic_exact + terms.barrier + "
             "terms.overlap (the voltage limit is a gate here, terms.voltage is not in it)",
-    "quadratic_exact": "the quadratic cost (tip + effort, phase-averaged) of the reduced "
-                       "loop by an exact covariance sum: reduced.quadratic; loss minus the "
-                       "barrier and overlap terms",
+    "quadratic_exact": "the quadratic cost (tip + effort from the tap's start, expected "
+                       "over its arrival time, the tap followed through the loop where "
+                       "samples fall inside it) of the reduced loop by an exact "
+                       "covariance sum: reduced.quadratic; loss minus the barrier and "
+                       "overlap terms",
+    "terms": "the gradient path's loss terms at the certified gain (the tap's model of "
+             "SPEC 16: the loop acts from the first sample after the tap; terms.quadratic "
+             "differs from quadratic_exact by the samples inside the tap)",
     "quadratic_bound": "the verified Lyapunov bound of quadratic_exact (reduced model)",
     "rho_reduced": "the spectral radius of the tau-rate loop Phi_tau + Gamma_N K C on the "
                    "reduced (design) model (= reduced.rho)",

@@ -26,6 +26,7 @@ The paper's route (poles -> G -> least-norm ``Gamma_N K = G``) stays available a
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +56,7 @@ from jbeam.design.objective import (
 from jbeam.design.limit import solve_gain
 from jbeam.design.references import discrete_layouts
 from jbeam.errors import DesignFailedError
+from jbeam.model.modal import reference_start
 from jbeam.model.statespace import build_state_space, design_models
 from jbeam.pytree import pytree_dataclass
 
@@ -85,11 +87,15 @@ class DesignProblem:
             (``tip_reference`` = its open-loop tip energy: one scale for every design).
         space: :class:`~jbeam.design.objective.DesignSpace` (tau bounds, designed modes,
             the padded width ``n_max``: N may be any integer ``<= n_max``).
+        modal_start: the eigensolver's warm start for every candidate
+            (:func:`jbeam.model.modal.reference_start` of the base: the same beam with a
+            uniform core; None where the solver is not the dense iteration, or cold).
     """
 
     base: Config
     weights: LossWeights
     space: DesignSpace
+    modal_start: Any = None
 
     # --- construction (host) -----------------------------------------------------------
     @classmethod
@@ -100,7 +106,8 @@ class DesignProblem:
         ``tau_bounds`` (default ``[tau/4, 2 tau]``), N up to ``n_max`` (default its N)."""
         weights = weights if weights is not None else calibrated_weights(base)
         space = default_space(base, tau_bounds=tau_bounds, n_max=n_max, designed=designed)
-        return cls(base=base, weights=weights, space=space)
+        return cls(base=base, weights=weights, space=space,
+                   modal_start=reference_start(base))
 
     @classmethod
     def for_config(cls, config: Config, *, weights: LossWeights | None = None,
@@ -173,7 +180,8 @@ class DesignProblem:
             K: (n_max m, p) deployed gain [V/V], held (gradient stopped: the envelope
                 theorem). None: the paper's least-norm surrogate of G at the poles.
         """
-        return design_loss(params, self.base, self.weights, space=self.space, N=N, K=K)
+        return design_loss(params, self.base, self.weights, space=self.space, N=N, K=K,
+                           modal_start=self.modal_start)
 
     # --- encoder / decoder ----------------------------------------------------------------
     def params(self, config: Config | None = None) -> DesignParams:
@@ -188,14 +196,13 @@ class DesignProblem:
         """(patches, tau [s], damping fraction, frequency ratio) of ``params``."""
         return decode(params, self.base, self.space)
 
-    def build(self, params: DesignParams, modal_start=None):
+    def build(self, params: DesignParams):
         """The one path from ``params`` to a candidate's model (traceable):
         ``(config, reduced StateSpace, centres [m])`` - the decoded patches and tau on the
-        base (:func:`~jbeam.design.objective.candidate_config`), the model built with the
-        eigensolver's warm start ``modal_start``
-        (:func:`jbeam.model.modal.reference_start`, None: the cold start)."""
+        base (:func:`~jbeam.design.objective.candidate_config`), the model built from the
+        problem's eigensolver warm start (:attr:`modal_start`)."""
         config, centres, _, _ = candidate_config(params, self.base, self.space)
-        return config, build_state_space(config, modal_start=modal_start), centres
+        return config, build_state_space(config, modal_start=self.modal_start), centres
 
     @property
     def element_sized(self) -> bool:

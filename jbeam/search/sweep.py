@@ -168,7 +168,8 @@ def design_terms(params: DesignParams, base: Config, weights: LossWeights,
                           modal_start=modal_start)[1]
     elif gain == "optimal":
 
-        ss = build_state_space(config, modal_start=modal_start)
+        _, ss, _ = DesignProblem(base=base, weights=weights, space=space,
+                                 modal_start=modal_start).build(params)
         m, p = ss.B.shape[1], ss.C.shape[0]
         K, _, aux = solve_gain_traced(ss, tau, N, weights,
                                       jnp.zeros((space.n_max * m, p), ss.A.dtype), centres,
