@@ -205,7 +205,9 @@ _DESCRIPTIONS = {
                 "\"best\"), DIR/best.toml (loadable with --config), "
                 "DIR/optimize_history.png, DIR/optimize_layout.png, "
                 "DIR/optimize_response.png (when certified), DIR/checkpoint.json + "
-                "checkpoint.npz and, where the brute force ran, DIR/brute_force.npz. "
+                "checkpoint.npz, where the brute force ran DIR/brute_force.npz, and "
+                "DIR/certified.jsonl (each candidate appended the moment it is "
+                "certified, with its verdict and reasons). "
                 "Exit status 3 when nothing is certified.",
     "sweep": "Random designs around the configuration (patch centres and injection-pole "
              "damping targets, at the configured tau) through the batched differentiable "
@@ -701,9 +703,9 @@ def _add_optimize_parser(sub) -> None:
                    help="output directory (default: results/optimize)")
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted run from DIR/checkpoint.json + "
-                        "checkpoint.npz (written from the gradient phase on; a brute force "
-                        "interrupted before it is continued from DIR/brute_force.npz by "
-                        "the same command without --resume)")
+                        "checkpoint.npz (written from the gradient phase on); a run "
+                        "interrupted in the brute force continues from "
+                        "DIR/brute_force.npz, with or without --resume")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh, replacing a checkpoint already in DIR")
     p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",

@@ -29,7 +29,7 @@ from jbeam.design.objective import (
     params_from_config,
 )
 from jbeam.design.references import lqr_bound
-from jbeam.errors import JBeamError
+from jbeam.errors import ConfigError, JBeamError
 from jbeam.model.statespace import build_state_space
 
 
@@ -504,15 +504,20 @@ class _PlantedProblem:
 
 def test_an_interrupted_brute_force_continues_from_its_finished_chunks(tmp_path):
     """Reference: the uninterrupted brute force of a planted problem. Interrupted after
-    its first chunk (16 layouts), the partial file holds those; the rerun solves only the
-    4 left and returns the same ranking, losses and gains; another run's key, or a
-    corrupt file, is not trusted (recomputed)."""
+    its first chunk (16 layouts), it says where the finished layouts are, the partial
+    file holds those and ``--resume`` accepts it; the rerun solves only the 4 left and
+    returns the same ranking, losses and gains; another run's key, or a corrupt file, is
+    not trusted (recomputed)."""
     straight = opt.brute_force(_PlantedProblem(), 10, block=2)
     path = tmp_path / opt.BRUTE_FORCE_FILE
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(ConfigError, match="--resume: no checkpoint"):
+        opt.check_checkpoint_files(tmp_path)         # nothing to continue yet
+    with pytest.raises(opt.InterruptedRun, match=r"brute force at 16/20 layouts; the 16 "
+                       r"finished layouts are in .*brute_force.npz"):
         opt.brute_force(_PlantedProblem(stop=16), 10, block=2, partial=path, key="run")
     with np.load(path) as z:
         assert int(z["done"]) == 16 and str(z["key"]) == "run"
+    opt.check_checkpoint_files(tmp_path)             # --resume continues the brute force
     again = _PlantedProblem()
     res = opt.brute_force(again, 10, block=2, partial=path, key="run")
     assert again.solved == 4
@@ -526,3 +531,37 @@ def test_an_interrupted_brute_force_continues_from_its_finished_chunks(tmp_path)
     spoilt = _PlantedProblem()
     assert opt.brute_force(spoilt, 10, block=2, partial=path, key="run")["layouts"] == \
         straight["layouts"] and spoilt.solved == 20
+
+
+def test_each_candidate_is_written_as_certified_and_said_with_its_reason(
+        paper_certified, tmp_path, capsys):
+    """Reference: the CertifiedDesign itself (the paper's design, not certified: its
+    reasons are the certificate's). Certification of the candidates appends each one to
+    certified.jsonl the moment it is done (layout, tau, N, gain, verdict, reasons, the
+    run's key), and the screen's "not certified" line carries the first reason and names
+    the candidate's centres, tau and N."""
+    cd = paper_certified
+    assert not cd.certified and cd.reasons
+
+    class Planted:
+        def deployed(self, cfg):
+            return cfg
+
+        def certify(self, cfg, K=None, **kw):
+            return cd
+
+    cfg = cd.config
+    chosen = [(0.5, ("a",), 0, cfg, np.asarray(cd.K), "planted stage")]
+    settings = opt.OptimizeSettings(certify_top=1, recertify_winner=False)
+    for _ in range(2):
+        opt._certify_candidates(Planted(), chosen, settings, True, out=tmp_path,
+                                run_key="h1")
+    rows = [json.loads(line) for line in
+            (tmp_path / opt.CERTIFIED_FILE).read_text().splitlines()]
+    assert len(rows) == 2 and rows[0]["run"] == "h1" and rows[0]["stage"] == "planted stage"
+    assert rows[0]["certified"] is False and rows[0]["reasons"] == list(cd.reasons)
+    np.testing.assert_array_equal(np.asarray(rows[0]["K_V_per_V"]), np.asarray(cd.K))
+    assert rows[0]["tau_s"] == float(cfg.control.tau) and rows[0]["N"] == int(cfg.control.N)
+    err = capsys.readouterr().err
+    assert f"not certified: {cd.reasons[0]}" in err
+    assert f"actuators at {1e3 * float(cfg.patches.actuator_centres[0]):.4g}" in err

@@ -31,7 +31,7 @@ from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
 from jbeam.io.plots import decay_span, plot_history, plot_layout, plot_time_response
 from jbeam.io.summary import failed_starts, format_voltage, start_failure
-from jbeam.search.optimize import BRUTE_FORCE_FILE, OptimizeSettings, optimize
+from jbeam.search.optimize import BRUTE_FORCE_FILE, CERTIFIED_FILE, OptimizeSettings, optimize
 
 __all__ = ["run_optimize", "best_toml", "closing_lines", "glossary_once",
            "OPTIMIZED_KEYS"]
@@ -132,7 +132,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     # what the search itself wrote in this run: its checkpoint and the brute force's
     # finished chunks (a file left from an earlier run and only read is not listed)
     files += [f for f in (out / "checkpoint.json", out / "checkpoint.npz",
-                          out / BRUTE_FORCE_FILE)
+                          out / BRUTE_FORCE_FILE, out / CERTIFIED_FILE)
               if f.is_file() and f.stat().st_mtime >= started]
     summary["files"] = [f for f in files if f.is_file()]     # not in optimize.json
     return summary

@@ -358,6 +358,8 @@ def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu:
 
 #: the brute force's finished chunks in the output folder (continued by a rerun)
 BRUTE_FORCE_FILE = "brute_force.npz"
+#: each candidate as it is certified (JSON lines; a stopped run keeps what it certified)
+CERTIFIED_FILE = "certified.jsonl"
 
 
 def _read_partial(path: Path | None, key: str, N: int, n_layouts: int):
@@ -416,20 +418,30 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
     batch = stack([problem.at_layout(p0, a, s) for a, s in layouts])
     step = max(block, 8 * block)
     line = ProgressLine()
-    for i in range(start, len(layouts), step):      # progress every few blocks
-        part = take(batch, slice(i, i + step))
-        n = min(step, len(layouts) - i)
-        bl, bK = problem.solve(part, np.full(n, N), stages=stages, block=block)
-        losses.append(np.asarray(bl))
-        Ks.append(np.asarray(bK))
-        if partial is not None:
-            _write_partial(Path(partial), key, N, len(layouts), losses, Ks)
-        if progress:
+    done = start
+    try:
+        for i in range(start, len(layouts), step):      # progress every few blocks
+            part = take(batch, slice(i, i + step))
+            n = min(step, len(layouts) - i)
+            bl, bK = problem.solve(part, np.full(n, N), stages=stages, block=block)
+            losses.append(np.asarray(bl))
+            Ks.append(np.asarray(bK))
+            if partial is not None:
+                _write_partial(Path(partial), key, N, len(layouts), losses, Ks)
             done = i + n
-            el = time.perf_counter() - t0
-            line.update(f"brute force: {done}/{len(layouts)} layouts ({el:.0f} s, ~"
-                        f"{el / max(done - start, 1) * (len(layouts) - done):.0f} s left)",
-                        final=done == len(layouts))
+            if progress:
+                el = time.perf_counter() - t0
+                line.update(f"brute force: {done}/{len(layouts)} layouts ({el:.0f} s, ~"
+                            f"{el / max(done - start, 1) * (len(layouts) - done):.0f} s "
+                            "left)", final=done == len(layouts))
+    except KeyboardInterrupt:
+        line.close()
+        kept = (f"the {done} finished layouts are in {partial}; rerun the same command "
+                "(with or without --resume) to continue from them" if partial is not None
+                and done else "no chunk had finished (nothing kept)" if partial is not None
+                else "no --out: nothing saved")
+        raise InterruptedRun(f"interrupted in the brute force at {done}/{len(layouts)} "
+                             f"layouts; {kept}") from None
     line.close()
     bl = np.concatenate(losses)
     bK = np.concatenate(Ks)
@@ -583,6 +595,8 @@ def check_checkpoint_files(out: str | Path) -> None:
     try:
         _read_checkpoint(Path(out))
     except _Bad as exc:
+        if str(exc).startswith("no checkpoint") and (Path(out) / BRUTE_FORCE_FILE).exists():
+            return          # stopped in the brute force: it continues from its own file
         what = "start without --resume" if str(exc).startswith("no checkpoint") else \
             "delete it (or pass --overwrite) to start afresh"
         raise ConfigError(f"--resume: {exc}; {what}") from None
@@ -753,6 +767,41 @@ def _say(progress: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
+def _trained_words(problem: DesignProblem) -> str:
+    """What the gradient phase moves, in words: tau and N (N by +-1 trials), and the
+    patch centres where patches are not element-sized."""
+    return "tau, N" if problem.element_sized else "centres, tau, N"
+
+
+def _design_words(cfg: Config) -> str:
+    """A candidate's layout, tau and N in words (centres in mm)."""
+    mm = lambda c: ", ".join(f"{1e3 * float(x):.4g}" for x in np.atleast_1d(c))
+    return (f"actuators at {mm(cfg.patches.actuator_centres)} mm, sensors at "
+            f"{mm(cfg.patches.sensor_centres)} mm, tau {1e3 * float(cfg.control.tau):.4g}"
+            f" ms, N {int(cfg.control.N)}")
+
+
+def _record_certified(out, run_key: str, k: int, stage: str, cd) -> None:
+    """Append one certified (or not) candidate to ``out/certified.jsonl`` the moment it
+    is done: its layout, tau, N, gain and certificate (a run stopped later keeps it;
+    ``run`` is the run's hash, so rows of earlier runs in the same folder are told
+    apart)."""
+    if out is None:
+        return
+    cfg = cd.config
+    row = {"run": run_key, "candidate": k, "stage": stage, "certified": bool(cd.certified),
+           "reasons": list(cd.reasons),
+           "actuator_centres_m": np.atleast_1d(cfg.patches.actuator_centres).tolist(),
+           "sensor_centres_m": np.atleast_1d(cfg.patches.sensor_centres).tolist(),
+           "patch_length_m": float(cfg.patches.length), "tau_s": float(cfg.control.tau),
+           "N": int(cfg.control.N),
+           "K_V_per_V": None if cd.K is None else np.asarray(cd.K).tolist(),
+           "certificate": cd.summary(glossary=False)}
+    Path(out).mkdir(parents=True, exist_ok=True)
+    with open(Path(out) / CERTIFIED_FILE, "a", encoding="utf-8") as f:
+        f.write(json.dumps(row, default=float) + "\n")
+
+
 def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
                          progress, local_starts: int = 1):
     """Each live start's answer as a discrete candidate (snapped layout; the best
@@ -763,7 +812,7 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
     cands, evaluations = [], 0
     for rank, i in enumerate(order):
         pi, Ni, Ki = take(params, i), int(N[i]), np.asarray(K[i])
-        stage = f"{origin[i]} -> gradient (tau, N)"
+        stage = f"{origin[i]} -> gradient ({_trained_words(problem)})"
         sl = float(final[i])
         if not problem.element_sized:
             cands.append((sl, (i,), i, problem.config(pi, N=Ni), Ki, stage))
@@ -803,22 +852,29 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
     return chosen, evaluations
 
 
-def _certify_candidates(problem, chosen, settings, progress, extra=()):
+def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
+                        run_key: str = ""):
     """Certify the best ``settings.certify_top`` candidates (and ``extra`` ones not among
     them) with their gains as the solver's start; the winner again from K = 0 and the
-    LMI gain. Returns (ranked [(CertifiedDesign, start, loss, stage)], winner tuple or
-    None)."""
+    LMI gain. Each is appended to ``out/certified.jsonl`` as it is done. Returns
+    (ranked [(CertifiedDesign, start, loss, stage)], winner tuple or None)."""
     certified = []
     top = chosen[:settings.certify_top]
     top += [c for c in extra if c[1] not in {t[1] for t in top}]
     for k, (sl, _, i, cfg, Ki, stage) in enumerate(top):
         tc = time.perf_counter()
-        _say(progress, f"certifying candidate {k + 1}/{len(top)} ({stage}): exact voltage "
-             "limit on every arrival phase, reduced and full-order loops ...")
+        _say(progress, f"certifying candidate {k + 1}/{len(top)} ({stage}; "
+             f"{_design_words(cfg)}): exact voltage limit on every arrival phase, reduced "
+             "and full-order loops ...")
         cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
         certified.append((cd, i, sl, stage))
-        _say(progress, f"  {'certified' if cd.certified else 'not certified'}, loss "
-             f"{cd.loss:.4g} (search loss {sl:.4g}; the limit exact, the penalty left out) "
+        _record_certified(out, run_key, k + 1, stage, cd)
+        why = "" if cd.certified or not cd.reasons else (
+            f": {cd.reasons[0]}" + (f" (and {len(cd.reasons) - 1} more)"
+                                    if len(cd.reasons) > 1 else ""))
+        loss = "n/a" if cd.loss is None else f"{cd.loss:.4g}"
+        _say(progress, f"  {'certified' if cd.certified else 'not certified'}{why}; loss "
+             f"{loss} (search loss {sl:.4g}; the limit exact, the penalty left out) "
              f"({time.perf_counter() - tc:.0f} s)")
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
     if ok and settings.recertify_winner:
@@ -827,6 +883,8 @@ def _certify_candidates(problem, chosen, settings, progress, extra=()):
         cd0, i0, sl0, st0 = ok[0]
         _say(progress, "certifying the winner again from K = 0 and from the LMI gain ...")
         cd = problem.certify(cd0.config, cd0.K)
+        _record_certified(out, run_key, len(top) + 1,
+                          st0 + " -> gain re-solved from every start", cd)
         if cd.certified and cd.loss <= cd0.loss:
             ok[0] = (cd, i0, sl0, st0 + " -> gain re-solved from every start")
             certified.append(ok[0])
@@ -922,9 +980,13 @@ def _new_run(params, N, K, opt, settings: OptimizeSettings, evaluations: int) ->
 
 
 def _resume_run(run: _Run, out, h: str, settings: OptimizeSettings) -> None:
-    """``run`` continued from the checkpoint in ``out`` (same run hash)."""
+    """``run`` continued from the checkpoint in ``out`` (same run hash); a run stopped in
+    the brute force has none yet (its finished layouts were read back from
+    ``brute_force.npz``): the gradient phase then starts from its first step."""
     if out is None:
         raise JBeamError("--resume needs an output directory with a checkpoint")
+    if not (Path(out) / "checkpoint.json").exists() and (Path(out) / BRUTE_FORCE_FILE).exists():
+        return
     meta, arrays = _load_checkpoint(out, h, like={"p": run.params, "bp": run.params,
                                                   "o": run.opt_state}, starts=run.starts,
                                     steps=settings.steps)
@@ -1022,8 +1084,9 @@ def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSetting
     signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
     bar = ProgressLine()
     if progress and run.step < settings.steps:
-        print(f"gradient phase: {run.starts} starts x {settings.steps} steps (Adam on tau"
-              f"{'' if problem.element_sized else ' and the centres'}; each step's "
+        print(f"gradient phase: {run.starts} starts x {settings.steps} steps (Adam on "
+              f"{'tau' if problem.element_sized else 'the centres and tau'}, N by +-1 "
+              "trials; each step's "
               "gradient at the held deployed gain, then the gain re-optimized). The loss "
               "carries the voltage penalty, its weight grown from "
               f"{settings.voltage_continuation:g} of its final value to all of it over the "
@@ -1138,7 +1201,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                                       final, origin, nu, n_max, progress, local_starts)
     run.evaluations += ev
     ranked, win = _certify_candidates(problem, chosen, settings, progress,
-                                      _brute_force_candidate(problem, brute, settings))
+                                      _brute_force_candidate(problem, brute, settings),
+                                      out=out, run_key=h)
     return OptimizeResult(best=win[0] if win else None, candidates=[c[0] for c in ranked],
                           history=run.history, N_history=run.N_hist,
                           winner=win[1] if win else None, space=problem.space,
