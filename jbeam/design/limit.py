@@ -59,6 +59,10 @@ from jbeam.model.statespace import StateSpace
 __all__ = ["enforce_limit", "solve_gain", "deployed_gain", "GainStart", "BARRIER_SCHEDULE",
            "GAIN_START_WORDS"]
 
+#: the exact-limit step pads the gain to a multiple of this many blocks: one compilation
+#: of the barrier per bucket of N (N is traced), the Newton system at most 3 blocks larger
+LIMIT_WIDTH_STEP = 4
+
 #: (mu, t) of the barrier's stages: the barrier weight (the cost's units: the open loop
 #: is 1) and the smooth peak's sharpness (1/V_lim units)
 BARRIER_SCHEDULE = ((1e-2, 1e2), (1e-3, 3e2), (1e-4, 1e3), (1e-5, 3e3), (1e-6, 1e4),
@@ -136,11 +140,9 @@ def _all_held(kt, models, c, N, *, n_max: int, periods: int):
     return out
 
 
-def _held(kt, active, c, N, n_max: int, periods: int, cols: int | None = None):
+def _held(kt, active, c, N, n_max: int, periods: int):
     """``(u, w)``: the held voltages [V] of the active (period, phase) pairs of every
-    model, flat, and their weights (1, or 0 for a padded pair or gain block). ``cols``
-    (static): keep the first ``cols`` held voltages of each pair (the N m of the
-    unpadded gain), else all n_max m with the blocks past N weighted 0."""
+    model, flat, and their weights (1, or 0 for a padded pair or a gain block past N)."""
     K = _pad(kt, c, N, n_max)
     m = K.shape[0] // n_max
     u_all, w_all = [], []
@@ -148,11 +150,7 @@ def _held(kt, active, c, N, n_max: int, periods: int, cols: int | None = None):
         M = y_.Phi_tau + y_.Gamma_N @ K @ s_.C
         R = output_rows(s_.C, M, periods)                          # (periods, p, n)
         u = apply_gain(K, _delayed(R, X, k))                       # (A, n_max m)
-        if cols is None:
-            w = jnp.where((jnp.arange(n_max * m) < N * m)[None, :], on[:, None], 0.0)
-        else:
-            u = u[:, :cols]
-            w = jnp.broadcast_to(on[:, None], u.shape)
+        w = jnp.where((jnp.arange(n_max * m) < N * m)[None, :], on[:, None], 0.0)
         u_all.append(u.ravel())
         w_all.append(w.ravel().astype(u.dtype))
     return jnp.concatenate(u_all), jnp.concatenate(w_all)
@@ -216,12 +214,14 @@ def _newton(phi, derivatives, x, iterations: int):
     return x, i
 
 
-@partial(jax.jit, static_argnames=("N", "n_max", "periods", "iterations", "newton"))
-def _barrier_path(kt, active, c, weights, pre, schedule, *, N: int, n_max: int, periods: int,
+@partial(jax.jit, static_argnames=("n_max", "periods", "iterations", "newton"))
+def _barrier_path(kt, active, c, weights, pre, schedule, N, *, n_max: int, periods: int,
                   iterations: int, newton: bool):
     """One design's barrier stages from the scaled gain ``kt`` (n_max m, p) on the active
     pairs: the feasible start by bisection on ``alpha``, then Newton (or L-BFGS) per
-    stage on the N m p free entries. Newton's Hessian: the quadratic cost's exactly at
+    stage on the gain's entries (all n_max m p of the padded gain: N is traced, one
+    compilation serves every N <= n_max; the blocks past N have zero gradient and
+    curvature and do not move). Newton's Hessian: the quadratic cost's exactly at
     the stage's start (one Hessian-vector product per entry; held through the stage,
     whose steps are short - recomputed every iteration it took twice the time, 2.4 and
     3.8 s against 1.2 and 2.2 s for the default design's two starts, to the same
@@ -241,13 +241,12 @@ def _barrier_path(kt, active, c, weights, pre, schedule, *, N: int, n_max: int, 
     V = weights.voltage_limit
     V_c = V * (1.0 - LIMIT_MARGIN)
     V_s = V_c * (1.0 - START_SLACK)
-    rows, p = N * (kt.shape[0] // n_max), kt.shape[1]
     N_j = jnp.asarray(N)
-    full = lambda z: jnp.zeros_like(kt).at[:rows].set(z.reshape(rows, p))
-    held = lambda z: _held(full(z), active, c, N_j, n_max, periods, cols=rows)
+    full = lambda z: z.reshape(kt.shape)
+    held = lambda z: _held(full(z), active, c, N_j, n_max, periods)
     peak = lambda z, t: _smooth(*held(z), t, V)[0]
     t0 = schedule[0, 1]
-    x = kt[:rows].ravel()
+    x = _pad(kt, jnp.ones(kt.shape[1], kt.dtype), N_j, n_max).ravel()
 
     def bisect(_, lohi):
         lo, hi = lohi
@@ -356,7 +355,7 @@ def _restore(ss, full, tau, N, K, weights) -> tuple[np.ndarray, float, tuple]:
 
 def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
                   weights: LossWeights, K_starts, *, centres=None, patch_length=None,
-                  n_max: int | None = None, schedule=BARRIER_SCHEDULE,
+                  schedule=BARRIER_SCHEDULE,
                   iterations: int = BARRIER_ITERATIONS, rounds: int = ACTIVE_ROUNDS):
     """The exact-limit step from each start (module docstring), host wrapper.
 
@@ -371,7 +370,7 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
             alone).
         tau [s], N: the sampling; weights: the cost's weights (the limit, the tap).
         K_starts: (S, N m, p) starts [V/V] (the gain solver's answers).
-        centres, patch_length: for the overlap term; n_max: padded width.
+        centres, patch_length: for the overlap term.
         schedule: (mu, t) per barrier stage; iterations: Newton (L-BFGS past
             :data:`NEWTON_MAX_VARIABLES` gain entries) iterations per stage at most;
             rounds: active-set rounds at most.
@@ -382,7 +381,9 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
         response on every model); ``info`` says how it got there.
     """
     m, p = ss.B.shape[1], ss.C.shape[0]
-    n_max = max(int(N), n_max or 0)
+    # the step's own padded width: N rounded up to LIMIT_WIDTH_STEP blocks (one
+    # compilation serves that many N; the answer does not depend on it)
+    n_max = -(-int(N) // LIMIT_WIDTH_STEP) * LIMIT_WIDTH_STEP
     tau_j, N_j = jnp.asarray(tau, jnp.float64), jnp.asarray(int(N))
     c = gain_scale(ss, tau_j, weights)
     cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres, jnp.float64)
@@ -391,7 +392,7 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
     w_q = dataclasses.replace(weights, voltage_weight=0.0)
     pre = loss_precompute(ss, models[0][1], w_q, cen, lp, N_j)
     periods, V = int(weights.voltage_periods), float(weights.voltage_limit)
-    newton = N * m * p <= NEWTON_MAX_VARIABLES
+    newton = n_max * m * p <= NEWTON_MAX_VARIABLES
     out = []
     for K0 in np.asarray(K_starts, dtype=float).reshape(-1, N * m, p):
         t0 = time.perf_counter()
@@ -404,7 +405,7 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
             masks = _active_pairs(held, ACTIVE_LEVEL * V, masks)
             kt, alpha, s_end, n = _barrier_path(
                 kt, _active_arrays(models, masks), c, w_q, pre,
-                jnp.asarray(schedule, jnp.float64), N=int(N), n_max=n_max, periods=periods,
+                jnp.asarray(schedule, jnp.float64), N_j, n_max=n_max, periods=periods,
                 iterations=int(iterations), newton=newton)
             alpha0 = float(alpha) if alpha0 is None else alpha0
             n_it += int(n)
@@ -493,7 +494,7 @@ def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
                                np.repeat(c[None], S, 0), lp, n_max=n_max, stages=stages)
     K = np.asarray(K)[:, :N * m]
     limited = enforce_limit(ss, full, tau, N, weights, K, centres=centres,
-                            patch_length=patch_length, n_max=n_max)
+                            patch_length=patch_length)
     out = []
     for i, (name, (Kf, info, (red, fo))) in enumerate(zip(names, limited)):
         info = {"lbfgs_loss": float(loss[i]), "lbfgs_peak_u": float(aux["peak_u"][i]), **info}
