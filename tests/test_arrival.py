@@ -69,6 +69,9 @@ def _simulated_cost(ss, K, w, theta, periods=500):
 
 
 def test_modal_lyapunov_matches_scipy_on_reduced_and_full_models(model):
+    """arrival.modal_lyapunov against scipy.linalg.solve_continuous_lyapunov on the reduced
+    (6-state) model, and by the residual of A X + X A^T = R (and of the transposed
+    equation), in the scaled state, on the reduced and the full-order default models."""
     _, ss, _, _ = model
     full = full_order_state_space(default_config())
     rng = np.random.default_rng(0)
@@ -92,6 +95,9 @@ def test_modal_lyapunov_matches_scipy_on_reduced_and_full_models(model):
 
 
 def test_half_sine_tap_state_matches_a_numerical_convolution(model):
+    """arrival.tap_state of a 0.5 ms half-sine tap against a 64-node Gauss-Legendre
+    convolution of scipy expm(A (T - s)) E f(s) written here; a zero duration gives
+    E r0 exactly."""
     _, ss, _, _ = model
     A, E = np.asarray(ss.A), np.asarray(ss.E)[:, 0]
     T, r0 = 5e-4, 1e-4
@@ -126,6 +132,9 @@ def test_phase_averaged_cost_is_the_mean_over_simulated_arrival_times(model):
 
 
 def test_open_loop_cost_is_one_for_any_timing(model):
+    """With a zero gain the quadratic cost is 1 (rel 1e-7) for timing "any" and "sample":
+    calibrated_weights normalise by the open-loop tip energy, which the arrival time
+    does not change."""
     _, ss, w, K = model
     for timing in ("any", "sample"):
         _, aux = gain_loss(ss, 0 * K, TAU, N, dataclasses.replace(w, timing=timing))
@@ -133,6 +142,9 @@ def test_open_loop_cost_is_one_for_any_timing(model):
 
 
 def test_worst_phase_voltage_includes_the_tap_just_before_a_sample(model):
+    """check_loop's peak voltage over 64 arrival phases against a NumPy loop written here
+    (open loop for each phase j tau / 64 from scipy expm, then 400 periods of the held
+    multirate loop); the worst phase lies in [0, tau)."""
     _, ss, w, K = model
     chk = check_loop(ss, TAU, N, K, w, phases=64)
     # brute force: the held voltages from every phase, iterated by the NumPy loop
@@ -154,6 +166,10 @@ def test_worst_phase_voltage_includes_the_tap_just_before_a_sample(model):
 
 
 def test_certificate_bounds_the_scipy_lyapunov_value(model):
+    """check_loop's quadratic bound lies within 1e-4 above its cost; on a 3x3 loop
+    lyapunov_certificate's exact value and covariance_sum against
+    scipy.linalg.solve_discrete_lyapunov, its bound within 1e-5 above; none for an
+    unstable M."""
     _, ss, w, K = model
     chk = check_loop(ss, TAU, N, K, w)
     assert chk.quadratic_bound is not None
@@ -209,6 +225,9 @@ def test_gradient_of_the_phase_averaged_cost_matches_finite_differences(model):
 
 
 def test_paper_config_keeps_the_papers_synchronised_setting():
+    """paper_config() keeps the paper's settings (tap at a sample, current amplifier, LMI
+    gain) while default_config() has any arrival time, a charge amplifier, a 0.5 ms tap
+    and the optimal gain (against the values written here); x64 is on."""
     assert paper_config().disturbance_timing == "sample"
     assert paper_config().sensor_amplifier == "current"
     assert default_config().disturbance_timing == "any"

@@ -44,6 +44,9 @@ def test_empty_file_is_the_default_on_the_papers_beam(tmp_path):
 
 
 def test_config_is_a_pytree_with_static_shapes(paper):
+    """Invariant: flattening and unflattening the paper's config keeps its static fields
+    (8 elements, N = 10), and a traced config goes through jax.jit without tripping
+    validation (0.2 m length doubled, against the paper's number)."""
     leaves, tree = jax.tree_util.tree_flatten(paper)
     again = jax.tree_util.tree_unflatten(tree, leaves)
     assert again.beam.n_elements == 8 and again.control.N == 10
@@ -76,11 +79,16 @@ def test_config_is_a_pytree_with_static_shapes(paper):
     ({"damping": {"alpha": "x"}}, r"\[damping\]\.alpha='x'.*number"),
 ])
 def test_bad_toml_values_name_the_key(data, match):
+    """Each bad value of a dict config (unknown key or section, out of range, wrong type,
+    overlapping patches) raises ConfigError naming ``[section].key``, checked against
+    the message pattern written in this table."""
     with pytest.raises(ConfigError, match=match):
         config_from_dict(data)
 
 
 def test_bad_files(tmp_path):
+    """A missing file and a file that is not valid TOML raise ConfigError saying so
+    (checked against the expected message text)."""
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "missing.toml")
     bad = tmp_path / "bad.toml"
@@ -90,6 +98,9 @@ def test_bad_files(tmp_path):
 
 
 def test_programmatic_validation(paper):
+    """Configs built in code (Patches, Material, Layer, Control, dataclasses.replace) are
+    validated like TOML input: each bad value raises ConfigError with the message pattern
+    written here; ConfigError is a ValueError and a JBeamError."""
     with pytest.raises(ConfigError, match=r"actuator 1 at x=0.3 m overhangs the free end"):
         dataclasses.replace(paper, patches=Patches(jnp.array([0.3]), jnp.array([]), 0.025))
     with pytest.raises(ConfigError, match="density"):
@@ -168,6 +179,9 @@ def test_patch_spanning_several_elements_is_covered_exactly():
 
 
 def test_layout_grid_and_patch_length():
+    """Reference: cell centres (k - 1/2) L / cells computed by hand: on a 16-cell grid
+    cells 3 and 16 are at 0.03125 and 0.19375 m with patch length 0.0125 m; an explicit
+    0.04 m length is kept, the shorthand sensor 7 on the 8-cell grid is at 0.1625 m."""
     cfg = config_from_dict({"patches": {"layout_elements": 16, "actuators": [3],
                                         "sensors": [16]}})
     np.testing.assert_allclose(cfg.patches.actuator_centres, [0.03125])
@@ -202,11 +216,16 @@ def test_layout_grid_and_patch_length():
     ({"actuators": 2}, r"\[patches\]\.actuators=2: must be a list"),
 ])
 def test_patch_geometry_is_checked_as_geometry(patches, match):
+    """Patch input is checked in metres: both shorthand and centres given, overlaps,
+    extending past the clamp, overhanging the free end, too long for the beam and bad
+    types each raise ConfigError with the distances in the pattern written here."""
     with pytest.raises(ConfigError, match=match):
         config_from_dict({"patches": patches})
 
 
 def test_touching_patches_are_allowed():
+    """Patches that only touch (edge to edge, at the clamp and at the free end) are not an
+    overlap: the config loads with both actuators."""
     cfg = config_from_dict({"patches": {"actuator_centres": [0.0125, 0.0375],
                                         "sensor_centres": [0.0625, 0.1875]}})
     assert cfg.patches.n_actuators == 2
@@ -229,11 +248,15 @@ def test_touching_patches_are_allowed():
     ({"control": {"target_damping": ["a", 0.1, 0.1]}}, r"must be a list of numbers"),
 ])
 def test_contradicting_and_bad_keys(data, match):
+    """Contradicting key pairs and bad values (duplicated or out-of-range designed modes,
+    unknown choices, inf, bool for int, a list for a table) raise ConfigError naming the
+    key, checked against the message pattern written in this table."""
     with pytest.raises(ConfigError, match=match):
         config_from_dict(data)
 
 
 def test_designed_modes_are_sorted():
+    """``designed_modes = [3, 1]`` is stored sorted as (1, 3)."""
     assert config_from_dict({"control": {"designed_modes": [3, 1]}}).control \
         .designed_modes == (1, 3)
 
@@ -261,6 +284,8 @@ def test_one_schema_drives_defaults_show_and_readme(tmp_path):
 
 
 def test_undecodable_and_directory_files(tmp_path):
+    """A file of non-UTF-8 bytes and a directory given as the config path raise ConfigError
+    saying so (checked against the expected message text)."""
     binary = tmp_path / "bin.toml"
     binary.write_bytes(b"\x00\xff\xfe\x80")
     with pytest.raises(ConfigError, match="not UTF-8 text"):
@@ -311,6 +336,8 @@ def test_plausible_values_pass():
 
 
 def test_a_utf8_byte_order_mark_is_accepted(tmp_path):
+    """A TOML file starting with a UTF-8 byte-order mark loads (its ``n_elements = 16`` is
+    read back)."""
     f = tmp_path / "bom.toml"
     f.write_bytes(b"\xef\xbb\xbf[beam]\nn_elements = 16\n")
     assert load_config(f).beam.n_elements == 16

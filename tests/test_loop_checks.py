@@ -43,6 +43,8 @@ def _peaks_reference(M, KC_blocks, starts, max_periods, tol=1e-9):
     (6, 0.95, 16, 200_000), (20, 0.99, 16, 200_000), (20, 0.999, 7, 1000),
     (5, 0.5, 16, 3), (8, 0.9, 1, 200_000)])
 def test_phase_peaks_in_blocks_equal_the_period_by_period_scan(n, rho, block, max_periods):
+    """phase_peaks taken ``block`` periods at a time (blocks of 1, 7 and 16, a cap of 3
+    periods) against the period-by-period NumPy loop _peaks_reference, to 1e-11."""
     rng = np.random.default_rng(n)
     M = _stable(n, rho, seed=n)
     KC = rng.standard_normal((3, 2, n))                      # N = 3 blocks, m = 2
@@ -90,10 +92,13 @@ def test_tail_gauge_bounds_every_later_output(n, rho, seed, spread):
 
 
 def test_tail_gauge_refused_for_an_unstable_loop():
+    """_tail_gauge gives no gauge (None) for a loop of spectral radius 1.01."""
     assert _tail_gauge(np.diag([1.01, 0.5]), np.ones((1, 2))) is None
 
 
 def test_phase_peaks_of_a_divergent_loop_stay_finite():
+    """For a divergent loop (an eigenvalue 1.5) phase_peaks stops before overflow: the
+    peaks are finite and above 1e10."""
     M = np.diag([1.5, 0.3])
     KC = np.ones((1, 1, 2))
     peak = phase_peaks(M, KC, np.ones((1, 2)))
