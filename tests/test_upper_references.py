@@ -478,3 +478,17 @@ def test_brute_force_on_a_small_mesh_against_an_exhaustive_scipy_loop():
     np.testing.assert_allclose(ours, ref_min, rtol=1e-6, atol=0)
     # the ranking is not a tie: the best layout is clearly better than the median
     assert ref_min.min() < 0.95 * np.median(ref_min)
+
+
+def test_a_synchronised_tap_longer_than_tau_is_refused_with_the_reason():
+    """The synchronised model (the tap ending on a sample, the loop acting from it) has no
+    sample inside a tap up to tau long; a longer one is refused at parsing, naming the
+    keys and the way out (SPEC §17: timing = "any" follows the tap through the loop);
+    the same tap at any instant, and a synchronised one of tau, load."""
+    from jbeam.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"duration = 0.01 s with timing = \"sample\" "
+                       r"and \[control\].tau = 0.004 s: .* use timing = \"any\""):
+        config_from_dict({"disturbance": {"timing": "sample", "duration": 0.01}})
+    config_from_dict({"disturbance": {"timing": "any", "duration": 0.01}})
+    config_from_dict({"disturbance": {"timing": "sample", "duration": 0.004}})

@@ -128,6 +128,14 @@ def config_from_dict(data: Mapping[str, Mapping[str, Any]]) -> Config:
     if c["designed_modes"] is not None:
         c["designed_modes"] = tuple(sorted(c["designed_modes"]))
     control = Control(**c)
+    timing, duration = merged["disturbance"]["timing"], float(merged["disturbance"]["duration"])
+    if timing == "sample" and duration > float(control.tau):
+        raise ConfigError(
+            f"[disturbance].duration = {duration:g} s with timing = \"sample\" and "
+            f"[control].tau = {float(control.tau):g} s: a tap longer than tau has samples "
+            "inside it, which the synchronised model (the tap ending on a sample, the loop "
+            "acting from it) does not cover; use timing = \"any\" (the tap followed "
+            "through the loop, SPEC 17) or a duration <= tau")
     return Config(
         beam=beam, patches=patches, signal_gain=merged["electronics"]["signal_gain"],
         rayleigh_alpha=merged["damping"]["alpha"], rayleigh_beta=merged["damping"]["beta"],
