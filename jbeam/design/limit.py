@@ -21,8 +21,9 @@ built). This module closes that gap with an iterate that never leaves the feasib
    :data:`START_SLACK` inside the limit. A step that would leave the feasible set has
    an infinite value and is never taken. Newton's Hessian is the quadratic cost's exact
    one and a Gauss-Newton one of the barrier term (from the Jacobian of the active held
-   voltages, :func:`_barrier_path`). Everything is ``jax.numpy`` in one compiled call
-   per start.
+   voltages, :func:`_barrier_path`). Everything is ``jax.numpy``, one compiled call per
+   barrier stage (the host sees each stage end: a progress line, never minutes of
+   silence).
 3. **The whole response.** The barrier sees the first periods; the exact check
    (:func:`jbeam.design.loop.check_loop`: rho and :func:`~jbeam.design.loop.phase_peaks`
    over the whole response, both models) runs on the answer, and where a later period
@@ -30,7 +31,13 @@ built). This module closes that gap with an iterate that never leaves the feasib
    does not - the feasibility-restoring step; ``alpha = 0`` always passes.
 
 :func:`deployed_gain` runs the gain solver from each start (K = 0, the LMI gain, a given
-gain) in one batch, then this step, and keeps the best feasible answer.
+gain) in one batch, then this step, and keeps the best feasible answer. A start whose
+L-BFGS could not descend - it stayed where the loss is at its cap (the loss's smooth
+bound on rho is >= 1: no gradient) - is not polished while another start did descend
+(:data:`SKIPPED_WORDS`): its polish began from the start scaled down to the limit, a
+weak, slowly decaying loop with ~10 000 (period, phase) pairs near the limit, and took
+33 - 41 s on the paper's beam with target_damping = [0.2, 0.05, 0.05] (to K = 0's
+optimum) and on a 0.30 m aluminium-faced beam (to 0.4737 against K = 0's 0.4389).
 """
 
 from __future__ import annotations
@@ -45,9 +52,17 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from jbeam.compilation_cache import quick_jit
-from jbeam.design.gains import PENALTY_STAGES, gain_scale, lbfgs, padded_sampled, solve_gains
+from jbeam.design.gains import (
+    LBFGS_ITERATIONS,
+    PENALTY_STAGES,
+    gain_scale,
+    lbfgs,
+    padded_sampled,
+    solve_gains,
+)
 from jbeam.design.loop import LoopCheck, check_loop, feasible, voltage_starts
 from jbeam.design.objective import (
+    LOSS_CAP,
     LossWeights,
     apply_gain,
     closed_loop_loss,
@@ -57,7 +72,7 @@ from jbeam.design.objective import (
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["enforce_limit", "solve_gain", "deployed_gain", "GainStart", "BARRIER_SCHEDULE",
-           "GAIN_START_WORDS"]
+           "GAIN_START_WORDS", "SKIPPED_WORDS"]
 
 #: the exact-limit step pads the gain to a multiple of this many blocks: one compilation
 #: of the barrier per bucket of N (N is traced), the Newton system at most 3 blocks larger
@@ -70,8 +85,10 @@ BARRIER_SCHEDULE = ((1e-2, 1e2), (1e-3, 3e2), (1e-4, 1e3), (1e-5, 3e3), (1e-6, 1
 #: Newton (or L-BFGS) iterations per barrier stage at most
 BARRIER_ITERATIONS = 60
 #: Newton's method up to this many scaled gain entries (its Hessian: one forward-over-
-#: reverse pass per entry), L-BFGS past it
-NEWTON_MAX_VARIABLES = 256
+#: reverse pass per entry, and the held voltages' Jacobian one tangent per entry on every
+#: model - on 40 elements with 4 + 4 patches, 192 entries against the 240-state FE model,
+#: one start's barrier ran past 13 minutes), L-BFGS past it
+NEWTON_MAX_VARIABLES = 64
 #: trial steps of Newton's backtracking line search, tried in turn (the full step passed
 #: in 88 of 153 iterations on the paper's beam: one evaluation instead of eight)
 LINE_STEPS = (1.0, 0.5, 0.25, 0.1, 0.03, 0.01, 1e-3, 1e-4)
@@ -95,18 +112,37 @@ BISECTION_STEPS = 40
 
 #: the gain solver's starts (``gain_starts`` keys, ``optimal (from zero)``) in words
 GAIN_START_WORDS = {"zero": "K = 0", "lmi": "the LMI gain", "given": "the optimizer's gain"}
+#: a start that is not polished (its L-BFGS stayed at the loss cap), a certificate's
+#: ``polish`` (module docstring)
+SKIPPED_WORDS = ("not run: no descent from this start; the exact-limit step ran from the "
+                 "starts that descended")
+#: seconds between two progress lines inside one start's exact-limit step (a line per
+#: round always; a line per barrier stage once this long has passed since the last)
+HEARTBEAT_SECONDS = 5.0
 
 
 def _models(ss: StateSpace, full: StateSpace | None, tau, N, n_max: int,
-            weights: LossWeights):
+            weights: LossWeights, sampled=None):
     """[(model, padded sampled systems, certification start states (phases, D, n))] per
     model (:func:`jbeam.design.loop.voltage_starts`: delayed starts where samples fall
-    inside the tap)."""
+    inside the tap). ``sampled``: the padded sampled systems per model, if computed."""
     out = []
-    for s_ in (ss,) if full is None else (ss, full):
-        out.append((s_, padded_sampled(s_, tau, N, n_max),
-                    jnp.asarray(voltage_starts(s_, float(tau), int(N), weights))))
+    for i, s_ in enumerate((ss,) if full is None else (ss, full)):
+        sy = padded_sampled(s_, tau, N, n_max) if sampled is None else sampled[i]
+        out.append((s_, sy, jnp.asarray(voltage_starts(s_, float(tau), int(N), weights))))
     return out
+
+
+@partial(quick_jit, static_argnames=("n_max",))
+def _limit_arrays(ss, full, tau, N, weights, centres, patch_length, *, n_max: int):
+    """The start-independent arrays of the exact-limit step in one compiled call (op by
+    op they were ~250 small compilations per model size, ~5 s of a first run with
+    ``n_modes = 5``): ``(c, [padded sampled systems per model], pre)`` - the gain's
+    column scales [V/V], the tau-rate systems and the cost's K-independent terms."""
+    sampled = [padded_sampled(s_, tau, N, n_max)
+               for s_ in ((ss,) if full is None else (ss, full))]
+    c = gain_scale(ss, tau, weights)
+    return c, sampled, loss_precompute(ss, sampled[0], weights, centres, patch_length, N)
 
 
 def _delayed(R, X, k=None):
@@ -215,14 +251,16 @@ def _newton(phi, derivatives, x, iterations: int):
 
 
 @partial(jax.jit, static_argnames=("n_max", "periods", "iterations", "newton"))
-def _barrier_path(kt, active, c, weights, pre, schedule, N, *, n_max: int, periods: int,
-                  iterations: int, newton: bool):
+def _barrier_path(kt, active, c, weights, pre, schedule, N, scale, *, n_max: int,
+                  periods: int, iterations: int, newton: bool):
     """One design's barrier stages from the scaled gain ``kt`` (n_max m, p) on the active
-    pairs: the feasible start by bisection on ``alpha``, then Newton (or L-BFGS) per
-    stage on the gain's entries (all n_max m p of the padded gain: N is traced, one
-    compilation serves every N <= n_max; the blocks past N have zero gradient and
-    curvature and do not move). Newton's Hessian: the quadratic cost's exactly at
-    the stage's start (one Hessian-vector product per entry; held through the stage,
+    pairs: with ``scale`` (a traced bool: the first stage of a round) the feasible start
+    by bisection on ``alpha``, then Newton (or L-BFGS) per stage of ``schedule`` (the
+    host passes one stage at a time: one compilation for every stage, and a line of
+    progress between them) on the gain's entries (all n_max m p of the padded gain: N
+    is traced, one compilation serves every N <= n_max; the blocks past N have zero
+    gradient and curvature and do not move). Newton's Hessian: the quadratic cost's
+    exactly at the stage's start (one Hessian-vector product per entry; held through the stage,
     whose steps are short - recomputed every iteration it took twice the time, 2.4 and
     3.8 s against 1.2 and 2.2 s for the default design's two starts, to the same
     optimum within 1e-9), the barrier term's from the Jacobian ``J`` of the
@@ -254,8 +292,10 @@ def _barrier_path(kt, active, c, weights, pre, schedule, N, *, n_max: int, perio
         ok = peak(mid * x, t0) < V_s
         return jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
 
-    alpha = jnp.where(peak(x, t0) < V_s, 1.0,
-                      jax.lax.fori_loop(0, BISECTION_STEPS, bisect, (0.0, 1.0))[0])
+    alpha = jax.lax.cond(
+        scale & ~(peak(x, t0) < V_s),
+        lambda: jax.lax.fori_loop(0, BISECTION_STEPS, bisect, (0.0, 1.0))[0].astype(x.dtype),
+        lambda: jnp.ones((), x.dtype))
     x = alpha * x
 
     def quadratic(z):
@@ -353,10 +393,132 @@ def _restore(ss, full, tau, N, K, weights) -> tuple[np.ndarray, float, tuple]:
     return lo * K, lo, best
 
 
+class _Heartbeat:
+    """Progress lines of one exact-limit step: ``say(text)`` always writes, ``beat(text)``
+    only when :data:`HEARTBEAT_SECONDS` have passed since the last line (None: silent)."""
+
+    def __init__(self, progress, clock=time.perf_counter):
+        self.progress, self.clock = progress, clock
+        self.last = clock()
+
+    def say(self, text: str) -> None:
+        if self.progress is not None:
+            self.progress(text)
+        self.last = self.clock()
+
+    def beat(self, text: str) -> None:
+        if self.clock() - self.last >= HEARTBEAT_SECONDS:
+            self.say(text)
+
+
+@dataclasses.dataclass(frozen=True)
+class _LimitSetting:
+    """What every start of :func:`enforce_limit` shares (host side): the models with their
+    padded sampled systems and certification starts, the column scales ``c`` [V/V], the
+    cost's K-independent terms, the weights without the voltage penalty (``w_q``), the
+    padded width and the schedule."""
+
+    ss: StateSpace
+    full: StateSpace | None
+    tau: float
+    N: int
+    weights: LossWeights
+    w_q: LossWeights
+    models: list
+    c: jnp.ndarray
+    pre: object
+    n_max: int
+    schedule: jnp.ndarray
+    iterations: int
+    newton: bool
+
+
+def _limit_setting(ss, full, tau, N, weights, centres, patch_length, schedule,
+                   iterations) -> _LimitSetting:
+    """The shared part of :func:`enforce_limit` (the arrays in one compiled call,
+    :func:`_limit_arrays`; the voltage starts on the host)."""
+    m, p = ss.B.shape[1], ss.C.shape[0]
+    # the step's own padded width: N rounded up to LIMIT_WIDTH_STEP blocks (one
+    # compilation serves that many N; the answer does not depend on it)
+    n_max = -(-int(N) // LIMIT_WIDTH_STEP) * LIMIT_WIDTH_STEP
+    tau_j, N_j = jnp.asarray(tau, jnp.float64), jnp.asarray(int(N))
+    cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres, jnp.float64)
+    lp = jnp.asarray(1.0 if patch_length is None else patch_length, jnp.float64)
+    w_q = dataclasses.replace(weights, voltage_weight=0.0)
+    c, sampled, pre = _limit_arrays(ss, full, tau_j, N_j, w_q, cen, lp, n_max=n_max)
+    models = _models(ss, full, tau_j, N_j, n_max, weights, sampled)
+    return _LimitSetting(ss=ss, full=full, tau=float(tau), N=int(N), weights=weights,
+                         w_q=w_q, models=models, c=c, pre=pre, n_max=n_max,
+                         schedule=jnp.asarray(schedule, jnp.float64),
+                         iterations=int(iterations),
+                         newton=n_max * m * p <= NEWTON_MAX_VARIABLES)
+
+
+def _barrier_round(st: _LimitSetting, kt, masks, hb: _Heartbeat, label: str):
+    """One active-set round: the barrier stages one compiled call each (the feasible
+    start scaled in the first), a progress line between stages where the last line is
+    :data:`HEARTBEAT_SECONDS` old. Returns ``(kt, alpha, smooth peak [V], iterations)``."""
+    active = _active_arrays(st.models, masks)
+    N_j, n_total = jnp.asarray(st.N), 0
+    stages = st.schedule.shape[0]
+    for j in range(stages):
+        kt, a, s_end, n = _barrier_path(
+            kt, active, st.c, st.w_q, st.pre, st.schedule[j:j + 1], N_j,
+            jnp.asarray(j == 0), n_max=st.n_max, periods=int(st.weights.voltage_periods),
+            iterations=st.iterations, newton=st.newton)
+        if j == 0:
+            alpha = float(a)
+        n_total += int(n)
+        hb.beat(f"exact-limit step from {label}: barrier stage {j + 1}/{stages} done "
+                f"({n_total} Newton iterations so far, smooth peak {float(s_end):.4g} V)")
+    return kt, alpha, s_end, n_total
+
+
+def _limit_one(st: _LimitSetting, K0, rounds: int, hb: _Heartbeat, label: str):
+    """The exact-limit step from one start ``K0`` (N m, p) [V/V]: active-set rounds of
+    the barrier, then the exact whole-response check and the restoring scaling.
+    Returns ``(K, info, (reduced LoopCheck, full LoopCheck or None))``."""
+    t0 = time.perf_counter()
+    m, p = st.ss.B.shape[1], st.ss.C.shape[0]
+    N, c, V = st.N, st.c, float(st.weights.voltage_limit)
+    kt = np.zeros((st.n_max * m, p))
+    kt[:N * m] = K0 / np.asarray(c)[None, :]
+    kt = jnp.asarray(kt)
+    masks, alpha0, n_it = None, None, 0
+    held = _all_held(kt, st.models, c, jnp.asarray(N), n_max=st.n_max,
+                     periods=int(st.weights.voltage_periods))
+    for r in range(rounds):  # noqa: B007 - r is read after the loop
+        masks = _active_pairs(held, ACTIVE_LEVEL * V, masks)
+        hb.say(f"exact-limit step from {label}: round {r + 1} (at most {rounds}), log "
+               f"barrier on {int(sum(int(k.sum()) for k in masks))} (period, phase) pairs "
+               f"near the limit, {st.schedule.shape[0]} stages")
+        kt, alpha, s_end, n = _barrier_round(st, kt, masks, hb, label)
+        alpha0 = alpha if alpha0 is None else alpha0
+        n_it += n
+        held = _all_held(kt, st.models, c, jnp.asarray(N), n_max=st.n_max,
+                         periods=int(st.weights.voltage_periods))
+        if max(float(np.abs(np.asarray(u)).max()) for u in held) <= V:
+            break
+    K = np.asarray(kt)[:N * m] * np.asarray(c)[None, :]
+    K, restored, checks = _restore(st.ss, st.full, st.tau, N, K, st.weights)
+    info = {"polish": _limit_words(alpha0, restored), "polished": True,
+            "start_scaled_by": alpha0, "restored_by": restored,
+            "smooth_peak_V": float(s_end), "polished_quadratic": checks[0].quadratic,
+            "polish_rounds": r + 1, "polish_iterations": n_it,
+            "polish_max_pairs": int(sum(int(k.sum()) for k in masks)),
+            "polish_seconds": time.perf_counter() - t0}
+    peak = max(checks[0].peak_voltage + (checks[1].peak_voltage if checks[1] else []))
+    hb.say(f"exact-limit step from {label}: done in {info['polish_seconds']:.1f} s "
+           f"({r + 1} round{'s' if r else ''}, {n_it} Newton iterations): quadratic cost "
+           f"{checks[0].quadratic:.4g}, worst-phase peak {peak:.4g} V")
+    return K, info, checks
+
+
 def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
                   weights: LossWeights, K_starts, *, centres=None, patch_length=None,
                   schedule=BARRIER_SCHEDULE,
-                  iterations: int = BARRIER_ITERATIONS, rounds: int = ACTIVE_ROUNDS):
+                  iterations: int = BARRIER_ITERATIONS, rounds: int = ACTIVE_ROUNDS,
+                  labels=None, progress=None):
     """The exact-limit step from each start (module docstring), host wrapper.
 
     The barrier sees the (period, phase) pairs whose held voltages come within
@@ -374,6 +536,10 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
         schedule: (mu, t) per barrier stage; iterations: Newton (L-BFGS past
             :data:`NEWTON_MAX_VARIABLES` gain entries) iterations per stage at most;
             rounds: active-set rounds at most.
+        labels: each start in words, for ``progress`` (default "start 1", ...).
+        progress: optional callable taking one line of text: a line per round and per
+            start's end, and one per barrier stage where :data:`HEARTBEAT_SECONDS` have
+            passed since the last.
 
     Returns:
         list of S ``(K (N m, p), info, (reduced LoopCheck, full LoopCheck or None))``:
@@ -381,47 +547,13 @@ def enforce_limit(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
         response on every model); ``info`` says how it got there.
     """
     m, p = ss.B.shape[1], ss.C.shape[0]
-    # the step's own padded width: N rounded up to LIMIT_WIDTH_STEP blocks (one
-    # compilation serves that many N; the answer does not depend on it)
-    n_max = -(-int(N) // LIMIT_WIDTH_STEP) * LIMIT_WIDTH_STEP
-    tau_j, N_j = jnp.asarray(tau, jnp.float64), jnp.asarray(int(N))
-    c = gain_scale(ss, tau_j, weights)
-    cen = jnp.asarray([0.0]) if centres is None else jnp.asarray(centres, jnp.float64)
-    lp = jnp.asarray(1.0 if patch_length is None else patch_length, jnp.float64)
-    models = _models(ss, full, tau_j, N_j, n_max, weights)
-    w_q = dataclasses.replace(weights, voltage_weight=0.0)
-    pre = loss_precompute(ss, models[0][1], w_q, cen, lp, N_j)
-    periods, V = int(weights.voltage_periods), float(weights.voltage_limit)
-    newton = n_max * m * p <= NEWTON_MAX_VARIABLES
-    out = []
-    for K0 in np.asarray(K_starts, dtype=float).reshape(-1, N * m, p):
-        t0 = time.perf_counter()
-        kt = np.zeros((n_max * m, p))
-        kt[:N * m] = K0 / np.asarray(c)[None, :]
-        kt = jnp.asarray(kt)
-        masks, alpha0, n_it = None, None, 0
-        held = _all_held(kt, models, c, N_j, n_max=n_max, periods=periods)
-        for r in range(rounds):  # noqa: B007 - r is read after the loop
-            masks = _active_pairs(held, ACTIVE_LEVEL * V, masks)
-            kt, alpha, s_end, n = _barrier_path(
-                kt, _active_arrays(models, masks), c, w_q, pre,
-                jnp.asarray(schedule, jnp.float64), N_j, n_max=n_max, periods=periods,
-                iterations=int(iterations), newton=newton)
-            alpha0 = float(alpha) if alpha0 is None else alpha0
-            n_it += int(n)
-            held = _all_held(kt, models, c, N_j, n_max=n_max, periods=periods)
-            if max(float(np.abs(np.asarray(u)).max()) for u in held) <= V:
-                break
-        K = np.asarray(kt)[:N * m] * np.asarray(c)[None, :]
-        K, restored, checks = _restore(ss, full, tau, N, K, weights)
-        info = {"polish": _limit_words(alpha0, restored), "polished": True,
-                "start_scaled_by": alpha0, "restored_by": restored,
-                "smooth_peak_V": float(s_end), "polished_quadratic": checks[0].quadratic,
-                "polish_rounds": r + 1, "polish_iterations": n_it,
-                "polish_max_pairs": int(sum(int(k.sum()) for k in masks)),
-                "polish_seconds": time.perf_counter() - t0}
-        out.append((K, info, checks))
-    return out
+    st = _limit_setting(ss, full, tau, N, weights, centres, patch_length, schedule,
+                        iterations)
+    starts = np.asarray(K_starts, dtype=float).reshape(-1, N * m, p)
+    labels = list(labels) if labels is not None else [f"start {i + 1}"
+                                                      for i in range(len(starts))]
+    hb = _Heartbeat(progress)
+    return [_limit_one(st, K0, rounds, hb, label) for K0, label in zip(starts, labels)]
 
 
 def _limit_words(alpha: float, restored: float) -> str:
@@ -474,11 +606,40 @@ def solve_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None
     return start.K, start.info
 
 
+def _descended(loss) -> np.ndarray:
+    """(S,) bool: the starts to polish - those whose L-BFGS loss is below the cap, unless
+    none is (then every start, as before: a start must be polished to be feasible)."""
+    ok = np.asarray(loss, dtype=float) < LOSS_CAP
+    return ok if ok.any() else np.ones_like(ok)
+
+
+def _unpolished(ss, full, tau, N, K, weights):
+    """``(K, info, checks)`` of a start that is not polished (:data:`SKIPPED_WORDS`): its
+    L-BFGS answer as it is, checked exactly (the full-order model where the reduced
+    loop passes, as :func:`_restore` checks)."""
+    red = check_loop(ss, tau, N, K, weights)
+    fo = (check_loop(full, tau, N, K, weights)
+          if full is not None and feasible(red, weights) else None)
+    return K, {"polish": SKIPPED_WORDS, "polished": False}, (red, fo)
+
+
+def _lbfgs_words(names, loss, peak_u) -> str:
+    """Where each start's L-BFGS ended, in words (a progress line)."""
+    return "; ".join(
+        f"{GAIN_START_WORDS.get(n, n)}: "
+        + (f"loss {float(v):.4g}" if v < LOSS_CAP else "no descent (loss at its cap)")
+        + f" at peak {float(u):.4g} V" for n, v, u in zip(names, loss, peak_u))
+
+
 def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
                  weights: LossWeights, starts: dict, *, centres=None, patch_length=None,
-                 n_max: int | None = None, stages=PENALTY_STAGES) -> list[GainStart]:
-    """The gain solver from every start at once (one batch of L-BFGS, one batch of the
-    exact-limit step). ``starts``: ``{name: K0 (N m, p) or None (zeros)}``."""
+                 n_max: int | None = None, stages=PENALTY_STAGES,
+                 progress=None) -> list[GainStart]:
+    """The gain solver from every start at once (one batch of L-BFGS, then the
+    exact-limit step from each start that descended: :func:`_descended`).
+    ``starts``: ``{name: K0 (N m, p) or None (zeros)}``; ``progress``: optional callable
+    taking one line of text (the L-BFGS batch, then :func:`enforce_limit`'s lines)."""
+    say = progress or (lambda text: None)
     m, p = ss.B.shape[1], ss.C.shape[0]
     n_max = max(int(N), n_max or 0)
     names = list(starts)
@@ -489,15 +650,29 @@ def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
     c = np.asarray([0.0]) if centres is None else np.asarray(centres, dtype=float)
     lp = 1.0 if patch_length is None else float(patch_length)
     S = len(names)
+    words = [GAIN_START_WORDS.get(n, n) for n in names]
+    say(f"gain solver: L-BFGS from {' and '.join(words)} in one batch (the limit as a "
+        f"penalty, {len(stages)} stages of {LBFGS_ITERATIONS} iterations)")
+    t0 = time.perf_counter()
     batch = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.asarray(a)[None], S, 0), ss)
     K, loss, aux = solve_gains(batch, [tau] * S, [N] * S, weights, K0,
                                np.repeat(c[None], S, 0), lp, n_max=n_max, stages=stages)
-    K = np.asarray(K)[:, :N * m]
-    limited = enforce_limit(ss, full, tau, N, weights, K, centres=centres,
-                            patch_length=patch_length)
+    K, loss, peak_u = np.asarray(K)[:, :N * m], np.asarray(loss), np.asarray(aux["peak_u"])
+    say(f"gain solver: L-BFGS done in {time.perf_counter() - t0:.1f} s - "
+        + _lbfgs_words(names, loss, peak_u))
+    go = _descended(loss)
+    for i in np.flatnonzero(~go):
+        say(f"exact-limit step: not run from {words[i]} (its L-BFGS could not descend: "
+            "the loss's smooth bound on rho is >= 1 there)")
+    polished = iter(enforce_limit(ss, full, tau, N, weights, K[go], centres=centres,
+                                  patch_length=patch_length,
+                                  labels=[w for w, g in zip(words, go) if g],
+                                  progress=progress))
     out = []
-    for i, (name, (Kf, info, (red, fo))) in enumerate(zip(names, limited)):
-        info = {"lbfgs_loss": float(loss[i]), "lbfgs_peak_u": float(aux["peak_u"][i]), **info}
+    for i, name in enumerate(names):
+        Kf, info, (red, fo) = (next(polished) if go[i] else
+                               _unpolished(ss, full, tau, N, K[i], weights))
+        info = {"lbfgs_loss": float(loss[i]), "lbfgs_peak_u": float(peak_u[i]), **info}
         ok = feasible(red, weights) and (fo is None or feasible(fo, weights))
         out.append(GainStart(name=name, K=Kf, reduced=red, full_order=fo, feasible=ok,
                              info=info))
@@ -506,8 +681,9 @@ def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
 
 def deployed_gain(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
                   weights: LossWeights, starts: dict, **kwargs):
-    """The deployed gain: every start solved (:func:`solve_starts`), the best feasible
-    one kept (lowest exact quadratic cost on the design model).
+    """The deployed gain: every start solved (:func:`solve_starts`; its keywords, e.g.
+    ``progress``, pass through), the best feasible one kept (lowest exact quadratic cost
+    on the design model).
 
     Returns:
         ``(best GainStart, {name: GainStart.summary()})``.
