@@ -492,3 +492,51 @@ def test_a_synchronised_tap_longer_than_tau_is_refused_with_the_reason():
         config_from_dict({"disturbance": {"timing": "sample", "duration": 0.01}})
     config_from_dict({"disturbance": {"timing": "any", "duration": 0.01}})
     config_from_dict({"disturbance": {"timing": "sample", "duration": 0.004}})
+
+
+def test_the_full_order_loop_through_the_tap_against_a_stiff_integrator(deployed):
+    """The beam as built (48 states, overdamped fast modes) through a 0.5 ms tap with a
+    sample 0.14 ms before its end: the sensors' reading at that sample, the voltages held
+    after it and the state at the next sample (``tap_loop.straddle_response``) against
+    ``scipy.integrate.solve_ivp`` (Radau, rtol 1e-11) of ``x' = A x + B u + E f(t)``. On
+    the charge amplifier that reading carries the FE modes' near-static response to the
+    force, which the 3-mode model does not: the test also holds that it differs."""
+    from scipy.integrate import solve_ivp
+
+    from jbeam.control import tap_loop
+    from jbeam.control.arrival import open_loop_gramian
+
+    cfg, ss, w, _, K = deployed
+    T, theta = float(w.tap_duration), 0.003859375
+    reading = {}
+    for name, model in (("reduced", ss), ("full", full_order_state_space(cfg))):
+        A, B, E, C = (np.asarray(a, float) for a in (model.A, model.B, model.E, model.C))
+        q = model.C_tip[0] / jnp.sqrt(w.tip_reference)
+        pc = tap_loop.tap_pieces(model, q, open_loop_gramian(model.omega, model.zeta, q),
+                                 float(w.r0), T)
+        x0, _, peak, samples = tap_loop.straddle_response(pc, TAU, N, K, np.asarray([theta]),
+                                                          effort_scale=0.0)
+        a, ts = np.pi * float(w.r0) / (2 * T), -theta - T
+
+        def run(x, t0, t1, u, on):
+            f = lambda t, z: A @ z + B @ u + E[:, 0] * (a * np.sin(np.pi * (t - ts) / T)
+                                                        if on else 0.0)
+            return solve_ivp(f, (t0, t1), x, method="Radau", rtol=1e-11,
+                             atol=1e-24).y[:, -1]
+
+        x = run(np.zeros(A.shape[0]), ts, -TAU, np.zeros(B.shape[1]), True)
+        y = C @ x
+        np.testing.assert_allclose(C @ samples[0, 0], y, rtol=1e-8)
+        top = 0.0
+        for l, Kl in enumerate(np.asarray(K).reshape(N, B.shape[1], -1)):
+            u = Kl @ y
+            top = max(top, float(np.abs(u).max()))
+            t0, t1 = -TAU + l * TAU / N, -TAU + (l + 1) * TAU / N
+            if t0 < -theta:
+                x = run(x, t0, min(t1, -theta), u, True)
+            if t1 > -theta:
+                x = run(x, max(t0, -theta), t1, u, False)
+        assert float(peak.max()) == pytest.approx(top, rel=1e-8)
+        np.testing.assert_allclose(x0[0], x, rtol=1e-7, atol=1e-8 * np.abs(x).max())
+        reading[name] = y
+    assert np.abs(reading["full"] - reading["reduced"]).max() > 0.2 * np.abs(reading["full"]).max()
