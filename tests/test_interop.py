@@ -290,6 +290,21 @@ def test_bad_files_and_mismatches_are_clear_errors(plant, ctrl, files, tmp_path)
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
+def _law_and_rho_as_printed(ns: dict, lines: list, ctrl) -> None:
+    """The README example's namespace and printed lines: the law wired from the file
+    alone is the loop's (u of period k = K_blocks @ y(k tau), against the lifted loop's
+    own outputs), and its printed rho from the poles equals the certificate's."""
+    p, Nm = ctrl.p, ctrl.N * ctrl.m
+    out = ns["samples"].outputs
+    for k in (0, 1, 7):
+        np.testing.assert_allclose(ns["held_voltages"](out[:p, k]).reshape(-1),
+                                   out[p:p + Nm, k], rtol=1e-12,
+                                   atol=1e-12 * np.abs(out[p:p + Nm]).max())
+    rho_poles, rho_cert = map(float, lines[1].split())
+    assert rho_cert == ctrl.certificate["rho_reduced"]
+    assert rho_poles == pytest.approx(rho_cert, rel=1e-9)
+
+
 def _readme_example() -> str:
     text = README.read_text()
     section = text[text.index("## Interop with python-control"):]
@@ -319,16 +334,7 @@ def test_readme_interop_example_runs_as_written(files, ctrl, plant, monkeypatch,
     chain = ctrl.designed_for["sensor_chain"]         # the paper's: a current amplifier
     assert lines[0] == f"{chain['label']} | {chain['y']}"
     assert lines[0].startswith("current amplifier (Gc = 100 V s/C) | y_j = Gc dq_j/dt")
-    # the law wired from the file alone is the loop's: u of period k = K_blocks @ y(k tau)
-    p, Nm = ctrl.p, ctrl.N * ctrl.m
-    out = ns["samples"].outputs
-    for k in (0, 1, 7):
-        np.testing.assert_allclose(ns["held_voltages"](out[:p, k]).reshape(-1),
-                                   out[p:p + Nm, k], rtol=1e-12,
-                                   atol=1e-12 * np.abs(out[p:p + Nm]).max())
-    rho_poles, rho_cert = map(float, lines[1].split())
-    assert rho_cert == ctrl.certificate["rho_reduced"]
-    assert rho_poles == pytest.approx(rho_cert, rel=1e-9)
+    _law_and_rho_as_printed(ns, lines, ctrl)
     at_samples, between = map(float, lines[2].split())
     cert = ctrl.certificate
     assert cert["tap_duration_s"] == 0          # the paper's: an ideal impulse, X0 = E r0
@@ -380,15 +386,8 @@ def test_readme_interop_example_on_the_default_design_it_documents(default_desig
     ctrl, plant = ns["ctrl"], ns["plant"]
     assert lines[0] == _readme_comment(code, 'print(chain["label"]')
     assert lines[0].startswith("charge amplifier")
-    p, Nm = ctrl.p, ctrl.N * ctrl.m
-    out = ns["samples"].outputs
-    for k in (0, 1, 7):
-        np.testing.assert_allclose(ns["held_voltages"](out[:p, k]).reshape(-1),
-                                   out[p:p + Nm, k], rtol=1e-12,
-                                   atol=1e-12 * np.abs(out[p:p + Nm]).max())
-    rho_poles, rho_cert = map(float, lines[1].split())
-    assert ctrl.certificate["certified"] and rho_cert == ctrl.certificate["rho_reduced"]
-    assert rho_poles == pytest.approx(rho_cert, rel=1e-9)
+    _law_and_rho_as_printed(ns, lines, ctrl)
+    assert ctrl.certificate["certified"]
     cert = ctrl.certificate
     assert (cert["impulse_Ns"], cert["tap_duration_s"]) == (1e-4, 5e-4)
     X0 = plant.tap_state(cert["impulse_Ns"], cert["tap_duration_s"])
