@@ -50,10 +50,6 @@ class StateSpace:
     omega: Any
     zeta: Any
 
-    @property
-    def n_states(self) -> int:
-        return self.A.shape[-1]
-
 
 def sensor_chain(config: Config) -> dict:
     """The measurement-chain keywords of :func:`state_space` for ``config``."""
