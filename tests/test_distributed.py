@@ -196,3 +196,35 @@ def test_certify_through_dask_local_cluster():
         assert res["ok"] == serial["ok"]
         assert res["norm_K"] == pytest.approx(serial["norm_K"], rel=1e-6)
         assert res["rho_K"] == pytest.approx(serial["rho_K"], abs=1e-9)
+
+
+def test_the_brute_force_and_the_screen_on_a_dask_local_cluster(tmp_path):
+    """Reference: the same brute force in this process (a planted problem: 20 layouts of
+    known loss, tests/test_optimize.py). On a dask.distributed LocalCluster's executor
+    (one worker, threads, in this process) its chunks give the same ranking, losses and
+    gains and the same partial file; the screen's evaluator gives the serial batch's."""
+    distributed = pytest.importorskip("distributed")
+    from test_optimize import _PlantedProblem
+
+    from jbeam.search import optimize as opt
+
+    serial = opt.brute_force(_PlantedProblem(), 10, block=2)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        ex = client.get_executor()
+        path = tmp_path / opt.BRUTE_FORCE_FILE
+        res = opt.brute_force(_PlantedProblem(), 10, block=2, partial=path, key="k",
+                              executor=ex)
+        planted = _PlantedProblem()
+        params = opt.stack([planted.at_layout(planted.params(), a, s_)
+                            for a, s_ in planted.layouts()[:7]])
+        got = opt.solved_evaluator(planted, 2, ex)(params, np.full(7, 10))
+    assert res["layouts"] == serial["layouts"]
+    np.testing.assert_array_equal(res["losses"], serial["losses"])
+    np.testing.assert_array_equal(res["K"], serial["K"])
+    with np.load(path) as z:
+        assert int(z["done"]) == 20
+    want = _PlantedProblem().solve(params, np.full(7, 10))
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])

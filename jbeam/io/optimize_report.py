@@ -56,17 +56,18 @@ def _best_dict(cd, res) -> dict:
 
 def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None = None,
                  resume: bool = False, exhaustive: bool = True, progress: bool = True,
-                 given=frozenset()) -> dict:
+                 given=frozenset(), executor=None) -> dict:
     """Run :func:`jbeam.search.optimize.optimize` and write its outputs to ``out``; returns the
     summary written to ``optimize.json``, plus ``"files"``: the paths written (each
     exists). ``given``: the ``(section, key)`` pairs the input file set (the provenance
-    labels of ``best.toml``)."""
+    labels of ``best.toml``); ``executor``: where the brute force and the screen run."""
     settings = settings or OptimizeSettings()
 
     t0, started = time.perf_counter(), time.time()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    res = optimize(base, settings=settings, out=out, resume=resume, progress=progress)
+    res = optimize(base, settings=settings, out=out, resume=resume, progress=progress,
+                   executor=executor)
     search = dict(zip(map(id, res.candidates), res.search_losses))
     summary = {
         "best": None if res.best is None else {**_best_dict(res.best, res),

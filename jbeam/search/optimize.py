@@ -276,16 +276,44 @@ def _brute_summary(brute: dict | None, base: Config) -> dict | None:
 
 # --- evaluation: every value through the DesignProblem ---------------------------------
 
-def solved_evaluator(problem: DesignProblem, block: int):
+def solved_evaluator(problem: DesignProblem, block: int, executor=None):
     """``f(params_batch, N_batch, K0=None, pr=problem, stages=PENALTY_STAGES) ->
     (loss (B,), K (B, n_max m, p))``: each design's cost at its gain optimized by
     :mod:`jbeam.design.gains` from ``K0`` (zeros: the open loop), in blocks of ``block``
     (:meth:`DesignProblem.solve`). The value is the one the deployed gain gives before
-    the exact-limit polish."""
+    the exact-limit polish. ``executor`` (any ``concurrent.futures.Executor``, e.g. a
+    dask ``Client(...).get_executor()``): the batch in chunks of ``8 block`` on it."""
     def run(params, N, K0=None, pr=problem, stages=PENALTY_STAGES):
-        return pr.solve(params, N, K0, stages=stages, block=block)
+        if executor is None:
+            return pr.solve(params, N, K0, stages=stages, block=block)
+        return _solve_on(executor, pr, params, N, K0, stages=stages, block=block)
 
     return run
+
+
+def _solve_part(problem, params, N, K0, stages, block):
+    """One chunk of :meth:`DesignProblem.solve` (a worker's job; host arrays back)."""
+    jax.config.update("jax_enable_x64", True)
+    start = () if K0 is None else (K0,)
+    loss, K = problem.solve(params, np.asarray(N), *start, stages=stages, block=block)
+    return np.asarray(loss), np.asarray(K)
+
+
+def _submit_chunks(executor, problem, params, N, K0, *, stages, block: int, chunk: int):
+    """Futures of :func:`_solve_part` over consecutive chunks of ``chunk`` designs."""
+    n = int(np.shape(N)[0])
+    return [executor.submit(_solve_part, problem, take(params, slice(i, i + chunk)),
+                            np.asarray(N)[i:i + chunk],
+                            None if K0 is None else np.asarray(K0)[i:i + chunk],
+                            stages, block) for i in range(0, n, chunk)]
+
+
+def _solve_on(executor, problem, params, N, K0=None, *, stages, block: int):
+    """:meth:`DesignProblem.solve` of a batch, its chunks on ``executor``, in order."""
+    parts = [f.result() for f in _submit_chunks(executor, problem, params, N, K0,
+                                                 stages=stages, block=block,
+                                                 chunk=8 * block)]
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
 
 def envelope_evaluator(problem: DesignProblem, block: int):
@@ -395,14 +423,17 @@ def _write_partial(path: Path, key: str, N: int, n_layouts: int, losses, Ks) -> 
 
 
 def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: bool = False,
-                stages=PENALTY_STAGES, partial: Path | None = None, key: str = "") -> dict:
+                stages=PENALTY_STAGES, partial: Path | None = None, key: str = "",
+                executor=None) -> dict:
     """Every discrete layout at the base tau and ``N``, each with its gain optimized from
     K = 0 (the open loop is stable) - the bar the optimizer must clear. Returns a dict:
     ``layouts`` and ``losses`` sorted best first, their gains ``K``, ``seconds``.
 
     With ``partial`` (a file path) the finished chunks are saved there after every chunk,
     under ``key`` (the run's hash), and a file of the same run is continued from, so an
-    interrupted brute force (an hour on a 12-element beam) loses at most one chunk."""
+    interrupted brute force (an hour on a 12-element beam) loses at most one chunk.
+    ``executor`` (e.g. a dask ``Client(...).get_executor()``): the chunks solved there,
+    all submitted at once and taken back in order (the same results, saved as before)."""
     t0 = time.perf_counter()
     layouts = problem.layouts()
     p0 = problem.params()
@@ -419,11 +450,16 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
     step = max(block, 8 * block)
     line = ProgressLine()
     done = start
+    rest = take(batch, slice(start, None))
+    futures = (None if executor is None else iter(_submit_chunks(
+        executor, problem, rest, np.full(len(layouts) - start, N), None, stages=stages,
+        block=block, chunk=step)))
     try:
         for i in range(start, len(layouts), step):      # progress every few blocks
             part = take(batch, slice(i, i + step))
             n = min(step, len(layouts) - i)
-            bl, bK = problem.solve(part, np.full(n, N), stages=stages, block=block)
+            bl, bK = (problem.solve(part, np.full(n, N), stages=stages, block=block)
+                      if futures is None else next(futures).result())
             losses.append(np.asarray(bl))
             Ks.append(np.asarray(bK))
             if partial is not None:
@@ -922,10 +958,11 @@ class _Run:
 
 
 def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, nu: int,
-                    n_max: int, out, h: str, progress: bool):
+                    n_max: int, out, h: str, progress: bool, executor=None):
     """Stage 1: the starts - the brute force's best layouts where it is feasible, else the
-    base design and the best of a random screen. Returns ``(params, N, K, origin,
-    solves counted in the budget, brute-force record or None)``."""
+    base design and the best of a random screen (both on ``executor`` where given).
+    Returns ``(params, N, K, origin, solves counted in the budget, brute-force record or
+    None)``."""
     base, S, N0 = problem.base, settings.starts, int(problem.base.control.N)
     pa, n_el = base.patches, base.beam.n_elements
     # counted before they are listed: 4 + 4 patches on 40 elements are 5.4e9 layouts
@@ -935,7 +972,8 @@ def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, n
     layouts = problem.layouts() if 0 < n_layouts <= settings.exhaustive_max else []
     if layouts:
         brute = brute_force(problem, N0, block=settings.block, progress=progress,
-                            partial=None if out is None else out / BRUTE_FORCE_FILE, key=h)
+                            partial=None if out is None else out / BRUTE_FORCE_FILE, key=h,
+                            executor=executor)
         a, s_ = brute["layouts"][0]
         _say(progress, f"brute force: best layout actuators {list(a)} / sensors {list(s_)},"
              f" loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
@@ -949,8 +987,10 @@ def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, n
     said = _starts_words(S, settings.screen, problem.element_sized)
     _say(progress, f"gains of {said} ...")
     ts = time.perf_counter()
+    screen_solve = solve if executor is None else solved_evaluator(
+        problem, settings.block, executor)
     params, N, K, origin, start_solves, screen = _screened_starts(
-        problem, solve, S, nu, n_max, settings)       # the starts' gains: in the budget
+        problem, screen_solve, S, nu, n_max, settings)   # the starts' gains: in the budget
     if screen is not None:
         screen["seconds"] = time.perf_counter() - ts
         _say(progress, f"screen: {screen['designs']} {screen['kind']} in "
@@ -1152,7 +1192,7 @@ def _brute_force_candidate(problem: DesignProblem, brute, settings: OptimizeSett
 
 def optimize(base: Config, *, weights: LossWeights | None = None,
              settings: OptimizeSettings = OptimizeSettings(), out: str | Path | None = None,
-             resume: bool = False, progress: bool = True,
+             resume: bool = False, progress: bool = True, executor=None,
              _stop_after: int | None = None) -> OptimizeResult:
     """Optimize placement, tau and N from many starts; certify the best (module doc).
 
@@ -1168,6 +1208,10 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         out: directory for the checkpoint (None: no checkpoints).
         resume: continue from ``out``'s checkpoint.
         progress: progress on stderr (a bar for the gradient phase, a line per stage).
+        executor: where the brute force's and the random screen's batches run (any
+            ``concurrent.futures.Executor``; on a cluster a dask
+            ``distributed.Client(address).get_executor()``, the ``distributed`` extra);
+            None: this process. The results are the same.
 
     Raises:
         InterruptedRun: on SIGINT, after writing the checkpoint.
@@ -1186,7 +1230,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     solve = solved_evaluator(problem, settings.block)
     envelope = envelope_evaluator(problem, settings.block)
     params, N, K, origin, start_solves, brute = _initial_starts(
-        problem, settings, solve, nu, n_max, out, h, progress)
+        problem, settings, solve, nu, n_max, out, h, progress, executor)
     run = _new_run(params, N, K, opt, settings, start_solves)
     if resume:
         _resume_run(run, out, h, settings)
