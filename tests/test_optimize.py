@@ -16,7 +16,7 @@ import pytest
 import scipy.linalg as sl
 
 import jbeam.search.optimize as opt
-from jbeam.config import paper_config
+from jbeam.config import config_from_dict, paper_config
 from jbeam.control.discretise import modal_sampled_systems
 from jbeam.control.simulate import simulate_pof
 from jbeam.design.certify import certify
@@ -565,3 +565,36 @@ def test_each_candidate_is_written_as_certified_and_said_with_its_reason(
     err = capsys.readouterr().err
     assert f"not certified: {cd.reasons[0]}" in err
     assert f"actuators at {1e3 * float(cfg.patches.actuator_centres[0]):.4g}" in err
+
+
+def test_continuous_candidates_are_snapped_with_edges_on_the_mesh():
+    """Reference: the mesh's element boundaries (k L / n_el). On 64 elements of the
+    0.2 m beam (3.125 mm) with 25 mm patches (8 elements) every snapped patch starts and
+    ends on a boundary, none overlaps (touching allowed), all lie on the beam, a patch far
+    from the others moves by at most half an element, and the certified candidate's
+    edges are sharp (smoothing 0); a patch of 2.5 elements, or patches that cannot fit,
+    are not snapped (None)."""
+    from jbeam.config import check_patch_layout
+
+    L, n, lp = 0.2, 64, 0.025
+    c = np.array([0.0327, 0.0644, 0.1501, 0.1502, 0.19])
+    got = opt.snap_to_mesh(c, lp, n, L)
+    l = L / n
+    edges = np.concatenate([got - lp / 2, got + lp / 2]) / l
+    np.testing.assert_allclose(edges, np.round(edges), atol=1e-9)
+    assert got.min() - lp / 2 >= -1e-12 and got.max() + lp / 2 <= L + 1e-12
+    s = np.sort(got)
+    assert np.all(np.diff(s) >= lp - 1e-12)
+    assert abs(got[0] - c[0]) <= l / 2 + 1e-12 and abs(got[1] - c[1]) <= l / 2 + 1e-12
+    assert opt.snap_to_mesh(c, 2.5 * l, n, L) is None
+    assert opt.snap_to_mesh(np.linspace(0.01, 0.19, 9), lp, n, L) is None
+    cfg = config_from_dict({"beam": {"n_elements": n},
+                            "patches": {"actuator_centres": [0.0327, 0.0644],
+                                        "sensor_centres": [0.1501, 0.185], "length": lp}})
+    cfg = dataclasses.replace(cfg, patches=dataclasses.replace(cfg.patches, smoothing=0.2))
+    snapped, stage = opt._on_the_mesh(cfg, "start")
+    assert stage == "start -> edges on the mesh" and snapped.patches.smoothing == 0.0
+    centres = np.concatenate([snapped.patches.actuator_centres, snapped.patches.sensor_centres])
+    check_patch_layout(L, snapped.patches.actuator_centres, snapped.patches.sensor_centres, lp)
+    left = (centres - lp / 2) / l
+    np.testing.assert_allclose(left, np.round(left), atol=1e-9)

@@ -339,6 +339,32 @@ def snap_layout(centres, n_elements: int, length: float) -> list[int]:
     return out.tolist()
 
 
+def snap_to_mesh(centres, patch_length: float, n_elements: int, length: float):
+    """Centres [m] whose patch edges lie on element boundaries of the FE mesh: each left
+    edge rounded to the nearest boundary, then moved just enough (in the patches' order
+    along the beam) that none overlaps the previous one and all lie on the beam. None
+    where the patch is not a whole number of elements long, or they cannot fit."""
+    l = float(length) / int(n_elements)
+    k = float(patch_length) / l
+    if not abs(k - round(k)) <= 1e-9 * max(k, 1.0) or round(k) < 1:
+        return None
+    k = int(round(k))
+    c = np.asarray(centres, dtype=float)
+    order = np.argsort(c, kind="stable")
+    left = np.rint((c - float(patch_length) / 2) / l).astype(int)
+    end = 0
+    for i in order:                                  # no overlap, left to right
+        left[i] = max(left[i], end)
+        end = left[i] + k
+    end = int(n_elements)
+    for i in order[::-1]:                            # on the beam, right to left
+        left[i] = min(left[i], end - k)
+        end = left[i]
+    if left.min() < 0:
+        return None
+    return (left + k / 2) * l
+
+
 def _neighbours(act, sen, n_el, reach: int = 1):
     """Layouts one move away: a patch to a free element at most ``reach`` elements
     away, or an actuator and a sensor exchanged."""
@@ -838,6 +864,22 @@ def _record_certified(out, run_key: str, k: int, stage: str, cd) -> None:
         f.write(json.dumps(row, default=float) + "\n")
 
 
+def _on_the_mesh(cfg: Config, stage: str) -> tuple[Config, str]:
+    """A continuous candidate with its patch edges moved onto the FE mesh's element
+    boundaries (:func:`snap_to_mesh`, edges sharp: no partly covered element is
+    certified), and its stage words; unchanged (and said) where that cannot be."""
+    pa, beam = cfg.patches, cfg.beam
+    m = pa.n_actuators
+    snapped = snap_to_mesh(np.concatenate([np.atleast_1d(pa.actuator_centres),
+                                           np.atleast_1d(pa.sensor_centres)]),
+                           float(pa.length), beam.n_elements, float(beam.length))
+    if snapped is None:
+        return cfg, stage + " (patches not a whole number of elements: not snapped)"
+    patches = dataclasses.replace(pa, actuator_centres=snapped[:m],
+                                  sensor_centres=snapped[m:], smoothing=0.0)
+    return dataclasses.replace(cfg, patches=patches), stage + " -> edges on the mesh"
+
+
 def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
                          progress, local_starts: int = 1):
     """Each live start's answer as a discrete candidate (snapped layout; the best
@@ -851,7 +893,12 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
         stage = f"{origin[i]} -> gradient ({_trained_words(problem)})"
         sl = float(final[i])
         if not problem.element_sized:
-            cands.append((sl, (i,), i, problem.config(pi, N=Ni), Ki, stage))
+            cfg, stage = _on_the_mesh(problem.config(pi, N=Ni), stage)
+            key = (tuple(np.round(np.concatenate([
+                np.atleast_1d(cfg.patches.actuator_centres),
+                np.atleast_1d(cfg.patches.sensor_centres)]), 12)), Ni,
+                round(float(cfg.control.tau), 12))
+            cands.append((sl, key, i, cfg, Ki, stage))
             continue
         cfg = problem.config(pi, N=Ni)
         both = snap_layout(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
