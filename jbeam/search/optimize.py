@@ -362,7 +362,9 @@ def snap_to_mesh(centres, patch_length: float, n_elements: int, length: float):
         end = left[i]
     if left.min() < 0:
         return None
-    return (left + k / 2) * l
+    mids = (left + k / 2) * l
+    short = np.asarray([float(f"{x:.12g}") for x in mids])      # 0.071875, not ...01
+    return np.where(np.abs(short - mids) <= 1e-12 * l, short, mids)
 
 
 def _neighbours(act, sen, n_el, reach: int = 1):
