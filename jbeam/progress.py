@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 import time
 
-__all__ = ["ProgressLine", "is_terminal", "LOG_INTERVAL"]
+__all__ = ["ProgressLine", "Heartbeat", "is_terminal", "LOG_INTERVAL"]
 
 #: seconds between two progress lines written to a stream that is not a terminal
 LOG_INTERVAL = 10.0
@@ -66,3 +66,46 @@ class ProgressLine:
         if self._open:
             print(file=self.stream, flush=True)
             self._open = False
+
+
+class Heartbeat:
+    """A context manager that says, every ``every`` seconds, that ``label`` is still
+    running (``"label: still running (20 s)"``), on ``stream`` (default ``sys.stderr``),
+    from a daemon thread, until the block ends - for the spans a command cannot report
+    from inside (a first call that compiles, one long solver call). Off when
+    ``enabled`` is False.
+
+    Args:
+        label: what is running, in words.
+        every: seconds between two lines (the first after ``every`` seconds: a span
+            shorter than that prints nothing).
+        stream, clock: the text stream and the time source (tests).
+    """
+
+    def __init__(self, label: str, *, every: float = LOG_INTERVAL, enabled: bool = True,
+                 stream=None, clock=time.monotonic):
+        import threading
+
+        self.label, self.every, self.enabled = label, float(every), bool(enabled)
+        self._stream, self.clock = stream, clock
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self.beats = 0
+
+    def _beat(self) -> None:
+        t0 = self.clock()
+        while not self._stop.wait(self.every):
+            self.beats += 1
+            out = self._stream if self._stream is not None else sys.stderr
+            print(f"{self.label}: still running ({self.clock() - t0:.0f} s)", file=out,
+                  flush=True)
+
+    def __enter__(self) -> Heartbeat:
+        if self.enabled:
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self.enabled:
+            self._thread.join()

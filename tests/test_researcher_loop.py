@@ -246,3 +246,28 @@ def test_design_loss_line_says_what_its_one_is():
     # close to 1 is not 1: the number is printed, with what it is measured against
     s = _open_loop_scale({"reduced": {"open_loop": 0.9995}})
     assert s.startswith("open loop = 0.9995:") and "[control].tip_reference" in s
+
+
+def test_a_heartbeat_speaks_only_in_a_long_span():
+    """Reference: the wall clock. A span longer than the interval gets "still running"
+    lines with the elapsed time (at least two in 0.35 s at 0.1 s); a span shorter than
+    it, or a disabled heartbeat, prints nothing; the thread stops when the block ends."""
+    import io
+    import time as _time
+
+    from jbeam.progress import Heartbeat
+
+    out = io.StringIO()
+    with Heartbeat("compiling", every=0.1, stream=out) as hb:
+        _time.sleep(0.35)
+    lines = out.getvalue().splitlines()
+    assert len(lines) >= 2 and lines[0].startswith("compiling: still running (")
+    after = len(out.getvalue())
+    _time.sleep(0.25)
+    assert len(out.getvalue()) == after and not hb._thread.is_alive()
+    quiet = io.StringIO()
+    with Heartbeat("quick", every=5.0, stream=quiet):
+        pass
+    with Heartbeat("off", every=0.01, stream=quiet, enabled=False):
+        _time.sleep(0.05)
+    assert quiet.getvalue() == ""

@@ -66,7 +66,7 @@ from jbeam.design.references import discrete_layouts, optax_promotion
 from jbeam.errors import ConfigError, JBeamError
 from jbeam.limits import OPT_LOCAL_REACH, OPT_LOCAL_ROUNDS, OPT_SCREEN
 from jbeam.model.statespace import build_state_space
-from jbeam.progress import ProgressLine, is_terminal
+from jbeam.progress import Heartbeat, ProgressLine, is_terminal
 
 __all__ = ["OptimizeSettings", "OptimizeResult", "optimize", "snap_layout", "local_search",
            "brute_force", "solved_evaluator", "envelope_evaluator", "run_hash",
@@ -486,8 +486,11 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
         for i in range(start, len(layouts), step):      # progress every few blocks
             part = take(batch, slice(i, i + step))
             n = min(step, len(layouts) - i)
-            bl, bK = (problem.solve(part, np.full(n, N), stages=stages, block=block)
-                      if futures is None else next(futures).result())
+            with Heartbeat(f"brute force: layouts {i + 1}-{i + n}"
+                           + (" (the first call compiles)" if i == start else ""),
+                           enabled=progress):
+                bl, bK = (problem.solve(part, np.full(n, N), stages=stages, block=block)
+                          if futures is None else next(futures).result())
             losses.append(np.asarray(bl))
             Ks.append(np.asarray(bK))
             if partial is not None:
@@ -914,8 +917,10 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
                  f"within {settings.local_reach}), swaps and N +- 1, every neighbour's gain "
                  "optimized ...")
             tl = time.perf_counter()
-            a2, s2, N2, l2, ev = local_search(solve, problem, pi, act, sen, Ni, nu, n_max,
-                                              settings.local_rounds, settings.local_reach)
+            with Heartbeat("local search", enabled=progress):
+                a2, s2, N2, l2, ev = local_search(solve, problem, pi, act, sen, Ni, nu,
+                                                  n_max, settings.local_rounds,
+                                                  settings.local_reach)
             evaluations += ev
             _say(progress, f"local search: {ev} designs in {time.perf_counter() - tl:.0f} s"
                  f", best actuators {a2} / sensors {s2}, N = {N2}, search loss {l2:.4g} "
@@ -951,7 +956,8 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
         _say(progress, f"certifying candidate {k + 1}/{len(top)} ({stage}; "
              f"{_design_words(cfg)}): exact voltage limit on every arrival phase, reduced "
              "and full-order loops ...")
-        cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
+        with Heartbeat(f"certifying candidate {k + 1}/{len(top)}", enabled=progress):
+            cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
         certified.append((cd, i, sl, stage))
         _record_certified(out, run_key, k + 1, stage, cd)
         why = "" if cd.certified or not cd.reasons else (
@@ -967,7 +973,8 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
         # optimizer's): the better is kept and each is reported
         cd0, i0, sl0, st0 = ok[0]
         _say(progress, "certifying the winner again from K = 0 and from the LMI gain ...")
-        cd = problem.certify(cd0.config, cd0.K)
+        with Heartbeat("certifying the winner again", enabled=progress):
+            cd = problem.certify(cd0.config, cd0.K)
         _record_certified(out, run_key, len(top) + 1,
                           st0 + " -> gain re-solved from every start", cd)
         if cd.certified and cd.loss <= cd0.loss:
@@ -1186,11 +1193,16 @@ def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSetting
             pr_step = problem.with_weights(
                 voltage_weight=float(problem.weights.voltage_weight)
                 * settings.voltage_continuation ** (1 - frac))
-            if not _gradient_step(run, pr_step, opt, train, solve, envelope):
+            with Heartbeat(f"gradient phase: step {run.step + 1}"
+                           + (" (the first compiles)" if done_here == 0 else ""),
+                           enabled=progress):
+                moved = _gradient_step(run, pr_step, opt, train, solve, envelope)
+            if not moved:
                 break
             done_here += 1
             if run.step % settings.n_every == 0 and run.step < settings.steps:
-                _move_N(run, pr_step, solve, envelope, nu, n_max)
+                with Heartbeat("gradient phase: N +- 1 trials", enabled=progress):
+                    _move_N(run, pr_step, solve, envelope, nu, n_max)
             if progress:
                 bar.update(_bar_line(run.history, run.step, settings.steps,
                                      settings.voltage_continuation ** (1 - frac),
