@@ -190,17 +190,23 @@ def test_a_vacuous_lyapunov_bound_is_said_to_be_one():
 
 def test_the_loss_and_the_certificate_cost_are_named_apart():
     """0.3578 (the loss) beside 0.3577 (the certificate's cost) on one screen: two
-    quantities - the loss adds the barrier (5.4e-5) to the quadratic cost - so the loss
-    line says it and the table calls its row "quadratic"."""
+    quantities - the loss adds the barrier (5.4e-5) to the certificate's exact quadratic
+    cost - so the loss line says it (a sum that adds up) and the table calls its row
+    "quadratic"."""
     res = _results()
-    t = res["certification"]["terms"]
+    c = res["certification"]
+    t = c["terms"]
     lines = design_summary(res)
     text = " ".join(ln.strip() for ln in lines)
-    loss = f"{t['quadratic'] + t['barrier'] + t['overlap']:.4g}"
-    quad = f"{t['quadratic']:.4g}"
+    loss = f"{c['quadratic_exact'] + t['barrier'] + t['overlap']:.4g}"
+    quad = f"{c['quadratic_exact']:.4g}"
     assert (loss, quad) == ("0.3578", "0.3577")
-    assert f"loss {loss} (= quadratic {quad} (tip 0.319 + effort 0.0391) + barrier 5.38e-05" \
-        in " ".join(text.split())
+    # the sum on the line adds up: the certificate's exact quadratic (the tap followed
+    # through the loop) plus the barrier; the gradient path's model of it said apart
+    assert t["overlap"] < 1e-20                # touching patches: round-off, not said
+    assert (f"loss {loss} (= quadratic {quad} + barrier 5.38e-05; the "
+            f"gradient path's model of the quadratic {t['quadratic']:.4g} = tip 0.319 + "
+            "effort 0.0391") in " ".join(text.split())
     assert "cost, phase-avg" not in text and "quadratic, phase-avg 0.3577" in text
 
 

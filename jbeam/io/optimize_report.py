@@ -421,7 +421,9 @@ def _figures(base, res, summary, out, plot_layout, plot_time_response, closed_lo
     plot_history(res.history, res.winner, out / "optimize_history.png",
                  certified_loss=(None if summary["best"] is None
                                  else summary["best"]["certificate"]["loss"]),
-                 exhaustive_loss=ex["best"]["loss"] if ex and ex.get("best") else None)
+                 # the brute force's best *certified* cost (its search loss is not one)
+                 exhaustive_loss=(ex["best_certified"]["loss"]
+                                  if ex and ex.get("best_certified") else None))
     written = [out / "optimize_history.png"]
     lp = float(base.patches.length)
     layouts = {"base": (np.atleast_1d(np.asarray(base.patches.actuator_centres)),

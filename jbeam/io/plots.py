@@ -137,7 +137,8 @@ def history_figure(history, winner, *, certified_loss: float | None = None,
     if certified_loss is not None:
         ax.axhline(certified_loss, color="C2", ls="--", label="certified loss of the answer")
     if exhaustive_loss is not None:
-        ax.axhline(exhaustive_loss, color="k", ls=":", label="certified exhaustive optimum")
+        ax.axhline(exhaustive_loss, color="k", ls=":",
+                   label="brute force's best layout, certified")
     ax.set_xlabel(f"Adam step (1 to {h.shape[1]}, as the progress bar counts them)")
     ax.set_ylabel("design loss at the deployed gain,\nwith the voltage penalty [-]")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))

@@ -263,6 +263,11 @@ def _open_loop_scale(cert: dict) -> str:
         return "open loop = 1"
     if abs(own - 1.0) <= 1e-9:
         return f"open loop = {own:.4g}: the scale is this design's own open-loop tip energy"
+    if cert.get("tap_duration_s") and 0.0 < own - 1.0 <= 1e-3:
+        # the cost counts from the tap's start (SPEC 17), the scale from its end
+        return (f"open loop = {own:.6g}: the scale is this design's own open-loop tip "
+                f"energy after the tap (the tip energy during the tap adds "
+                f"{100 * (own - 1.0):.2g} %)")
     return (f"open loop = {own:.4g}: the scale is [control].tip_reference, not this "
             "design's own open-loop tip energy")
 
@@ -392,20 +397,25 @@ def _loss_line(cert: dict) -> str:
     extra = []
     given = cert.get("terms") or {}
     if given.get("quadratic") is not None:
-        # the loss is the certificate's quadratic cost (the table below) plus the
-        # barrier and overlap terms: say so, so 0.4024 there and 0.4023 below agree
+        # the loss is the certificate's exact quadratic cost (the table below: the tap
+        # followed through the loop) plus the barrier and overlap terms; the gradient
+        # path's model of that cost (its tip + effort) is said beside it
+        q = cert.get("quadratic_exact")
+        q = given["quadratic"] if q is None else q
         parts = [f"{k} {given[k]:.3g}" for k in ("tip", "effort") if k in given]
-        extra.append(f"= quadratic {given['quadratic']:.4g}"
-                     + (f" ({' + '.join(parts)})" if parts else "")
+        extra.append(f"= quadratic {q:.4g}"        # terms below 1e-9 of it left out
                      + "".join(f" + {k} {given[k]:.3g}" for k in ("barrier", "overlap")
-                               if k in given))
+                               if abs(given.get(k, 0.0)) > 1e-9 * abs(q))
+                     + (f"; the gradient path's model of the quadratic "
+                        f"{given['quadratic']:.4g} = {' + '.join(parts)}" if parts else ""))
     else:
         terms = {k: given[k] for k in _TERMS if k in given and k != "voltage"}
         if terms:
             extra.append("terms " + ", ".join(f"{k} {v:.3g}" for k, v in terms.items()))
     extra.append(_open_loop_scale(cert))
     if cert.get("surrogate_loss") is not None:
-        extra.append(f"surrogate gain at this design {cert['surrogate_loss']:.4g}")
+        extra.append("the paper's route (the least-norm K of G) at this design: loss "
+                     f"{cert['surrogate_loss']:.4g}")
     if given.get("voltage") is not None:
         # the certified loss gates the limit instead (certify_gain): the penalty the
         # gradient path sees is not part of it
