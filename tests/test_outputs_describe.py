@@ -234,3 +234,18 @@ def test_files_without_the_description_load_and_skip_the_check(cd, charge_cd, tm
                                                                        tmp_path / "c.json")))
     assert old_plant.designed_for is None
     np.testing.assert_array_equal(old_plant.ss.C, new_plant.ss.C)
+
+
+def test_controller_json_names_the_deployed_poles_apart_from_the_targets(cd):
+    """Reference: the certificate's rho (check_loop's spectral radius of the certified
+    loop) and the LMI design's own poles. controller.json's ``poles_K`` are the deployed
+    loop's (their largest modulus is the certified rho), ``poles`` the injection targets
+    G was designed for (the design's ``poles``), which a LMI-refined or optimal K need
+    not have."""
+    d = controller_dict(cd)
+    pk = np.asarray(d["poles_K"])
+    assert pk.shape == (cd.design.ss.A.shape[0], 2)
+    assert np.hypot(pk[:, 0], pk[:, 1]).max() == pytest.approx(
+        d["certificate"]["rho_reduced"], rel=1e-9)
+    np.testing.assert_allclose(np.asarray(d["poles"])[:, 0],
+                               np.asarray(cd.design.poles).real, rtol=1e-12)

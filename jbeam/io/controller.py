@@ -7,7 +7,10 @@
                 "actuators", "sensors" (element numbers where patches are elements)},
      "tau_s", "Delta_s", "N",
      "K_blocks_V_per_V": N x m x p   (block l applied on sub-interval l),
-     "G": n x p, "poles": [[re, im], ...] (discrete, at tau),
+     "G": n x p, "poles": [[re, im], ...] (discrete, at tau: the injection poles G was
+     designed for - the paper's route, with "target_damping", "frequency_ratio"),
+     "poles_K": [[re, im], ...] (the deployed loop's: eig(Phi_tau + Gamma_N K C) on the
+     design model),
      "designed_for": {...}   (design_description: sensor chain, disturbance, design
                               model, voltage limit),
      "units", "conventions", "certificate": {...}}
@@ -182,6 +185,15 @@ def conventions(description: dict) -> dict:
     }
 
 
+
+def _deployed_poles(cd) -> list:
+    """The deployed loop's poles [[re, im], ...]: ``eig(Phi_tau + Gamma_N K C)`` of the
+    certified gain on the design model (controller.json's ``poles`` are G's targets)."""
+    sy = cd.design.systems
+    M = (np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ np.asarray(cd.K)
+         @ np.asarray(cd.design.ss.C))
+    return [[float(z.real), float(z.imag)] for z in np.linalg.eigvals(M)]
+
 def controller_dict(cd: CertifiedDesign) -> dict:
     """The ``controller.json`` content of a certified design (see the module docstring)."""
     if cd.K is None:
@@ -207,6 +219,7 @@ def controller_dict(cd: CertifiedDesign) -> dict:
         "K_blocks_V_per_V": np.asarray(cd.K).reshape(N, m, p).tolist(),
         "G": np.asarray(cd.design.G).tolist(),
         "poles": [[float(z.real), float(z.imag)] for z in np.asarray(cd.design.poles)],
+        "poles_K": _deployed_poles(cd),
         "target_damping": np.asarray(cfg.control.target_damping, dtype=float).tolist(),
         "frequency_ratio": np.asarray(cfg.frequency_ratio, dtype=float).tolist(),
         "gain": cd.gain, "designed_for": described, "units": UNITS,
