@@ -236,6 +236,10 @@ def _cmd_modes(args) -> int:
     config = _load(args.config)   # --n-modes was checked against the DOFs in _validate
     k = config.n_modes if args.n_modes is None else args.n_modes
     n_dof = 3 * config.beam.n_elements
+    if not _CACHE.get("warm"):      # a first run compiles the FE chain: say so, not silence
+        print(f"jbeam modes: the FE model ({config.beam.n_elements} elements, {n_dof} "
+              "DOFs) and its modes; a first run compiles them (seconds)", file=sys.stderr,
+              flush=True)
     full = modal_model(assemble(config), None)
     omega = np.asarray(full.omega[:k])
     kinds = ["axial" if a else "bending" for a in np.asarray(full.is_axial[:k])]
@@ -268,15 +272,20 @@ def _print_design(res: dict) -> None:
 
 def _stage_printer(command: str):
     """A progress callback: ``jbeam COMMAND: [i] text (at t s)`` on stderr, t the time
-    since the command started when the stage starts (not the stage's duration)."""
+    since the command started when the stage starts (not the stage's duration); a text
+    that begins with two spaces (a step within the stage,
+    :data:`jbeam.design.evaluate.DETAIL`) is printed indented, unnumbered."""
     import time
 
     t0, count = time.perf_counter(), [0]
 
     def say(text: str) -> None:
+        at = f"(at {time.perf_counter() - t0:.1f} s)"
+        if text.startswith("  "):
+            print(f"jbeam {command}:     {text.strip()} {at}", file=sys.stderr, flush=True)
+            return
         count[0] += 1
-        print(f"jbeam {command}: [{count[0]}] {text} (at {time.perf_counter() - t0:.1f} s)",
-              file=sys.stderr, flush=True)
+        print(f"jbeam {command}: [{count[0]}] {text} {at}", file=sys.stderr, flush=True)
 
     return say
 
@@ -931,6 +940,8 @@ def _validate(args) -> None:
             kw = {"n_designs": args.n_designs}
     if getattr(args, "out", None):
         _check_out(args.out)
+    if command == "design":                 # a cold or absent cache: the gain step compiles
+        kw = {"compiled": bool(_CACHE.get("warm"))}
     est = estimate(config, command, **kw)
     check_estimate(est)
     if command in ("design", "sweep", "optimize"):      # after the cheap checks: it builds

@@ -12,6 +12,18 @@ and were fitted on a 2-core CI machine:
   ``N + 20`` times.
 * POF LMI of size ``d = N m + p`` (cvxpy/Clarabel): ``12 s (d / 322)^2.8`` and
   ``0.8 GB (d / 322)^3`` (N = 160 with 2 actuators: 12 s, 1.5 GB).
+* The gain step of ``jbeam design`` (``[control] gain = "optimal"``,
+  :func:`design_gain_seconds`): ``GAIN_LBFGS`` s for the L-BFGS batch of every start,
+  then ``GAIN_LIMIT_START f`` s per start for the exact-limit step (the barrier rounds
+  and the exact whole-response checks), ``f = max(1, n_elements / 8)``; on a first run
+  at a model size (the compilation cache cold or off) ``GAIN_COMPILE f`` s more. A
+  simple model fitted on the 2-core machine at load ~3.5 (warm cache, the default 2
+  starts: K = 0 and the LMI gain; from the progress lines' times): the paper's beam
+  7.1 s (N = 10; 5.7 s at ``n_modes = 4``, 8.8 s at 5; N = 20, the barrier's L-BFGS
+  branch past 64 entries, 8 s at load ~1.5 - N and n_modes barely move it), 16
+  elements 17.3 s, a 0.30 m aluminium-faced 12-element beam 6.5 s (one start polished:
+  the LMI start at the loss cap is not); first runs at a new size compiled 5 - 27 s
+  more. Within a factor of about 2 there; not measured past 16 elements or N = 20.
 * ``jbeam optimize`` (:func:`optimize_seconds`; fitted on a default run of the paper's
   beam - 890 s: brute force 85 s with its compilation, 30 steps of 4 starts 28 s after a
   69 s compilation, then local search and 7 certifications 708 s - and on a 16-start,
@@ -43,7 +55,8 @@ from jbeam.config import Config
 from jbeam.errors import ConfigError
 
 __all__ = ["Estimate", "estimate", "available_memory", "check_estimate", "MAX_SECONDS",
-           "ANNOUNCE_SECONDS", "MAX_DESIGNS", "optimize_seconds", "brute_force_layouts"]
+           "ANNOUNCE_SECONDS", "MAX_DESIGNS", "optimize_seconds", "brute_force_layouts",
+           "design_gain_seconds"]
 
 #: Runs estimated longer than this are refused [s].
 MAX_SECONDS = 6 * 3600.0
@@ -89,6 +102,15 @@ def _lmi(config: Config, N: int) -> tuple[float, float]:
     return 0.8 * _GB * (d / 322.0) ** 3, 12.0 * (d / 322.0) ** 2.8
 
 
+#: ``jbeam design``'s gain step [s] (module docstring; a fitted model, within ~2x): the
+#: L-BFGS batch, the exact-limit step per start, the compilation of a first run (per
+#: ``n_elements / 8`` where more)
+GAIN_LBFGS = 4.0
+GAIN_LIMIT_START = 3.0
+GAIN_COMPILE = 25.0
+#: the starts of ``jbeam design``'s gain solver (K = 0 and the LMI gain)
+DESIGN_STARTS = 2
+
 #: ``jbeam optimize``'s cost model [s] (module docstring; fitted, within a factor ~2)
 OPT_COMPILE = 120.0
 OPT_LAYOUT = 0.085
@@ -105,6 +127,18 @@ OPT_LOCAL_REACH = 2
 OPT_EXHAUSTIVE_MAX = 5000
 #: random layouts (or designs) screened for the starts where the brute force does not run
 OPT_SCREEN = 64
+
+
+def design_gain_seconds(config: Config, *, starts: int = DESIGN_STARTS,
+                        compiled: bool = True) -> float:
+    """The gain step of ``jbeam design`` [s] (the module's fitted model): 0 on the LMI
+    gain route, else the L-BFGS batch plus the exact-limit step per start, and the
+    compilation of a first run at this model size where ``compiled`` is False."""
+    if config.control.gain != "optimal":
+        return 0.0
+    f = max(1.0, config.beam.n_elements / 8.0)
+    return (GAIN_LBFGS + starts * GAIN_LIMIT_START * f
+            + (0.0 if compiled else GAIN_COMPILE * f))
 
 
 def brute_force_layouts(config: Config) -> int:
@@ -142,8 +176,11 @@ def optimize_seconds(config: Config, *, starts: int = 4, steps: int = 30,
 
 def estimate(config: Config, command: str, *, n_designs: int | None = None,
              n_max: int | None = None, steps: int | None = None, starts: int | None = None,
-             exhaustive: bool = True, refine_steps: int | None = None) -> Estimate:
-    """Rough memory and time of ``jbeam <command>`` on ``config`` (see the module)."""
+             exhaustive: bool = True, refine_steps: int | None = None,
+             compiled: bool = True) -> Estimate:
+    """Rough memory and time of ``jbeam <command>`` on ``config`` (see the module).
+    ``compiled``: False where the compilation cache is cold or off (``design``: the
+    gain step's compilation is counted)."""
     n_el = config.beam.n_elements
     n = 3 * n_el
     mem, sec = _fe(n)
@@ -153,9 +190,15 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         m_full, s_full = _fe(2 * n)
         m_lmi, s_lmi = _lmi(config, N)
         fe_sec = sec + s_full * (N + 20) / 3.0 + 10.0
-        mem, sec = max(mem, m_full) + m_lmi, fe_sec + s_lmi
+        gain = design_gain_seconds(config, compiled=compiled) if command == "design" else 0.0
+        mem, sec = max(mem, m_full) + m_lmi, fe_sec + s_lmi + gain
         if s_lmi + 10.0 * m_lmi / _GB > fe_sec + 10.0 * m_full / _GB:
             driver = f"[control].N={N}"
+        if gain > max(s_lmi, fe_sec):
+            driver = (f"the gain solver ~{_duration(gain)} of it: {DESIGN_STARTS} starts"
+                      + ("" if compiled else ", compiling on a first run")
+                      + f", [beam].n_elements={n_el}")
+            return Estimate(float(mem), float(sec), driver, "[beam].n_elements")
     elif command == "sweep":
         k = int(n_designs or 1)
         batch = min(1024, k)

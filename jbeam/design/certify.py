@@ -331,17 +331,18 @@ def _refined_gain(st: _Setting, design: PofDesign, steps: int, lmi_loss: float):
     return K, gain
 
 
-def _optimal_gain(st: _Setting, design: PofDesign, gain_start, gain_routes):
+def _optimal_gain(st: _Setting, design: PofDesign, gain_start, gain_routes, progress=None):
     """The deployed gain (:func:`jbeam.design.limit.deployed_gain`) from K = 0 (the open
     loop is stable), the LMI gain (the paper's route) and a given gain: ``(K, gain
-    words, {start: summary}, (reduced, full) checks of K)``."""
+    words, {start: summary}, (reduced, full) checks of K)``. ``progress``: optional
+    callable taking a line of text (the gain solver's lines)."""
     tried = {"zero": None, "lmi": design.K}
     if gain_start is not None:
         tried = {"given": np.asarray(gain_start)[:st.N * st.ss.B.shape[1]], **tried}
     tried = {k: v for k, v in tried.items() if k in gain_routes} or tried
     best, starts = deployed_gain(st.ss, st.full, st.tau, st.N, st.weights, tried,
                                  centres=st.centres, patch_length=st.patch_length,
-                                 n_max=st.n_max)
+                                 n_max=st.n_max, progress=progress)
     return best.K, f"optimal (from {best.name})", starts, (best.reduced, best.full_order)
 
 
@@ -361,7 +362,7 @@ def lmi_design(config: Config, ss: StateSpace, designed=None) -> PofDesign:
 def certify(config: Config, weights: LossWeights | None = None, *, designed=None,
             refine_steps: int | None = None, full_order: bool = True,
             models=None, n_max: int | None = None, gain_start=None,
-            gain_routes=("given", "zero", "lmi")) -> CertifiedDesign:
+            gain_routes=("given", "zero", "lmi"), progress=None) -> CertifiedDesign:
     """Design and certify one configuration (see the module docstring).
 
     Args:
@@ -380,6 +381,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
             optimizer's); implies the ``"optimal"`` gain route.
         gain_routes: the starts of the gain solver to try (``"given"``, ``"zero"``,
             ``"lmi"``); the best feasible is proposed.
+        progress: optional callable taking one line of text, called as the slow steps
+            start and end (the gain solver's L-BFGS batch, each start's exact-limit step
+            by round and barrier stage, the certificate's checks).
     """
     t0 = time.perf_counter()
     require_damped(config)                  # also where weights are given: J_ref is infinite
@@ -398,12 +402,17 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     K, gain, starts, checks = design.K, "lmi", None, None
     refine_steps = config.control.refine_steps if refine_steps is None else refine_steps
     if config.control.gain == "optimal" or gain_start is not None:
-        K, gain, starts, checks = _optimal_gain(st, design, gain_start, gain_routes)
+        K, gain, starts, checks = _optimal_gain(st, design, gain_start, gain_routes,
+                                                progress)
     elif refine_steps > 0:
         K, gain = _refined_gain(st, design, refine_steps, lmi_loss)
     # the winning start's checks (the same function, gain and phases) are not repeated
+    if progress is not None and checks is None:
+        progress("certificate: the gain's checks on the design and the full-order model")
     cert = st.certificate(K, design, checks)
     if gain != "lmi" and not cert.certified:
+        if progress is not None:
+            progress("certificate: the optimized gain failed; checking the LMI gain")
         lmi_cert = st.certificate(design.K, design)
         if lmi_cert.certified:
             K, gain, cert = design.K, "lmi", lmi_cert

@@ -31,7 +31,10 @@ from jbeam.errors import DesignFailedError, check_finite
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["default_periods", "closed_loop_results", "design_config",
-           "full_order_spectral_radius", "closed_loop_poles"]
+           "full_order_spectral_radius", "closed_loop_poles", "DETAIL"]
+
+#: the prefix of :func:`design_config`'s detail lines (a step within a stage)
+DETAIL = "  "
 
 
 def default_periods(ss: StateSpace, tau: float, *, max_periods: int = 20_000) -> int:
@@ -165,7 +168,10 @@ def design_config(config: Config, *, n_periods: int | None = None,
     ``trajs["K_saturated"]``.
 
     ``progress``: optional callable taking one line of text, called as each stage starts
-    (model, design and certification, simulations) - the CLI prints it on stderr.
+    (model, design and certification, simulations) and, within the design, as its slow
+    steps start and end (the gain solver's L-BFGS batch, each start's exact-limit step
+    by round and barrier stage: :func:`jbeam.design.certify.certify`); those detail
+    lines begin with :data:`DETAIL` (two spaces) - the CLI prints every line on stderr.
 
     Returns:
         ``(results, design, trajectories)``, plus the
@@ -182,7 +188,9 @@ def design_config(config: Config, *, n_periods: int | None = None,
     say(f"POF design and certification ({route}, exact voltage limit on every arrival "
         "phase, full-order check, Lyapunov certificate)")
     problem = DesignProblem.for_config(config, weights=weights, ss=ss)
-    cd = problem.certify(config, models=(ss, full))
+    cd = problem.certify(config, models=(ss, full),
+                         progress=None if progress is None else
+                         (lambda text: progress(DETAIL + text)))
     if cd.design is None:
         raise DesignFailedError(cd.error)
     design = cd.proposed_design()

@@ -35,9 +35,10 @@ gain) in one batch, then this step, and keeps the best feasible answer. A start 
 L-BFGS could not descend - it stayed where the loss is at its cap (the loss's smooth
 bound on rho is >= 1: no gradient) - is not polished while another start did descend
 (:data:`SKIPPED_WORDS`): its polish began from the start scaled down to the limit, a
-weak, slowly decaying loop with ~10 000 (period, phase) pairs near the limit, and took
-33 - 41 s on the paper's beam with target_damping = [0.2, 0.05, 0.05] (to K = 0's
-optimum) and on a 0.30 m aluminium-faced beam (to 0.4737 against K = 0's 0.4389).
+weak, slowly decaying loop with 10 000 - 12 000 (period, phase) pairs near the limit,
+and took 25 - 57 s on the paper's beam with target_damping = [0.2, 0.05, 0.05] or
+[0.999999, 0.05, 0.05] (to K = 0's optimum) and on a 0.30 m aluminium-faced beam (to
+0.4737 against K = 0's 0.4389).
 """
 
 from __future__ import annotations
@@ -254,17 +255,17 @@ def _newton(phi, derivatives, x, iterations: int):
 def _barrier_path(kt, active, c, weights, pre, schedule, N, scale, *, n_max: int,
                   periods: int, iterations: int, newton: bool):
     """One design's barrier stages from the scaled gain ``kt`` (n_max m, p) on the active
-    pairs: with ``scale`` (a traced bool: the first stage of a round) the feasible start
-    by bisection on ``alpha``, then Newton (or L-BFGS) per stage of ``schedule`` (the
-    host passes one stage at a time: one compilation for every stage, and a line of
-    progress between them) on the gain's entries (all n_max m p of the padded gain: N
-    is traced, one compilation serves every N <= n_max; the blocks past N have zero
-    gradient and curvature and do not move). Newton's Hessian: the quadratic cost's
-    exactly at the stage's start (one Hessian-vector product per entry; held through the stage,
-    whose steps are short - recomputed every iteration it took twice the time, 2.4 and
-    3.8 s against 1.2 and 2.2 s for the default design's two starts, to the same
-    optimum within 1e-9), the barrier term's from the Jacobian ``J`` of the
-    active held voltages (forward mode, one tangent per entry):
+    pairs: with ``scale`` (a traced bool: a round's first stage) the feasible start by
+    bisection on ``alpha``, then Newton (or L-BFGS) per stage of ``schedule`` (the host
+    passes one stage at a time: one compilation, a progress line between stages) on the
+    gain's entries (all n_max m p of the padded gain: N is traced, one compilation
+    serves every N <= n_max; the blocks past N have zero gradient and curvature and do
+    not move). Newton's Hessian: the quadratic cost's exactly at the stage's start (one
+    Hessian-vector product per entry; held through the stage, whose steps are short -
+    recomputed every iteration it took twice the time, 2.4 and 3.8 s against 1.2 and
+    2.2 s for the default design's two starts, to the same optimum within 1e-9), the
+    barrier term's from the Jacobian ``J`` of the active held voltages (forward mode,
+    one tangent per entry):
     ``mu / (V_c - s)^2 g g^T + mu / (V_c - s) (t / V) (J^T diag(w) J - g g^T)`` with
     ``g = ds_t`` and ``w`` the smooth peak's softmax weights - the held voltages' own
     curvature dropped (a Gauss-Newton term, PSD; it is ``t u / V`` times smaller than
@@ -454,6 +455,11 @@ def _limit_setting(ss, full, tau, N, weights, centres, patch_length, schedule,
                          newton=n_max * m * p <= NEWTON_MAX_VARIABLES)
 
 
+def _method(st: _LimitSetting) -> str:
+    """The barrier's minimiser in words: ``"Newton"`` or ``"L-BFGS"``."""
+    return "Newton" if st.newton else "L-BFGS"
+
+
 def _barrier_round(st: _LimitSetting, kt, masks, hb: _Heartbeat, label: str):
     """One active-set round: the barrier stages one compiled call each (the feasible
     start scaled in the first), a progress line between stages where the last line is
@@ -470,7 +476,8 @@ def _barrier_round(st: _LimitSetting, kt, masks, hb: _Heartbeat, label: str):
             alpha = float(a)
         n_total += int(n)
         hb.beat(f"exact-limit step from {label}: barrier stage {j + 1}/{stages} done "
-                f"({n_total} Newton iterations so far, smooth peak {float(s_end):.4g} V)")
+                f"({n_total} {_method(st)} iterations so far, smooth peak "
+                f"{float(s_end):.4g} V)")
     return kt, alpha, s_end, n_total
 
 
@@ -509,8 +516,8 @@ def _limit_one(st: _LimitSetting, K0, rounds: int, hb: _Heartbeat, label: str):
             "polish_seconds": time.perf_counter() - t0}
     peak = max(checks[0].peak_voltage + (checks[1].peak_voltage if checks[1] else []))
     hb.say(f"exact-limit step from {label}: done in {info['polish_seconds']:.1f} s "
-           f"({r + 1} round{'s' if r else ''}, {n_it} Newton iterations): quadratic cost "
-           f"{checks[0].quadratic:.4g}, worst-phase peak {peak:.4g} V")
+           f"({r + 1} round{'s' if r else ''}, {n_it} {_method(st)} iterations): "
+           f"quadratic cost {checks[0].quadratic:.4g}, worst-phase peak {peak:.4g} V")
     return K, info, checks
 
 
@@ -623,12 +630,17 @@ def _unpolished(ss, full, tau, N, K, weights):
     return K, {"polish": SKIPPED_WORDS, "polished": False}, (red, fo)
 
 
+def _volts(v: float) -> str:
+    """A voltage [V] in words: ``194 V``, ``8.49 kV``."""
+    return f"{v / 1e3:.3g} kV" if abs(v) >= 1e4 else f"{v:.4g} V"
+
+
 def _lbfgs_words(names, loss, peak_u) -> str:
     """Where each start's L-BFGS ended, in words (a progress line)."""
     return "; ".join(
         f"{GAIN_START_WORDS.get(n, n)}: "
         + (f"loss {float(v):.4g}" if v < LOSS_CAP else "no descent (loss at its cap)")
-        + f" at peak {float(u):.4g} V" for n, v, u in zip(names, loss, peak_u))
+        + f" at peak {_volts(float(u))}" for n, v, u in zip(names, loss, peak_u))
 
 
 def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,

@@ -332,16 +332,21 @@ def voltage_starts(ss: StateSpace, tau: float, N: int, weights: LossWeights, *,
     X[:, d]``. ``D = 1`` (the arrival states of §16) for an ideal or synchronised tap;
     a tap of duration T > 0 at any instant adds the force's push over the periods whose
     first sample falls inside it (SPEC §17)."""
-    w = dataclasses.replace(weights, phases=int(phases))
-    clear = np.asarray(tap_starts(ss, jnp.asarray(tau, jnp.float64), w))
-    if weights.timing == "sample" or not weights.tap_duration > 0:
+    # the JAX arrays from check_loop's one compiled call (the same shapes: no new
+    # compilation; op by op they were ~100 small compilations per model size)
+    K0 = jnp.zeros((int(N) * ss.B.shape[1], ss.C.shape[0]))
+    a = _loop_arrays(ss, jnp.asarray(tau, jnp.float64), K0, weights, N=int(N),
+                     phases=int(phases))
+    if weights.timing == "sample":
+        return np.asarray(a["x_d"])[None, None, :]
+    clear = np.asarray(a["starts"])
+    if not weights.tap_duration > 0:
         return clear[:, None, :]
     q = ss.C_tip[0] / jnp.sqrt(weights.tip_reference)
-    pc = tap_pieces(ss, q, open_loop_gramian(ss.omega, ss.zeta, q), float(weights.r0),
+    pc = tap_pieces(ss, q, np.asarray(a["W_o"]), float(weights.r0),
                     float(weights.tap_duration))
-    sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[ss.omega.shape[0]:], tau, N)
-    return delayed_starts(pc, float(tau), int(N), np.asarray(phase_grid(phases, tau)),
-                          clear, np.asarray(sy.Phi_tau))
+    return delayed_starts(pc, float(tau), int(N), np.asarray(a["thetas"]), clear,
+                          np.asarray(a["Phi_tau"]))
 
 
 def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,
