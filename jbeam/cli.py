@@ -603,6 +603,23 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+def _dask_client(address: str):
+    """A dask ``distributed.Client`` on the scheduler at ``address`` (the ``distributed``
+    extra), or a one-line error naming the option."""
+    from jbeam.errors import ConfigError
+
+    try:
+        import distributed
+    except ImportError:
+        raise ConfigError("--scheduler: dask.distributed is not installed (pip install "
+                          "'jbeam[distributed]')") from None
+    try:
+        return distributed.Client(address, timeout=30)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConfigError(f"--scheduler {address}: no dask scheduler reachable there "
+                          f"({type(exc).__name__}: {exc})") from None
+
+
 def _cmd_optimize(args) -> int:
     from jbeam.design.certify import EXIT_NOT_CERTIFIED
     from jbeam.io.optimize_report import closing_lines, run_optimize
@@ -613,8 +630,15 @@ def _cmd_optimize(args) -> int:
     if args.no_exhaustive:            # no brute force at all (the estimate counts none)
         settings = dataclasses.replace(settings, exhaustive_max=0)
     out = _out_dir(args.out, "results/optimize")
-    summary = run_optimize(_load(args.config), out, settings=settings, resume=args.resume,
-                           exhaustive=not args.no_exhaustive, given=_given(args.config))
+    client = _dask_client(args.scheduler) if args.scheduler else None
+    try:
+        summary = run_optimize(_load(args.config), out, settings=settings,
+                               resume=args.resume, exhaustive=not args.no_exhaustive,
+                               given=_given(args.config),
+                               executor=None if client is None else client.get_executor())
+    finally:
+        if client is not None:
+            client.close()
     best = summary["best"]
     print("\n".join(closing_lines(summary)))
     _wrote(summary.get("files", []))
@@ -734,6 +758,11 @@ def _add_optimize_parser(sub) -> None:
                    help="skip the brute force over element-sized layouts (it seeds the "
                         "starts and is the comparison; without it the starts are the base "
                         "layout and the best of a random screen, --screen)")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run the brute force's and the screen's batches on the dask "
+                        "scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; pip install "
+                        "'jbeam[distributed]'); the gradient phase and certification stay "
+                        "here. The results are the same")
     p.add_argument("--n-max", type=_int_in(1, 10_000), default=None, metavar="N",
                    help="largest N searched, from nu (default: [control].N)")
     p.set_defaults(func=_cmd_optimize)
