@@ -740,7 +740,8 @@ def _add_optimize_parser(sub) -> None:
                         "interrupted in the brute force continues from "
                         "DIR/brute_force.npz, with or without --resume")
     p.add_argument("--overwrite", action="store_true",
-                   help="start afresh, replacing a checkpoint already in DIR")
+                   help="start afresh: remove DIR's checkpoint, brute_force.npz and "
+                        "certified.jsonl of an earlier run first")
     p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
                    help="Adam steps on tau (and centres), each with the gradient at the "
                         "held deployed gain, then the gain re-optimized (default 30)")
@@ -853,7 +854,8 @@ def _needs_control_layout(config, what: str) -> None:
 
 def _check_checkpoint_use(args) -> None:
     """``optimize``: ``--resume`` needs a sound checkpoint in ``--out``; without it (or
-    ``--overwrite``) an existing checkpoint is never replaced.
+    ``--overwrite``, which removes the earlier run's search files) an existing checkpoint
+    is never replaced.
 
     Raises:
         ConfigError: one line naming the file and what to do.
@@ -872,6 +874,13 @@ def _check_checkpoint_use(args) -> None:
     elif present and not args.overwrite:
         raise ConfigError(f"{present[0]} exists (an earlier run's checkpoint): pass --resume "
                           "to continue it, --overwrite to replace it, or another --out")
+    elif args.overwrite:
+        # afresh: the earlier run's search state goes (a brute force of the same run
+        # would otherwise continue from its finished chunks)
+        from jbeam.search.optimize import BRUTE_FORCE_FILE, CERTIFIED_FILE
+
+        for name in ("checkpoint.json", "checkpoint.npz", BRUTE_FORCE_FILE, CERTIFIED_FILE):
+            (out / name).unlink(missing_ok=True)
 
 
 def _check_designable(config, command: str) -> None:

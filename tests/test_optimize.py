@@ -598,3 +598,19 @@ def test_continuous_candidates_are_snapped_with_edges_on_the_mesh():
     check_patch_layout(L, snapped.patches.actuator_centres, snapped.patches.sensor_centres, lp)
     left = (centres - lp / 2) / l
     np.testing.assert_allclose(left, np.round(left), atol=1e-9)
+
+
+def test_overwrite_starts_afresh(tmp_path):
+    """Reference: the files themselves. ``--overwrite`` removes the earlier run's
+    checkpoint, brute-force chunks and certified.jsonl (a brute force of the same run
+    would otherwise continue from its chunks) and leaves the rest of the folder."""
+    import argparse
+
+    from jbeam.cli import _check_checkpoint_use
+
+    names = ("checkpoint.json", "checkpoint.npz", opt.BRUTE_FORCE_FILE, opt.CERTIFIED_FILE,
+             "notes.txt")
+    for name in names:
+        (tmp_path / name).write_text("x")
+    _check_checkpoint_use(argparse.Namespace(resume=False, overwrite=True, out=str(tmp_path)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
