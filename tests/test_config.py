@@ -344,9 +344,10 @@ def test_a_utf8_byte_order_mark_is_accepted(tmp_path):
 
 
 def test_best_toml_says_where_each_key_came_from(tmp_path):
-    """best.toml written by jbeam optimize's writer and read back: optimized keys say
-    "(optimized)" (even one the input also gave), the input's keys "(from the input
-    config)", the rest "(default)"; it loads back as the same design."""
+    """best.toml written by jbeam optimize's writer and read back: searched keys it moved
+    say "(optimized)" (even one the input also gave), keys it set without searching them
+    (the poles, the reference) "(set by jbeam optimize)", the input's keys "(from the
+    input config)", the rest "(default)"; it loads back as the same design."""
     from jbeam.io.optimize_report import best_toml
 
     given = {("beam", "width"), ("control", "tau"), ("faces", "poisson")}
@@ -361,10 +362,12 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
     f = tmp_path / "best.toml"
     f.write_text(best_toml(best, given, base))
     labels = config_labels(f.read_text())
-    assert set(labels.values()) <= {"optimized", "from the input config", "default",
-                                    "derived"}
-    for key in ("tau", "N", "injection", "refine_steps", "tip_reference", "target_damping"):
+    assert set(labels.values()) <= {"optimized", "set by jbeam optimize",
+                                    "from the input config", "default", "derived"}
+    for key in ("tau", "N"):                                  # searched
         assert labels[("control", key)] == "optimized", key
+    for key in ("injection", "refine_steps", "tip_reference", "target_damping"):
+        assert labels[("control", key)] == "set by jbeam optimize", key    # not searched
     for key in ("actuator_centres", "actuators"):
         assert labels[("patches", key)] == "optimized", key
     # searched but left where the input had them (the default sensors): not "optimized"

@@ -130,19 +130,22 @@ def long_best(tmp_path):
 
 def test_best_toml_labels_say_where_each_value_came_from(long_best):
     """best.toml's labels against how the fixture built the design: moved patches, tau, N,
-    reference and targets "optimized", the grid "derived" (as `config --show` says),
+    "optimized", reference and targets "set by jbeam optimize", the grid "derived" (as
+    `config --show` says),
     the input's lengths "from the input config", the rest "default"."""
     base, best, f = long_best
     text = f.read_text()
     labels = config_labels(text)
-    assert set(labels.values()) <= {"optimized", "from the input config", "default",
-                                    "derived"}
+    assert set(labels.values()) <= {"optimized", "set by jbeam optimize",
+                                    "from the input config", "default", "derived"}
     for key in ("actuator_centres", "sensor_centres", "actuators", "sensors"):
         assert labels[("patches", key)] == "optimized", key
-    # searched, or changed by the optimizer (the poles carried to the new layout, the
-    # reference of its loss)
-    for key in ("tau", "N", "tip_reference", "target_damping"):
+    for key in ("tau", "N"):                                  # searched
         assert labels[("control", key)] == "optimized", key
+    # changed by the optimizer but not searched (the poles carried to the new layout, the
+    # reference of its loss)
+    for key in ("tip_reference", "target_damping"):
+        assert labels[("control", key)] == "set by jbeam optimize", key
     # the grid follows the input's lengths (0.30 m / 0.025 m = 12 cells), not searched,
     # and not in the input: "derived", as `jbeam config --show` labels it
     assert "layout_elements = 12" in text
@@ -162,12 +165,12 @@ def test_best_toml_labels_say_where_each_value_came_from(long_best):
 def test_best_toml_a_key_the_optimizer_changed_is_labelled_so(tmp_path):
     """A key outside the searched set whose value differs from the input's (here the
     gain route: the input asked for the LMI gain, optimize certifies the optimal one) is
-    "(optimized)", even where the input gave it; one the input gave and kept "(from the
-    input config)"."""
+    "(set by jbeam optimize)" - not "(optimized)": it was not searched - even where the
+    input gave it; one the input gave and kept "(from the input config)"."""
     base = config_from_dict({"control": {"gain": "lmi"}, "beam": {"width": 0.03}})
     best = dataclasses.replace(base, control=dataclasses.replace(base.control, gain="optimal"))
     labels = config_labels(best_toml(best, {("control", "gain"), ("beam", "width")}, base))
-    assert labels[("control", "gain")] == "optimized"
+    assert labels[("control", "gain")] == "set by jbeam optimize"
     assert labels[("beam", "width")] == "from the input config"
 
 
@@ -191,7 +194,7 @@ def test_best_toml_rebuilds_bit_for_bit_and_rounds_ugly_numbers_in_comments(long
         # millimetres, one unit for every length in the file (the header says so)
         shown = ", ".join(f"{1e3 * c:.10g}" for c in rounded) + "] mm"
         assert f"# [m] (= [{shown}) " in line, line
-    assert "lengths in mm" in f.read_text()
+    assert "its rounded value (mm, ms)" in f.read_text()
     assert not any(re.search(r"\(= \[?[-0-9.e, ]+\]? m\)", ln) for ln in lines)
     # a number that is already short gets no annotation
     tau_line = next(ln for ln in lines if ln.startswith("tau = "))

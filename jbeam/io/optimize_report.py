@@ -295,20 +295,21 @@ _WRITTEN_KEYS = frozenset({
 # as `jbeam config --show` labels them: jbeam.config.show.DERIVED_KEYS, one set for both
 
 #: the provenance labels of ``best.toml`` (``derived`` as ``jbeam config --show`` says it)
-OPTIMIZED, FROM_INPUT, DEFAULT, DERIVED = ("optimized", "from the input config", "default",
-                                           "derived")
+OPTIMIZED, SET, FROM_INPUT, DEFAULT, DERIVED = ("optimized", "set by jbeam optimize",
+                                                "from the input config", "default", "derived")
 
 #: the header of best.toml: what its labels and its "(= ...)" comments mean
 BEST_TOML_HEAD = (
     "# jbeam optimize's certified design: `jbeam design --config best.toml` rebuilds it.\n"
-    "# (optimized) = set by jbeam optimize to a value other than the input's: a searched\n"
-    "# variable (patch centres and cells, tau, N), or a value it changed to build the\n"
-    "# certified design (injection poles, designed modes, gain route, refine_steps,\n"
-    "# tip_reference); (from the input config) = as your --config file gave it;\n"
+    "# (optimized) = a searched variable (patch centres and cells, tau, N) the search moved\n"
+    "# from the input's value; (set by jbeam optimize) = not searched, but written by it to\n"
+    "# build the certified design (the injection poles a start carried - the deployed gain\n"
+    "# does not use them -, designed modes, gain route, refine_steps, tip_reference);\n"
+    "# (from the input config) = as your --config file gave it;\n"
     "# (default) = jbeam's default; (derived) = computed from other keys, as `jbeam\n"
     "# config --show` says (layout_elements = [beam].length / [patches].length; the cells\n"
-    "# of patch centres the input gave). Numbers are exact to the last bit;\n"
-    "# \"(= ...)\" is the rounded value, lengths in mm, times in ms.\n")
+    "# of patch centres the input gave). Numbers are exact to the last bit; one that is a\n"
+    "# short decimal plus round-off gets \"(= ...)\", its rounded value (mm, ms).\n")
 
 
 
@@ -344,7 +345,7 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
             else:
                 changed = was.get(section, {}).get(key, None) != value
             if changed:
-                sources[k] = OPTIMIZED
+                sources[k] = OPTIMIZED if k in OPTIMIZED_KEYS else SET
             elif k in given:
                 sources[k] = FROM_INPUT
             elif k in DERIVED_KEYS:
