@@ -90,8 +90,8 @@ def next_steps(reason: str, res: dict) -> list[str]:
     limit = cert.get("voltage_limit_V", res.get("voltage_limit_V"))
     r0 = cert.get("impulse_Ns", res.get("impulse_Ns", res.get("r0")))
     if "exceeds the limit" in reason or "voltage" in reason:
-        tips = ["`jbeam optimize --config F` searches the layout, the poles, tau and N with "
-                "the limit in the loss",
+        tips = ["`jbeam optimize --config F` searches the layout, tau and N with the gain "
+                "optimized under the limit",
                 "lower [control].target_damping: less added damping asks less voltage"]
         found = re.search(r"voltage ([0-9.eE+-]+) V", reason)
         peak = float(found.group(1)) if found else max(cert.get("peak_voltage_V") or [0.0])
