@@ -539,3 +539,23 @@ def test_an_undamped_beam_is_refused_by_the_python_api_too():
             call()
     damped = dataclasses.replace(undamped, rayleigh_beta=1e-4)      # either one is enough
     assert DesignProblem.from_config(damped).weights.tip_reference > 0
+
+
+def test_a_certified_gain_that_barely_acts_is_said_to():
+    """Reference: the certificate's own cost and open loop. A certified design whose cost
+    is within 1 % of the open loop's (a new user's 0.5 V limit: 99.999 %) gets a line
+    saying the gain barely acts and what to change; screen c's design (a third of the
+    open loop's cost) does not."""
+    import copy
+
+    res = _results()
+    res["certified"], res["reasons"] = True, []
+    text = "\n".join(design_summary(res))
+    assert "barely acts" not in text
+    weak = copy.deepcopy(res)
+    red = weak["certification"]["reduced"]
+    red["quadratic"] = 0.99999 * red["open_loop"]
+    weak["voltage_limit_V"] = 0.5
+    text = "\n".join(design_summary(weak))
+    assert "but the gain barely acts: its cost is 100.00 % of the open loop's (the limit " \
+           "0.5 V leaves it" in " ".join(text.split())

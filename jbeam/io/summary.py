@@ -522,13 +522,27 @@ def _rows_note(cert: dict, r0: float, horizon: float) -> str:
             "injection held over each tau (exact at k tau)")
 
 
+#: a certified gain whose cost is within this fraction of the open loop's "barely acts"
+BARELY = 0.01
+
+
 def _verdict_lines(res: dict) -> list[str]:
     """The verdict: certified, or each failed check with what to try next (each tip
     once)."""
     if res["certified"]:
-        return ["certified        yes: stable on the reduced and the full-order model, peak "
-                "voltage within the limit on both, a verified Lyapunov bound of the cost on "
-                "the reduced model, the full-order cost (exact) below the open loop's"]
+        lines = ["certified        yes: stable on the reduced and the full-order model, peak "
+                 "voltage within the limit on both, a verified Lyapunov bound of the cost on "
+                 "the reduced model, the full-order cost (exact) below the open loop's"]
+        red = (res.get("certification") or {}).get("reduced") or {}
+        q, ol = red.get("quadratic"), red.get("open_loop")
+        if q is not None and ol and q >= (1.0 - BARELY) * ol:
+            v = res.get("voltage_limit_V")
+            limit = f"the limit {v:g} V" if isinstance(v, (int, float)) else "the limit"
+            lines.append(f"                 but the gain barely acts: its cost is "
+                         f"{100 * q / ol:.2f} % of the open loop's ({limit} leaves it "
+                         "almost nothing to act with: raise [actuators].voltage_limit, or "
+                         "move the patches)")
+        return lines
     lines = ["certified        no:"]
     said = set()
     for reason in res["reasons"]:
