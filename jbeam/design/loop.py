@@ -243,7 +243,7 @@ class LoopCheck:
         quadratic_bound: its verified Lyapunov bound (None if none).
         open_loop: the same cost of K = 0 on this model.
         peak_voltage: (m,) worst peak |u| [V] over the arrival phases.
-        worst_phase: the arrival phase theta [s] (time from the tap to the next sample)
+        worst_phase: the arrival phase theta [s] (time from the tap's end to the next sample)
             of that peak.
         status: the certificate's status text.
     """
@@ -429,7 +429,7 @@ def loop_reasons(c: LoopCheck, model: str, weights: LossWeights, *, certificate:
     out = []
     peak = max(c.peak_voltage)
     if not peak <= V:
-        at = (f" when the tap lands {1e3 * c.worst_phase:.4g} ms before a sample"
+        at = (f" when the tap ends {1e3 * c.worst_phase:.4g} ms before a sample"
               if weights.timing == "any" else "")
         out.append(f"{pre}peak actuator voltage {peak:.4g} V on the {model} exceeds the "
                    f"limit {V:g} V for {tap_words(weights)}{at}")
