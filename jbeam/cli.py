@@ -118,10 +118,14 @@ def _enable_cache(args) -> None:
 
 
 def _quiet_native_log(args) -> None:
-    """Hide XLA's C++ INFO and WARNING lines (errors still show) unless ``--debug`` or
+    """Hide XLA's C++ log lines below FATAL unless ``--debug`` or
     ``TF_CPP_MIN_LOG_LEVEL=0``: with the compilation cache on, jaxlib 0.9 logs
-    "Assume version compatibility. PjRt-IFRT does not track XLA executable versions."
-    for every executable it reads back - hundreds of lines on stderr in a warm run.
+    "Assume version compatibility ..." (INFO) and "Loading XLA:CPU AOT result. Target
+    machine feature +prefer-no-gather is not supported ... could lead to execution
+    errors such as SIGILL" (ERROR, openxla/xla#44565: a tuning flag read as a CPU
+    feature, harmless on the machine that wrote the cache) for every executable it reads
+    back - 1 168 lines, 2 MB, on stderr in one warm `jbeam design`. These are log lines
+    only: a real failure in XLA reaches jbeam as a Python exception, which is reported.
     (jax itself sets ``TF_CPP_MIN_LOG_LEVEL=1`` on import, so only 0 is the user's.)"""
     import os
 
@@ -130,7 +134,7 @@ def _quiet_native_log(args) -> None:
     try:
         from jax._src.lib import utils
 
-        utils.absl_set_min_log_level(2)
+        utils.absl_set_min_log_level(3)
     except (ImportError, AttributeError):   # another jaxlib: its own log level stays
         pass
 
