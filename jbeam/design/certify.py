@@ -35,6 +35,7 @@ from types import MappingProxyType
 import jax.numpy as jnp
 import numpy as np
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.config import Config
 from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.control.discretise import SampledSystems, modal_sampled_systems
@@ -346,6 +347,11 @@ def _optimal_gain(st: _Setting, design: PofDesign, gain_start, gain_routes, prog
     return best.K, f"optimal (from {best.name})", starts, (best.reduced, best.full_order)
 
 
+#: the paper's route's least-norm K, compiled (op by op its Cholesky loop compiled its
+#: body on every certification: ~0.3 s of a warm one)
+_surrogate_gain = quick_jit(pof_gain_surrogate)
+
+
 def lmi_design(config: Config, ss: StateSpace, designed=None) -> PofDesign:
     """The paper's POF design of ``config`` on its reduced model ``ss``: G at the
     configuration's poles, then the LMI gain (:func:`jbeam.control.pof_design.design_pof`).
@@ -396,7 +402,7 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                                certificate=None, surrogate_loss=None, lmi_loss=None,
                                error=f"design failed: {type(exc).__name__}: {exc}",
                                seconds=time.perf_counter() - t0)
-    surrogate = st.loss(pof_gain_surrogate(st.sy.Gamma_N, jnp.asarray(design.G),
+    surrogate = st.loss(_surrogate_gain(st.sy.Gamma_N, jnp.asarray(design.G),
                                            st.weights.mu))
     lmi_loss = st.loss(design.K)
     K, gain, starts, checks = design.K, "lmi", None, None
