@@ -212,8 +212,7 @@ def _scipy_gain(problem: DesignProblem, cfg, N: int, *, polish: bool, maxiter: i
     ss = build_state_space(cfg)
     tau = jnp.asarray(float(cfg.control.tau))
     m, p = ss.B.shape[1], ss.C.shape[0]
-    centres = jnp.asarray(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
-                                          np.atleast_1d(cfg.patches.sensor_centres)]))
+    centres = cfg.patches.centres
     lp = jnp.asarray(float(cfg.patches.length))
     y = np.abs(np.asarray(tap_starts(ss, tau, w)) @ np.asarray(ss.C).T).max(axis=0)
     scale = jnp.asarray(float(w.voltage_limit) / np.maximum(y, 1e-300))

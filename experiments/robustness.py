@@ -24,12 +24,13 @@ open loop of the *same* model (1 = no control).
    measurement chain - current amplifier (strain rate) and an ideal impulse, the gain
    re-optimised for that problem on the 3-mode model (:meth:`DesignProblem.gain` from
    K = 0: its penalty L-BFGS stages, then the exact limit on that model; a
-   charge-amplifier gain in V/V means nothing on strain-rate signals). 256 uniform phases plus theta / tau = 1e-6 .. 1e-2.
+   charge-amplifier gain in V/V means nothing on strain-rate signals). 256 uniform
+   phases plus theta / tau = 1e-6 .. 1e-2.
 3. **Design modes.** Design (a)'s layout, tau and N with ``n_modes`` = 3..6: the gain
    re-optimised on each design model alone (:meth:`DesignProblem.gain` from K = 0, the
    exact limit held on that model only - no full-order constraint, so the comparison is
-   the design model's own prediction), then its phase-averaged cost and worst-phase peak on that model against
-   the full-order model; agreement within 10 % on both is the criterion.
+   the design model's own prediction), then its phase-averaged cost and worst-phase
+   peak on that model against the full-order model; agreement within 10 % on both is the criterion.
 4. **Time per loss-and-gradient evaluation** (``jax.value_and_grad``, compiled, median
    of repeats) of the design loss at design (a) with its gain held (the optimizer's
    tau/placement path, :func:`jbeam.design.objective.design_loss`) and of the gain cost
@@ -188,11 +189,6 @@ def phase_curve(ss, tau: float, N: int, K, r0: float, duration: float, thetas) -
     C = np.asarray(ss.C)
     M = np.asarray(sy.Phi_tau) + np.asarray(sy.Gamma_N) @ K @ C
     return phase_peaks(M, K.reshape(N, m, p) @ C, starts).max(axis=1)
-
-
-def _centres(config: Config):
-    return np.concatenate([np.atleast_1d(config.patches.actuator_centres),
-                           np.atleast_1d(config.patches.sensor_centres)])
 
 
 def _median_time(f, *args, repeats: int) -> tuple[float, float, float]:
@@ -446,7 +442,7 @@ def part_timing(piece: dict, repeats: int, family: int, log) -> dict:
     ss = models(cfg)[0]
     r = ss.omega.shape[0]
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], float(cfg.control.tau), N)
-    centres = jnp.asarray(_centres(cfg))
+    centres = cfg.patches.centres
     lp = jnp.asarray(float(cfg.patches.length))
     variants = (("sample", "synchronised tap (timing = sample)",
                  dataclasses.replace(weights, timing="sample")),

@@ -49,6 +49,7 @@ from jbeam.config.build import (
     PiezoMaterial,
     Robust,
     element_centres,
+    shortest_decimals,
 )
 from jbeam.config.defaults import default_config, paper_config
 from jbeam.config.geometry import check_patch_layout
@@ -76,6 +77,7 @@ __all__ = [
     "load_config",
     "read_config_file",
     "element_centres",
+    "shortest_decimals",
     "check_patch_layout",
     "schema_markdown",
     "show_config",

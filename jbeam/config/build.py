@@ -15,6 +15,7 @@ import math
 from collections.abc import Sequence
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 from jbeam.config.geometry import check_patch_layout
@@ -151,9 +152,16 @@ def element_centres(beam: Beam, elements: Sequence[int], *,
                 f"patch element {e!r}: must be an integer in 1..{n} (cells of a {n}-cell "
                 "grid, numbered from the clamp)")
     l = float(beam.length) / n
-    mids = (np.asarray(elements, dtype=float) - 0.5) * l
-    short = np.asarray([float(f"{c:.12g}") for c in mids])
-    return np.where(np.abs(short - mids) <= 1e-12 * l, short, mids)
+    return shortest_decimals((np.asarray(elements, dtype=float) - 0.5) * l, l)
+
+
+def shortest_decimals(values, scale: float) -> np.ndarray:
+    """``values`` with each one written as its shortest decimal (12 significant digits)
+    where that is within ``1e-12 scale`` of it (``0.0125`` for
+    ``0.012499999999999999``), else unchanged."""
+    values = np.asarray(values, dtype=float)
+    short = np.asarray([float(f"{c:.12g}") for c in values.ravel()]).reshape(values.shape)
+    return np.where(np.abs(short - values) <= 1e-12 * scale, short, values)
 
 
 @pytree_dataclass
@@ -208,6 +216,12 @@ class Patches:
     @property
     def n_sensors(self) -> int:
         return int(np.shape(self.sensor_centres)[-1]) if np.ndim(self.sensor_centres) else 0
+
+    @property
+    def centres(self):
+        """(m + p,) every patch centre [m]: the actuators', then the sensors' (traceable)."""
+        return jnp.concatenate([jnp.atleast_1d(self.actuator_centres),
+                                jnp.atleast_1d(self.sensor_centres)])
 
 
 @pytree_dataclass

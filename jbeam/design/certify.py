@@ -294,8 +294,7 @@ def _setting(config: Config, weights, *, full_order: bool, models, n_max) -> _Se
     """The shared part of :func:`certify` (models built here unless given)."""
     tau, N = float(config.control.tau), int(config.control.N)
     ss, full = design_models(config, full_order=full_order) if models is None else models
-    centres = jnp.concatenate([jnp.atleast_1d(config.patches.actuator_centres),
-                               jnp.atleast_1d(config.patches.sensor_centres)])
+    centres = config.patches.centres
     # one canonical padded width: the same arithmetic (and one compilation) wherever the
     # same configuration is certified - jbeam optimize and jbeam design --config best.toml
     sy = modal_sampled_systems(ss.omega, ss.zeta, ss.B[ss.omega.shape[0]:], tau, N)

@@ -285,11 +285,18 @@ def _loop_arrays(ss: StateSpace, tau, K, weights: LossWeights, *, N: int, phases
     return out
 
 
+def _pieces(ss: StateSpace, weights: LossWeights, W_o):
+    """The :class:`~jbeam.control.tap_loop.TapPieces` of ``weights``' tap on ``ss``, the
+    cost's tip row ``C_tip / sqrt(J_ref)`` and its open-loop Gramian ``W_o``."""
+    q = np.asarray(ss.C_tip[0]) / np.sqrt(float(weights.tip_reference))
+    return tap_pieces(ss, q, np.asarray(W_o), float(weights.r0),
+                      float(weights.tap_duration))
+
+
 def _tap_model(ss: StateSpace, weights: LossWeights, a: dict):
     """``(TapPieces, open-loop cost)`` of a tap of duration ``T > 0``, the cost counted
     from the tap's start (its tip energy during the tap, then ``x_d^T W_o x_d``)."""
-    q = np.asarray(ss.C_tip[0]) / np.sqrt(float(weights.tip_reference))
-    pieces = tap_pieces(ss, q, a["W_o"], float(weights.r0), float(weights.tap_duration))
+    pieces = _pieces(ss, weights, a["W_o"])
     c_tap, _ = tap_energy(pieces)
     return pieces, c_tap + float(a["x_d"] @ a["W_o"] @ a["x_d"])
 
@@ -342,11 +349,8 @@ def voltage_starts(ss: StateSpace, tau: float, N: int, weights: LossWeights, *,
     clear = np.asarray(a["starts"])
     if not weights.tap_duration > 0:
         return clear[:, None, :]
-    q = ss.C_tip[0] / jnp.sqrt(weights.tip_reference)
-    pc = tap_pieces(ss, q, np.asarray(a["W_o"]), float(weights.r0),
-                    float(weights.tap_duration))
-    return delayed_starts(pc, float(tau), int(N), np.asarray(a["thetas"]), clear,
-                          np.asarray(a["Phi_tau"]))
+    return delayed_starts(_pieces(ss, weights, a["W_o"]), float(tau), int(N),
+                          np.asarray(a["thetas"]), clear, np.asarray(a["Phi_tau"]))
 
 
 def check_loop(ss: StateSpace, tau: float, N: int, K, weights: LossWeights, *,

@@ -41,6 +41,7 @@ from jbeam.design.gains import (
     padded_stages,
     solve_gain_traced,
 )
+from jbeam.design.limit import solve_gain
 from jbeam.design.objective import (
     DesignParams,
     DesignSpace,
@@ -53,7 +54,6 @@ from jbeam.design.objective import (
     design_loss,
     params_from_config,
 )
-from jbeam.design.limit import solve_gain
 from jbeam.design.references import discrete_layouts
 from jbeam.errors import DesignFailedError
 from jbeam.model.modal import reference_start
@@ -148,10 +148,8 @@ class DesignProblem:
         (default ``config``'s reduced model only; pass ``(ss, full)`` to hold both).
         No certificate (that is :meth:`certify`). Returns ``(K (N m, p) [V/V], info)``."""
         ss, full = models if models is not None else self.models(config, full_order=False)
-        centres = np.concatenate([np.atleast_1d(config.patches.actuator_centres),
-                                  np.atleast_1d(config.patches.sensor_centres)])
         return solve_gain(ss, float(config.control.tau), int(config.control.N),
-                          self.weights, K0, centres=centres,
+                          self.weights, K0, centres=np.asarray(config.patches.centres),
                           patch_length=float(config.patches.length),
                           n_max=self.space.n_max, full=full)
 

@@ -52,7 +52,7 @@ import numpy as np
 import optax
 from scipy.optimize import linear_sum_assignment
 
-from jbeam.config import Config
+from jbeam.config import Config, shortest_decimals
 from jbeam.control.pof_design import delta_controllability_index
 from jbeam.design.certify import CertifiedDesign
 from jbeam.design.gains import PENALTY_STAGES
@@ -362,9 +362,7 @@ def snap_to_mesh(centres, patch_length: float, n_elements: int, length: float):
         end = left[i]
     if left.min() < 0:
         return None
-    mids = (left + k / 2) * l
-    short = np.asarray([float(f"{x:.12g}") for x in mids])      # 0.071875, not ...01
-    return np.where(np.abs(short - mids) <= 1e-12 * l, short, mids)
+    return shortest_decimals((left + k / 2) * l, l)              # 0.071875, not ...01
 
 
 def _neighbours(act, sen, n_el, reach: int = 1):
@@ -771,9 +769,8 @@ def _screened_starts(problem: DesignProblem, solve, S: int, nu: int, n_max: int,
     if problem.element_sized:
         pa = base.patches
         m = pa.n_actuators
-        cells = snap_layout(np.concatenate([np.atleast_1d(pa.actuator_centres),
-                                            np.atleast_1d(pa.sensor_centres)]),
-                            base.beam.n_elements, float(base.beam.length))
+        cells = snap_layout(np.asarray(pa.centres), base.beam.n_elements,
+                            float(base.beam.length))
         base_lay = (tuple(sorted(cells[:m])), tuple(sorted(cells[m:])))
         lays = [lay for lay in random_layouts(base.beam.n_elements, m, pa.n_sensors,
                                               R + 1, settings.seed) if lay != base_lay][:R]
@@ -875,9 +872,8 @@ def _on_the_mesh(cfg: Config, stage: str) -> tuple[Config, str]:
     certified), and its stage words; unchanged (and said) where that cannot be."""
     pa, beam = cfg.patches, cfg.beam
     m = pa.n_actuators
-    snapped = snap_to_mesh(np.concatenate([np.atleast_1d(pa.actuator_centres),
-                                           np.atleast_1d(pa.sensor_centres)]),
-                           float(pa.length), beam.n_elements, float(beam.length))
+    snapped = snap_to_mesh(np.asarray(pa.centres), float(pa.length), beam.n_elements,
+                           float(beam.length))
     if snapped is None:
         return cfg, stage + " (patches not a whole number of elements: not snapped)"
     patches = dataclasses.replace(pa, actuator_centres=snapped[:m],
@@ -899,16 +895,13 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
         sl = float(final[i])
         if not problem.element_sized:
             cfg, stage = _on_the_mesh(problem.config(pi, N=Ni), stage)
-            key = (tuple(np.round(np.concatenate([
-                np.atleast_1d(cfg.patches.actuator_centres),
-                np.atleast_1d(cfg.patches.sensor_centres)]), 12)), Ni,
-                round(float(cfg.control.tau), 12))
+            key = (tuple(np.round(np.asarray(cfg.patches.centres), 12)), Ni,
+                   round(float(cfg.control.tau), 12))
             cands.append((sl, key, i, cfg, Ki, stage))
             continue
         cfg = problem.config(pi, N=Ni)
-        both = snap_layout(np.concatenate([np.atleast_1d(cfg.patches.actuator_centres),
-                                           np.atleast_1d(cfg.patches.sensor_centres)]),
-                           base.beam.n_elements, float(base.beam.length))
+        both = snap_layout(np.asarray(cfg.patches.centres), base.beam.n_elements,
+                           float(base.beam.length))
         m = base.patches.n_actuators
         act, sen = sorted(both[:m]), sorted(both[m:])
         if rank < local_starts and settings.local_rounds:

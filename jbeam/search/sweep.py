@@ -89,7 +89,7 @@ from jbeam.design.objective import (
 from jbeam.design.problem import DesignProblem
 from jbeam.errors import ConfigError, JBeamError
 from jbeam.model.modal import reference_start
-from jbeam.model.statespace import build_state_space, design_models, full_order_state_space
+from jbeam.model.statespace import design_models, full_order_state_space
 from jbeam.progress import ProgressLine, is_terminal
 
 __all__ = ["random_designs", "random_layouts", "how_drawn", "LAYOUT_CLEARANCE",
@@ -908,11 +908,12 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
 
     Returns ``{"n_designs", "n_feasible", "drawn", "tau_s", "gain", "compile_s",
     "designs_per_s", "stage_s", "best", "top", "n_devices", "n_processes", "r0",
-    "voltage_limit_V", "timing", "n_threads"}`` (``drawn``: :func:`how_drawn`); ``designs_per_s`` is measured after compilation over the whole
-    pipeline per design (the LMIs included on that route). Under ``jax.distributed``
-    every process runs this with the same arguments; the designs are split over all
-    processes' devices (the LMIs are not: every process solves them all) and every
-    process returns the same (gathered) result.
+    "voltage_limit_V", "timing", "n_threads"}`` (``drawn``: :func:`how_drawn`);
+    ``designs_per_s`` is measured after compilation over the whole pipeline per design
+    (the LMIs included on that route). Under ``jax.distributed`` every process runs
+    this with the same arguments; the designs are split over all processes' devices
+    (the LMIs are not: every process solves them all) and every process returns the same
+    (gathered) result.
     """
 
     weights = calibrated_weights(base, weights)
@@ -963,7 +964,8 @@ def run_sweep(base: Config, n_designs: int, seed: int = 0, *, weights=None,
                         "certified_cost": c.get("loss"),
                         "certify_reasons": list(c["reasons"])})
     return {"n_designs": int(n_designs), "n_feasible": int(feasible.sum()),
-            "drawn": how_drawn(base), "tau_s": float(base.control.tau), "gain": gain, "compile_s": compile_s,
+            "drawn": how_drawn(base), "tau_s": float(base.control.tau), "gain": gain,
+            "compile_s": compile_s,
             "designs_per_s": n_designs / seconds, "stage_s": stage_s, "best": rows[0],
             "top": rows, "n_devices": jax.device_count(), "n_threads": threads,
             "n_processes": jax.process_count(), "r0": float(weights.r0),
