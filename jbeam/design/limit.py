@@ -367,15 +367,21 @@ def _active_arrays(models, masks):
     return out
 
 
+def _exact_checks(ss, full, tau, N, K, weights) -> tuple:
+    """``(reduced check, full-order check or None)`` of gain K: the full-order model is
+    checked where there is one and the reduced loop passes (:func:`feasible`)."""
+    red = check_loop(ss, tau, N, K, weights)
+    if not feasible(red, weights) or full is None:
+        return red, None
+    return red, check_loop(full, tau, N, K, weights)
+
+
 def _restore(ss, full, tau, N, K, weights) -> tuple[np.ndarray, float, tuple]:
     """``alpha K`` with the largest ``alpha`` in [0, 1] (bisection) feasible on the exact
     check of every model (rho < 1, whole-response worst-phase peak within the limit);
     ``(K, alpha, (reduced check, full check or None))``."""
     def checks(Kx):
-        red = check_loop(ss, tau, N, Kx, weights)
-        if not feasible(red, weights) or full is None:
-            return red, None
-        return red, check_loop(full, tau, N, Kx, weights)
+        return _exact_checks(ss, full, tau, N, Kx, weights)
 
     def ok(ch):
         return feasible(ch[0], weights) and (ch[1] is None or feasible(ch[1], weights))
@@ -624,10 +630,8 @@ def _unpolished(ss, full, tau, N, K, weights):
     """``(K, info, checks)`` of a start that is not polished (:data:`SKIPPED_WORDS`): its
     L-BFGS answer as it is, checked exactly (the full-order model where the reduced
     loop passes, as :func:`_restore` checks)."""
-    red = check_loop(ss, tau, N, K, weights)
-    fo = (check_loop(full, tau, N, K, weights)
-          if full is not None and feasible(red, weights) else None)
-    return K, {"polish": SKIPPED_WORDS, "polished": False}, (red, fo)
+    return (K, {"polish": SKIPPED_WORDS, "polished": False},
+            _exact_checks(ss, full, tau, N, K, weights))
 
 
 def _volts(v: float) -> str:
