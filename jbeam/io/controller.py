@@ -12,7 +12,7 @@
      "poles_K": [[re, im], ...] (the deployed loop's: eig(Phi_tau + Gamma_N K C) on the
      design model),
      "designed_for": {...}   (design_description: sensor chain, disturbance, design
-                              model, voltage limit),
+                              model, voltage limit, and "plant": plant_record),
      "units", "conventions", "certificate": {...}}
 
 Law: the outputs are sampled at ``t = k tau``; on ``[k tau + l Delta, k tau + (l+1) Delta)``
@@ -22,12 +22,19 @@ from the configuration (``[electronics]``): a charge amplifier (``y = Gq q``) an
 amplifier (``y = Gc dq/dt``) differ by orders of magnitude and by a time derivative, so a K
 wired behind the other one is a different loop. ``plant.npz`` carries the same block
 (``designed_for``, a JSON string), and :mod:`jbeam.io.interop` refuses to pair a controller
-and a plant built for different sensor chains. Version 1 files (before the block) load;
-the pairing check is then skipped.
+and a plant built for different sensor chains - or for another plant: ``designed_for["plant"]``
+(:func:`plant_record`) records what the model ``plant.npz`` holds is built from (the beam and
+its materials, the FE mesh, the patch centres and length, the damping, the design model's
+modes, the sensor chain, tau and N) with a ``fingerprint`` of it, and
+:func:`jbeam.io.interop.check_pair` compares it field by field. Files written before the
+record existed (version 1: no ``designed_for``; version 2 before ``designed_for["plant"]``)
+load; their pairing is checked on what they do carry (tau, N, the sizes; the sensor chain
+and the design model where ``designed_for`` exists) and a warning says the rest was not.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -39,9 +46,12 @@ if TYPE_CHECKING:
     from jbeam.design.certify import CertifiedDesign
 
 __all__ = ["controller_dict", "write_controller", "write_plant", "design_description",
-           "sensor_chain_label", "conventions", "json_default", "strict_json", "dumps"]
+           "plant_record", "plant_fingerprint", "sensor_chain_label", "conventions",
+           "json_default", "strict_json", "dumps"]
 
-#: controller.json's format version: 2 adds ``designed_for`` (version 1 files lack it)
+#: controller.json's format version: 2 adds ``designed_for`` (version 1 files lack it);
+#: ``designed_for["plant"]`` (:func:`plant_record`) is an optional key added within version 2
+#: (files written before it lack it and still load)
 VERSION = 2
 
 _LAW = ("y sampled at t = k tau; u(t) = K_blocks[l] @ y(k tau) for t in "
@@ -74,6 +84,96 @@ def sensor_chain_label(chain: dict) -> str:
     return f"{chain['amplifier']} amplifier ({g['symbol']} = {_short(g['value'])} {g['units']})"
 
 
+def _floats(x) -> float | list:
+    """A config number or array as a float or a list of floats (JSON-ready)."""
+    a = np.asarray(x, dtype=float)
+    return float(a) if a.ndim == 0 else a.ravel().tolist()
+
+
+def _centres(x) -> list:
+    """Patch centres [m] as a list of floats (a scalar is one patch)."""
+    return [float(v) for v in np.atleast_1d(np.asarray(x, dtype=float)).ravel()]
+
+
+def _material(m, *, d15=False) -> dict:
+    out = {"youngs_modulus_Pa": _floats(m.youngs_modulus),
+           "shear_modulus_Pa": _floats(m.shear_modulus),
+           "density_kg_per_m3": _floats(m.density)}
+    if d15:
+        out["d15_m_per_V"] = _floats(m.d15)
+    return out
+
+
+def _rounded(o):
+    """``o`` with every float at 12 significant digits (what the fingerprint hashes, so a
+    value rebuilt through TOML with a last-digit round-off keeps its fingerprint)."""
+    if isinstance(o, dict):
+        return {k: _rounded(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_rounded(v) for v in o]
+    if isinstance(o, float):
+        return float(f"{o:.12g}")
+    return o
+
+
+def plant_fingerprint(record: dict) -> str:
+    """``"sha256:"`` + 16 hex digits of a :func:`plant_record` (its ``fingerprint`` key
+    left out; floats at 12 significant digits, keys sorted): equal for the same plant."""
+    body = {k: v for k, v in record.items() if k != "fingerprint"}
+    text = json.dumps(_rounded(body), sort_keys=True, separators=(",", ":"))
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def plant_record(config: Config) -> dict:
+    """What ``plant.npz``'s model is built from: ``designed_for["plant"]`` of
+    ``controller.json`` and ``plant.npz``, compared field by field by
+    :func:`jbeam.io.interop.check_pair` (a controller belongs to the plant built from the
+    same record).
+
+    Args:
+        config: the design's configuration.
+
+    Returns:
+        JSON-ready dict (SI units in the key names): ``beam`` (``length_m``, ``width_m``,
+        ``n_elements``, ``shear_correction``, ``core_thickness_m``, ``bottom_face`` and
+        ``top_face`` (``thickness_m`` and the material), ``piezo`` (with ``d15_m_per_V``),
+        ``foam``), ``patches`` (``actuator_centres_m``, ``sensor_centres_m``,
+        ``length_m``, ``smoothing_m``), ``damping`` (``rayleigh_alpha_per_s``,
+        ``rayleigh_beta_s``), ``design_model`` (``n_modes``), ``sensor_chain``
+        (``amplifier``, ``gain`` [V/C or V s/C], ``gain_units``), ``sampling``
+        (``tau_s``, ``N``), and ``fingerprint`` (:func:`plant_fingerprint` of the rest).
+        The disturbance and the voltage limit are not in it: they change the certificate,
+        not the plant.
+    """
+    beam, patches = config.beam, config.patches
+    amp = str(config.sensor_amplifier)
+    _, attr, units = _AMPLIFIER_GAIN[amp]
+
+    def face(layer):
+        return {"thickness_m": _floats(layer.thickness), **_material(layer.material)}
+
+    record = {
+        "beam": {"length_m": _floats(beam.length), "width_m": _floats(beam.width),
+                 "n_elements": int(beam.n_elements),
+                 "shear_correction": _floats(beam.shear_correction),
+                 "core_thickness_m": _floats(beam.core_thickness),
+                 "bottom_face": face(beam.bottom_face), "top_face": face(beam.top_face),
+                 "piezo": _material(beam.piezo, d15=True), "foam": _material(beam.foam)},
+        "patches": {"actuator_centres_m": _centres(patches.actuator_centres),
+                    "sensor_centres_m": _centres(patches.sensor_centres),
+                    "length_m": _floats(patches.length),
+                    "smoothing_m": float(patches.smoothing)},
+        "damping": {"rayleigh_alpha_per_s": _floats(config.rayleigh_alpha),
+                    "rayleigh_beta_s": _floats(config.rayleigh_beta)},
+        "design_model": {"n_modes": int(config.n_modes)},
+        "sensor_chain": {"amplifier": amp, "gain": float(getattr(config, attr)),
+                         "gain_units": units},
+        "sampling": {"tau_s": _floats(config.control.tau), "N": int(config.control.N)},
+    }
+    record["fingerprint"] = plant_fingerprint(record)
+    return record
+
+
 def design_description(design: Config | CertifiedDesign) -> dict:
     """What a design was built for, from its configuration (never a constant): the block
     ``designed_for`` of ``controller.json``, ``plant.npz`` and ``optimize.json``'s ``best``.
@@ -98,6 +198,8 @@ def design_description(design: Config | CertifiedDesign) -> dict:
           Config; ``model``: what the full-order model is), ``model_family`` (the
           ``[robust]`` family, None when off).
         - ``voltage_limit_V`` [V] and ``voltage_limit`` (what it bounds).
+        - ``plant``: :func:`plant_record` - what the plant model is built from, with its
+          ``fingerprint`` (what :func:`jbeam.io.interop.check_pair` compares).
     """
     config, checked = design, None
     if not hasattr(design, "beam") and hasattr(design, "config"):      # a CertifiedDesign
@@ -169,7 +271,8 @@ def design_description(design: Config | CertifiedDesign) -> dict:
             "voltage_limit_V": float(config.voltage_limit),
             "voltage_limit": ("peak |u| of every actuator [V] over the whole response to "
                               "the disturbance above"
-                              + (", worst arrival phase" if timing == "any" else ""))}
+                              + (", worst arrival phase" if timing == "any" else "")),
+            "plant": plant_record(config)}
 
 
 def conventions(description: dict) -> dict:

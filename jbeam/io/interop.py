@@ -39,17 +39,24 @@ gain exactly as written (:class:`PofController`), :func:`load_plant` reads ``pla
 (the design model and its sampled matrices, :class:`PofPlant`); see
 :mod:`jbeam.io.controller`. Both carry ``designed_for``
 (:func:`jbeam.io.controller.design_description`: the sensor chain, i.e. what ``y`` is, the
-disturbance, the design model, the voltage limit). A controller and a plant built for
-different sensor chains are never paired: :func:`check_pair` (called by
-``load_plant(..., controller=)``, :func:`lifted_closed_loop` and
-:func:`intersample_response`) raises. Files written before ``designed_for`` existed
-(controller.json version 1) load with ``designed_for = None``, and the check is skipped.
+disturbance, the design model, the voltage limit, and ``plant``: what the plant model is
+built from, :func:`jbeam.io.controller.plant_record`). A controller and a plant that do not
+belong together - built for different sensor chains, or for another beam, mesh, patch
+layout, damping, number of modes, tau or N - are never paired: :func:`check_pair` (called
+by ``load_plant(..., controller=)``, :func:`lifted_closed_loop` and
+:func:`intersample_response`) raises one line naming both files and the field. Files written
+before the record existed (controller.json version 1 has no ``designed_for``; version 2
+files written before ``designed_for["plant"]`` lack that key) load; they are paired on what
+every file carries (tau, N, the sizes, the sensor chain and design model where
+``designed_for`` exists), with a :class:`PairingNotCheckedWarning` saying what was not
+checked.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +68,7 @@ from jbeam.io.controller import sensor_chain_label
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["PofController", "PofPlant", "load_controller", "load_plant", "check_pair",
+           "PairingNotCheckedWarning",
            "plant_statespace",
            "lifted_plant", "lifted_closed_loop", "closed_loop_statespace",
            "design_closed_loop", "intersample_response"]
@@ -98,7 +106,9 @@ class PofController:
         data: the whole file as read.
         designed_for: :func:`jbeam.io.controller.design_description` of the design (the
             sensor chain behind which K [V/V] acts: ``designed_for["sensor_chain"]["y"]``
-            says what y is); None for a file written before it existed.
+            says what y is; ``designed_for["plant"]`` the plant it belongs to, absent in
+            files written before it existed); None for a file written before
+            ``designed_for`` existed.
         source: the file it was read from ("" if built in memory).
     """
 
@@ -168,7 +178,7 @@ def load_controller(path: str | Path) -> PofController:
         floats are written with Python's round-trip ``repr``); ``designed_for`` the
         file's design description - None for a file written before it existed
         (controller.json version 1): such a file loads, and :func:`check_pair` then
-        cannot check its sensor chain and skips the check.
+        compares only tau, N and the sizes, with a :class:`PairingNotCheckedWarning`.
 
     Raises:
         ValueError: not a jbeam controller file, or its gain has the wrong shape.
@@ -269,8 +279,8 @@ def load_plant(path: str | Path, *, controller: PofController | None = None) -> 
     Args:
         path: the file.
         controller: optional :class:`PofController` to be paired with this plant:
-            :func:`check_pair` is applied (skipped where either file predates
-            ``designed_for``).
+            :func:`check_pair` is applied (where either file predates the plant record,
+            only tau, N and the sizes are compared, with a warning).
 
     Returns:
         :class:`PofPlant` (its ``continuous`` is the python-control plant; the lifted
@@ -279,7 +289,8 @@ def load_plant(path: str | Path, *, controller: PofController | None = None) -> 
 
     Raises:
         ValueError: a key is missing, the shapes do not fit together, or ``controller``
-            was designed for another sensor chain.
+            does not belong to this plant (another sensor chain, beam, mesh, patch
+            layout, damping, n_modes, tau or N: :func:`check_pair`).
     """
     path = Path(path)
     with np.load(path, allow_pickle=False) as f:
@@ -304,7 +315,7 @@ def load_plant(path: str | Path, *, controller: PofController | None = None) -> 
     plant = PofPlant(ss=ss, tau=tau, N=N, Phi_tau=Phi_tau, Gamma_N=Gamma_N,
                      designed_for=described, source=str(path))
     if controller is not None:
-        check_pair(controller, plant)
+        check_pair(controller, plant, _stacklevel=3)
     return plant
 
 
@@ -315,34 +326,148 @@ def _chain_words(chain) -> str | None:
         return None
 
 
-def check_pair(controller: PofController, plant: PofPlant) -> None:
-    """Refuse to pair a controller and a plant built for different sensor chains.
+class PairingNotCheckedWarning(UserWarning):
+    """A controller and a plant paired although one of the files predates the plant
+    record (``designed_for["plant"]``): only tau, N, the sizes (and, where
+    ``designed_for`` exists, the sensor chain and the design model) could be compared."""
 
-    The gain K [V/V] multiplies the sensor voltage y of the chain it was designed behind
-    (``designed_for["sensor_chain"]``: amplifier kind and gain); the plant's ``C`` models
-    one chain. Two chains differ when their amplifier kind differs or their gain differs
-    by more than 1e-12 relative. Skipped (no error) when either side has no
-    ``designed_for`` (a file written before it existed, or a plant built in memory).
+
+def _flat(record: dict, prefix: str = "") -> dict:
+    """A nested record as ``{"beam.length_m": 0.2, ...}`` (insertion order kept)."""
+    out = {}
+    for key, value in record.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flat(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def _same(a, b) -> bool:
+    """Equal strings / ints / bools; floats (and lists of them) within 1e-12 relative."""
+    if isinstance(a, (list, tuple)) or isinstance(b, (list, tuple)):
+        return (isinstance(a, (list, tuple)) and isinstance(b, (list, tuple))
+                and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b)))
+    if isinstance(a, str) or isinstance(b, str) or isinstance(a, bool) or isinstance(b, bool):
+        return a == b
+    try:
+        return bool(np.isclose(float(a), float(b), rtol=1e-12, atol=0))
+    except (TypeError, ValueError):
+        return a == b
+
+
+def _value_words(v) -> str:
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_value_words(x) for x in v) + "]"
+    if isinstance(v, float):
+        return f"{v:.12g}"
+    return str(v)
+
+
+def _differences(a: dict, b: dict) -> list[tuple[str, object, object]]:
+    """``(field, a's value, b's value)`` for every field both records carry and that
+    differs (fields only one of them has - a newer record's - are not compared)."""
+    fa, fb = _flat(a), _flat(b)
+    return [(k, fa[k], fb[k]) for k in fa
+            if k != "fingerprint" and k in fb and not _same(fa[k], fb[k])]
+
+
+def _what_both_carry(controller: PofController, plant: PofPlant) -> list:
+    """The fields every file carries, version 1 included: tau, N and the sizes (from the
+    loaded arrays), and the design model where both have ``designed_for``."""
+    n, m = plant.ss.B.shape
+    p = plant.ss.C.shape[0]
+    diffs = [(k, a, b) for k, a, b in (
+        ("sampling.tau_s", float(controller.tau), float(plant.tau)),
+        ("sampling.N", int(controller.N), int(plant.N)),
+        ("sizes.actuators (K's columns m)", int(controller.m), int(m)),
+        ("sizes.sensors (K's rows p)", int(controller.p), int(p)))
+        if not _same(a, b)]
+    G = np.asarray(controller.G)
+    if G.ndim == 2 and G.size and G.shape[0] != n:
+        diffs.append(("sizes.states (G's rows, 2 n_modes)", int(G.shape[0]), int(n)))
+    da = (controller.designed_for or {}).get("design_model")
+    db = (plant.designed_for or {}).get("design_model")
+    if da and db:
+        diffs += [(f"design_model.{k}", da[k], db[k]) for k in ("n_modes", "n_elements")
+                  if k in da and k in db and not _same(da[k], db[k])]
+    return diffs
+
+
+def check_pair(controller: PofController, plant: PofPlant, *, _stacklevel: int = 2) -> None:
+    """Refuse to pair a controller and a plant that do not belong together.
+
+    A controller belongs to the plant it was designed on. Three checks, in order:
+
+    1. The sensor chain. K [V/V] multiplies the sensor voltage y of the chain it was
+       designed behind (``designed_for["sensor_chain"]``: amplifier kind and gain); the
+       plant's ``C`` models one chain. Two chains differ when their amplifier kind
+       differs or their gain differs by more than 1e-12 relative.
+    2. The plant record (``designed_for["plant"]``, :func:`jbeam.io.controller.plant_record`:
+       the beam and its materials, the mesh, the patch centres and length, the damping,
+       the design model's modes, the sensor chain, tau and N). Every field both files
+       record is compared (floats within 1e-12 relative); one that differs is refused.
+    3. Where either file predates the record (controller.json version 1, which has no
+       ``designed_for``, or version 2 written before ``designed_for["plant"]``): what
+       every file carries - tau, N, the numbers of actuators, sensors and states, and the
+       design model's ``n_modes`` / ``n_elements`` where both have ``designed_for`` - is
+       compared, and a :class:`PairingNotCheckedWarning` names the file and says that the
+       beam and the patches could not be checked (they are not refused: nothing says they
+       differ). A plant built in memory (:meth:`PofPlant.from_statespace`, no source
+       file) is yours to pair: the same comparison, no warning.
 
     Raises:
-        ValueError: one line naming both chains, e.g. "controller.json was designed for a
-            charge amplifier (Gq = 1e9 V/C) but plant.npz models a current amplifier
-            (Gc = 100 V s/C)".
+        ValueError: one line naming both files and what differs, e.g. "controller.json
+            was designed for a charge amplifier (Gq = 1e9 V/C) but plant.npz models a
+            current amplifier (Gc = 100 V s/C): ...", or "a/controller.json and
+            b/plant.npz are not from the same plant: patches.actuator_centres_m is
+            [0.0375, 0.0875] in a/controller.json but [0.0327, 0.0644] in b/plant.npz;
+            ...".
     """
     a = (controller.designed_for or {}).get("sensor_chain")
     b = (plant.designed_for or {}).get("sensor_chain")
-    if not a or not b:
+    if a and b:
+        ga, gb = (c.get("gain") or {} for c in (a, b))
+        same = (a.get("amplifier") == b.get("amplifier")
+                and ga.get("units") == gb.get("units")
+                and np.isclose(float(ga.get("value", np.nan)), float(gb.get("value", np.nan)),
+                               rtol=1e-12, atol=0))
+        if not same:
+            c_name = Path(controller.source).name or "the controller"
+            p_name = Path(plant.source).name or "the plant"
+            raise ValueError(f"{c_name} was designed for a {_chain_words(a) or a} but "
+                             f"{p_name} models a {_chain_words(b) or b}: K [V/V] acts on the "
+                             "y of its own sensor chain; pair files from the same design")
+    c_name = controller.source or "the controller"
+    p_name = plant.source or "the plant"
+    ra = (controller.designed_for or {}).get("plant")
+    rb = (plant.designed_for or {}).get("plant")
+    recorded = bool(ra) and bool(rb)
+    diffs = _differences(ra, rb) if recorded else []
+    diffs += [d for d in _what_both_carry(controller, plant)
+              if not any(d[0] == e[0] for e in diffs)]
+    if diffs:
+        field, va, vb = diffs[0]
+        rest = [d[0] for d in diffs[1:]]
+        if len(rest) > 4:
+            rest = rest[:4] + [f"{len(rest) - 4} more"]
+        also = f" (also different: {', '.join(rest)})" if rest else ""
+        raise ValueError(f"{c_name} and {p_name} are not from the same plant: {field} is "
+                         f"{_value_words(va)} in {c_name} but {_value_words(vb)} in "
+                         f"{p_name}{also}; K belongs to the plant it was designed on - "
+                         "pair files from the same design")
+    if recorded:
         return
-    ga, gb = (c.get("gain") or {} for c in (a, b))
-    same = (a.get("amplifier") == b.get("amplifier") and ga.get("units") == gb.get("units")
-            and np.isclose(float(ga.get("value", np.nan)), float(gb.get("value", np.nan)),
-                           rtol=1e-12, atol=0))
-    if not same:
-        c_name = Path(controller.source).name or "the controller"
-        p_name = Path(plant.source).name or "the plant"
-        raise ValueError(f"{c_name} was designed for a {_chain_words(a) or a} but {p_name} "
-                         f"models a {_chain_words(b) or b}: K [V/V] acts on the y of its "
-                         "own sensor chain; pair files from the same design")
+    old = [name for name, obj, rec in ((c_name, controller, ra), (p_name, plant, rb))
+           if not rec and obj.source]
+    if old:
+        warnings.warn(f"{' and '.join(old)} {'predates' if len(old) == 1 else 'predate'} "
+                      "jbeam's plant record (designed_for.plant): "
+                      f"{Path(c_name).name} and {Path(p_name).name} were paired on tau, N "
+                      "and the sizes only, not on the beam, the patches or the damping; "
+                      "write both again with jbeam design --out to have them checked",
+                      PairingNotCheckedWarning, stacklevel=_stacklevel)
 
 
 # --------------------------------------------------------------------------- sampling
@@ -537,13 +662,13 @@ def lifted_closed_loop(plant: PofPlant, gain, *, substeps: int | None = None):
             :func:`closed_loop_statespace`.
 
     Raises:
-        ValueError: a PofController designed for another sensor chain than the plant's
-            (:func:`check_pair`), or for another tau / N.
+        ValueError: a PofController designed for another plant (another sensor chain,
+            beam, patch layout, n_modes, ...: :func:`check_pair`), or for another tau / N.
     """
     m, p = plant.ss.B.shape[1], plant.ss.C.shape[0]
-    if isinstance(gain, PofController):
-        check_pair(gain, plant)
     K = _gain(gain, plant.N, m, p, plant.tau)
+    if isinstance(gain, PofController):
+        check_pair(gain, plant, _stacklevel=3)
     return _lifted(plant.ss, K, plant.tau, plant.N, substeps, plant.Phi_tau, plant.Gamma_N,
                    closed=True, name="jbeam_pof_loop")
 
@@ -620,9 +745,9 @@ def intersample_response(plant: PofPlant, gain=None, *, n_periods: int, r0=None,
     n, m = ss.B.shape
     p = ss.C.shape[0]
     s = int(substeps)
-    if isinstance(gain, PofController):
-        check_pair(gain, plant)
     K = np.zeros((N * m, p)) if gain is None else _gain(gain, N, m, p, tau)
+    if isinstance(gain, PofController):
+        check_pair(gain, plant, _stacklevel=3)
     sys = lifted_closed_loop(plant, K, substeps=s)
     if X0 is None:
         X0 = np.zeros(n) if r0 is None else np.asarray(ss.E, float)[:, 0] * float(r0)
