@@ -6,7 +6,10 @@ the run's memory and time are estimated (:mod:`jbeam.limits`). Exit statuses:
 
 * 0 - done;
 * 2 - a user mistake or a configuration that cannot be designed: one line on stderr,
-  ``jbeam COMMAND: error: ...``, never a traceback;
+  ``jbeam COMMAND: error: ...``, never a traceback; a mistyped command or option is
+  argparse's error line with the closest accepted name ("jbeam design: error:
+  unrecognized arguments: --outt x; did you mean --out? (see jbeam design --help)"),
+  options are never abbreviated (``--step`` is refused, not read as ``--steps``);
 * 3 - ``jbeam design`` / ``jbeam optimize`` ran but certified nothing
   (:data:`jbeam.design.certify.EXIT_NOT_CERTIFIED`); the reasons are on stderr;
 * 70 - an internal error (a bug in jbeam): one line, and ``--debug`` shows the traceback;
@@ -224,11 +227,57 @@ _DESCRIPTIONS = {
 }
 
 
+def _did_you_mean(word: str, candidates) -> str | None:
+    """The candidate closest to a mistyped ``word`` (difflib, on the names without their
+    leading dashes, ratio >= 0.6), or None where none is close."""
+    import difflib
+
+    bare = {c.lstrip("-"): c for c in candidates}
+    hit = difflib.get_close_matches(word.lstrip("-"), list(bare), n=1, cutoff=0.6)
+    return bare[hit[0]] if hit else None
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors (exit status 2)."""
+    """argparse with one-line errors (exit status 2) that suggest the closest name.
+
+    Every parse error is argparse's ``PROG: error: MESSAGE`` on one line of stderr (a
+    mistyped command or option adds "did you mean ...?", from difflib), exit status 2.
+    Options are never abbreviated (``allow_abbrev=False``): ``--step`` is a mistyped
+    ``--steps``, not an abbreviation of it that a later ``--step-size`` would make
+    ambiguous.
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):
+        import re
+
+        hit = re.search(r"invalid choice: (['\"]?)(.*?)\1 \(choose from", message)
+        if hit:
+            choices = [c for a in self._actions if a.choices is not None for c in a.choices]
+            near = _did_you_mean(hit.group(2), [str(c) for c in choices])
+            if near is not None:
+                message += f"; did you mean {near!r}?"
         self.exit(EXIT_USER, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+    def option_names(self) -> list[str]:
+        """Every option string this parser accepts (``--out``, ``-h``, ...)."""
+        return [o for a in self._actions for o in a.option_strings]
+
+    def unrecognized(self, extras: list[str], also=()) -> None:
+        """Exit 2 with argparse's "unrecognized arguments" line for ``extras``, each
+        option-like one followed by the closest accepted option (of this parser and
+        ``also``) where one is close."""
+        names = self.option_names() + [o for o in also if o not in self.option_names()]
+        words = [t.split("=", 1)[0] for t in extras if t.startswith("-") and len(t) > 1]
+        near = [(w, g) for w in words if (g := _did_you_mean(w, names)) is not None]
+        message = f"unrecognized arguments: {' '.join(extras)}"
+        if near:
+            said = [g if len(near) == 1 else f"{g} (for {w})" for w, g in near]
+            message += f"; did you mean {', '.join(said)}?"
+        self.error(message)
 
 
 def _cmd_modes(args) -> int:
@@ -686,6 +735,7 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="show the traceback of any error (for bug reports)")
         p.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
                        help="do not use the persistent JAX compilation cache")
+    parser.commands = dict(sub.choices)
     return parser
 
 
@@ -1013,7 +1063,10 @@ def main(argv: list[str] | None = None) -> int:
     is one line (status 70), with the traceback under ``--debug``.
     """
     parser = _build_parser()
-    args = parser.parse_args(argv)
+    args, extras = parser.parse_known_args(argv)
+    if extras:                       # named by the command, with its closest option
+        sub = parser.commands[args.command]
+        sub.unrecognized(extras, also=parser.option_names())
     prog = f"jbeam {args.command}"
     _LOADED.clear()
     restore = _terminate_as_interrupt()

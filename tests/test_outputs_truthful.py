@@ -228,3 +228,83 @@ def test_controller_json_and_plant_npz_record_the_same_plant(cd, tmp_path):
     assert in_plant["sampling"] == {"tau_s": raw["tau_s"], "N": raw["N"]} == \
         {"tau_s": tau, "N": N}
     assert in_plant["patches"]["actuator_centres_m"] == raw["layout"]["actuator_centres_m"]
+
+
+# --------------------------------------------------------------------------- item 2: typos
+
+
+MISTYPED = [
+    (["desing"], "jbeam", "argument COMMAND: invalid choice: 'desing'", "'design'"),
+    (["design", "--outt", "x"], "jbeam design", "unrecognized arguments: --outt x", "--out"),
+    (["optimize", "--step", "5"], "jbeam optimize", "unrecognized arguments: --step 5",
+     "--steps"),
+    (["sweep", "--n-design=3"], "jbeam sweep", "unrecognized arguments: --n-design=3",
+     "--n-designs"),
+    (["design", "--outt", "x", "--jsn"], "jbeam design",
+     "unrecognized arguments: --outt x --jsn", "--out (for --outt), --json (for --jsn)"),
+    (["design", "--zzzzzz"], "jbeam design", "unrecognized arguments: --zzzzzz", None),
+    (["frobnicate"], "jbeam", "argument COMMAND: invalid choice: 'frobnicate'", None),
+]
+
+
+def _argparse_line(prog: str, options: list[str], argv: list[str]) -> str:
+    """What a plain argparse parser named ``prog`` with ``options`` says for ``argv``:
+    its ``PROG: error: ...`` line (the line after its usage)."""
+    import argparse
+    import contextlib
+    import io
+
+    plain = argparse.ArgumentParser(prog=prog, allow_abbrev=False)
+    for o in options:
+        plain.add_argument(o)
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), pytest.raises(SystemExit) as stop:
+        plain.parse_args(argv)
+    assert stop.value.code == 2
+    usage, line = err.getvalue().strip().splitlines()
+    assert usage.startswith(f"usage: {prog}")
+    return line
+
+
+@pytest.mark.parametrize("argv, prog, said, suggestion", MISTYPED,
+                         ids=[" ".join(c[0]) for c in MISTYPED])
+def test_a_mistyped_command_or_option_is_refused_with_the_closest_name(
+        argv, prog, said, suggestion, monkeypatch, capsys):
+    """A mistyped command or option (jbeam desing, design --outt x, optimize --step 5:
+    before, --step was taken as an abbreviation of --steps and a whole optimize ran)
+    exits 2 before any work with argparse's "PROG: error: MESSAGE" line, on one line of
+    stderr, naming the command whose options were mistyped, followed by difflib's
+    closest accepted name where one is close and nothing where none is; then the pointer
+    to that command's --help."""
+    import jbeam.cli as cli
+
+    ran = []
+    monkeypatch.setattr(cli, "_run", lambda args, prog: ran.append(args) or 0)
+    with pytest.raises(SystemExit) as stop:
+        cli.main(argv)
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and not ran
+    assert len(err.strip().splitlines()) == 1, err
+    line = err.strip()
+    assert line.startswith(f"{prog}: error: {said}"), line
+    assert line.endswith(f" (see {prog} --help)")
+    if suggestion is None:
+        assert "did you mean" not in line
+    else:
+        assert f"; did you mean {suggestion}?" in line
+
+
+def test_the_error_line_is_argparses_own(monkeypatch, capsys):
+    """Reference: a plain argparse parser's error line for the same mistyped option is
+    the start of jbeam's line (jbeam adds the suggestion and the --help pointer; it
+    leaves out argparse's usage line, as every one-line user error of jbeam does)."""
+    import jbeam.cli as cli
+
+    monkeypatch.setattr(cli, "_run", lambda args, prog: 0)
+    with pytest.raises(SystemExit):
+        cli.main(["design", "--outt", "x"])
+    ours = capsys.readouterr().err.strip()
+    theirs = _argparse_line("jbeam design", ["--out", "--config"], ["--outt", "x"])
+    assert ours.startswith(theirs + ";"), (ours, theirs)
+    args, extras = cli._build_parser().parse_known_args(["design", "--out", "x"])
+    assert extras == [] and args.out == "x"          # what is typed right still parses
