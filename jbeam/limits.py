@@ -51,7 +51,7 @@ import dataclasses
 import math
 import os
 
-from jbeam.config import Config
+from jbeam.config import Config, layout_cells
 from jbeam.errors import ConfigError
 
 __all__ = ["Estimate", "estimate", "available_memory", "check_estimate", "MAX_SECONDS",
@@ -143,16 +143,14 @@ def design_gain_seconds(config: Config, *, starts: int = DESIGN_STARTS,
 
 def brute_force_layouts(config: Config) -> int:
     """Layouts the optimizer's brute force visits: every placement of the actuators and
-    sensors on distinct elements when the patches are one element long, at most
+    sensors on distinct cells of the layout grid (:func:`~jbeam.config.layout_cells`:
+    the elements when the patches are one element long), at most
     :data:`OPT_EXHAUSTIVE_MAX` (else 0: no brute force)."""
-    n_el = config.beam.n_elements
-    el = float(config.beam.length) / n_el
-    if abs(float(config.patches.length) - el) > 1e-9 * el:
-        return 0
+    n = layout_cells(config.beam, float(config.patches.length))
     m, p = config.patches.n_actuators, config.patches.n_sensors
-    if m + p > n_el:
+    if not n or m + p > n:
         return 0
-    k = math.comb(n_el, m) * math.comb(n_el - m, p)
+    k = math.comb(n, m) * math.comb(n - m, p)
     return k if k <= OPT_EXHAUSTIVE_MAX else 0
 
 

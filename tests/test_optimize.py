@@ -544,6 +544,8 @@ def test_each_candidate_is_written_as_certified_and_said_with_its_reason(
     assert not cd.certified and cd.reasons
 
     class Planted:
+        lmi_route = False
+
         def deployed(self, cfg):
             return cfg
 
@@ -598,6 +600,62 @@ def test_continuous_candidates_are_snapped_with_edges_on_the_mesh():
     check_patch_layout(L, snapped.patches.actuator_centres, snapped.patches.sensor_centres, lp)
     left = (centres - lp / 2) / l
     np.testing.assert_allclose(left, np.round(left), atol=1e-9)
+
+
+def test_the_layout_grid_of_a_fine_mesh_is_its_patch_long_cells():
+    """Reference: the cells written by hand. The paper's 0.2 m beam with 25 mm patches
+    divides into 8 cells, each 8 elements of a 64-element mesh: the brute force's
+    layouts are the 420 of 8 cells (as on the 8-element beam), a layout's centres are
+    the cells' mid-points, its patch edges lie on element boundaries, and the time
+    estimate counts them; no grid where the patch is no whole fraction of the beam or
+    a cell no whole number of elements (0), and the layout calls then say why."""
+    from jbeam.config import layout_cells
+    from jbeam.design.problem import DesignProblem
+    from jbeam.limits import brute_force_layouts
+
+    cfg = config_from_dict({"beam": {"n_elements": 64},
+                            "patches": {"actuator_centres": [0.0375, 0.0875],
+                                        "sensor_centres": [0.1375, 0.1875],
+                                        "length": 0.025}})
+    pr = DesignProblem.from_config(cfg)
+    assert pr.cells == 8 and not pr.element_sized
+    assert len(pr.layouts()) == 420 and brute_force_layouts(cfg) == 420
+    got = pr.layout([1, 2], [3, 6])
+    np.testing.assert_array_equal(got.patches.actuator_centres, [0.0125, 0.0375])
+    np.testing.assert_array_equal(got.patches.sensor_centres, [0.0625, 0.1375])
+    left = (np.asarray(got.patches.centres) - 0.0125) / (0.2 / 64)
+    np.testing.assert_allclose(left, np.round(left), atol=1e-9)
+    dec = pr.config(pr.at_layout(pr.params(), [1, 2], [3, 6]))
+    np.testing.assert_allclose(dec.patches.centres, got.patches.centres, atol=1e-12)
+    assert layout_cells(cfg.beam, 0.2 / 40) == 0          # 40 cells on 64 elements
+    assert layout_cells(cfg.beam, 0.03) == 0              # not a whole fraction
+    assert layout_cells(dataclasses.replace(cfg.beam, n_elements=40), 0.005) == 40
+    odd = DesignProblem.from_config(dataclasses.replace(
+        cfg, patches=dataclasses.replace(cfg.patches, length=0.03,
+                                         sensor_centres=np.asarray([0.1375, 0.18]))))
+    assert odd.cells == 0 and brute_force_layouts(odd.base) == 0
+    with pytest.raises(ValueError, match="patch length 0.03 m .* no discrete layout grid"):
+        odd.layouts()
+
+
+def test_the_gradient_moves_the_centres_unless_every_layout_was_seen(base):
+    """The rule written out: element-sized patches whose every layout the brute force
+    has seen keep their layout in the gradient phase; element-sized patches with only a
+    random screen (a beam too large to enumerate) and patches that are not element-sized
+    move their centres (the relaxed coverage, rounded at the end)."""
+    from jbeam.design.problem import DesignProblem
+
+    pr = DesignProblem.from_config(base)
+    assert pr.element_sized
+    assert not opt.trains_centres(pr, {"kind": "exhaustive"})
+    assert opt.trains_centres(pr, {"kind": "random"}) and opt.trains_centres(pr, None)
+    fine = DesignProblem.from_config(config_from_dict(
+        {"beam": {"n_elements": 64}, "patches": {"actuator_centres": [0.0375, 0.0875],
+                                                 "sensor_centres": [0.1375, 0.1875],
+                                                 "length": 0.025}}))
+    assert opt.trains_centres(fine, {"kind": "exhaustive"})
+    assert opt._trained_words(True) == "centres, tau, N" and opt._trained_words(False) \
+        == "tau, N"
 
 
 def test_overwrite_starts_afresh(tmp_path):

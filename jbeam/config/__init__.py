@@ -49,6 +49,7 @@ from jbeam.config.build import (
     PiezoMaterial,
     Robust,
     element_centres,
+    layout_cells,
     shortest_decimals,
 )
 from jbeam.config.defaults import default_config, paper_config
@@ -77,6 +78,7 @@ __all__ = [
     "load_config",
     "read_config_file",
     "element_centres",
+    "layout_cells",
     "shortest_decimals",
     "check_patch_layout",
     "schema_markdown",

@@ -155,6 +155,19 @@ def element_centres(beam: Beam, elements: Sequence[int], *,
     return shortest_decimals((np.asarray(elements, dtype=float) - 0.5) * l, l)
 
 
+def layout_cells(beam: Beam, patch_length: float) -> int:
+    """Cells of a discrete layout: how many patch-long cells the beam divides into, where
+    the patch is a whole fraction of the beam and each cell a whole number of elements
+    (so a layout of cells is built exactly on the FE mesh); 0 where there are none.
+    Element-sized patches: the elements themselves (``beam.n_elements``)."""
+    n_el = int(beam.n_elements)
+    k = float(beam.length) / float(patch_length)
+    n = int(round(k))
+    if n < 1 or abs(k - n) > 1e-9 * k or n_el % n:
+        return 0
+    return n
+
+
 def shortest_decimals(values, scale: float) -> np.ndarray:
     """``values`` with each one written as its shortest decimal (12 significant digits)
     where that is within ``1e-12 scale`` of it (``0.0125`` for

@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jbeam.config import Config, element_centres
+from jbeam.config import Config, element_centres, layout_cells
 from jbeam.control.pof_design import designed_modes
 from jbeam.design.certify import certify
 from jbeam.design.gains import (
@@ -154,14 +154,15 @@ class DesignProblem:
                           n_max=self.space.n_max, full=full)
 
     def layout(self, actuators, sensors, config: Config | None = None) -> Config:
-        """``config`` (default the base) with element-sized patches on the given 1-based
-        elements, at their mid-points (:meth:`layout_config` keeps a search's tau and
-        poles; this keeps ``config``'s)."""
+        """``config`` (default the base) with the patches on the given 1-based cells of
+        the layout grid (:attr:`cells`: the elements for element-sized patches), at their
+        mid-points (:meth:`layout_config` keeps a search's tau and poles; this keeps
+        ``config``'s)."""
         config = config if config is not None else self.base
-        beam = self.base.beam
+        beam, n = self.base.beam, self._cells_or_raise()
         return dataclasses.replace(config, patches=dataclasses.replace(
-            config.patches, actuator_centres=element_centres(beam, actuators),
-            sensor_centres=element_centres(beam, sensors)))
+            config.patches, actuator_centres=element_centres(beam, actuators, n_cells=n),
+            sensor_centres=element_centres(beam, sensors, n_cells=n)))
 
     def with_weights(self, **changes) -> DesignProblem:
         """The same problem with some weights changed (e.g. a voltage-penalty
@@ -208,26 +209,54 @@ class DesignProblem:
         l = float(self.base.beam.element_length)
         return abs(float(self.base.patches.length) - l) <= 1e-9 * l
 
+    @property
+    def lmi_route(self) -> bool:
+        """The paper's gain route (``[control] gain = "lmi"``): a design is scored by the
+        least-norm surrogate of its injection gain G at the poles (differentiable in the
+        poles: :meth:`solve` and :meth:`value_and_grad` give that loss, and no gain), and
+        the POF LMI is solved in cvxpy at the fixed points that certification takes.
+        Otherwise the deployed gain: K optimized on the cost."""
+        return str(self.base.control.gain) == "lmi"
+
+    @property
+    def cells(self) -> int:
+        """Cells of the discrete layout grid (:func:`~jbeam.config.layout_cells`): the
+        elements for element-sized patches; patch-long cells whose edges lie on the FE
+        mesh where the patch is a whole fraction of the beam (8 cells of 25 mm on the
+        paper's beam at 64 elements); 0 where there is no such grid."""
+        return layout_cells(self.base.beam, float(self.base.patches.length))
+
+    def _cells_or_raise(self) -> int:
+        n = self.cells
+        if not n:
+            raise ValueError(
+                f"patch length {float(self.base.patches.length):g} m on a "
+                f"{float(self.base.beam.length):g} m beam of {self.base.beam.n_elements} "
+                "elements: no discrete layout grid (the beam must divide into a whole "
+                "number of patch-long cells, each a whole number of elements)")
+        return n
+
     def layouts(self) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
-        """Every discrete layout (1-based actuator and sensor elements, no sharing)."""
+        """Every discrete layout (1-based actuator and sensor cells of :attr:`cells`, no
+        cell shared)."""
         p = self.base.patches
-        return list(discrete_layouts(self.base.beam.n_elements, p.n_actuators,
-                                     p.n_sensors))
+        return list(discrete_layouts(self._cells_or_raise(), p.n_actuators, p.n_sensors))
 
     def at_layout(self, params: DesignParams, actuators, sensors) -> DesignParams:
-        """``params`` with the centres moved to element mid-points (1-based elements)."""
+        """``params`` with the centres moved to the mid-points of 1-based cells of
+        :attr:`cells` (the elements for element-sized patches)."""
         base = self.base
-        l = float(base.beam.element_length)
+        c = float(base.beam.length) / self._cells_or_raise()
         lp = float(base.patches.length)
         lo, hi = lp / 2, float(base.beam.length) - lp / 2
         raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
-            ((np.asarray(els) - 0.5) * l - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
+            ((np.asarray(els) - 0.5) * c - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
         return dataclasses.replace(params, actuator=raw(actuators), sensor=raw(sensors))
 
     def layout_config(self, params: DesignParams, actuators, sensors,
                       N: int | None = None) -> Config:
         """The configuration of a discrete layout at ``params``' tau (and poles): centres
-        exactly on the element mid-points (:func:`~jbeam.config.element_centres`, not
+        exactly on the cells' mid-points (:func:`~jbeam.config.element_centres`, not
         through the squashing's round-off): a patch left in its cell keeps the input's
         value, and best.toml reads as typed."""
         cfg = self.config(self.at_layout(params, actuators, sensors), N=N)
@@ -246,10 +275,15 @@ class DesignProblem:
 
         Returns:
             (loss (B,), K (B, n_max m, p)) as NumPy arrays: the loss the gain gives
-            (before the exact-limit polish that certification adds).
+            (before the exact-limit polish that certification adds). On the LMI route
+            (:attr:`lmi_route`): the surrogate's loss and zero gains (none is solved).
         """
         m, p = self.base.patches.n_actuators, self.base.patches.n_sensors
         n = int(np.shape(N)[0])
+        if self.lmi_route:                 # the surrogate's loss; no gain is optimized
+            loss = _in_blocks(lambda pb, nb: _batched_surrogate_loss(self, pb, nb), block,
+                              params, N)
+            return np.asarray(loss), np.zeros((n, self.space.n_max * m, p))
         K0 = jnp.zeros((n, self.space.n_max * m, p)) if K0 is None else jnp.asarray(K0)
         st = padded_stages(stages)
         loss, K = _in_blocks(lambda pb, nb, kb: _batched_solve(self, pb, nb, kb, st),
@@ -259,7 +293,10 @@ class DesignProblem:
     def value_and_grad(self, params: DesignParams, N, K, *, block: int = DEFAULT_BLOCK):
         """``(loss (B,), grad)`` at the held gains K (B, n_max m, p): the gradient of the
         optimized cost in the design variables (envelope theorem; exact at a stationary
-        K)."""
+        K). On the LMI route (:attr:`lmi_route`) K is not read: the surrogate's
+        :meth:`surrogate_value_and_grad`, whose gradient reaches the poles too."""
+        if self.lmi_route:
+            return self.surrogate_value_and_grad(params, N, block=block)
         loss, g = _in_blocks(lambda pb, nb, kb: _batched_envelope(self, pb, nb, kb),
                              block, params, N, K)
         return np.asarray(loss), g
@@ -268,7 +305,9 @@ class DesignProblem:
                                  block: int = DEFAULT_BLOCK):
         """``(loss (B,), grad)`` on the paper's route (least-norm surrogate gain of G at
         the trained poles) - for studies of that route; not what is deployed."""
-        return _in_blocks(lambda pb, nb: _batched_surrogate(self, pb, nb), block, params, N)
+        loss, g = _in_blocks(lambda pb, nb: _batched_surrogate(self, pb, nb), block,
+                             params, N)
+        return np.asarray(loss), g
 
     # --- certification (host) --------------------------------------------------------------
     def certify(self, config: Config, K=None, *, routes=None, designed="space", **kwargs):
@@ -306,6 +345,8 @@ _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
 _batched_envelope = jax.jit(jax.vmap(
     jax.value_and_grad(lambda pr, p, n, k: pr.loss(p, n, k)[0], argnums=1),
     in_axes=(None, 0, 0, 0)))
+_batched_surrogate_loss = jax.jit(jax.vmap(lambda pr, p, n: pr.loss(p, n)[0],
+                                           in_axes=(None, 0, 0)))
 _batched_surrogate = jax.jit(jax.vmap(
     jax.value_and_grad(lambda pr, p, n: pr.loss(p, n)[0], argnums=1), in_axes=(None, 0, 0)))
 

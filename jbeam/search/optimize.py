@@ -28,6 +28,12 @@ surrogate gain:
    certified again from K = 0 and from the LMI gain too, and the best is kept. Each
    candidate records the stages that produced it (``OptimizeResult.provenance``).
 
+**The paper's route** (``[control] gain = "lmi"``, :attr:`DesignProblem.lmi_route`):
+every stage scores a design by the least-norm surrogate of its injection gain G at the
+poles instead of a solved gain, the gradient phase trains the poles too (through the
+parametric G), and each candidate is certified with the POF LMI solved in cvxpy at its
+fixed point (no re-solve of the winner: the LMI gain is that route's answer).
+
 Long runs are safe: a checkpoint (``checkpoint.json`` + ``checkpoint.npz``: plain data,
 never a pickle) is written atomically every ``settings.checkpoint_every`` steps and on
 SIGINT; ``resume=True`` continues to the result an uninterrupted run reaches, and refuses
@@ -464,10 +470,14 @@ def brute_force(problem: DesignProblem, N: int, *, block: int = 8, progress: boo
     layouts = problem.layouts()
     p0 = problem.params()
     if progress:
-        print(f"brute force: {len(layouts)} layouts at tau = "
-              f"{1e3 * float(problem.base.control.tau):g} ms, N = {N}, each gain optimized "
-              f"from K = 0, {block} per call (the first call compiles)", file=sys.stderr,
-              flush=True)
+        per = problem.base.beam.n_elements // problem.cells
+        grid = ("" if problem.element_sized else
+                f" of {problem.cells} patch-long cells ({per} elements each)")
+        how = ("each scored by the surrogate gain of G at the base poles (the LMI "
+               "route)" if problem.lmi_route else "each gain optimized from K = 0")
+        print(f"brute force: {len(layouts)} layouts{grid} at tau = "
+              f"{1e3 * float(problem.base.control.tau):g} ms, N = {N}, {how}, {block} per "
+              "call (the first call compiles)", file=sys.stderr, flush=True)
     start, losses, Ks = _read_partial(partial, key, N, len(layouts))
     if progress and start:
         print(f"brute force: {start}/{len(layouts)} layouts already done in {partial}, "
@@ -795,15 +805,23 @@ def _screened_starts(problem: DesignProblem, solve, S: int, nu: int, n_max: int,
             summary)
 
 
-def _starts_words(n: int, screen: int = 0, element_sized: bool = True) -> str:
+def _scored_words(problem: DesignProblem) -> str:
+    """How a design is scored, in words: its gain optimized (the deployed gain) or the
+    surrogate gain of G (the LMI route)."""
+    return ("scored by the surrogate gain of G (the LMI route)" if problem.lmi_route
+            else "with its gain optimized")
+
+
+def _starts_words(n: int, screen: int = 0, element_sized: bool = True,
+                  scored: str = "with its gain optimized") -> str:
     """The starts :func:`_screened_starts` gives for ``n`` starts, in words."""
     k = n - 1
     if not k:
         return "the base design only"
     if screen:
         what = "random layouts" if element_sized else "random designs"
-        return (f"the base design + the best {k} of {screen} {what} (screened, each gain "
-                "optimized)")
+        return (f"the base design + the best {k} of {screen} {what} (screened, each one "
+                f"{scored})")
     return f"the base design + {k} random start{'s' if k > 1 else ''}"
 
 
@@ -831,10 +849,22 @@ def _say(progress: bool, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
 
-def _trained_words(problem: DesignProblem) -> str:
-    """What the gradient phase moves, in words: tau and N (N by +-1 trials), and the
-    patch centres where patches are not element-sized."""
-    return "tau, N" if problem.element_sized else "centres, tau, N"
+def trains_centres(problem: DesignProblem, brute) -> bool:
+    """Whether the gradient phase moves the patch centres: always, except for
+    element-sized patches whose every layout the brute force has seen (there the layout
+    is searched exhaustively, and locally around the best start). Element-sized patches
+    on a beam too large to enumerate move through their relaxed coverage
+    (:func:`~jbeam.model.assembly.patch_coverage`), then are rounded to distinct
+    elements (:func:`snap_layout`) and searched locally."""
+    return not (problem.element_sized and brute is not None
+                and brute.get("kind") == "exhaustive")
+
+
+def _trained_words(centres: bool, poles: bool = False) -> str:
+    """What the gradient phase moves, in words: tau and N (N by +-1 trials), the patch
+    centres where they are trained (:func:`trains_centres`) and the injection poles on
+    the LMI route."""
+    return ("centres, " if centres else "") + ("poles, " if poles else "") + "tau, N"
 
 
 def _design_words(cfg: Config) -> str:
@@ -882,16 +912,17 @@ def _on_the_mesh(cfg: Config, stage: str) -> tuple[Config, str]:
 
 
 def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
-                         progress, local_starts: int = 1):
+                         progress, local_starts: int = 1, centres: bool = False):
     """Each live start's answer as a discrete candidate (snapped layout; the best
     ``local_starts`` starts get a local search): a list of (loss, key, start, config, K,
-    stage), best first, one per distinct design, and the evaluations spent."""
+    stage), best first, one per distinct design, and the evaluations spent
+    (``centres``: whether the gradient phase moved them, for the stage words)."""
     base = problem.base
     order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
     cands, evaluations = [], 0
     for rank, i in enumerate(order):
         pi, Ni, Ki = take(params, i), int(N[i]), np.asarray(K[i])
-        stage = f"{origin[i]} -> gradient ({_trained_words(problem)})"
+        stage = f"{origin[i]} -> gradient ({_trained_words(centres, problem.lmi_route)})"
         sl = float(final[i])
         if not problem.element_sized:
             cfg, stage = _on_the_mesh(problem.config(pi, N=Ni), stage)
@@ -907,8 +938,8 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
         if rank < local_starts and settings.local_rounds:
             _say(progress, f"local search around start {rank + 1} (by loss): up to "
                  f"{settings.local_rounds} rounds of moves (a patch to a free element "
-                 f"within {settings.local_reach}), swaps and N +- 1, every neighbour's gain "
-                 "optimized ...")
+                 f"within {settings.local_reach}), swaps and N +- 1, every neighbour "
+                 f"{_scored_words(problem)} ...")
             tl = time.perf_counter()
             with Heartbeat("local search", enabled=progress):
                 a2, s2, N2, l2, ev = local_search(solve, problem, pi, act, sen, Ni, nu,
@@ -950,7 +981,9 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
              f"{_design_words(cfg)}): exact voltage limit on every arrival phase, reduced "
              "and full-order loops ...")
         with Heartbeat(f"certifying candidate {k + 1}/{len(top)}", enabled=progress):
-            cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
+            # the LMI route: the POF LMI at this fixed point (its poles), that gain
+            cd = (problem.certify(cfg) if problem.lmi_route else
+                  problem.certify(problem.deployed(cfg), Ki, routes=("given",)))
         certified.append((cd, i, sl, stage))
         _record_certified(out, run_key, k + 1, stage, cd)
         why = "" if cd.certified or not cd.reasons else (
@@ -961,7 +994,7 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
              f"{loss} (search loss {sl:.4g}; the limit exact, the penalty left out) "
              f"({time.perf_counter() - tc:.0f} s)")
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
-    if ok and settings.recertify_winner:
+    if ok and settings.recertify_winner and not problem.lmi_route:
         # the winner again with every start of the gain solver (K = 0, the LMI gain, the
         # optimizer's): the better is kept and each is reported
         cd0, i0, sl0, st0 = ok[0]
@@ -1013,11 +1046,13 @@ def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, n
     Returns ``(params, N, K, origin, solves counted in the budget, brute-force record or
     None)``."""
     base, S, N0 = problem.base, settings.starts, int(problem.base.control.N)
-    pa, n_el = base.patches, base.beam.n_elements
-    # counted before they are listed: 4 + 4 patches on 40 elements are 5.4e9 layouts
-    n_layouts = (math.comb(n_el, pa.n_actuators) * math.comb(n_el - pa.n_actuators,
-                                                            pa.n_sensors)
-                 if problem.element_sized else 0)
+    pa, n_cells = base.patches, problem.cells
+    # counted before they are listed: 4 + 4 patches on 40 elements are 5.4e9 layouts;
+    # on a grid of patch-long cells (a fine mesh) the brute force seeds the continuous
+    # search from the best cell layouts
+    n_layouts = (math.comb(n_cells, pa.n_actuators)
+                 * math.comb(n_cells - pa.n_actuators, pa.n_sensors)
+                 if n_cells >= pa.n_actuators + pa.n_sensors else 0)
     layouts = problem.layouts() if 0 < n_layouts <= settings.exhaustive_max else []
     if layouts:
         brute = brute_force(problem, N0, block=settings.block, progress=progress,
@@ -1033,7 +1068,7 @@ def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, n
         # the starts' solves are counted in the brute force's own figures
         return (params, np.full(len(chosen), N0), jnp.asarray(brute["K"][:len(chosen)]),
                 origin, 0, brute)
-    said = _starts_words(S, settings.screen, problem.element_sized)
+    said = _starts_words(S, settings.screen, problem.element_sized, _scored_words(problem))
     _say(progress, f"gains of {said} ...")
     ts = time.perf_counter()
     screen_solve = solve if executor is None else solved_evaluator(
@@ -1160,23 +1195,29 @@ def _move_N(run: _Run, pr_step: DesignProblem, solve, envelope, nu: int, n_max: 
 
 def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSettings, opt,
                     solve, envelope, nu: int, n_max: int, out, h: str, progress: bool,
-                    t0: float, _stop_after: int | None) -> None:
+                    t0: float, _stop_after: int | None, centres: bool = True) -> None:
     """Stage 2: the gradient steps, checkpointed; Ctrl-C / SIGTERM take effect at a
-    step's end, after a checkpoint (:class:`InterruptedRun`)."""
-    # what the gradient trains: tau always; the centres unless the layout is discrete
-    # (element-sized patches: the layouts are searched exhaustively or locally); the
-    # poles do not enter the deployed gain's cost and are not trained
-    train = DesignParams(actuator=not problem.element_sized,
-                         sensor=not problem.element_sized,
-                         damping=False, log_tau=True, frequency=False)
+    step's end, after a checkpoint (:class:`InterruptedRun`). ``centres``: the patch
+    centres are trained too (:func:`trains_centres`)."""
+    # what the gradient trains: tau always; the centres unless the brute force has seen
+    # every layout; the poles on the LMI route only (they do not enter the deployed
+    # gain's cost)
+    lmi = problem.lmi_route
+    train = DesignParams(actuator=centres, sensor=centres,
+                         damping=lmi, log_tau=True, frequency=lmi)
     done_here = 0
     signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
     bar = ProgressLine()
     if progress and run.step < settings.steps:
+        what = ("the centres, " if centres else "") + ("the poles, " if lmi else "") + (
+            "tau" + (" (element-sized patches through their relaxed coverage, rounded to "
+                     "elements at the end)" if centres and problem.element_sized else ""))
+        how = ("the paper's route: the loss and its gradient at the least-norm surrogate "
+               "gain of G at the poles, the LMI solved at the answers" if lmi else
+               "each step's gradient at the held deployed gain, then the gain "
+               "re-optimized")
         print(f"gradient phase: {run.starts} starts x {settings.steps} steps (Adam on "
-              f"{'tau' if problem.element_sized else 'the centres and tau'}, N by +-1 "
-              "trials; each step's "
-              "gradient at the held deployed gain, then the gain re-optimized). The loss "
+              f"{what}, N by +-1 trials; {how}). The loss "
               "carries the voltage penalty, its weight grown from "
               f"{settings.voltage_continuation:g} of its final value to all of it over the "
               "steps: it can rise from one step to the next", file=sys.stderr, flush=True)
@@ -1288,15 +1329,17 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     run = _new_run(params, N, K, opt, settings, start_solves)
     if resume:
         _resume_run(run, out, h, settings)
+    centres = trains_centres(problem, brute)
     _gradient_phase(run, problem, settings, opt, solve, envelope, nu, n_max, out, h,
-                    progress, t0, _stop_after)
+                    progress, t0, _stop_after, centres)
     best_params, best_N, final = _final_designs(run)
     # the local search explores layouts: around the best start where the brute force has
     # seen every layout (at the base tau and N), around every start where it has not
     local_starts = settings.local_starts or (1 if brute and brute.get("kind") ==
                                              "exhaustive" else run.starts)
     chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, run.K,
-                                      final, origin, nu, n_max, progress, local_starts)
+                                      final, origin, nu, n_max, progress, local_starts,
+                                      centres)
     run.evaluations += ev
     ranked, win = _certify_candidates(problem, chosen, settings, progress,
                                       _brute_force_candidate(problem, brute, settings),
