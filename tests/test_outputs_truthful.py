@@ -13,6 +13,7 @@ import dataclasses
 import json
 import re
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -308,3 +309,280 @@ def test_the_error_line_is_argparses_own(monkeypatch, capsys):
     assert ours.startswith(theirs + ";"), (ours, theirs)
     args, extras = cli._build_parser().parse_known_args(["design", "--out", "x"])
     assert extras == [] and args.out == "x"          # what is typed right still parses
+
+
+# --------------------------------------------------------------------------- item 3: README
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def _readme() -> str:
+    return README.read_text()
+
+
+def _section(title: str) -> str:
+    """The README's section ``## title`` up to the next ``## `` heading."""
+    text = _readme()
+    sec = text[text.index(f"## {title}"):]
+    return sec[:sec.index("\n## ", 3)]
+
+
+def _blocks(title: str, lang: str = "python") -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", _section(title), re.S)
+
+
+def _says(*phrases: str) -> None:
+    """The README says each phrase (line breaks read as spaces)."""
+    flat = " ".join(_readme().split())
+    for phrase in phrases:
+        assert " ".join(phrase.split()) in flat, phrase
+
+
+def test_readme_modes_and_the_papers_table_3(capsys):
+    """`jbeam modes` (in process) prints the README's 62.63, 392.92, 1102.54 Hz bending
+    modes with the first axial mode 7th at 5657 Hz; jbeam/data/printed_plant.json's
+    Table 3 holds the README's 39.22, 73.52, 116.86 Hz, whose ratios are 1 : 1.87 : 2.98."""
+    from jbeam.cli import main
+    from jbeam.model.paper import printed_plant
+
+    assert main(["modes", "--json", "--n-modes", "7"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    f, kinds = got["freqs_hz"], got["kinds"]
+    assert kinds == ["bending"] * 6 + ["axial"]
+    bending = ", ".join(f"{x:.2f}" for x in f[:3])
+    _says(f"`jbeam modes`: {bending} Hz (bending; the first axial mode is the 7th, at "
+          f"{f[6]:.0f} Hz)")
+    assert bending == "62.63, 392.92, 1102.54"
+    table3 = printed_plant()["table3"]["natural_freq_hz"]
+    r = [x / table3[0] for x in table3]
+    _says(f"Table 3 prints {', '.join(f'{x:.2f}' for x in table3)} Hz, whose ratios "
+          f"(1 : {r[1]:.2f} : {r[2]:.2f})")
+
+
+def test_readme_size_limits_are_what_jbeam_limits_computes():
+    """The Limits paragraph's examples, computed by jbeam.limits (the CLI's estimator):
+    1024 elements ~1.2 GB and ~1 min; 10000 elements ~58 GB and ~15 h, refused by the
+    6 h limit on any machine; the LMI at N = 160, d = 322: 12 s and 0.8 GB, ~1.4 GB for
+    the whole design; N = 1000 ~193 GB, refused below ~240 GB free, not above; a sweep
+    2.5e-4 s per design; the 80 % memory, 6 h and 20 s thresholds; the gain step's
+    4 s + 3 s per start (+ 25 s on a first run); the CLI's --seed, --n-designs and --steps
+    ranges."""
+    from jbeam.cli import _build_parser
+    from jbeam.config import config_from_dict
+    from jbeam.errors import ConfigError
+    from jbeam.limits import (
+        ANNOUNCE_SECONDS,
+        MAX_SECONDS,
+        _lmi,
+        check_estimate,
+        design_gain_seconds,
+        estimate,
+    )
+
+    e1024 = estimate(config_from_dict({"beam": {"n_elements": 1024}}), "modes")
+    assert round(e1024.bytes / 1e9, 1) == 1.2 and round(e1024.seconds / 60) == 1
+    e10k = estimate(config_from_dict({"beam": {"n_elements": 10000}}), "modes")
+    assert round(e10k.bytes / 1e9) == 58 and round(e10k.seconds / 3600) == 15
+    with pytest.raises(ConfigError, match="exceeds the 6 h limit"):
+        check_estimate(e10k, memory=1e13)
+    n160 = config_from_dict({"control": {"N": 160}})
+    b, s = _lmi(n160, 160)
+    assert (round(s), round(b / 1e9, 1)) == (12, 0.8)
+    assert round(estimate(n160, "design").bytes / 1e9, 1) == 1.4
+    e1000 = estimate(config_from_dict({"control": {"N": 1000}}), "design")
+    assert round(e1000.bytes / 1e9) == 193
+    with pytest.raises(ConfigError, match="memory available"):
+        check_estimate(e1000, memory=235e9)
+    check_estimate(e1000, memory=245e9)
+    base = default_config()
+    per = (estimate(base, "sweep", n_designs=20_000).seconds
+           - estimate(base, "sweep", n_designs=10_000).seconds) / 10_000
+    assert per == pytest.approx(2.5e-4, rel=1e-9)
+    assert (MAX_SECONDS, ANNOUNCE_SECONDS) == (6 * 3600.0, 20.0)
+    from jbeam.limits import Estimate
+
+    check_estimate(Estimate(0.79e9, 1.0, "x"), memory=1e9)
+    with pytest.raises(ConfigError):
+        check_estimate(Estimate(0.81e9, 1.0, "x"), memory=1e9)
+    assert design_gain_seconds(base) == 4.0 + 2 * 3.0
+    assert design_gain_seconds(base, compiled=False) == 4.0 + 2 * 3.0 + 25.0
+    _says("1024 elements: ~1.2 GB, ~1 min; 10000 elements: ~58 GB and ~15 h, refused",
+          "d = 322: 12 s and 0.8 GB, ~1.4 GB for the whole `jbeam design`; N = 1000: "
+          "~193 GB, refused on a machine with less than ~240 GB free",
+          "a sweep ~2.5e-4 s per design", "more than 80 % of the available memory or more "
+          "than 6 h", "one longer than 20 s", "4 s + 3 s per start, per 8 elements, and "
+          "25 s more on a first run", "`--seed` in 0..2^32-1, `--n-designs` in 1..10^8, "
+          "`--steps` in 1..10^5")
+    parser = _build_parser()
+    for argv, ok in ((["optimize", "--seed", str(2**32 - 1)], True),
+                     (["optimize", "--seed", str(2**32)], False),
+                     (["sweep", "--n-designs", str(10**8)], True),
+                     (["sweep", "--n-designs", str(10**8 + 1)], False),
+                     (["optimize", "--steps", str(10**5)], True),
+                     (["optimize", "--steps", str(10**5 + 1)], False),
+                     (["optimize", "--steps", "0"], False)):
+        if ok:
+            parser.parse_known_args(argv)
+        else:
+            with pytest.raises(SystemExit):
+                parser.parse_known_args(argv)
+
+
+def test_readme_phases_odds_layouts_and_plausible_ranges():
+    """The design-problem numbers the README quotes, against the code that sets them: 32
+    arrival phases on the gradient path and 256 at certification
+    (jbeam.control.arrival), the voltage penalty's first 24 periods (LossWeights), the
+    odds 1 - T/tau = 7 in 8 that no sample falls inside the default 0.5 ms tap at
+    tau = 4 ms, 420 brute-force layouts on the paper's beam and the 5000 cap
+    (jbeam.limits), and the plausible ranges of a length, d15 and a modulus
+    (jbeam.config.plausibility)."""
+    from fractions import Fraction
+
+    from jbeam.config import plausibility
+    from jbeam.control.arrival import PHASES_CERTIFY, PHASES_GRADIENT
+    from jbeam.design.objective import LossWeights
+    from jbeam.limits import OPT_EXHAUSTIVE_MAX, brute_force_layouts
+
+    assert (PHASES_GRADIENT, PHASES_CERTIFY) == (32, 256)
+    _says("(32 phases on the gradient path, 256 at certification")
+    periods = {f.name: f.default for f in dataclasses.fields(LossWeights)}
+    assert periods["voltage_periods"] == 24
+    _says("where a period past the barrier's first 24 exceeds the limit")
+    cfg = default_config()
+    odds = 1 - Fraction(cfg.disturbance_duration).limit_denominator(10**6) / \
+        Fraction(float(cfg.control.tau)).limit_denominator(10**6)
+    assert odds == Fraction(7, 8)
+    _says("7 in 8 for the default 0.5 ms against tau = 4 ms")
+    assert brute_force_layouts(cfg) == 420 and OPT_EXHAUSTIVE_MAX == 5000
+    _says("the paper's 8-element beam, 420 layouts", "more than 5000 layouts")
+    ranges = plausibility.PLAUSIBLE
+    assert ranges[("beam", "length")][:2] == (1e-3, 100.0)
+    assert ranges[("piezo", "d15")][:2] == (1e-13, 1e-7)
+    assert {ranges[("faces", k)][:2] for k in ("youngs_modulus", "shear_modulus")} == \
+        {(1e8, 1.5e12)}
+    _says("a millimetre to 100 m, |d15| from 1e-13 to 1e-7 m/V, moduli from 1e8 Pa to "
+          "1.5e12 Pa")
+
+
+def test_readme_the_papers_lmi_design_read_as_strain_at_its_worst_phase():
+    """The design-problem table's amplifier row, read as strain: the paper's LMI design
+    with a charge amplifier and the ideal tap at its worst arrival phase peaks at 585 V
+    on the full-order model against 584 V on the 3-mode one (certify, 256 phases). The
+    row's 1.6e7 V / 5.2 kV in the paper's own setting are the second Python example's,
+    checked below."""
+    from jbeam.design.certify import certify
+
+    cfg = dataclasses.replace(paper_config(), sensor_amplifier="charge",
+                              disturbance_timing="any")
+    s = certify(cfg).summary()
+    full, reduced = max(s["peak_voltage_full_order_V"]), max(s["peak_voltage_V"])
+    assert (round(full), round(reduced)) == (585, 584)
+    _says(f"read as strain, with the tap at its worst arrival phase, {round(full)} V vs "
+          f"{round(reduced)} V")
+
+
+def _comment(code: str, statement: str) -> str:
+    """The comment the README writes after ``statement`` (what the line prints)."""
+    line = next(ln for ln in code.splitlines() if ln.startswith(statement))
+    return line.split("#", 1)[1].strip()
+
+
+def test_readme_python_examples_print_what_they_say(tmp_path, monkeypatch, capsys):
+    """The first two blocks of *Using it from Python*, verbatim, in one namespace: the
+    paper's state space has 3 bending modes, 2 inputs and 2 outputs; its LMI design's rho
+    and ||K|| are the comment's 0.92447 and 1.86e8 V/V; certify says False with the
+    comment's 5159 V on the 3-mode model and 1.604e+07 V on the full-order one; the
+    controller.json it writes loads."""
+    blocks = _blocks("Using it from Python")
+    assert len(blocks) == 3
+    monkeypatch.chdir(tmp_path)
+    ns = {"__name__": "readme"}
+    exec(compile(blocks[0], str(README), "exec"), ns)
+    printed = capsys.readouterr().out.split()
+    rho, norm = float(printed[0]), float(printed[1])
+    want = _comment(blocks[0], 'print(design.summary()["rho_K"]')
+    assert want == f"{rho:.5f}, {norm:.3g}".replace("e+0", "e") + " V/V", want
+    ss = ns["ss"]
+    assert ss.A.shape == (6, 6) and ss.B.shape == (6, 2) and ss.C.shape == (2, 6)
+    _says("# 3 bending modes, 2 inputs, 2 outputs")
+    exec(compile(blocks[1], str(README), "exec"), ns)
+    out = capsys.readouterr().out
+    assert out.startswith("False (")
+    said = _comment(blocks[1], "print(cd.certified, cd.reasons)")
+    reduced, full = re.match(r"False: (\S+) V on the 3-mode model, (\S+) V full order",
+                             said).groups()
+    assert f"peak actuator voltage {reduced} V on the 3-mode model" in out
+    assert f"peak actuator voltage {full} V on the full-order model" in out
+    assert load_controller(tmp_path / "controller.json").certificate["certified"] is False
+    _says(f"drives {float(full):.2g} V on the full-order model ({float(reduced) / 1e3:.1f} "
+          "kV on the 3-mode one)".replace("e+07", "e7"))
+
+
+# --- slow: the README's examples that design (each ~10-60 s) ----------------------------
+
+
+@pytest.mark.slow
+def test_readme_first_design_certifies_as_it_says(tmp_path, monkeypatch, capsys):
+    """*A first design on your own beam*: its my_beam.toml, verbatim, through `jbeam
+    design --json` (in process) certifies at the README's cost 0.4647 and 200 V (the
+    worst-phase peak on both models rounds to the limit and is within it)."""
+    from jbeam.cli import main
+
+    (toml,) = _blocks("A first design on your own beam", "toml")
+    (tmp_path / "my_beam.toml").write_text(toml)
+    monkeypatch.chdir(tmp_path)
+    assert main(["design", "--config", "my_beam.toml", "--json"]) == 0
+    cert = json.loads(capsys.readouterr().out)["certification"]
+    peaks = cert["peak_voltage_V"] + cert["peak_voltage_full_order_V"]
+    assert cert["certified"] and max(peaks) <= 200.0 and round(max(peaks)) == 200
+    _says(f"On this file it certifies (cost {cert['loss']:.4f}, 200 V")
+
+
+@pytest.mark.slow
+def test_readme_interop_numbers_are_the_default_designs(tmp_path, monkeypatch, capsys):
+    """The interop example, verbatim, on `jbeam design --out results/design` of the
+    default beam (in process): it prints the comments' numbers (rho 0.91989 from the
+    poles and the certificate; the tip peaks 1.16e-05 m at the samples and 1.22e-05 m on
+    the fine grid), and the prose's 11.6 um, 12.2 um and 3.6 ms after the tap has ended,
+    inside the first period."""
+    from jbeam.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["design", "--out", "results/design"]) == 0
+    capsys.readouterr()
+    (code,) = _blocks("Interop with python-control")
+    ns = {"__name__": "readme"}
+    exec(compile(code, str(README), "exec"), ns)
+    lines = capsys.readouterr().out.split("\n")
+    assert lines[0] == _comment(code, 'print(chain["label"]')
+    rho_poles, rho_cert = map(float, lines[1].split())
+    assert _comment(code, "print(np.abs(loop.poles()).max()") == \
+        f"{rho_poles:.5f} {rho_cert:.5f}"
+    at_samples, between = map(float, lines[2].split())
+    assert _comment(code, "print(np.abs(samples.outputs[-1]).max()") == \
+        f"{at_samples:.3g} {between:.3g} m"
+    fine = ns["fine"]
+    t_peak = float(fine.time[np.argmax(np.abs(fine.outputs[-1]))])
+    assert t_peak < ns["plant"].tau
+    _says(f"the tip peaks at {at_samples * 1e6:.1f} um at the sampling instants and "
+          f"{between * 1e6:.1f} um between them (the peak comes {t_peak * 1e3:.1f} ms after "
+          "the tap has ended, inside the first period)")
+
+
+@pytest.mark.slow
+def test_readme_gradient_example_certifies_as_it_says(tmp_path, monkeypatch, capsys):
+    """*Using it from Python*'s first and third blocks, verbatim: the DesignProblem
+    example certifies A1,2/S3,6 at the comment's 0.2953, and that certificate's
+    full-order cost is the design-problem section's 0.3557 (the gap it quotes)."""
+    blocks = _blocks("Using it from Python")
+    monkeypatch.chdir(tmp_path)
+    ns = {"__name__": "readme"}
+    exec(compile(blocks[0], str(README), "exec"), ns)
+    capsys.readouterr()
+    exec(compile(blocks[2], str(README), "exec"), ns)
+    certified, loss = capsys.readouterr().out.split()
+    assert certified == "True"
+    assert _comment(blocks[2], "print(cd.certified, cd.loss)") == f"True {float(loss):.4f}"
+    full = ns["cd"].summary()["full_order"]["quadratic"]
+    _says(f"cost {float(loss):.4f} on the 3-mode model vs {full:.4f} on the full-order one "
+          "with the 0.5 ms tap")
