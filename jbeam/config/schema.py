@@ -222,7 +222,9 @@ _ROWS: list[tuple] = [
      "route to G: place_poles or parametric eigenstructure assignment"),
     ("control", "gain", "str", "", "optimal | lmi", "optimal", "control.gain",
      "the deployed K: optimal (optimized directly on the design cost from K = 0 and "
-     "from the LMI gain, the better kept) or lmi (the paper's LMI gain)"),
+     "from the LMI gain, the better kept) or lmi (the paper's LMI gain; jbeam optimize "
+     "then trains the injection poles through the parametric G and solves the LMI at "
+     "its answers)"),
     ("control", "refine_steps", "int", "", "[0, 100000]", 0, "control.refine_steps",
      "gradient steps refining the LMI gain K on the design loss (0 = the paper)"),
     ("control", "tip_reference", "float", "m^2 s", "> 0", None, "control.tip_reference",

@@ -52,7 +52,7 @@ from jbeam.design.objective import (
     require_damped,
 )
 from jbeam.design.references import lq_optimal_gain
-from jbeam.design.robust import certify_family
+from jbeam.design.robust import certify_family, member_models, model_family
 from jbeam.errors import JBeamError
 from jbeam.model.statespace import StateSpace, design_models
 
@@ -415,6 +415,9 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
     if progress is not None and checks is None:
         progress("certificate: the gain's checks on the design and the full-order model")
     cert = st.certificate(K, design, checks)
+    K, cert, alpha = _family_restore(st, K, design, cert, progress)
+    if alpha < 1.0:
+        gain = f"{gain}, scaled by {alpha:.4g} to hold the limit on every family member"
     if gain != "lmi" and not cert.certified:
         if progress is not None:
             progress("certificate: the optimized gain failed; checking the LMI gain")
@@ -425,6 +428,69 @@ def certify(config: Config, weights: LossWeights | None = None, *, designed=None
                            certificate=cert, surrogate_loss=surrogate,
                            lmi_loss=lmi_loss, error=None,
                            seconds=time.perf_counter() - t0, gain_starts=starts)
+
+
+#: rounds of the family's feasibility-restoring scaling at most (:func:`_family_restore`)
+FAMILY_RESTORE_ROUNDS = 6
+#: each round aims this fraction inside the limit (the peak is nearly linear in the scale)
+FAMILY_RESTORE_MARGIN = 1e-3
+#: bisections between the certified scale and the failed one above it (each one check of
+#: the nominal and every member): the certified gain closer to the family's limit
+FAMILY_BISECTIONS = 4
+
+
+def _family_restore(st: _Setting, K, design, cert: Certificate, progress=None):
+    """The family's feasibility-restoring step: where a gain fails on members of the
+    ``[robust]`` family because a member's peak voltage exceeds the limit (the exact
+    limit is polished on the nominal's models only), scale it, ``K -> alpha K``, by the
+    limit over the worst member's peak (a hair inside), re-checked on the nominal and
+    every member, at most :data:`FAMILY_RESTORE_ROUNDS` times, until it is certified;
+    then :data:`FAMILY_BISECTIONS` bisections towards the failed scale above it keep the
+    certified scale of lowest cost. Returns ``(K, certificate, alpha)``: unchanged
+    (``alpha = 1``) where that is not the failure or no scale passes."""
+    fam, V = cert.family, float(st.weights.voltage_limit)
+    if cert.certified or fam is None or not (np.isfinite(fam["worst_peak_voltage"])
+                                             and fam["worst_peak_voltage"] > V):
+        return K, cert, 1.0
+    family = model_family(st.config.robust)
+    if progress is not None:
+        progress(f"certificate: a member of the model family drives "
+                 f"{fam['worst_peak_voltage']:.1f} V; scaling the gain to hold the limit on "
+                 "every member")
+    models = member_models(st.config, family, full_order=st.full is not None)
+
+    def check(a):
+        Ka = a * np.asarray(K)
+        nominal = certify_gain(st.ss, st.full, st.tau, st.N, Ka, st.weights,
+                               centres=st.centres, patch_length=st.patch_length,
+                               design=design, n_max=st.n_max)
+        members = certify_family(st.config, Ka, st.weights, family=family,
+                                 full_order=st.full is not None, phases=nominal.phases,
+                                 models=models)
+        return dataclasses.replace(nominal, certified=nominal.certified and members.certified,
+                                   reasons=nominal.reasons + members.reasons,
+                                   family=members.to_dict())
+
+    alpha, hi, peak, ok = 1.0, 1.0, float(fam["worst_peak_voltage"]), None
+    for _ in range(FAMILY_RESTORE_ROUNDS):        # the limit over the worst peak
+        alpha *= (1 - FAMILY_RESTORE_MARGIN) * V / peak
+        new = check(alpha)
+        if new.certified:
+            ok = (alpha, new)
+            break
+        hi, peak = alpha, float(new.family["worst_peak_voltage"])
+        if not (np.isfinite(peak) and peak > V):
+            return K, cert, 1.0                     # it fails for another reason
+    if ok is None:
+        return K, cert, 1.0
+    for _ in range(FAMILY_BISECTIONS):            # closer to the limit: a lower cost
+        mid = 0.5 * (ok[0] + hi)
+        new = check(mid)
+        if new.certified and new.loss <= ok[1].loss:
+            ok = (mid, new)
+        else:
+            hi = mid
+    return ok[0] * np.asarray(K), ok[1], ok[0]
 
 
 def with_family(cert: Certificate, config: Config, K, weights: LossWeights, *,

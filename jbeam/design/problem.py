@@ -55,6 +55,12 @@ from jbeam.design.objective import (
     params_from_config,
 )
 from jbeam.design.references import discrete_layouts
+from jbeam.design.robust import (
+    family_design_loss,
+    family_state_space,
+    model_family,
+    solve_family_gain_traced,
+)
 from jbeam.errors import DesignFailedError
 from jbeam.model.modal import reference_start
 from jbeam.model.statespace import build_state_space, design_models
@@ -179,6 +185,10 @@ class DesignProblem:
             K: (n_max m, p) deployed gain [V/V], held (gradient stopped: the envelope
                 theorem). None: the paper's least-norm surrogate of G at the poles.
         """
+        family = self.family
+        if family is not None:
+            return family_design_loss(params, self.base, self.weights, family,
+                                      space=self.space, N=N, K=K)
         return design_loss(params, self.base, self.weights, space=self.space, N=N, K=K,
                            modal_start=self.modal_start)
 
@@ -208,6 +218,15 @@ class DesignProblem:
         """Patches exactly one element long: a discrete layout is meaningful."""
         l = float(self.base.beam.element_length)
         return abs(float(self.base.patches.length) - l) <= 1e-9 * l
+
+    @property
+    def family(self):
+        """The ``[robust]`` model family of the base (:func:`~jbeam.design.robust.model_family`;
+        None when every spread is 0). With a family every score of a design - the loss,
+        its gradient, the batched gain solve - is the family's: one gain on every member,
+        the members' costs aggregated (``[robust] aggregate``: mean or worst), each
+        member's voltage penalty at full weight; certification gates every member."""
+        return model_family(self.base.robust)
 
     @property
     def lmi_route(self) -> bool:
@@ -330,6 +349,14 @@ class DesignProblem:
 #     structure; the problem's numbers are traced arguments) --------------------------------
 
 def _solved_one(problem: DesignProblem, params, N, K0, stages):
+    family = problem.family
+    if family is not None:                 # one gain on every member of the family
+        config, centres, _, _ = candidate_config(params, problem.base, problem.space)
+        K, loss, _ = solve_family_gain_traced(
+            family_state_space(config, family), config.control.tau, N, problem.weights, K0,
+            centres, config.patches.length, problem.space.n_max, stages,
+            aggregate=family.aggregate)
+        return loss, K
     config, ss, centres = problem.build(params)
     K, loss, _ = solve_gain_traced(ss, config.control.tau, N, problem.weights, K0, centres,
                                     config.patches.length, problem.space.n_max, stages,

@@ -47,7 +47,7 @@ from scipy.optimize import minimize
 from jbeam.config import ROBUST_SPREADS, Config, Robust
 from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.design.gains import PENALTY_STAGES, gain_scale
+from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, gain_scale, lbfgs
 from jbeam.design.loop import LoopCheck, check_loop, loop_reasons
 from jbeam.design.objective import (
     DesignParams,
@@ -71,7 +71,8 @@ from jbeam.model.statespace import (
 __all__ = ["Family", "family_offsets", "model_family", "member_config",
            "family_state_space", "family_loss", "family_gain_loss",
            "family_design_loss", "family_gain_scale", "solve_family_gain",
-           "MemberCheck", "FamilyCertificate", "certify_family",
+           "solve_family_gain_traced",
+           "MemberCheck", "FamilyCertificate", "certify_family", "member_models",
            "AGGREGATES", "MAXIMIN_CANDIDATES"]
 
 #: how the members' costs are combined
@@ -352,6 +353,35 @@ def _scaled_family_value_and_grad(kt, ss, c, tau, weights, centres, patch_length
     return jax.value_and_grad(f)(kt)
 
 
+def solve_family_gain_traced(ss: StateSpace, tau, N, weights: LossWeights, K0, centres,
+                             patch_length, n_max: int, stages, *, aggregate: str = "mean",
+                             iterations: int = LBFGS_ITERATIONS):
+    """K optimized on the family cost for one design, traceable - the family's
+    :func:`jbeam.design.gains.solve_gain_traced` (the same L-BFGS, sensor scaling and
+    penalty stages; padding stages of weight 0 skipped), on :func:`family_loss` of the
+    stacked members ``ss`` (M, ...): one gain for every member. ``K0`` (n_max m, p)
+    [V/V]. Returns (K (n_max m, p), loss, aux of :func:`family_loss`)."""
+    c = family_gain_scale(ss, tau, weights)
+    m = ss.B.shape[-1]
+    lim = (jnp.arange(n_max * m) < N * m)[:, None]
+
+    def f(Kt, stage):
+        w = dataclasses.replace(weights, voltage_weight=weights.voltage_weight * stage)
+        K = jnp.where(lim, Kt, 0.0) * c[None, :]
+        return family_loss(ss, K, tau, N, w, centres, patch_length, aggregate=aggregate,
+                           n_max=n_max)[0]
+
+    def stage(kt, s_):
+        return jax.lax.cond(s_ > 0, lambda k: lbfgs(lambda x: f(x, s_), k, iterations)[0],
+                            lambda k: k, kt), None
+
+    Kt = jax.lax.scan(stage, jnp.where(lim, K0 / c[None, :], 0.0), stages)[0]
+    K = jnp.where(lim, Kt, 0.0) * c[None, :]
+    loss, aux = family_loss(ss, K, tau, N, weights, centres, patch_length,
+                            aggregate=aggregate, n_max=n_max)
+    return K, loss, aux
+
+
 def solve_family_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
                       centres=None, patch_length=None, aggregate: str = "mean",
                       n_max: int | None = None, stages=None, maxiter: int = 300):
@@ -458,6 +488,17 @@ class FamilyCertificate:
         return dataclasses.asdict(self)
 
 
+def member_models(config: Config, family: Family, *, full_order: bool = True) -> list:
+    """``[(reduced, full-order or None), ...]``: every member's models (host; member 0
+    the nominal), to check many gains on one family without rebuilding them."""
+    out = []
+    for f in family.factors():
+        cfg = member_config(config, jnp.asarray(f))
+        assembly, _, ss = build_model(cfg)
+        out.append((ss, full_order_state_space(cfg, assembly) if full_order else None))
+    return out
+
+
 def certify_family(config: Config, K, weights: LossWeights | None = None, *, family=None,
                    full_order: bool = True, phases: int = PHASES_CERTIFY,
                    models=None) -> FamilyCertificate:
@@ -493,14 +534,11 @@ def certify_family(config: Config, K, weights: LossWeights | None = None, *, fam
     tau, N = float(config.control.tau), int(config.control.N)
     K = np.asarray(K, dtype=float)
     checks, reasons = [], []
-    for i, f in enumerate(family.factors()):
+    models = models if models is not None else member_models(config, family,
+                                                             full_order=full_order)
+    for i in range(family.size):
         label = family.describe(i)
-        if models is not None:
-            ss, full = models[i]
-        else:
-            cfg = member_config(config, jnp.asarray(f))
-            assembly, _, ss = build_model(cfg)
-            full = full_order_state_space(cfg, assembly) if full_order else None
+        ss, full = models[i]
         red = check_loop(ss, tau, N, K, weights, phases=phases)
         why = loop_reasons(red, f"{red.states // 2}-mode model", weights, certificate=True,
                            below_open_loop=True, label=label)

@@ -17,8 +17,8 @@ surrogate gain:
    ``settings.voltage_continuation`` of its weight to all of it) that certification
    turns into a constraint. Every ``settings.n_every`` steps each start tries N - 1 and
    N + 1 (gains re-optimized) and moves where the loss is lower.
-3. **Discrete answers.** The best start's layout (every start's, where no brute force
-   ran: ``settings.local_starts``) gets up to ``settings.local_rounds`` rounds of local
+3. **Discrete answers.** The best start's layout (``settings.local_starts`` of them;
+   the gradient has refined every start) gets up to ``settings.local_rounds`` rounds of local
    search (a patch to any free element within ``settings.local_reach`` elements, an
    actuator and a sensor exchanged, N +- 1) at its tau, each neighbour's gain
    optimized; it stops where no neighbour is better.
@@ -89,7 +89,11 @@ class OptimizeSettings:
             base design and random ones.
         steps: Adam steps (on tau, and the centres where patches are not element-sized),
             each with the gradient at the held deployed gain and the gain re-optimized.
-        learning_rate: Adam step size on the unconstrained parameters.
+        learning_rate: Adam step size on the unconstrained parameters, at the first step.
+        learning_rate_final: the step size decays on a cosine to this fraction of
+            ``learning_rate`` at the last step (a constant step left the centres on
+            40 elements oscillating about element boundaries: 0.5607 after 30 steps
+            against 0.5571 decayed, one seed).
         block: designs per vmapped call.
         n_max: largest N (default the base's N); N runs over nu..n_max.
         tau_bounds: (tau_min, tau_max) [s] (default (tau/4, 2 tau) of the base).
@@ -105,8 +109,10 @@ class OptimizeSettings:
             that finds nothing better ends it.
         local_reach: a local-search move takes a patch to any free element at most this
             many elements away (1: the adjacent ones only).
-        local_starts: the best this many starts get a local search (0: the best one
-            after a brute force, which has seen every layout; every start without one).
+        local_starts: the best this many starts get a local search (0: the best one; the
+            gradient phase has refined every start - on 40 elements with 4 + 4 patches a
+            local search around each of 4 starts took ~1 750 of a run's ~2 100 gain
+            solves).
         exhaustive_max: the brute force runs where there are at most this many layouts
             (420 on the paper's beam).
         seed: seed of the random starts and the screen (used only where there is no
@@ -125,6 +131,7 @@ class OptimizeSettings:
     starts: int = 4
     steps: int = 30
     learning_rate: float = 0.1
+    learning_rate_final: float = 0.05
     block: int = 8
     n_max: int | None = None
     tau_bounds: tuple[float, float] | None = None
@@ -157,6 +164,10 @@ class OptimizeSettings:
                              "in (0, 1]")
         if not (isinstance(self.learning_rate, (int, float)) and self.learning_rate > 0):
             raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
+        if not (isinstance(self.learning_rate_final, (int, float))
+                and 0 < self.learning_rate_final <= 1):
+            raise ValueError(f"learning_rate_final={self.learning_rate_final!r}: must lie "
+                             "in (0, 1] (a fraction of learning_rate)")
 
 
 class InterruptedRun(JBeamError):
@@ -1321,7 +1332,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         raise ValueError(f"n_max={n_max}: must be >= the controllability index nu={nu}")
     h = run_hash(base, problem.weights, problem.space, settings)
     out = Path(out) if out is not None else None
-    opt = optax.adam(settings.learning_rate)
+    opt = optax.adam(optax.cosine_decay_schedule(
+        settings.learning_rate, settings.steps, alpha=settings.learning_rate_final))
     solve = solved_evaluator(problem, settings.block)
     envelope = envelope_evaluator(problem, settings.block)
     params, N, K, origin, start_solves, brute = _initial_starts(
@@ -1333,10 +1345,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
     _gradient_phase(run, problem, settings, opt, solve, envelope, nu, n_max, out, h,
                     progress, t0, _stop_after, centres)
     best_params, best_N, final = _final_designs(run)
-    # the local search explores layouts: around the best start where the brute force has
-    # seen every layout (at the base tau and N), around every start where it has not
-    local_starts = settings.local_starts or (1 if brute and brute.get("kind") ==
-                                             "exhaustive" else run.starts)
+    # the local search explores layouts around the best start (settings.local_starts)
+    local_starts = settings.local_starts or 1
     chosen, ev = _discrete_candidates(problem, solve, settings, best_params, best_N, run.K,
                                       final, origin, nu, n_max, progress, local_starts,
                                       centres)
