@@ -24,13 +24,21 @@ cost, certification of the loop as built).
 3. **Ablation** (``--parts ablation``) on one seed, the optimizer's stages added in
    turn (:data:`ABLATION`), each answer certified with its provenance string.
 4. **A problem brute force cannot do** (``--parts fine``): 40 elements, 4 actuators and
-   4 sensors. The optimizer (random starts) against random search with the same number
-   of gain solves; cost against gain solves (figure ``placement_study.png``) and each
-   best certified.
+   4 sensors (5.4e9 layouts). Per seed (``--fine-seeds``, 3): the optimizer (a random
+   screen, the gradient on tau and the relaxed centres, rounding, the local search)
+   against random search, CMA-ES (pycma) and the local search alone, each with the
+   optimizer's number of gain solves; each method's best certified from its own gain.
+   Best cost against gain solves (figure ``placement_study.png``), the table
+   (``placement_study.md``).
+5. **The paper's route as an optimizer mode** (``--parts routes``): ``jbeam optimize``
+   with ``[control] gain = "lmi"`` (the poles trained through the parametric G, the POF
+   LMI at the fixed points) beside the default optimal-gain route, on the paper's beam
+   and on the 40-element problem: the value of optimizing K directly.
 
-    python experiments/placement_study.py [--out DIR] [--parts seeds,scipy,ablation,fine]
+    python experiments/placement_study.py [--out DIR] [--parts seeds,scipy,ablation,fine,routes]
         [--seeds 5] [--seed-starts brute,random] [--answer optimize.json] [--quick]
-        [--fine-certify-top 1] [--fine-skip-random-certification]
+        [--fine-certify-top 1] [--fine-seeds 3] [--fine-methods optimizer,random,cma,local]
+        [--fine-skip-baseline-certification]
 
 Finished parts are written to ``placement_study.json`` as they finish.
 """
@@ -55,7 +63,7 @@ import numpy as np  # noqa: E402
 from jbeam.config import Patches, default_config  # noqa: E402
 from jbeam.control.arrival import PHASES_CERTIFY  # noqa: E402
 from jbeam.design.objective import gain_loss, held_voltages, tap_starts  # noqa: E402
-from jbeam.design.problem import DesignProblem, stack  # noqa: E402
+from jbeam.design.problem import DesignProblem, stack, take  # noqa: E402
 from jbeam.design.references import (  # noqa: E402
     lqr_bound,
     voltage_limited_lqr_bound,
@@ -63,7 +71,13 @@ from jbeam.design.references import (  # noqa: E402
 from jbeam.io.controller import dumps  # noqa: E402
 from jbeam.io.optimize_report import run_optimize  # noqa: E402
 from jbeam.model.statespace import build_state_space  # noqa: E402
-from jbeam.search.optimize import OptimizeSettings, optimize  # noqa: E402
+from jbeam.search.optimize import (  # noqa: E402
+    OptimizeSettings,
+    local_search,
+    optimize,
+    random_layouts,
+    snap_layout,
+)
 
 
 def _log(text: str) -> None:
@@ -99,7 +113,7 @@ def _answer(cd, weights) -> dict:
             "full_order": full,
             "actuator_centres_m": np.atleast_1d(cd.config.patches.actuator_centres).tolist(),
             "sensor_centres_m": np.atleast_1d(cd.config.patches.sensor_centres).tolist(),
-            "reasons": list(cd.reasons)}
+            "reasons": list(cd.reasons), "certify_seconds": cd.seconds}
 
 
 # --- 1. seeds --------------------------------------------------------------------------
@@ -337,81 +351,285 @@ def ablation(out: Path, settings: OptimizeSettings) -> dict:
     return {k: res[k] for k in ABLATION if k in res}
 
 
+# --- 5. the paper's route as an optimizer mode ---------------------------------------------
+
+def routes(settings: OptimizeSettings, bases: dict) -> dict:
+    """``jbeam optimize`` on both gain routes for each problem in ``bases`` (name ->
+    config): the deployed gain (K optimized on the cost, the default) and the paper's
+    route (``[control] gain = "lmi"``: the poles trained through the parametric G, the
+    POF LMI solved in cvxpy at the fixed points, that gain certified). The certified
+    answers side by side: the value of optimizing K directly, as a number."""
+    res = {}
+    for name, base in bases.items():
+        row = {}
+        for route in ("optimal", "lmi"):
+            cfg = dataclasses.replace(base, control=dataclasses.replace(base.control,
+                                                                        gain=route))
+            _log(f"routes: {name}, gain = {route!r}")
+            r = optimize(cfg, settings=settings, progress=False)
+            row[route] = {**_answer(r.best, r.weights), "provenance": _result_provenance(r),
+                          "seconds": r.seconds, "load": _load(),
+                          "evaluations": r.evaluations,
+                          "candidates": [{"certified": c.certified, "loss": c.loss,
+                                          "reasons": list(c.reasons)[:2]}
+                                         for c in r.candidates]}
+            if r.best is not None and route == "lmi":
+                row[route]["target_damping"] = np.asarray(
+                    r.best.config.control.target_damping).tolist()
+                row[route]["frequency_ratio"] = np.asarray(
+                    r.best.config.control.frequency_ratio).tolist()
+            _log(f"routes: {name}, {route}: {row[route].get('loss')} ({r.seconds:.0f} s)")
+        o, l_ = row["optimal"].get("loss"), row["lmi"].get("loss")
+        row["lmi_over_optimal"] = (l_ / o if o and l_ and row["optimal"]["certified"]
+                                   and row["lmi"]["certified"] else None)
+        res[name] = row
+    return res
+
+
 # --- 4. the 40-element problem -------------------------------------------------------------
 
-def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seed: int = 12345, *,
-              certify_random: bool = True) -> dict:
-    """4 + 4 patches on ``n_el`` elements: the optimizer against random search (layouts
-    only, at the base tau and N) with the same number of gain solves. Each search's best
-    is certified from its own gain (the winner's re-solve from K = 0 and the LMI gain is
-    skipped here: ``OptimizeSettings.recertify_winner = False``); ``certify_random=False``
-    (``--quick``, ``--fine-skip-random-certification``) skips
-    the random search's certification, whose exact-limit polish on 4 + 4 patches ran past
-    the slow test's 50-minute timeout (on 12 elements, jax 0.9.2)."""
-    p = default_config()
-    beam = dataclasses.replace(p.beam, n_elements=n_el)
-    l = float(beam.length) / n_el
-    act = np.ceil(np.asarray([4, 12, 20, 28]) / 40 * n_el)
-    sen = np.ceil(np.asarray([8, 16, 24, 36]) / 40 * n_el)
-    base = dataclasses.replace(p, beam=beam, patches=Patches(
-        (act - 0.5) * l, (sen - 0.5) * l, l, 0.0))
-    _log(f"{n_el} elements: optimizer ({settings.starts} starts, {settings.steps} steps, "
-         f"certify_top = {settings.certify_top})")
-    t0 = time.perf_counter()
-    res = optimize(base, settings=dataclasses.replace(settings, recertify_winner=False),
-                   progress=True)
-    grad_seconds = time.perf_counter() - t0
-    problem = res.problem
-    solves = res.evaluations
+#: the methods of the fine part: the optimizer and what a user would try instead
+FINE_METHODS = ("optimizer", "random", "cma", "local")
+
+
+class _Spent(Exception):
+    """The method's budget of gain solves is used up."""
+
+
+class _Tally:
+    """A gain-solve evaluator ``(params, N, K0=None) -> (loss, K)`` with a budget: it
+    counts every design solved, keeps the best-so-far curve (one point per solve) and
+    the best design (params, N, gain), solves only what is left of the budget and
+    raises :class:`_Spent` once nothing is (rows past the budget come back as inf)."""
+
+    def __init__(self, problem: DesignProblem, budget: int, block: int):
+        self.problem, self.budget, self.block = problem, int(budget), block
+        self.curve: list[float] = []
+        self.best, self.best_design = np.inf, None
+
+    def __call__(self, params, N, K0=None, *_, **__):
+        left = self.budget - len(self.curve)
+        if left <= 0:
+            raise _Spent
+        N = np.asarray(N)
+        n = min(left, int(N.shape[0]))
+        part = take(params, slice(0, n))
+        losses, Ks = self.problem.solve(part, N[:n], None if K0 is None else
+                                        np.asarray(K0)[:n], block=self.block)
+        for j, v in enumerate(np.where(np.isfinite(losses), losses, np.inf)):
+            if v < self.best:
+                self.best = float(v)
+                self.best_design = (take(part, j), int(N[j]), np.asarray(Ks[j]))
+            self.curve.append(self.best)
+        pad = int(N.shape[0]) - n
+        return (np.concatenate([losses, np.full(pad, np.inf)]),
+                np.concatenate([Ks, np.zeros((pad,) + Ks.shape[1:])]))
+
+
+def _unit_design(problem: DesignProblem, p0, u):
+    """The design a point ``u`` of the unit cube makes (random search and CMA-ES): the
+    first m + p coordinates place the patch centres uniformly on the beam, rounded to
+    distinct elements (:func:`~jbeam.search.optimize.snap_layout`); the last is tau,
+    log-uniform within the search's bounds."""
+    base = problem.base
+    L, lp = float(base.beam.length), float(base.patches.length)
+    m = base.patches.n_actuators
+    both = snap_layout(lp / 2 + np.asarray(u[:-1]) * (L - lp), base.beam.n_elements, L)
+    t = float(np.clip(u[-1], 1e-9, 1 - 1e-9))
+    params = dataclasses.replace(p0, log_tau=jnp.asarray(np.log(t) - np.log1p(-t)))
+    return problem.at_layout(params, sorted(both[:m]), sorted(both[m:]))
+
+
+def _random_search(problem, tally, seed: int, N0: int) -> None:
+    """Random layouts and log-uniform tau (seeded), 64 a batch, until the budget ends."""
     rng = np.random.default_rng(seed)
     p0 = problem.params()
-    N0 = int(base.control.N)
-    curve, best, best_layout, best_K = [], np.inf, None, None
-    _log(f"{n_el} elements: random search, {solves} gain solves")
-    t0 = time.perf_counter()
-    done = 0
-    while done < solves:
-        k = min(64, solves - done)
-        layouts = []
-        for _ in range(k):
-            els = rng.choice(np.arange(1, n_el + 1), size=8, replace=False)
-            layouts.append((sorted(els[:4].tolist()), sorted(els[4:].tolist())))
-        losses, Ks = problem.solve(stack([problem.at_layout(p0, a, s_) for a, s_ in layouts]),
-                                   np.full(k, N0), block=settings.block)
-        for lay, v, Kv in zip(layouts, losses, np.asarray(Ks), strict=True):
-            done += 1
-            if np.isfinite(v) and v < best:
-                best, best_layout, best_K = float(v), lay, Kv
-            curve.append(best)
-    random_seconds = time.perf_counter() - t0
-    cfg = problem.layout_config(p0, *best_layout)
-    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, gain="optimal"))
-    _log(f"{n_el} elements: random search done ({random_seconds:.0f} s), best "
-         f"{best_layout} at {best:.4g}; certifying it from its gain")
-    rand_cd = problem.certify(cfg, best_K, routes=("given",)) if certify_random else None
-    # where each gradient step's loss falls on the evaluation count (optimize's own
-    # accounting: S gains at the start, S losses + S re-solved gains a step, 3 S at
-    # each N move), then the local search up to res.evaluations
+    dim = problem.base.patches.n_actuators + problem.base.patches.n_sensors + 1
+    while True:
+        u = rng.uniform(size=(64, dim))
+        tally(stack([_unit_design(problem, p0, x) for x in u]), np.full(64, N0))
+
+
+def _cma_search(problem, tally, seed: int, N0: int) -> None:
+    """CMA-ES as users run it (pycma, its default population, sigma0 = 0.3 on the unit
+    cube, bounds [0, 1]) from the base design's centres and tau; each population solved
+    in one batched call; a design whose loss is not finite reads as 10 (the open loop
+    is 1)."""
+    try:
+        import cma
+    except ImportError as exc:
+        raise SystemExit("the fine part's CMA-ES needs pycma: pip install cma (or "
+                         "pip install -e '.[test]')") from exc
+    base = problem.base
+    L, lp = float(base.beam.length), float(base.patches.length)
+    lo, hi = float(problem.space.tau_min), float(problem.space.tau_max)
+    x0 = np.concatenate([(np.asarray(base.patches.centres) - lp / 2) / (L - lp),
+                         [np.log(float(base.control.tau) / lo) / np.log(hi / lo)]])
+    es = cma.CMAEvolutionStrategy(np.clip(x0, 0.0, 1.0), 0.3,
+                                  {"bounds": [0.0, 1.0], "seed": seed + 1, "verbose": -9})
+    p0 = problem.params()
+    while True:
+        X = es.ask()
+        losses, _ = tally(stack([_unit_design(problem, p0, x) for x in X]),
+                          np.full(len(X), N0))
+        es.tell(X, [float(v) if np.isfinite(v) else 10.0 for v in losses])
+
+
+def _local_only(problem, tally, seed: int, N0: int, nu: int, n_max: int,
+                settings: OptimizeSettings) -> None:
+    """The local search alone (:func:`~jbeam.search.optimize.local_search`: moves within
+    ``settings.local_reach``, swaps, N +- 1, at the base tau) from the base layout, then
+    from random layouts (seeded) each time it stops, until the budget ends."""
+    base = problem.base
+    m, p = base.patches.n_actuators, base.patches.n_sensors
+    n_el = base.beam.n_elements
+    cells = snap_layout(np.asarray(base.patches.centres), n_el, float(base.beam.length))
+    act, sen = sorted(cells[:m]), sorted(cells[m:])
+    p0 = problem.params()
+    for k in range(10 ** 6):
+        local_search(tally, problem, p0, act, sen, N0, nu, n_max, 10 ** 6,
+                     settings.local_reach)
+        (act, sen), = random_layouts(n_el, m, p, 1, seed * 10 ** 6 + k)
+        act, sen = list(act), list(sen)
+
+
+def _optimizer_curve(res, settings: OptimizeSettings) -> dict:
+    """Where each gradient step's best loss falls on the count of gain solves
+    (optimize's own accounting: the starts' gains, then S losses + S re-solved gains a
+    step, 3 S at each N move), and the count when the gradient phase ends."""
     S, steps = res.history.shape
-    x, at = [], S
+    screen = (res.brute_force or {}).get("screen") or {}
+    at = int(screen["designs"]) + 1 if screen else S         # the starts' gains
+    x = []
     for k in range(1, steps + 1):
         at += S
         x.append(at)
         at += S + (3 * S if k % settings.n_every == 0 and k < steps else 0)
     hist = np.where(np.isfinite(res.history), res.history, np.nan)
-    win = res.search_losses[res.candidates.index(res.best)] if res.best is not None \
-        else None
-    return {"n_elements": n_el, "gain_solves": solves, "load": _load(),
-            "optimizer": {**_answer(res.best, res.weights), "seconds": grad_seconds,
-                          "gradient_steps_at": x,
-                          "gradient_steps_loss": np.nanmin(hist, axis=0).tolist(),
-                          "gradient_phase_solves": at,
-                          "search_loss": win,
-                          "provenance": _result_provenance(res)},
-            "random": {**_answer(rand_cd, res.weights), "seconds": random_seconds,
-                       "certification": "done" if certify_random else "skipped",
-                       "layout": best_layout, "best_solved": best,
-                       "curve_at": list(range(1, len(curve) + 1)), "curve": curve}}
+    return {"gradient_steps_at": x, "gradient_steps_loss": np.nanmin(hist, axis=0).tolist(),
+            "gradient_phase_solves": at}
+
+
+def _fine_base(n_el: int):
+    """The fine problem: 4 + 4 element-sized patches on ``n_el`` elements of the paper's
+    beam, spread along it."""
+    p = default_config()
+    beam = dataclasses.replace(p.beam, n_elements=n_el)
+    l = float(beam.length) / n_el
+    act = np.ceil(np.asarray([4, 12, 20, 28]) / 40 * n_el)
+    sen = np.ceil(np.asarray([8, 16, 24, 36]) / 40 * n_el)
+    return dataclasses.replace(p, beam=beam, patches=Patches(
+        (act - 0.5) * l, (sen - 0.5) * l, l, 0.0))
+
+
+def _certified_row(problem, weights, design, certify: bool) -> dict:
+    """A baseline's best design: its layout, tau and N, and its certificate from its own
+    gain (``certify``; else its search loss only)."""
+    params, N, K = design
+    cfg = problem.config(params, N=N)
+    base = problem.base
+    m = base.patches.n_actuators
+    both = snap_layout(np.asarray(cfg.patches.centres), base.beam.n_elements,
+                       float(base.beam.length))
+    act, sen = sorted(both[:m]), sorted(both[m:])
+    cfg = problem.layout_config(params, act, sen, N=N)
+    row = {"layout": [act, sen], "tau_s": float(cfg.control.tau), "N": int(N)}
+    if not certify:
+        return {**row, "certified": False, "certification": "skipped"}
+    t0 = time.perf_counter()
+    cd = problem.certify(problem.deployed(cfg), K, routes=("given",))
+    return {**row, **_answer(cd, weights), "certification_seconds": time.perf_counter() - t0}
+
+
+def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seeds: int = 3, *,
+              methods=FINE_METHODS, certify_baselines: bool = True) -> dict:
+    """4 + 4 patches on ``n_el`` elements (5.4e9 layouts on 40): per seed, the optimizer
+    (a random screen, the gradient on tau and the relaxed centres, rounding, the local
+    search, certification of its best candidate from its own gain) against random
+    search, CMA-ES and the local search alone, each with the optimizer's number of gain
+    solves; each method's best certified from its own gain (the winner's re-solve from
+    K = 0 and the LMI gain is skipped: ``recertify_winner = False``)."""
+    base = _fine_base(n_el)
+    N0 = int(base.control.N)
+    out = {"n_elements": n_el, "seeds": seeds, "methods": list(methods), "runs": []}
+    for seed in range(seeds):
+        s = dataclasses.replace(settings, seed=seed, recertify_winner=False)
+        _log(f"{n_el} elements, seed {seed}: optimizer ({s.starts} starts, {s.steps} "
+             f"steps, certify_top = {s.certify_top})")
+        t0 = time.perf_counter()
+        res = optimize(base, settings=s, progress=False)
+        problem, budget = res.problem, int(res.evaluations)
+        win = (res.search_losses[res.candidates.index(res.best)]
+               if res.best is not None else None)
+        run = {"seed": seed, "gain_solves": budget, "load": _load(), "optimizer": {
+            **_answer(res.best, res.weights), "seconds": time.perf_counter() - t0,
+            "search_loss": win, "provenance": _result_provenance(res),
+            **_optimizer_curve(res, s)}}
+        _log(f"  optimizer: {budget} gain solves, certified "
+             f"{run['optimizer'].get('loss')} ({run['optimizer']['seconds']:.0f} s)")
+        nu = res.nu
+        n_max = problem.space.n_max
+        for name in [m for m in methods if m != "optimizer"]:
+            tally = _Tally(problem, budget, s.block)
+            t0 = time.perf_counter()
+            try:
+                if name == "random":
+                    _random_search(problem, tally, seed, N0)
+                elif name == "cma":
+                    _cma_search(problem, tally, seed, N0)
+                else:
+                    _local_only(problem, tally, seed, N0, nu, n_max, s)
+            except _Spent:
+                pass
+            searched = time.perf_counter() - t0
+            row = ({"certified": False, "reasons": ["no finite design"]}
+                   if tally.best_design is None else
+                   _certified_row(problem, res.weights, tally.best_design,
+                                  certify_baselines))
+            run[name] = {**row, "search_loss": tally.best, "seconds": searched,
+                         "curve_at": list(range(1, len(tally.curve) + 1)),
+                         "curve": tally.curve}
+            _log(f"  {name}: best search loss {tally.best:.4g}, certified "
+                 f"{run[name].get('loss')} ({searched:.0f} s search)")
+        out["runs"].append(run)
+    out["table"] = fine_table(out)
+    return out
+
+
+def fine_table(fm: dict) -> list[dict]:
+    """Per method: the certified cost and the search loss of each seed, their best and
+    mean, and the seconds (the numbers of the study's table)."""
+    rows = []
+    for name in fm["methods"]:
+        got = [r[name] for r in fm["runs"] if name in r]
+        cert = [g["loss"] if g.get("certified") else np.inf for g in got]
+        rows.append({"method": name, "certified": cert,
+                     "search_loss": [g.get("search_loss") for g in got],
+                     "best_certified": float(np.min(cert)) if cert else None,
+                     "mean_certified": float(np.mean(cert)) if cert else None,
+                     "seconds": [g.get("seconds") for g in got]})
+    return rows
+
+
+def _table_markdown(fm: dict) -> str:
+    """The fine part's table in Markdown (one row per method)."""
+    f = lambda v: "-" if v is None or not np.isfinite(v) else f"{v:.4f}"
+    lines = [f"{fm['n_elements']} elements, 4 + 4 patches; gain solves per seed: "
+             + ", ".join(str(r["gain_solves"]) for r in fm["runs"]), "",
+             "| method | certified cost per seed | best | mean | search loss per seed "
+             "| seconds per seed |", "|---|---|---|---|---|---|"]
+    for row in fm["table"]:
+        lines.append(f"| {row['method']} | {' / '.join(f(v) for v in row['certified'])} | "
+                     f"{f(row['best_certified'])} | {f(row['mean_certified'])} | "
+                     f"{' / '.join(f(v) for v in row['search_loss'])} | "
+                     f"{' / '.join(f'{v:.0f}' for v in row['seconds'])} |")
+    return "\n".join(lines) + "\n"
+
+
+_COLOURS = {"optimizer": "C3", "random": "0.35", "cma": "C0", "local": "C2"}
+_LABELS = {"optimizer": "optimizer (screen, gradient, rounding, local search)",
+           "random": "random search", "cma": "CMA-ES (pycma)",
+           "local": "local search alone"}
 
 
 def _figure(fm: dict, path: Path) -> None:
@@ -420,40 +638,45 @@ def _figure(fm: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.6))
-    n = fm["gain_solves"]
-    o, r = fm["optimizer"], fm["random"]
-    ax.step(r["curve_at"], r["curve"], where="post", color="0.35",
-            label="random search: best cost so far (gain solved)")
-    ax.plot(o["gradient_steps_at"], o["gradient_steps_loss"], "o-", ms=2.5, lw=0.8,
-            color="C3", alpha=0.6,
-            label="optimizer, gradient phase: best start's cost at each step\n"
-                  "(its voltage-penalty weight grows to the final one over the steps)")
-    if o.get("gradient_phase_solves"):
-        ax.axvline(o["gradient_phase_solves"], color="C3", lw=0.6, ls=":")
-        ax.text(o["gradient_phase_solves"], 1.0, " local search ->", color="C3", fontsize=7,
-                transform=ax.get_xaxis_transform(), va="top")
-    if o.get("search_loss") is not None:
-        ax.plot([n], [o["search_loss"]], "s", color="C3", ms=6,
-                label="optimizer after the local search (gain solved)")
-    for d, colour, name, mk in ((o, "C3", "optimizer", "*"), (r, "0.35", "random search",
-                                                            "*")):
-        if d.get("certified"):
-            ax.plot([n], [d["loss"]], mk, color=colour, ms=13, mec="k", mew=0.6,
-                    label=f"{name}'s best, certified: {d['loss']:.3f}")
+    fig, ax = plt.subplots(figsize=(7.6, 5.0))
+    styles = ["-", "--", ":", "-."]
+    n = max(r["gain_solves"] for r in fm["runs"])
+    for k, run in enumerate(fm["runs"]):
+        ls = styles[k % len(styles)]
+        for name in fm["methods"]:
+            d = run.get(name)
+            if d is None:
+                continue
+            c = _COLOURS[name]
+            lab = f"{_LABELS[name]}" if k == 0 else None
+            if name == "optimizer":
+                ax.plot(d["gradient_steps_at"], d["gradient_steps_loss"], ls, lw=0.9,
+                        color=c, alpha=0.7, label=lab)
+                if d.get("search_loss") is not None:
+                    ax.plot([run["gain_solves"]], [d["search_loss"]], "s", color=c, ms=5)
+            else:
+                ax.step(d["curve_at"], d["curve"], ls, where="post", lw=0.9, color=c,
+                        label=lab)
+            if d.get("certified"):
+                ax.plot([run["gain_solves"]], [d["loss"]], "*", color=c, ms=12, mec="k",
+                        mew=0.5)
+    ax.plot([], [], "*", color="w", mec="k", ms=10, label="certified best (each seed)")
+    ax.plot([], [], "s", color="C3", ms=5,
+            label="optimizer after the local search (search loss)")
     ax.set_xlabel("gain solves")
     ax.set_ylabel("phase-averaged cost  (open loop = 1)")
-    ax.set_xlim(0, n * 1.04)
-    ax.set_title(f"{fm['n_elements']} elements, 4 actuators + 4 sensors: optimizer vs "
-                 f"random search, {n} gain solves each", fontsize=10)
+    ax.set_xlim(0, n * 1.05)
+    ax.set_title(f"{fm['n_elements']} elements, 4 actuators + 4 sensors: best cost against "
+                 f"gain solves, {len(fm['runs'])} seeds (line styles)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7.5, loc="upper right")
-    fig.text(0.01, 0.01, "A gain solve is one design (layout, tau, N) evaluated with its "
-             "gain K optimized on the cost, the voltage limit a penalty\n(random search: "
-             "from K = 0; optimizer: the loss and gradient at the held gain, or the gain "
-             "re-optimized warm-started). Certified: the\nexact limit on every arrival "
-             "phase, the reduced and the full-order loop.", fontsize=7, va="bottom")
-    fig.tight_layout(rect=(0, 0.09, 1, 1))
+    fig.text(0.01, 0.01, "A gain solve is one design (layout, tau, N) with its gain K "
+             "optimized on the cost, the voltage limit a penalty (curves: search loss, "
+             "best so far;\nthe optimizer's gradient steps: the best start's loss, its "
+             "voltage-penalty weight growing over the steps). Certified: the exact limit "
+             "on every\narrival phase, the reduced and the full-order loop, from the "
+             "method's own gain.", fontsize=7, va="bottom")
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=130)
     plt.close(fig)
 
@@ -464,8 +687,9 @@ def main(argv=None) -> Path:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--polish-top", type=int, default=5,
                         help="SciPy brute force: layouts polished to the exact limit")
-    parser.add_argument("--parts", default="seeds,scipy,ablation,fine",
-                        help="comma-separated parts to run (seeds, scipy, ablation, fine)")
+    parser.add_argument("--parts", default="seeds,scipy,ablation,fine,routes",
+                        help="comma-separated parts to run (seeds, scipy, ablation, fine, "
+                             "routes)")
     parser.add_argument("--seed-starts", default="brute",
                         help="seeds part, comma-separated: 'brute' (the default run: "
                              "the brute force's best layouts are the starts, the seed "
@@ -478,24 +702,26 @@ def main(argv=None) -> Path:
                              "answer of this run's seeds part; none: that brute force is "
                              "skipped)")
     parser.add_argument("--fine-certify-top", type=int, default=1,
-                        help="fine part: candidates the optimizer certifies (each "
-                             "certification's exact-limit polish is slow on 4 + 4 "
-                             "patches: one round had 28 635 constraint rows x 160 gains "
-                             "and SLSQP's first iteration took > 10 min at load ~5)")
-    parser.add_argument("--fine-skip-random-certification", action="store_true",
-                        help="fine part: compare the random search's best by its search "
-                             "loss only (its certification's exact-limit polish on 4 + 4 "
-                             "patches can run for an hour)")
+                        help="fine part: candidates the optimizer certifies (the "
+                             "baselines certify their best one)")
+    parser.add_argument("--fine-skip-baseline-certification", action="store_true",
+                        help="fine part: compare the baselines' (random search, CMA-ES, "
+                             "local search) best by their search loss only")
+    parser.add_argument("--fine-seeds", type=int, default=3,
+                        help="fine part: seeds of every method")
+    parser.add_argument("--fine-methods", default=",".join(FINE_METHODS),
+                        help="fine part, comma-separated: optimizer (always run: its gain "
+                             "solves are every method's budget), random, cma, local")
     parser.add_argument("--quick", action="store_true",
                         help="tiny budgets: a smoke test, not a measurement")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     parts = set(args.parts.split(","))
-    bad = parts - {"seeds", "scipy", "ablation", "fine"}
+    bad = parts - {"seeds", "scipy", "ablation", "fine", "routes"}
     if bad:
         parser.error(f"--parts {args.parts!r}: unknown {sorted(bad)}; allowed: seeds, "
-                     "scipy, ablation, fine")
+                     "scipy, ablation, fine, routes")
     bad = set(args.seed_starts.split(",")) - {"brute", "random"}
     if bad:
         parser.error(f"--seed-starts {args.seed_starts!r}: unknown {sorted(bad)}; "
@@ -504,6 +730,12 @@ def main(argv=None) -> Path:
         parser.error(f"--seeds {args.seeds}: must be an integer >= 1")
     if args.fine_certify_top < 1:
         parser.error(f"--fine-certify-top {args.fine_certify_top}: must be an integer >= 1")
+    bad = set(args.fine_methods.split(",")) - set(FINE_METHODS)
+    if bad:
+        parser.error(f"--fine-methods {args.fine_methods!r}: unknown {sorted(bad)}; "
+                     f"allowed: {', '.join(FINE_METHODS)}")
+    if args.fine_seeds < 1:
+        parser.error(f"--fine-seeds {args.fine_seeds}: must be an integer >= 1")
     if args.polish_top < 1:
         parser.error(f"--polish-top {args.polish_top}: must be an integer >= 1")
     s = OptimizeSettings()
@@ -543,12 +775,20 @@ def main(argv=None) -> Path:
     if "ablation" in parts:
         result["ablation"] = ablation(out, s)
         save()
+    if "routes" in parts:
+        bases = {"paper's beam": default_config()}
+        if not args.quick:
+            bases["40 elements, 4 + 4"] = _fine_base(40)
+        result["routes"] = routes(dataclasses.replace(s, recertify_winner=False), bases)
+        save()
     if "fine" in parts:
+        methods = tuple(args.fine_methods.split(","))
         result["fine_mesh"] = fine_mesh(
             dataclasses.replace(s, certify_top=min(s.certify_top, args.fine_certify_top)),
-            n_el=12 if args.quick else 40,
-            certify_random=not (args.quick or args.fine_skip_random_certification))
+            n_el=12 if args.quick else 40, seeds=args.fine_seeds, methods=methods,
+            certify_baselines=not args.fine_skip_baseline_certification)
         save()
+        (out / "placement_study.md").write_text(_table_markdown(result["fine_mesh"]))
         _figure(result["fine_mesh"], out / "placement_study.png")
     return path
 

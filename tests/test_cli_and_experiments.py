@@ -191,7 +191,8 @@ def test_reproduce_writes_every_file(tmp_path, capsys):
 def test_placement_study_quick(tmp_path):
     """The study's main() on tiny budgets: every part present and consistent."""
     exp = load_experiment("placement_study")
-    path = exp.main(["--out", str(tmp_path), "--seeds", "1", "--quick", "--polish-top", "1"])
+    path = exp.main(["--out", str(tmp_path), "--seeds", "1", "--quick", "--polish-top", "1",
+                     "--fine-seeds", "1"])
     res = json.loads(path.read_text())
     assert len(res["seeds"]) == 1 and res["seeds"][0]["best"] is not None
     sb = res["scipy_brute_force"][0]
@@ -200,5 +201,13 @@ def test_placement_study_quick(tmp_path):
     for row in res["ablation"].values():
         assert row["provenance"] and row["seconds"] > 0
     fm = res["fine_mesh"]
-    assert fm["gain_solves"] > 0 and len(fm["random"]["curve"]) > 0
+    run = fm["runs"][0]
+    assert run["gain_solves"] > 0 and fm["methods"] == list(exp.FINE_METHODS)
+    for name in ("random", "cma", "local"):          # the optimizer's budget, no more
+        assert len(run[name]["curve"]) == run["gain_solves"]
+        assert np.all(np.diff(run[name]["curve"]) <= 0)
+    assert [row["method"] for row in fm["table"]] == list(exp.FINE_METHODS)
     assert (tmp_path / "placement_study.png").stat().st_size > 20_000
+    assert "| cma |" in (tmp_path / "placement_study.md").read_text()
+    lmi = res["routes"]["paper's beam"]["lmi"]
+    assert lmi["provenance"] is None or "poles" in lmi["provenance"]
