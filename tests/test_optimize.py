@@ -206,6 +206,60 @@ def test_local_search_finds_a_planted_optimum(base):
     assert loss < 1e-9
 
 
+def test_mesh_local_search_finds_a_planted_optimum_with_edges_on_the_mesh():
+    """25 mm patches on 64 elements (3.125 mm): a separable fake loss with its minimum
+    at left edges 2, 13 / 30, 55 elements (off the 25 mm cell grid) and N = 7 is reached
+    from the cell layout A1,2/S3,6, every design it visits has its patch edges on
+    element boundaries and no two patches overlap; the shifts against an enumeration of
+    one-patch moves (within reach, on the beam, no overlap) and exchanges."""
+    from jbeam.design.problem import DesignProblem
+
+    L, n, lp = 0.2, 64, 0.025
+    l = L / n
+    cfg = config_from_dict({"beam": {"n_elements": n},
+                            "patches": {"actuator_centres": [0.0125, 0.0375],
+                                        "sensor_centres": [0.0625, 0.1375], "length": lp}})
+    problem = DesignProblem.from_config(cfg)
+    target = np.asarray([2, 13, 30, 55])
+    lo, hi = lp / 2, L - lp / 2
+    seen = []
+
+    def fake(batch, N):
+        c = np.concatenate([np.asarray(batch.actuator), np.asarray(batch.sensor)], axis=1)
+        x = lo + (hi - lo) / (1 + np.exp(-c))
+        left = (x - lp / 2) / l
+        seen.append(left)
+        return np.sum((left - target) ** 2, axis=1) + (np.asarray(N) - 7) ** 2, None
+
+    centres, N, loss, _ = opt.mesh_local_search(fake, problem, problem.params(),
+                                                np.asarray(cfg.patches.centres), 10, 3, 10,
+                                                200, reach=2)
+    assert N == 7 and loss < 1e-9
+    np.testing.assert_allclose((centres - lp / 2) / l, target, atol=1e-9)
+    left = np.concatenate(seen)
+    np.testing.assert_allclose(left, np.round(left), atol=1e-6)
+    k = 8
+    for row in np.round(left).astype(int):
+        s_ = np.sort(row)
+        assert s_[0] >= 0 and s_[-1] <= n - k and np.all(np.diff(s_) >= k)
+    got = set(opt._shifts((0, 8, 16, 40), 2, k, n, 2))
+    ref = set()
+    for i, e in enumerate((0, 8, 16, 40)):
+        for d in (-2, -1, 1, 2):
+            new = list((0, 8, 16, 40))
+            new[i] = e + d
+            ok = 0 <= new[i] <= n - k and all(abs(new[i] - new[j]) >= k
+                                             for j in range(4) if j != i)
+            if ok:
+                ref.add(tuple(new))
+    for i in range(2):
+        for j in range(2, 4):
+            new = list((0, 8, 16, 40))
+            new[i], new[j] = new[j], new[i]
+            ref.add(tuple(new))
+    assert got == ref
+
+
 def test_local_search_neighbours_against_an_enumeration():
     """Reference: every layout of 2 actuators and 2 sensors on 8 elements (itertools),
     kept where it is one move from actuators 2, 4 / sensors 5, 8: one patch moved to a
@@ -639,10 +693,10 @@ def test_the_layout_grid_of_a_fine_mesh_is_its_patch_long_cells():
 
 
 def test_the_gradient_moves_the_centres_unless_every_layout_was_seen(base):
-    """The rule written out: element-sized patches whose every layout the brute force
-    has seen keep their layout in the gradient phase; element-sized patches with only a
-    random screen (a beam too large to enumerate) and patches that are not element-sized
-    move their centres (the relaxed coverage, rounded at the end)."""
+    """The rule written out: patches whose every layout of the layout grid the brute
+    force has seen (elements, or 25 mm cells on 64 elements) keep their layout in the
+    gradient phase (the local search moves them); with only a random screen (a beam too
+    large to enumerate, or no grid) they move their centres."""
     from jbeam.design.problem import DesignProblem
 
     pr = DesignProblem.from_config(base)
@@ -653,7 +707,8 @@ def test_the_gradient_moves_the_centres_unless_every_layout_was_seen(base):
         {"beam": {"n_elements": 64}, "patches": {"actuator_centres": [0.0375, 0.0875],
                                                  "sensor_centres": [0.1375, 0.1875],
                                                  "length": 0.025}}))
-    assert opt.trains_centres(fine, {"kind": "exhaustive"})
+    assert not opt.trains_centres(fine, {"kind": "exhaustive"})
+    assert opt.trains_centres(fine, {"kind": "random"})
     assert opt._trained_words(True) == "centres, tau, N" and opt._trained_words(False) \
         == "tau, N"
 

@@ -80,10 +80,9 @@ def test_a_robust_certificate_holds_on_every_member(robust_problem):
         assert max(m["reduced"]["peak_voltage"]) <= V
         assert max(m["full_order"]["peak_voltage"]) <= V
     assert "scaled by" in cd.gain and "every family member" in cd.gain
-    nominal = DesignProblem.from_config(dataclasses.replace(
-        cfg, robust=dataclasses.replace(cfg.robust, face_modulus=0.0,
-                                        face_thickness=0.0)))
+    plain_cfg = dataclasses.replace(cfg, robust=dataclasses.replace(
+        cfg.robust, face_modulus=0.0, face_thickness=0.0))
+    nominal = DesignProblem.from_config(plain_cfg)
     assert nominal.family is None
-    plain = nominal.certify(cfg.__class__(**{**cfg.__dict__, "robust": nominal.base.robust}),
-                            K[0], routes=("given",))
+    plain = nominal.certify(plain_cfg, K[0], routes=("given",))
     assert plain.certified and plain.loss < cd.loss

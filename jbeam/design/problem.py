@@ -264,13 +264,19 @@ class DesignProblem:
     def at_layout(self, params: DesignParams, actuators, sensors) -> DesignParams:
         """``params`` with the centres moved to the mid-points of 1-based cells of
         :attr:`cells` (the elements for element-sized patches)."""
+        c = float(self.base.beam.length) / self._cells_or_raise()
+        return self.at_centres(params, (np.asarray(actuators) - 0.5) * c,
+                               (np.asarray(sensors) - 0.5) * c)
+
+    def at_centres(self, params: DesignParams, actuator_centres, sensor_centres):
+        """``params`` with the patch centres moved to the given ones [m] (host)."""
         base = self.base
-        c = float(base.beam.length) / self._cells_or_raise()
         lp = float(base.patches.length)
         lo, hi = lp / 2, float(base.beam.length) - lp / 2
-        raw = lambda els: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
-            ((np.asarray(els) - 0.5) * c - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
-        return dataclasses.replace(params, actuator=raw(actuators), sensor=raw(sensors))
+        raw = lambda x: jnp.asarray([np.log(f) - np.log1p(-f) for f in np.clip(
+            (np.asarray(x, dtype=float) - lo) / (hi - lo), 1e-12, 1 - 1e-12)])
+        return dataclasses.replace(params, actuator=raw(actuator_centres),
+                                   sensor=raw(sensor_centres))
 
     def layout_config(self, params: DesignParams, actuators, sensors,
                       N: int | None = None) -> Config:

@@ -402,29 +402,85 @@ def _neighbours(act, sen, n_el, reach: int = 1):
     return out
 
 
-def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu: int,
-                 n_max: int, rounds: int, reach: int = 1) -> tuple[list, list, int, float, int]:
-    """Discrete hill climbing from ``(act, sen, N)`` with the continuous variables of
-    ``params`` fixed; each round evaluates every neighbour (layout moves x N +- 1) in one
-    batched call of ``evaluate(params_batch, N_batch) -> (loss, ...)``. Returns
-    (act, sen, N, loss, evaluations)."""
-    n_el = problem.base.beam.n_elements
-    cur = float(evaluate(stack([problem.at_layout(params, act, sen)]), np.asarray([N]))[0][0])
+def _hill_climb(evaluate, params_of, moves_of, state, N: int, nu: int, n_max: int,
+                rounds: int):
+    """Discrete best-improvement hill climbing: each round evaluates every neighbour of
+    ``state`` (``moves_of(state)``) at N and at N +- 1 (within nu..n_max), and N +- 1
+    alone, in one batched call of ``evaluate(params_batch, N_batch) -> (loss, ...)``
+    (``params_of(state)`` the design of a state); it moves to the best where that is
+    lower and stops where none is. Returns (state, N, loss, evaluations)."""
+    cur = float(evaluate(stack([params_of(state)]), np.asarray([N]))[0][0])
     evals = 1
     for _ in range(rounds):
-        moves = _neighbours(act, sen, n_el, reach)
-        cands = [(a, s, N) for a, s in moves]
-        cands += [(act, sen, n) for n in (N - 1, N + 1) if nu <= n <= n_max]
-        cands += [(a, s, n) for a, s in moves for n in (N - 1, N + 1) if nu <= n <= n_max]
-        batch = stack([problem.at_layout(params, a, s) for a, s, _ in cands])
-        losses = evaluate(batch, np.asarray([n for _, _, n in cands]))[0]
+        moves = moves_of(state)
+        near = [n for n in (N - 1, N + 1) if nu <= n <= n_max]
+        cands = ([(m, N) for m in moves] + [(state, n) for n in near]
+                 + [(m, n) for m in moves for n in near])
+        losses = evaluate(stack([params_of(m) for m, _ in cands]),
+                          np.asarray([n for _, n in cands]))[0]
         evals += len(cands)
         losses = np.where(np.isfinite(losses), losses, np.inf)
         k = int(np.argmin(losses))
         if not losses[k] < cur * (1 - 1e-12):
             break
-        act, sen, N, cur = cands[k][0], cands[k][1], cands[k][2], float(losses[k])
+        (state, N), cur = cands[k], float(losses[k])
+    return state, N, cur, evals
+
+
+def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu: int,
+                 n_max: int, rounds: int, reach: int = 1) -> tuple[list, list, int, float, int]:
+    """Discrete hill climbing from ``(act, sen, N)`` with the continuous variables of
+    ``params`` fixed (:func:`_hill_climb` over :func:`_neighbours`: a patch to a free
+    element within ``reach``, an actuator and a sensor exchanged, N +- 1). Returns
+    (act, sen, N, loss, evaluations)."""
+    n_el = problem.base.beam.n_elements
+    (act, sen), N, cur, evals = _hill_climb(
+        evaluate, lambda st: problem.at_layout(params, st[0], st[1]),
+        lambda st: _neighbours(st[0], st[1], n_el, reach), (act, sen), N, nu, n_max,
+        rounds)
     return act, sen, N, cur, evals
+
+
+def _shifts(left, m: int, k: int, n_el: int, reach: int):
+    """Mesh layouts one move away from the patches' left edges ``left`` (elements from
+    the clamp, actuators first, each patch ``k`` elements long): one patch shifted by up
+    to ``reach`` elements onto free elements of the beam, or an actuator and a sensor
+    exchanged."""
+    left = tuple(int(x) for x in left)
+    out = []
+    for i in range(len(left)):
+        for d in [s for r in range(1, reach + 1) for s in (-r, r)]:
+            e = left[i] + d
+            if 0 <= e <= n_el - k and all(abs(e - left[j]) >= k
+                                          for j in range(len(left)) if j != i):
+                out.append(left[:i] + (e,) + left[i + 1:])
+    for i in range(m):
+        for j in range(m, len(left)):
+            sw = list(left)
+            sw[i], sw[j] = left[j], left[i]
+            out.append(tuple(sw))
+    return out
+
+
+def mesh_local_search(evaluate, problem: DesignProblem, params, centres, N: int, nu: int,
+                      n_max: int, rounds: int, reach: int = 1):
+    """The local search of patches a whole number of elements long on a fine mesh: from
+    ``centres`` [m] (edges on the mesh, :func:`snap_to_mesh`), :func:`_hill_climb` over
+    shifts of one patch by up to ``reach`` elements and actuator-sensor exchanges, every
+    design's edges on the mesh (certifiable as it is). Returns (centres, N, loss,
+    evaluations)."""
+    base = problem.base
+    n_el, L = base.beam.n_elements, float(base.beam.length)
+    l, lp = L / n_el, float(base.patches.length)
+    k = int(round(lp / l))
+    m = base.patches.n_actuators
+    to_centres = lambda left: shortest_decimals((np.asarray(left) + k / 2) * l, l)
+    left0 = tuple(int(v) for v in np.rint((np.asarray(centres) - lp / 2) / l))
+    left, N, cur, evals = _hill_climb(
+        evaluate, lambda st: problem.at_centres(params, to_centres(st)[:m],
+                                                to_centres(st)[m:]),
+        lambda st: _shifts(st, m, k, n_el, reach), left0, N, nu, n_max, rounds)
+    return to_centres(left), N, cur, evals
 
 
 #: the brute force's finished chunks in the output folder (continued by a rerun)
@@ -861,14 +917,17 @@ def _say(progress: bool, text: str) -> None:
 
 
 def trains_centres(problem: DesignProblem, brute) -> bool:
-    """Whether the gradient phase moves the patch centres: always, except for
-    element-sized patches whose every layout the brute force has seen (there the layout
-    is searched exhaustively, and locally around the best start). Element-sized patches
-    on a beam too large to enumerate move through their relaxed coverage
-    (:func:`~jbeam.model.assembly.patch_coverage`), then are rounded to distinct
-    elements (:func:`snap_layout`) and searched locally."""
-    return not (problem.element_sized and brute is not None
-                and brute.get("kind") == "exhaustive")
+    """Whether the gradient phase moves the patch centres: unless the brute force has
+    seen every layout of the layout grid. There the layout is searched exhaustively and
+    then locally (element by element, :func:`local_search`, or on a fine mesh by shifts
+    of whole elements, :func:`mesh_local_search`), and the gradient trains tau: a
+    patch whose edges lie on element boundaries sits at a kink of its coverage, where
+    the gradient cannot descend (on 64 elements the cell optimum lowered the loss by
+    0.07 % along its gradient over 0.1 mm and rose beyond). Elsewhere - element-sized
+    patches on a beam too large to enumerate (through their relaxed coverage, then
+    rounded to distinct elements, :func:`snap_layout`), or patches of any length with
+    no layout grid - the centres move."""
+    return not (brute is not None and brute.get("kind") == "exhaustive")
 
 
 def _trained_words(centres: bool, poles: bool = False) -> str:
@@ -922,6 +981,34 @@ def _on_the_mesh(cfg: Config, stage: str) -> tuple[Config, str]:
     return dataclasses.replace(cfg, patches=patches), stage + " -> edges on the mesh"
 
 
+def _mesh_search(problem, solve, settings, params, cfg, N, K, loss, stage, nu, n_max,
+                 progress, rank):
+    """The mesh local search (:func:`mesh_local_search`) around one snapped continuous
+    candidate ``cfg``; its gain re-solved where it moved. Returns (config, N, search
+    loss, K, stage, evaluations)."""
+    m = problem.base.patches.n_actuators
+    _say(progress, f"local search on the mesh around start {rank + 1} (by loss): up to "
+         f"{settings.local_rounds} rounds of shifts (a patch by up to "
+         f"{settings.local_reach} elements), swaps and N +- 1, every neighbour "
+         f"{_scored_words(problem)} ...")
+    tl = time.perf_counter()
+    c0 = np.asarray(cfg.patches.centres)
+    with Heartbeat("local search on the mesh", enabled=progress):
+        c2, N2, l2, ev = mesh_local_search(solve, problem, params, c0, N, nu, n_max,
+                                           settings.local_rounds, settings.local_reach)
+    _say(progress, f"local search on the mesh: {ev} designs in "
+         f"{time.perf_counter() - tl:.0f} s, search loss {l2:.4g}")
+    if (N2 == N and np.array_equal(c2, c0)) or not l2 < loss:
+        return cfg, N, loss, K, stage, ev
+    p2 = problem.at_centres(params, c2[:m], c2[m:])
+    K2 = solve(stack([p2]), np.asarray([N2]), np.asarray(K)[None])[1][0]
+    patches = dataclasses.replace(cfg.patches, actuator_centres=c2[:m],
+                                  sensor_centres=c2[m:])
+    cfg = dataclasses.replace(cfg, patches=patches,
+                              control=dataclasses.replace(cfg.control, N=N2))
+    return cfg, N2, l2, K2, stage + " -> local search on the mesh", ev
+
+
 def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
                          progress, local_starts: int = 1, centres: bool = False):
     """Each live start's answer as a discrete candidate (snapped layout; the best
@@ -937,6 +1024,12 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
         sl = float(final[i])
         if not problem.element_sized:
             cfg, stage = _on_the_mesh(problem.config(pi, N=Ni), stage)
+            if (rank < local_starts and settings.local_rounds
+                    and stage.endswith("edges on the mesh")):
+                cfg, Ni, sl, Ki, stage, ev = _mesh_search(
+                    problem, solve, settings, pi, cfg, Ni, Ki, sl, stage, nu, n_max,
+                    progress, rank)
+                evaluations += ev
             key = (tuple(np.round(np.asarray(cfg.patches.centres), 12)), Ni,
                    round(float(cfg.control.tau), 12))
             cands.append((sl, key, i, cfg, Ki, stage))
