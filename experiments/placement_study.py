@@ -542,17 +542,20 @@ def _certified_row(problem, weights, design, certify: bool) -> dict:
 
 
 def fine_mesh(settings: OptimizeSettings, n_el: int = 40, seeds: int = 3, *,
-              methods=FINE_METHODS, certify_baselines: bool = True) -> dict:
+              methods=FINE_METHODS, certify_baselines: bool = True,
+              first_seed: int = 0) -> dict:
     """4 + 4 patches on ``n_el`` elements (5.4e9 layouts on 40): per seed, the optimizer
     (a random screen, the gradient on tau and the relaxed centres, rounding, the local
     search, certification of its best candidate from its own gain) against random
     search, CMA-ES and the local search alone, each with the optimizer's number of gain
     solves; each method's best certified from its own gain (the winner's re-solve from
-    K = 0 and the LMI gain is skipped: ``recertify_winner = False``)."""
+    K = 0 and the LMI gain is skipped: ``recertify_winner = False``). Seeds
+    ``first_seed .. first_seed + seeds - 1`` (away from the seeds the optimizer's
+    defaults were tried on)."""
     base = _fine_base(n_el)
     N0 = int(base.control.N)
     out = {"n_elements": n_el, "seeds": seeds, "methods": list(methods), "runs": []}
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         s = dataclasses.replace(settings, seed=seed, recertify_winner=False)
         _log(f"{n_el} elements, seed {seed}: optimizer ({s.starts} starts, {s.steps} "
              f"steps, certify_top = {s.certify_top})")
@@ -709,6 +712,9 @@ def main(argv=None) -> Path:
                              "local search) best by their search loss only")
     parser.add_argument("--fine-seeds", type=int, default=3,
                         help="fine part: seeds of every method")
+    parser.add_argument("--fine-first-seed", type=int, default=10,
+                        help="fine part: the first seed (default 10: the optimizer's "
+                             "defaults were tried on seeds 0 and 1)")
     parser.add_argument("--fine-methods", default=",".join(FINE_METHODS),
                         help="fine part, comma-separated: optimizer (always run: its gain "
                              "solves are every method's budget), random, cma, local")
@@ -736,6 +742,8 @@ def main(argv=None) -> Path:
                      f"allowed: {', '.join(FINE_METHODS)}")
     if args.fine_seeds < 1:
         parser.error(f"--fine-seeds {args.fine_seeds}: must be an integer >= 1")
+    if args.fine_first_seed < 0:
+        parser.error(f"--fine-first-seed {args.fine_first_seed}: must be an integer >= 0")
     if args.polish_top < 1:
         parser.error(f"--polish-top {args.polish_top}: must be an integer >= 1")
     s = OptimizeSettings()
@@ -786,7 +794,8 @@ def main(argv=None) -> Path:
         result["fine_mesh"] = fine_mesh(
             dataclasses.replace(s, certify_top=min(s.certify_top, args.fine_certify_top)),
             n_el=12 if args.quick else 40, seeds=args.fine_seeds, methods=methods,
-            certify_baselines=not args.fine_skip_baseline_certification)
+            certify_baselines=not args.fine_skip_baseline_certification,
+            first_seed=args.fine_first_seed)
         save()
         (out / "placement_study.md").write_text(_table_markdown(result["fine_mesh"]))
         _figure(result["fine_mesh"], out / "placement_study.png")

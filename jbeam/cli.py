@@ -206,11 +206,12 @@ _DESCRIPTIONS = {
                 "for element-sized patches, else patch-long cells whose edges lie on the "
                 "FE mesh; at most 5000 layouts, each gain optimized); else the base design "
                 "and the best of a random screen (--screen). Then Adam on tau and - unless "
-                "the brute force saw every layout of element-sized patches - on the patch "
-                "centres (element-sized patches through their relaxed coverage, rounded "
-                "to elements at the end) at the held deployed gain, N moved by +-1 where "
-                "that lowers the loss, a local search over layouts (element-sized "
-                "patches), and certification of the best candidates (continuous ones with "
+                "the brute force saw every layout of the grid - on the patch centres "
+                "(element-sized patches through their relaxed coverage, rounded to "
+                "elements at the end) at the held deployed gain, N moved by +-1 where "
+                "that lowers the loss, a local search around the best start (elements "
+                "moved, or on a fine mesh patches shifted by whole elements), and "
+                "certification of the best candidates (continuous ones with "
                 "their patch edges moved onto the mesh). With [control] gain = \"lmi\" "
                 "(the paper's route) every stage scores a design by the least-norm "
                 "surrogate gain of G, the injection poles are trained too, and each "
@@ -805,12 +806,14 @@ def _add_optimize_parser(sub) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh: remove DIR's checkpoint, brute_force.npz and "
                         "certified.jsonl of an earlier run first")
-    p.add_argument("--steps", type=_int_in(1, 100_000), default=30, metavar="S",
+    p.add_argument("--steps", type=_int_in(1, 100_000), default=20, metavar="S",
                    help="Adam steps on tau (and centres), each with the gradient at the "
-                        "held deployed gain, then the gain re-optimized (default 30)")
-    p.add_argument("--starts", type=_int_in(1, 4096), default=4, metavar="B",
+                        "held deployed gain, then the gain re-optimized (default "
+                        "20)")
+    p.add_argument("--starts", type=_int_in(1, 4096), default=8, metavar="B",
                    help="starts optimized in parallel: the brute force's best layouts, "
-                        "else the base design and the best of the --screen (default 4)")
+                        "else the base design and the best of the --screen (default "
+                        "8)")
     p.add_argument("--seed", type=_int_in(0, 2**32 - 1), default=0, metavar="S",
                    help="seed of the screen's random layouts and the random starts "
                         "(default 0; unused where the brute force runs)")

@@ -154,7 +154,7 @@ def brute_force_layouts(config: Config) -> int:
     return k if k <= OPT_EXHAUSTIVE_MAX else 0
 
 
-def optimize_seconds(config: Config, *, starts: int = 4, steps: int = 30,
+def optimize_seconds(config: Config, *, starts: int = 8, steps: int = 20,
                      exhaustive: bool = True, refine_steps: int = 0) -> dict[str, float]:
     """The time of each phase of ``jbeam optimize`` [s] (the module's cost model)."""
     f = max(1.0, config.beam.n_elements / 8.0)

@@ -727,3 +727,19 @@ def test_overwrite_starts_afresh(tmp_path):
         (tmp_path / name).write_text("x")
     _check_checkpoint_use(argparse.Namespace(resume=False, overwrite=True, out=str(tmp_path)))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+def test_the_cli_defaults_are_the_optimizer_settings_defaults():
+    """``jbeam optimize``'s --steps and --starts defaults (and --screen's) are
+    OptimizeSettings' own, so the CLI and the library run the same optimizer, and the
+    time estimate's defaults are the same."""
+    import inspect
+
+    from jbeam.cli import _build_parser
+    from jbeam.limits import optimize_seconds
+
+    args = _build_parser().parse_args(["optimize"])
+    d = opt.OptimizeSettings()
+    assert (args.steps, args.starts, args.screen) == (d.steps, d.starts, d.screen)
+    sig = inspect.signature(optimize_seconds).parameters
+    assert (sig["steps"].default, sig["starts"].default) == (d.steps, d.starts)

@@ -4,24 +4,29 @@ One run (:func:`optimize`); every value below is the design cost of the gain tha
 be deployed - K optimized directly on the cost by :mod:`jbeam.design.gains` - never that of a
 surrogate gain:
 
-1. **Brute force** (element-sized patches, at most ``settings.exhaustive_max``
-   layouts - 420 on the paper's beam): every layout at the base tau and N, each with its
-   gain optimized from K = 0 (the open loop is stable), in vmapped blocks. Its best
-   layouts are the starts; elsewhere the starts are the base design and random ones.
-2. **Gradient phase.** Adam on tau (and on the centres where patches are not
-   element-sized). At each step the gradient is that of the loss at the *held* gain of
-   each start (``design_loss(..., K=K)``): at a gain stationary for the cost, the
+1. **Brute force** (a layout grid - the elements of element-sized patches, or
+   patch-long cells whose edges lie on the FE mesh: :attr:`DesignProblem.cells` - at
+   most ``settings.exhaustive_max`` layouts, 420 on the paper's beam): every layout at
+   the base tau and N, each with its gain optimized from K = 0 (the open loop is
+   stable), in vmapped blocks. Its best layouts are the starts; elsewhere the starts
+   are the base design and the best of a random screen.
+2. **Gradient phase.** Adam on tau, and on the centres unless the brute force saw
+   every layout (:func:`trains_centres`; element-sized patches then move through their
+   relaxed coverage). At each step the gradient is that of the loss at the *held* gain
+   of each start (``design_loss(..., K=K)``): at a gain stationary for the cost, the
    envelope theorem makes it the gradient of the optimized cost; then the gain is
    re-optimized, warm-started, at the new design. The loss a step reports is that of
    the deployed gain, up to the voltage penalty (continued from
    ``settings.voltage_continuation`` of its weight to all of it) that certification
    turns into a constraint. Every ``settings.n_every`` steps each start tries N - 1 and
    N + 1 (gains re-optimized) and moves where the loss is lower.
-3. **Discrete answers.** The best start's layout (``settings.local_starts`` of them;
-   the gradient has refined every start) gets up to ``settings.local_rounds`` rounds of local
-   search (a patch to any free element within ``settings.local_reach`` elements, an
-   actuator and a sensor exchanged, N +- 1) at its tau, each neighbour's gain
-   optimized; it stops where no neighbour is better.
+3. **Discrete answers.** Every start is rounded (element-sized patches to distinct
+   elements, :func:`snap_layout`; longer ones with their edges onto the mesh,
+   :func:`snap_to_mesh`); the best start (``settings.local_starts`` of them) gets up
+   to ``settings.local_rounds`` rounds of local search at its tau (element-sized: a
+   patch to any free element within ``settings.local_reach`` elements; on a fine mesh:
+   a patch shifted by up to that many elements; an actuator and a sensor exchanged,
+   N +- 1), each neighbour's gain optimized; it stops where no neighbour is better.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
    :func:`jbeam.design.certify.certify` with their gain as the solver's start (polished to the
    exact voltage limit over every arrival phase, the full-order check); the winner is
@@ -85,8 +90,11 @@ class OptimizeSettings:
 
     Attributes:
         starts: designs optimized in parallel: the best layouts of the brute force where
-            it runs (element-sized patches, at most ``exhaustive_max`` layouts), else the
-            base design and random ones.
+            it runs (a layout grid, at most ``exhaustive_max`` layouts), else the base
+            design and the best of the screen. 8 (one vmapped block) and 20 steps rather
+            than 4 x 30: on 40 elements with 4 + 4 patches, seed 1, the search loss
+            went 0.64 -> 0.5621 for ~800 gain solves (the gradient levels off by ~step
+            15; more starts cover more of a 5.4e9-layout space).
         steps: Adam steps (on tau, and the centres where patches are not element-sized),
             each with the gradient at the held deployed gain and the gain re-optimized.
         learning_rate: Adam step size on the unconstrained parameters, at the first step.
@@ -128,14 +136,14 @@ class OptimizeSettings:
             every candidate ranking use the final weight).
     """
 
-    starts: int = 4
-    steps: int = 30
+    starts: int = 8
+    steps: int = 20
     learning_rate: float = 0.1
     learning_rate_final: float = 0.05
     block: int = 8
     n_max: int | None = None
     tau_bounds: tuple[float, float] | None = None
-    n_every: int = 20
+    n_every: int = 10
     checkpoint_every: int = 10
     certify_top: int = 3
     recertify_winner: bool = True
