@@ -105,6 +105,13 @@ class OptimizeSettings:
         block: designs per vmapped call.
         n_max: largest N (default the base's N); N runs over nu..n_max.
         tau_bounds: (tau_min, tau_max) [s] (default (tau/4, 2 tau) of the base).
+        relaxed_smoothing: where the gradient moves the centres, their patch edges are
+            smoothed by a Gaussian of this many element lengths (0: the exact, piecewise
+            linear coverage, whose kinks at element boundaries the gradient cannot
+            cross smoothly); rounding, local search and certification are exact. Not on
+            by default: on 40 elements with 4 + 4 patches (seed 10) 0.5 lowered the
+            relaxed loss (0.5574) but the rounded and locally searched answer was worse
+            (0.5785) than the exact coverage's.
         n_every: steps between the N +- 1 moves.
         checkpoint_every: steps between checkpoints.
         certify_top: distinct candidates certified at the end (0: none, the gradient
@@ -140,6 +147,7 @@ class OptimizeSettings:
     steps: int = 20
     learning_rate: float = 0.1
     learning_rate_final: float = 0.05
+    relaxed_smoothing: float = 0.0
     block: int = 8
     n_max: int | None = None
     tau_bounds: tuple[float, float] | None = None
@@ -172,6 +180,10 @@ class OptimizeSettings:
                              "in (0, 1]")
         if not (isinstance(self.learning_rate, (int, float)) and self.learning_rate > 0):
             raise ValueError(f"learning_rate={self.learning_rate!r}: must be > 0")
+        if not (isinstance(self.relaxed_smoothing, (int, float))
+                and 0 <= self.relaxed_smoothing <= 10):
+            raise ValueError(f"relaxed_smoothing={self.relaxed_smoothing!r}: must lie in "
+                             "[0, 10] element lengths")
         if not (isinstance(self.learning_rate_final, (int, float))
                 and 0 < self.learning_rate_final <= 1):
             raise ValueError(f"learning_rate_final={self.learning_rate_final!r}: must lie "
@@ -1317,6 +1329,7 @@ def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSetting
     lmi = problem.lmi_route
     train = DesignParams(actuator=centres, sensor=centres,
                          damping=lmi, log_tau=True, frequency=lmi)
+    relaxed = _relaxed(problem, settings) if centres else problem
     done_here = 0
     signals = _DeferredSignals(progress)       # Ctrl-C / SIGTERM wait for the step's end
     bar = ProgressLine()
@@ -1336,7 +1349,7 @@ def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSetting
     try:
         while run.step < settings.steps and run.stopped is None:
             frac = run.step / max(settings.steps - 1, 1)
-            pr_step = problem.with_weights(
+            pr_step = relaxed.with_weights(
                 voltage_weight=float(problem.weights.voltage_weight)
                 * settings.voltage_continuation ** (1 - frac))
             with Heartbeat(f"gradient phase: step {run.step + 1}"
@@ -1371,6 +1384,19 @@ def _gradient_phase(run: _Run, problem: DesignProblem, settings: OptimizeSetting
         signals.restore()
     _checkpoint(run, out, h)
     bar.close()
+
+
+def _relaxed(problem: DesignProblem, settings: OptimizeSettings) -> DesignProblem:
+    """The problem the gradient phase moves the centres on: the patch edges smoothed
+    by ``settings.relaxed_smoothing`` element lengths (a Gaussian, :func:`~jbeam.model.
+    assembly.patch_coverage`; 0: the exact coverage). The rounding, the local search
+    and certification use the exact problem."""
+    if not settings.relaxed_smoothing:
+        return problem
+    sigma = settings.relaxed_smoothing * float(problem.base.beam.element_length)
+    patches = dataclasses.replace(problem.base.patches, smoothing=sigma)
+    return dataclasses.replace(problem, base=dataclasses.replace(problem.base,
+                                                                 patches=patches))
 
 
 def _final_designs(run: _Run):
