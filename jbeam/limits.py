@@ -156,8 +156,11 @@ def brute_force_layouts(config: Config) -> int:
 
 def optimize_seconds(config: Config, *, starts: int = 8, steps: int = 20,
                      exhaustive: bool = True, refine_steps: int = 0) -> dict[str, float]:
-    """The time of each phase of ``jbeam optimize`` [s] (the module's cost model)."""
+    """The time of each phase of ``jbeam optimize`` [s] (the module's cost model). With
+    a ``[robust]`` family every gain solve and certification scales with its members
+    (one gain on every member, every member checked)."""
     f = max(1.0, config.beam.n_elements / 8.0)
+    f *= int(config.robust.members) if config.robust.enabled else 1
     layouts = brute_force_layouts(config) if exhaustive else 0
     moves = 2 * OPT_LOCAL_REACH * (config.patches.n_actuators + config.patches.n_sensors) \
         + config.patches.n_actuators * config.patches.n_sensors
@@ -167,8 +170,7 @@ def optimize_seconds(config: Config, *, starts: int = 8, steps: int = 20,
             "brute force": OPT_LAYOUT * f * layouts,
             "screen": 0.0 if layouts else OPT_LAYOUT * f * (OPT_SCREEN + 1),
             "gradient steps": steps * f * (OPT_STEP + OPT_START_STEP * starts),
-            "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS
-            * (1 if layouts else starts),      # every start's, without a brute force
+            "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS,  # best start
             "certification": certs * f * (OPT_CERTIFY + OPT_REFINE_STEP * refine)}
 
 
@@ -208,7 +210,7 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         N_hi = n_max or config.control.N
         m_lmi, s_lmi = _lmi(config, N_hi)
         mem = mem + m_lmi + 0.3 * _GB
-        starts, steps = int(starts or 4), int(steps or 30)
+        starts, steps = int(starts or 8), int(steps or 20)
         refine = int(config.control.refine_steps if refine_steps is None else refine_steps)
         phases = optimize_seconds(config, starts=starts, steps=steps, exhaustive=exhaustive,
                                   refine_steps=refine)
@@ -224,7 +226,9 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         what = f"{certs} certifications" if top == "certification" else top
         driver = (f"{what} ~{_duration(phases[top])} of it; --starts {starts} x --steps "
                   f"{steps}, " + (f"{layouts} brute-force layouts, " if layouts else "")
-                  + f"N up to {N_hi}, [beam].n_elements={n_el}")
+                  + f"N up to {N_hi}, [beam].n_elements={n_el}"
+                  + (f", [robust].members={config.robust.members}"
+                     if config.robust.enabled else ""))
         return Estimate(float(mem), float(sec), driver, knob)
     return Estimate(float(mem), float(sec), driver)
 

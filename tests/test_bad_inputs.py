@@ -11,6 +11,7 @@ statuses and the ``wrote`` line); a signal in the real optimizer's mid-step is t
 in test_optimize.py, beside resume, on the same uninterrupted run.
 """
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -445,8 +446,9 @@ def test_signals_give_130_and_143(tmp_path, monkeypatch, capsys):
 def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
     """The optimize estimate grows by its per-start-step cost for every extra start and
     step, counts every brute-force layout (420 on the paper's beam: an itertools count of
-    distinct-element placements here) and every certification; 4096 starts is no longer
-    announced as minutes (issue 19: "~3 min" for a ~45 min run)."""
+    distinct-element placements here) and every certification, the local search of the
+    best start, every gain solve and check once per member of a [robust] family; 4096
+    starts is no longer announced as minutes (issue 19: "~3 min" for a ~45 min run)."""
     import itertools
 
     from jbeam.config import paper_config
@@ -469,20 +471,27 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
     base = estimate(paper, "optimize")
     more = estimate(paper, "optimize", starts=16, steps=60)
     assert more.seconds - base.seconds == pytest.approx(
-        OPT_STEP * 30 + OPT_START_STEP * (16 * 60 - 4 * 30))
+        OPT_STEP * 40 + OPT_START_STEP * (16 * 60 - 8 * 20))
     lean = estimate(paper, "optimize", exhaustive=False)
     full_phases = optimize_seconds(paper)
     lean_phases = optimize_seconds(paper, exhaustive=False)   # a screen, no brute force
     assert full_phases["brute force"] == pytest.approx(OPT_LAYOUT * 420)
     assert lean_phases["screen"] == pytest.approx(OPT_LAYOUT * (OPT_SCREEN + 1))
     assert lean_phases["brute force"] == full_phases["screen"] == 0
-    # without a brute force every start (4) gets a local search, else the best one
-    assert lean_phases["local search"] == pytest.approx(4 * full_phases["local search"])
+    # the best start gets the local search, with a brute force or without
+    assert lean_phases["local search"] == pytest.approx(full_phases["local search"])
+    # a [robust] family of 5 members: every gain solve is on 5 members
+    fam = dataclasses.replace(paper, robust=dataclasses.replace(
+        paper.robust, face_modulus=0.1, members=5))
+    fam_phases = optimize_seconds(fam)
+    for phase in ("brute force", "gradient steps", "local search", "certification"):
+        assert fam_phases[phase] == pytest.approx(5 * full_phases[phase])
+    assert "[robust].members=5" in estimate(fam, "optimize").driver
     # the brute force's extra certifications (3 more: its best ones) on top of the phases
     assert full_phases["certification"] - lean_phases["certification"] == pytest.approx(
         OPT_CERTIFY_TOP * OPT_CERTIFY)
     assert base.seconds - lean.seconds > (sum(full_phases.values())
                                           - sum(lean_phases.values()))
-    big = estimate(paper, "optimize", starts=4096)
+    big = estimate(paper, "optimize", starts=4096, steps=30)   # issue 19's ~45 min run
     assert big.seconds > 40 * 60 and "--starts 4096" in big.driver and big.knob == "--starts"
     assert 2 * 60 < base.seconds < 10 * 60    # the measured default run: 205 s (3.4 min)
