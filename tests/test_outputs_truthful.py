@@ -586,3 +586,236 @@ def test_readme_gradient_example_certifies_as_it_says(tmp_path, monkeypatch, cap
     full = ns["cd"].summary()["full_order"]["quadratic"]
     _says(f"cost {float(loss):.4f} on the 3-mode model vs {full:.4f} on the full-order one "
           "with the 0.5 ms tap")
+
+
+# ------------------------------------------------- a new user's run: messages that must hold
+
+
+def test_reproduce_deflection_range_is_the_min_and_max_of_the_three_peaks():
+    """report.md's disturbance paragraph: the "% of the beam" range runs from the smallest
+    of the open-loop, G and K peak tips to the largest (planted: 120.6, 51.93 and 207.6 mm
+    on a 0.2 m beam -> 26 % to 104 %, not the open loop's 60 %), and the small-deflection
+    remark follows the numbers (all, the largest, or none of them far outside it)."""
+    from jbeam.io.reproduce import _disturbance_section
+
+    phys = {"peak_tip": {"open": 0.1206, "G": 0.05193, "K": 0.2076},
+            "design_impulse": 1e-4}
+    text = " ".join(_disturbance_section(phys, 0.2))
+    assert "26 % to 104 % of the 0.2 m beam" in text
+    assert "60 % to" not in text
+    assert "all far outside small-deflection theory" in text
+    mixed = {**phys, "peak_tip": {"open": 0.1206, "G": 0.005, "K": 0.2076}}
+    text = " ".join(_disturbance_section(mixed, 0.2))
+    assert "2 % to 104 %" in text and "the largest far outside" in text
+    small = {**phys, "peak_tip": {"open": 0.004, "G": 0.001, "K": 0.002}}
+    text = " ".join(_disturbance_section(small, 0.2))
+    assert "0 % to 2 % of the 0.2 m beam" in text and "far outside" not in text
+
+
+def _labels(text: str) -> dict:
+    """{(section, key): trailing "(label)"} of a show_config / best.toml text."""
+    out, section = {}, None
+    for line in text.splitlines():
+        m = re.match(r"^\[(\w+)\]$", line)
+        if m:
+            section = m.group(1)
+            continue
+        m = re.match(r"^(?:# )?(\w+) = .*\(([^()]*)\)$", line)
+        if m and section:
+            out[(section, m.group(1))] = m.group(2)
+    return out
+
+
+def test_a_poisson_computed_from_e_and_g_is_labelled_derived(tmp_path):
+    """`jbeam config --config X > shown.toml; jbeam config --config shown.toml`: the shown
+    file gives shear_modulus, so the poisson shown beside it (0.33 here, the default is
+    0.3) is "(derived)" in `config --show` and in best.toml, never "(default)"; with
+    neither given it is the default's; a poisson the file gave is the file's."""
+    from jbeam.config import config_from_dict, load_config, read_config_file, show_config
+    from jbeam.io.optimize_report import best_toml
+
+    first = config_from_dict({"faces": {"shear_modulus": 193.06e9 / (2 * 1.33)}})
+    path = tmp_path / "shown.toml"
+    given = {("faces", "shear_modulus")}
+    path.write_text(show_config(first, given))
+    again = load_config(path)
+    given2 = {(s, k) for s, t in read_config_file(path).items() for k in t}
+    assert ("faces", "shear_modulus") in given2 and ("faces", "poisson") not in given2
+    shown = show_config(again, given2)
+    assert "# poisson = 0.33 " in shown
+    assert _labels(shown)[("faces", "poisson")] == "derived"
+    assert _labels(shown)[("faces", "shear_modulus")] == "from file"
+    assert _labels(best_toml(again, given2, again))[("faces", "poisson")] == "derived"
+    # a hand-built config with another ratio and no file: derived too
+    assert _labels(show_config(first))[("faces", "poisson")] == "derived"
+    # neither given: the default 0.3 is the default
+    plain = config_from_dict({})
+    assert _labels(show_config(plain))[("faces", "poisson")] == "default"
+    assert _labels(best_toml(plain))[("faces", "poisson")] == "default"
+    # poisson given: the file's
+    gave = config_from_dict({"faces": {"poisson": 0.31}})
+    assert _labels(show_config(gave, {("faces", "poisson")}))[("faces", "poisson")] == \
+        "from file"
+
+
+def test_best_toml_header_says_how_config_show_labels_a_shear_modulus_from_poisson():
+    """best.toml labels a shear_modulus computed from the input's poisson "(from the input
+    config)" (tests/test_config.py pins it); its header says so, and that `jbeam config
+    --show` labels the same value "(derived)" - which it does."""
+    from jbeam.config import config_from_dict, show_config
+    from jbeam.io.optimize_report import BEST_TOML_HEAD, best_toml
+
+    cfg = config_from_dict({"faces": {"poisson": 0.31}})
+    given = {("faces", "poisson")}
+    assert _labels(best_toml(cfg, given, cfg))[("faces", "shear_modulus")] == \
+        "from the input config"
+    assert _labels(show_config(cfg, given))[("faces", "shear_modulus")] == "derived"
+    head = " ".join(line.removeprefix("# ") for line in BEST_TOML_HEAD.splitlines())
+    assert "shear_modulus from the poisson it gave; `jbeam config --show` labels that " \
+           "one (derived)" in head
+
+
+class _FakeCertified:
+    """A certify() answer: certified or not, with a loss and reasons."""
+
+    def __init__(self, ok: bool, loss: float):
+        self.certified, self.loss = ok, loss
+
+    def summary(self, glossary=True):
+        return {"certified": self.certified, "loss": self.loss,
+                "reasons": [] if self.certified else ["rho 1.2 on the 3-mode model"]}
+
+
+class _FakeProblem:
+    """The DesignProblem calls certify_brute_force makes, recorded; the layouts whose
+    first actuator is in ``fails`` do not certify."""
+
+    def __init__(self, fails):
+        self.fails, self.calls = set(fails), []
+
+    def layout(self, act, sen):
+        return (tuple(act), tuple(sen))
+
+    def deployed(self, cfg):
+        return cfg
+
+    def certify(self, cfg, routes=None):
+        self.calls.append((cfg, routes))
+        return _FakeCertified(cfg[0][0] not in self.fails, 0.5 + cfg[0][0])
+
+
+def test_brute_force_certification_says_it_stops_at_the_first_that_certifies():
+    """certify_brute_force with planted layouts: it says up front that it certifies the
+    brute force's best layouts until one certifies, prints each layout's result (not
+    certified and why; certified and its cost, the rest not tried), and stops there -
+    the first fails, the second certifies, the third is never certified."""
+    import io
+
+    from jbeam.io.optimize_report import certify_brute_force
+
+    top = [{"actuators": [1, 2], "sensors": [9, 12], "loss": 0.37},
+           {"actuators": [2, 3], "sensors": [9, 12], "loss": 0.38},
+           {"actuators": [3, 4], "sensors": [9, 12], "loss": 0.39}]
+    problem, err = _FakeProblem(fails={1}), io.StringIO()
+    rows = certify_brute_force(problem, top, 3, file=err)
+    text = err.getvalue()
+    assert [r["actuators"] for r in rows] == [[1, 2], [2, 3]]
+    assert [c[1] for c in problem.calls] == [("zero",), ("zero",)]
+    assert text.splitlines()[0].startswith(
+        "certifying the brute force's best layouts, best-ranked first, until one certifies")
+    assert "layout 1/3: actuators [1, 2] / sensors [9, 12]: not certified (rho 1.2" in text
+    assert "layout 2/3: actuators [2, 3] / sensors [9, 12]: certified, cost 2.5" in text
+    assert "(the 1 ranked below it not tried)" in text and "3/3" not in text
+    silent = io.StringIO()
+    certify_brute_force(_FakeProblem(fails={1, 2, 3}), top, 2, file=silent, progress=False)
+    assert silent.getvalue() == ""
+    err = io.StringIO()
+    assert len(certify_brute_force(_FakeProblem(fails={1, 2, 3}), top, 2, file=err)) == 2
+    assert "none of them certified" in err.getvalue()
+
+
+def test_optimize_closing_line_calls_the_brute_forces_number_a_search_loss():
+    """The brute-force line of jbeam optimize's summary: the brute force's best number is
+    its search loss (the voltage limit as a penalty), not a cost; the certified one is a
+    cost (planted: 0.3711 and 0.5869)."""
+    from jbeam.io.optimize_report import closing_lines
+
+    ex = {"kind": "exhaustive", "layouts": 66, "tau_s": 0.004, "N": 10,
+          "best": {"actuators": [1, 2], "sensors": [9, 12], "loss": 0.3711},
+          "certified_top": [], "best_certified": {"loss": 0.5869, "actuators": [1, 3],
+                                                  "sensors": [9, 12]}}
+    lines = closing_lines({"best": None, "exhaustive": ex, "seconds": 1.0})
+    line = next(ln for ln in lines if ln.startswith("brute force ("))
+    assert "sensors [9, 12], search loss 0.3711 (the voltage limit as a penalty" in line
+    assert "cost 0.3711" not in line
+    assert "best certified cost 0.5869" in line
+
+
+def test_optimize_json_names_the_winning_candidate_apart_from_the_winning_start():
+    """optimize.json's "winner" is the index of the start the best design came from, not
+    of candidates: winner_candidate is the index into candidates (planted: start 4, the
+    third candidate), and the file's about_keys say which is which."""
+    from types import SimpleNamespace
+
+    from jbeam.io.optimize_report import OPTIMIZE_KEYS_GLOSSARY, winner_candidate
+
+    a, b, c = object(), object(), object()
+    res = SimpleNamespace(best=c, candidates=[a, b, c], winner=4)
+    assert winner_candidate(res) == 2
+    assert winner_candidate(SimpleNamespace(best=None, candidates=[a], winner=None)) is None
+    assert "not an index into candidates" in OPTIMIZE_KEYS_GLOSSARY["winner"]
+    assert "index into candidates" in OPTIMIZE_KEYS_GLOSSARY["winner_candidate"]
+    src = (Path(__file__).parents[1] / "jbeam/io/optimize_report.py").read_text()
+    assert '"winner_candidate": winner_candidate(res)' in src
+    assert '"about_keys": dict(OPTIMIZE_KEYS_GLOSSARY)' in src
+
+
+def test_gain_starts_row_names_the_model_of_each_peak():
+    """The design summary's gain-starts row names the model of each worst-phase peak: the
+    design (reduced) model's and the full-order model's differ (planted 198 V and
+    199.9 V, the progress line's 199.9 V is the larger), so neither is given bare."""
+    from jbeam.io.summary import _certificate_extra_lines, gain_start_words
+
+    start = {"quadratic": 0.35, "feasible": True, "peak_voltage_V": 198.0,
+             "peak_voltage_full_order_V": 199.9}
+    words = gain_start_words("zero", start, "3-mode model")
+    assert "worst-phase peak 198 V on the 3-mode model, 200 V on the full-order model" \
+        in words
+    line = _certificate_extra_lines({"gain_starts": {"zero": start},
+                                     "reduced": {"states": 6}})[0]
+    assert line.startswith("gain starts") and "198 V on the 3-mode model" in line
+    bare = gain_start_words("zero", {k: v for k, v in start.items()
+                                     if k != "peak_voltage_full_order_V"})
+    assert bare.endswith("worst-phase peak 198 V on the design model")
+
+
+def test_design_results_glossary_says_which_g_tip_energy_is_which(monkeypatch):
+    """closed_loop_results with planted simulations (the tau-instant G, the held G on
+    the fine grid, open loop and K of distinct tip amplitudes): tip_energy.G is the
+    tau-instant G's, tip.G the held fine grid's - as DESIGN_RESULTS_GLOSSARY says."""
+    import jax.numpy as jnp
+
+    from jbeam.control.simulate import Trajectory
+    from jbeam.design import evaluate
+    from jbeam.io.summary import DESIGN_RESULTS_GLOSSARY
+
+    def traj(amp):
+        t = jnp.arange(8, dtype=jnp.float64) * 0.5
+        one = jnp.ones((8, 1), dtype=jnp.float64)
+        return Trajectory(t=t, x=one, y=one, u=one, w_tip=amp * jnp.ones(8, jnp.float64))
+
+    monkeypatch.setattr(evaluate, "simulate_pof",
+                        lambda ss, K, tau, **kw: traj(1.0 if float(jnp.abs(K).max()) == 0
+                                                      else 3.0))
+    monkeypatch.setattr(evaluate, "simulate_injection", lambda *a, **kw: traj(2.0))
+    monkeypatch.setattr(evaluate, "simulate_injection_held", lambda *a, **kw: traj(5.0))
+    ss = type("SS", (), {"C_tip": np.ones((1, 1))})()
+    design = type("D", (), {"ss": ss, "tau": 0.5, "N": 2, "K": np.ones((2, 1)),
+                            "G": np.ones((1, 1))})()
+    res, _ = evaluate.closed_loop_results(design, n_periods=4)
+    assert res["tip_energy"]["G"] == pytest.approx(4.0 * 4.0)     # 2^2 * 8 * 0.5
+    assert res["tip"]["G"]["energy_m2s"] == pytest.approx(25.0 * 4.0)
+    assert res["tip"]["K"]["energy_m2s"] == res["tip_energy"]["K"]
+    assert "tau instants" in DESIGN_RESULTS_GLOSSARY["tip_energy"]
+    assert "fine grid" in DESIGN_RESULTS_GLOSSARY["tip"]
+    assert "held" in DESIGN_RESULTS_GLOSSARY["tip"]

@@ -98,15 +98,32 @@ def show_config(config: Config, given: set[tuple[str, str]] = frozenset(), *,
             else:
                 text = f"{key} = {_toml_value(eff[section][key], exact)}"
             # the layout grid and the cell shorthand are computed from the metres unless
-            # the file set them: "derived", as best.toml labels them too
+            # the file set them: "derived", as best.toml labels them too; so is a poisson
+            # computed from E and G (the file gave shear_modulus, or G is not the default's)
             src = "from file" if (section, key) in given else (
-                "derived" if row.default is None or (section, key) in DERIVED_KEYS else
+                "derived" if row.default is None or (section, key) in DERIVED_KEYS
+                or ((section, key) == POISSON and poisson_is_derived(config, given)) else
                 "default")
             if sources is not None:
                 src = sources.get((section, key), "default")
             unit = f"[{row.unit}] " if row.unit else ""
             lines.append(f"{'# ' if comment else ''}{text:<40} # {unit}{row.help} ({src})")
     return "\n".join(lines) + "\n"
+
+
+POISSON = ("faces", "poisson")
+
+
+def poisson_is_derived(config: Config, given=frozenset()) -> bool:
+    """Whether the shown ``[faces].poisson`` is computed from E and G rather than the
+    default: the file (``given``, ``(section, key)`` pairs) set ``shear_modulus``, or it set
+    neither and the moduli imply another ratio than the default's (a Config built by hand).
+    One rule for ``jbeam config --show`` and ``best.toml``."""
+    if POISSON in given:
+        return False
+    if ("faces", "shear_modulus") in given:
+        return True
+    return config_poisson(config) != round(float(DEFAULTS["faces"]["poisson"]), 12)
 
 
 def config_poisson(config: Config) -> float:

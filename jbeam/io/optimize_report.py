@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from jbeam.config import Config, config_to_dict, element_centres, show_config
-from jbeam.config.show import DERIVED_KEYS
+from jbeam.config.show import DERIVED_KEYS, POISSON, poisson_is_derived
 from jbeam.control.simulate import Trajectory
 from jbeam.design.certify import GAIN_START_WORDS, SUMMARY_GLOSSARY
 from jbeam.design.evaluate import closed_loop_results, default_periods
@@ -33,8 +33,8 @@ from jbeam.io.plots import decay_span, plot_history, plot_layout, plot_time_resp
 from jbeam.io.summary import failed_starts, format_voltage, start_failure
 from jbeam.search.optimize import BRUTE_FORCE_FILE, CERTIFIED_FILE, OptimizeSettings, optimize
 
-__all__ = ["run_optimize", "best_toml", "closing_lines", "glossary_once",
-           "OPTIMIZED_KEYS"]
+__all__ = ["run_optimize", "best_toml", "certify_brute_force", "closing_lines",
+           "glossary_once", "winner_candidate", "OPTIMIZED_KEYS", "OPTIMIZE_KEYS_GLOSSARY"]
 
 
 def _best_dict(cd, res) -> dict:
@@ -52,6 +52,24 @@ def _best_dict(cd, res) -> dict:
     d["quadratic_over_voltage_limited_lqr"] = q / vl["cost"]
     d["start"] = res.winner
     return d
+
+
+#: what optimize.json's keys a reader could misread are (its "about_keys"; the
+#: certificate's own are in "glossary")
+OPTIMIZE_KEYS_GLOSSARY = {
+    "winner": "the index of the search's start (0-based, of settings.starts) the best "
+              "certified design came from - not an index into candidates",
+    "winner_candidate": "the index into candidates of the best certified design (the one "
+                        "in best); null when none certified",
+    "best.start": "the same start index as winner",
+}
+
+
+def winner_candidate(res) -> int | None:
+    """The index into ``res.candidates`` of ``res.best`` (None when none certified)."""
+    if res.best is None:
+        return None
+    return next((k for k, c in enumerate(res.candidates) if c is res.best), None)
 
 
 def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None = None,
@@ -81,7 +99,9 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
                                 np.asarray(c.config.patches.sensor_centres)).tolist())
                        for c in res.candidates],
         "history": res.history.tolist(), "N_history": res.N_history.tolist(),
-        "winner": res.winner, "nu": res.nu, "evaluations": res.evaluations,
+        "winner": res.winner, "winner_candidate": winner_candidate(res),
+        "about_keys": dict(OPTIMIZE_KEYS_GLOSSARY),
+        "nu": res.nu, "evaluations": res.evaluations,
         "stopped": res.stopped, "settings": dataclasses.asdict(res.settings),
         "weights": {k: (v if isinstance(v, (int, str)) else float(v))
                     for k, v in dataclasses.asdict(res.weights).items()},
@@ -99,17 +119,8 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     summary["provenance"] = res.provenance
     bf = res.brute_force
     if exhaustive and bf is not None and bf.get("kind") == "exhaustive":
-        certified = []
-        for k, top in enumerate(bf["top"][:settings.certify_top]):
-            if progress:
-                print(f"certifying brute-force layout {k + 1}/{settings.certify_top} ...",
-                      file=sys.stderr, flush=True)
-            cfg = res.problem.deployed(res.problem.layout(top["actuators"], top["sensors"]))
-            cd = res.problem.certify(cfg, routes=("zero",))
-            certified.append({"actuators": top["actuators"], "sensors": top["sensors"],
-                              **cd.summary(glossary=False)})
-            if cd.certified:        # the best-ranked layout that certifies is the bar
-                break
+        certified = certify_brute_force(res.problem, bf["top"], settings.certify_top,
+                                        progress=progress)
         ok = [c for c in certified if c["certified"]]
         summary["exhaustive"] = {**bf, "certified_top": certified,
                                  "best_certified": (min(ok, key=lambda c: c["loss"])
@@ -137,6 +148,46 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
               if f.is_file() and f.stat().st_mtime >= started]
     summary["files"] = [f for f in files if f.is_file()]     # not in optimize.json
     return summary
+
+
+def certify_brute_force(problem, top: list, certify_top: int, *, progress: bool = True,
+                        file=None) -> list[dict]:
+    """Certify the brute force's best-ranked layouts ``top`` (rows with ``actuators`` and
+    ``sensors``), best first, up to ``certify_top`` of them, until one certifies (that one
+    is the bar the optimizer is compared with); returns one row per layout certified.
+
+    Each is the base's configuration with the patches on those cells, at the base's tau
+    and N, the gain solved from K = 0 only (``routes=("zero",)``) - not the design a search
+    candidate on the same cells is (its own tau, N and gain start), so none is reused.
+    With ``progress``, says so up front on ``file`` (default stderr) and prints each
+    layout's result: certified and its cost, or the first reason it is not."""
+    file = file if file is not None else sys.stderr
+    rows = list(top)[:certify_top]
+
+    def say(text):
+        if progress:
+            print(text, file=file, flush=True)
+
+    say(f"certifying the brute force's best layouts, best-ranked first, until one "
+        f"certifies (at most {len(rows)}; the input's tau and N, the gain from K = 0):")
+    certified = []
+    for k, row in enumerate(rows):
+        act, sen = list(row["actuators"]), list(row["sensors"])
+        cfg = problem.deployed(problem.layout(act, sen))
+        cd = problem.certify(cfg, routes=("zero",))
+        out = {"actuators": row["actuators"], "sensors": row["sensors"],
+               **cd.summary(glossary=False)}
+        certified.append(out)
+        what = f"  layout {k + 1}/{len(rows)}: actuators {act} / sensors {sen}: "
+        if cd.certified:        # the best-ranked layout that certifies is the bar
+            say(what + f"certified, cost {out['loss']:.4g}"
+                + (f" (the {len(rows) - k - 1} ranked below it not tried)"
+                   if k + 1 < len(rows) else ""))
+            break
+        reasons = list(out.get("reasons") or [])
+        say(what + "not certified" + (f" ({reasons[0]})" if reasons else "")
+            + ("; trying the next" if k + 1 < len(rows) else "; none of them certified"))
+    return certified
 
 
 def glossary_once(summary: dict) -> dict:
@@ -258,8 +309,9 @@ def closing_lines(summary: dict) -> list[str]:
         ours = f"{best['certificate']['loss']:.4g}" if best else "none certified"
         add(f"brute force ({ex['layouts']} layouts at tau = {1e3 * ex['tau_s']:g} ms, "
             f"N = {ex['N']}, every gain optimized): best actuators "
-            f"{ex['best']['actuators']} / sensors {ex['best']['sensors']}, cost "
-            f"{ex['best']['loss']:.4g}; best certified "
+            f"{ex['best']['actuators']} / sensors {ex['best']['sensors']}, search loss "
+            f"{ex['best']['loss']:.4g} (the voltage limit as a penalty, before the "
+            "exact-limit polish); best certified cost "
             + (f"{bc['loss']:.4g} (actuators {bc['actuators']}, sensors {bc['sensors']})"
                if bc else "none of the top ones" if "certified_top" in ex
                else "not checked")
@@ -305,10 +357,12 @@ BEST_TOML_HEAD = (
     "# from the input's value; (set by jbeam optimize) = not searched, but written by it to\n"
     "# build the certified design (the injection poles a start carried - the deployed gain\n"
     "# does not use them -, designed modes, gain route, refine_steps, tip_reference);\n"
-    "# (from the input config) = as your --config file gave it;\n"
-    "# (default) = jbeam's default; (derived) = computed from other keys, as `jbeam\n"
-    "# config --show` says (layout_elements = [beam].length / [patches].length; the cells\n"
-    "# of patch centres the input gave). Numbers are exact to the last bit; one that is a\n"
+    "# (from the input config) = as your --config file gave it, or computed only from it\n"
+    "# (shear_modulus from the poisson it gave; `jbeam config --show` labels that one\n"
+    "# (derived)); (default) = jbeam's default; (derived) = computed from other keys, as\n"
+    "# `jbeam config --show` says (layout_elements = [beam].length / [patches].length; the\n"
+    "# cells of patch centres the input gave; poisson from E and the shear_modulus the\n"
+    "# input gave). Numbers are exact to the last bit; one that is a\n"
     "# short decimal plus round-off gets \"(= ...)\", its rounded value (mm, ms).\n")
 
 
@@ -318,15 +372,20 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
     key labelled "(optimized)" (a value that differs from the input design ``base``'s; with
     no ``base``, the searched keys :data:`OPTIMIZED_KEYS` and those optimize writes),
     "(from the input config)" (a key ``given`` - ``(section, key)`` pairs of the input
-    file - set), "(derived)" (``layout_elements``, computed from the beam and patch
-    lengths unless given) or "(default)". Every float is written to the last bit (the
-    file rebuilds the design bit for bit); one whose shortest form is a short decimal
-    plus round-off (``0.08750000000000001``) gets its rounded value in the comment, in
-    mm for lengths and ms for times (:data:`BEST_TOML_HEAD`)."""
+    file - set, and a ``shear_modulus`` computed from the ``poisson`` it set), "(derived)"
+    (``layout_elements``, computed from the beam and patch lengths unless given; the cells
+    of unmoved patches; a ``poisson`` computed from E and G, by
+    :func:`~jbeam.config.show.poisson_is_derived`) or "(default)". Every float is
+    written to the last bit (the file rebuilds the design bit for bit); one whose
+    shortest form is a short decimal plus round-off (``0.08750000000000001``) gets its
+    rounded value in the comment, in mm for lengths and ms for times (:data:`BEST_TOML_HEAD`)."""
 
     given = set(given)
-    if ("faces", "poisson") in given:        # shear_modulus is written from it
-        given.add(("faces", "shear_modulus"))
+    # poisson computed from E and G (the input gave shear_modulus): "(derived)", by the
+    # rule `jbeam config --show` labels it with
+    poisson_derived = poisson_is_derived(config, given)
+    if ("faces", "poisson") in given:        # shear_modulus is written from it (the
+        given.add(("faces", "shear_modulus"))    # header says so; config --show: derived)
     now = config_to_dict(config)
     was = config_to_dict(base) if base is not None else None
     if was is not None:
@@ -352,6 +411,8 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
                 sources[k] = DERIVED
     for k in given:
         sources.setdefault(k, FROM_INPUT)
+    if poisson_derived:
+        sources[POISSON] = DERIVED
     text = show_config(config, exact=True, sources=sources)
     return BEST_TOML_HEAD + "\n".join(_readable(line) for line in text.split("\n"))
 

@@ -393,6 +393,11 @@ def _disturbance_section(phys, L: float) -> list[str]:
     ``L`` [m] beam, at that impulse and at the design impulse."""
     pk = {c: phys["peak_tip"][c] for c in ("open", "G", "K")}
     r0d = phys["design_impulse"]
+    lo, hi = 100 * min(pk.values()) / L, 100 * max(pk.values()) / L
+    # small-deflection theory wants the tip well under a tenth of the span
+    where = ("all far outside small-deflection theory" if lo > 10 else
+             "the largest far outside small-deflection theory" if hi > 10 else
+             "within reach of small-deflection theory")
     return [
         "## The disturbance\n",
         f"Table 4 and the printed-plant figures (the paper's Figs 3-6) are computed "
@@ -402,9 +407,8 @@ def _disturbance_section(phys, L: float) -> list[str]:
         f"figures and the saturation study use. With {PAPER_IMPULSE:g} N s the peak tip "
         "deflection is "
         f"{pk['open'] * 1e3:.4g} mm open loop, {pk['G'] * 1e3:.4g} mm with G and "
-        f"{pk['K'] * 1e3:.4g} mm with K: {100 * pk['open'] / L:.0f} % to "
-        f"{100 * max(pk.values()) / L:.0f} % of the {L:g} m beam, far outside "
-        "small-deflection theory. The model is linear, so every response scales with "
+        f"{pk['K'] * 1e3:.4g} mm with K: {lo:.0f} % to {hi:.0f} % of the {L:g} m "
+        f"beam, {where}. The model is linear, so every response scales with "
         f"the impulse: at {r0d:g} N s the same peaks are {pk['open'] * r0d * 1e6:.3g}, "
         f"{pk['G'] * r0d * 1e6:.3g} and {pk['K'] * r0d * 1e6:.3g} um. Settling times "
         "do not depend on the impulse.\n"]

@@ -23,7 +23,25 @@ from jbeam.design.certify import GAIN_START_WORDS
 from jbeam.design.objective import LOSS_CAP
 
 __all__ = ["design_summary", "next_steps", "format_length", "format_voltage",
-           "gain_start_words", "failed_starts", "start_failure", "bound_words"]
+           "gain_start_words", "failed_starts", "start_failure", "bound_words",
+           "DESIGN_RESULTS_GLOSSARY"]
+
+#: what design.json's result keys a reader could confuse are: two G tip energies that
+#: differ (by about a percent) because they are two realisations of the G case
+#: (:func:`jbeam.design.evaluate.closed_loop_results`). `jbeam design --out` writes it
+#: as design.json's ``glossary`` where the command passes it on (jbeam/cli.py).
+DESIGN_RESULTS_GLOSSARY = {
+    "tip_energy": "int w_tip^2 dt [m^2 s] per case from the response metrics of each "
+                  "case's own simulation; its G is the ideal injection simulated at the tau "
+                  "instants only (the paper's G case), so its samples miss the intersample "
+                  "motion",
+    "tip": "per case the tip numbers a design is ranked by; tip.G (energy_m2s, peak_m, "
+           "settle_s, ...) is the G case realised on the fine grid (the injection held "
+           "over each sub-interval, simulate_injection_held) - not the tau-instant "
+           "simulation of tip_energy.G, so the two G energies differ; open loop and K "
+           "are the same simulation in both",
+    "tip_energy_cut": "1 - tip.K.energy_m2s / tip.open.energy_m2s",
+}
 
 #: certificate keys printed in their own lines (the others are listed generically)
 _KNOWN = {"certified", "reasons", "gain", "seconds", "loss", "terms", "surrogate_loss",
@@ -126,12 +144,14 @@ def next_steps(reason: str, res: dict) -> list[str]:
     return ["see README, Certification"]
 
 
-def gain_start_words(name: str, start: dict) -> str:
+def gain_start_words(name: str, start: dict, model: str = "design model") -> str:
     """One start of the gain solver (``certification.gain_starts[name]``) in words: what
     its L-BFGS reached (the limit as a penalty) and at which peak voltage, what the polish
     to the exact limit did, and where the start ended - its phase-averaged quadratic cost,
-    worst-phase peak voltage and whether it is feasible (stable, within the limit on the
-    reduced and the full-order model)."""
+    worst-phase peak voltage on each model (``model``, the design model's name, e.g.
+    ``"3-mode model"``, and the full-order model where the start records it: the two
+    differ, and `jbeam design`'s progress line gives the larger) and whether it is
+    feasible (stable, within the limit on the reduced and the full-order model)."""
     who = GAIN_START_WORDS.get(name, name)
     lb, lbu = start.get("lbfgs_loss"), start.get("lbfgs_peak_u")
     if lb is None:
@@ -175,6 +195,7 @@ def gain_start_words(name: str, start: dict) -> str:
         second = ""
     feasible = start.get("feasible")
     peak = start.get("peak_voltage_V")
+    peak_fo = start.get("peak_voltage_full_order_V")
     q = start.get("quadratic")
     unstable = [f"rho {start[k]:.6g} on the {model} model" for k, model in (
         ("rho", "design"), ("rho_full_order", "full-order"))
@@ -182,7 +203,9 @@ def gain_start_words(name: str, start: dict) -> str:
     end = ("feasible" if feasible else "not feasible") + (
         f": quadratic cost {q:.4g}" if q is not None and math.isfinite(q) and feasible
         else f": unstable, {' and '.join(unstable)}" if unstable and not feasible
-        else "") + (f", worst-phase peak {format_voltage(peak)}"
+        else "") + (f", worst-phase peak {format_voltage(peak)} on the {model}"
+                    + (f", {format_voltage(peak_fo)} on the full-order model"
+                       if peak_fo is not None else "")
                     if peak is not None and not unstable else "")
     return f"{who}: " + "; ".join(x for x in (first, second, end) if x)
 
@@ -458,10 +481,13 @@ def _certificate_extra_lines(cert: dict) -> list[str]:
     printed elsewhere (:data:`_KNOWN`)."""
     lines = []
     starts = cert.get("gain_starts") or {}
+    states = (cert.get("reduced") or {}).get("states")
+    model = f"{states // 2}-mode model" if isinstance(states, int) else "design model"
     for i, (name, st) in enumerate(starts.items()):
         # each start of the gain solver in words (a raw dict read "lbfgs_loss 1000" as a
         # loss: it is the loss's cap where its stability bound reaches 1)
-        lines.append(f"{'gain starts' if i == 0 else '':<16} {gain_start_words(name, st)}")
+        lines.append(f"{'gain starts' if i == 0 else '':<16} "
+                     f"{gain_start_words(name, st, model)}")
     if cert.get("family"):
         lines.append(f"{'family':<16} {_value(cert['family'])}")
     other = {k: v for k, v in cert.items() if k not in _KNOWN}
