@@ -357,6 +357,7 @@ def _cmd_design(args) -> int:
     from jbeam.design.certify import EXIT_NOT_CERTIFIED
     from jbeam.design.evaluate import design_config
     from jbeam.io.controller import design_description, write_controller, write_plant
+    from jbeam.io.summary import DESIGN_RESULTS_GLOSSARY
 
     _announce_compilation("design")
     config = _load(args.config)
@@ -369,7 +370,9 @@ def _cmd_design(args) -> int:
     if args.out:
         out = _out_dir(args.out, "results/design")
         described = design_description(cd if cd is not None else config)
-        (out / "design.json").write_text(_dumps({**res, "designed_for": described}, indent=1))
+        (out / "design.json").write_text(_dumps({**res, "designed_for": described,
+                                                 "glossary": DESIGN_RESULTS_GLOSSARY},
+                                                indent=1))
         written.append(out / "design.json")
         if cd is not None and cd.K is not None:
             written += [write_controller(cd, out / "controller.json"),

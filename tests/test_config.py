@@ -375,7 +375,7 @@ def test_best_toml_says_where_each_key_came_from(tmp_path):
     assert labels[("patches", "sensors")] == "derived"
     assert labels[("beam", "width")] == "from the input config"
     assert labels[("faces", "poisson")] == "from the input config"
-    assert labels[("faces", "shear_modulus")] == "from the input config"
+    assert labels[("faces", "shear_modulus")] == "derived"     # from the poisson given
     assert labels[("beam", "length")] == "default"
     assert labels[("piezo", "d15")] == "default"
     again = load_config(f)

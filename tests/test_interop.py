@@ -450,6 +450,7 @@ def test_design_out_files_load_as_the_certified_loop(beam, tmp_path, request):
         assert main(["design", "--out", str(d), "--config", str(tmp_path / "long.toml")]) == 0
     ctrl, plant = load_controller(d / "controller.json"), load_plant(d / "plant.npz")
     res = json.loads((d / "design.json").read_text())
+    assert {"tip_energy", "tip"} <= set(res["glossary"])     # which G energy is which
     raw = json.loads((d / "controller.json").read_text())
     np.testing.assert_array_equal(ctrl.K_blocks, np.asarray(raw["K_blocks_V_per_V"]))
     assert ctrl.gain_kind.startswith("optimal") and ctrl.certificate["certified"]

@@ -658,21 +658,21 @@ def test_a_poisson_computed_from_e_and_g_is_labelled_derived(tmp_path):
         "from file"
 
 
-def test_best_toml_header_says_how_config_show_labels_a_shear_modulus_from_poisson():
-    """best.toml labels a shear_modulus computed from the input's poisson "(from the input
-    config)" (tests/test_config.py pins it); its header says so, and that `jbeam config
-    --show` labels the same value "(derived)" - which it does."""
+def test_best_toml_labels_a_shear_modulus_from_poisson_as_config_show_does():
+    """A shear_modulus computed from the input's poisson is "(derived)" in best.toml, as
+    `jbeam config --show` labels the same value; the poisson itself is the input's; the
+    header says what "(derived)" covers."""
     from jbeam.config import config_from_dict, show_config
     from jbeam.io.optimize_report import BEST_TOML_HEAD, best_toml
 
     cfg = config_from_dict({"faces": {"poisson": 0.31}})
     given = {("faces", "poisson")}
-    assert _labels(best_toml(cfg, given, cfg))[("faces", "shear_modulus")] == \
-        "from the input config"
+    best = _labels(best_toml(cfg, given, cfg))
+    assert best[("faces", "shear_modulus")] == "derived"
+    assert best[("faces", "poisson")] == "from the input config"
     assert _labels(show_config(cfg, given))[("faces", "shear_modulus")] == "derived"
     head = " ".join(line.removeprefix("# ") for line in BEST_TOML_HEAD.splitlines())
-    assert "shear_modulus from the poisson it gave; `jbeam config --show` labels that " \
-           "one (derived)" in head
+    assert "shear_modulus from E and the poisson the input gave" in head
 
 
 class _FakeCertified:

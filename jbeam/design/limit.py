@@ -520,10 +520,12 @@ def _limit_one(st: _LimitSetting, K0, rounds: int, hb: _Heartbeat, label: str):
             "polish_rounds": r + 1, "polish_iterations": n_it,
             "polish_max_pairs": int(sum(int(k.sum()) for k in masks)),
             "polish_seconds": time.perf_counter() - t0}
-    peak = max(checks[0].peak_voltage + (checks[1].peak_voltage if checks[1] else []))
+    peaks = f"{max(checks[0].peak_voltage):.4g} V on the {checks[0].states // 2}-mode model"
+    if checks[1] is not None:
+        peaks += f", {max(checks[1].peak_voltage):.4g} V on the full-order model"
     hb.say(f"exact-limit step from {label}: done in {info['polish_seconds']:.1f} s "
            f"({r + 1} round{'s' if r else ''}, {n_it} {_method(st)} iterations): "
-           f"quadratic cost {checks[0].quadratic:.4g}, worst-phase peak {peak:.4g} V")
+           f"quadratic cost {checks[0].quadratic:.4g}, worst-phase peak {peaks}")
     return K, info, checks
 
 

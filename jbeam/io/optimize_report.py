@@ -357,12 +357,12 @@ BEST_TOML_HEAD = (
     "# from the input's value; (set by jbeam optimize) = not searched, but written by it to\n"
     "# build the certified design (the injection poles a start carried - the deployed gain\n"
     "# does not use them -, designed modes, gain route, refine_steps, tip_reference);\n"
-    "# (from the input config) = as your --config file gave it, or computed only from it\n"
-    "# (shear_modulus from the poisson it gave; `jbeam config --show` labels that one\n"
-    "# (derived)); (default) = jbeam's default; (derived) = computed from other keys, as\n"
+    "# (from the input config) = as your --config file gave it;\n"
+    "# (default) = jbeam's default; (derived) = computed from other keys, as\n"
     "# `jbeam config --show` says (layout_elements = [beam].length / [patches].length; the\n"
-    "# cells of patch centres the input gave; poisson from E and the shear_modulus the\n"
-    "# input gave). Numbers are exact to the last bit; one that is a\n"
+    "# cells of patch centres the input gave; shear_modulus from E and the poisson the\n"
+    "# input gave, or poisson from E and its shear_modulus). Numbers are exact to the\n"
+    "# last bit; one that is a\n"
     "# short decimal plus round-off gets \"(= ...)\", its rounded value (mm, ms).\n")
 
 
@@ -372,9 +372,9 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
     key labelled "(optimized)" (a value that differs from the input design ``base``'s; with
     no ``base``, the searched keys :data:`OPTIMIZED_KEYS` and those optimize writes),
     "(from the input config)" (a key ``given`` - ``(section, key)`` pairs of the input
-    file - set, and a ``shear_modulus`` computed from the ``poisson`` it set), "(derived)"
-    (``layout_elements``, computed from the beam and patch lengths unless given; the cells
-    of unmoved patches; a ``poisson`` computed from E and G, by
+    file - set), "(derived)" (``layout_elements``, computed from the beam and patch
+    lengths unless given; the cells of unmoved patches; a ``shear_modulus`` computed from
+    the ``poisson`` the input set; a ``poisson`` computed from E and G, by
     :func:`~jbeam.config.show.poisson_is_derived`) or "(default)". Every float is
     written to the last bit (the file rebuilds the design bit for bit); one whose
     shortest form is a short decimal plus round-off (``0.08750000000000001``) gets its
@@ -384,8 +384,10 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
     # poisson computed from E and G (the input gave shear_modulus): "(derived)", by the
     # rule `jbeam config --show` labels it with
     poisson_derived = poisson_is_derived(config, given)
-    if ("faces", "poisson") in given:        # shear_modulus is written from it (the
-        given.add(("faces", "shear_modulus"))    # header says so; config --show: derived)
+    # a shear_modulus computed from the poisson the input gave: "(derived)", as
+    # `jbeam config --show` labels it
+    shear_derived = (("faces", "poisson") in given
+                     and ("faces", "shear_modulus") not in given)
     now = config_to_dict(config)
     was = config_to_dict(base) if base is not None else None
     if was is not None:
@@ -413,6 +415,8 @@ def best_toml(config: Config, given=frozenset(), base: Config | None = None) -> 
         sources.setdefault(k, FROM_INPUT)
     if poisson_derived:
         sources[POISSON] = DERIVED
+    if shear_derived:
+        sources[("faces", "shear_modulus")] = DERIVED
     text = show_config(config, exact=True, sources=sources)
     return BEST_TOML_HEAD + "\n".join(_readable(line) for line in text.split("\n"))
 
