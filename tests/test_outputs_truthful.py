@@ -524,7 +524,7 @@ def test_readme_python_examples_print_what_they_say(tmp_path, monkeypatch, capsy
 @pytest.mark.slow
 def test_readme_first_design_certifies_as_it_says(tmp_path, monkeypatch, capsys):
     """*A first design on your own beam*: its my_beam.toml, verbatim, through `jbeam
-    design --json` (in process) certifies at the README's cost 0.4647 and 200 V (the
+    design --json` (in process) certifies at the README's loss 0.4647 and 200 V (the
     worst-phase peak on both models rounds to the limit and is within it)."""
     from jbeam.cli import main
 
@@ -535,7 +535,7 @@ def test_readme_first_design_certifies_as_it_says(tmp_path, monkeypatch, capsys)
     cert = json.loads(capsys.readouterr().out)["certification"]
     peaks = cert["peak_voltage_V"] + cert["peak_voltage_full_order_V"]
     assert cert["certified"] and max(peaks) <= 200.0 and round(max(peaks)) == 200
-    _says(f"On this file it certifies (cost {cert['loss']:.4f}, 200 V")
+    _says(f"On this file it certifies (loss {cert['loss']:.4f}, 200 V")
 
 
 @pytest.mark.slow

@@ -476,7 +476,8 @@ def response_title(r0: float, span: float, cut_by: str | None = None) -> str:
     :data:`RESPONSE_SPAN_MAX`; ``"horizon"``, at the end of the simulation)."""
     capped = {"cap": f" (capped at {RESPONSE_SPAN_MAX:g} s)",
               "horizon": " (capped at the end of the simulation)"}.get(cut_by, "")
-    return (f"optimized design, {r0:g} N s tip impulse ([disturbance].impulse)\nshown for "
+    return (f"optimized design, an ideal {r0:g} N s tip impulse ([disturbance].impulse) on "
+            "a sampling instant (not the certified tap)\nshown for "
             f"{span:.3g} s{capped}: until the certified loop's tip stays within "
             f"{100 * RESPONSE_LEVEL:g} % of its peak (x 1.2)")
 

@@ -422,5 +422,7 @@ def design_figures(res: dict, trajs: dict, out: Path) -> list[Path]:
          "POF gain K": ("K", trajs["K"])}, out / "design_response.png",
         signals=[("w_tip", None)] + [("u", j) for j in range(m)], t_split=t_split,
         voltage_limit=limit,
-        title=f"Response to the design tip impulse {r0:g} N s ([disturbance].impulse)"))
+        title=f"Response to an ideal tip impulse of {r0:g} N s ([disturbance].impulse) on "
+              "a sampling instant\n(not the certified tap: its duration, at any arrival "
+              "phase)"))
     return paths
