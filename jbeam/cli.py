@@ -112,6 +112,20 @@ def _wrote(paths) -> None:
 _CACHE: dict = {}
 
 
+def _warm_key(command: str, config) -> str:
+    """The compiled shapes a command's run depends on: the mesh, the modes, the patch
+    counts and N (another of these compiles again)."""
+    p = config.patches
+    return (f"{command}-el{config.beam.n_elements}-modes{config.n_modes}-a{p.n_actuators}"
+            f"-s{p.n_sensors}-N{config.control.N}")
+
+
+def _cache_is_warm(path, key) -> bool:
+    from jbeam.compilation_cache import cache_is_warm
+
+    return cache_is_warm(path, key)
+
+
 def _enable_cache(args) -> None:
     """The persistent compilation cache, unless ``--no-cache`` / ``JBEAM_NO_CACHE=1``."""
     from jbeam.compilation_cache import cache_is_warm, enable_compilation_cache
@@ -1017,10 +1031,13 @@ def _validate(args) -> None:
     from jbeam.limits import ANNOUNCE_SECONDS, check_estimate, estimate
 
     command = args.command
+    _CACHE["key"] = None
     if command == "config":
         _load(args.config)
         return
     config = _load(getattr(args, "config", None))
+    _CACHE["key"] = _warm_key(command, config)
+    _CACHE["warm"] = _cache_is_warm(_CACHE.get("dir"), _CACHE["key"])
     kw = {}
     if command == "modes":
         n_dof = 3 * config.beam.n_elements
@@ -1141,7 +1158,13 @@ def _run(args, prog: str) -> int:
         if getattr(args, "distributed", None):
             _start_distributed(args)
         _validate(args)
-        return args.func(args)
+        status = args.func(args)
+        from jbeam.compilation_cache import mark_warm
+        from jbeam.design.certify import EXIT_NOT_CERTIFIED
+
+        if status in (0, EXIT_NOT_CERTIFIED) and _CACHE.get("key"):   # it ran through
+            mark_warm(_CACHE.get("dir"), _CACHE["key"])
+        return status
     except JBeamError as exc:
         if args.debug:
             raise

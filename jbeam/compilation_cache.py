@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 __all__ = ["cache_dir", "cache_disabled", "enable_compilation_cache", "cache_is_warm",
+           "mark_warm",
            "QUICK_COMPILE", "quick_jit", "deadlocking_jaxlib", "warn_if_deadlocking_jaxlib"]
 
 #: compilations faster than this [s] are not written (tiny ops cost more to store)
@@ -133,12 +134,37 @@ def cache_dir() -> Path:
     return Path(base).expanduser() / "jbeam" / "jax"
 
 
-def cache_is_warm(path: Path | None) -> bool:
-    """True when ``path`` already holds compiled entries (a later run)."""
+def _marker(path: Path, key: str) -> Path:
+    """The file that says ``key`` (a command at one model size) finished once with this
+    cache: in a ``jbeam-warm`` folder inside it (JAX reads only its ``*-cache`` files)."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in key)
+    return Path(path) / "jbeam-warm" / safe
+
+
+def cache_is_warm(path: Path | None, key: str | None = None) -> bool:
+    """True when ``path`` already holds compiled entries (a later run); with ``key``
+    (e.g. ``"design-el8-modes3-a2-s2-N10"``, :func:`mark_warm` after it finished) only
+    when that command at that model size has run with this cache: compiled shapes
+    depend on the mesh, the modes, the patches and N, so another size compiles again."""
     try:
-        return path is not None and any(Path(path).iterdir())
+        if path is None or not any(Path(path).iterdir()):
+            return False
+        return key is None or _marker(path, key).is_file()
     except OSError:
         return False
+
+
+def mark_warm(path: Path | None, key: str) -> None:
+    """Record that ``key`` finished with the cache at ``path`` (nothing where the cache
+    is off or the marker cannot be written: the next run then says it compiles)."""
+    if path is None:
+        return
+    try:
+        m = _marker(path, key)
+        m.parent.mkdir(parents=True, exist_ok=True)
+        m.touch()
+    except OSError:
+        pass
 
 
 def enable_compilation_cache(*, disabled: bool = False) -> Path | None:

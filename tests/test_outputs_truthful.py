@@ -819,3 +819,24 @@ def test_design_results_glossary_says_which_g_tip_energy_is_which(monkeypatch):
     assert "tau instants" in DESIGN_RESULTS_GLOSSARY["tip_energy"]
     assert "fine grid" in DESIGN_RESULTS_GLOSSARY["tip"]
     assert "held" in DESIGN_RESULTS_GLOSSARY["tip"]
+
+
+def test_a_cache_is_warm_only_for_the_model_sizes_that_ran(tmp_path):
+    """A compilation cache with entries is warm for a command at a model size only once
+    that command finished there (new-user run: a design after `jbeam reproduce` was
+    announced as warm, estimated 23 s, took 37 s); another mesh or N is not; an empty or
+    absent cache is never warm; the marker sits where JAX does not read (no *-cache)."""
+    from jbeam.compilation_cache import cache_is_warm, mark_warm
+
+    cache = tmp_path / "jax"
+    assert not cache_is_warm(cache) and not cache_is_warm(None, "k")
+    cache.mkdir()
+    (cache / "abc-cache").write_bytes(b"x")
+    assert cache_is_warm(cache)                          # entries, no size asked
+    key = "design-el8-modes3-a2-s2-N10"
+    assert not cache_is_warm(cache, key)
+    mark_warm(cache, key)
+    assert cache_is_warm(cache, key)
+    assert not cache_is_warm(cache, "design-el12-modes3-a2-s2-N10")
+    assert not any(p.name.endswith("-cache") for p in (cache / "jbeam-warm").iterdir())
+    mark_warm(None, key)                                 # the cache off: nothing, no error
