@@ -95,7 +95,7 @@ class OptimizeSettings:
             than 4 x 30: on 40 elements with 4 + 4 patches, seed 1, the search loss
             went 0.64 -> 0.5621 for ~800 gain solves (the gradient levels off by ~step
             15; more starts cover more of a 5.4e9-layout space).
-        steps: Adam steps (on tau, and the centres where patches are not element-sized),
+        steps: Adam steps (on tau, and on the centres where :func:`trains_centres`),
             each with the gradient at the held deployed gain and the gain re-optimized.
         learning_rate: Adam step size on the unconstrained parameters, at the first step.
         learning_rate_final: the step size decays on a cosine to this fraction of
