@@ -236,6 +236,19 @@ def test_files_without_the_description_load_and_skip_the_check(cd, charge_cd, tm
     np.testing.assert_array_equal(old_plant.ss.C, new_plant.ss.C)
 
 
+def test_controller_json_says_which_poles_the_design_kept(cd):
+    """controller.json carries the POF design's notes (which modes kept their open-loop
+    poles because their target is below their own damping - the new-user run read
+    "poles" beside target_damping 0.05 where modes 2 and 3 sat at 0.054 and 0.155):
+    a planted note comes through, word for word, and so do the design's own notes."""
+    kept = "modes 2, 3: targets below their open-loop damping, kept (planted)"
+    planted = dataclasses.replace(cd, design=dataclasses.replace(
+        cd.design, notes=tuple(cd.design.notes) + (kept,)))
+    d = controller_dict(planted)
+    assert d["design_notes"][-1] == kept
+    assert d["design_notes"][:-1] == [str(n) for n in cd.design.notes]
+
+
 def test_controller_json_names_the_deployed_poles_apart_from_the_targets(cd):
     """Reference: the certificate's rho (check_loop's spectral radius of the certified
     loop) and the LMI design's own poles. controller.json's ``poles_K`` are the deployed

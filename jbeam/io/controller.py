@@ -8,7 +8,9 @@
      "tau_s", "Delta_s", "N",
      "K_blocks_V_per_V": N x m x p   (block l applied on sub-interval l),
      "G": n x p, "poles": [[re, im], ...] (discrete, at tau: the injection poles G was
-     designed for - the paper's route, with "target_damping", "frequency_ratio"),
+     designed for - the paper's route, with "target_damping", "frequency_ratio"; a mode
+     whose target is below its open-loop damping keeps its open-loop pole, and
+     "design_notes" says which),
      "poles_K": [[re, im], ...] (the deployed loop's: eig(Phi_tau + Gamma_N K C) on the
      design model),
      "designed_for": {...}   (design_description: sensor chain, disturbance, design
@@ -325,6 +327,7 @@ def controller_dict(cd: CertifiedDesign) -> dict:
         "poles_K": _deployed_poles(cd),
         "target_damping": np.asarray(cfg.control.target_damping, dtype=float).tolist(),
         "frequency_ratio": np.asarray(cfg.frequency_ratio, dtype=float).tolist(),
+        "design_notes": [str(n) for n in cd.design.notes],
         "gain": cd.gain, "designed_for": described, "units": UNITS,
         "conventions": conventions(described),
         "certificate": cd.summary(),
