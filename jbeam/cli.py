@@ -408,6 +408,7 @@ def _cmd_design(args) -> int:
 def _cmd_reproduce(args) -> int:
     from jbeam.io.reproduce import reproduce
 
+    _announce_compilation("reproduce")
     reproduce(_out_dir(args.out, "results/paper"), max_periods=args.max_periods)
     return 0
 
@@ -1064,7 +1065,7 @@ def _validate(args) -> None:
             kw = {"n_designs": args.n_designs}
     if getattr(args, "out", None):
         _check_out(args.out)
-    if command == "design":                 # a cold or absent cache: the gain step compiles
+    if command in ("design", "reproduce"):  # a cold or absent cache: it compiles
         kw = {"compiled": bool(_CACHE.get("warm"))}
     est = estimate(config, command, **kw)
     check_estimate(est)

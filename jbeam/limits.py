@@ -108,6 +108,9 @@ def _lmi(config: Config, N: int) -> tuple[float, float]:
 GAIN_LBFGS = 4.0
 GAIN_LIMIT_START = 3.0
 GAIN_COMPILE = 25.0
+#: ``jbeam reproduce``'s compilation on a first run [s] (new-user run, 2 cores at load
+#: 3.5: 36.2 s with an empty cache, 9.7 s warm; the estimate said ~10 s and printed none)
+REPRODUCE_COMPILE = 25.0
 #: the starts of ``jbeam design``'s gain solver (K = 0 and the LMI gain)
 DESIGN_STARTS = 2
 
@@ -180,7 +183,7 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
              compiled: bool = True) -> Estimate:
     """Rough memory and time of ``jbeam <command>`` on ``config`` (see the module).
     ``compiled``: False where the compilation cache is cold or off (``design``: the
-    gain step's compilation is counted)."""
+    gain step's compilation is counted; ``reproduce``: :data:`REPRODUCE_COMPILE`)."""
     n_el = config.beam.n_elements
     n = 3 * n_el
     mem, sec = _fe(n)
@@ -190,7 +193,8 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         m_full, s_full = _fe(2 * n)
         m_lmi, s_lmi = _lmi(config, N)
         fe_sec = sec + s_full * (N + 20) / 3.0 + 10.0
-        gain = design_gain_seconds(config, compiled=compiled) if command == "design" else 0.0
+        gain = (design_gain_seconds(config, compiled=compiled) if command == "design"
+                else 0.0 if compiled else REPRODUCE_COMPILE)
         mem, sec = max(mem, m_full) + m_lmi, fe_sec + s_lmi + gain
         if s_lmi + 10.0 * m_lmi / _GB > fe_sec + 10.0 * m_full / _GB:
             driver = f"[control].N={N}"

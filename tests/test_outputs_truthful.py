@@ -840,3 +840,17 @@ def test_a_cache_is_warm_only_for_the_model_sizes_that_ran(tmp_path):
     assert not cache_is_warm(cache, "design-el12-modes3-a2-s2-N10")
     assert not any(p.name.endswith("-cache") for p in (cache / "jbeam-warm").iterdir())
     mark_warm(None, key)                                 # the cache off: nothing, no error
+
+
+def test_reproduce_counts_its_compilation_on_a_cold_cache():
+    """A first `jbeam reproduce` compiles (new-user run: 36.2 s with an empty cache, 9.7 s
+    warm, estimated ~10 s and announced nothing): its estimate on a cold cache adds
+    REPRODUCE_COMPILE and passes the announcement threshold; a warm one does not."""
+    from jbeam.config import paper_config
+    from jbeam.limits import ANNOUNCE_SECONDS, REPRODUCE_COMPILE, estimate
+
+    warm = estimate(paper_config(), "reproduce", compiled=True)
+    cold = estimate(paper_config(), "reproduce", compiled=False)
+    assert cold.seconds - warm.seconds == pytest.approx(REPRODUCE_COMPILE)
+    assert warm.seconds < ANNOUNCE_SECONDS < cold.seconds
+    assert 0.33 * 36.2 <= cold.seconds <= 3 * 36.2 and 0.33 * 9.7 <= warm.seconds <= 3 * 9.7

@@ -187,7 +187,8 @@ def gain_start_words(name: str, start: dict, model: str = "design model") -> str
                   + (" scaled down to the limit" if "scaled" in head else "") + effort + then)
     elif start.get("polished"):
         second = ("polished to the exact limit"
-                  + (" from the start scaled down to the limit" if "scaled" in head else "")
+                  + (" from the start scaled down until its smooth bound of the peak (not "
+                     "only the peak) is inside the limit" if "scaled" in head else "")
                   + effort + then)
     elif status:
         second = f"polish: {status}{effort}"

@@ -1184,7 +1184,7 @@ def _initial_starts(problem: DesignProblem, settings: OptimizeSettings, solve, n
                             executor=executor)
         a, s_ = brute["layouts"][0]
         _say(progress, f"brute force: best layout actuators {list(a)} / sensors {list(s_)},"
-             f" loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
+             f" search loss {brute['losses'][0]:.4g} ({brute['seconds']:.0f} s)")
         p0 = problem.params()
         chosen = brute["layouts"][:S]
         params = stack([problem.at_layout(p0, a, s_) for a, s_ in chosen])
