@@ -198,6 +198,9 @@ def estimate(config: Config, command: str, *, n_designs: int | None = None,
         mem, sec = max(mem, m_full) + m_lmi, fe_sec + s_lmi + gain
         if s_lmi + 10.0 * m_lmi / _GB > fe_sec + 10.0 * m_full / _GB:
             driver = f"[control].N={N}"
+        if gain > max(s_lmi, fe_sec) and command == "reproduce":
+            driver = f"compiling on a first run ~{_duration(gain)} of it"
+            return Estimate(float(mem), float(sec), driver)
         if gain > max(s_lmi, fe_sec):
             driver = (f"the gain solver ~{_duration(gain)} of it: {DESIGN_STARTS} starts"
                       + ("" if compiled else ", compiling on a first run")

@@ -853,4 +853,5 @@ def test_reproduce_counts_its_compilation_on_a_cold_cache():
     cold = estimate(paper_config(), "reproduce", compiled=False)
     assert cold.seconds - warm.seconds == pytest.approx(REPRODUCE_COMPILE)
     assert warm.seconds < ANNOUNCE_SECONDS < cold.seconds
+    assert "compiling on a first run" in cold.driver and "gain solver" not in cold.driver
     assert 0.33 * 36.2 <= cold.seconds <= 3 * 36.2 and 0.33 * 9.7 <= warm.seconds <= 3 * 9.7
