@@ -764,6 +764,7 @@ def test_optimize_json_names_the_winning_candidate_apart_from_the_winning_start(
     assert winner_candidate(res) == 2
     assert winner_candidate(SimpleNamespace(best=None, candidates=[a], winner=None)) is None
     assert "not an index into candidates" in OPTIMIZE_KEYS_GLOSSARY["winner"]
+    assert "certified.jsonl" in OPTIMIZE_KEYS_GLOSSARY["candidates"]
     assert "index into candidates" in OPTIMIZE_KEYS_GLOSSARY["winner_candidate"]
     src = (Path(__file__).parents[1] / "jbeam/io/optimize_report.py").read_text()
     assert '"winner_candidate": winner_candidate(res)' in src

@@ -61,6 +61,11 @@ OPTIMIZE_KEYS_GLOSSARY = {
               "certified design came from - not an index into candidates",
     "winner_candidate": "the index into candidates of the best certified design (the one "
                         "in best); null when none certified",
+    "candidates": "every candidate that went through certification (certified or not), "
+                  "lowest loss first (0-based); "
+                  "certified.jsonl and the progress lines number them 1, 2, ... in the "
+                  "order they were certified instead - match them by their centres, tau "
+                  "and N",
     "best.start": "the same start index as winner",
 }
 
