@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import config_labels
 
 from jbeam.config import default_config, paper_config
 from jbeam.io.controller import (
@@ -612,18 +613,7 @@ def test_reproduce_deflection_range_is_the_min_and_max_of_the_three_peaks():
     assert "0 % to 2 % of the 0.2 m beam" in text and "far outside" not in text
 
 
-def _labels(text: str) -> dict:
-    """{(section, key): trailing "(label)"} of a show_config / best.toml text."""
-    out, section = {}, None
-    for line in text.splitlines():
-        m = re.match(r"^\[(\w+)\]$", line)
-        if m:
-            section = m.group(1)
-            continue
-        m = re.match(r"^(?:# )?(\w+) = .*\(([^()]*)\)$", line)
-        if m and section:
-            out[(section, m.group(1))] = m.group(2)
-    return out
+_labels = config_labels        # {(section, key): label} of a show_config / best.toml text
 
 
 def test_a_poisson_computed_from_e_and_g_is_labelled_derived(tmp_path):
