@@ -42,7 +42,7 @@ from jbeam.design.objective import (
 from jbeam.model.statespace import StateSpace
 
 __all__ = ["gain_scale", "padded_stages", "padded_sampled", "lbfgs", "solve_gains",
-           "solve_gain_traced", "PENALTY_STAGES", "LBFGS_ITERATIONS"]
+           "solve_gain_traced", "staged_gain", "PENALTY_STAGES", "LBFGS_ITERATIONS"]
 
 #: voltage-penalty weights of the successive L-BFGS stages (times ``voltage_weight``)
 PENALTY_STAGES = (0.01, 1.0, 100.0)
@@ -149,20 +149,30 @@ def solve_gain_traced(ss, tau, N, weights, K0, centres, patch_length, n_max: int
     schedule with zeros, :func:`padded_stages`, so that every schedule shares one
     compilation). Returns (K (n_max m, p), loss, terms)."""
     sy = padded_sampled(ss, tau, N, n_max)
-    c = gain_scale(ss, tau, weights)
-    m = ss.B.shape[1]
-    lim = (jnp.arange(n_max * m) < N * m)[:, None]            # active blocks only
     # the K-independent terms (tap states, Xbar, W_o, tip quadrature, overlap) once per
     # design, not at each of the ~1 600 cost evaluations of the L-BFGS below (only the
     # voltage weight changes between stages: the terms do not depend on it)
     pre = loss_precompute(ss, sy, weights, centres, patch_length, N)
+    return staged_gain(
+        lambda K, w: closed_loop_loss(ss, sy, K, w, centres, patch_length, N, pre=pre),
+        K0, gain_scale(ss, tau, weights), N, n_max, weights, stages, iterations)
+
+
+def staged_gain(loss_of, K0, c, N, n_max: int, weights, stages,
+                iterations: int = LBFGS_ITERATIONS):
+    """The staged L-BFGS of every traced gain solver (:func:`solve_gain_traced`,
+    :func:`jbeam.design.robust.solve_family_gain_traced`): ``loss_of(K, w) -> (loss,
+    aux)`` of a gain K (n_max m, p) [V/V] under weights ``w``, minimised in the
+    sensor-scaled variables ``K / c`` on the active blocks (the first N of n_max), one
+    L-BFGS run of ``iterations`` per stage with the voltage-penalty weight times the
+    stage's (a weight of 0 is padding, skipped), from ``K0``. Returns (K, loss, aux) at
+    ``weights``."""
+    m = K0.shape[0] // n_max
+    lim = (jnp.arange(n_max * m) < N * m)[:, None]            # active blocks only
 
     def f(Kt, stage):
         w = dataclasses.replace(weights, voltage_weight=weights.voltage_weight * stage)
-        K = jnp.where(lim, Kt, 0.0) * c[None, :]
-        return closed_loop_loss(ss, sy, K, w, centres, patch_length, N, pre=pre)[0]
-
-    Kt = jnp.where(lim, K0 / c[None, :], 0.0)
+        return loss_of(jnp.where(lim, Kt, 0.0) * c[None, :], w)[0]
 
     def stage(kt, s):
         # a stage weight of 0 is padding: skipped (``stages`` is shared by a batch, so
@@ -170,9 +180,9 @@ def solve_gain_traced(ss, tau, N, weights, K0, centres, patch_length, n_max: int
         return jax.lax.cond(s > 0, lambda k: lbfgs(lambda x: f(x, s), k, iterations)[0],
                             lambda k: k, kt), None
 
-    Kt = jax.lax.scan(stage, Kt, stages)[0]
+    Kt = jax.lax.scan(stage, jnp.where(lim, K0 / c[None, :], 0.0), stages)[0]
     K = jnp.where(lim, Kt, 0.0) * c[None, :]
-    loss, aux = closed_loop_loss(ss, sy, K, weights, centres, patch_length, N, pre=pre)
+    loss, aux = loss_of(K, weights)
     return K, loss, aux
 
 

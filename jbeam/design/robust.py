@@ -47,7 +47,7 @@ from scipy.optimize import minimize
 from jbeam.config import ROBUST_SPREADS, Config, Robust
 from jbeam.control.arrival import PHASES_CERTIFY
 from jbeam.control.discretise import modal_sampled_systems
-from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, gain_scale, lbfgs
+from jbeam.design.gains import LBFGS_ITERATIONS, PENALTY_STAGES, gain_scale, staged_gain
 from jbeam.design.loop import LoopCheck, check_loop, loop_reasons
 from jbeam.design.objective import (
     DesignParams,
@@ -361,25 +361,10 @@ def solve_family_gain_traced(ss: StateSpace, tau, N, weights: LossWeights, K0, c
     penalty stages; padding stages of weight 0 skipped), on :func:`family_loss` of the
     stacked members ``ss`` (M, ...): one gain for every member. ``K0`` (n_max m, p)
     [V/V]. Returns (K (n_max m, p), loss, aux of :func:`family_loss`)."""
-    c = family_gain_scale(ss, tau, weights)
-    m = ss.B.shape[-1]
-    lim = (jnp.arange(n_max * m) < N * m)[:, None]
-
-    def f(Kt, stage):
-        w = dataclasses.replace(weights, voltage_weight=weights.voltage_weight * stage)
-        K = jnp.where(lim, Kt, 0.0) * c[None, :]
-        return family_loss(ss, K, tau, N, w, centres, patch_length, aggregate=aggregate,
-                           n_max=n_max)[0]
-
-    def stage(kt, s_):
-        return jax.lax.cond(s_ > 0, lambda k: lbfgs(lambda x: f(x, s_), k, iterations)[0],
-                            lambda k: k, kt), None
-
-    Kt = jax.lax.scan(stage, jnp.where(lim, K0 / c[None, :], 0.0), stages)[0]
-    K = jnp.where(lim, Kt, 0.0) * c[None, :]
-    loss, aux = family_loss(ss, K, tau, N, weights, centres, patch_length,
-                            aggregate=aggregate, n_max=n_max)
-    return K, loss, aux
+    return staged_gain(
+        lambda K, w: family_loss(ss, K, tau, N, w, centres, patch_length,
+                                 aggregate=aggregate, n_max=n_max),
+        K0, family_gain_scale(ss, tau, weights), N, n_max, weights, stages, iterations)
 
 
 def solve_family_gain(ss: StateSpace, tau: float, N: int, weights: LossWeights, K0=None, *,
