@@ -282,12 +282,16 @@ class _Setting:
         return float(gain_loss(self.ss, K, self.tau, self.N, self.weights, self.centres,
                                self.patch_length, n_max=self.n_max)[0])
 
-    def certificate(self, K, design, checks=None) -> Certificate:
+    def certificate(self, K, design, checks=None, *, family=None,
+                    members=None) -> Certificate:
+        """The certificate of gain K (the family's too: its ``members``' models where
+        already built, :func:`with_family`)."""
         cert = certify_gain(self.ss, self.full, self.tau, self.N, K, self.weights,
                             centres=self.centres, patch_length=self.patch_length,
                             design=design, n_max=self.n_max, checks=checks)
         return with_family(cert, self.config, K, self.weights,
-                           full_order=self.full is not None)
+                           full_order=self.full is not None, family=family,
+                           models=members)
 
 
 def _setting(config: Config, weights, *, full_order: bool, models, n_max) -> _Setting:
@@ -460,16 +464,7 @@ def _family_restore(st: _Setting, K, design, cert: Certificate, progress=None):
     models = member_models(st.config, family, full_order=st.full is not None)
 
     def check(a):
-        Ka = a * np.asarray(K)
-        nominal = certify_gain(st.ss, st.full, st.tau, st.N, Ka, st.weights,
-                               centres=st.centres, patch_length=st.patch_length,
-                               design=design, n_max=st.n_max)
-        members = certify_family(st.config, Ka, st.weights, family=family,
-                                 full_order=st.full is not None, phases=nominal.phases,
-                                 models=models)
-        return dataclasses.replace(nominal, certified=nominal.certified and members.certified,
-                                   reasons=nominal.reasons + members.reasons,
-                                   family=members.to_dict())
+        return st.certificate(a * np.asarray(K), design, family=family, members=models)
 
     alpha, hi, peak, ok = 1.0, 1.0, float(fam["worst_peak_voltage"]), None
     for _ in range(FAMILY_RESTORE_ROUNDS):        # the limit over the worst peak
@@ -494,13 +489,15 @@ def _family_restore(st: _Setting, K, design, cert: Certificate, progress=None):
 
 
 def with_family(cert: Certificate, config: Config, K, weights: LossWeights, *,
-                full_order: bool = True) -> Certificate:
+                full_order: bool = True, family=None, models=None) -> Certificate:
     """``cert`` with the model family of ``config.robust`` gated too (unchanged when the
     family is off): certified only if every member passes
-    (:func:`jbeam.design.robust.certify_family`); the members' reasons are appended and
-    the family's checks stored in ``cert.family``."""
+    (:func:`jbeam.design.robust.certify_family`; ``family`` and the members' ``models``
+    where already built); the members' reasons are appended and the family's checks
+    stored in ``cert.family``."""
     if not config.robust.enabled:
         return cert
-    fam = certify_family(config, K, weights, full_order=full_order, phases=cert.phases)
+    fam = certify_family(config, K, weights, family=family, full_order=full_order,
+                         phases=cert.phases, models=models)
     return dataclasses.replace(cert, certified=cert.certified and fam.certified,
                                reasons=cert.reasons + fam.reasons, family=fam.to_dict())
