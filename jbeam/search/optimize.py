@@ -496,10 +496,14 @@ def mesh_local_search(evaluate, problem: DesignProblem, params, centres, N: int,
     m = base.patches.n_actuators
     to_centres = lambda left: shortest_decimals((np.asarray(left) + k / 2) * l, l)
     left0 = tuple(int(v) for v in np.rint((np.asarray(centres) - lp / 2) / l))
-    left, N, cur, evals = _hill_climb(
-        evaluate, lambda st: problem.at_centres(params, to_centres(st)[:m],
-                                                to_centres(st)[m:]),
-        lambda st: _shifts(st, m, k, n_el, reach), left0, N, nu, n_max, rounds)
+
+    def params_of(left):
+        c = to_centres(left)
+        return problem.at_centres(params, c[:m], c[m:])
+
+    left, N, cur, evals = _hill_climb(evaluate, params_of,
+                                      lambda st: _shifts(st, m, k, n_el, reach), left0, N,
+                                      nu, n_max, rounds)
     return to_centres(left), N, cur, evals
 
 
