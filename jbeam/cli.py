@@ -120,18 +120,12 @@ def _warm_key(command: str, config) -> str:
             f"-s{p.n_sensors}-N{config.control.N}")
 
 
-def _cache_is_warm(path, key) -> bool:
-    from jbeam.compilation_cache import cache_is_warm
-
-    return cache_is_warm(path, key)
-
-
 def _enable_cache(args) -> None:
     """The persistent compilation cache, unless ``--no-cache`` / ``JBEAM_NO_CACHE=1``."""
-    from jbeam.compilation_cache import cache_is_warm, enable_compilation_cache
+    from jbeam.compilation_cache import enable_compilation_cache
 
     path = enable_compilation_cache(disabled=getattr(args, "no_cache", False))
-    _CACHE.update(dir=path, warm=cache_is_warm(path))
+    _CACHE.update(dir=path, warm=False, key=None)   # warm: per command and size, _validate
 
 
 def _quiet_native_log(args) -> None:
@@ -1028,17 +1022,17 @@ def _validate(args) -> None:
     """Every argument of ``args`` checked before any work (SPEC §12, issue 12)."""
     import sys as _sys
 
+    from jbeam.compilation_cache import cache_is_warm
     from jbeam.errors import ConfigError
     from jbeam.limits import ANNOUNCE_SECONDS, check_estimate, estimate
 
     command = args.command
-    _CACHE["key"] = None
     if command == "config":
         _load(args.config)
         return
     config = _load(getattr(args, "config", None))
     _CACHE["key"] = _warm_key(command, config)
-    _CACHE["warm"] = _cache_is_warm(_CACHE.get("dir"), _CACHE["key"])
+    _CACHE["warm"] = cache_is_warm(_CACHE.get("dir"), _CACHE["key"])
     kw = {}
     if command == "modes":
         n_dof = 3 * config.beam.n_elements
