@@ -407,7 +407,7 @@ class _Tally:
         self.curve: list[float] = []
         self.best, self.best_design = np.inf, None
 
-    def __call__(self, params, N, K0=None, *_, **__):
+    def __call__(self, params, N, K0=None):
         left = self.budget - len(self.curve)
         if left <= 0:
             raise _Spent
