@@ -70,10 +70,11 @@ def _quick_compile_options() -> dict:
     fusion emitters too, and runs in 13-20 ms either way. XLA's defaults are kept by
     the brute force's gain solver (1.5x slower with these options, on hundreds of
     layouts), the FE chain (its eigenvalues moved by 4e-12 relative, which the brute
-    force's unconverged L-BFGS turned into 1 % of its best loss) and the gradient phase's
-    vmapped envelope gradient (compiled with these options it wedged the XLA CPU runtime
-    in the slow placement-study test). The fusion-emitter option is set only on the
-    jaxlib lines known to have it (:data:`FUSION_EMITTER_LINES`)."""
+    force's unconverged L-BFGS turned into 1 % of its best loss) and the exact-limit
+    barrier (4x slower a Newton iteration). The gradient phase's vmapped envelope
+    gradient has them (one call a step: 9.8 -> 4.9 s to compile). The fusion-emitter
+    option is set only on the jaxlib lines known to have it
+    (:data:`FUSION_EMITTER_LINES`)."""
     from importlib.metadata import PackageNotFoundError, version
 
     options = {"xla_backend_optimization_level": 0, "xla_cpu_multi_thread_eigen": False}

@@ -724,6 +724,25 @@ def test_brute_force_certification_says_it_stops_at_the_first_that_certifies():
     assert "none of them certified" in err.getvalue()
 
 
+def test_brute_force_certification_takes_a_layout_already_certified_the_same_way():
+    """A layout the optimizer certified as its brute-force candidate (base tau and N, from
+    K = 0: ``done``) is not certified a second time: its certificate is the row, the
+    line says where it came from, and the layouts after it are certified as before."""
+    import io
+
+    from jbeam.io.optimize_report import certify_brute_force
+
+    top = [{"actuators": [1, 2], "sensors": [9, 12], "loss": 0.37},
+           {"actuators": [2, 3], "sensors": [9, 12], "loss": 0.38}]
+    problem, err = _FakeProblem(fails={1}), io.StringIO()
+    done = {((1, 2), (9, 12)): _FakeCertified(False, 1.5)}
+    rows = certify_brute_force(problem, top, 2, file=err, done=done)
+    assert [c[0] for c in problem.calls] == [((2, 3), (9, 12))]      # the first not again
+    assert [r["actuators"] for r in rows] == [[1, 2], [2, 3]]
+    assert ("layout 1/2: actuators [1, 2] / sensors [9, 12] (its certificate as a "
+            "candidate above): not certified") in err.getvalue()
+
+
 def test_optimize_closing_line_calls_the_brute_forces_number_a_search_loss():
     """The brute-force line of jbeam optimize's summary: the brute force's best number is
     its search loss (the voltage limit as a penalty), not a cost; the certified one is a

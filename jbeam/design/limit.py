@@ -31,7 +31,7 @@ built). This module closes that gap with an iterate that never leaves the feasib
    does not - the feasibility-restoring step; ``alpha = 0`` always passes.
 
 :func:`deployed_gain` runs the gain solver from each start (K = 0, the LMI gain, a given
-gain) in one batch, then this step, and keeps the best feasible answer. A start whose
+gain) one compiled call each, then this step, and keeps the best feasible answer. A start whose
 L-BFGS could not descend - it stayed where the loss is at its cap (the loss's smooth
 bound on rho is >= 1: no gradient) - is not polished while another start did descend
 (:data:`SKIPPED_WORDS`): its polish began from the start scaled down to the limit, a
@@ -99,8 +99,11 @@ NEWTON_TOLERANCE = 1e-10
 #: (period, phase) pairs with a held voltage at or above this fraction of the limit
 #: enter the barrier (the smooth peak's weight of one at 0.8 x the limit is at most e^-20)
 ACTIVE_LEVEL = 0.8
-#: active pairs are padded to a multiple of this (one compilation per multiple)
-ACTIVE_BUCKET = 256
+#: active pairs are padded to this many times a power of two (one compilation per size:
+#: the paper's beam's candidates have 700-1 100 pairs on the design model and 200-500 on
+#: the full-order one; multiples of 256 compiled the barrier three times in one
+#: ``jbeam optimize``, 4 s each)
+ACTIVE_BUCKET = 512
 #: active-set rounds at most (a round adds the pairs that rose over the limit)
 ACTIVE_ROUNDS = 3
 #: the barrier's limit, a hair inside the gate's (round-off of the exact re-check)
@@ -354,11 +357,12 @@ def _active_pairs(held, level: float, previous=None):
 
 def _active_arrays(models, masks):
     """The pairs of ``masks`` as the arrays :func:`smooth_peak` takes, padded (weight 0)
-    to a multiple of :data:`ACTIVE_BUCKET` pairs per model: few distinct compilations."""
+    to :data:`ACTIVE_BUCKET` times a power of two pairs per model: few distinct
+    compilations (at most twice the pairs' work)."""
     out = []
     for (s_, y_, x_), on in zip(models, masks):
         k, ph = np.nonzero(on)
-        size = max(ACTIVE_BUCKET, -(-k.size // ACTIVE_BUCKET) * ACTIVE_BUCKET)
+        size = ACTIVE_BUCKET * 2 ** max(0, int(np.ceil(np.log2(k.size / ACTIVE_BUCKET))))
         w = np.zeros(size)
         w[:k.size] = 1.0
         kk, pp = np.zeros(size, dtype=np.int32), np.zeros(size, dtype=np.int32)
@@ -653,7 +657,7 @@ def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
                  weights: LossWeights, starts: dict, *, centres=None, patch_length=None,
                  n_max: int | None = None, stages=PENALTY_STAGES,
                  progress=None) -> list[GainStart]:
-    """The gain solver from every start at once (one batch of L-BFGS, then the
+    """The gain solver from every start (one compiled L-BFGS call each, then the
     exact-limit step from each start that descended: :func:`_descended`).
     ``starts``: ``{name: K0 (N m, p) or None (zeros)}``; ``progress``: optional callable
     taking one line of text (the L-BFGS batch, then :func:`enforce_limit`'s lines)."""
@@ -669,13 +673,17 @@ def solve_starts(ss: StateSpace, full: StateSpace | None, tau: float, N: int,
     lp = 1.0 if patch_length is None else float(patch_length)
     S = len(names)
     words = [GAIN_START_WORDS.get(n, n) for n in names]
-    say(f"gain solver: L-BFGS from {' and '.join(words)} in one batch (the limit as a "
-        f"penalty, {len(stages)} stages of {LBFGS_ITERATIONS} iterations)")
+    say(f"gain solver: L-BFGS from {' and '.join(words)} (the limit as a penalty, "
+        f"{len(stages)} stages of {LBFGS_ITERATIONS} iterations)")
     t0 = time.perf_counter()
-    batch = jax.tree_util.tree_map(lambda a: jnp.repeat(jnp.asarray(a)[None], S, 0), ss)
-    K, loss, aux = solve_gains(batch, [tau] * S, [N] * S, weights, K0,
-                               np.repeat(c[None], S, 0), lp, n_max=n_max, stages=stages)
-    K, loss, peak_u = np.asarray(K)[:, :N * m], np.asarray(loss), np.asarray(aux["peak_u"])
+    # one start per call: every certification (one start or three) runs the one compiled
+    # solver (a batch of three compiled its own, ~4 s cold, for 0.3 s of work warm)
+    one = jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], ss)
+    solved = [solve_gains(one, [tau], [N], weights, K0[i:i + 1], c[None], lp,
+                          n_max=n_max, stages=stages) for i in range(S)]
+    K = np.concatenate([np.asarray(k) for k, _, _ in solved])[:, :N * m]
+    loss = np.concatenate([np.asarray(v) for _, v, _ in solved])
+    peak_u = np.concatenate([np.asarray(a["peak_u"]) for _, _, a in solved])
     say(f"gain solver: L-BFGS done in {time.perf_counter() - t0:.1f} s - "
         + _lbfgs_words(names, loss, peak_u))
     go = _descended(loss)

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.config import Config, element_centres, layout_cells
 from jbeam.control.pof_design import designed_modes
 from jbeam.design.certify import certify
@@ -371,11 +372,12 @@ def _solved_one(problem: DesignProblem, params, N, K0, stages):
 
 
 _batched_solve = jax.jit(jax.vmap(_solved_one, in_axes=(None, 0, 0, 0, None)))
-# XLA's defaults, not quick_jit. This vmapped gradient is where the slow placement-study
-# test hung five times (0 % CPU, waiting on its result): that was jaxlib 0.10's LAPACK
-# deadlock (README, Troubleshooting; pyproject now excludes 0.10), not the quick options,
-# but with them it was not measured since
-_batched_envelope = jax.jit(jax.vmap(
+# the quick options (compilation_cache.QUICK_COMPILE): the gradient phase calls it once a
+# step, so its compilation is its cost - 9.8 s at XLA's defaults, 4.9 s with them, on the
+# paper's beam at block 8 (2 cores; 1.9 -> 4.7 ms a call warm). This vmapped gradient is
+# where the slow placement-study test hung five times (0 % CPU, waiting on its result):
+# that was jaxlib 0.10's LAPACK deadlock (README, Troubleshooting; pyproject excludes it)
+_batched_envelope = quick_jit(jax.vmap(
     jax.value_and_grad(lambda pr, p, n, k: pr.loss(p, n, k)[0], argnums=1),
     in_axes=(None, 0, 0, 0)))
 _batched_surrogate_loss = jax.jit(jax.vmap(lambda pr, p, n: pr.loss(p, n)[0],

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import itertools
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +22,7 @@ import numpy as np
 import optax
 import scipy.linalg as sl
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.control.arrival import arrival_covariance, arrival_states, open_loop_gramian, tap_state
 from jbeam.control.discretise import modal_sampled_systems
 from jbeam.design.loop import phase_peaks
@@ -53,17 +55,27 @@ def _lqr_weights(ss: StateSpace, tau: float, N: int, weights: LossWeights):
     return np.asarray(sy.Phi), np.asarray(sy.Gamma), Q, S, R
 
 
-def _averaged(ss: StateSpace, tau: float, N: int, weights: LossWeights, P) -> float:
-    """``x0^T P x0`` for a tap on a sample, else its phase average within a Delta step
-    (the state-feedback loop's own sampling period, SPEC §16)."""
-    x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
-    x0 = np.asarray(x_d)
+@partial(quick_jit, static_argnames=("duration",))
+def _averaging_terms(omega, zeta, E, q, r0, duration, Delta):
+    """The tap's state ``x_d``, the open-loop output Gramian ``W_o`` of the tip row ``q``
+    and the arrival covariance ``X`` over a Delta step: one compiled call (op by op, the
+    first ``lqr_bound`` of a process compiled ~100 small kernels, ~3.5 s)."""
+    x_d = tap_state(omega, zeta, E, r0, duration)
+    return (x_d, open_loop_gramian(omega, zeta, q),
+            arrival_covariance(omega, zeta, x_d, Delta))
+
+
+def _averaging(ss: StateSpace, tau: float, N: int, weights: LossWeights):
+    """``P -> x0^T P x0`` for a tap on a sample, else its phase average within a Delta
+    step (the state-feedback loop's own sampling period, SPEC §16); the terms that do
+    not depend on P computed once."""
+    q = jnp.asarray(ss.C_tip)[0] / np.sqrt(float(weights.tip_reference))
+    x_d, W_o, X = (np.asarray(v) for v in _averaging_terms(
+        ss.omega, ss.zeta, ss.E, q, float(weights.r0), float(weights.tap_duration),
+        tau / N))
     if weights.timing == "sample":
-        return float(x0 @ P @ x0)
-    q = np.asarray(ss.C_tip)[0] / np.sqrt(float(weights.tip_reference))
-    W_o = np.asarray(open_loop_gramian(ss.omega, ss.zeta, jnp.asarray(q)))
-    X = np.asarray(arrival_covariance(ss.omega, ss.zeta, x_d, tau / N))
-    return float(x0 @ W_o @ x0 + np.sum((P - W_o) * X))
+        return lambda P: float(x_d @ P @ x_d)
+    return lambda P: float(x_d @ W_o @ x_d + np.sum((P - W_o) * X))
 
 
 def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float:
@@ -80,7 +92,7 @@ def lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights) -> float
     """
     Phi, Gam, Q, S, R = _lqr_weights(ss, tau, N, weights)
     P = sl.solve_discrete_are(Phi, Gam, Q, R, s=S)
-    return _averaged(ss, tau, N, weights, P)
+    return _averaging(ss, tau, N, weights)(P)
 
 
 def voltage_limited_lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossWeights,
@@ -101,6 +113,7 @@ def voltage_limited_lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossW
     """
     Phi, Gam, Q, S, R = _lqr_weights(ss, tau, N, weights)
     V = float(weights.voltage_limit)
+    averaged = _averaging(ss, tau, N, weights)
     x_d = tap_state(ss.omega, ss.zeta, ss.E, float(weights.r0), float(weights.tap_duration))
     starts = (np.asarray(x_d)[None, :] if weights.timing == "sample" else
               np.asarray(arrival_states(ss.omega, ss.zeta, x_d, tau / N, phases)))
@@ -113,7 +126,7 @@ def voltage_limited_lqr_bound(ss: StateSpace, tau: float, N: int, weights: LossW
         # the cost of u = -F x with the loss's own weights (c = 1)
         Wc = Q - S @ F - F.T @ S.T + F.T @ R @ F
         Pc = sl.solve_discrete_lyapunov(Mc.T, Wc)
-        return peak, _averaged(ss, tau, N, weights, Pc)
+        return peak, averaged(Pc)
 
     peak, cost = design(1.0)
     out = {"unlimited": lqr_bound(ss, tau, N, weights), "scale": 1.0,

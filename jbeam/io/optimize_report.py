@@ -31,7 +31,14 @@ from jbeam.design.references import lqr_bound, voltage_limited_lqr_bound
 from jbeam.io.controller import controller_dict, dumps
 from jbeam.io.plots import decay_span, plot_history, plot_layout, plot_time_response
 from jbeam.io.summary import failed_starts, format_voltage, start_failure
-from jbeam.search.optimize import BRUTE_FORCE_FILE, CERTIFIED_FILE, OptimizeSettings, optimize
+from jbeam.search.optimize import (
+    BRUTE_BEST_STAGE,
+    BRUTE_FORCE_FILE,
+    CERTIFIED_FILE,
+    OptimizeSettings,
+    optimize,
+    snap_layout,
+)
 
 __all__ = ["run_optimize", "best_toml", "certify_brute_force", "closing_lines",
            "glossary_once", "winner_candidate", "OPTIMIZED_KEYS", "OPTIMIZE_KEYS_GLOSSARY"]
@@ -125,7 +132,7 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     bf = res.brute_force
     if exhaustive and bf is not None and bf.get("kind") == "exhaustive":
         certified = certify_brute_force(res.problem, bf["top"], settings.certify_top,
-                                        progress=progress)
+                                        progress=progress, done=_brute_best_certified(res))
         ok = [c for c in certified if c["certified"]]
         summary["exhaustive"] = {**bf, "certified_top": certified,
                                  "best_certified": (min(ok, key=lambda c: c["loss"])
@@ -155,17 +162,34 @@ def run_optimize(base: Config, out: Path, *, settings: OptimizeSettings | None =
     return summary
 
 
+def _brute_best_certified(res) -> dict:
+    """``{(actuators, sensors): CertifiedDesign}`` of the optimizer's candidate that is the
+    brute force's best at the base tau and N from K = 0 (:func:`certify_brute_force`'s
+    ``done``), keyed by its 1-based cells."""
+    done = {}
+    for cd, stage in zip(res.candidates, res.provenance, strict=True):
+        if stage == BRUTE_BEST_STAGE:
+            p, L = cd.config.patches, float(cd.config.beam.length)
+            key = tuple(tuple(snap_layout(np.atleast_1d(c), res.problem.cells, L))
+                        for c in (p.actuator_centres, p.sensor_centres))
+            done[key] = cd
+    return done
+
+
 def certify_brute_force(problem, top: list, certify_top: int, *, progress: bool = True,
-                        file=None) -> list[dict]:
+                        file=None, done=None) -> list[dict]:
     """Certify the brute force's best-ranked layouts ``top`` (rows with ``actuators`` and
     ``sensors``), best first, up to ``certify_top`` of them, until one certifies (that one
     is the bar the optimizer is compared with); returns one row per layout certified.
 
     Each is the base's configuration with the patches on those cells, at the base's tau
     and N, the gain solved from K = 0 only (``routes=("zero",)``) - not the design a search
-    candidate on the same cells is (its own tau, N and gain start), so none is reused.
-    With ``progress``, says so up front on ``file`` (default stderr) and prints each
-    layout's result: certified and its cost, or the first reason it is not."""
+    candidate on the same cells is (its own tau, N and gain start), so such a one is not
+    reused. ``done``: ``{(actuators, sensors): CertifiedDesign}`` of layouts already
+    certified exactly so (the optimizer's brute-force candidate,
+    :data:`jbeam.search.optimize.BRUTE_BEST_STAGE`): their certificate is taken, not
+    computed twice. With ``progress``, says so up front on ``file`` (default stderr) and
+    prints each layout's result: certified and its cost, or the first reason it is not."""
     file = file if file is not None else sys.stderr
     rows = list(top)[:certify_top]
 
@@ -178,12 +202,15 @@ def certify_brute_force(problem, top: list, certify_top: int, *, progress: bool 
     certified = []
     for k, row in enumerate(rows):
         act, sen = list(row["actuators"]), list(row["sensors"])
-        cfg = problem.deployed(problem.layout(act, sen))
-        cd = problem.certify(cfg, routes=("zero",))
+        cd = (done or {}).get((tuple(act), tuple(sen)))
+        again = "" if cd is None else " (its certificate as a candidate above)"
+        if cd is None:
+            cd = problem.certify(problem.deployed(problem.layout(act, sen)),
+                                 routes=("zero",))
         out = {"actuators": row["actuators"], "sensors": row["sensors"],
                **cd.summary(glossary=False)}
         certified.append(out)
-        what = f"  layout {k + 1}/{len(rows)}: actuators {act} / sensors {sen}: "
+        what = f"  layout {k + 1}/{len(rows)}: actuators {act} / sensors {sen}{again}: "
         if cd.certified:        # the best-ranked layout that certifies is the bar
             say(what + f"certified, cost {out['loss']:.4g}"
                 + (f" (the {len(rows) - k - 1} ranked below it not tried)"

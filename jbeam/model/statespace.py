@@ -10,13 +10,15 @@ actuator voltages [V], outputs sensor voltages [V], the disturbance a tip force 
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from jbeam.config import Config
+from jbeam.config import Config, Robust
 from jbeam.errors import require_x64
 from jbeam.model.assembly import Assembly, assemble, tip_dof
 from jbeam.model.modal import ModalModel, check_mode_separation, modal_model
@@ -108,7 +110,29 @@ def build_model(config: Config, *, full_order: bool = False, modal_start=None):
         (assembly, modal, state_space).
     """
     require_x64()
-    return _build_model(config, None if full_order else modal_start, full_order=full_order)
+    return _build_model(_strong(config), None if full_order else modal_start,
+                        full_order=full_order)
+
+
+def _strong(config: Config) -> Config:
+    """``config`` as the model sees it, so that every configuration with the same model
+    structure shares one compilation of :func:`_build_model` (each distinct signature
+    compiled its own, ~2 s, three times in one ``jbeam optimize``): its concrete leaves
+    as NumPy arrays (a configuration read from a file has Python floats, weakly typed to
+    JAX; one decoded from a design's parameters float64 arrays; traced leaves - a model
+    built inside a ``jit``/``vmap`` - are kept), and the control and disturbance settings,
+    which the model does not read, at one fixed value (their static fields - N, the gain
+    route, the designed modes - are part of the signature)."""
+    control = dataclasses.replace(config.control, N=1, injection="robust", gain="optimal",
+                                  refine_steps=0, designed_modes=None, tip_reference=None,
+                                  frequency_ratio=None)
+    config = dataclasses.replace(config, control=control, disturbance_timing="any",
+                                 disturbance_duration=5.0e-4, robust=Robust())
+
+    def leaf(x):
+        return x if isinstance(x, jax.core.Tracer) else np.asarray(x)
+
+    return jax.tree_util.tree_map(leaf, config)
 
 
 @partial(jax.jit, static_argnames=("full_order",))

@@ -511,6 +511,9 @@ def mesh_local_search(evaluate, problem: DesignProblem, params, centres, N: int,
 BRUTE_FORCE_FILE = "brute_force.npz"
 #: each candidate as it is certified (JSON lines; a stopped run keeps what it certified)
 CERTIFIED_FILE = "certified.jsonl"
+#: the provenance of the brute force's best layout at the base tau and N as a candidate
+#: (certified from K = 0, as the brute force solved it; ``certify_brute_force`` reuses it)
+BRUTE_BEST_STAGE = "brute force #1 (at the base tau and N)"
 
 
 def _read_partial(path: Path | None, key: str, N: int, n_layouts: int):
@@ -1109,9 +1112,15 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
              f"{_design_words(cfg)}): exact voltage limit on every arrival phase, reduced "
              "and full-order loops ...")
         with Heartbeat(f"certifying candidate {k + 1}/{len(top)}", enabled=progress):
-            # the LMI route: the POF LMI at this fixed point (its poles), that gain
-            cd = (problem.certify(cfg) if problem.lmi_route else
-                  problem.certify(problem.deployed(cfg), Ki, routes=("given",)))
+            # the LMI route: the POF LMI at this fixed point (its poles), that gain; the
+            # brute force's best from K = 0 as the brute force solved it (the bar
+            # certify_brute_force reports: that certificate, not a second one)
+            if problem.lmi_route:
+                cd = problem.certify(cfg)
+            elif stage == BRUTE_BEST_STAGE:
+                cd = problem.certify(problem.deployed(cfg), routes=("zero",))
+            else:
+                cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
         certified.append((cd, i, sl, stage))
         _record_certified(out, run_key, k + 1, stage, cd)
         why = "" if cd.certified or not cd.reasons else (
@@ -1123,15 +1132,18 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
              f"({time.perf_counter() - tc:.0f} s)")
     ok = sorted([c for c in certified if c[0].certified], key=lambda c: c[0].loss)
     if ok and settings.recertify_winner and not problem.lmi_route:
-        # the winner again with every start of the gain solver (K = 0, the LMI gain, the
-        # optimizer's): the better is kept and each is reported
+        # the winner again from the gain solver's other starts (K = 0, the LMI gain; its
+        # own start was certified above and is not solved twice): the better is kept and
+        # each start is reported
         cd0, i0, sl0, st0 = ok[0]
         _say(progress, "certifying the winner again from K = 0 and from the LMI gain ...")
         with Heartbeat("certifying the winner again", enabled=progress):
-            cd = problem.certify(cd0.config, cd0.K)
+            cd = problem.certify(cd0.config, routes=("zero", "lmi"))
         _record_certified(out, run_key, len(top) + 1,
                           st0 + " -> gain re-solved from every start", cd)
-        if cd.certified and cd.loss <= cd0.loss:
+        if cd.certified and cd.loss < cd0.loss:
+            cd = dataclasses.replace(cd, gain_starts={**(cd0.gain_starts or {}),
+                                                      **(cd.gain_starts or {})})
             ok[0] = (cd, i0, sl0, st0 + " -> gain re-solved from every start")
             certified.append(ok[0])
         elif cd.gain_starts:
@@ -1424,7 +1436,7 @@ def _brute_force_candidate(problem: DesignProblem, brute, settings: OptimizeSett
     cfg0 = problem.layout_config(problem.params(), a, s_, N=N0)
     return [(float(brute["losses"][0]),
              (tuple(a), tuple(s_), N0, round(float(cfg0.control.tau), 12)), 0, cfg0,
-             np.asarray(brute["K"][0]), "brute force #1 (at the base tau and N)")]
+             np.asarray(brute["K"][0]), BRUTE_BEST_STAGE)]
 
 
 def optimize(base: Config, *, weights: LossWeights | None = None,
