@@ -54,6 +54,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -1439,10 +1440,48 @@ def _brute_force_candidate(problem: DesignProblem, brute, settings: OptimizeSett
              np.asarray(brute["K"][0]), BRUTE_BEST_STAGE)]
 
 
+def _warm_up(problem: DesignProblem, settings: OptimizeSettings):
+    """A background thread that runs, once, what the later stages compile - the gradient
+    phase's envelope gradient on a block of the base design and a certification of the
+    base design (the candidates' route) - while the first stage (the brute force or the
+    screen) computes, so that those compilations overlap it: on two cores a cold
+    ``jbeam optimize`` compiled for ~20 s after its brute force. The results are thrown
+    away (nothing a later stage reads comes from this thread; the compiled code is the
+    same whichever thread compiles it), and an error here is left to the stage that
+    meets it. Returns the started thread, or None where nothing is certified."""
+    if not settings.certify_top:
+        return None
+
+    def work():
+        try:
+            b, m = settings.block, problem.base.patches.n_actuators
+            params = stack([problem.params()] * b)
+            N = np.full(b, int(problem.base.control.N))
+            K = jnp.zeros((b, problem.space.n_max * m, problem.base.patches.n_sensors))
+            problem.value_and_grad(params, N, K, block=b)
+            cfg = problem.config(problem.params())
+            p_ = problem.base.patches.n_sensors
+            if problem.cells >= m + p_:
+                # actuators at the clamp, the sensors beside them: near the limit as good
+                # designs are, so the barrier's active set has their padded size (the
+                # paper's layout, far inside it, padded smaller: another compilation)
+                cfg = problem.layout(list(range(1, m + 1)), list(range(m + 1, m + p_ + 1)))
+            if problem.lmi_route:
+                problem.certify(cfg)
+            else:
+                problem.certify(problem.deployed(cfg), routes=("zero",))
+        except Exception:       # noqa: BLE001 - the stage that meets it reports it
+            pass
+
+    thread = threading.Thread(target=work, name="jbeam-warm-up", daemon=True)
+    thread.start()
+    return thread
+
+
 def optimize(base: Config, *, weights: LossWeights | None = None,
              settings: OptimizeSettings = OptimizeSettings(), out: str | Path | None = None,
              resume: bool = False, progress: bool = True, executor=None,
-             _stop_after: int | None = None) -> OptimizeResult:
+             warm_up: bool = True, _stop_after: int | None = None) -> OptimizeResult:
     """Optimize placement, tau and N from many starts; certify the best (module doc).
 
     The stages, in order: the starts (:func:`_initial_starts`: brute force or screen),
@@ -1461,6 +1500,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
             ``concurrent.futures.Executor``; on a cluster a dask
             ``distributed.Client(address).get_executor()``, the ``distributed`` extra);
             None: this process. The results are the same.
+        warm_up: compile the later stages in a background thread while the first
+            computes (:func:`_warm_up`); the results are the same.
 
     Raises:
         InterruptedRun: on SIGINT, after writing the checkpoint.
@@ -1479,6 +1520,7 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
         settings.learning_rate, settings.steps, alpha=settings.learning_rate_final))
     solve = solved_evaluator(problem, settings.block)
     envelope = envelope_evaluator(problem, settings.block)
+    warming = _warm_up(problem, settings) if warm_up else None
     params, N, K, origin, start_solves, brute = _initial_starts(
         problem, settings, solve, nu, n_max, out, h, progress, executor)
     run = _new_run(params, N, K, opt, settings, start_solves)
@@ -1494,6 +1536,8 @@ def optimize(base: Config, *, weights: LossWeights | None = None,
                                       final, origin, nu, n_max, progress, local_starts,
                                       centres)
     run.evaluations += ev
+    if warming is not None:
+        warming.join()
     ranked, win = _certify_candidates(problem, chosen, settings, progress,
                                       _brute_force_candidate(problem, brute, settings),
                                       out=out, run_key=h)
