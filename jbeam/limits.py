@@ -127,6 +127,9 @@ OPT_CERTIFY_TOP = 3
 #: up to 2 elements (A1,4/S3,6 -> A1,2/S3,6 in one move)
 OPT_LOCAL_ROUNDS = 4
 OPT_LOCAL_REACH = 2
+#: then at most 2 rounds of jumps (a patch to any free element), and the moves again
+#: where one helped
+OPT_LOCAL_JUMPS = 2
 OPT_EXHAUSTIVE_MAX = 5000
 #: random layouts (or designs) screened for the starts where the brute force does not run
 OPT_SCREEN = 64
@@ -165,15 +168,18 @@ def optimize_seconds(config: Config, *, starts: int = 8, steps: int = 20,
     f = max(1.0, config.beam.n_elements / 8.0)
     f *= int(config.robust.members) if config.robust.enabled else 1
     layouts = brute_force_layouts(config) if exhaustive else 0
-    moves = 2 * OPT_LOCAL_REACH * (config.patches.n_actuators + config.patches.n_sensors) \
-        + config.patches.n_actuators * config.patches.n_sensors
+    m, p = config.patches.n_actuators, config.patches.n_sensors
+    moves = 2 * OPT_LOCAL_REACH * (m + p) + m * p
+    jumps = (m + p) * max(config.beam.n_elements - m - p, 0) + m * p
     certs = 2 * OPT_CERTIFY_TOP + 1 if layouts else OPT_CERTIFY_TOP + 1
     refine = refine_steps if config.control.gain == "lmi" else 0
     return {"compile": OPT_COMPILE,
             "brute force": OPT_LAYOUT * f * layouts,
             "screen": 0.0 if layouts else OPT_LAYOUT * f * (OPT_SCREEN + 1),
             "gradient steps": steps * f * (OPT_STEP + OPT_START_STEP * starts),
-            "local search": OPT_LAYOUT * f * 3 * moves * OPT_LOCAL_ROUNDS,  # best start
+            # the best start: moves at N and N +- 1, jumps at N, the moves once more
+            "local search": OPT_LAYOUT * f * (6 * moves * OPT_LOCAL_ROUNDS
+                                              + jumps * OPT_LOCAL_JUMPS),
             "certification": certs * f * (OPT_CERTIFY + OPT_REFINE_STEP * refine)}
 
 

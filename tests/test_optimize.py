@@ -308,7 +308,7 @@ def test_every_start_gets_a_local_search_where_asked(base):
     starts = stack([problem.at_layout(p0, [2, 4], [6, 8]), problem.at_layout(p0, [4, 6], [2, 8])])
     N = np.asarray([6, 6])
     final = fake(starts, N)[0]
-    s = opt.OptimizeSettings(local_rounds=20, local_reach=1)
+    s = opt.OptimizeSettings(local_rounds=20, local_reach=1, certify_top=1)
     for k, climbed in ((2, [True, True]), (1, [True, False])):
         chosen, evals = opt._discrete_candidates(
             problem, fake, s, starts, N, np.zeros((2, 3, 2)), final, ["a", "b"], 3, 10,
@@ -324,6 +324,17 @@ def test_every_start_gets_a_local_search_where_asked(base):
                 assert c[0] == pytest.approx(final[order[rank]])
         # both climbed: one distinct design left; one climbed: two
         assert len(chosen) == (1 if k == 2 else 2) and evals > 0
+    # certify_top = 3: the climb's two runner-ups are candidates too - the best it met at
+    # another N first (N = 5 or 7: the planted loss 1), distinct, each loss its own
+    s3 = dataclasses.replace(s, certify_top=3)
+    chosen, _ = opt._discrete_candidates(problem, fake, s3, starts, N, np.zeros((2, 3, 2)),
+                                         final, ["a", "b"], 3, 10, False, local_starts=1)
+    runners = [c for c in chosen if "runner-up" in c[5]]
+    assert [c[5].split("(its ")[1] for c in runners] == ["runner-up #1)", "runner-up #2)"]
+    assert runners[0][1][:2] == ((3, 5), (1, 7)) and runners[0][1][2] in (5, 7)
+    assert runners[0][0] == pytest.approx(1.0) and runners[1][0] >= 1.0
+    assert len({c[1] for c in chosen}) == len(chosen)
+    assert chosen[0][0] < 1e-9 and "runner-up" not in chosen[0][5]
 
 
 def test_random_layouts_are_distinct_seeded_and_all_when_few():

@@ -22,6 +22,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 import scipy.linalg as sl
 
+from jbeam.compilation_cache import quick_jit
 from jbeam.errors import SamplingError, check_finite
 from jbeam.pytree import pytree_dataclass
 
@@ -347,7 +348,18 @@ def modal_sampled_systems(omega, zeta, B_modal, tau, N, *, n_max: int | None = N
 
     Returns:
         :class:`SampledSystems` (``Gamma_N`` padded when ``n_max`` is given).
+
+    One compiled call from the host (op by op its ~60 small kernels compiled one by
+    one, ~1.4 s in each process); inlined into a caller's trace.
     """
+    if n_max is None:
+        return _sampled_static_N(omega, zeta, B_modal, tau, int(N))
+    return _sampled_traced_N(omega, zeta, B_modal, tau, N, n_max=int(n_max))
+
+
+def _modal_sampled_systems(omega, zeta, B_modal, tau, N, *, n_max: int | None = None
+                           ) -> SampledSystems:
+    """The body of :func:`modal_sampled_systems` (traceable)."""
     width = N if n_max is None else n_max
     dtype = jnp.result_type(omega)
     Delta = tau / jnp.asarray(N).astype(dtype)
@@ -367,3 +379,7 @@ def modal_sampled_systems(omega, zeta, B_modal, tau, N, *, n_max: int | None = N
                           Gamma_tau=_modal_input(gam_tau, B_modal),
                           Phi=_modal_blocks_to_state(phi_d),
                           Gamma=_modal_input(gam_d, B_modal), Gamma_N=Gamma_N, tau=tau)
+
+
+_sampled_static_N = quick_jit(_modal_sampled_systems, static_argnames=("N",))
+_sampled_traced_N = quick_jit(_modal_sampled_systems, static_argnames=("n_max",))

@@ -76,7 +76,7 @@ from jbeam.design.objective import (
 from jbeam.design.problem import DesignProblem, stack, take
 from jbeam.design.references import discrete_layouts, optax_promotion
 from jbeam.errors import ConfigError, JBeamError
-from jbeam.limits import OPT_LOCAL_REACH, OPT_LOCAL_ROUNDS, OPT_SCREEN
+from jbeam.limits import OPT_LOCAL_JUMPS, OPT_LOCAL_REACH, OPT_LOCAL_ROUNDS, OPT_SCREEN
 from jbeam.model.statespace import build_state_space
 from jbeam.progress import Heartbeat, ProgressLine, is_terminal
 
@@ -125,6 +125,11 @@ class OptimizeSettings:
             that finds nothing better ends it.
         local_reach: a local-search move takes a patch to any free element at most this
             many elements away (1: the adjacent ones only).
+        local_jumps: after the local search's moves converge, at most this many rounds
+            of jumps - a patch to any free place on the beam, at the search's N - and
+            where one lowers the loss the moves again (0: none). On 40 elements with
+            4 + 4 patches one round (272 designs) took the rounded layout from 0.5590
+            to 0.5534 (the moves of 2 elements had stopped there).
         local_starts: the best this many starts get a local search (0: the best one; the
             gradient phase has refined every start - on 40 elements with 4 + 4 patches a
             local search around each of 4 starts took ~1 750 of a run's ~2 100 gain
@@ -158,6 +163,7 @@ class OptimizeSettings:
     recertify_winner: bool = True
     local_rounds: int = OPT_LOCAL_ROUNDS
     local_reach: int = OPT_LOCAL_REACH
+    local_jumps: int = OPT_LOCAL_JUMPS
     local_starts: int = 0
     exhaustive_max: int = 5000
     seed: int = 0
@@ -170,7 +176,7 @@ class OptimizeSettings:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r}: must be an integer >= 1")
-        for name in ("local_rounds", "seed", "certify_top",
+        for name in ("local_rounds", "local_jumps", "seed", "certify_top",
                      "exhaustive_max", "screen", "local_starts"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -423,14 +429,22 @@ def _neighbours(act, sen, n_el, reach: int = 1):
     return out
 
 
+def _frozen(state):
+    """A hashable copy of a search state (lists of elements, or a tuple of edges)."""
+    return tuple(tuple(x) if isinstance(x, list) else x for x in state)
+
+
 def _hill_climb(evaluate, params_of, moves_of, state, N: int, nu: int, n_max: int,
-                rounds: int):
+                rounds: int, seen: dict | None = None):
     """Discrete best-improvement hill climbing: each round evaluates every neighbour of
     ``state`` (``moves_of(state)``) at N and at N +- 1 (within nu..n_max), and N +- 1
     alone, in one batched call of ``evaluate(params_batch, N_batch) -> (loss, ...)``
     (``params_of(state)`` the design of a state); it moves to the best where that is
-    lower and stops where none is. Returns (state, N, loss, evaluations)."""
+    lower and stops where none is. ``seen``: a dict that records every design's loss
+    (``{(frozen state, N): loss}``). Returns (state, N, loss, evaluations)."""
+    seen = {} if seen is None else seen
     cur = float(evaluate(stack([params_of(state)]), np.asarray([N]))[0][0])
+    seen[(_frozen(state), N)] = cur
     evals = 1
     for _ in range(rounds):
         moves = moves_of(state)
@@ -441,6 +455,7 @@ def _hill_climb(evaluate, params_of, moves_of, state, N: int, nu: int, n_max: in
                           np.asarray([n for _, n in cands]))[0]
         evals += len(cands)
         losses = np.where(np.isfinite(losses), losses, np.inf)
+        seen.update({(_frozen(st), n): float(v) for (st, n), v in zip(cands, losses)})
         k = int(np.argmin(losses))
         if not losses[k] < cur * (1 - 1e-12):
             break
@@ -448,17 +463,41 @@ def _hill_climb(evaluate, params_of, moves_of, state, N: int, nu: int, n_max: in
     return state, N, cur, evals
 
 
+def _climb_and_jump(evaluate, params_of, near, far, state, N: int, nu: int, n_max: int,
+                    rounds: int, jumps: int, seen: dict | None = None):
+    """:func:`_hill_climb` over the ``near`` moves (and N +- 1); then, for ``jumps``
+    rounds at most, over the ``far`` moves at that N (a patch to any free place on the
+    beam: a step of a few elements cannot carry a patch across the ones it would have to
+    pass, or down a slope that rises first); where a jump lowered the loss, the near
+    moves again (``seen``: :func:`_hill_climb`'s record). Returns (state, N, loss,
+    evaluations)."""
+    state, N, cur, evals = _hill_climb(evaluate, params_of, near, state, N, nu, n_max,
+                                       rounds, seen)
+    if jumps:
+        far_state, _, far_loss, ev = _hill_climb(evaluate, params_of, far, state, N, N, N,
+                                                 jumps, seen)
+        evals += ev
+        if far_loss < cur:
+            state, N, cur, ev = _hill_climb(evaluate, params_of, near, far_state, N, nu,
+                                            n_max, rounds, seen)
+            evals += ev
+    return state, N, cur, evals
+
+
 def local_search(evaluate, problem: DesignProblem, params, act, sen, N: int, nu: int,
-                 n_max: int, rounds: int, reach: int = 1) -> tuple[list, list, int, float, int]:
+                 n_max: int, rounds: int, reach: int = 1, jumps: int = 0,
+                 seen: dict | None = None) -> tuple[list, list, int, float, int]:
     """Discrete hill climbing from ``(act, sen, N)`` with the continuous variables of
-    ``params`` fixed (:func:`_hill_climb` over :func:`_neighbours`: a patch to a free
-    element within ``reach``, an actuator and a sensor exchanged, N +- 1). Returns
-    (act, sen, N, loss, evaluations)."""
+    ``params`` fixed (:func:`_climb_and_jump` over :func:`_neighbours`: a patch to a free
+    element within ``reach``, an actuator and a sensor exchanged, N +- 1; then ``jumps``
+    rounds of a patch to any free element; ``seen`` records every design's loss).
+    Returns (act, sen, N, loss, evaluations)."""
     n_el = problem.base.beam.n_elements
-    (act, sen), N, cur, evals = _hill_climb(
+    (act, sen), N, cur, evals = _climb_and_jump(
         evaluate, lambda st: problem.at_layout(params, st[0], st[1]),
-        lambda st: _neighbours(st[0], st[1], n_el, reach), (act, sen), N, nu, n_max,
-        rounds)
+        lambda st: _neighbours(st[0], st[1], n_el, reach),
+        lambda st: _neighbours(st[0], st[1], n_el, n_el), (act, sen), N, nu, n_max,
+        rounds, jumps, seen)
     return act, sen, N, cur, evals
 
 
@@ -484,12 +523,14 @@ def _shifts(left, m: int, k: int, n_el: int, reach: int):
 
 
 def mesh_local_search(evaluate, problem: DesignProblem, params, centres, N: int, nu: int,
-                      n_max: int, rounds: int, reach: int = 1):
+                      n_max: int, rounds: int, reach: int = 1, jumps: int = 0,
+                      seen: dict | None = None):
     """The local search of patches a whole number of elements long on a fine mesh: from
-    ``centres`` [m] (edges on the mesh, :func:`snap_to_mesh`), :func:`_hill_climb` over
-    shifts of one patch by up to ``reach`` elements and actuator-sensor exchanges, every
-    design's edges on the mesh (certifiable as it is). Returns (centres, N, loss,
-    evaluations)."""
+    ``centres`` [m] (edges on the mesh, :func:`snap_to_mesh`), :func:`_climb_and_jump`
+    over shifts of one patch by up to ``reach`` elements and actuator-sensor exchanges
+    (then ``jumps`` rounds of shifts to anywhere on the beam), every design's edges on
+    the mesh (certifiable as it is; ``seen`` records every design's loss, keyed by the
+    left edges). Returns (centres, N, loss, evaluations)."""
     base = problem.base
     n_el, L = base.beam.n_elements, float(base.beam.length)
     l, lp = L / n_el, float(base.patches.length)
@@ -502,9 +543,10 @@ def mesh_local_search(evaluate, problem: DesignProblem, params, centres, N: int,
         c = to_centres(left)
         return problem.at_centres(params, c[:m], c[m:])
 
-    left, N, cur, evals = _hill_climb(evaluate, params_of,
-                                      lambda st: _shifts(st, m, k, n_el, reach), left0, N,
-                                      nu, n_max, rounds)
+    left, N, cur, evals = _climb_and_jump(
+        evaluate, params_of, lambda st: _shifts(st, m, k, n_el, reach),
+        lambda st: _shifts(st, m, k, n_el, n_el), left0, N, nu, n_max, rounds, jumps,
+        seen)
     return to_centres(left), N, cur, evals
 
 
@@ -855,12 +897,38 @@ def random_layouts(n_elements: int, n_actuators: int, n_sensors: int, n: int,
     return out
 
 
+def structured_layouts(n_elements: int, n_actuators: int, n_sensors: int
+                       ) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+    """The screen's structured layouts (1-based elements, none shared): one group of
+    patches packed at the clamp - where a cantilever's low modes strain the core most, so
+    an actuator (or a sensor) there has the most authority - and the other packed beside
+    it, spread evenly over the rest of the beam, or packed at the tip; actuators first,
+    then the same with sensors at the clamp. Distinct, in that order; none where the
+    patches do not fit."""
+    n, out = n_elements, []
+    for sensors_first, (first, second) in enumerate(((n_actuators, n_sensors),
+                                                    (n_sensors, n_actuators))):
+        if first + second > n:
+            return []
+        packed = tuple(range(1, first + 1))
+        rest = n - first
+        spread = tuple(sorted({first + 1 + int((k + 0.5) * rest / second)
+                               for k in range(second)}))
+        for other in (tuple(range(first + 1, first + second + 1)), spread,
+                      tuple(range(n - second + 1, n + 1))):
+            lay = (other, packed) if sensors_first else (packed, other)
+            if len(set(other)) == second and lay not in out:
+                out.append(lay)
+    return out
+
+
 def _screened_starts(problem: DesignProblem, solve, S: int, nu: int, n_max: int,
                      settings: OptimizeSettings):
     """The starts where the brute force does not run: the base design and the best
-    ``S - 1`` of ``settings.screen`` random designs, each gain optimized from K = 0 in
-    one batched call (:attr:`OptimizeSettings.screen`). Returns (params, N, K, origin,
-    gain solves, screen summary or None)."""
+    ``S - 1`` of ``settings.screen`` designs - for element-sized patches the
+    :func:`structured_layouts` and random layouts, else random designs - each gain
+    optimized from K = 0 in one batched call (:attr:`OptimizeSettings.screen`). Returns
+    (params, N, K, origin, gain solves, screen summary or None)."""
     base = problem.base
     R = settings.screen
     if R == 0 or S == 1:
@@ -877,11 +945,18 @@ def _screened_starts(problem: DesignProblem, solve, S: int, nu: int, n_max: int,
         cells = snap_layout(np.asarray(pa.centres), base.beam.n_elements,
                             float(base.beam.length))
         base_lay = (tuple(sorted(cells[:m])), tuple(sorted(cells[m:])))
-        lays = [lay for lay in random_layouts(base.beam.n_elements, m, pa.n_sensors,
-                                              R + 1, settings.seed) if lay != base_lay][:R]
+        # the structured layouts first (patches packed at the clamp, ...), then random
+        # ones: R in all
+        fixed = [lay for lay in structured_layouts(base.beam.n_elements, m, pa.n_sensors)
+                 if lay != base_lay][:R]
+        lays = fixed + [lay for lay in random_layouts(base.beam.n_elements, m,
+                                                      pa.n_sensors, R + len(fixed) + 1,
+                                                      settings.seed)
+                        if lay != base_lay and lay not in fixed][:R - len(fixed)]
         cand = stack([p0] + [problem.at_layout(p0, a, s_) for a, s_ in lays])
         Ns = np.full(len(lays) + 1, N0)
-        names = [f"screened layout A{list(a)}/S{list(s_)}" for a, s_ in lays]
+        names = [f"screened {'structured' if k < len(fixed) else 'random'} layout "
+                 f"A{list(a)}/S{list(s_)}" for k, (a, s_) in enumerate(lays)]
     else:
         cand, Ns = _random_starts(problem, R + 1, nu, settings.seed)
         Ns = np.clip(Ns, nu, n_max)
@@ -914,7 +989,7 @@ def _starts_words(n: int, screen: int = 0, element_sized: bool = True,
     if not k:
         return "the base design only"
     if screen:
-        what = "random layouts" if element_sized else "random designs"
+        what = ("structured and random layouts" if element_sized else "random designs")
         return (f"the base design + the best {k} of {screen} {what} (screened, each one "
                 f"{scored})")
     return f"the base design + {k} random start{'s' if k > 1 else ''}"
@@ -1009,87 +1084,138 @@ def _on_the_mesh(cfg: Config, stage: str) -> tuple[Config, str]:
     return dataclasses.replace(cfg, patches=patches), stage + " -> edges on the mesh"
 
 
-def _mesh_search(problem, solve, settings, params, cfg, N, K, loss, stage, nu, n_max,
-                 progress, rank):
+def _mesh_search(problem, solve, settings, params, cfg, N, stage, nu, n_max, progress,
+                 rank):
     """The mesh local search (:func:`mesh_local_search`) around one snapped continuous
-    candidate ``cfg``; its gain re-solved where it moved. Returns (config, N, search
-    loss, K, stage, evaluations)."""
-    m = problem.base.patches.n_actuators
+    candidate ``cfg`` (its start is that design on the mesh, so its answer is never
+    worse). Returns (centres, N, stage, evaluations)."""
     _say(progress, f"local search on the mesh around start {rank + 1} (by loss): up to "
          f"{settings.local_rounds} rounds of shifts (a patch by up to "
-         f"{settings.local_reach} elements), swaps and N +- 1, every neighbour "
-         f"{_scored_words(problem)} ...")
+         f"{settings.local_reach} elements), swaps and N +- 1"
+         + (f", then up to {settings.local_jumps} rounds of jumps (a patch anywhere on "
+            "the mesh)" if settings.local_jumps else "")
+         + f", every neighbour {_scored_words(problem)} ...")
     tl = time.perf_counter()
     c0 = np.asarray(cfg.patches.centres)
     with Heartbeat("local search on the mesh", enabled=progress):
         c2, N2, l2, ev = mesh_local_search(solve, problem, params, c0, N, nu, n_max,
-                                           settings.local_rounds, settings.local_reach)
+                                           settings.local_rounds, settings.local_reach,
+                                           settings.local_jumps)
     _say(progress, f"local search on the mesh: {ev} designs in "
          f"{time.perf_counter() - tl:.0f} s, search loss {l2:.4g}")
-    if (N2 == N and np.array_equal(c2, c0)) or not l2 < loss:
-        return cfg, N, loss, K, stage, ev
-    p2 = problem.at_centres(params, c2[:m], c2[m:])
-    K2 = solve(stack([p2]), np.asarray([N2]), np.asarray(K)[None])[1][0]
-    patches = dataclasses.replace(cfg.patches, actuator_centres=c2[:m],
-                                  sensor_centres=c2[m:])
-    cfg = dataclasses.replace(cfg, patches=patches,
-                              control=dataclasses.replace(cfg.control, N=N2))
-    return cfg, N2, l2, K2, stage + " -> local search on the mesh", ev
+    moved = not (N2 == N and np.array_equal(c2, c0))
+    return c2, N2, stage + (" -> local search on the mesh" if moved else ""), ev
+
+
+def _element_search(problem, solve, settings, params, act, sen, N, stage, nu, n_max,
+                    progress, rank):
+    """The element local search (:func:`local_search`) around one rounded layout (its
+    start, so its answer is never worse). Returns (act, sen, N, stage, evaluations,
+    runner-ups): ``settings.certify_top - 1`` more designs it met, ``[(act, sen, N)]``,
+    candidates too - the best at each other N first (best first), then the next best:
+    their search losses are within a fraction of a per cent of its best, and the exact
+    limit ranks N otherwise (on 40 elements a design at N = 7 certified 0.3 % above its
+    search loss, one at N = 8 0.15 %, CMA-ES's at N = 10 0.1 %)."""
+    _say(progress, f"local search around start {rank + 1} (by loss): up to "
+         f"{settings.local_rounds} rounds of moves (a patch to a free element "
+         f"within {settings.local_reach}), swaps and N +- 1"
+         + (f", then up to {settings.local_jumps} rounds of jumps (a patch to any free "
+            "element)" if settings.local_jumps else "")
+         + f", every neighbour {_scored_words(problem)} ...")
+    tl = time.perf_counter()
+    seen = {}
+    with Heartbeat("local search", enabled=progress):
+        a2, s2, N2, l2, ev = local_search(solve, problem, params, act, sen, N, nu, n_max,
+                                          settings.local_rounds, settings.local_reach,
+                                          settings.local_jumps, seen)
+    _say(progress, f"local search: {ev} designs in {time.perf_counter() - tl:.0f} s"
+         f", best actuators {a2} / sensors {s2}, N = {N2}, search loss {l2:.4g} "
+         "(the voltage limit a penalty; certification enforces it exactly)")
+    moved = (a2, s2, N2) != (act, sen, N)
+    best = (_frozen((a2, s2)), N2)
+    ranked = sorted((v, k) for k, v in seen.items() if k != best and np.isfinite(v))
+    per_N = {}
+    for v, (st, n) in ranked:
+        if n != N2:
+            per_N.setdefault(n, (v, (st, n)))
+    first = sorted(per_N.values())
+    ranked = first + [r for r in ranked if r not in first]
+    runners = [(list(st[0]), list(st[1]), n)
+               for _, (st, n) in ranked[:max(settings.certify_top - 1, 0)]]
+    return a2, s2, N2, stage + (" -> local search" if moved else ""), ev, runners
+
+
+def _on_the_mesh_losses(solve, designs):
+    """The search loss of each discrete candidate as it will be built - its patches on
+    the mesh, not the relaxed or continuous design the gradient ended at (on 40 elements
+    the relaxed loss was up to 2 % below the rounded layout's, and it outranked the local
+    search's better layout) - its gain solved from the gradient's and from K = 0, the
+    lower kept: one batched call. ``designs``: [(params, N, K)]. Returns (losses, Ks,
+    evaluations)."""
+    if not designs:
+        return np.zeros(0), [], 0
+    params = stack([d[0] for d in designs for _ in range(2)])
+    Ns = np.asarray([d[1] for d in designs for _ in range(2)])
+    K0 = np.stack([k for d in designs for k in (np.asarray(d[2]), np.zeros_like(d[2]))])
+    loss, K = solve(params, Ns, K0)
+    loss = np.where(np.isfinite(loss), loss, np.inf).reshape(-1, 2)
+    pick = np.argmin(loss, axis=1)
+    return (loss[np.arange(len(designs)), pick],
+            [K[2 * j + k] for j, k in enumerate(pick)], 2 * len(designs))
 
 
 def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, nu, n_max,
                          progress, local_starts: int = 1, centres: bool = False):
-    """Each live start's answer as a discrete candidate (snapped layout; the best
-    ``local_starts`` starts get a local search): a list of (loss, key, start, config, K,
-    stage), best first, one per distinct design, and the evaluations spent
-    (``centres``: whether the gradient phase moved them, for the stage words)."""
+    """Each live start's answer as a discrete candidate - its patches on the mesh
+    (element-sized: a rounded layout; else edges on element boundaries), the best
+    ``local_starts`` starts searched locally from there - ranked by its loss on the
+    mesh (:func:`_on_the_mesh_losses`): a list of (loss, key, start, config, K, stage),
+    best first, one per distinct design, and the evaluations spent (``centres``:
+    whether the gradient phase moved them, for the stage words)."""
     base = problem.base
+    m = base.patches.n_actuators
     order = [int(i) for i in np.argsort(final, kind="stable") if np.isfinite(final[i])]
-    cands, evaluations = [], 0
+    found, evaluations = [], 0
     for rank, i in enumerate(order):
         pi, Ni, Ki = take(params, i), int(N[i]), np.asarray(K[i])
         stage = f"{origin[i]} -> gradient ({_trained_words(centres, problem.lmi_route)})"
-        sl = float(final[i])
+        search = rank < local_starts and settings.local_rounds
         if not problem.element_sized:
             cfg, stage = _on_the_mesh(problem.config(pi, N=Ni), stage)
-            if (rank < local_starts and settings.local_rounds
-                    and stage.endswith("edges on the mesh")):
-                cfg, Ni, sl, Ki, stage, ev = _mesh_search(
-                    problem, solve, settings, pi, cfg, Ni, Ki, sl, stage, nu, n_max,
+            c = np.asarray(cfg.patches.centres)
+            if search and stage.endswith("edges on the mesh"):
+                c, Ni, stage, ev = _mesh_search(problem, solve, settings, pi, cfg, Ni,
+                                                stage, nu, n_max, progress, rank)
+                evaluations += ev
+            pm = problem.at_centres(pi, c[:m], c[m:])
+            patches = dataclasses.replace(cfg.patches, actuator_centres=c[:m],
+                                          sensor_centres=c[m:])
+            cfg = dataclasses.replace(cfg, patches=patches,
+                                      control=dataclasses.replace(cfg.control, N=Ni))
+            key = (tuple(np.round(c, 12)), Ni, round(float(cfg.control.tau), 12))
+        else:
+            both = snap_layout(np.asarray(problem.config(pi, N=Ni).patches.centres),
+                               base.beam.n_elements, float(base.beam.length))
+            act, sen = sorted(both[:m]), sorted(both[m:])
+            if search:
+                act, sen, Ni, stage, ev, runners = _element_search(
+                    problem, solve, settings, pi, act, sen, Ni, stage, nu, n_max,
                     progress, rank)
                 evaluations += ev
-            key = (tuple(np.round(np.asarray(cfg.patches.centres), 12)), Ni,
-                   round(float(cfg.control.tau), 12))
-            cands.append((sl, key, i, cfg, Ki, stage))
-            continue
-        cfg = problem.config(pi, N=Ni)
-        both = snap_layout(np.asarray(cfg.patches.centres), base.beam.n_elements,
-                           float(base.beam.length))
-        m = base.patches.n_actuators
-        act, sen = sorted(both[:m]), sorted(both[m:])
-        if rank < local_starts and settings.local_rounds:
-            _say(progress, f"local search around start {rank + 1} (by loss): up to "
-                 f"{settings.local_rounds} rounds of moves (a patch to a free element "
-                 f"within {settings.local_reach}), swaps and N +- 1, every neighbour "
-                 f"{_scored_words(problem)} ...")
-            tl = time.perf_counter()
-            with Heartbeat("local search", enabled=progress):
-                a2, s2, N2, l2, ev = local_search(solve, problem, pi, act, sen, Ni, nu,
-                                                  n_max, settings.local_rounds,
-                                                  settings.local_reach)
-            evaluations += ev
-            _say(progress, f"local search: {ev} designs in {time.perf_counter() - tl:.0f} s"
-                 f", best actuators {a2} / sensors {s2}, N = {N2}, search loss {l2:.4g} "
-                 "(the voltage limit a penalty; certification enforces it exactly)")
-            if (a2, s2, N2) != (act, sen, Ni) and l2 < sl:
-                act, sen, Ni, sl = a2, s2, N2, l2
-                stage += " -> local search"
-                Ki = solve(stack([problem.at_layout(pi, act, sen)]), np.asarray([Ni]),
-                           Ki[None])[1][0]
-        cfg = problem.layout_config(pi, act, sen, N=Ni)
-        key = (tuple(act), tuple(sen), Ni, round(float(cfg.control.tau), 12))
-        cands.append((sl, key, i, cfg, Ki, stage))
-    cands.sort(key=lambda c: c[0])
+                for k, (a_, s_, n_) in enumerate(runners):
+                    c_ = problem.layout_config(pi, a_, s_, N=n_)
+                    found.append(((tuple(a_), tuple(s_), n_,
+                                   round(float(c_.control.tau), 12)), i, c_,
+                                  f"{stage} (its runner-up #{k + 1})",
+                                  (problem.at_layout(pi, a_, s_), n_, Ki)))
+            pm = problem.at_layout(pi, act, sen)
+            cfg = problem.layout_config(pi, act, sen, N=Ni)
+            key = (tuple(act), tuple(sen), Ni, round(float(cfg.control.tau), 12))
+        found.append((key, i, cfg, stage, (pm, Ni, Ki)))
+    losses, Ks, ev = _on_the_mesh_losses(solve, [f[4] for f in found])
+    evaluations += ev
+    cands = sorted(((float(sl), key, i, cfg, Kj, stage) for (key, i, cfg, stage, _), sl, Kj
+                    in zip(found, losses, Ks, strict=True)), key=lambda c: c[0])
     seen, chosen = set(), []
     for c in cands:
         if c[1] not in seen:
