@@ -478,7 +478,8 @@ def _cma_search(problem, tally, seed: int, N0: int) -> None:
 def _local_only(problem, tally, seed: int, N0: int, nu: int, n_max: int,
                 settings: OptimizeSettings) -> None:
     """The local search alone (:func:`~jbeam.search.optimize.local_search`: moves within
-    ``settings.local_reach``, swaps, N +- 1, at the base tau) from the base layout, then
+    ``settings.local_reach``, swaps, N +- 1, then jumps (``settings.local_jumps``), at
+    the base tau) from the base layout, then
     from random layouts (seeded) each time it stops, until the budget ends."""
     base = problem.base
     m, p = base.patches.n_actuators, base.patches.n_sensors
@@ -488,7 +489,7 @@ def _local_only(problem, tally, seed: int, N0: int, nu: int, n_max: int,
     p0 = problem.params()
     for k in range(10 ** 6):
         local_search(tally, problem, p0, act, sen, N0, nu, n_max, 10 ** 6,
-                     settings.local_reach)
+                     settings.local_reach, settings.local_jumps)
         (act, sen), = random_layouts(n_el, m, p, 1, seed * 10 ** 6 + k)
         act, sen = list(act), list(sen)
 
