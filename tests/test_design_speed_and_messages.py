@@ -142,3 +142,40 @@ def test_a_capped_lmi_start_is_not_polished_and_the_design_certifies_as_before()
     assert any(t.startswith("exact-limit step from K = 0: round 1") for t in steps)
     assert any(t.startswith("exact-limit step from K = 0: done in") for t in steps)
     assert not any("exact-limit step from the LMI gain" in t for t in steps)
+
+
+def test_the_barriers_active_pairs_are_padded_to_few_sizes():
+    """The exact-limit step pads each model's active (period, phase) pairs to
+    ACTIVE_BUCKET times a power of two, the padding weighted 0: 1..512 pairs share one
+    compiled barrier, 513..1 024 the next (the paper's beam's candidates, 700-1 100 pairs
+    on the design model, compiled it three times when padded to multiples of 256)."""
+    phases, n = 8, 4
+    model = (None, None, np.arange(phases * n, dtype=float).reshape(phases, n))
+    for k, size in ((1, 512), (512, 512), (513, 1024), (768, 1024), (1025, 2048)):
+        on = np.zeros((400, phases), dtype=bool)
+        on.flat[:k] = True
+        (_, _, x, kk, w), = limit._active_arrays([model], [on])
+        assert x.shape == (size, n) and kk.shape == w.shape == (size,)
+        assert float(np.sum(w)) == k and np.all(np.asarray(w)[k:] == 0)
+        kp, ph = np.nonzero(on)
+        np.testing.assert_array_equal(np.asarray(kk)[:k], kp)
+        np.testing.assert_array_equal(np.asarray(x)[:k], model[2][ph])
+
+
+def test_every_configuration_of_one_model_structure_shares_one_model_compilation():
+    """build_model compiles once per model structure: a configuration read from a file
+    (Python floats) and the same design with other control settings (N, gain route,
+    designed modes, tip reference) and float64 array leaves reuse the compiled model,
+    with the same matrices."""
+    from jbeam.model.statespace import _build_model, build_model
+
+    cfg = default_config()
+    ss0 = build_model(cfg)[2]
+    size = _build_model._cache_size()
+    other = dataclasses.replace(cfg, control=dataclasses.replace(
+        cfg.control, N=7, gain="lmi", designed_modes=(1, 2), tip_reference=1e-12,
+        tau=np.float64(0.003)), disturbance_timing="sample")
+    ss1 = build_model(other)[2]
+    assert _build_model._cache_size() == size
+    np.testing.assert_array_equal(np.asarray(ss0.A), np.asarray(ss1.A))
+    np.testing.assert_array_equal(np.asarray(ss0.C), np.asarray(ss1.C))

@@ -104,3 +104,21 @@ def test_lifted_input_matrix_order():
     Gamma = jnp.array([[1.0], [1.0]])
     G3 = lifted_input_matrix(Phi, Gamma, 3)
     np.testing.assert_allclose(G3, [[0.25, 0.5, 1.0], [4.0, 2.0, 1.0]])
+
+
+
+def test_the_host_call_of_the_modal_sampling_is_its_traced_body():
+    """modal_sampled_systems called from the host (one compiled call) gives the traced
+    body's matrices, at a Python N and at a traced N padded to n_max."""
+    from jbeam.config import default_config
+    from jbeam.control.discretise import _modal_sampled_systems, modal_sampled_systems
+
+    ss = build_state_space(default_config())
+    r = ss.omega.shape[0]
+    for kw in ({}, {"n_max": 6}):
+        host = modal_sampled_systems(ss.omega, ss.zeta, ss.B[r:], 0.004, 4, **kw)
+        body = jax.jit(lambda t, n, kw=kw: _modal_sampled_systems(
+            ss.omega, ss.zeta, ss.B[r:], t, n if kw else 4, **kw))(0.004, 4)
+        for a, b in zip(jax.tree_util.tree_leaves(host), jax.tree_util.tree_leaves(body),
+                        strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=0)

@@ -206,6 +206,87 @@ def test_local_search_finds_a_planted_optimum(base):
     assert loss < 1e-9
 
 
+def _element_loss(target_a, sensor_cost, lo=0.0125, hi=0.1875, l=0.025):
+    """A fake batched loss on the 8-element beam: actuators' squared distance from
+    ``target_a`` plus ``sensor_cost(element)`` per sensor, plus (N - 6)^2."""
+    def fake(batch, N, K0=None):
+        a = lo + (hi - lo) / (1 + np.exp(-np.asarray(batch.actuator)))
+        s_ = lo + (hi - lo) / (1 + np.exp(-np.asarray(batch.sensor)))
+        ea, es = np.rint(a / l + 0.5), np.rint(s_ / l + 0.5)
+        loss = (np.sum((ea - np.asarray(target_a)) ** 2, axis=1)
+                + np.sum(np.vectorize(sensor_cost)(es), axis=1) + (np.asarray(N) - 6) ** 2)
+        return loss.astype(float), np.zeros((len(loss), 3, 2))
+    return fake
+
+
+def test_jumps_carry_a_patch_out_of_a_local_minimum(base):
+    """A planted sensor cost with a local minimum at elements 3-4 (20 + (e - 3)^2 up to
+    element 5) and the global one at 7-8 ((e - 8)^2 beyond): moves of one element stop
+    at sensors 3, 4 (loss 41); with jumps a sensor goes to 8 and the moves then take
+    the other to 7 (loss 1, the planted optimum given the occupied elements)."""
+    from jbeam.design.problem import DesignProblem
+
+    cost = lambda e: 20 + (e - 3) ** 2 if e <= 5 else (e - 8) ** 2
+    fake = _element_loss([1, 2], cost)
+    problem = DesignProblem.from_config(base)
+    p0 = problem.params()
+    stuck = opt.local_search(fake, problem, p0, [1, 2], [3, 4], 6, 3, 10, 10, reach=1)
+    assert stuck[:4] == ([1, 2], [3, 4], 6, 41.0)
+    seen = {}
+    act, sen, N, loss, evals = opt.local_search(fake, problem, p0, [1, 2], [3, 4], 6, 3,
+                                                10, 10, reach=1, jumps=2, seen=seen)
+    assert (act, sen, N, loss) == ([1, 2], [7, 8], 6, 1.0)
+    assert evals > stuck[4] and seen[(((1, 2), (7, 8)), 6)] == 1.0
+    assert seen[(((1, 2), (3, 4)), 6)] == 41.0 and min(seen.values()) == 1.0
+
+
+def test_structured_layouts_pack_a_group_at_the_clamp():
+    """Each group packed at the clamp (elements 1..k) with the other beside it, spread
+    over the rest or at the tip - actuators first, then sensors: distinct layouts whose
+    patches fit on distinct elements; none where they cannot."""
+    for n, m, p in ((40, 4, 4), (8, 2, 2), (10, 2, 3), (5, 2, 3)):
+        lays = opt.structured_layouts(n, m, p)
+        assert lays and len(set(lays)) == len(lays)
+        for a, s_ in lays:
+            assert len(a) == m and len(s_) == p and not set(a) & set(s_)
+            assert all(1 <= e <= n for e in a + s_)
+            assert a == tuple(range(1, m + 1)) or s_ == tuple(range(1, p + 1))
+        assert lays[0] == (tuple(range(1, m + 1)), tuple(range(m + 1, m + p + 1)))
+        assert (tuple(range(p + 1, p + m + 1)), tuple(range(1, p + 1))) in lays
+    assert opt.structured_layouts(40, 4, 4)[1] == ((1, 2, 3, 4), (9, 18, 27, 36))
+    assert opt.structured_layouts(4, 2, 3) == []
+
+
+def test_the_warm_up_compiles_in_the_background_and_keeps_its_errors(base, monkeypatch):
+    """optimize's warm-up thread: nothing where nothing is certified; otherwise the
+    envelope gradient on a block of the base design, then a certification of the
+    clamp-side layout (actuators on the first cells, sensors beside them) from K = 0;
+    an error in it ends the thread quietly (the stage that meets it reports it)."""
+    from jbeam.design.problem import DesignProblem
+
+    problem = DesignProblem.from_config(base)
+    assert opt._warm_up(problem, opt.OptimizeSettings(certify_top=0)) is None
+    calls = []
+    monkeypatch.setattr(DesignProblem, "value_and_grad",
+                        lambda self, p, N, K, block=8: calls.append(("vg", len(N), block)))
+    monkeypatch.setattr(DesignProblem, "certify",
+                        lambda self, cfg, K=None, routes=None: calls.append(
+                            ("certify", cfg.patches.actuator_centres.tolist(),
+                             cfg.patches.sensor_centres.tolist(), routes)))
+    opt._warm_up(problem, opt.OptimizeSettings(block=4)).join()
+    routes = None if problem.lmi_route else ("zero",)    # as the candidates are certified
+    assert calls == [("vg", 4, 4), ("certify", [0.0125, 0.0375], [0.0625, 0.0875], routes)]
+
+    def broken(self, *a, **k):
+        raise RuntimeError("planted")
+
+    monkeypatch.setattr(DesignProblem, "value_and_grad", broken)
+    calls.clear()
+    thread = opt._warm_up(problem, opt.OptimizeSettings())
+    thread.join()
+    assert not thread.is_alive() and calls == []
+
+
 def test_mesh_local_search_finds_a_planted_optimum_with_edges_on_the_mesh():
     """25 mm patches on 64 elements (3.125 mm): a separable fake loss with its minimum
     at left edges 2, 13 / 30, 55 elements (off the 25 mm cell grid) and N = 7 is reached
@@ -388,8 +469,10 @@ def test_the_screen_keeps_the_base_and_the_best_screened_layouts(base):
     got = cells(params)
     base_cells = cells(jax.tree_util.tree_map(lambda a: a[None], problem.params()))[0]
     np.testing.assert_array_equal(got[0], base_cells)
-    lays = [lay for lay in opt.random_layouts(8, 2, 2, 21, seed=5)
-            if np.any(np.concatenate(lay) != base_cells)][:20]
+    base_lay = (tuple(base_cells[:2]), tuple(base_cells[2:]))
+    fixed = [lay for lay in opt.structured_layouts(8, 2, 2) if lay != base_lay]
+    lays = fixed + [lay for lay in opt.random_layouts(8, 2, 2, 21 + len(fixed), seed=5)
+                    if lay != base_lay and lay not in fixed][:20 - len(fixed)]
     ref = sorted(float(np.sum((np.concatenate(lay) - target) ** 2)) for lay in lays)[:3]
     np.testing.assert_allclose(np.sum((got[1:] - target) ** 2, axis=1), ref)
     np.testing.assert_allclose(np.asarray(K)[:, 0, 0], np.sum((got - target) ** 2, axis=1))
