@@ -830,13 +830,15 @@ def _add_optimize_parser(sub) -> None:
                    help="seed of the screen's random layouts and the random starts "
                         "(default 0; unused where the brute force runs)")
     p.add_argument("--screen", type=_int_in(0, 100_000), default=_SCREEN, metavar="R",
-                   help="where the brute force does not run: R random layouts (or designs) "
-                        "have their gains optimized and the best join the base design as "
-                        f"the starts (default {_SCREEN}; 0: unscreened random starts)")
+                   help="where the brute force does not run: R layouts (for element-"
+                        "sized patches the structured ones - a group packed at the clamp "
+                        "- then random ones; else random designs) have their gains "
+                        "optimized and the best join the base design as the starts "
+                        f"(default {_SCREEN}; 0: unscreened random starts)")
     p.add_argument("--no-exhaustive", action="store_true",
                    help="skip the brute force over element-sized layouts (it seeds the "
                         "starts and is the comparison; without it the starts are the base "
-                        "layout and the best of a random screen, --screen)")
+                        "layout and the best of a screen, --screen)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="run the brute force's and the screen's batches on the dask "
                         "scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; pip install "

@@ -30,11 +30,16 @@ and were fitted on a 2-core CI machine:
   6-step run on the same machine under 9x load, scaled by its brute force's speed; 4096
   starts took ~45 min in issue 19's report; certification refitted after it became
   2.3-2.8x faster: 7 certifications in ~45 s of a 205 s default run, and ~80 s for one
-  two-start certification of the 0.30 m, 12-element beam): ``OPT_COMPILE`` s of compilation,
+  two-start certification of the 0.30 m, 12-element beam; refitted again on 2026-12-24
+  to a 58 s default run from a cold cache - compilation overlapping the brute force,
+  420 layouts in ~11 s warm, 20 steps of 8 starts ~2 s, 1-2 s a certification - and a
+  190 s run on 40 elements with 4 + 4 patches, 1 162 local-search designs in ~100 s of
+  it): ``OPT_COMPILE`` s of compilation,
   ``OPT_LAYOUT`` s per brute-force layout (every layout of element-sized patches, up to
   5000; 420 on the paper's beam), ``OPT_STEP + OPT_START_STEP starts`` s per Adam step
   (``--steps``; the gains of all ``--starts`` re-optimized in vmapped blocks of 8), the
-  local search's neighbours at ``OPT_LAYOUT`` s each, and ``OPT_CERTIFY`` s per
+  local search's neighbours (its moves at N and N +- 1, and its jumps) at
+  ``OPT_LAYOUT`` s each, and ``OPT_CERTIFY`` s per
   certification (``2 certify_top + 1`` of them: the top candidates, the brute force's
   best layouts and the winner again), each ``OPT_REFINE_STEP`` s longer per
   ``--refine-steps`` step on the LMI gain route; the per-design terms scale with
@@ -115,11 +120,11 @@ REPRODUCE_COMPILE = 25.0
 DESIGN_STARTS = 2
 
 #: ``jbeam optimize``'s cost model [s] (module docstring; fitted, within a factor ~2)
-OPT_COMPILE = 120.0
-OPT_LAYOUT = 0.085
-OPT_STEP = 0.75
+OPT_COMPILE = 20.0
+OPT_LAYOUT = 0.03
+OPT_STEP = 0.05
 OPT_START_STEP = 0.022
-OPT_CERTIFY = 20.0
+OPT_CERTIFY = 2.5
 OPT_REFINE_STEP = 0.05
 #: the optimizer's defaults the CLI does not expose (jbeam.search.optimize.OptimizeSettings)
 OPT_CERTIFY_TOP = 3
@@ -177,8 +182,8 @@ def optimize_seconds(config: Config, *, starts: int = 8, steps: int = 20,
             "brute force": OPT_LAYOUT * f * layouts,
             "screen": 0.0 if layouts else OPT_LAYOUT * f * (OPT_SCREEN + 1),
             "gradient steps": steps * f * (OPT_STEP + OPT_START_STEP * starts),
-            # the best start: moves at N and N +- 1, jumps at N, the moves once more
-            "local search": OPT_LAYOUT * f * (6 * moves * OPT_LOCAL_ROUNDS
+            # the best start: moves at N and N +- 1, then jumps at N
+            "local search": OPT_LAYOUT * f * (3 * moves * OPT_LOCAL_ROUNDS
                                               + jumps * OPT_LOCAL_JUMPS),
             "certification": certs * f * (OPT_CERTIFY + OPT_REFINE_STEP * refine)}
 

@@ -494,4 +494,4 @@ def test_optimize_estimate_counts_starts_steps_brute_force_and_certification():
                                           - sum(lean_phases.values()))
     big = estimate(paper, "optimize", starts=4096, steps=30)   # issue 19's ~45 min run
     assert big.seconds > 40 * 60 and "--starts 4096" in big.driver and big.knob == "--starts"
-    assert 2 * 60 < base.seconds < 10 * 60    # the measured default run: 205 s (3.4 min)
+    assert 30 < base.seconds < 150    # the measured default run: 58 s from a cold cache

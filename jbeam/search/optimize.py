@@ -9,7 +9,8 @@ surrogate gain:
    most ``settings.exhaustive_max`` layouts, 420 on the paper's beam): every layout at
    the base tau and N, each with its gain optimized from K = 0 (the open loop is
    stable), in vmapped blocks. Its best layouts are the starts; elsewhere the starts
-   are the base design and the best of a random screen.
+   are the base design and the best of a screen (element-sized patches: the
+   :func:`structured_layouts` - a group packed at the clamp - and random layouts).
 2. **Gradient phase.** Adam on tau, and on the centres unless the brute force saw
    every layout (:func:`trains_centres`; element-sized patches then move through their
    relaxed coverage). At each step the gradient is that of the loss at the *held* gain
@@ -26,12 +27,18 @@ surrogate gain:
    to ``settings.local_rounds`` rounds of local search at its tau (element-sized: a
    patch to any free element within ``settings.local_reach`` elements; on a fine mesh:
    a patch shifted by up to that many elements; an actuator and a sensor exchanged,
-   N +- 1), each neighbour's gain optimized; it stops where no neighbour is better.
+   N +- 1), each neighbour's gain optimized; where no neighbour is better, up to
+   ``settings.local_jumps`` rounds of jumps (a patch to anywhere on the beam) and the
+   moves again where one helped. Every candidate is ranked by its loss as built - its
+   patches on the mesh - not the relaxed design's; the local search's runner-ups (the
+   best at another N first) are candidates too.
 4. **Certification.** The ``settings.certify_top`` best distinct candidates go through
    :func:`jbeam.design.certify.certify` with their gain as the solver's start (polished to the
    exact voltage limit over every arrival phase, the full-order check); the winner is
    certified again from K = 0 and from the LMI gain too, and the best is kept. Each
-   candidate records the stages that produced it (``OptimizeResult.provenance``).
+   candidate records the stages that produced it (``OptimizeResult.provenance``). The
+   certification and the gradient phase are compiled in a background thread while the
+   first stage computes (:func:`_warm_up`).
 
 **The paper's route** (``[control] gain = "lmi"``, :attr:`DesignProblem.lmi_route`):
 every stage scores a design by the least-norm surrogate of its injection gain G at the
@@ -82,7 +89,7 @@ from jbeam.progress import Heartbeat, ProgressLine, is_terminal
 
 __all__ = ["OptimizeSettings", "OptimizeResult", "optimize", "snap_layout", "local_search",
            "brute_force", "solved_evaluator", "envelope_evaluator", "run_hash",
-           "InterruptedRun"]
+           "structured_layouts", "InterruptedRun", "BRUTE_BEST_STAGE"]
 
 
 @dataclasses.dataclass(frozen=True)
