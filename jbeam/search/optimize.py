@@ -1091,17 +1091,24 @@ def _on_the_mesh(cfg: Config, stage: str) -> tuple[Config, str]:
     return dataclasses.replace(cfg, patches=patches), stage + " -> edges on the mesh"
 
 
+def _search_words(problem, settings, rank: int, where: str, moves: str, jumps: str) -> str:
+    """The line a local search starts with: its moves, jumps and scoring, in words."""
+    return (f"local search{where} around start {rank + 1} (by loss): up to "
+            f"{settings.local_rounds} rounds of {moves}, swaps and N +- 1"
+            + (f", then up to {settings.local_jumps} rounds of jumps ({jumps})"
+               if settings.local_jumps else "")
+            + f", every neighbour {_scored_words(problem)} ...")
+
+
 def _mesh_search(problem, solve, settings, params, cfg, N, stage, nu, n_max, progress,
                  rank):
     """The mesh local search (:func:`mesh_local_search`) around one snapped continuous
     candidate ``cfg`` (its start is that design on the mesh, so its answer is never
     worse). Returns (centres, N, stage, evaluations)."""
-    _say(progress, f"local search on the mesh around start {rank + 1} (by loss): up to "
-         f"{settings.local_rounds} rounds of shifts (a patch by up to "
-         f"{settings.local_reach} elements), swaps and N +- 1"
-         + (f", then up to {settings.local_jumps} rounds of jumps (a patch anywhere on "
-            "the mesh)" if settings.local_jumps else "")
-         + f", every neighbour {_scored_words(problem)} ...")
+    _say(progress, _search_words(
+        problem, settings, rank, " on the mesh",
+        f"shifts (a patch by up to {settings.local_reach} elements)",
+        "a patch anywhere on the mesh"))
     tl = time.perf_counter()
     c0 = np.asarray(cfg.patches.centres)
     with Heartbeat("local search on the mesh", enabled=progress):
@@ -1123,12 +1130,10 @@ def _element_search(problem, solve, settings, params, act, sen, N, stage, nu, n_
     their search losses are within a fraction of a per cent of its best, and the exact
     limit ranks N otherwise (on 40 elements a design at N = 7 certified 0.3 % above its
     search loss, one at N = 8 0.15 %, CMA-ES's at N = 10 0.1 %)."""
-    _say(progress, f"local search around start {rank + 1} (by loss): up to "
-         f"{settings.local_rounds} rounds of moves (a patch to a free element "
-         f"within {settings.local_reach}), swaps and N +- 1"
-         + (f", then up to {settings.local_jumps} rounds of jumps (a patch to any free "
-            "element)" if settings.local_jumps else "")
-         + f", every neighbour {_scored_words(problem)} ...")
+    _say(progress, _search_words(
+        problem, settings, rank, "",
+        f"moves (a patch to a free element within {settings.local_reach})",
+        "a patch to any free element"))
     tl = time.perf_counter()
     seen = {}
     with Heartbeat("local search", enabled=progress):
