@@ -316,8 +316,11 @@ def test_lmi_sweep_ranks_by_the_certified_cost(capsys):
 def test_optimal_sweep_cost_equals_certify_gain():
     """[control] gain = "optimal" (the default problem): each design's K is optimized on
     the phase-averaged cost in the batch; the best design's cost is certification's value
-    of that gain (jbeam.design.certify.certify_gain, reduced and full-order checks), and
-    K is a descent from the open loop (cost below K = 0's, which is 1 + overlap/barrier)."""
+    of that gain on the same model of the tap (jbeam.design.certify.certify_gain's terms:
+    SPEC §16's quadratic + overlap + barrier), within 1 % of the certified cost (which
+    follows the tap through the loop, SPEC §17: 0.4794 against the sweep's 0.4820 here),
+    and K is a descent from the open loop (cost below K = 0's, which is 1 +
+    overlap/barrier)."""
     from jbeam.config import default_config
     from jbeam.design.certify import certify_gain
     from jbeam.model.statespace import build_model, full_order_state_space
@@ -339,7 +342,10 @@ def test_optimal_sweep_cost_equals_certify_gain():
     centres = np.concatenate([cfg.patches.actuator_centres, cfg.patches.sensor_centres])
     cert = certify_gain(ss, full, float(cfg.control.tau), N, K, w, centres=centres,
                         patch_length=cfg.patches.length, design=None)
-    assert best["cost"] == pytest.approx(cert.loss, rel=1e-8)
+    t = cert.terms
+    assert best["cost"] == pytest.approx(t["quadratic"] + t["overlap"] + t["barrier"],
+                                         rel=1e-8)
+    assert cert.loss == pytest.approx(best["cost"], rel=1e-2)   # SPEC §17's exact cost
     assert best["quadratic"] < 1.0                            # better than the open loop
     assert (best["rho_full"] >= 1) == (not cert.rho_full < 1)
     assert best["peak_u_V"] <= max(cert.peak_voltage) * (1 + 1e-9)
