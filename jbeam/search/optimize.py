@@ -1239,7 +1239,8 @@ def _discrete_candidates(problem, solve, settings, params, N, K, final, origin, 
 def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
                         run_key: str = ""):
     """Certify the best ``settings.certify_top`` candidates (and ``extra`` ones not among
-    them) with their gains as the solver's start; the winner again from K = 0 and the
+    them) with their gains as the solver's start (from K = 0 where a candidate carries
+    none: ``K`` None); the winner again from K = 0 and the
     LMI gain. Each is appended to ``out/certified.jsonl`` as it is done. Returns
     (ranked [(CertifiedDesign, start, loss, stage)], winner tuple or None)."""
     certified = []
@@ -1251,15 +1252,14 @@ def _certify_candidates(problem, chosen, settings, progress, extra=(), out=None,
              f"{_design_words(cfg)}): exact voltage limit on every arrival phase, reduced "
              "and full-order loops ...")
         with Heartbeat(f"certifying candidate {k + 1}/{len(top)}", enabled=progress):
-            # the LMI route: the POF LMI at this fixed point (its poles), that gain; the
-            # brute force's best from K = 0 as the brute force solved it (the bar
-            # certify_brute_force reports: that certificate, not a second one)
+            # the LMI route: the POF LMI at this fixed point (its poles), that gain; a
+            # candidate without a gain from K = 0 (the brute force's best, as the brute
+            # force solved it: the bar certify_brute_force reports, not a second one)
             if problem.lmi_route:
                 cd = problem.certify(cfg)
-            elif stage == BRUTE_BEST_STAGE:
-                cd = problem.certify(problem.deployed(cfg), routes=("zero",))
             else:
-                cd = problem.certify(problem.deployed(cfg), Ki, routes=("given",))
+                cd = problem.certify(problem.deployed(cfg), Ki,
+                                     routes=("zero",) if Ki is None else ("given",))
         certified.append((cd, i, sl, stage))
         _record_certified(out, run_key, k + 1, stage, cd)
         why = "" if cd.certified or not cd.reasons else (
@@ -1566,8 +1566,9 @@ def _final_designs(run: _Run):
 
 
 def _brute_force_candidate(problem: DesignProblem, brute, settings: OptimizeSettings):
-    """The brute force's best layout as it stands (base tau and N, its gain), a candidate
-    too: the answer is never worse than the optimizer's own first stage."""
+    """The brute force's best layout as it stands (base tau and N), a candidate too, its
+    gain solved from K = 0 as the brute force's was (no gain given): the answer is never
+    worse than the optimizer's own first stage."""
     if brute is None or brute.get("kind") != "exhaustive" or not settings.certify_top:
         return []
     N0 = int(problem.base.control.N)
@@ -1575,14 +1576,16 @@ def _brute_force_candidate(problem: DesignProblem, brute, settings: OptimizeSett
     cfg0 = problem.layout_config(problem.params(), a, s_, N=N0)
     return [(float(brute["losses"][0]),
              (tuple(a), tuple(s_), N0, round(float(cfg0.control.tau), 12)), 0, cfg0,
-             np.asarray(brute["K"][0]), BRUTE_BEST_STAGE)]
+             None, BRUTE_BEST_STAGE)]
 
 
 def _warm_up(problem: DesignProblem, settings: OptimizeSettings):
     """A background thread that runs, once, what the later stages compile - the gradient
-    phase's envelope gradient on a block of the base design and a certification of the
-    base design (the candidates' route) - while the first stage (the brute force or the
-    screen) computes, so that those compilations overlap it: on two cores a cold
+    phase's envelope gradient on a block of the base design and a certification (the
+    candidates' route) of a layout near the limit (actuators on the first cells, the
+    sensors beside them; the base design where there is no layout grid) - while the
+    first stage (the brute force or the screen) computes, so that those compilations
+    overlap it: on two cores a cold
     ``jbeam optimize`` compiled for ~20 s after its brute force. The results are thrown
     away (nothing a later stage reads comes from this thread; the compiled code is the
     same whichever thread compiles it), and an error here is left to the stage that
@@ -1597,13 +1600,12 @@ def _warm_up(problem: DesignProblem, settings: OptimizeSettings):
             N = np.full(b, int(problem.base.control.N))
             K = jnp.zeros((b, problem.space.n_max * m, problem.base.patches.n_sensors))
             problem.value_and_grad(params, N, K, block=b)
-            cfg = problem.config(problem.params())
             p_ = problem.base.patches.n_sensors
-            if problem.cells >= m + p_:
-                # actuators at the clamp, the sensors beside them: near the limit as good
-                # designs are, so the barrier's active set has their padded size (the
-                # paper's layout, far inside it, padded smaller: another compilation)
-                cfg = problem.layout(list(range(1, m + 1)), list(range(m + 1, m + p_ + 1)))
+            # actuators at the clamp, the sensors beside them: near the limit as good
+            # designs are, so the barrier's active set has their padded size (the paper's
+            # layout, far inside it, padded smaller: another compilation)
+            cfg = (problem.layout(list(range(1, m + 1)), list(range(m + 1, m + p_ + 1)))
+                   if problem.cells >= m + p_ else problem.config(problem.params()))
             if problem.lmi_route:
                 problem.certify(cfg)
             else:
